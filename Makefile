@@ -1,0 +1,29 @@
+# cospa_ros: `make demo` trains COSPA on the shipped archive; `make test` runs the suite.
+# Both set up the virtual environment first (Python 3.12, pinned wheels, no apt ROS).
+VENV := .venv
+STAMP := $(VENV)/.installed
+PYTHON := $(VENV)/bin/python
+
+.PHONY: demo test lint venv clean bags
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt setup.py
+	@PY=$$(scripts/find_python.sh) && { [ -x $(PYTHON) ] || "$$PY" -m venv $(VENV); }
+	$(PYTHON) -m pip install --quiet --upgrade pip
+	$(PYTHON) -m pip install --quiet -r requirements.txt
+	$(PYTHON) -m pip install --quiet --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/cospa demo
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(PYTHON) -m pytest -q tests
+
+bags: $(STAMP)
+	$(VENV)/bin/cospa bags generate --task goal2d --out bags/goal2d --force
+
+clean:
+	rm -rf $(VENV) build install log .pytest_cache

@@ -1,0 +1,1 @@
+"""COSPA's learning code: tasks, deployments, CPC, predictor, TD3 and TD3+BC. Imports no ROS."""

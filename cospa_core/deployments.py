@@ -1,0 +1,110 @@
+"""Deployment arrays: the one in-memory form of a dataset, [N deployments, M episodes, H steps].
+
+Everything that trains reads `Deployments`; bags are decoded into it and generated data is
+rolled out into it. `hidden` is the true z of each episode: privileged, for the Oracle baseline
+and for evaluation only, and NaN where unknown (a real robot).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cospa_core.tasks import PointMassTask
+
+# act_fn(obs [obs_dim], episode_input [k], key) -> action [act_dim]
+ActFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+class Deployments(NamedTuple):
+    """Transitions of N deployments of M episodes of H steps."""
+
+    obs: jax.Array       # float32 [N, M, H, obs_dim]
+    action: jax.Array    # float32 [N, M, H, act_dim]
+    reward: jax.Array    # float32 [N, M, H]
+    next_obs: jax.Array  # float32 [N, M, H, obs_dim]
+    mask: jax.Array      # bool [N, M, H]: the step happened (False after an early end)
+    terminal: jax.Array  # bool [N, M, H]: s' is terminal (no bootstrap); time limits are not
+    hidden: jax.Array    # float32 [N, M]: true z of each episode, NaN when unknown
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.reward.shape)
+
+    def select(self, index: np.ndarray | slice) -> Deployments:
+        """The deployments at `index` (along axis 0)."""
+        return Deployments(*(x[index] for x in self))
+
+    def to_numpy(self) -> Deployments:
+        return Deployments(*(np.asarray(x) for x in self))
+
+
+def split(deployments: Deployments, fraction: float) -> tuple[Deployments, Deployments]:
+    """(first, rest) by deployment index; the first `fraction` of deployments go to training."""
+    n_first = int(round(deployments.shape[0] * fraction))
+    if not 0 < n_first < deployments.shape[0]:
+        raise ValueError(f'cannot split {deployments.shape[0]} deployments at {fraction}')
+    return deployments.select(slice(0, n_first)), deployments.select(slice(n_first, None))
+
+
+def transition_features(d: Deployments) -> jax.Array:
+    """concat(s, a, r, s') per step: [..., 2*obs_dim + act_dim + 1]. The CPC encoder's input."""
+    return jnp.concatenate([d.obs, d.action, d.reward[..., None], d.next_obs], -1)
+
+
+class Normalizer(NamedTuple):
+    """Per-dimension standardisation statistics, fitted on valid steps only."""
+
+    mean: jax.Array
+    std: jax.Array
+
+    @staticmethod
+    def fit(x: jax.Array, mask: jax.Array | None = None, eps: float = 1e-6) -> Normalizer:
+        x = x.reshape(-1, x.shape[-1])
+        w = (jnp.ones(x.shape[0]) if mask is None else mask.reshape(-1)).astype(x.dtype)
+        count = jnp.maximum(w.sum(), 1.0)
+        mean = (x * w[:, None]).sum(0) / count
+        var = (((x - mean) ** 2) * w[:, None]).sum(0) / count
+        return Normalizer(mean, jnp.sqrt(var) + eps)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return (x - self.mean) / self.std
+
+
+def episode_returns(d: Deployments) -> jax.Array:
+    """Undiscounted return of each episode, [N, M]."""
+    return jnp.where(d.mask, d.reward, 0.0).sum(-1)
+
+
+def rollout(task: PointMassTask, act_fn: ActFn, key: jax.Array, hidden: jax.Array,
+            episode_inputs: jax.Array | None = None) -> Deployments:
+    """Play every episode of `hidden` [N, M] once; episode (n, m) sees episode_inputs[n, m].
+
+    All N*M episodes run at once: vmap over deployments and episodes, scan over the H steps.
+    Episodes are independent resets, so a policy whose input depends on earlier episodes
+    (closed loop) is rolled out one deployment step at a time by the caller.
+    """
+    n, m = hidden.shape
+    if episode_inputs is None:
+        episode_inputs = jnp.zeros((n, m, 0), jnp.float32)
+
+    def episode(key: jax.Array, z: jax.Array, episode_input: jax.Array):
+        reset_key, act_key = jax.random.split(key)
+
+        def step(obs, step_key):
+            action = act_fn(obs, episode_input, step_key)
+            next_obs, reward = task.step(obs, action, z)
+            return next_obs, (obs, action, reward, next_obs)
+
+        _, (obs, action, reward, next_obs) = jax.lax.scan(
+            step, task.reset(reset_key, z), jax.random.split(act_key, task.horizon))
+        return obs, action, reward, next_obs
+
+    keys = jax.random.split(key, (n, m))
+    obs, action, reward, next_obs = jax.vmap(jax.vmap(episode))(keys, hidden, episode_inputs)
+    valid = jnp.ones((n, m, task.horizon), bool)
+    return Deployments(obs, jnp.clip(action, -task.max_action, task.max_action), reward, next_obs,
+                       valid, jnp.zeros_like(valid), hidden.astype(jnp.float32))

@@ -1,0 +1,77 @@
+"""The graph and bag contract: topic names, message types and episode events.
+
+Every node and the bag format use these names, so that a deployment recorded from a robot,
+from a simulator node, or written by the fast in-process path reads back the same way.
+Within an episode of H steps the robot publishes H+1 states (s_0 .. s_H), H commands
+(a_0 .. a_{H-1}) and H rewards (r_0 .. r_{H-1}); the k-th reward is for the k-th command.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+FORMAT_VERSION = '1'
+
+JOINT_STATES_TOPIC = '/joint_states'
+COMMANDS_TOPIC = '/commands'
+REWARD_TOPIC = '/reward'
+EPISODE_TOPIC = '/cospa/episode'
+CLOCK_TOPIC = '/clock'
+
+JOINT_STATE_TYPE = 'sensor_msgs/msg/JointState'
+COMMANDS_TYPE = 'std_msgs/msg/Float64MultiArray'
+REWARD_TYPE = 'std_msgs/msg/Float64'
+EPISODE_TYPE = 'std_msgs/msg/String'
+
+TOPIC_TYPES = {
+    JOINT_STATES_TOPIC: JOINT_STATE_TYPE,
+    COMMANDS_TOPIC: COMMANDS_TYPE,
+    REWARD_TOPIC: REWARD_TYPE,
+    EPISODE_TOPIC: EPISODE_TYPE,
+}
+
+# Custom metadata of each bag (rosbag2 custom_data, string values).
+META_FORMAT_VERSION = 'cospa.format_version'
+META_TASK = 'cospa.task'                  # JSON of cospa_core.tasks.task_to_dict
+META_JOINT_NAMES = 'cospa.joint_names'    # JSON list, the order of states and commands
+META_DEPLOYMENT_ID = 'cospa.deployment_id'
+META_HIDDEN_RECORDED = 'cospa.hidden_recorded'  # 'true' in simulation only
+
+# Episode events, sent as JSON in std_msgs/String on EPISODE_TOPIC.
+DEPLOYMENT_START = 'deployment_start'  # {deployment, task, joint_names}
+EPISODE_START = 'episode_start'        # {deployment, episode, hidden?}  (hidden: sim only)
+EPISODE_END = 'episode_end'            # {deployment, episode, steps}
+DEPLOYMENT_END = 'deployment_end'      # {deployment, episodes}
+EVENTS = (DEPLOYMENT_START, EPISODE_START, EPISODE_END, DEPLOYMENT_END)
+
+
+@dataclass(frozen=True)
+class EpisodeEvent:
+    """One message of the episode-event topic."""
+
+    event: str
+    deployment: int
+    episode: int = -1
+    fields: tuple[tuple[str, object], ...] = ()
+
+    def to_json(self) -> str:
+        body = {'event': self.event, 'deployment': self.deployment, **dict(self.fields)}
+        if self.episode >= 0:
+            body['episode'] = self.episode
+        return json.dumps(body, sort_keys=True)
+
+    @staticmethod
+    def from_json(text: str) -> EpisodeEvent:
+        """Parse an event; raises ValueError with the reason when it is not one."""
+        try:
+            body = json.loads(text)
+            event, deployment = body.pop('event'), int(body.pop('deployment'))
+        except (ValueError, KeyError, TypeError, AttributeError) as error:
+            raise ValueError(f'not a cospa episode event ({error}): {text[:80]!r}') from None
+        if event not in EVENTS:
+            raise ValueError(f'unknown episode event {event!r}; expected one of {EVENTS}')
+        episode = int(body.pop('episode', -1))
+        return EpisodeEvent(event, deployment, episode, tuple(sorted(body.items())))
+
+    def get(self, name: str, default: object = None) -> object:
+        return dict(self.fields).get(name, default)

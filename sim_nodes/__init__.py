@@ -1,0 +1,1 @@
+"""Simulator nodes that stand in for the robot: they publish the contract's topics."""
