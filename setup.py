@@ -10,7 +10,7 @@ setup(
     version='0.1.0',
     packages=find_packages(include=['cospa_core', 'cospa_core.*', 'cospa_ros', 'cospa_ros.*',
                                     'sim_nodes', 'sim_nodes.*']),
-    package_data={'cospa_core': ['configs/*.yaml']},
+    package_data={'cospa_core': ['data/*.json']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
@@ -29,6 +29,7 @@ setup(
             'logger_node = cospa_ros.logger_node:main',
             'trainer = cospa_ros.trainer:main',
             'point_mass_sim = sim_nodes.point_mass_node:main',
+            'random_commander = sim_nodes.random_commander:main',
         ],
     },
 )

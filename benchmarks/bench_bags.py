@@ -1,0 +1,89 @@
+"""Bag archive throughput: fast (bulk numpy) read vs a per-message deserialize loop, and writes.
+
+    .venv/bin/python benchmarks/bench_bags.py [--deployments N] [--task goal2d]
+
+Both reads walk the same bytes and run the same checks; they differ only in decoding CDR.
+Writes results/bags.json and prints a table.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import Reader
+
+from cospa_core.deployments import Deployments
+from cospa_core.tasks import TASKS
+from cospa_ros.bag_format import read_archive, write_deployments
+
+
+def synthetic(task, n: int, seed: int = 0) -> Deployments:
+    rng = np.random.default_rng(seed)
+    m, h = task.episodes_per_deployment, task.horizon
+    states = rng.uniform(-2, 2, (n, m, h + 1, task.obs_dim)).astype(np.float32)
+    mask = np.ones((n, m, h), bool)
+    return Deployments(states[:, :, :-1],
+                       rng.uniform(-0.1, 0.1, (n, m, h, task.act_dim)).astype(np.float32),
+                       rng.normal(size=(n, m, h)).astype(np.float32), states[:, :, 1:], mask,
+                       ~mask, rng.uniform(0, 6, (n, m)).astype(np.float32))
+
+
+def best_of(repeats: int, fn) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--deployments', type=int, default=100)
+    parser.add_argument('--task', default='goal2d', choices=sorted(TASKS))
+    parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--out', type=Path, default=Path('results/bags.json'))
+    args = parser.parse_args()
+    task = TASKS[args.task]
+    d = synthetic(task, args.deployments)
+    with tempfile.TemporaryDirectory() as tmp:
+        archives = iter(range(10**6))
+        write_s = best_of(args.repeats, lambda: write_deployments(
+            d, task, Path(tmp) / f'w{next(archives)}', progress=False))
+        archive = Path(tmp) / 'w0'
+        n_msgs = 0
+        for bag in sorted(archive.iterdir()):
+            with Reader(bag) as reader:
+                n_msgs += reader.message_count
+        fast_s = best_of(args.repeats, lambda: read_archive(archive, cache=False, progress=False))
+        loop_s = best_of(args.repeats, lambda: read_archive(archive, cache=False, progress=False,
+                                                            bulk=False))
+        fast = read_archive(archive, cache=False, progress=False).deployments
+        assert all(np.array_equal(a, b) for a, b in zip(fast, d, strict=True)), 'round trip'
+        size = sum(f.stat().st_size for f in archive.rglob('*') if f.is_file())
+    result = {
+        'task': task.name, 'deployments': args.deployments,
+        'episodes_per_deployment': task.episodes_per_deployment, 'horizon': task.horizon,
+        'n_messages': n_msgs, 'archive_bytes': size, 'repeats_best_of': args.repeats,
+        'read_fast_s': fast_s, 'read_loop_s': loop_s, 'write_s': write_s,
+        'read_fast_msgs_per_s': n_msgs / fast_s, 'read_loop_msgs_per_s': n_msgs / loop_s,
+        'read_speedup': loop_s / fast_s, 'write_msgs_per_s': n_msgs / write_s,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + '\n')
+    print(f'{n_msgs} messages in {args.deployments} bags ({size / 1e6:.1f} MB), best of '
+          f'{args.repeats}')
+    print(f'{"operation":<40}{"seconds":>10}{"msgs/s":>12}')
+    for label, seconds in (('read: bulk numpy decode (read_archive)', fast_s),
+                           ('read: per-message deserialize_cdr loop', loop_s),
+                           ('write: write_deployments', write_s)):
+        print(f'{label:<40}{seconds:>10.3f}{n_msgs / seconds:>12.0f}')
+    print(f'read speedup {loop_s / fast_s:.1f}x -> {args.out}')
+
+
+if __name__ == '__main__':
+    main()

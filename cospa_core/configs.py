@@ -1,0 +1,79 @@
+"""Per-task hyperparameters: the paper's values, and the reduced budgets that run on a CPU.
+
+`paper` keeps the paper's (and the reference code's) training budgets, which take hours per
+seed on a 2-core CPU. `fast` keeps every architecture and learning hyperparameter and cuts the
+number of updates and deployments; docs/results.md lists both side by side.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from cospa_core.cpc import CPCConfig
+from cospa_core.predictor import PredictorConfig
+from cospa_core.td3 import TD3Config
+from cospa_core.td3bc import TD3BCConfig
+
+BUDGETS = ('fast', 'paper', 'tiny')
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything that fits COSPA and the baselines on one task's deployments."""
+
+    cpc: CPCConfig = field(default_factory=CPCConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
+    behaviour: TD3Config = field(default_factory=TD3Config)
+    n_deployments: int = 1000       # recorded when generating a dataset
+    seeds: int = 5
+    train_fraction: float = 0.8     # by deployment; the rest provide evaluation contexts
+    noisy_oracle_p: float = 0.84    # P(z~ = z) of the noisy Oracle
+    eval_every: int = 2             # TD3+BC calls between evaluations (learning curves)
+    random_phase: bool = False      # paper: every deployment starts at phase 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# The paper's TD3+BC table (appendix), with the original TD3+BC values for the rest.
+_TD3BC_PAPER = {
+    'goal1d': dict(layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000),
+    'goal2d': dict(layer_norm=False, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000),
+    'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000),
+}
+# The reference code's CPC step counts (notes §3).
+_CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000}
+
+_FAST = {
+    'goal1d': dict(td3bc_steps=5_000, cpc_steps=1_000, predictor_steps=1_000, n_deployments=1000),
+    'goal2d': dict(td3bc_steps=5_000, cpc_steps=2_000, predictor_steps=1_000, n_deployments=1000),
+    'wind2d': dict(td3bc_steps=10_000, cpc_steps=2_000, predictor_steps=1_000,
+                   n_deployments=1000),
+}
+
+
+def default_config(task_name: str, budget: str = 'fast', **overrides: object) -> PipelineConfig:
+    """The configuration for a built-in task (custom tasks use their `dynamics`' defaults)."""
+    if budget not in BUDGETS:
+        raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
+    base = task_name if task_name in _TD3BC_PAPER else 'goal2d'
+    td3bc = dict(_TD3BC_PAPER[base])
+    cpc_steps, predictor_steps, n_deployments = _CPC_PAPER_STEPS[base], 5_000, 10_000
+    if budget == 'fast':
+        fast = _FAST[base]
+        td3bc['train_steps'] = fast['td3bc_steps']
+        cpc_steps, predictor_steps = fast['cpc_steps'], fast['predictor_steps']
+        n_deployments = fast['n_deployments']
+    elif budget == 'tiny':
+        td3bc.update(train_steps=400, updates_per_call=100, hidden=(64, 64), batch_size=128)
+        cpc_steps, predictor_steps, n_deployments = 200, 200, 60
+    config = PipelineConfig(
+        cpc=CPCConfig(train_steps=cpc_steps, **({'batch': 64} if budget == 'tiny' else {})),
+        predictor=PredictorConfig(train_steps=predictor_steps),
+        td3bc=TD3BCConfig(**td3bc),
+        behaviour=TD3Config(**({'total_env_steps': 20_000} if budget == 'tiny' else {})),
+        n_deployments=n_deployments,
+        seeds=2 if budget == 'tiny' else 5,
+    )
+    return dataclasses.replace(config, **overrides)

@@ -1,0 +1,65 @@
+"""The actor and twin critic shared by the online behaviour TD3 and offline TD3+BC.
+
+Actions live in a normalised box [-1, 1]^act_dim; callers scale by the task's max_action.
+Hidden layers use orthogonal init with gain sqrt(2) (ReLU); both Q heads use the same init
+(the reference initialises its q2 head differently, which is an accident, not a choice).
+"""
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+HIDDEN_INIT = nn.initializers.orthogonal(math.sqrt(2.0))
+HEAD_INIT = nn.initializers.orthogonal(1.0)
+
+
+class Actor(nn.Module):
+    """Deterministic policy s -> tanh(MLP(s)) in [-1, 1]."""
+
+    hidden: tuple[int, ...]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = obs
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width, kernel_init=HIDDEN_INIT)(x))
+        return jnp.tanh(nn.Dense(self.act_dim, kernel_init=HEAD_INIT, name='out')(x))
+
+
+def actor_act_dim(actor_params) -> int:
+    """The action dimension an Actor's parameters were built for."""
+    return actor_params['params']['out']['bias'].shape[-1]
+
+
+class QNetwork(nn.Module):
+    """Q(s, a) as an MLP on concat(s, a); Dense -> LayerNorm -> ReLU when layer_norm."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], -1)
+        for width in self.hidden:
+            x = nn.Dense(width, kernel_init=HIDDEN_INIT)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return nn.Dense(1, kernel_init=HEAD_INIT)(x)[..., 0]
+
+
+class DoubleCritic(nn.Module):
+    """Two independent Q networks, (q1, q2), each [...] for inputs [..., dim]."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        q1 = QNetwork(self.hidden, self.layer_norm, name='q1')(obs, action)
+        q2 = QNetwork(self.hidden, self.layer_norm, name='q2')(obs, action)
+        return q1, q2

@@ -1,0 +1,132 @@
+"""The latent predictor f_pred (paper section 3): the next episode's code from the last N_c codes.
+
+Each of the N_c previous (standardised) episode codes goes through the same MLP (two ReLU hidden
+layers, as the paper says; the reference code has one), a GRU runs over them and a linear layer
+reads the next code off its final carry. Loss: MSE against the code of episode i.
+"""
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    context: int = 5            # N_c previous episodes
+    hidden: int = 128
+    gru_size: int = 32
+    batch: int = 256
+    lr: float = 1e-3
+    train_steps: int = 5_000
+    updates_per_call: int = 100
+
+    def __post_init__(self) -> None:
+        if self.train_steps % self.updates_per_call:
+            raise ValueError('train_steps must be a multiple of updates_per_call')
+
+
+class Predictor(nn.Module):
+    """windows [..., N_c, d] -> the next code [..., d]."""
+
+    latent_dim: int
+    hidden: int
+    gru_size: int
+
+    @nn.compact
+    def __call__(self, windows: jax.Array) -> jax.Array:
+        x = nn.relu(nn.Dense(self.hidden)(windows))
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        cell = nn.GRUCell(self.gru_size)
+        carry = jnp.zeros(x.shape[:-2] + (self.gru_size,), x.dtype)
+        for t in range(x.shape[-2]):
+            carry, _ = cell(carry, x[..., t, :])
+        return nn.Dense(self.latent_dim)(carry)
+
+
+class PredictorState(NamedTuple):
+    params: dict
+    opt_state: optax.OptState
+    key: jax.Array
+
+
+def _network(config: PredictorConfig, latent_dim: int) -> Predictor:
+    return Predictor(latent_dim, config.hidden, config.gru_size)
+
+
+@functools.partial(jax.jit, static_argnames=('config', 'latent_dim'))
+def init(config: PredictorConfig, key: jax.Array, latent_dim: int) -> PredictorState:
+    """Fresh parameters and optimiser state; vmap over keys for several seeds."""
+    key, init_key = jax.random.split(key)
+    window = jnp.zeros((1, config.context, latent_dim))
+    params = _network(config, latent_dim).init(init_key, window)['params']
+    return PredictorState(params, optax.adam(config.lr).init(params), key)
+
+
+def sample_windows(config: PredictorConfig, key: jax.Array,
+                   latents: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(latents i-N_c .. i-1 [B, N_c, d], latent i [B, d]) at a random deployment and i."""
+    n, m, _ = latents.shape
+    if m <= config.context:
+        raise ValueError(f'{m} episodes per deployment leave no target after {config.context}')
+    k_dep, k_ep = jax.random.split(key)
+    deployment = jax.random.randint(k_dep, (config.batch, 1), 0, n)
+    i = jax.random.randint(k_ep, (config.batch, 1), config.context, m)
+    windows = latents[deployment, i + jnp.arange(-config.context, 0)]
+    return windows, latents[deployment[:, 0], i[:, 0]]
+
+
+def make_update(config: PredictorConfig) -> Callable[[PredictorState, jax.Array],
+                                                     tuple[PredictorState, dict]]:
+    """update(state, latents [N, M, d]): updates_per_call Adam steps (lax.scan) on MSE."""
+    optimizer = optax.adam(config.lr)
+
+    def one_update(state: PredictorState, latents: jax.Array):
+        key, batch_key = jax.random.split(state.key)
+        windows, target = sample_windows(config, batch_key, latents)
+        network = _network(config, latents.shape[-1])
+
+        def loss_fn(params: dict) -> jax.Array:
+            return jnp.mean((network.apply({'params': params}, windows) - target) ** 2)
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        return (PredictorState(optax.apply_updates(state.params, updates), opt_state, key),
+                {'loss': loss})
+
+    def update(state: PredictorState, latents: jax.Array):
+        return jax.lax.scan(lambda s, _: one_update(s, latents), state,
+                            length=config.updates_per_call)
+
+    return update
+
+
+def train(config: PredictorConfig, key: jax.Array, latents: jax.Array,
+          progress: bool = False) -> tuple[PredictorState, dict[str, np.ndarray]]:
+    """Train from scratch on standardised latents [N, M, d]; metrics per update."""
+    latents = jnp.asarray(latents, jnp.float32)
+    state = init(config, key, latents.shape[-1])
+    update = jax.jit(make_update(config))
+    history = []
+    bar = tqdm(range(config.train_steps // config.updates_per_call), desc='predictor',
+               disable=not progress)
+    for _ in bar:
+        state, metrics = update(state, latents)
+        history.append(metrics)
+        if progress:
+            bar.set_postfix(loss=f'{metrics["loss"].mean():.4f}')
+    return state, {k: np.concatenate([np.asarray(m[k]) for m in history]) for k in history[0]}
+
+
+@functools.partial(jax.jit, static_argnames='config')
+def predict(config: PredictorConfig, params: dict, windows: jax.Array) -> jax.Array:
+    """The predicted next code [..., d] from windows of N_c codes [..., N_c, d]."""
+    return _network(config, windows.shape[-1]).apply({'params': params}, windows)

@@ -1,0 +1,136 @@
+"""A run's results folder: metrics.json, PNG plots, the checkpoint, and the printed table."""
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+
+from cospa_core.checkpoint import save_checkpoint
+from cospa_core.configs import PipelineConfig
+from cospa_core.pipeline import MethodResult
+from cospa_core.stats import summarize
+from cospa_core.tasks import PointMassTask, task_to_dict
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
+
+LABELS = {'cospa': 'COSPA', 'blind': 'Blind', 'oracle': 'Oracle', 'noisy_oracle': 'Noisy Oracle'}
+
+
+def paper_results() -> dict[str, Any]:
+    """The paper's table as data: {task: {method: [mean, ci95]}}."""
+    text = resources.files('cospa_core').joinpath('data/paper_results.json').read_text()
+    return json.loads(text)
+
+
+def metrics_of(task: PointMassTask, results: dict[str, MethodResult], config: PipelineConfig,
+               extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON form of a run: per method mean, 95% CI and IQM across seeds, curves, timings."""
+    methods = {}
+    for name, result in results.items():
+        entry = {'open_loop': summarize(result.open_loop),
+                 'per_seed': result.open_loop.tolist(),
+                 'curve': {'steps': result.curve_steps.tolist(),
+                           'returns': result.curve_returns.tolist()},
+                 'seconds': result.extras.get('seconds')}
+        if result.closed_loop is not None:
+            entry['closed_loop'] = summarize(result.closed_loop)
+        for key in ('probe_accuracy', 'predictor_mse', 'cpc_accuracy', 'noisy_oracle_p'):
+            if key in result.extras:
+                entry[key] = result.extras[key]
+        methods[name] = entry
+    return {'task': task_to_dict(task), 'methods': methods, 'config': config.to_dict(),
+            **(extra or {})}
+
+
+def format_table(metrics: dict[str, Any]) -> str:
+    """A markdown table of the run beside the paper's numbers for the same task."""
+    task = metrics['task']['name']
+    paper = paper_results()['final_reward'].get(task, {})
+    lines = [f'Final return on {task} (mean ± 95% CI over seeds; evaluation contexts are '
+             'held-out deployments, never chosen by z)', '',
+             '| method | this run | IQM | seeds | closed loop | paper |',
+             '|---|---|---|---|---|---|']
+    for name, entry in metrics['methods'].items():
+        s = entry['open_loop']
+        closed = entry.get('closed_loop')
+        closed_text = f'{closed["mean"]:.2f} ± {closed["ci95"]:.2f}' if closed else '='
+        ref = paper.get(name)
+        ref_text = f'{ref[0]:.2f} ± {ref[1]:.2f}' if ref else '-'
+        lines.append(f'| {LABELS.get(name, name)} | {s["mean"]:.2f} ± {s["ci95"]:.2f} | '
+                     f'{s["iqm"]:.2f} | {s["seeds"]} | {closed_text} | {ref_text} |')
+    cospa = metrics['methods'].get('cospa', {})
+    if 'probe_accuracy' in cospa:
+        p = cospa['probe_accuracy']
+        lines += ['', f'Linear probe of the CPC code -> true z (disjoint deployments): '
+                      f'{p["mean"]:.3f} ± {p["ci95"]:.3f}']
+    return '\n'.join(lines)
+
+
+def _plot_curves(results: dict[str, MethodResult], path: Path, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, result in results.items():
+        mean = result.curve_returns.mean(1)
+        sem = result.curve_returns.std(1) / max(1, result.curve_returns.shape[1]) ** 0.5
+        ax.plot(result.curve_steps, mean, label=LABELS.get(name, name))
+        ax.fill_between(result.curve_steps, mean - 1.96 * sem, mean + 1.96 * sem, alpha=0.2)
+    ax.set(xlabel='TD3+BC updates', ylabel='mean episode return', title=title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_latents(extras: dict[str, Any], path: Path) -> None:
+    latents = extras['held_latents'].reshape(-1, extras['held_latents'].shape[-1])
+    hidden = extras['held_full_hidden'].reshape(-1)
+    centred = latents - latents.mean(0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    xy = centred @ vt[:2].T if vt.shape[0] > 1 else np.c_[centred[:, 0], np.zeros(len(centred))]
+    fig, ax = plt.subplots(figsize=(5, 4))
+    points = ax.scatter(xy[:, 0], xy[:, 1], c=hidden, s=4, cmap='viridis')
+    fig.colorbar(points, label='true z')
+    ax.set(title='CPC episode codes (PCA), held-out deployments', xlabel='PC 1', ylabel='PC 2')
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_prediction(extras: dict[str, Any], path: Path) -> None:
+    inferred = extras['inferred'].reshape(-1, extras['inferred'].shape[-1])
+    predicted = extras['predicted'].reshape(-1, extras['predicted'].shape[-1])
+    dims = inferred.shape[-1]
+    fig, axes = plt.subplots(1, dims, figsize=(3 * dims, 3), squeeze=False)
+    for d, ax in enumerate(axes[0]):
+        ax.scatter(inferred[:, d], predicted[:, d], s=3, alpha=0.5)
+        lo, hi = inferred[:, d].min(), inferred[:, d].max()
+        ax.plot([lo, hi], [lo, hi], 'k--', lw=1)
+        ax.set(xlabel=f'inferred code dim {d}', ylabel='predicted' if d == 0 else None)
+    fig.suptitle('Predicted next-episode code against the inferred one (held out)')
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_run(out_dir: Path, task: PointMassTask, results: dict[str, MethodResult],
+              config: PipelineConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write metrics.json, table.md, the plots and one checkpoint per method; return metrics."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics = metrics_of(task, results, config, extra)
+    (out_dir / 'metrics.json').write_text(json.dumps(metrics, indent=1))
+    (out_dir / 'table.md').write_text(format_table(metrics) + '\n')
+    _plot_curves(results, out_dir / 'learning_curves.png', f'TD3+BC on {task.name}')
+    if 'cospa' in results:
+        extras = results['cospa'].extras
+        _plot_latents(extras, out_dir / 'latents.png')
+        _plot_prediction(extras, out_dir / 'predicted_vs_inferred.png')
+    for name, result in results.items():
+        save_checkpoint(out_dir / 'checkpoints' / name, result.policy,
+                        {'kind': 'cospa_policy', 'method': name, 'task': task.name,
+                         'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
+                         'config': config.to_dict()})
+    return metrics

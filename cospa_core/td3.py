@@ -1,0 +1,299 @@
+"""The behaviour policy: TD3 (Fujimoto et al. 2018) trained online in the DP-MDP, blind to z.
+
+n_envs point-mass environments run in lockstep, each through consecutive deployments of M
+episodes of H steps, with z following the task's schedule from phase 0 in every deployment.
+The policy never sees z, so it learns the best z-averaged behaviour (the paper's Blind level);
+its noisy rollouts are the offline dataset.
+
+Two jitted functions: `start` runs the warmup (a lax.scan of uniform random actions, no
+updates); `iteration` collects steps_per_iteration steps per env and runs the updates that keep
+the update-to-data ratio at 1 / update_every. It is called in a Python loop with a progress bar
+and its state donated, so the preallocated replay buffer is updated in place. (One lax.scan over
+all iterations runs as fast but compiles more slowly and shows no progress.)
+
+Fixes to the reference code (reference-notes.md section 2): the rng is split every iteration,
+exploration noise is added once, warmup is counted in env transitions like total_env_steps, and
+the time limit is a truncation (the target bootstraps through it; point masses never terminate).
+Noise is in normalised action units [-1, 1]; the task sees max_action times the actor's output.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from cospa_core.deployments import ActFn
+from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
+from cospa_core.schedules import sample_hidden_parameters
+from cospa_core.tasks import PointMassTask
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """Hyperparameters; defaults are the reference YAML's point-mass values."""
+
+    n_envs: int = 32
+    total_env_steps: int = 100_000  # transitions, summed over envs
+    warmup_env_steps: int = 1_600   # transitions with uniform random actions and no updates
+    steps_per_iteration: int = 8    # env steps per env between update phases
+    update_every: int = 8           # transitions per gradient update (UTD ratio 1/8)
+    hidden: tuple[int, ...] = (128, 128)
+    lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    policy_freq: int = 2
+    expl_noise: float = 0.1         # normalised action units
+    expl_noise_clip: float = 0.1
+    policy_noise: float = 0.1       # target smoothing, normalised action units
+    noise_clip: float = 0.1
+
+    @property
+    def transitions_per_iteration(self) -> int:
+        return self.n_envs * self.steps_per_iteration
+
+    @property
+    def updates_per_iteration(self) -> int:
+        return self.transitions_per_iteration // self.update_every
+
+    def __post_init__(self) -> None:
+        if self.updates_per_iteration % self.policy_freq:
+            raise ValueError(f'n_envs * steps_per_iteration / update_every '
+                             f'({self.updates_per_iteration}) must be a multiple of policy_freq')
+
+
+class Transition(NamedTuple):
+    obs: jax.Array       # [..., obs_dim]
+    action: jax.Array    # [..., act_dim], normalised
+    reward: jax.Array    # [...]
+    next_obs: jax.Array  # [..., obs_dim]: the true s', never an auto-reset observation
+    terminal: jax.Array  # [...] bool; False at time limits
+
+
+class EnvState(NamedTuple):
+    """n_envs environments in lockstep: one episode step and episode index for all."""
+
+    obs: jax.Array             # [n_envs, obs_dim]
+    hidden: jax.Array          # [n_envs, M]: z of each episode of the current deployment
+    step: jax.Array            # int, step within the episode
+    episode: jax.Array         # int, episode within the deployment
+    episode_return: jax.Array  # [n_envs], running
+    last_return: jax.Array     # [n_envs, M]: latest return at each deployment step (NaN: none)
+
+
+class Learner(NamedTuple):
+    actor: dict
+    critic: dict
+    actor_target: dict
+    critic_target: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+
+
+class TrainState(NamedTuple):
+    learner: Learner
+    env: EnvState
+    buffer: Transition  # preallocated, [capacity, ...]
+    size: jax.Array     # transitions stored so far
+    rng: jax.Array
+
+
+def _env_reset(task: PointMassTask, n_envs: int, key: jax.Array) -> EnvState:
+    hidden_key, reset_key = jax.random.split(key)
+    hidden = sample_hidden_parameters(hidden_key, task.schedule, n_envs,
+                                      task.episodes_per_deployment)
+    obs = jax.vmap(task.reset)(jax.random.split(reset_key, n_envs), hidden[:, 0])
+    zero = jnp.zeros((), jnp.int32)
+    return EnvState(obs, hidden, zero, zero, jnp.zeros(n_envs), jnp.full(hidden.shape, jnp.nan))
+
+
+def _env_step(task: PointMassTask, env: EnvState, action: jax.Array,
+              key: jax.Array) -> tuple[EnvState, Transition]:
+    """Step every env with normalised `action`; reset at episode ends, redraw z per deployment."""
+    n_envs = env.obs.shape[0]
+    next_obs, reward = jax.vmap(task.step)(env.obs, task.max_action * action,
+                                           env.hidden[:, env.episode])
+    transition = Transition(env.obs, action, reward, next_obs, jnp.zeros(n_envs, bool))
+    episode_return = env.episode_return + reward
+    episode_done = env.step + 1 == task.horizon
+    deployment_done = episode_done & (env.episode + 1 == task.episodes_per_deployment)
+    hidden_key, reset_key = jax.random.split(key)
+    hidden = jnp.where(deployment_done,
+                       sample_hidden_parameters(hidden_key, task.schedule, n_envs,
+                                                task.episodes_per_deployment),
+                       env.hidden)
+    episode = jnp.where(episode_done, (env.episode + 1) % task.episodes_per_deployment,
+                        env.episode)
+    reset_obs = jax.vmap(task.reset)(jax.random.split(reset_key, n_envs), hidden[:, episode])
+    env = EnvState(obs=jnp.where(episode_done, reset_obs, next_obs),
+                   hidden=hidden,
+                   step=jnp.where(episode_done, 0, env.step + 1),
+                   episode=episode,
+                   episode_return=jnp.where(episode_done, 0.0, episode_return),
+                   last_return=env.last_return.at[:, env.episode].set(
+                       jnp.where(episode_done, episode_return, env.last_return[:, env.episode])))
+    return env, transition
+
+
+def _explore(key: jax.Array, action: jax.Array, std: float, clip: float) -> jax.Array:
+    noise = jnp.clip(std * jax.random.normal(key, action.shape), -clip, clip)
+    return jnp.clip(action + noise, -1.0, 1.0)
+
+
+def _make_train(task: PointMassTask, config: TD3Config):
+    actor = Actor(config.hidden, task.act_dim)
+    critic = DoubleCritic(config.hidden)
+    tx = optax.adam(config.lr)
+    n_warmup = -(-config.warmup_env_steps // config.transitions_per_iteration)
+    n_iterations = config.total_env_steps // config.transitions_per_iteration - n_warmup
+    capacity = (n_warmup + n_iterations) * config.transitions_per_iteration  # never overwritten
+
+    def collect(state: TrainState, random_actions: bool) -> TrainState:
+        """steps_per_iteration steps of every env, written into the buffer."""
+
+        def step(carry, key):
+            env = carry
+            act_key, step_key = jax.random.split(key)
+            if random_actions:
+                action = jax.random.uniform(act_key, (config.n_envs, task.act_dim),
+                                            minval=-1.0, maxval=1.0)
+            else:
+                action = _explore(act_key, actor.apply(state.learner.actor, env.obs),
+                                  config.expl_noise, config.expl_noise_clip)
+            return _env_step(task, env, action, step_key)
+
+        rng, key = jax.random.split(state.rng)
+        env, batch = jax.lax.scan(step, state.env,
+                                  jax.random.split(key, config.steps_per_iteration))
+        batch = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch)
+        buffer = jax.tree.map(
+            lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, state.size, 0),
+            state.buffer, batch)
+        return state._replace(env=env, buffer=buffer,
+                              size=state.size + config.transitions_per_iteration, rng=rng)
+
+    def critic_step(learner: Learner, batch: Transition, key: jax.Array):
+        next_action = _explore(key, actor.apply(learner.actor_target, batch.next_obs),
+                               config.policy_noise, config.noise_clip)
+        next_q = jnp.minimum(*critic.apply(learner.critic_target, batch.next_obs, next_action))
+        target = batch.reward + config.gamma * jnp.where(batch.terminal, 0.0, next_q)
+
+        def loss_fn(params):
+            q1, q2 = critic.apply(params, batch.obs, batch.action)
+            return ((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean(), q1.mean()
+
+        (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(learner.critic)
+        updates, critic_opt = tx.update(grads, learner.critic_opt)
+        return learner._replace(critic=optax.apply_updates(learner.critic, updates),
+                                critic_opt=critic_opt), loss, q
+
+    def actor_step(learner: Learner, batch: Transition):
+        def loss_fn(params):
+            q1, _ = critic.apply(learner.critic, batch.obs, actor.apply(params, batch.obs))
+            return -q1.mean()
+
+        loss, grads = jax.value_and_grad(loss_fn)(learner.actor)
+        updates, actor_opt = tx.update(grads, learner.actor_opt)
+        actor_params = optax.apply_updates(learner.actor, updates)
+        return learner._replace(
+            actor=actor_params, actor_opt=actor_opt,
+            actor_target=optax.incremental_update(actor_params, learner.actor_target, config.tau),
+            critic_target=optax.incremental_update(learner.critic, learner.critic_target,
+                                                   config.tau),
+        ), loss
+
+    def update(state: TrainState) -> tuple[TrainState, dict]:
+        """updates_per_iteration critic updates; policy_freq critic steps per actor step."""
+
+        def sample(key: jax.Array) -> Transition:
+            index = jax.random.randint(key, (config.batch_size,), 0, state.size)
+            return jax.tree.map(lambda x: x[index], state.buffer)
+
+        def body(learner, key):
+            keys = jax.random.split(key, 2 * config.policy_freq + 1)
+            losses, qs = [], []
+            for i in range(config.policy_freq):
+                learner, loss, q = critic_step(learner, sample(keys[2 * i]), keys[2 * i + 1])
+                losses.append(loss)
+                qs.append(q)
+            learner, actor_loss = actor_step(learner, sample(keys[-1]))
+            return learner, (jnp.stack(losses).mean(), actor_loss, jnp.stack(qs).mean())
+
+        rng, key = jax.random.split(state.rng)
+        n_bodies = config.updates_per_iteration // config.policy_freq
+        learner, (critic_loss, actor_loss, q) = jax.lax.scan(
+            body, state.learner, jax.random.split(key, n_bodies))
+        metrics = {'critic_loss': critic_loss.mean(), 'actor_loss': actor_loss.mean(),
+                   'q': q.mean()}
+        return state._replace(learner=learner, rng=rng), metrics
+
+    def iteration(state: TrainState) -> tuple[TrainState, dict]:
+        state = collect(state, random_actions=False)
+        state, metrics = update(state)
+        metrics['episode_return'] = jnp.nanmean(state.env.last_return)
+        metrics['env_steps'] = state.size
+        return state, metrics
+
+    def start(key: jax.Array) -> TrainState:
+        """Fresh networks and envs, an empty buffer, then the warmup's random transitions."""
+        actor_key, critic_key, env_key, rng = jax.random.split(key, 4)
+        obs = jnp.zeros((1, task.obs_dim))
+        action = jnp.zeros((1, task.act_dim))
+        actor_params = actor.init(actor_key, obs)
+        critic_params = critic.init(critic_key, obs, action)
+        learner = Learner(actor_params, critic_params, actor_params, critic_params,
+                          tx.init(actor_params), tx.init(critic_params))
+        buffer = Transition(jnp.zeros((capacity, task.obs_dim)),
+                            jnp.zeros((capacity, task.act_dim)), jnp.zeros(capacity),
+                            jnp.zeros((capacity, task.obs_dim)), jnp.zeros(capacity, bool))
+        state = TrainState(learner, _env_reset(task, config.n_envs, env_key), buffer,
+                           jnp.zeros((), jnp.int32), rng)
+        state, _ = jax.lax.scan(lambda s, _: (collect(s, random_actions=True), None), state,
+                                length=n_warmup)
+        return state
+
+    return start, iteration, n_iterations
+
+
+def train_behaviour(task: PointMassTask, config: TD3Config, key: jax.Array,
+                    progress: bool = True) -> tuple[dict, dict[str, np.ndarray]]:
+    """Train the blind behaviour policy; (actor params, per-iteration metrics).
+
+    metrics: env_steps (transitions so far), episode_return (mean over envs and deployment
+    steps of the latest finished episode's return at that step, with exploration noise: a
+    moving window of one deployment, as z depends on the step), critic_loss, actor_loss, q.
+    """
+    start, iteration, n_iterations = _make_train(task, config)
+    iteration = jax.jit(iteration, donate_argnums=0)
+    state = jax.jit(start)(key)
+    history = []
+    for _ in tqdm(range(n_iterations), desc=f'TD3 {task.name}', disable=not progress):
+        state, metrics = iteration(state)
+        history.append(metrics)
+    history = jax.device_get(history)
+    metrics = {name: np.array([m[name] for m in history]) for name in history[0]}
+    return state.learner.actor, metrics
+
+
+def behaviour_act_fn(config: TD3Config, params: dict, max_action: float,
+                     noise_std: float) -> ActFn:
+    """act_fn(obs, episode_input, key) -> action in task units, for deployments.rollout.
+
+    The policy is blind: episode_input is ignored. With noise_std > 0, Gaussian noise of that
+    std (normalised units, unclipped) is added before clipping to the action box.
+    """
+    actor = Actor(config.hidden, actor_act_dim(params))
+
+    def act_fn(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
+        del episode_input
+        action = actor.apply(params, obs)
+        if noise_std > 0:
+            action = jnp.clip(action + noise_std * jax.random.normal(key, action.shape), -1, 1)
+        return max_action * action
+
+    return act_fn

@@ -1,0 +1,186 @@
+"""Offline TD3+BC (Fujimoto & Gu 2021) with a LayerNorm critic: COSPA's policy learner.
+
+Pure functions over a NamedTuple state, so a caller can jax.vmap `init` and the update over
+seeds (the buffer shared, in_axes None, or one per seed, in_axes 0). Batches are sampled on the
+device. Each scan body runs policy_freq critic updates, then one actor update and one Polyak
+target update, unrolled statically: under vmap a lax.cond would become a select and run both
+branches.
+
+Differences from the reference code (reference-notes.md section 5), on purpose: target policy
+smoothing is on (0.2 / 0.5, as in the original TD3+BC; the reference's 0 / 0 is available via the
+config), and the targets move with the actor, every policy_freq critic steps, not after every
+critic step. Bootstrapping stops only where `terminal` is True, never at a time limit.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
+
+
+@dataclass(frozen=True)
+class TD3BCConfig:
+    """Hyperparameters; defaults are the paper's 1D-Goal values (reference YAML)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    layer_norm: bool = True
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    batch_size: int = 512
+    alpha: float = 2.5
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_freq: int = 2
+    policy_noise: float = 0.2   # target smoothing, normalised action units
+    noise_clip: float = 0.5
+    train_steps: int = 100_000  # critic updates
+    updates_per_call: int = 500
+
+    def __post_init__(self) -> None:
+        if self.updates_per_call % self.policy_freq:
+            raise ValueError(f'updates_per_call ({self.updates_per_call}) must be a multiple of '
+                             f'policy_freq ({self.policy_freq})')
+        if self.train_steps % self.updates_per_call:
+            raise ValueError(f'train_steps ({self.train_steps}) must be a multiple of '
+                             f'updates_per_call ({self.updates_per_call})')
+
+
+class Buffer(NamedTuple):
+    """Flat offline transitions; states already standardised, actions in [-1, 1]."""
+
+    obs: jax.Array       # float32 [T, obs_dim]
+    action: jax.Array    # float32 [T, act_dim]
+    reward: jax.Array    # float32 [T]
+    next_obs: jax.Array  # float32 [T, obs_dim]
+    terminal: jax.Array  # bool [T]: no bootstrap from next_obs
+
+
+class TD3BCState(NamedTuple):
+    actor: dict
+    critic: dict
+    actor_target: dict
+    critic_target: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    step: jax.Array      # critic updates done
+    rng: jax.Array
+
+
+def _networks(config: TD3BCConfig, act_dim: int) -> tuple[Actor, DoubleCritic]:
+    return Actor(config.hidden, act_dim), DoubleCritic(config.hidden, config.layer_norm)
+
+
+def _optimizers(config: TD3BCConfig) -> tuple[optax.GradientTransformation, ...]:
+    return optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+
+
+def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3BCState:
+    """Fresh networks, targets as copies, Adam states; vmappable over `key`."""
+    actor, critic = _networks(config, act_dim)
+    actor_key, critic_key, rng = jax.random.split(key, 3)
+    obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    actor_params = actor.init(actor_key, obs)
+    critic_params = critic.init(critic_key, obs, action)
+    actor_tx, critic_tx = _optimizers(config)
+    # Targets are copies, not aliases, so that the whole state can be donated.
+    actor_target, critic_target = jax.tree.map(jnp.copy, (actor_params, critic_params))
+    return TD3BCState(actor_params, critic_params, actor_target, critic_target,
+                      actor_tx.init(actor_params), critic_tx.init(critic_params),
+                      jnp.zeros((), jnp.int32), rng)
+
+
+def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3BCState, dict]]:
+    """update(state, buffer) -> (state, metrics): config.updates_per_call critic updates."""
+    actor_tx, critic_tx = _optimizers(config)
+
+    def sample(key: jax.Array, buffer: Buffer) -> Buffer:
+        index = jax.random.randint(key, (config.batch_size,), 0, buffer.reward.shape[0])
+        return jax.tree.map(lambda x: x[index], buffer)
+
+    def critic_step(actor: Actor, critic: DoubleCritic, state: TD3BCState, batch: Buffer,
+                    noise_key: jax.Array):
+        noise = jnp.clip(config.policy_noise * jax.random.normal(noise_key, batch.action.shape),
+                         -config.noise_clip, config.noise_clip)
+        next_action = jnp.clip(actor.apply(state.actor_target, batch.next_obs) + noise, -1, 1)
+        next_q = jnp.minimum(*critic.apply(state.critic_target, batch.next_obs, next_action))
+        target = batch.reward + config.gamma * jnp.where(batch.terminal, 0.0, next_q)
+
+        def loss_fn(params):
+            q1, q2 = critic.apply(params, batch.obs, batch.action)
+            return ((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean(), q1.mean()
+
+        (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
+        updates, critic_opt = critic_tx.update(grads, state.critic_opt)
+        state = state._replace(critic=optax.apply_updates(state.critic, updates),
+                               critic_opt=critic_opt, step=state.step + 1)
+        return state, loss, q
+
+    def actor_step(actor: Actor, critic: DoubleCritic, state: TD3BCState, batch: Buffer):
+        def loss_fn(params):
+            pi = actor.apply(params, batch.obs)
+            q = critic.apply(state.critic, batch.obs, pi)[0]
+            lmbda = config.alpha / jax.lax.stop_gradient(jnp.abs(q).mean())
+            return -lmbda * q.mean() + ((pi - batch.action) ** 2).mean()
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.actor)
+        updates, actor_opt = actor_tx.update(grads, state.actor_opt)
+        actor_params = optax.apply_updates(state.actor, updates)
+        return state._replace(
+            actor=actor_params, actor_opt=actor_opt,
+            actor_target=optax.incremental_update(actor_params, state.actor_target, config.tau),
+            critic_target=optax.incremental_update(state.critic, state.critic_target, config.tau),
+        ), loss
+
+    def body(state: TD3BCState, buffer: Buffer):
+        nets = _networks(config, buffer.action.shape[-1])
+        rng, *keys = jax.random.split(state.rng, 2 * config.policy_freq + 2)
+        state = state._replace(rng=rng)
+        critic_losses, qs = [], []
+        for i in range(config.policy_freq):
+            batch = sample(keys[2 * i], buffer)
+            state, loss, q = critic_step(*nets, state, batch, keys[2 * i + 1])
+            critic_losses.append(loss)
+            qs.append(q)
+        state, actor_loss = actor_step(*nets, state, sample(keys[-1], buffer))
+        return state, (jnp.stack(critic_losses).mean(), actor_loss, jnp.stack(qs).mean())
+
+    def update(state: TD3BCState, buffer: Buffer) -> tuple[TD3BCState, dict]:
+        n_bodies = config.updates_per_call // config.policy_freq
+        state, (critic_loss, actor_loss, q) = jax.lax.scan(
+            lambda s, _: body(s, buffer), state, length=n_bodies)
+        return state, {'critic_loss': critic_loss.mean(), 'actor_loss': actor_loss.mean(),
+                       'q': q.mean()}
+
+    return update
+
+
+def act(config: TD3BCConfig, actor_params: dict, obs: jax.Array) -> jax.Array:
+    """Deterministic action in normalised units [-1, 1] for standardised `obs`."""
+    return Actor(config.hidden, actor_act_dim(actor_params)).apply(actor_params, obs)
+
+
+def train(config: TD3BCConfig, key: jax.Array, buffer: Buffer, obs_dim: int, act_dim: int,
+          progress: bool = True) -> tuple[TD3BCState, dict[str, np.ndarray]]:
+    """One seed, config.train_steps updates: a jitted update called in a loop with a progress bar.
+
+    metrics: per call, the step count and the call's mean critic loss, actor loss and Q.
+    """
+    update = jax.jit(make_update(config), donate_argnums=0)
+    state = init(config, key, obs_dim, act_dim)
+    history = []
+    n_calls = config.train_steps // config.updates_per_call
+    for _ in tqdm(range(n_calls), desc='TD3+BC', disable=not progress):
+        state, metrics = update(state, buffer)
+        history.append(metrics)
+    history = jax.device_get(history)
+    metrics = {name: np.array([m[name] for m in history]) for name in history[0]}
+    metrics['step'] = config.updates_per_call * np.arange(1, n_calls + 1)
+    return state, metrics

@@ -1,0 +1,206 @@
+"""What can be wrong with a deployment bag, and the checks on its decoded contents.
+
+The reader (`bag_format.read_archive`) and the validator (`bag_format.validate_archive`) call
+the same checks, so a bag that validates is a bag that reads. Each problem names the bag, the
+topic and the time, and says how to fix it.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    DEPLOYMENT_END,
+    EPISODE_END,
+    EPISODE_START,
+    EPISODE_TOPIC,
+    JOINT_STATES_TOPIC,
+    REWARD_TOPIC,
+    EpisodeEvent,
+)
+
+STEP_TOPICS = (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC)
+BOUNDARY_HINT = ('publish episode_start before s_0 and episode_end after r_{H-1} on '
+                 f'{EPISODE_TOPIC}; see docs/bag-format.md')
+SALVAGE_HINT = 'run with --salvage (salvage=True) to keep the complete episodes before the cut'
+
+
+def format_time(time_ns: int) -> str:
+    return f'{time_ns / 1e9:.6f} s'
+
+
+@dataclass(frozen=True)
+class BagProblem:
+    """One thing wrong with one bag: where it is, what it is and how to fix it."""
+
+    bag: Path
+    topic: str | None
+    time_ns: int | None
+    message: str
+    hint: str = ''
+
+    def __str__(self) -> str:
+        where = str(self.bag)
+        if self.topic:
+            where += f' [{self.topic}]'
+        if self.time_ns is not None:
+            where += f' at t={format_time(self.time_ns)}'
+        return f'{where}: {self.message}' + (f'\n    fix: {self.hint}' if self.hint else '')
+
+    def to_dict(self) -> dict:
+        return {'bag': str(self.bag), 'topic': self.topic, 'time_ns': self.time_ns,
+                'message': self.message, 'hint': self.hint}
+
+    @staticmethod
+    def from_dict(body: Mapping) -> BagProblem:
+        return BagProblem(Path(body['bag']), body['topic'], body['time_ns'], body['message'],
+                          body['hint'])
+
+
+class BagError(Exception):
+    """An archive that cannot be read as it is; `problems` says what and where."""
+
+    def __init__(self, problems: Sequence[BagProblem]) -> None:
+        self.problems = list(problems)
+        bags = {p.bag for p in self.problems}
+        head = (f'{len(self.problems)} problem(s) in {len(bags)} bag(s):'
+                if len(self.problems) > 1 else 'bag problem:')
+        super().__init__('\n'.join([head, *(f'  {p}' for p in self.problems)]))
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One complete episode of a bag: its events and its messages (slices of each topic)."""
+
+    index: int
+    start_ns: int
+    end_ns: int
+    steps: int
+    hidden: float                # NaN when not recorded
+    slices: dict[str, slice]     # STEP_TOPICS -> the episode's messages in bag order
+
+
+def check_finite(bag: Path, topic: str, times: np.ndarray, values: np.ndarray,
+                 what: str) -> list[BagProblem]:
+    """NaN or infinite values in `values` [n, ...] (message i was received at times[i])."""
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if not bad.any():
+        return []
+    first = int(np.argmax(bad))
+    return [BagProblem(bag, topic, int(times[first]),
+                       f'{int(bad.sum())} message(s) with NaN or infinite {what}, the first '
+                       f'{values[first].tolist()}',
+                       'fix the source of the values (a sensor fault or a diverged simulator) '
+                       'or drop this deployment with --skip-bad')]
+
+
+def check_increasing(bag: Path, topic: str, times: np.ndarray,
+                     stamps: np.ndarray) -> list[BagProblem]:
+    """header.stamp must increase from one message to the next."""
+    back = np.flatnonzero(np.diff(stamps) <= 0)
+    if not len(back):
+        return []
+    i = int(back[0]) + 1
+    return [BagProblem(bag, topic, int(times[i]),
+                       f'header.stamp goes backwards: {format_time(int(stamps[i]))} after '
+                       f'{format_time(int(stamps[i - 1]))} ({len(back)} time(s))',
+                       'stamp each JointState with the time its states were sampled '
+                       '(sim time in simulation) and keep one clock per deployment')]
+
+
+def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
+                     times: Mapping[str, np.ndarray], salvage: bool
+                     ) -> tuple[list[Episode], list[BagProblem]]:
+    """Split the step topics into episodes by the episode events, checking every boundary.
+
+    `times` holds the sorted receive times of each of STEP_TOPICS. An episode is the window
+    [episode_start, episode_end] (inclusive); it must hold steps+1 states, steps commands and
+    steps rewards. With `salvage`, an episode left open at the end of the bag (the cut) is
+    dropped with its messages instead of being a problem.
+    """
+    problems: list[BagProblem] = []
+    windows: list[tuple[int, int, EpisodeEvent, EpisodeEvent]] = []
+    open_event: tuple[int, EpisodeEvent] | None = None
+    for t, event in events:
+        if event.event == EPISODE_START:
+            if open_event is not None:
+                problems.append(BagProblem(
+                    bag, EPISODE_TOPIC, open_event[0],
+                    f'episode {open_event[1].episode} has no episode_end before the '
+                    f'episode_start of episode {event.episode} at {format_time(t)}',
+                    BOUNDARY_HINT))
+            expected = windows[-1][2].episode + 1 if windows else 0
+            if event.episode != expected:
+                problems.append(BagProblem(bag, EPISODE_TOPIC, t,
+                                           f'episode_start of episode {event.episode}; '
+                                           f'expected episode {expected}',
+                                           'number the episodes 0, 1, 2, ... in order'))
+            open_event = (t, event)
+        elif event.event == EPISODE_END:
+            if open_event is None or open_event[1].episode != event.episode:
+                problems.append(BagProblem(bag, EPISODE_TOPIC, t,
+                                           f'episode_end of episode {event.episode} without '
+                                           'its episode_start', BOUNDARY_HINT))
+            else:
+                windows.append((open_event[0], t, open_event[1], event))
+            open_event = None
+        elif event.event == DEPLOYMENT_END and event.get('episodes') not in (None, len(windows)):
+            problems.append(BagProblem(bag, EPISODE_TOPIC, t,
+                                       f'deployment_end says {event.get("episodes")} episodes; '
+                                       f'the bag holds {len(windows)}', BOUNDARY_HINT))
+    cut_ns = None
+    if open_event is not None:
+        if salvage:
+            cut_ns = open_event[0]
+        else:
+            problems.append(BagProblem(bag, EPISODE_TOPIC, open_event[0],
+                                       f'episode {open_event[1].episode} starts but has no '
+                                       'episode_end: the recording stopped mid-episode',
+                                       SALVAGE_HINT))
+
+    starts = np.array([w[0] for w in windows], np.int64)
+    ends = np.array([w[1] for w in windows], np.int64)
+    bounds = {}
+    for topic in STEP_TOPICS:
+        t = times[topic]
+        first, last = np.searchsorted(t, starts, 'left'), np.searchsorted(t, ends, 'right')
+        bounds[topic] = first, last
+        n_in = int((last - first).sum())
+        n_considered = len(t) if cut_ns is None else int(np.searchsorted(t, cut_ns, 'left'))
+        if n_in < n_considered:
+            inside = np.zeros(len(t), bool)
+            for a, b in zip(first, last, strict=True):
+                inside[a:b] = True
+            outside = np.flatnonzero(~inside[:n_considered])
+            problems.append(BagProblem(bag, topic, int(t[outside[0]]),
+                                       f'{len(outside)} message(s) lie outside any episode',
+                                       BOUNDARY_HINT))
+
+    episodes = []
+    for k, (t_start, t_end, start, end) in enumerate(windows):
+        counts = {topic: int(bounds[topic][1][k] - bounds[topic][0][k]) for topic in STEP_TOPICS}
+        steps, hidden = end.get('steps', counts[COMMANDS_TOPIC]), start.get('hidden')
+        if not isinstance(steps, int) or not isinstance(hidden, int | float | None):
+            problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
+                                       f'episode {start.episode}: malformed steps {steps!r} or '
+                                       f'hidden {hidden!r}', 'steps is an int, hidden a number'))
+            continue
+        expected = {JOINT_STATES_TOPIC: steps + 1, COMMANDS_TOPIC: steps, REWARD_TOPIC: steps}
+        if counts != expected:
+            got = ', '.join(f'{counts[x]} on {x}' for x in STEP_TOPICS)
+            problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
+                                       f'episode {start.episode} of {steps} steps has {got}; '
+                                       f'expected {steps + 1} states and {steps} commands and '
+                                       'rewards', 'publish H+1 states (s_0..s_H), H commands '
+                                       'and H rewards between the episode events'))
+            continue
+        episodes.append(Episode(
+            start.episode, t_start, t_end, steps,
+            float('nan') if hidden is None else float(hidden),
+            {topic: slice(int(bounds[topic][0][k]), int(bounds[topic][1][k]))
+             for topic in STEP_TOPICS}))
+    return episodes, problems

@@ -1,0 +1,926 @@
+"""Deployment arrays <-> a bag archive: one rosbag2 bag (mcap, zstd chunks) per deployment.
+
+The format is documented in docs/bag-format.md. Both directions work on whole topics at once:
+every message of a topic in one bag has the same CDR layout (same joint names, same lengths),
+so the values sit at fixed byte offsets and numpy reads or writes them for all messages in one
+go; any message that breaks the pattern sends the topic through per-message (de)serialization.
+CDR, not storage, is the bottleneck of bags in Python (docs/ros-notes.md, section 3).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from rosbags.rosbag2 import ReaderError
+from rosbags.rosbag2.storage_mcap import decompress
+from rosbags.serde import SerdeError
+from tqdm import tqdm
+
+from cospa_core.deployments import Deployments
+from cospa_core.tasks import PointMassTask, get_task, task_from_dict, task_to_dict
+from cospa_ros.bag_checks import (
+    SALVAGE_HINT,
+    BagError,
+    BagProblem,
+    Episode,
+    check_finite,
+    check_increasing,
+    format_time,
+    segment_episodes,
+)
+from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    COMMANDS_TYPE,
+    DEPLOYMENT_END,
+    DEPLOYMENT_START,
+    EPISODE_END,
+    EPISODE_START,
+    EPISODE_TOPIC,
+    EPISODE_TYPE,
+    FORMAT_VERSION,
+    JOINT_STATE_TYPE,
+    JOINT_STATES_TOPIC,
+    META_DEPLOYMENT_ID,
+    META_FORMAT_VERSION,
+    META_HIDDEN_RECORDED,
+    META_JOINT_NAMES,
+    META_TASK,
+    REWARD_TOPIC,
+    REWARD_TYPE,
+    TOPIC_TYPES,
+    EpisodeEvent,
+)
+from cospa_ros.observations import (
+    action_from_command,
+    check_joint_names,
+    command_from_action,
+    joint_state_arrays,
+    observation_from_joint_states,
+)
+
+CACHE_VERSION = '1'
+CDR_LE = b'\x00\x01\x00\x00'
+RECORD_HINT = 'record with the cospa logger or write_deployments (see docs/bag-format.md)'
+
+
+# -- CDR layouts: where the values of a message sit, learned from one message ------------------
+
+@dataclass(frozen=True)
+class _Layout:
+    """A message size, a numpy record dtype over its value fields, and which bytes vary."""
+
+    size: int
+    dtype: np.dtype
+    variable: np.ndarray  # bool [size]: bytes that may differ between messages
+
+
+class _Cursor:
+    """Walks little-endian CDR (XCDR1) as rosbags and rmw write it: aligned from byte 4."""
+
+    def __init__(self, raw: bytes) -> None:
+        if bytes(raw[:4]) != CDR_LE:
+            raise ValueError('not little-endian CDR')
+        self.raw, self.pos, self.fields = raw, 4, []
+
+    def align(self, n: int) -> int:
+        self.pos += -(self.pos - 4) % n
+        return self.pos
+
+    def uint32(self) -> int:
+        self.align(4)
+        self.pos += 4
+        return int.from_bytes(self.raw[self.pos - 4:self.pos], 'little')
+
+    def string(self) -> str:
+        n = self.uint32()
+        self.pos += n
+        return bytes(self.raw[self.pos - n:self.pos - 1]).decode()
+
+    def scalar(self, name: str, fmt: str) -> None:
+        size = np.dtype(fmt).itemsize
+        self.fields.append((name, fmt, self.align(size), size))
+        self.pos += size
+
+    def float64s(self, name: str) -> None:
+        n = self.uint32()
+        if n:
+            self.fields.append((name, ('<f8', (n,)), self.align(8), 8 * n))
+            self.pos += 8 * n
+
+    def layout(self) -> _Layout:
+        if self.pos != len(self.raw):
+            raise ValueError(f'layout ends at byte {self.pos} of {len(self.raw)}')
+        variable = np.zeros(self.pos, bool)
+        for _, _, offset, size in self.fields:
+            variable[offset:offset + size] = True
+        dtype = np.dtype({'names': [f[0] for f in self.fields],
+                          'formats': [f[1] for f in self.fields],
+                          'offsets': [f[2] for f in self.fields], 'itemsize': self.pos})
+        return _Layout(self.pos, dtype, variable)
+
+
+def _joint_state_layout(raw: bytes) -> tuple[tuple[str, ...], _Layout]:
+    c = _Cursor(raw)
+    c.scalar('sec', '<i4')
+    c.scalar('nanosec', '<u4')
+    c.string()  # frame_id
+    names = tuple(c.string() for _ in range(c.uint32()))
+    for name in ('position', 'velocity', 'effort'):
+        c.float64s(name)
+    return names, c.layout()
+
+
+def _multiarray_layout(raw: bytes) -> _Layout:
+    c = _Cursor(raw)
+    for _ in range(c.uint32()):  # layout.dim: label, size, stride
+        c.string()
+        c.uint32()
+        c.uint32()
+    c.uint32()  # layout.data_offset
+    c.float64s('data')
+    return c.layout()
+
+
+def _float64_layout(raw: bytes) -> _Layout:
+    c = _Cursor(raw)
+    c.scalar('data', '<f8')
+    return c.layout()
+
+
+def _bulk_decode(raws: Sequence[bytes], layout: _Layout) -> np.ndarray | None:
+    """The value records [n] of messages that all share `layout`; None when one does not."""
+    if set(map(len, raws)) != {layout.size}:
+        return None
+    joined = b''.join(raws)
+    rows = np.frombuffer(joined, np.uint8).reshape(len(raws), layout.size)
+    fixed = ~layout.variable
+    if not (rows[:, fixed] == rows[0, fixed]).all():
+        return None
+    return np.frombuffer(joined, layout.dtype)
+
+
+def _bulk_encode(template: bytes, layout: _Layout, **values: np.ndarray) -> list[bytes]:
+    """Messages equal to `template` except for the given fields, one per row of the values."""
+    n = len(next(iter(values.values())))
+    records = np.tile(np.frombuffer(template, np.uint8), n).view(layout.dtype)
+    for name, value in values.items():
+        records[name] = value
+    data, size = records.tobytes(), layout.size
+    return [data[i * size:(i + 1) * size] for i in range(n)]
+
+
+def _serialize(msg: object, msgtype: str) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(msg, msgtype))
+
+
+def _joint_state_template(names: Sequence[str]) -> tuple[bytes, _Layout]:
+    types = TYPESTORE.types
+    msg = types[JOINT_STATE_TYPE](
+        types['std_msgs/msg/Header'](types['builtin_interfaces/msg/Time'](0, 0), ''),
+        list(names), np.zeros(len(names)), np.zeros(0), np.zeros(0))
+    raw = _serialize(msg, JOINT_STATE_TYPE)
+    return raw, _joint_state_layout(raw)[1]
+
+
+def _command_template(n: int) -> tuple[bytes, _Layout]:
+    types = TYPESTORE.types
+    msg = types[COMMANDS_TYPE](types['std_msgs/msg/MultiArrayLayout']([], 0), np.zeros(n))
+    raw = _serialize(msg, COMMANDS_TYPE)
+    return raw, _multiarray_layout(raw)
+
+
+def _event_message(event: EpisodeEvent) -> bytes:
+    return _serialize(TYPESTORE.types[EPISODE_TYPE](event.to_json()), EPISODE_TYPE)
+
+
+# -- writing --------------------------------------------------------------------------------
+
+def _check_writable(d: Deployments, task: PointMassTask) -> None:
+    """Refuse arrays the format cannot hold, or that the reader would reject."""
+    n, m, h = d.reward.shape
+    if d.obs.shape != (n, m, h, task.obs_dim) or d.action.shape != (n, m, h, task.act_dim):
+        raise ValueError(f'deployments of shape obs {d.obs.shape}, action {d.action.shape} do '
+                         f'not fit task {task.name!r} (obs_dim {task.obs_dim})')
+    if (d.mask[..., 1:] > d.mask[..., :-1]).any():
+        raise ValueError('mask must be a prefix per episode: steps happen until the episode ends')
+    if d.terminal.any():
+        raise ValueError('the bag format records no terminal states (episodes end by time limit)')
+    pairs = d.mask[..., 1:, None]
+    if not np.where(pairs, d.next_obs[..., :-1, :] == d.obs[..., 1:, :], True).all():
+        raise ValueError('next_obs[k] must equal obs[k+1]: a bag holds one state per step')
+    for name in ('obs', 'action', 'reward', 'next_obs'):
+        values = getattr(d, name)
+        mask = d.mask if values.ndim == 3 else d.mask[..., None]
+        if not np.where(mask, np.isfinite(values), True).all():
+            raise ValueError(f'{name} holds NaN or infinite values on valid steps')
+
+
+def write_deployments(deployments: Deployments, task: PointMassTask, out_dir: Path,
+                      dt: float = 0.02, start_ns: int = 0, first_id: int = 0,
+                      progress: bool = True) -> list[Path]:
+    """Write each deployment to its own bag, out_dir/deployment_{id:05d}; returns their paths.
+
+    Times are sim time from `start_ns` in steps of `dt`: an episode's states s_k at
+    T + k*dt, its commands a_k with s_k and its rewards r_k with s_{k+1}. The true z of each
+    episode is recorded when it is known (not NaN).
+    """
+    d = Deployments(*(np.asarray(x) for x in deployments))
+    _check_writable(d, task)
+    dt_ns = round(dt * 1e9)
+    if dt_ns <= 0:
+        raise ValueError(f'dt must be positive, got {dt}')
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names, _, _ = joint_state_arrays(d.obs[:0, 0, 0], task)
+    templates = {JOINT_STATES_TOPIC: _joint_state_template(names),
+                 COMMANDS_TOPIC: _command_template(task.act_dim)}
+    reward_raw = _serialize(TYPESTORE.types[REWARD_TYPE](0.0), REWARD_TYPE)
+    templates[REWARD_TOPIC] = reward_raw, _float64_layout(reward_raw)
+    paths = []
+    for i in tqdm(range(len(d.reward)), 'writing bags', unit='bag', disable=not progress):
+        path = out_dir / f'deployment_{first_id + i:05d}'
+        _write_deployment(path, first_id + i, d.select(i), task, templates, dt_ns, start_ns)
+        paths.append(path)
+    return paths
+
+
+def _write_deployment(path: Path, deployment: int, d: Deployments, task: PointMassTask,
+                      templates: dict, dt_ns: int, start_ns: int) -> None:
+    steps = d.mask.sum(-1)
+    states = np.concatenate([np.concatenate([d.obs[j, :max(s, 1)], d.next_obs[j, s - 1:s]])
+                             for j, s in enumerate(steps)])
+    valid = d.mask.astype(bool)
+    episode_start = start_ns + dt_ns * (1 + np.concatenate([[0], np.cumsum(steps + 1)[:-1]]))
+    stamps = np.concatenate([t + dt_ns * np.arange(s + 1)
+                             for t, s in zip(episode_start, steps, strict=True)])
+    _, position, _ = joint_state_arrays(states, task)
+    sec, nanosec = np.divmod(stamps, 10**9)
+    state_msgs = _bulk_encode(*templates[JOINT_STATES_TOPIC], sec=sec, nanosec=nanosec,
+                              position=position)
+    command_msgs = _bulk_encode(*templates[COMMANDS_TOPIC],
+                                data=command_from_action(d.action[valid], task))
+    reward_msgs = _bulk_encode(*templates[REWARD_TOPIC], data=d.reward[valid].astype(np.float64))
+    hidden = d.hidden.astype(np.float32)
+    recorded = bool(np.isfinite(hidden).any())
+
+    with DeploymentBagWriter(path) as bag:
+        bag.set_metadata(META_TASK, json.dumps(task_to_dict(task), sort_keys=True))
+        bag.set_metadata(META_JOINT_NAMES, json.dumps(list(task.joint_names)))
+        bag.set_metadata(META_DEPLOYMENT_ID, str(deployment))
+        bag.set_metadata(META_HIDDEN_RECORDED, 'true' if recorded else 'false')
+        bag.write(EPISODE_TOPIC, start_ns, _event_message(EpisodeEvent(
+            DEPLOYMENT_START, deployment,
+            fields=(('joint_names', list(task.joint_names)), ('task', task_to_dict(task))))))
+        state, action = 0, 0
+        for j, (t0, s) in enumerate(zip(episode_start.tolist(), steps.tolist(), strict=True)):
+            z = () if np.isnan(hidden[j]) else (('hidden', float(hidden[j])),)
+            bag.write(EPISODE_TOPIC, t0, _event_message(EpisodeEvent(EPISODE_START, deployment,
+                                                                     j, z)))
+            for k in range(s + 1):
+                t = t0 + k * dt_ns
+                if k:
+                    bag.write(REWARD_TOPIC, t, reward_msgs[action + k - 1])
+                bag.write(JOINT_STATES_TOPIC, t, state_msgs[state + k])
+                if k < s:
+                    bag.write(COMMANDS_TOPIC, t, command_msgs[action + k])
+            state, action = state + s + 1, action + s
+            bag.write(EPISODE_TOPIC, t0 + s * dt_ns, _event_message(EpisodeEvent(
+                EPISODE_END, deployment, j, (('steps', s),))))
+        end_ns = int(episode_start[-1] + (steps[-1] + 1) * dt_ns) if len(steps) else start_ns + 1
+        bag.write(EPISODE_TOPIC, end_ns, _event_message(EpisodeEvent(
+            DEPLOYMENT_END, deployment, fields=(('episodes', len(steps)),))))
+
+
+# -- reading one bag -------------------------------------------------------------------------
+
+@dataclass
+class _RawBag:
+    """The undecoded messages of one bag, by topic, in receive-time order."""
+
+    types: dict[str, str]
+    times: dict[str, np.ndarray]
+    raws: dict[str, list[bytes]]
+    metadata: dict[str, str] | None  # custom_data; None when metadata.yaml is missing
+    salvaged: bool = False
+
+
+@dataclass
+class _LoadedBag:
+    """What one bag holds once decoded and checked; `arrays` is None when it has problems."""
+
+    path: Path
+    problems: list[BagProblem] = field(default_factory=list)
+    task: PointMassTask | None = None
+    deployment_id: int | None = None
+    arrays: dict[str, np.ndarray] | None = None
+    counts: dict[str, int] = field(default_factory=dict)
+    types: dict[str, str] = field(default_factory=dict)
+    span_ns: tuple[int, int] | None = None
+    salvaged: bool = False
+
+
+def _group(triples: list[tuple[str, list[int], list[bytes]]]) -> tuple[dict, dict]:
+    """Merge the messages of each topic across files, sorted by receive time."""
+    times: dict[str, list[int]] = {}
+    raws: dict[str, list[bytes]] = {}
+    for topic, ts, rs in triples:
+        times.setdefault(topic, []).extend(ts)
+        raws.setdefault(topic, []).extend(rs)
+    out_times = {}
+    for topic, ts in times.items():
+        t = np.asarray(ts, np.int64)
+        if (np.diff(t) < 0).any():
+            order = np.argsort(t, kind='stable')
+            t, raws[topic] = t[order], [raws[topic][i] for i in order]
+        out_times[topic] = t
+    return out_times, raws
+
+
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+_U32, _U64, _MESSAGE = struct.Struct('<I'), struct.Struct('<Q'), struct.Struct('<HIQ')
+_CHUNK = struct.Struct('<QQQI')
+_YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
+def _mcap_string(buf: bytes, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    return bytes(buf[pos + 4:pos + 4 + n]).decode(), pos + 4 + n
+
+
+def _walk_records(buf: bytes, pos: int, end: int, channels: dict, messages: dict) -> None:
+    """Collect the schema, channel and message records of buf[pos:end] (a chunk's records).
+
+    Raises ValueError (or KeyError, struct.error) on anything else: the chunk is broken.
+    """
+    schemas = channels.setdefault('schemas', {})
+    while pos < end:
+        op = buf[pos]
+        (length,) = _U64.unpack_from(buf, pos + 1)
+        body, pos = pos + 9, pos + 9 + length
+        if op == 0x05:
+            channel, _, t = _MESSAGE.unpack_from(buf, body)
+            times, raws = messages[channel]
+            times.append(t)
+            raws.append(buf[body + 22:pos])
+        elif op == 0x03:
+            schemas[struct.unpack_from('<H', buf, body)[0]] = _mcap_string(buf, body + 2)[0]
+        elif op == 0x04:
+            channel, schema = struct.unpack_from('<HH', buf, body)
+            channels[channel] = (_mcap_string(buf, body + 4)[0], schema)
+            messages.setdefault(channel, ([], []))
+        else:
+            raise ValueError(f'unexpected record opcode {op:#x} at byte {body - 9}')
+    if pos != end:
+        raise ValueError(f'a record overruns its chunk by {pos - end} bytes')
+
+
+def _read_mcap(path: Path) -> tuple[dict[str, str], dict[str, tuple[list, list]], str | None]:
+    """(topic types, topic -> (times, raw messages), why it stops early or None) of an mcap file.
+
+    Reads chunk by chunk, in file order, and stops at the first record that is cut or broken,
+    so a file cut off mid-write gives every message of its complete chunks.
+    """
+    data = path.read_bytes()
+    channels: dict = {}
+    messages: dict = {}
+    if not data.startswith(MCAP_MAGIC):
+        return {}, {}, f'{path.name} is not an mcap file (bad magic)'
+    pos, cut = len(MCAP_MAGIC), None
+    while cut is None:
+        if pos + 9 > len(data):
+            cut = f'{path.name} ends at byte {len(data)} without its footer'
+            break
+        op = data[pos]
+        (length,) = _U64.unpack_from(data, pos + 1)
+        body, end = pos + 9, pos + 9 + length
+        if end > len(data):
+            cut = f'{path.name} is cut off inside a record at byte {pos} of {len(data)}'
+        elif op == 0x06:
+            _, _, size, crc = _CHUNK.unpack_from(data, body)
+            compression, at = _mcap_string(data, body + _CHUNK.size)
+            (n,) = _U64.unpack_from(data, at)
+            try:
+                records = decompress(data[at + 8:at + 8 + n], compression, size, crc)
+                _walk_records(records, 0, len(records), channels, messages)
+            except (ReaderError, struct.error, ValueError, KeyError, IndexError) as error:
+                cut = f'{path.name}: broken chunk at byte {pos}: {error}'
+        elif op in (0x03, 0x04, 0x05):
+            _walk_records(data, pos, end, channels, messages)
+        elif op == 0x02:  # footer: the summary after it is not needed
+            if not data.endswith(MCAP_MAGIC):
+                cut = f'{path.name}: File end magic is invalid'
+            break
+        pos = end
+    schemas = channels.pop('schemas', {})
+    types = {topic: schemas.get(schema, '') for topic, schema in channels.values()}
+    by_topic = {channels[c][0]: messages[c] for c in channels}
+    return types, by_topic, cut
+
+
+def _read_raw(bag: Path, salvage: bool) -> _RawBag:
+    """Every message of `bag`; with `salvage`, a cut-off bag up to its last complete chunk."""
+    mcaps = sorted(bag.glob('*.mcap'))
+    metadata, files = None, mcaps[:1]
+    if (bag / 'metadata.yaml').exists():
+        try:
+            info = yaml.load((bag / 'metadata.yaml').read_text(),
+                             _YAML_LOADER)['rosbag2_bagfile_information']
+            metadata = {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
+            files = [bag / Path(x).name for x in info['relative_file_paths']]
+            storage, mode = info['storage_identifier'], info.get('compression_mode') or 'none'
+        except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as error:
+            raise BagError([BagProblem(bag, None, None, f'metadata.yaml is unreadable: {error}',
+                                       RECORD_HINT)]) from None
+        if storage != 'mcap' or mode.lower() not in ('none', ''):
+            raise BagError([BagProblem(bag, None, None, f'storage {storage!r} with compression '
+                                       f'mode {mode!r}; cospa bags are mcap with zstd chunks',
+                                       'convert with rosbags-convert or re-record with '
+                                       '--storage mcap --storage-preset-profile zstd_small')])
+        if missing := [f.name for f in files if not f.exists()]:
+            raise BagError([BagProblem(bag, None, None, f'bag files {missing} are missing',
+                                       'copy the whole bag directory')])
+    elif not mcaps:
+        raise BagError([BagProblem(bag, None, None, 'not a bag directory: no metadata.yaml and '
+                                   'no .mcap file', 'an archive is a directory of deployment '
+                                   'bag directories; remove anything else')])
+    elif not salvage:
+        raise BagError([BagProblem(bag, None, None, 'metadata.yaml is missing (the recorder '
+                                   'was killed before it closed the bag?)', SALVAGE_HINT)])
+    types, triples, salvaged = {}, [], False
+    for path in files:
+        file_types, by_topic, cut = _read_mcap(path)
+        if cut and not salvage:
+            raise BagError([BagProblem(bag, None, None, f'cut off mid-write or corrupt: {cut}',
+                                       SALVAGE_HINT)])
+        salvaged |= cut is not None
+        types.update(file_types)
+        for topic, (times, raws) in by_topic.items():
+            triples.append((topic, times, raws))
+    if salvaged and not any(times for _, times, _ in triples):
+        raise BagError([BagProblem(bag, None, None, 'no complete messages to salvage',
+                                   'the file holds no complete chunk; re-record')])
+    times, raws = _group(triples)
+    return _RawBag(types, times, raws, metadata, salvaged)
+
+
+def _decode_events(bag: Path, raw: _RawBag) -> tuple[list[tuple[int, EpisodeEvent]],
+                                                      list[BagProblem]]:
+    events, problems = [], []
+    for t, data in zip(raw.times[EPISODE_TOPIC].tolist(), raw.raws[EPISODE_TOPIC],
+                       strict=True):
+        try:
+            text = TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data
+            events.append((t, EpisodeEvent.from_json(text)))
+        except (SerdeError, ValueError, AssertionError, IndexError, struct.error) as error:
+            problems.append(BagProblem(bag, EPISODE_TOPIC, t, f'bad episode event: {error}',
+                                       'send the events of cospa_ros.contract as JSON'))
+    return events, problems
+
+
+def _identity(bag: Path, raw: _RawBag, events: list[tuple[int, EpisodeEvent]],
+              task: PointMassTask | None) -> tuple[PointMassTask | None, int | None,
+                                                   list[BagProblem]]:
+    """The bag's task and deployment id, from its custom metadata (or, salvaged, its events)."""
+    problems = []
+    start = events[0][1] if events and events[0][1].event == DEPLOYMENT_START else None
+    if start is None:
+        problems.append(BagProblem(bag, EPISODE_TOPIC, events[0][0] if events else None,
+                                   'the first episode event is not deployment_start',
+                                   'publish deployment_start (task, joint_names) first'))
+    if raw.metadata is None:  # salvaged without metadata.yaml: the events carry the same
+        meta = {} if start is None else {
+            META_FORMAT_VERSION: FORMAT_VERSION,
+            META_TASK: json.dumps(start.get('task')),
+            META_JOINT_NAMES: json.dumps(start.get('joint_names')),
+            META_DEPLOYMENT_ID: str(start.deployment)}
+    else:
+        meta = raw.metadata
+    missing = [k for k in (META_FORMAT_VERSION, META_TASK, META_JOINT_NAMES, META_DEPLOYMENT_ID)
+               if k not in meta]
+    if missing:
+        problems.append(BagProblem(bag, None, None, f'custom metadata {missing} missing',
+                                   RECORD_HINT))
+        return None, None, problems
+    if meta[META_FORMAT_VERSION] != FORMAT_VERSION:
+        problems.append(BagProblem(bag, None, None, f'format version {meta[META_FORMAT_VERSION]!r}'
+                                   f'; this reader reads {FORMAT_VERSION!r}', RECORD_HINT))
+    try:
+        bag_task = task_from_dict(json.loads(meta[META_TASK]), source=f'{META_TASK} metadata')
+        names = json.loads(meta[META_JOINT_NAMES])
+        deployment = int(meta[META_DEPLOYMENT_ID])
+    except (ValueError, TypeError, AttributeError) as error:
+        problems.append(BagProblem(bag, None, None, f'malformed or unknown task metadata: {error}',
+                                   'cospa.task must be the JSON of task_to_dict of a known task'))
+        return None, None, problems
+    try:
+        check_joint_names(names, bag_task)
+    except ValueError as error:
+        problems.append(BagProblem(bag, None, None, f'{META_JOINT_NAMES} metadata: {error}',
+                                   RECORD_HINT))
+    if task is not None and bag_task != task:
+        problems.append(BagProblem(bag, None, None, f'recorded for task {bag_task.name!r} '
+                                   f'({task_to_dict(bag_task)}), not for the requested task '
+                                   f'{task.name!r}', 'pass the task the archive was recorded '
+                                   'for (--task), or choose the archive of this task'))
+    if start is not None and (start.deployment != deployment or
+                              start.get('task') != task_to_dict(bag_task)):
+        problems.append(BagProblem(bag, EPISODE_TOPIC, events[0][0], 'deployment_start '
+                                   'disagrees with the bag metadata on deployment or task',
+                                   RECORD_HINT))
+    wrong_ids = [t for t, e in events if e.deployment != deployment]
+    if wrong_ids:
+        problems.append(BagProblem(bag, EPISODE_TOPIC, wrong_ids[0], f'{len(wrong_ids)} event(s) '
+                                   f'name another deployment than {deployment}', RECORD_HINT))
+    return bag_task, deployment, problems
+
+
+def _decode_states(bag: Path, times: np.ndarray, raws: list[bytes], bulk: bool):
+    """(names, stamps int64 ns, position [n, J], velocity [n, V]) of the JointStates."""
+    first = TYPESTORE.deserialize_cdr(raws[0], JOINT_STATE_TYPE)
+    names = tuple(first.name)
+    if bulk:
+        try:
+            layout_names, layout = _joint_state_layout(raws[0])
+        except ValueError:
+            layout_names, layout = (), None
+        records = _bulk_decode(raws, layout) if layout and layout_names == names else None
+        fields = records.dtype.names if records is not None else ()
+        if records is not None and 'position' in fields and np.array_equal(
+                records['position'][0], first.position):
+            stamps = records['sec'].astype(np.int64) * 10**9 + records['nanosec']
+            velocity = records['velocity'] if 'velocity' in fields else np.zeros((len(raws), 0))
+            return names, stamps, records['position'], velocity
+    msgs = [TYPESTORE.deserialize_cdr(r, JOINT_STATE_TYPE) for r in raws]
+    for t, msg in zip(times.tolist(), msgs, strict=True):
+        if tuple(msg.name) != names:
+            raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, t, f'joint names change from '
+                                       f'{list(names)} to {list(msg.name)}',
+                                       'keep one fixed joint order for the whole deployment')])
+        if len(msg.position) != len(names) or len(msg.velocity) not in (0, len(names)):
+            raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, t, f'{len(msg.position)} '
+                                       f'positions and {len(msg.velocity)} velocities for '
+                                       f'{len(names)} names', 'the arrays of a JointState must '
+                                       'have one value per name (velocity may be empty)')])
+    stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
+    velocity = (np.stack([m.velocity for m in msgs]) if len({len(m.velocity) for m in msgs}) == 1
+                else np.zeros((len(msgs), 0)))
+    return names, stamps, np.stack([m.position for m in msgs]), velocity
+
+
+def _decode_commands(raws: list[bytes], bulk: bool) -> list[np.ndarray] | np.ndarray:
+    """Command data [n, J], or a list of arrays when the lengths differ."""
+    if bulk:
+        try:
+            records = _bulk_decode(raws, _multiarray_layout(raws[0]))
+        except ValueError:
+            records = None
+        if records is not None and 'data' in records.dtype.names:
+            return records['data']
+    data = [TYPESTORE.deserialize_cdr(r, COMMANDS_TYPE).data for r in raws]
+    return np.stack(data) if len({len(x) for x in data}) == 1 else data
+
+
+def _decode_rewards(raws: list[bytes], bulk: bool) -> np.ndarray:
+    if bulk:
+        try:
+            records = _bulk_decode(raws, _float64_layout(raws[0]))
+        except ValueError:
+            records = None
+        if records is not None:
+            return records['data']
+    return np.array([TYPESTORE.deserialize_cdr(r, REWARD_TYPE).data for r in raws], np.float64)
+
+
+def _load_bag(bag: Path, task: PointMassTask | None, salvage: bool, bulk: bool) -> _LoadedBag:
+    """Decode and check one deployment bag: every check of the format happens here."""
+    out = _LoadedBag(bag)
+    try:
+        raw = _read_raw(bag, salvage)
+    except BagError as error:
+        out.problems = error.problems
+        return out
+    out.salvaged, out.types = raw.salvaged, raw.types
+    out.counts = {topic: len(t) for topic, t in raw.times.items()}
+    if spans := [(int(t[0]), int(t[-1])) for t in raw.times.values() if len(t)]:
+        out.span_ns = min(a for a, _ in spans), max(b for _, b in spans)
+    for topic, msgtype in TOPIC_TYPES.items():
+        got = raw.types.get(topic)
+        if got is None:
+            out.problems.append(BagProblem(bag, topic, None, f'topic {topic} ({msgtype}) is '
+                                           'missing', f'record {topic}; {RECORD_HINT}'))
+        elif got != msgtype:
+            out.problems.append(BagProblem(bag, topic, None, f'type {got}; expected {msgtype}',
+                                           f'publish {msgtype} on {topic}'))
+        elif not out.counts.get(topic):
+            out.problems.append(BagProblem(bag, topic, None, 'no messages',
+                                           f'record {topic}; {RECORD_HINT}'))
+    if out.problems:
+        return out
+    events, out.problems = _decode_events(bag, raw)
+    out.task, out.deployment_id, problems = _identity(bag, raw, events, task)
+    out.problems += problems
+    if out.task is None:
+        return out
+    try:
+        arrays = _decode_and_check(bag, raw, events, out.task, salvage, bulk, out.problems)
+    except BagError as error:
+        out.problems += error.problems
+        return out
+    except (SerdeError, ValueError, AssertionError, IndexError, struct.error) as error:
+        out.problems.append(BagProblem(bag, None, None, f'undecodable message: {error}',
+                                       RECORD_HINT))
+        return out
+    if not out.problems:
+        out.arrays = arrays
+    return out
+
+
+def _decode_and_check(bag: Path, raw: _RawBag, events: list, task: PointMassTask,
+                      salvage: bool, bulk: bool, problems: list[BagProblem]) -> dict:
+    times = raw.times
+    names, stamps, position, velocity = _decode_states(bag, times[JOINT_STATES_TOPIC],
+                                                       raw.raws[JOINT_STATES_TOPIC], bulk)
+    try:
+        obs = observation_from_joint_states(names, position, velocity, task)
+    except ValueError as error:
+        raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, int(times[JOINT_STATES_TOPIC][0]),
+                                   str(error), 'publish the task joints in the task order '
+                                   '(cospa_ros.observations.joint_state_arrays)')]) from None
+    commands = _decode_commands(raw.raws[COMMANDS_TOPIC], bulk)
+    bad = [i for i, c in enumerate(commands) if len(c) != task.act_dim]
+    if bad:
+        try:
+            action_from_command(commands[bad[0]], task)
+        except ValueError as error:
+            raise BagError([BagProblem(bag, COMMANDS_TOPIC, int(times[COMMANDS_TOPIC][bad[0]]),
+                                       f'{len(bad)} command(s) of the wrong length: {error}',
+                                       'send one value per joint (forward_command_controller '
+                                       'ignores other lengths)')]) from None
+    action = action_from_command(np.asarray(commands), task)
+    rewards = _decode_rewards(raw.raws[REWARD_TOPIC], bulk)
+    problems += check_finite(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], position,
+                             'positions')
+    problems += check_finite(bag, COMMANDS_TOPIC, times[COMMANDS_TOPIC], np.asarray(commands),
+                             'commands')
+    problems += check_finite(bag, REWARD_TOPIC, times[REWARD_TOPIC], rewards, 'rewards')
+    problems += check_increasing(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], stamps)
+    episodes, segment_problems = segment_episodes(bag, events, times, salvage)
+    problems += segment_problems
+    long = [e for e in episodes if e.steps > task.horizon]
+    if long:
+        problems.append(BagProblem(bag, EPISODE_TOPIC, long[0].start_ns,
+                                   f'episode {long[0].index} has {long[0].steps} steps; task '
+                                   f'{task.name!r} has horizon {task.horizon}',
+                                   'end episodes at the task horizon, or use a task (YAML) '
+                                   'with a longer horizon'))
+    return _episode_arrays(episodes, obs, action, rewards.astype(np.float32), task)
+
+
+def _episode_arrays(episodes: list[Episode], obs: np.ndarray, action: np.ndarray,
+                    reward: np.ndarray, task: PointMassTask) -> dict[str, np.ndarray]:
+    m, h = len(episodes), task.horizon
+    out = {'obs': np.zeros((m, h, task.obs_dim), np.float32),
+           'action': np.zeros((m, h, task.act_dim), np.float32),
+           'reward': np.zeros((m, h), np.float32),
+           'next_obs': np.zeros((m, h, task.obs_dim), np.float32),
+           'mask': np.zeros((m, h), bool),
+           'hidden': np.array([e.hidden for e in episodes], np.float32)}
+    for j, e in enumerate(episodes):
+        s = obs[e.slices[JOINT_STATES_TOPIC]]
+        k = min(e.steps, h)
+        out['obs'][j, :k], out['next_obs'][j, :k] = s[:k], s[1:k + 1]
+        out['action'][j, :k] = action[e.slices[COMMANDS_TOPIC]][:k]
+        out['reward'][j, :k] = reward[e.slices[REWARD_TOPIC]][:k]
+        out['mask'][j, :k] = True
+    return out
+
+
+# -- archives ---------------------------------------------------------------------------------
+
+@dataclass
+class ArchiveData:
+    """The deployments of an archive as arrays, and what was read, skipped or salvaged."""
+
+    deployments: Deployments       # numpy arrays [N, M, H, ...]
+    task: PointMassTask
+    bags: list[Path]               # the bag of each deployment, in order
+    skipped: list[BagProblem]      # problems of the bags left out (skip_bad)
+    deployment_ids: list[int]
+    salvaged: list[Path]           # bags read up to their cut (salvage)
+
+
+def find_bags(path: Path) -> list[Path]:
+    """The deployment bags of an archive (a directory of bag directories, or one bag)."""
+    path = Path(path)
+    if not path.is_dir():
+        reason = 'does not exist' if not path.exists() else 'is not a directory'
+        raise BagError([BagProblem(path, None, None, f'archive {reason}',
+                                   'pass a bag directory or a directory of bag directories')])
+    if (path / 'metadata.yaml').exists() or any(path.glob('*.mcap')):
+        return [path]
+    bags = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith('.'))
+    if not bags:
+        raise BagError([BagProblem(path, None, None, 'no bags found',
+                                   'an archive holds one bag directory per deployment, '
+                                   'e.g. deployment_00000/metadata.yaml')])
+    return bags
+
+
+def _scan(bags: list[Path], task: PointMassTask | None, salvage: bool, bulk: bool,
+          progress: bool) -> list[_LoadedBag]:
+    """Load every bag; the first readable bag fixes the task when none is given."""
+    loaded = []
+    for bag in tqdm(bags, 'reading bags', unit='bag', disable=not progress):
+        item = _load_bag(bag, task, salvage, bulk)
+        first = next((x for x in loaded if x.task is not None), None)
+        if task is None and first and item.task is not None and item.task != first.task:
+            item.problems.append(BagProblem(bag, None, None, f'task {item.task.name!r} differs '
+                                            f'from the task {first.task.name!r} of {first.path}',
+                                            'keep one task per archive, or pass --task'))
+            item.arrays = None
+        loaded.append(item)
+    return loaded
+
+
+def validate_archive(path: Path, task: PointMassTask | str | None = None,
+                     salvage: bool = False) -> list[BagProblem]:
+    """Every problem that `read_archive` would raise or skip; [] for a clean archive."""
+    task = get_task(task) if isinstance(task, str) else task
+    try:
+        bags = find_bags(path)
+    except BagError as error:
+        return error.problems
+    return [p for x in _scan(bags, task, salvage, True, False) for p in x.problems]
+
+
+def read_archive(path: Path, task: PointMassTask | str | None = None, skip_bad: bool = False,
+                 salvage: bool = False, cache: bool = True, progress: bool = True,
+                 bulk: bool = True) -> ArchiveData:
+    """Decode an archive into Deployments [N, M, H, ...], checking every bag.
+
+    A bad bag raises BagError, or with `skip_bad` is left out and listed in `skipped`.
+    Episodes shorter than H and deployments with fewer than M episodes are padded with
+    mask False; hidden is NaN where it was not recorded. `salvage` reads bags that were cut
+    off up to their last complete chunk and keeps their complete episodes. Decoded archives
+    are cached by content under $XDG_CACHE_HOME/cospa_ros. `bulk=False` decodes message by
+    message (the reference path, for tests and benchmarks). `task` may be a name or YAML path.
+    """
+    task = get_task(task) if isinstance(task, str) else task
+    bags = find_bags(path)
+    key = _cache_key(bags, task, salvage) if cache else None
+    data = _cache_load(key, bags) if key else None
+    if data is None:
+        data = _assemble(_scan(bags, task, salvage, bulk, progress), task)
+        if key:
+            _cache_save(key, bags, data)
+    if data.skipped and not skip_bad:
+        raise BagError(data.skipped)
+    return data
+
+
+def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveData:
+    good = [x for x in loaded if x.arrays is not None]
+    skipped = [p for x in loaded for p in x.problems]
+    if not good:
+        raise BagError(skipped or [BagProblem(loaded[0].path, None, None, 'no deployments')])
+    task = task or good[0].task
+    m = max(task.episodes_per_deployment, *(len(x.arrays['mask']) for x in good))
+    arrays = {}
+    for name in ('obs', 'action', 'reward', 'next_obs', 'mask', 'hidden'):
+        parts = []
+        for x in good:
+            a = x.arrays[name]
+            pad = [(0, m - len(a))] + [(0, 0)] * (a.ndim - 1)
+            parts.append(np.pad(a, pad, constant_values=np.nan if name == 'hidden' else 0))
+        arrays[name] = np.stack(parts)
+    deployments = Deployments(arrays['obs'], arrays['action'], arrays['reward'],
+                              arrays['next_obs'], arrays['mask'], np.zeros_like(arrays['mask']),
+                              arrays['hidden'])
+    return ArchiveData(deployments, task, [x.path for x in good], skipped,
+                       [x.deployment_id for x in good], [x.path for x in good if x.salvaged])
+
+
+# -- cache -------------------------------------------------------------------------------------
+
+def cache_dir() -> Path:
+    base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
+    return Path(base) / 'cospa_ros'
+
+
+def _cache_key(bags: list[Path], task: PointMassTask | None, salvage: bool) -> str:
+    """sha256 over the reader version, the request and every file of every bag."""
+    h = hashlib.sha256(json.dumps([CACHE_VERSION, FORMAT_VERSION, salvage,
+                                   task and task_to_dict(task)]).encode())
+    for bag in bags:
+        h.update(str(bag.resolve()).encode() + b'\0')
+        for f in sorted(p for p in bag.iterdir() if p.is_file()):
+            with f.open('rb') as stream:
+                h.update(f.name.encode() + b'\0' + hashlib.file_digest(stream, 'sha256').digest())
+    return h.hexdigest()
+
+
+def _cache_load(key: str, bags: list[Path]) -> ArchiveData | None:
+    """The cached decode of `key`, or None when absent, unreadable or not for these bags."""
+    path = cache_dir() / key
+    try:
+        info = json.loads(path.with_suffix('.json').read_text())
+        if info['key'] != key or info['bags'] != [str(b) for b in bags]:
+            return None
+        with np.load(path.with_suffix('.npz'), allow_pickle=False) as npz:
+            deployments = Deployments(*(npz[name] for name in Deployments._fields))
+        n = len(info['good'])
+        if any(len(x) != n for x in deployments):
+            return None
+        return ArchiveData(deployments, task_from_dict(info['task']),
+                           [Path(b) for b in info['good']],
+                           [BagProblem.from_dict(p) for p in info['skipped']],
+                           info['deployment_ids'], [Path(b) for b in info['salvaged']])
+    except (OSError, ValueError, KeyError, TypeError, EOFError):
+        return None
+
+
+def _cache_save(key: str, bags: list[Path], data: ArchiveData) -> None:
+    """Write the npz and then the JSON that makes it valid; a failed write leaves no entry."""
+    path = cache_dir() / key
+    info = {'key': key, 'bags': [str(b) for b in bags], 'good': [str(b) for b in data.bags],
+            'task': task_to_dict(data.task), 'skipped': [p.to_dict() for p in data.skipped],
+            'deployment_ids': data.deployment_ids, 'salvaged': [str(b) for b in data.salvaged]}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix('.tmp.npz')
+        np.savez(tmp, **data.deployments._asdict())
+        os.replace(tmp, path.with_suffix('.npz'))
+        path.with_suffix('.json.tmp').write_text(json.dumps(info))
+        os.replace(path.with_suffix('.json.tmp'), path.with_suffix('.json'))
+    except OSError:
+        return
+
+
+# -- inspection --------------------------------------------------------------------------------
+
+def inspect_archive(path: Path, salvage: bool = False) -> dict:
+    """A summary of an archive: deployments, episodes, topics with counts and rates, task, z."""
+    bags = find_bags(path)
+    loaded = _scan(bags, None, salvage, True, False)
+    good = [x for x in loaded if x.arrays is not None]
+    task = next((x.task for x in loaded if x.task is not None), None)
+    duration = sum((x.span_ns[1] - x.span_ns[0]) / 1e9 for x in loaded if x.span_ns)
+    topics: dict[str, dict] = {}
+    for x in loaded:
+        for topic, count in x.counts.items():
+            entry = topics.setdefault(topic, {'type': x.types.get(topic), 'count': 0})
+            entry['count'] += count
+    for entry in topics.values():
+        entry['rate_hz'] = entry['count'] / duration if duration > 0 else None
+    steps = [int(x.arrays['mask'].sum()) for x in good]
+    hidden = [[None if np.isnan(z) else z for z in x.arrays['hidden'].tolist()] for x in good]
+    return {
+        'archive': str(path), 'bags': len(bags), 'deployments': len(good),
+        'episodes': sum(len(x.arrays['mask']) for x in good), 'steps': sum(steps),
+        'task': task and task_to_dict(task),
+        'duration_s': duration, 'deployment_duration_s': duration / len(loaded) if loaded else 0,
+        'topics': dict(sorted(topics.items())),
+        'hidden': hidden if any(z is not None for zs in hidden for z in zs) else None,
+        'salvaged': [str(x.path) for x in loaded if x.salvaged],
+        'problems': [str(p) for x in loaded for p in x.problems],
+    }
+
+
+def format_inspection(info: dict) -> str:
+    """The text form of `inspect_archive`."""
+    task = info['task']
+    lines = [f'archive   {info["archive"]}',
+             f'task      {task["name"]} ({task["dynamics"]}, H={task["horizon"]}, '
+             f'M={task["episodes_per_deployment"]})' if task else 'task      unknown',
+             f'bags      {info["bags"]} ({info["deployments"]} readable deployments)',
+             f'episodes  {info["episodes"]} ({info["steps"]} steps)',
+             f'duration  {info["duration_s"]:.3f} s (mean {info["deployment_duration_s"]:.3f} s '
+             'per deployment)', '', f'{"topic":<18}{"type":<34}{"count":>10}{"rate Hz":>10}']
+    for topic, entry in info['topics'].items():
+        rate = f'{entry["rate_hz"]:.1f}' if entry['rate_hz'] is not None else '-'
+        lines.append(f'{topic:<18}{entry["type"] or "?":<34}{entry["count"]:>10}{rate:>10}')
+    if info['hidden'] is not None:
+        lines += ['', 'z per episode (recorded in simulation):']
+        lines += [f'  {i:5d}: ' + ' '.join('-' if z is None else f'{z:.3g}' for z in zs)
+                  for i, zs in enumerate(info['hidden'][:10])]
+        if len(info['hidden']) > 10:
+            lines.append(f'  ... {len(info["hidden"]) - 10} more deployments')
+    if info['salvaged']:
+        lines += ['', 'salvaged (read up to the cut):', *(f'  {b}' for b in info['salvaged'])]
+    if info['problems']:
+        lines += ['', f'{len(info["problems"])} problem(s):',
+                  *(f'  {p}' for p in info['problems'])]
+    return '\n'.join(lines)
+
+
+__all__ = ['ArchiveData', 'BagError', 'BagProblem', 'cache_dir', 'find_bags', 'format_inspection',
+           'format_time', 'inspect_archive', 'read_archive', 'validate_archive',
+           'write_deployments']

@@ -1,0 +1,312 @@
+"""The logger node: records each deployment of the graph to its own rosbag2 bag.
+
+`ros2 run cospa_ros logger_node --ros-args -p output_dir:=bags/field`
+
+It subscribes with `raw=True` to the contract topics (joint states, commands, reward, episode
+events) and writes the CDR bytes as they came, so nothing is deserialized on the hot path but
+the episode events (docs/ros-notes.md, section 3). A `deployment_start` event opens
+`<output_dir>/deployment_<id:05d>` (custom metadata from the event), `deployment_end` closes it,
+and so do SIGINT and SIGTERM: the bag is valid and readable afterwards.
+
+Ordering. Messages of different topics reach the executor in no guaranteed order (the sim
+publishes the last state of a deployment, its `deployment_end` and the next `deployment_start`
+within microseconds), so the recorder holds every message for `reorder_window` seconds after
+its arrival and processes them in the order of their DDS source timestamps. A message is then
+in a deployment exactly when it was published between the deployment's start and end events.
+
+Bag time. Each message is written at its receive time on the node clock (sim time under
+`use_sim_time`), raised where needed to 1 ns after the previous message, so that bag time
+follows publication order and the episode windows [episode_start, episode_end] of the bag
+reader hold exactly their states, commands and rewards. Header stamps stay in the messages.
+"""
+from __future__ import annotations
+
+import heapq
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import QoSSubscriptionMatchedInfo, SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    DEPLOYMENT_END,
+    DEPLOYMENT_START,
+    EPISODE_START,
+    EPISODE_TOPIC,
+    EPISODE_TYPE,
+    JOINT_STATES_TOPIC,
+    META_DEPLOYMENT_ID,
+    META_HIDDEN_RECORDED,
+    META_JOINT_NAMES,
+    META_TASK,
+    REWARD_TOPIC,
+    TOPIC_TYPES,
+    EpisodeEvent,
+)
+
+DATA_DEPTH = 1000      # reliable history for 500 Hz bursts while the bag flushes a chunk
+EPISODE_DEPTH = 100    # matches the simulator's transient_local episode publisher
+# Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
+TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
+                    'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC}
+_MSG_CLASSES = {JOINT_STATES_TOPIC: JointState, COMMANDS_TOPIC: Float64MultiArray,
+                REWARD_TOPIC: Float64, EPISODE_TOPIC: String}
+
+
+class Log(Protocol):
+    """The part of a logger the recorder uses (rclpy's node logger or `logging.Logger`)."""
+
+    def info(self, message: str) -> object: ...
+    def warning(self, message: str) -> object: ...
+    def error(self, message: str) -> object: ...
+
+
+def bag_path(output_dir: Path | str, deployment: int) -> Path:
+    """Where the bag of a deployment goes."""
+    return Path(output_dir) / f'deployment_{deployment:05d}'
+
+
+@dataclass
+class _Deployment:
+    """The deployment being recorded; its bag opens with the first data message."""
+
+    start: EpisodeEvent
+    pending: list[tuple[int, bytes]] = field(default_factory=list)  # events before the bag
+    bag: DeploymentBagWriter | None = None
+    refused: bool = False
+    hidden_recorded: bool = False
+
+
+class DeploymentRecorder:
+    """Routes received messages to the bag of the current deployment; ROS-free.
+
+    `push` queues a message with its times; `release(now_ns)` processes, in source-timestamp
+    order, those that arrived at least `window_ns` before `now_ns`; `close` processes the rest
+    and closes the bag. `record` processes one message at once (already in order).
+    A bag is opened at the first data message after `deployment_start`, so the latched
+    history a late-joining logger receives (finished deployments: events only) makes no bags.
+    """
+
+    def __init__(self, output_dir: Path | str, log: Log, compress: bool = True,
+                 window_ns: int = 200_000_000) -> None:
+        self.output_dir = Path(output_dir)
+        self.compress = compress
+        self.window_ns = window_ns
+        self.received = dict.fromkeys(TOPIC_TYPES, 0)
+        self.written = dict.fromkeys(TOPIC_TYPES, 0)
+        self.unrecorded = dict.fromkeys(TOPIC_TYPES, 0)  # received outside any deployment's bag
+        self.bags: list[Path] = []
+        self._log = log
+        self._current: _Deployment | None = None
+        self._queue: list[tuple[int, int, int, str, int, bytes]] = []
+        self._seq = 0
+        self._last_time_ns = -1
+        self._warned_outside = False
+
+    @property
+    def active(self) -> bool:
+        return self._current is not None
+
+    def push(self, topic: str, data: bytes, time_ns: int, source_ns: int,
+             arrival_ns: int) -> None:
+        """Queue a message received at `time_ns` (bag time), published at `source_ns`."""
+        self.received[topic] += 1
+        self._seq += 1
+        heapq.heappush(self._queue, (source_ns, self._seq, arrival_ns, topic, time_ns, data))
+
+    def release(self, now_ns: int) -> int:
+        """Process the queued messages that have waited out the window; returns how many."""
+        n = 0
+        while self._queue and self._queue[0][2] + self.window_ns <= now_ns:
+            _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
+            self._process(topic, time_ns, data)
+            n += 1
+        return n
+
+    def record(self, topic: str, time_ns: int, data: bytes) -> None:
+        """Process one message now, bypassing the reorder queue."""
+        self.received[topic] += 1
+        self._process(topic, time_ns, data)
+
+    def close(self) -> None:
+        """Process everything queued, close the open bag and log the per-topic counts."""
+        while self._queue:
+            _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
+            self._process(topic, time_ns, data)
+        self._finish('shutdown')
+        self._log.info(f'logger closed: {len(self.bags)} bag(s) in {self.output_dir}; '
+                       f'received {self.received}, written {self.written}, '
+                       f'not recorded (outside a deployment) {self.unrecorded}')
+
+    # -- processing in publication order ---------------------------------------------------
+
+    def _process(self, topic: str, time_ns: int, data: bytes) -> None:
+        time_ns = max(time_ns, self._last_time_ns + 1)
+        self._last_time_ns = time_ns
+        if topic != EPISODE_TOPIC:
+            self._data(topic, time_ns, data)
+            return
+        try:
+            event = EpisodeEvent.from_json(TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data)
+        except (ValueError, AssertionError) as error:  # rosbags raises AssertionError on bad CDR
+            self._log.warning(f'{EPISODE_TOPIC}: {error}; recorded as is')
+            event = None
+        if event is not None and event.event == DEPLOYMENT_START:
+            self._finish(f'deployment {event.deployment} started')
+            self._current = _Deployment(event)
+            self._warned_outside = False
+        current = self._current
+        if current is None:
+            self._outside(topic)
+            return
+        if event is not None and event.deployment != current.start.deployment:
+            self._log.warning(f'{event.event} of deployment {event.deployment} during '
+                              f'deployment {current.start.deployment}; recorded in its bag')
+        if event is not None and event.event == EPISODE_START and event.get('hidden') is not None:
+            current.hidden_recorded = True
+        if current.bag is not None:
+            self._write(topic, time_ns, data)
+        elif not current.refused:
+            current.pending.append((time_ns, data))
+        else:
+            self._outside(topic)
+        if event is not None and event.event == DEPLOYMENT_END and (
+                event.deployment == current.start.deployment):
+            self._finish('deployment_end')
+
+    def _data(self, topic: str, time_ns: int, data: bytes) -> None:
+        current = self._current
+        if current is not None and current.bag is None and not current.refused:
+            self._open(current)
+        if current is None or current.bag is None:
+            self._outside(topic)
+            return
+        self._write(topic, time_ns, data)
+
+    def _write(self, topic: str, time_ns: int, data: bytes) -> None:
+        self._current.bag.write(topic, time_ns, data)
+        self.written[topic] += 1
+
+    def _outside(self, topic: str) -> None:
+        self.unrecorded[topic] += 1
+        if not self._warned_outside:
+            self._warned_outside = True
+            self._log.warning(f'{topic}: message outside a recorded deployment (no '
+                              'deployment_start yet, or its bag was refused); counting these')
+
+    def _open(self, current: _Deployment) -> None:
+        start = current.start
+        path = bag_path(self.output_dir, start.deployment)
+        try:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+            current.bag = DeploymentBagWriter(path, compress=self.compress)
+        except FileExistsError as error:
+            current.refused = True
+            self._log.error(f'{error}: deployment {start.deployment} is not recorded')
+            for _ in current.pending:
+                self._outside(EPISODE_TOPIC)
+            return
+        current.bag.set_metadata(META_TASK, json.dumps(start.get('task'), sort_keys=True))
+        current.bag.set_metadata(META_JOINT_NAMES, json.dumps(start.get('joint_names')))
+        current.bag.set_metadata(META_DEPLOYMENT_ID, str(start.deployment))
+        current.hidden_recorded |= bool(start.get('hidden_recorded', False))
+        for time_ns, data in current.pending:
+            self._write(EPISODE_TOPIC, time_ns, data)
+        current.pending.clear()
+        self._log.info(f'recording deployment {start.deployment} to {path}')
+
+    def _finish(self, reason: str) -> None:
+        current, self._current = self._current, None
+        if current is None:
+            return
+        if current.bag is None:
+            if not current.refused:
+                self._log.info(f'deployment {current.start.deployment}: no data received '
+                               f'before {reason}; no bag written')
+                for _ in current.pending:
+                    self._outside(EPISODE_TOPIC)
+            return
+        current.bag.set_metadata(META_HIDDEN_RECORDED,
+                                 'true' if current.hidden_recorded else 'false')
+        current.bag.close()
+        self.bags.append(current.bag.path)
+        counts = ', '.join(f'{t}: {n}' for t, n in current.bag.counts.items())
+        self._log.info(f'closed {current.bag.path} ({reason}): {counts}')
+
+
+class LoggerNode(Node):
+    """Thin glue: raw subscriptions feed a DeploymentRecorder; it publishes nothing."""
+
+    def __init__(self) -> None:
+        super().__init__('logger_node', enable_rosout=False)  # it publishes nothing
+        output_dir = self.declare_parameter('output_dir', 'recorded_bags', ParameterDescriptor(
+            description='directory that receives one bag per deployment', read_only=True)).value
+        compress = self.declare_parameter('compress', True, ParameterDescriptor(
+            description='zstd chunk compression of the bags', read_only=True)).value
+        window = self.declare_parameter('reorder_window', 0.2, ParameterDescriptor(
+            description='seconds a message waits so that all topics are written in publication '
+                        'order; longer than any delivery delay', read_only=True)).value
+        self.recorder = DeploymentRecorder(output_dir, self.get_logger(), compress,
+                                           round(window * 1e9))
+        data_qos = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        episode_qos = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.topics: dict[str, str] = {}
+        # The episode subscription comes first, so that the executor takes an event before the
+        # data that became ready with it (the reorder window does the rest).
+        for param, topic in TOPIC_PARAMETERS.items():
+            name = self.declare_parameter(param, topic, ParameterDescriptor(
+                description=f'topic recorded as {topic} in the bag', read_only=True)).value
+            self.topics[topic] = name
+            self.create_subscription(
+                _MSG_CLASSES[topic], name, self._callback(topic),
+                episode_qos if topic == EPISODE_TOPIC else data_qos, raw=True,
+                event_callbacks=SubscriptionEventCallbacks(matched=self._matched(name)))
+        self.create_timer(0.05, self._release, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(f'recording {self.topics} to {output_dir}')
+
+    def _callback(self, topic: str) -> Callable[[bytes, dict], None]:
+        def on_message(data: bytes, info: dict) -> None:
+            self.recorder.push(topic, data, self.get_clock().now().nanoseconds,
+                               info['source_timestamp'], info['received_timestamp'])
+        return on_message
+
+    def _matched(self, name: str) -> Callable[[QoSSubscriptionMatchedInfo], None]:
+        def on_matched(info: QoSSubscriptionMatchedInfo) -> None:
+            self.get_logger().info(f'{name}: {info.current_count} publisher(s) matched')
+        return on_matched
+
+    def _release(self) -> None:
+        self.recorder.release(time.time_ns())
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = LoggerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.recorder.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,96 @@
+"""A commander for tests and demos: a uniformly random command for every state it receives.
+
+`ros2 run cospa_ros random_commander --ros-args -p max_action:=0.1`
+
+It answers /joint_states messages with one std_msgs/Float64MultiArray each on /commands, one
+value per joint in the state's order (the forward_command_controller contract), which is what a
+lockstep simulator waits for. An episode of H steps has H+1 states but only H commands, so it
+leaves every (H+1)-th state unanswered, counting states from its start: it must be running
+before the first state, and H comes from the `horizon` parameter or else from the latest
+deployment_start event.
+"""
+from __future__ import annotations
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    DEPLOYMENT_START,
+    EPISODE_TOPIC,
+    JOINT_STATES_TOPIC,
+    EpisodeEvent,
+)
+
+
+class RandomCommander(Node):
+    """Publishes U(-max_action, max_action) per joint in answer to each state."""
+
+    def __init__(self) -> None:
+        super().__init__('random_commander')
+        self.max_action = self.declare_parameter('max_action', 0.1, ParameterDescriptor(
+            description='commands are uniform in [-max_action, max_action]')).value
+        seed = self.declare_parameter('seed', 0, ParameterDescriptor(
+            description='seed of the command stream', read_only=True)).value
+        self.rng = np.random.default_rng(seed)
+        self.horizon = self.declare_parameter('horizon', 0, ParameterDescriptor(
+            description='steps per episode (0: from the deployment_start events)',
+            read_only=True)).value
+        self.states = 0
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, reliable)
+        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, reliable)
+        self.create_subscription(String, EPISODE_TOPIC, self._on_event, QoSProfile(
+            depth=100, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        # A command sent before this side has matched the simulator would be lost, and a
+        # lockstep simulator would wait for it forever: hold it until the match.
+        self.pending: Float64MultiArray | None = None
+        self.create_timer(0.05, self._flush, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _on_event(self, msg: String) -> None:
+        try:
+            event = EpisodeEvent.from_json(msg.data)
+        except ValueError as error:
+            self.get_logger().warning(str(error))
+            return
+        if event.event == DEPLOYMENT_START and not self.get_parameter('horizon').value:
+            self.horizon = int(event.get('task', {}).get('horizon', 0))
+
+    def _on_state(self, msg: JointState) -> None:
+        self.states += 1
+        if self.horizon and self.states % (self.horizon + 1) == 0:
+            return  # s_H: the episode is over, no command is due
+        self.pending = Float64MultiArray(
+            data=self.rng.uniform(-self.max_action, self.max_action, len(msg.name)).tolist())
+        self._flush()
+
+    def _flush(self) -> None:
+        if self.pending is not None and self.pub.get_subscription_count() > 0:
+            self.pub.publish(self.pending)
+            self.pending = None
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = RandomCommander()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,319 @@
+"""Deployment arrays -> bags -> arrays: bit-exact, readable by other tools, fast path == slow path.
+
+Also holds the helpers that make small archives, shared with test_bad_bags.py.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from cospa_core.deployments import Deployments
+from cospa_core.tasks import TASKS, PointMassTask, task_from_dict
+from cospa_ros.bag_format import (
+    _read_mcap,
+    cache_dir,
+    format_inspection,
+    inspect_archive,
+    read_archive,
+    write_deployments,
+)
+from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    EPISODE_TOPIC,
+    EPISODE_TYPE,
+    JOINT_STATE_TYPE,
+    JOINT_STATES_TOPIC,
+    META_DEPLOYMENT_ID,
+    META_HIDDEN_RECORDED,
+    META_JOINT_NAMES,
+    META_TASK,
+    REWARD_TOPIC,
+    TOPIC_TYPES,
+    EpisodeEvent,
+)
+from cospa_ros.observations import (
+    action_from_command,
+    command_from_action,
+    joint_state_arrays,
+    observation_from_joint_states,
+)
+
+Message = tuple[str, int, bytes]  # topic, receive time, CDR bytes
+
+
+def small_task(task: PointMassTask, horizon: int = 5, episodes: int = 3) -> PointMassTask:
+    return dataclasses.replace(task, horizon=horizon, episodes_per_deployment=episodes)
+
+
+def make_deployments(task: PointMassTask, n: int, seed: int = 0) -> Deployments:
+    """Random float32 trajectories of the task's shape (no JAX: fast), next_obs[k] = obs[k+1]."""
+    rng = np.random.default_rng(seed)
+    m, h = task.episodes_per_deployment, task.horizon
+    states = rng.uniform(-2, 2, (n, m, h + 1, task.obs_dim)).astype(np.float32)
+    action = rng.uniform(-0.1, 0.1, (n, m, h, task.act_dim)).astype(np.float32)
+    mask = np.ones((n, m, h), bool)
+    return Deployments(states[:, :, :-1], action, rng.normal(size=(n, m, h)).astype(np.float32),
+                       states[:, :, 1:], mask, ~mask,
+                       rng.uniform(0, 6, (n, m)).astype(np.float32))
+
+
+def make_archive(path: Path, task: PointMassTask, n: int = 2, seed: int = 0) -> Deployments:
+    d = make_deployments(task, n, seed)
+    write_deployments(d, task, path, progress=False)
+    return d
+
+
+def read_bag(bag: Path) -> tuple[list[Message], dict[str, str], dict[str, str]]:
+    """(messages in bag order, topic types, custom metadata) of a bag, via rosbags."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        messages = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    return messages, types, dict(info['custom_data'])
+
+
+def rewrite_bag(src: Path, dst: Path,
+                edit: Callable[[list[Message], dict, dict], None]) -> Path:
+    """Copy bag `src` to `dst`, letting `edit` change its messages, types and metadata in place."""
+    messages, types, metadata = read_bag(src)
+    edit(messages, types, metadata)
+    with DeploymentBagWriter(dst, topics=types) as bag:
+        for key, value in metadata.items():
+            bag.set_metadata(key, value)
+        for topic, t, raw in messages:
+            if topic in types:
+                bag.write(topic, t, raw)
+    return dst
+
+
+def task_json(task: PointMassTask) -> str:
+    from cospa_core.tasks import task_to_dict
+
+    return json.dumps(task_to_dict(task), sort_keys=True)
+
+
+def masked_equal(a: Deployments, b: Deployments) -> bool:
+    """Equal bit for bit on valid steps, with equal masks and hidden (NaN == NaN)."""
+    a, b = Deployments(*map(np.asarray, a)), Deployments(*map(np.asarray, b))
+    if not (np.array_equal(a.mask, b.mask) and np.array_equal(a.hidden, b.hidden, equal_nan=True)):
+        return False
+    m = a.mask
+    return all(np.array_equal(getattr(a, k)[m], getattr(b, k)[m])
+               for k in ('obs', 'action', 'reward', 'next_obs'))
+
+
+# -- tests ---------------------------------------------------------------------------------------
+
+@pytest.fixture(autouse=True)
+def private_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'cache'))
+
+
+@pytest.mark.parametrize('name', sorted(TASKS))
+def test_round_trip_is_bit_exact_for_every_task(tmp_path, name):
+    task = small_task(TASKS[name])
+    d = make_archive(tmp_path / 'archive', task, n=3)
+    data = read_archive(tmp_path / 'archive', cache=False, progress=False)
+    assert data.task == task and data.deployment_ids == [0, 1, 2] and not data.skipped
+    out = data.deployments
+    assert out.obs.dtype == np.float32 and out.mask.dtype == bool and not out.terminal.any()
+    for a, b, field in zip(out, d, Deployments._fields, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b), field
+
+
+def test_padding_and_unrecorded_hidden(tmp_path):
+    task = small_task(TASKS['goal2d'], horizon=6, episodes=4)
+    d = make_deployments(task, 2)
+    mask = d.mask.copy()
+    mask[0, 1, 3:] = False                    # an early end
+    mask[1, 2, :] = False                     # an episode of no steps
+    hidden = d.hidden.copy()
+    hidden[1] = np.nan                        # a real robot: z unknown
+    d = d._replace(mask=mask, hidden=hidden)
+    write_deployments(d, task, tmp_path / 'a', progress=False)
+    out = read_archive(tmp_path / 'a', cache=False, progress=False).deployments
+    assert masked_equal(out, d)
+    assert np.isnan(out.hidden[1]).all() and (out.obs[~out.mask] == 0).all()
+
+
+def test_fewer_episodes_than_m_are_padded(tmp_path):
+    task = small_task(TASKS['goal1d'], episodes=3)
+    make_archive(tmp_path / 'a', task, n=1)
+    bag = tmp_path / 'a' / 'deployment_00000'
+    read_archive(tmp_path / 'a', cache=False, progress=False)   # clean before the edit
+
+    def drop_last_episode(messages, types, metadata):
+        last_start = max(t for topic, t, _ in messages if topic == EPISODE_TOPIC and
+                         b'episode_start' in _)
+        messages[:] = [m for m in messages if m[1] < last_start]
+
+    rewrite_bag(bag, tmp_path / 'b' / 'deployment_00000', drop_last_episode)
+    out = read_archive(tmp_path / 'b', task=task, cache=False, progress=False).deployments
+    assert out.mask.shape == (1, 3, 5) and out.mask[0, :2].all() and not out.mask[0, 2].any()
+    assert np.isnan(out.hidden[0, 2])
+
+
+def test_writer_emits_the_contract(tmp_path):
+    task = small_task(TASKS['goal2d'])
+    make_archive(tmp_path / 'a', task, n=1)
+    messages, types, metadata = read_bag(tmp_path / 'a' / 'deployment_00000')
+    assert types == TOPIC_TYPES
+    assert json.loads(metadata[META_JOINT_NAMES]) == ['x', 'y']
+    assert metadata[META_DEPLOYMENT_ID] == '0' and metadata[META_HIDDEN_RECORDED] == 'true'
+    assert task_from_dict(json.loads(metadata[META_TASK])) == task
+    counts = Counter(topic for topic, _, _ in messages)
+    m, h = task.episodes_per_deployment, task.horizon
+    assert counts == {JOINT_STATES_TOPIC: m * (h + 1), COMMANDS_TOPIC: m * h, REWARD_TOPIC: m * h,
+                      EPISODE_TOPIC: 2 * m + 2}
+    events = [EpisodeEvent.from_json(TYPESTORE.deserialize_cdr(raw, EPISODE_TYPE).data)
+              for topic, _, raw in messages if topic == EPISODE_TOPIC]
+    assert events[0].event == 'deployment_start' and events[0].get('joint_names') == ['x', 'y']
+    assert events[1].event == 'episode_start' and events[1].get('hidden') is not None
+    assert events[-1].event == 'deployment_end' and events[-1].get('episodes') == m
+    states = [TYPESTORE.deserialize_cdr(raw, JOINT_STATE_TYPE)
+              for topic, t, raw in messages if topic == JOINT_STATES_TOPIC]
+    times = [t for topic, t, _ in messages if topic == JOINT_STATES_TOPIC]
+    assert [s.header.stamp.sec * 10**9 + s.header.stamp.nanosec for s in states] == times
+
+
+def test_fast_cdr_is_byte_identical_to_serialize_cdr(tmp_path):
+    task = small_task(TASKS['goal2d'])
+    make_archive(tmp_path / 'a', task, n=1)
+    messages, types, _ = read_bag(tmp_path / 'a' / 'deployment_00000')
+    for topic, _, raw in messages:
+        msg = TYPESTORE.deserialize_cdr(raw, types[topic])
+        assert bytes(TYPESTORE.serialize_cdr(msg, types[topic])) == raw, topic
+
+
+def test_an_independent_mcap_reader_decodes_every_message(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    task = small_task(TASKS['wind2d'])
+    d = make_archive(tmp_path / 'a', task, n=1)
+    mcap_file = next((tmp_path / 'a' / 'deployment_00000').glob('*.mcap'))
+    with mcap_file.open('rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        decoded = [(channel.topic, msg) for _, channel, _, msg in reader.iter_decoded_messages()]
+    messages, _, _ = read_bag(mcap_file.parent)
+    assert len(decoded) == len(messages)
+    states = np.array([m.position for topic, m in decoded if topic == JOINT_STATES_TOPIC])
+    assert np.array_equal(states[:task.horizon].astype(np.float32), d.obs[0, 0])
+    rewards = np.array([m.data for topic, m in decoded if topic == REWARD_TOPIC], np.float32)
+    assert np.array_equal(rewards, d.reward[0].reshape(-1))
+    commands = [m.data for topic, m in decoded if topic == COMMANDS_TOPIC]
+    assert np.array_equal(np.array(commands, np.float32), d.action[0].reshape(-1, 2))
+    names = {tuple(m.name) for topic, m in decoded if topic == JOINT_STATES_TOPIC}
+    assert names == {('x', 'y')}
+
+
+def test_own_mcap_walker_matches_rosbags_reader(tmp_path):
+    task = small_task(TASKS['goal1d'])
+    make_archive(tmp_path / 'a', task, n=1)
+    bag = tmp_path / 'a' / 'deployment_00000'
+    types, by_topic, cut = _read_mcap(next(bag.glob('*.mcap')))
+    messages, rosbags_types, _ = read_bag(bag)
+    assert cut is None and types == rosbags_types
+    for topic in types:
+        assert by_topic[topic][0] == [t for x, t, _ in messages if x == topic]
+        assert [bytes(r) for r in by_topic[topic][1]] == [r for x, _, r in messages if x == topic]
+
+
+def test_bulk_decode_equals_per_message_decode(tmp_path):
+    task = small_task(TASKS['goal2d'], horizon=20, episodes=4)
+    make_archive(tmp_path / 'a', task, n=3)
+    fast = read_archive(tmp_path / 'a', cache=False, progress=False, bulk=True).deployments
+    slow = read_archive(tmp_path / 'a', cache=False, progress=False, bulk=False).deployments
+    for a, b in zip(fast, slow, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+
+
+def test_bulk_decode_falls_back_when_layouts_differ(tmp_path):
+    """A frame_id that changes between messages changes the layout: decode one by one."""
+    task = small_task(TASKS['goal1d'])
+    d = make_archive(tmp_path / 'a', task, n=1)
+
+    def vary_frame_ids(messages, types, metadata):
+        for i, (topic, t, raw) in enumerate(messages):
+            if topic == JOINT_STATES_TOPIC and i % 2:
+                msg = TYPESTORE.deserialize_cdr(raw, JOINT_STATE_TYPE)
+                msg.header.frame_id = 'base_link'
+                messages[i] = (topic, t, bytes(TYPESTORE.serialize_cdr(msg, JOINT_STATE_TYPE)))
+
+    rewrite_bag(tmp_path / 'a' / 'deployment_00000', tmp_path / 'b' / 'd0', vary_frame_ids)
+    out = read_archive(tmp_path / 'b', cache=False, progress=False).deployments
+    assert masked_equal(out, d)
+
+
+def test_cache_hit_is_identical_and_a_changed_bag_invalidates_it(tmp_path):
+    task = small_task(TASKS['goal1d'])
+    make_archive(tmp_path / 'a', task, n=2)
+    first = read_archive(tmp_path / 'a', progress=False)
+    entries = sorted(cache_dir().glob('*.npz'))
+    assert len(entries) == 1
+    second = read_archive(tmp_path / 'a', progress=False)
+    for a, b in zip(first.deployments, second.deployments, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    assert second.bags == first.bags and second.task == first.task
+
+    entries[0].write_bytes(b'not an npz')                  # a broken entry is ignored
+    assert masked_equal(read_archive(tmp_path / 'a', progress=False).deployments,
+                        first.deployments)
+
+    bag = tmp_path / 'a' / 'deployment_00001'              # replace one bag with other data
+    shutil.rmtree(bag)
+    other = make_deployments(task, 1, seed=7)
+    write_deployments(other, task, tmp_path / 'a', first_id=1, progress=False)
+    third = read_archive(tmp_path / 'a', progress=False)
+    assert np.array_equal(third.deployments.obs[1], other.obs[0])
+    assert not np.array_equal(third.deployments.obs[1], first.deployments.obs[1])
+    assert len(list(cache_dir().glob('*.npz'))) == 2
+
+
+def test_observation_conversion_checks_names():
+    task = TASKS['goal2d']
+    names, position, velocity = joint_state_arrays(np.ones((3, 2), np.float32), task)
+    obs = observation_from_joint_states(names, position, velocity, task)
+    assert obs.dtype == np.float32 and obs.shape == (3, 2)
+    with pytest.raises(ValueError, match=r"wrong order.*expected \['x', 'y'\]"):
+        observation_from_joint_states(['y', 'x'], position, None, task)
+    with pytest.raises(ValueError, match='different joints'):
+        observation_from_joint_states(['a', 'b'], position, None, task)
+    with pytest.raises(ValueError, match='expects 2'):
+        action_from_command([0.1], task)
+    assert command_from_action(np.zeros(2, np.float32), task).dtype == np.float64
+
+
+def test_writer_refuses_what_the_format_cannot_hold(tmp_path):
+    task = small_task(TASKS['goal1d'])
+    d = make_deployments(task, 1)
+    with pytest.raises(ValueError, match='next_obs'):
+        write_deployments(d._replace(next_obs=d.next_obs + 1), task, tmp_path / 'a',
+                          progress=False)
+    with pytest.raises(ValueError, match='NaN'):
+        write_deployments(d._replace(reward=d.reward * np.nan), task, tmp_path / 'b',
+                          progress=False)
+    with pytest.raises(ValueError, match='terminal'):
+        write_deployments(d._replace(terminal=~d.terminal), task, tmp_path / 'c', progress=False)
+
+
+def test_inspect_summarises(tmp_path):
+    task = small_task(TASKS['goal2d'])
+    make_archive(tmp_path / 'a', task, n=2)
+    info = inspect_archive(tmp_path / 'a')
+    assert info['deployments'] == 2 and info['episodes'] == 6 and info['steps'] == 30
+    assert info['topics'][JOINT_STATES_TOPIC]['count'] == 2 * 3 * 6
+    assert info['task']['name'] == 'goal2d' and len(info['hidden'][0]) == 3
+    text = format_inspection(info)
+    assert '/joint_states' in text and 'goal2d' in text and 'z per episode' in text

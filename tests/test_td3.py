@@ -1,0 +1,42 @@
+"""The online behaviour TD3: it learns the blind behaviour on 1D-Goal, and its act_fn is bounded."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cospa_core import td3
+from cospa_core.deployments import episode_returns, rollout
+from cospa_core.networks import Actor
+from cospa_core.schedules import sample_hidden_parameters
+from cospa_core.tasks import TASKS
+
+TASK = TASKS['goal1d']
+CONFIG = td3.TD3Config(total_env_steps=60_000, hidden=(64, 64))
+
+
+def test_td3_beats_random_policy_on_goal1d():
+    params, metrics = td3.train_behaviour(TASK, CONFIG, jax.random.key(0))
+    assert metrics['episode_return'].shape == metrics['env_steps'].shape
+    assert np.all(np.isfinite(metrics['critic_loss']))
+    hidden = sample_hidden_parameters(jax.random.key(1), TASK.schedule, 50,
+                                      TASK.episodes_per_deployment)
+
+    def random_policy(obs, episode_input, key):
+        return jax.random.uniform(key, obs.shape, minval=-TASK.max_action,
+                                  maxval=TASK.max_action)
+
+    policy = td3.behaviour_act_fn(CONFIG, params, TASK.max_action, noise_std=0.0)
+    learned = float(episode_returns(rollout(TASK, policy, jax.random.key(2), hidden)).mean())
+    random = float(episode_returns(rollout(TASK, random_policy, jax.random.key(2), hidden)).mean())
+    assert learned > random + 6.0, (learned, random)    # about -53 against -66 (Blind: -51)
+
+
+def test_act_fn_respects_action_bounds():
+    key = jax.random.key(3)
+    params = Actor(CONFIG.hidden, 2).init(key, jnp.zeros((1, 2)))
+    act_fn = td3.behaviour_act_fn(CONFIG, params, max_action=0.1, noise_std=5.0)
+    obs = 100.0 * jax.random.normal(key, (256, 2))
+    actions = jax.vmap(act_fn, in_axes=(0, None, 0))(obs, jnp.zeros(0),
+                                                     jax.random.split(key, 256))
+    assert actions.shape == (256, 2)
+    assert float(jnp.abs(actions).max()) <= 0.1 + 1e-7
+    assert float(jnp.abs(actions).max()) > 0.09                # the noise reaches the bounds

@@ -1,0 +1,70 @@
+"""Offline TD3+BC on one-step bandits whose optimal action is known."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cospa_core import td3bc
+
+CONFIG = td3bc.TD3BCConfig(hidden=(32, 32), batch_size=128, actor_lr=1e-3, critic_lr=1e-3,
+                           train_steps=2000, updates_per_call=500)
+N = 4096
+
+
+def optimal_action(obs):
+    return 0.5 * jnp.tanh(obs)
+
+
+def bandit(key, behaviour):
+    """One-step episodes (terminal), r = -(a - a*(s))^2, with actions drawn by `behaviour`."""
+    obs_key, act_key = jax.random.split(key)
+    obs = jax.random.normal(obs_key, (N, 1))
+    action = behaviour(act_key, obs)
+    reward = -((action - optimal_action(obs)) ** 2).sum(-1)
+    return td3bc.Buffer(obs, action, reward, obs, jnp.ones(N, bool))
+
+
+def policy_return(actor_params, buffer, config=CONFIG):
+    action = td3bc.act(config, actor_params, buffer.obs)
+    return float(-((action - optimal_action(buffer.obs)) ** 2).sum(-1).mean())
+
+
+def uniform(key, obs):
+    return jax.random.uniform(key, obs.shape, minval=-1.0, maxval=1.0)
+
+
+def test_td3bc_beats_noisy_behaviour_data():
+    buffer = bandit(jax.random.key(0), uniform)
+    state, metrics = td3bc.train(CONFIG, jax.random.key(1), buffer, 1, 1, progress=False)
+    behaviour = float(buffer.reward.mean())     # about -0.4
+    learned = policy_return(state.actor, buffer)
+    assert learned > behaviour + 0.3, (learned, behaviour)
+    assert np.all(np.isfinite(metrics['critic_loss']))
+    assert metrics['step'][-1] == CONFIG.train_steps
+
+
+def test_td3bc_imitates_when_alpha_is_zero():
+    def biased(key, obs):                       # a deterministic, clearly suboptimal behaviour
+        return -0.5 * jnp.tanh(obs) + 0.05 * jax.random.normal(key, obs.shape)
+
+    config = td3bc.TD3BCConfig(**{**CONFIG.__dict__, 'alpha': 1e-6})
+    buffer = bandit(jax.random.key(2), biased)
+    state, _ = td3bc.train(config, jax.random.key(3), buffer, 1, 1, progress=False)
+    action = td3bc.act(config, state.actor, buffer.obs)
+    assert float(jnp.abs(action + 0.5 * jnp.tanh(buffer.obs)).mean()) < 0.05
+
+
+def test_td3bc_vmaps_over_seeds():
+    buffer = bandit(jax.random.key(4), uniform)
+    keys = jax.random.split(jax.random.key(5), 2)
+    state = jax.vmap(lambda key: td3bc.init(CONFIG, key, 1, 1))(keys)
+    update = jax.jit(jax.vmap(td3bc.make_update(CONFIG), in_axes=(0, None)))
+    for _ in range(CONFIG.train_steps // CONFIG.updates_per_call):
+        state, metrics = update(state, buffer)
+    assert metrics['critic_loss'].shape == (2,)
+    actors = [jax.tree.map(lambda x, i=i: x[i], state.actor) for i in range(2)]
+    first, second = (td3bc.act(CONFIG, actor, buffer.obs) for actor in actors)
+    assert float(jnp.abs(first - second).max()) > 1e-4        # different seeds, different nets
+    behaviour = float(buffer.reward.mean())
+    for actor in actors:
+        assert policy_return(actor, buffer) > behaviour + 0.3
+    assert np.all(np.abs(np.asarray(first)) <= 1.0)
