@@ -4,7 +4,9 @@ g_enc encodes every transition concat(s, a, r, s'); an episode's code z~_i is th
 its transition encodings. The GRU g_ar summarises the codes of the N_cpc context episodes
 i-N_cpc+1 .. i into c_i, and the classifier f(c_i, z~) must pick the same deployment's episode
 i+k among the episodes i+k of the other deployments in the batch (InfoNCE, softmax
-cross-entropy). The episode codes, not c_i, are the inferred hidden parameter.
+cross-entropy). The episode codes, not c_i, are the inferred hidden parameter. Unlike the
+reference code, g_ar really has gru_size units (not d) and the loss is softmax InfoNCE over all
+in-batch negatives (its sigmoid loss and 10 shared negatives remain options).
 
 Inputs are standardised transition features [N, M, H, F] and a step mask [N, M, H]
 (deployments.transition_features + Normalizer). Steps outside the mask never enter the
@@ -118,7 +120,8 @@ def init(config: CPCConfig, key: jax.Array, feature_dim: int) -> CPCState:
 
 def sample_batch(config: CPCConfig, key: jax.Array, features: jax.Array,
                  mask: jax.Array) -> Batch:
-    """Rows of (deployment, i ~ U{N_cpc-1 .. M-1-k}), each with S valid steps per episode."""
+    """Rows of (deployment, i ~ U{N_cpc-1 .. M-1-k}) (0-based), with S valid steps drawn with
+    replacement from each of the row's episodes i-N_cpc+1 .. i and i+k."""
     n, m, h = mask.shape
     if m < config.context + config.offset:
         raise ValueError(f'{m} episodes per deployment cannot hold {config.context} context '

@@ -50,7 +50,7 @@ def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.A
                          progress: bool = True) -> tuple[Deployments, dict, dict]:
     """Train the behaviour policy (blind to z) and record `config.n_deployments` with noise."""
     train_key, z_key, record_key = jax.random.split(key, 3)
-    params, metrics = td3.train_behaviour(task, config.behaviour, train_key)
+    params, metrics = td3.train_behaviour(task, config.behaviour, train_key, progress=progress)
     hidden = sample_hidden_parameters(z_key, task.schedule, config.n_deployments,
                                       task.episodes_per_deployment, config.random_phase)
     act_fn = td3.behaviour_act_fn(config.behaviour, params, task.max_action,
@@ -110,52 +110,72 @@ def context_windows(latents: jax.Array, n_context: int) -> jax.Array:
     return latents[:, index]
 
 
+def train_seeds(make_update: Callable, state: Any, data: tuple, data_axes: tuple, n_calls: int,
+                desc: str, progress: bool) -> tuple[Any, list[dict]]:
+    """Run a learner's `make_update` for all seeds at once: one vmapped program, compiled once."""
+    update = jax.jit(jax.vmap(make_update, in_axes=(0, *data_axes)), donate_argnums=0)
+    history = []
+    for _ in tqdm(range(n_calls), desc=desc, disable=not progress):
+        state, metrics = update(state, *data)
+        history.append(metrics)
+    return state, jax.device_get(history)
+
+
 def augment_cospa(task: PointMassTask, train: Deployments, held: Deployments,
                   config: PipelineConfig, key: jax.Array, progress: bool) -> Augmentation:
-    """Per seed: CPC on the training deployments, codes of every episode, the predictor."""
+    """All seeds at once: CPC on the training deployments, every episode's code, the predictor."""
     feature_norm = Normalizer.fit(transition_features(train), train.mask)
     features_train = feature_norm(transition_features(train))
     features_held = feature_norm(transition_features(held))
-    n_context = config.predictor.context
-    train_aug, eval_aug, arrays = [], [], []
-    probe, predictor_mse, cpc_accuracy, inferred, predicted = [], [], [], [], []
-    for seed_key in jax.random.split(key, config.seeds):
-        cpc_key, pred_key = jax.random.split(seed_key)
-        cpc_state, cpc_metrics = cpc.train(config.cpc, cpc_key, features_train, train.mask,
-                                           progress=progress)
-        latents_train = cpc.encode_episodes(config.cpc, cpc_state.params, features_train,
-                                            train.mask)
-        latents_held = cpc.encode_episodes(config.cpc, cpc_state.params, features_held, held.mask)
-        latent_norm = Normalizer.fit(latents_train)
-        pred_state, _ = predictor.train(config.predictor, pred_key, latent_norm(latents_train),
-                                        progress=progress)
-        held_codes = latent_norm(latents_held)
-        prediction = predictor.predict(config.predictor, pred_state.params,
-                                       context_windows(held_codes, n_context))
-        target = held_codes[:, n_context:]
-        predictor_mse.append(float(((prediction - target) ** 2).mean()))
-        cpc_accuracy.append(float(cpc_metrics['accuracy'][-100:].mean()))
-        train_aug.append(np.asarray(latent_norm(latents_train)))
-        eval_aug.append(np.asarray(prediction))
-        inferred.append(np.asarray(target))
-        predicted.append(np.asarray(prediction))
-        if np.isfinite(train.hidden).all():
-            support = task.schedule.support()
-            probe.append(linear_probe_accuracy(
-                np.asarray(latents_train).reshape(-1, latents_train.shape[-1]),
-                class_ids(train.hidden.reshape(-1), support),
-                np.asarray(latents_held).reshape(-1, latents_held.shape[-1]),
-                class_ids(held.hidden.reshape(-1), support)))
-        arrays.append({'cpc': cpc_state.params, 'predictor': pred_state.params,
-                       'feature_norm': feature_norm._asdict(),
-                       'latent_norm': latent_norm._asdict()})
-    extras = {'predictor_mse': summarize(np.array(predictor_mse)),
-              'cpc_accuracy': summarize(np.array(cpc_accuracy)),
-              'inferred': inferred[0], 'predicted': predicted[0],
-              'held_full_hidden': held.hidden, 'held_latents': np.asarray(latents_held)}
-    if probe:
-        extras['probe_accuracy'] = summarize(np.array(probe))
-    return Augmentation(np.stack(train_aug), np.stack(eval_aug), extras, arrays)
+    n_context, seeds = config.predictor.context, config.seeds
+    cpc_keys, pred_keys = jax.random.split(key, (2, seeds))
+
+    cpc_state = jax.vmap(lambda k: cpc.init(config.cpc, k, features_train.shape[-1]))(cpc_keys)
+    cpc_state, cpc_history = train_seeds(
+        cpc.make_update(config.cpc), cpc_state, (features_train, train.mask), (None, None),
+        config.cpc.train_steps // config.cpc.updates_per_call, 'CPC', progress)
+
+    def encode(params: dict, features: jax.Array, mask: jax.Array) -> jax.Array:
+        return cpc.encode_episodes(config.cpc, params, features, mask)
+
+    encode_seeds = jax.vmap(encode, in_axes=(0, None, None))
+    latents_train = encode_seeds(cpc_state.params, features_train, train.mask)  # [S, N, M, d]
+    latents_held = encode_seeds(cpc_state.params, features_held, held.mask)
+    latent_norm = jax.vmap(Normalizer.fit)(latents_train)
+    codes_train = jax.vmap(lambda n, x: n(x))(latent_norm, latents_train)
+    codes_held = jax.vmap(lambda n, x: n(x))(latent_norm, latents_held)
+
+    pred_state = jax.vmap(lambda k: predictor.init(config.predictor, k, config.cpc.latent_dim))(
+        pred_keys)
+    pred_state, _ = train_seeds(
+        predictor.make_update(config.predictor), pred_state, (codes_train,), (0,),
+        config.predictor.train_steps // config.predictor.updates_per_call, 'predictor', progress)
+    prediction = jax.vmap(lambda p, c: predictor.predict(
+        config.predictor, p, context_windows(c, n_context)))(pred_state.params, codes_held)
+    target = codes_held[:, :, n_context:]
+
+    extras = {
+        'predictor_mse': summarize(np.asarray(((prediction - target) ** 2).mean((1, 2, 3)))),
+        'cpc_accuracy': summarize(np.array([h['accuracy'] for h in cpc_history[-1:]])[0]
+                                  .mean(-1)),
+        'inferred': np.asarray(target[0]), 'predicted': np.asarray(prediction[0]),
+        'held_full_hidden': held.hidden, 'held_latents': np.asarray(latents_held[0]),
+        'held_codes': np.asarray(codes_held)}
+    if np.isfinite(train.hidden).all():
+        support = task.schedule.support()
+        d = config.cpc.latent_dim
+        extras['probe_accuracy'] = summarize(np.array([linear_probe_accuracy(
+            np.asarray(latents_train[s]).reshape(-1, d), class_ids(train.hidden.reshape(-1),
+                                                                   support),
+            np.asarray(latents_held[s]).reshape(-1, d), class_ids(held.hidden.reshape(-1),
+                                                                  support))
+            for s in range(seeds)]))
+    arrays = [{'cpc': jax.tree.map(lambda x, s=s: np.asarray(x[s]), cpc_state.params),
+               'predictor': jax.tree.map(lambda x, s=s: np.asarray(x[s]), pred_state.params),
+               'feature_norm': {k: np.asarray(v) for k, v in feature_norm._asdict().items()},
+               'latent_norm': {k: np.asarray(v[s]) for k, v in latent_norm._asdict().items()}}
+              for s in range(seeds)]
+    return Augmentation(np.asarray(codes_train), np.asarray(prediction), extras, arrays)
 
 
 # ----------------------------------------------------------------------------- offline RL
@@ -167,28 +187,41 @@ def _states(obs: np.ndarray, augmentation: np.ndarray) -> np.ndarray:
 
 
 def build_buffers(task: PointMassTask, train: Deployments, augmentation: np.ndarray
-                  ) -> tuple[td3bc.Buffer, Normalizer]:
-    """Per-seed TD3+BC buffers [S, T, ...] of standardised states and actions in [-1, 1]."""
+                  ) -> tuple[td3bc.Buffer, Normalizer, bool]:
+    """TD3+BC buffers of standardised states and actions in [-1, 1], and the state normalisers.
+
+    With the same augmentation for every seed (Blind, Oracle) one buffer [T, ...] is shared
+    by all seeds; otherwise each seed has its own, [S, T, ...]. Normalisers are per seed.
+    """
+    seeds = augmentation.shape[0]
+    shared = bool(np.array_equal(augmentation, np.broadcast_to(augmentation[:1],
+                                                               augmentation.shape)))
+    per_buffer = augmentation[:1] if shared else augmentation
     valid = np.asarray(train.mask).reshape(-1)
-    obs = np.stack([_states(train.obs, a) for a in augmentation])
-    next_obs = np.stack([_states(train.next_obs, a) for a in augmentation])
-    obs = obs.reshape(obs.shape[0], -1, obs.shape[-1])[:, valid]
-    next_obs = next_obs.reshape(next_obs.shape[0], -1, next_obs.shape[-1])[:, valid]
+
+    def flat_states(x: np.ndarray) -> np.ndarray:
+        states = np.stack([_states(x, a) for a in per_buffer])
+        return states.reshape(states.shape[0], -1, states.shape[-1])[:, valid]
+
+    obs, next_obs = flat_states(train.obs), flat_states(train.next_obs)
     mean, std = obs.mean(1), obs.std(1) + 1e-6
-    norm = Normalizer(jnp.asarray(mean), jnp.asarray(std))        # per seed: [S, dim]
-    seeds = obs.shape[0]
 
     def flat(x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x).reshape(-1, *x.shape[3:])[valid]
-        return np.broadcast_to(x[None], (seeds, *x.shape))
+        return np.asarray(x).reshape(-1, *x.shape[3:])[valid]
 
     buffer = td3bc.Buffer(
         obs=jnp.asarray((obs - mean[:, None]) / std[:, None], jnp.float32),
-        action=jnp.asarray(flat(train.action) / task.max_action, jnp.float32),
-        reward=jnp.asarray(flat(train.reward), jnp.float32),
+        action=jnp.asarray(np.broadcast_to(flat(train.action) / task.max_action,
+                                           (len(per_buffer), valid.sum(), task.act_dim))),
+        reward=jnp.asarray(np.broadcast_to(flat(train.reward), (len(per_buffer), valid.sum()))),
         next_obs=jnp.asarray((next_obs - mean[:, None]) / std[:, None], jnp.float32),
-        terminal=jnp.asarray(flat(train.terminal)))
-    return buffer, norm
+        terminal=jnp.asarray(np.broadcast_to(flat(train.terminal),
+                                             (len(per_buffer), valid.sum()))))
+    if shared:
+        buffer = jax.tree.map(lambda x: x[0], buffer)
+    norm = Normalizer(jnp.asarray(np.broadcast_to(mean, (seeds, mean.shape[-1]))),
+                      jnp.asarray(np.broadcast_to(std, (seeds, std.shape[-1]))))
+    return buffer, norm, shared
 
 
 def make_policy(task: PointMassTask, config: td3bc.TD3BCConfig, actor: dict,
@@ -215,15 +248,16 @@ def evaluate_open_loop(task: PointMassTask, config: td3bc.TD3BCConfig, actors: d
     return jax.vmap(one_seed)(actors, norms, jnp.asarray(inputs))
 
 
-def train_policies(task: PointMassTask, config: PipelineConfig, buffer: td3bc.Buffer,
-                   norms: Normalizer, evaluate: Callable, key: jax.Array, desc: str,
-                   progress: bool) -> tuple[td3bc.TD3BCState, np.ndarray, np.ndarray]:
+def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
+                   evaluate: Callable, key: jax.Array, desc: str, progress: bool
+                   ) -> tuple[td3bc.TD3BCState, np.ndarray, np.ndarray]:
     """TD3+BC for all seeds at once (vmap), evaluated every `eval_every` calls."""
     cfg = config.td3bc
     obs_dim, act_dim = buffer.obs.shape[-1], buffer.action.shape[-1]
-    seeds = buffer.obs.shape[0]
-    state = jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim))(jax.random.split(key, seeds))
-    update = jax.jit(jax.vmap(td3bc.make_update(cfg)), donate_argnums=0)
+    state = jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim))(
+        jax.random.split(key, config.seeds))
+    update = jax.jit(jax.vmap(td3bc.make_update(cfg), in_axes=(0, None if shared else 0)),
+                     donate_argnums=0)
     n_calls = cfg.train_steps // cfg.updates_per_call
     steps, curve = [], []
     for call in tqdm(range(1, n_calls + 1), desc=f'TD3+BC {desc}', disable=not progress):
@@ -244,31 +278,26 @@ def closed_loop_returns(task: PointMassTask, config: PipelineConfig, state: td3b
     fed back to the predictor. Mean return per seed over episodes N_c..M-1.
     """
     n_context = config.predictor.context
-    m = held.shape[1]
+    arrays = jax.tree.map(lambda *xs: jnp.stack(xs), *augmentation.arrays)
+
+    def episode(actor: dict, norm: Normalizer, arrays: dict, history: jax.Array,
+                hidden: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        code = predictor.predict(config.predictor, arrays['predictor'], history)
+        played = rollout(task, make_policy(task, config.td3bc, actor, norm), key,
+                         hidden[:, None], code[:, None])
+        features = Normalizer(**arrays['feature_norm'])(transition_features(played))
+        new = Normalizer(**arrays['latent_norm'])(
+            cpc.encode_episodes(config.cpc, arrays['cpc'], features, played.mask))
+        return jnp.concatenate([history[:, 1:], new], 1), played.reward.sum(-1).mean()
+
+    step = jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None, None)))
+    history = jnp.asarray(augmentation.extras['held_codes'])[:, :, :n_context]  # [S, N, N_c, d]
     returns = []
-    for seed, arrays in enumerate(augmentation.arrays):
-        actor = jax.tree.map(lambda x, s=seed: x[s], state.actor)
-        norm = Normalizer(norms.mean[seed], norms.std[seed])
-        policy = make_policy(task, config.td3bc, actor, norm)
-        feature_norm = Normalizer(**arrays['feature_norm'])
-        latent_norm = Normalizer(**arrays['latent_norm'])
-
-        def codes(d: Deployments, arrays: dict = arrays, fn: Normalizer = feature_norm,
-                  ln: Normalizer = latent_norm) -> jax.Array:
-            return ln(cpc.encode_episodes(config.cpc, arrays['cpc'], fn(transition_features(d)),
-                                          d.mask))
-
-        history = codes(held.select(slice(None)))[:, :n_context]
-        seed_returns = []
-        for i in range(n_context, m):
-            window = history[:, -n_context:][:, None]
-            code = predictor.predict(config.predictor, arrays['predictor'], window)[:, 0]
-            played = rollout(task, policy, jax.random.fold_in(key, seed * m + i),
-                             jnp.asarray(held.hidden[:, i:i + 1]), code[:, None])
-            seed_returns.append(played.reward.sum(-1).mean())
-            history = jnp.concatenate([history, codes(played)], 1)
-        returns.append(float(np.mean(seed_returns)))
-    return np.array(returns)
+    for i in range(n_context, held.shape[1]):
+        history, mean_return = step(state.actor, norms, arrays, history,
+                                    jnp.asarray(held.hidden[:, i]), jax.random.fold_in(key, i))
+        returns.append(mean_return)
+    return np.asarray(jnp.stack(returns).mean(0))
 
 
 def fit_and_evaluate(task: PointMassTask, deployments: Deployments, config: PipelineConfig,
@@ -307,11 +336,11 @@ def fit_and_evaluate(task: PointMassTask, deployments: Deployments, config: Pipe
             aug = augment_oracle(task, train, held, n_context, config.seeds,
                                  config.noisy_oracle_p if method == 'noisy_oracle' else None,
                                  method_key)
-        buffer, norms = build_buffers(task, train, aug.train)
+        buffer, norms, shared = build_buffers(task, train, aug.train)
         evaluate = jax.jit(lambda actors, norms=norms, aug=aug, k=eval_key: evaluate_open_loop(
             task, config.td3bc, actors, norms, held, aug.evaluate, n_context, k))
-        state, steps, curve = train_policies(task, config, buffer, norms, evaluate, rl_key,
-                                             method, progress)
+        state, steps, curve = train_policies(config, buffer, shared, evaluate, rl_key, method,
+                                             progress)
         result = MethodResult(method, curve[-1], steps, curve, extras=dict(aug.extras))
         if method == 'cospa':
             result.closed_loop = closed_loop_returns(task, config, state, norms, aug, held,

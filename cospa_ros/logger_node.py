@@ -13,6 +13,10 @@ publishes the last state of a deployment, its `deployment_end` and the next `dep
 within microseconds), so the recorder holds every message for `reorder_window` seconds after
 its arrival and processes them in the order of their DDS source timestamps. A message is then
 in a deployment exactly when it was published between the deployment's start and end events.
+Before each release the node takes everything waiting in its DDS reader queues: when the
+executor lags (a loaded CPU), the dense data topics can sit there longer than the window while
+the sparse episode events are taken at once, and the window alone would then let an event
+overtake the data published before it.
 
 Bag time. Each message is written at its receive time on the node clock (sim time under
 `use_sim_time`), raised where needed to 1 ns after the previous message, so that bag time
@@ -33,9 +37,11 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import QoSSubscriptionMatchedInfo, SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
@@ -265,24 +271,28 @@ class LoggerNode(Node):
         episode_qos = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.topics: dict[str, str] = {}
+        self._recorded_subscriptions: list[tuple[str, Subscription]] = []
         # The episode subscription comes first, so that the executor takes an event before the
         # data that became ready with it (the reorder window does the rest).
         for param, topic in TOPIC_PARAMETERS.items():
             name = self.declare_parameter(param, topic, ParameterDescriptor(
                 description=f'topic recorded as {topic} in the bag', read_only=True)).value
             self.topics[topic] = name
-            self.create_subscription(
+            self._recorded_subscriptions.append((topic, self.create_subscription(
                 _MSG_CLASSES[topic], name, self._callback(topic),
                 episode_qos if topic == EPISODE_TOPIC else data_qos, raw=True,
-                event_callbacks=SubscriptionEventCallbacks(matched=self._matched(name)))
+                event_callbacks=SubscriptionEventCallbacks(matched=self._matched(name)))))
         self.create_timer(0.05, self._release, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'recording {self.topics} to {output_dir}')
 
     def _callback(self, topic: str) -> Callable[[bytes, dict], None]:
         def on_message(data: bytes, info: dict) -> None:
-            self.recorder.push(topic, data, self.get_clock().now().nanoseconds,
-                               info['source_timestamp'], info['received_timestamp'])
+            self._push(topic, data, info)
         return on_message
+
+    def _push(self, topic: str, data: bytes, info: dict) -> None:
+        self.recorder.push(topic, data, self.get_clock().now().nanoseconds,
+                           info['source_timestamp'], info['received_timestamp'])
 
     def _matched(self, name: str) -> Callable[[QoSSubscriptionMatchedInfo], None]:
         def on_matched(info: QoSSubscriptionMatchedInfo) -> None:
@@ -290,7 +300,18 @@ class LoggerNode(Node):
         return on_matched
 
     def _release(self) -> None:
-        self.recorder.release(time.time_ns())
+        # Drain the reader queues first (the executor's own take, for every waiting message):
+        # then every message that arrived before `now` is queued, and a message released at
+        # arrival + window can only be overtaken by one delayed longer than the window.
+        now = time.time_ns()
+        for topic, sub in self._recorded_subscriptions:
+            try:
+                with sub.handle:
+                    while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                        self._push(topic, *taken)
+            except InvalidHandle:  # destroyed during shutdown
+                continue
+        self.recorder.release(now)
 
 
 def main(args: list[str] | None = None) -> None:

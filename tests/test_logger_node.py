@@ -273,3 +273,220 @@ def test_soak_500_hz_loses_nothing(tmp_path: Path) -> None:
     for topic in (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC):
         assert case['sent'][topic] == in_bag[topic] >= 0.95 * 500 * 30
     assert case['logger_rc'] == 0
+
+
+# -- kill -9 mid-deployment: what is on disk, and what salvage gets back -----------------------
+
+KILL_HORIZON, KILL_EPISODES, KILL_RATE_HZ = 50, 1000, 1000.0
+MCAP_CHUNK_BYTES = 2**20  # rosbags' McapWriter closes a chunk past 1 MiB of records (uncompressed)
+
+# The deployment publisher (`scenario.py OUT publish`): the simulator's own LockstepRun (goal1d)
+# stepped with random commands, every state, command, reward and event published in contract
+# order at KILL_RATE_HZ steps per second (a lockstep sim + commander pair manages ~400 steps/s
+# here, and two 1 MiB chunks need ~11,000 steps). It saves everything it sent to sent.npz.
+KILL_SCENARIO = f'''
+import struct
+os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'  # a SIGKILLed process leaves no /dev/shm
+HORIZON, EPISODES, RATE = {KILL_HORIZON}, {KILL_EPISODES}, {KILL_RATE_HZ}
+TOPICS = ('/joint_states', '/commands', '/reward', '/cospa/episode')
+
+
+def complete_chunks(path):
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+    n = 0
+    try:
+        with open(path, 'rb') as f:
+            for record in StreamReader(f, emit_chunks=True).records:
+                n += isinstance(record, Chunk)
+    except (EndOfFile, OSError, ValueError, struct.error):
+        pass
+    return n
+
+
+def publish():
+    import dataclasses
+    import numpy as np
+    import rclpy
+    from builtin_interfaces.msg import Time
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, Float64MultiArray, String
+    from cospa_core.tasks import get_task
+    from sim_nodes.point_mass_node import LockstepRun
+
+    task = dataclasses.replace(get_task('goal1d'), horizon=HORIZON,
+                               episodes_per_deployment=EPISODES)
+    run = LockstepRun(task, deployments=1)
+    run.warm_up()
+    rclpy.init()
+    node = rclpy.create_node('deployment_publisher', enable_rosout=False)
+    data_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    state_pub = node.create_publisher(JointState, TOPICS[0], data_qos)
+    command_pub = node.create_publisher(Float64MultiArray, TOPICS[1], data_qos)
+    reward_pub = node.create_publisher(Float64, TOPICS[2], data_qos)
+    event_pub = node.create_publisher(String, TOPICS[3], QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    deadline = time.monotonic() + 30
+    while any(p.get_subscription_count() < 1
+              for p in (state_pub, command_pub, reward_pub, event_pub)):
+        if time.monotonic() > deadline:
+            raise SystemExit('publisher: the logger never matched')
+        executor.spin_once(timeout_sec=0.05)
+    print('matched', flush=True)
+    sys.stdin.readline()  # 'go': the logger has matched this side too
+    rng = np.random.default_rng(7)
+    sent = {{'states': [], 'actions': [], 'rewards': [], 'hidden': []}}
+    outputs, steps, t0 = run.begin(), 0, time.monotonic()
+    while not (OUT / 'stop').exists() and not run.done:
+        for kind, value in outputs:
+            if kind == 'event':
+                event_pub.publish(String(data=value.to_json()))
+                if value.event == 'episode_start':
+                    sent['hidden'].append(value.get('hidden'))
+            elif kind == 'reward':
+                reward_pub.publish(Float64(data=value))
+                sent['rewards'].append(value)
+            else:
+                obs, stamp_ns = value
+                msg = JointState(name=['x'], position=obs.astype(float).tolist())
+                msg.header.stamp = Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+                state_pub.publish(msg)
+                sent['states'].append(obs.copy())
+        action = rng.uniform(-0.2, 0.2, 1)  # beyond max_action 0.1: the step clips it
+        command_pub.publish(Float64MultiArray(data=action.tolist()))
+        sent['actions'].append(action)
+        outputs = run.command(action)
+        steps += 1
+        if steps % 20 == 0:
+            time.sleep(max(0.0, t0 + steps / RATE - time.monotonic()))
+    np.savez(OUT / 'sent.npz', **{{k: np.asarray(v) for k, v in sent.items()}})
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+if sys.argv[2:] == ['publish']:
+    publish()
+    raise SystemExit(0)
+
+logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags')
+publisher = subprocess.Popen([sys.executable, sys.argv[0], str(OUT), 'publish'],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=open(OUT / 'publisher.log', 'w'), text=True)
+assert publisher.stdout.readline().strip() == 'matched', 'publisher did not match'
+wait_for(lambda: all(log_has('logger', f'{{t}}: 1 publisher(s) matched') for t in TOPICS), 30,
+         'the logger matching the publisher')
+publisher.stdin.write('go\\n')
+publisher.stdin.flush()
+wait_for(lambda: log_has('logger', 'recording deployment 0'), 20, 'the recording')
+t_go = time.monotonic()
+mcap = OUT / 'bags/deployment_00000/deployment_00000.mcap'
+wait_for(lambda: complete_chunks(mcap) >= 2, 60, 'two complete chunks on disk')
+logger.send_signal(signal.SIGKILL)  # kill -9 mid-deployment, mid-chunk
+assert logger.wait(timeout=10) == -signal.SIGKILL
+(OUT / 'progress.txt').write_text(f'{{time.monotonic() - t_go:.1f}} s recorded, '
+                                  f'{{complete_chunks(mcap)}} complete chunks on disk\\n')
+(OUT / 'stop').touch()
+assert publisher.wait(timeout=20) == 0, 'publisher rc'
+'''
+
+
+def _complete_chunk_contents(mcap_file: Path) -> tuple[int, dict[str, int], int]:
+    """(complete chunks, messages per topic in them, episode_end events in them), by the `mcap`
+    library's StreamReader: an independent reader that stops at the cut (docs/ros-notes.md §8)."""
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    chunks, counts, episode_ends, topics = 0, {}, 0, {}
+    with mcap_file.open('rb') as f:
+        try:
+            for record in StreamReader(f, emit_chunks=True).records:
+                if not isinstance(record, Chunk):
+                    continue
+                chunks += 1
+                for inner in breakup_chunk(record):
+                    if isinstance(inner, Channel):
+                        topics[inner.id] = inner.topic
+                    elif isinstance(inner, Message):
+                        topic = topics[inner.channel_id]
+                        counts[topic] = counts.get(topic, 0) + 1
+                        if topic == EPISODE_TOPIC:
+                            text = TYPESTORE.deserialize_cdr(inner.data,
+                                                             'std_msgs/msg/String').data
+                            episode_ends += EpisodeEvent.from_json(text).event == EPISODE_END
+        except EndOfFile:
+            pass
+    return chunks, counts, episode_ends
+
+
+def _bags_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'cospa_ros.bags_cli', *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+
+
+@needs_netns
+def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
+    """SIGKILL the logger after >= 2 chunks reached the disk: no metadata.yaml, and --salvage
+    gives back exactly the complete episodes of the complete chunks, bit for bit."""
+    import numpy as np
+
+    from cospa_ros.bag_checks import BagError
+    from cospa_ros.bag_format import read_archive, validate_archive
+
+    run_graph(KILL_SCENARIO, tmp_path, domain=36, timeout=150)
+    archive, bag = tmp_path / 'bags', bag_path(tmp_path / 'bags', 0)
+    assert sorted(p.name for p in archive.iterdir()) == ['deployment_00000']
+    assert sorted(p.name for p in bag.iterdir()) == ['deployment_00000.mcap']  # no metadata.yaml
+
+    # Without --salvage: a clear error that names the way out, exit 2 and no traceback.
+    with pytest.raises(BagError, match='metadata.yaml is missing') as error:
+        read_archive(archive, cache=False, progress=False)
+    assert '--salvage' in str(error.value)
+    plain = _bags_cli('validate', str(archive))
+    assert plain.returncode == 2, plain
+    assert '--salvage' in plain.stderr and 'metadata.yaml is missing' in plain.stderr
+    assert 'Traceback' not in plain.stdout + plain.stderr
+    salvaged = _bags_cli('validate', str(archive), '--salvage')
+    assert salvaged.returncode == 0 and 'OK' in salvaged.stdout, salvaged
+    assert validate_archive(archive, salvage=True) == []
+
+    data = read_archive(archive, salvage=True, cache=False, progress=False)
+    assert data.salvaged == [bag] and data.deployment_ids == [0]
+    assert data.task.horizon == KILL_HORIZON and data.task.episodes_per_deployment \
+        == KILL_EPISODES
+    d = data.deployments
+    n = int(d.mask[0].any(-1).sum())
+    assert d.mask[0, :n].all() and not d.mask[0, n:].any()  # n complete episodes, then padding
+
+    # Every complete episode of the complete chunks comes back, and nothing after the cut.
+    chunks, in_chunks, episode_ends = _complete_chunk_contents(bag / 'deployment_00000.mcap')
+    assert chunks >= 2
+    assert n == episode_ends >= 2 * MCAP_CHUNK_BYTES // (200 * (KILL_HORIZON + 1))
+    assert in_chunks[JOINT_STATES_TOPIC] >= n * (KILL_HORIZON + 1)
+
+    # Bit-exact: what the publisher sent, and the goal1d dynamics next = clip(s + clip(a)).
+    sent = np.load(tmp_path / 'sent.npz')
+    h = KILL_HORIZON
+    assert len(sent['hidden']) > n  # the publisher went on after the kill
+    states = sent['states'][:n * (h + 1)].reshape(n, h + 1, 1)
+    obs, action, reward = d.obs[0, :n], d.action[0, :n], d.reward[0, :n]
+    next_obs, hidden = d.next_obs[0, :n], d.hidden[0, :n]
+    for a in (obs, action, reward, next_obs, hidden):
+        assert np.isfinite(a).all()
+    np.testing.assert_array_equal(obs, states[:, :-1])
+    np.testing.assert_array_equal(next_obs, states[:, 1:])
+    np.testing.assert_array_equal(
+        action, sent['actions'][:n * h].reshape(n, h, 1).astype(np.float32))
+    np.testing.assert_array_equal(reward, sent['rewards'][:n * h].reshape(n, h))
+    np.testing.assert_array_equal(hidden, sent['hidden'][:n].astype(np.float32))
+    max_action = np.float32(data.task.max_action)
+    assert (np.abs(action) > max_action).any()  # the clipping is exercised
+    np.testing.assert_array_equal(
+        next_obs, np.clip(obs + np.clip(action, -max_action, max_action), -2.0, 2.0))
+    np.testing.assert_array_equal(reward, -np.abs(obs[..., 0] - hidden[:, None]))

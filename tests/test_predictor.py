@@ -13,9 +13,9 @@ CONFIG = predictor.PredictorConfig(hidden=64, batch=128, lr=3e-3, train_steps=15
 def periodic_latents(kind, n=64, m=20):
     """Per-deployment random phase, so only the context tells where the code is heading."""
     phase = np.random.default_rng(0).integers(0, 8, (n, 1)) + np.arange(m)
-    if kind == 'triangle':  # period 8, with a 90-degree-shifted second dimension
-        tri = lambda t: np.abs((t % 8) - 4) / 2 - 1  # noqa: E731
-        latents = np.stack([tri(phase), tri(phase + 2)], -1)
+    if kind == 'triangle':  # period 8, with a quarter-period-shifted second dimension
+        latents = np.stack([np.abs((phase % 8) - 4) / 2 - 1,
+                            np.abs(((phase + 2) % 8) - 4) / 2 - 1], -1)
     else:
         latents = np.stack([phase % 2 * 2 - 1, -(phase % 2 * 2 - 1)], -1)
     return jnp.asarray(latents, jnp.float32)
