@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from cospa_core.cpc import CPCConfig
 from cospa_core.predictor import PredictorConfig
+from cospa_core.tasks import TASKS
 from cospa_core.td3 import TD3Config
 from cospa_core.td3bc import TD3BCConfig
 
@@ -36,18 +37,27 @@ class PipelineConfig:
         return dataclasses.asdict(self)
 
 
-# The paper's TD3+BC table (appendix), with the original TD3+BC values for the rest.
+# The paper's TD3+BC table (appendix); the reference code's target smoothing (none: std 0,
+# clip 0), which measured better here than the original TD3+BC's 0.2 / 0.5 (docs/results.md);
+# the original TD3+BC values for the rest.
+_NO_SMOOTHING = dict(policy_noise=0.0, noise_clip=0.0)
 _TD3BC_PAPER = {
-    'goal1d': dict(layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000),
-    'goal2d': dict(layer_norm=False, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000),
-    'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000),
+    'goal1d': dict(layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
+                   **_NO_SMOOTHING),
+    'goal2d': dict(layer_norm=False, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000,
+                   **_NO_SMOOTHING),
+    'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
+                   **_NO_SMOOTHING),
 }
 # The reference code's CPC step counts (notes §3).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000}
 
+# CPU budgets: a larger learning rate and a subset of in-batch negatives (the paper's own
+# N^- negatives) cut CPC's cost ~10x; the 2D-Goal probe still reaches >= 0.99.
+_CPC_FAST = dict(lr=1e-3, batch=128, n_negatives=32, steps_per_episode=8)
 _FAST = {
-    'goal1d': dict(td3bc_steps=5_000, cpc_steps=1_000, predictor_steps=1_000, n_deployments=1000),
-    'goal2d': dict(td3bc_steps=5_000, cpc_steps=2_000, predictor_steps=1_000, n_deployments=1000),
+    'goal1d': dict(td3bc_steps=10_000, cpc_steps=1_000, predictor_steps=1_000, n_deployments=1000),
+    'goal2d': dict(td3bc_steps=10_000, cpc_steps=1_500, predictor_steps=1_000, n_deployments=1000),
     'wind2d': dict(td3bc_steps=10_000, cpc_steps=2_000, predictor_steps=1_000,
                    n_deployments=1000),
 }
@@ -58,7 +68,7 @@ def default_config(task_name: str, budget: str = 'fast', **overrides: object) ->
     if budget not in BUDGETS:
         raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
     base = task_name if task_name in _TD3BC_PAPER else 'goal2d'
-    td3bc = dict(_TD3BC_PAPER[base])
+    td3bc = dict(_TD3BC_PAPER[base], max_action=TASKS[base].max_action)
     cpc_steps, predictor_steps, n_deployments = _CPC_PAPER_STEPS[base], 5_000, 10_000
     if budget == 'fast':
         fast = _FAST[base]
@@ -68,8 +78,11 @@ def default_config(task_name: str, budget: str = 'fast', **overrides: object) ->
     elif budget == 'tiny':
         td3bc.update(train_steps=400, updates_per_call=100, hidden=(64, 64), batch_size=128)
         cpc_steps, predictor_steps, n_deployments = 200, 200, 60
+    cpc = {} if budget == 'paper' else dict(_CPC_FAST)
+    if budget == 'tiny':
+        cpc.update(batch=64, n_negatives=16)
     config = PipelineConfig(
-        cpc=CPCConfig(train_steps=cpc_steps, **({'batch': 64} if budget == 'tiny' else {})),
+        cpc=CPCConfig(train_steps=cpc_steps, **cpc),
         predictor=PredictorConfig(train_steps=predictor_steps),
         td3bc=TD3BCConfig(**td3bc),
         behaviour=TD3Config(**({'total_env_steps': 20_000} if budget == 'tiny' else {})),

@@ -12,6 +12,7 @@ policy's own previous episodes, as on a robot.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -316,6 +317,9 @@ def fit_and_evaluate(task: PointMassTask, deployments: Deployments, config: Pipe
         raise ValueError('evaluation replays held-out deployments in simulation under their '
                          'true z, which these deployments do not record')
     key = jax.random.key(0) if key is None else key
+    # The actor acts in [-1, 1]; its BC penalty is measured in this task's action units.
+    config = dataclasses.replace(config, td3bc=dataclasses.replace(
+        config.td3bc, max_action=task.max_action))
     train, held = split(deployments, config.train_fraction)
     n_context = config.predictor.context
     if held.shape[1] <= n_context:

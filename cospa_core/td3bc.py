@@ -41,6 +41,8 @@ class TD3BCConfig:
     policy_freq: int = 2
     policy_noise: float = 0.2   # target smoothing, normalised action units
     noise_clip: float = 0.5
+    max_action: float = 1.0     # the task's action bound: the BC penalty is measured in the
+    #                             task's units, which is what the paper's alpha assumes
     train_steps: int = 100_000  # critic updates
     updates_per_call: int = 500
 
@@ -128,7 +130,8 @@ def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3
             pi = actor.apply(params, batch.obs)
             q = critic.apply(state.critic, batch.obs, pi)[0]
             lmbda = config.alpha / jax.lax.stop_gradient(jnp.abs(q).mean())
-            return -lmbda * q.mean() + ((pi - batch.action) ** 2).mean()
+            bc = config.max_action ** 2 * ((pi - batch.action) ** 2).mean()
+            return -lmbda * q.mean() + bc
 
         loss, grads = jax.value_and_grad(loss_fn)(state.actor)
         updates, actor_opt = actor_tx.update(grads, state.actor_opt)

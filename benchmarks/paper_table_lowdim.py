@@ -1,0 +1,145 @@
+"""The paper's low-dimensional table: COSPA, Blind and Oracle on 1D-Goal, 2D-Goal and 2D-Wind.
+
+    .venv/bin/python benchmarks/paper_table_lowdim.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
+
+Per task, one dataset (behaviour policy + recording) is shared by every method and seed, as in
+the paper. Methods then train in two worker processes, one per core (COSPA in one, Blind and
+Oracle in the other), each with all its seeds in one vmapped program. Every number printed is
+measured in this run. Writes results/paper_table_lowdim.json and results/paper_table_lowdim.md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_TARGETS = {'goal1d': -20.4, 'goal2d': -39.1, 'wind2d': 21.3}
+WORKER_GROUPS = (('cospa',), ('blind', 'oracle'))
+
+
+def worker(args: argparse.Namespace) -> None:
+    """Train `args.methods` on a saved dataset; write their per-seed scores as JSON."""
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.deployments import Deployments
+    from cospa_core.pipeline import fit_and_evaluate
+    from cospa_core.tasks import get_task
+    task = get_task(args.task)
+    config = default_config(task.name, 'fast', seeds=args.seeds)
+    with np.load(args.data) as data:
+        deployments = Deployments(*(data[name] for name in Deployments._fields))
+    start = time.perf_counter()
+    results = fit_and_evaluate(task, deployments, config, tuple(args.methods.split(',')),
+                               jax.random.key(args.seed), progress=False)
+    out = {name: {'per_seed': r.open_loop.tolist(),
+                  'closed_loop': None if r.closed_loop is None else r.closed_loop.tolist(),
+                  'probe_accuracy': r.extras.get('probe_accuracy'),
+                  'seconds': r.extras['seconds']} for name, r in results.items()}
+    out['_seconds'] = time.perf_counter() - start
+    Path(args.out).write_text(json.dumps(out))
+
+
+def run_task(task_name: str, seeds: int, seed: int, workdir: Path) -> dict:
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import generate_deployments
+    from cospa_core.tasks import get_task
+    task = get_task(task_name)
+    config = default_config(task_name, 'fast', seeds=seeds)
+    start = time.perf_counter()
+    deployments, _, _ = generate_deployments(task, config, jax.random.key(seed + 1000),
+                                             progress=False)
+    data_path = workdir / f'{task_name}.npz'
+    np.savez(data_path, **deployments._asdict())
+    data_seconds = time.perf_counter() - start
+    env = {**os.environ, 'XLA_FLAGS': '--xla_cpu_multi_thread_eigen=false '
+           'intra_op_parallelism_threads=1', 'PYTHONPATH': str(ROOT)}
+    procs = []
+    for core, methods in enumerate(WORKER_GROUPS):
+        out = workdir / f'{task_name}-{core}.json'
+        cmd = ['taskset', '-c', str(core % os.cpu_count()), sys.executable, __file__,
+               '--worker', '--task', task_name, '--data', str(data_path), '--methods',
+               ','.join(methods), '--seeds', str(seeds), '--seed', str(seed), '--out', str(out)]
+        procs.append((subprocess.Popen(cmd, env=env), out))
+    merged = {}
+    for proc, out in procs:
+        if proc.wait() != 0:
+            raise SystemExit(f'worker for {task_name} failed with exit code {proc.returncode}')
+        part = json.loads(out.read_text())
+        part.pop('_seconds')
+        merged.update(part)
+    return {'methods': merged, 'data_seconds': data_seconds,
+            'wall_seconds': time.perf_counter() - start,
+            'n_deployments': config.n_deployments,
+            'budgets': {'td3bc_steps': config.td3bc.train_steps,
+                        'cpc_steps': config.cpc.train_steps,
+                        'predictor_steps': config.predictor.train_steps,
+                        'behaviour_env_steps': config.behaviour.total_env_steps}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--tasks', default='goal1d,goal2d,wind2d')
+    parser.add_argument('--seeds', type=int, default=5)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_lowdim.json')
+    parser.add_argument('--worker', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--task', help=argparse.SUPPRESS)
+    parser.add_argument('--data', help=argparse.SUPPRESS)
+    parser.add_argument('--methods', help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        return worker(args)
+
+    from cospa_core.report import paper_results
+    from cospa_core.stats import summarize
+    paper = paper_results()['final_reward']
+    table = {'tasks': {}, 'timing': {}, 'budgets': {}}
+    lines = ['| task | method | this run (mean ± 95% CI) | IQM | seeds | paper | target |',
+             '|---|---|---|---|---|---|---|']
+    with tempfile.TemporaryDirectory() as tmp:
+        for task_name in args.tasks.split(','):
+            run = run_task(task_name, args.seeds, args.seed, Path(tmp))
+            table['tasks'][task_name] = {}
+            for method, entry in run['methods'].items():
+                s = summarize(np.array(entry['per_seed']))
+                row = {'mean': s['mean'], 'ci95': s['ci95'], 'seeds': s['seeds'],
+                       'iqm': s['iqm']}
+                if entry['closed_loop'] is not None:
+                    row['closed_loop'] = summarize(np.array(entry['closed_loop']))
+                if entry['probe_accuracy'] is not None:
+                    row['probe_accuracy'] = entry['probe_accuracy']
+                table['tasks'][task_name][method] = row
+                ref = paper[task_name][method]
+                target = f'>= {PAPER_TARGETS[task_name]}' if method == 'cospa' else ''
+                lines.append(f'| {task_name} | {method} | {s["mean"]:.2f} ± {s["ci95"]:.2f} | '
+                             f'{s["iqm"]:.2f} | {s["seeds"]} | {ref[0]:.2f} ± {ref[1]:.2f} | '
+                             f'{target} |')
+            table['timing'][task_name] = {'wall_seconds': run['wall_seconds'],
+                                          'data_seconds': run['data_seconds']}
+            table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
+            print('\n'.join(lines), flush=True)
+            print(f'{task_name}: {run["wall_seconds"]:.0f} s wall for the whole pipeline '
+                  f'({run["data_seconds"]:.0f} s behaviour policy + data)', flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(table, indent=1))
+    md = ['# Low-dimensional tasks: this run beside the paper', '', *lines, '']
+    for task_name, timing in table['timing'].items():
+        md.append(f'- {task_name}: {timing["wall_seconds"]:.0f} s wall, all methods and seeds, '
+                  f'budgets {table["budgets"][task_name]}')
+    args.out.with_suffix('.md').write_text('\n'.join(md) + '\n')
+    print(f'wrote {args.out} and {args.out.with_suffix(".md")}')
+
+
+if __name__ == '__main__':
+    main()
