@@ -23,7 +23,7 @@ test: $(STAMP)
 	$(PYTHON) -m pytest -q tests
 
 bags: $(STAMP)
-	$(VENV)/bin/cospa bags generate --task goal2d --out bags/goal2d --force
+	$(VENV)/bin/cospa bags generate --task goal2d --out bags/goal2d --deployments 150 --force
 
 clean:
 	rm -rf $(VENV) build install log .pytest_cache

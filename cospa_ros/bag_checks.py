@@ -20,10 +20,10 @@ from cospa_ros.contract import (
     EPISODE_TOPIC,
     JOINT_STATES_TOPIC,
     REWARD_TOPIC,
+    STEP_TOPICS,
     EpisodeEvent,
 )
 
-STEP_TOPICS = (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC)
 BOUNDARY_HINT = ('publish episode_start before s_0 and episode_end after r_{H-1} on '
                  f'{EPISODE_TOPIC}; see docs/bag-format.md')
 SALVAGE_HINT = 'run with --salvage (salvage=True) to keep the complete episodes before the cut'

@@ -29,6 +29,13 @@ TOPIC_TYPES = {
     REWARD_TOPIC: REWARD_TYPE,
     EPISODE_TOPIC: EPISODE_TYPE,
 }
+STEP_TOPICS = (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC)  # s_t, a_t, r_t of each step
+
+# QoS of the contract topics, all reliable: a lost state or command stalls a lockstep simulator
+# and a lost message breaks a bag's episode. The episode topic is also transient_local, so that
+# a logger started late still receives the deployment_start of the running deployment.
+DATA_DEPTH = 1000     # states, commands and rewards: 500 Hz bursts while a bag flushes a chunk
+EPISODE_DEPTH = 100   # latched episode events
 
 # Custom metadata of each bag (rosbag2 custom_data, string values).
 META_FORMAT_VERSION = 'cospa.format_version'

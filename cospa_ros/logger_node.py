@@ -33,14 +33,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import QoSSubscriptionMatchedInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidHandle
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
@@ -62,9 +59,8 @@ from cospa_ros.contract import (
     TOPIC_TYPES,
     EpisodeEvent,
 )
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, run_node
 
-DATA_DEPTH = 1000      # reliable history for 500 Hz bursts while the bag flushes a chunk
-EPISODE_DEPTH = 100    # matches the simulator's transient_local episode publisher
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
 TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
                     'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC}
@@ -267,9 +263,6 @@ class LoggerNode(Node):
                         'order; longer than any delivery delay', read_only=True)).value
         self.recorder = DeploymentRecorder(output_dir, self.get_logger(), compress,
                                            round(window * 1e9))
-        data_qos = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        episode_qos = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.topics: dict[str, str] = {}
         self._recorded_subscriptions: list[tuple[str, Subscription]] = []
         # The episode subscription comes first, so that the executor takes an event before the
@@ -280,7 +273,7 @@ class LoggerNode(Node):
             self.topics[topic] = name
             self._recorded_subscriptions.append((topic, self.create_subscription(
                 _MSG_CLASSES[topic], name, self._callback(topic),
-                episode_qos if topic == EPISODE_TOPIC else data_qos, raw=True,
+                EPISODE_QOS if topic == EPISODE_TOPIC else DATA_QOS, raw=True,
                 event_callbacks=SubscriptionEventCallbacks(matched=self._matched(name)))))
         self.create_timer(0.05, self._release, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'recording {self.topics} to {output_dir}')
@@ -315,18 +308,7 @@ class LoggerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = LoggerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.recorder.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(LoggerNode, args, close=lambda node: node.recorder.close())
 
 
 if __name__ == '__main__':

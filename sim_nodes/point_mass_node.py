@@ -22,9 +22,9 @@ from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
@@ -43,6 +43,7 @@ from cospa_ros.contract import (
     REWARD_TOPIC,
     EpisodeEvent,
 )
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, run_node
 
 ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 
@@ -157,13 +158,10 @@ class PointMassSimNode(Node):
         self.exit_when_done = param('exit_when_done', True,
                                     'exit after the last deployment (else idle)')
 
-        data_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        self.state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, data_qos)
-        self.reward_pub = self.create_publisher(Float64, REWARD_TOPIC, data_qos)
+        self.state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, DATA_QOS)
+        self.reward_pub = self.create_publisher(Float64, REWARD_TOPIC, DATA_QOS)
         self.clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, 10)
-        self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, QoSProfile(
-            depth=100, reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, EPISODE_QOS)
         self.create_subscription(Float64MultiArray, COMMANDS_TOPIC, self._on_command,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -226,22 +224,17 @@ class PointMassSimNode(Node):
                 self.state_pub.publish(msg)
 
 
+def spin_until_done(node: PointMassSimNode) -> None:
+    """Spin until the last deployment has ended and every subscriber has all of it."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    while rclpy.ok() and not node.finished():
+        executor.spin_once(timeout_sec=0.1)
+    node.wait_for_delivery()
+
+
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PointMassSimNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not node.finished():
-            executor.spin_once(timeout_sec=0.1)
-        node.wait_for_delivery()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(PointMassSimNode, args, spin=spin_until_done)
 
 
 if __name__ == '__main__':

@@ -12,12 +12,10 @@ deployment_start event.
 from __future__ import annotations
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 
@@ -28,6 +26,7 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     EpisodeEvent,
 )
+from cospa_ros.node_runtime import EPISODE_QOS, run_node
 
 
 class RandomCommander(Node):
@@ -47,9 +46,7 @@ class RandomCommander(Node):
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, reliable)
         self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, reliable)
-        self.create_subscription(String, EPISODE_TOPIC, self._on_event, QoSProfile(
-            depth=100, reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.create_subscription(String, EPISODE_TOPIC, self._on_event, EPISODE_QOS)
         # A command sent before this side has matched the simulator would be lost, and a
         # lockstep simulator would wait for it forever: hold it until the match.
         self.pending: Float64MultiArray | None = None
@@ -79,17 +76,7 @@ class RandomCommander(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = RandomCommander()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(RandomCommander, args)
 
 
 if __name__ == '__main__':

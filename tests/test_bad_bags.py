@@ -3,12 +3,17 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from test_bag_format import make_archive, masked_equal, rewrite_bag, small_task, task_json
+from conftest import (
+    make_archive,
+    masked_equal,
+    rewrite_bag,
+    run_bags_cli,
+    small_task,
+    task_json,
+)
 
 from cospa_core.tasks import TASKS
 from cospa_ros import bags_cli
@@ -27,10 +32,7 @@ from cospa_ros.contract import (
 TASK = small_task(TASKS['goal2d'])
 BAG = 'deployment_00001'
 
-
-@pytest.fixture(autouse=True)
-def private_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'cache'))
+pytestmark = pytest.mark.usefixtures('private_cache')
 
 
 @pytest.fixture(scope='module')
@@ -299,19 +301,14 @@ def test_salvage_bag_without_metadata_after_kill(tmp_path):
                         type(d)(*(x[:, :kept] for x in d)))
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, '-m', 'cospa_ros.bags_cli', *map(str, args)],
-                          capture_output=True, text=True, timeout=120)
-
-
 def test_cli_reports_without_traceback(good, tmp_path, capsys):
     """A few runs in a real process (each imports jax: about 2 s), the rest in this one."""
-    assert _cli('validate', good[0]).returncode == 0
+    assert run_bags_cli('validate', good[0]).returncode == 0
     archive = _broken_archive(good, tmp_path / 'cut', 'truncated mcap')
-    result = _cli('validate', archive, '--task', 'goal2d')
+    result = run_bags_cli('validate', archive, '--task', 'goal2d')
     assert result.returncode == 2 and str(archive / BAG) in result.stderr
     assert 'Traceback' not in result.stderr + result.stdout
-    result = _cli('validate', good[0], '--task', 'no_such_task')
+    result = run_bags_cli('validate', good[0], '--task', 'no_such_task')
     assert result.returncode == 2 and 'unknown task' in result.stderr
     assert 'Traceback' not in result.stderr + result.stdout
 

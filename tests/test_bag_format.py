@@ -1,22 +1,17 @@
 """Deployment arrays -> bags -> arrays: bit-exact, readable by other tools, fast path == slow path.
-
-Also holds the helpers that make small archives, shared with test_bad_bags.py.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 from collections import Counter
-from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
+from conftest import make_archive, make_deployments, masked_equal, read_bag, rewrite_bag, small_task
 
 from cospa_core.deployments import Deployments
-from cospa_core.tasks import TASKS, PointMassTask, task_from_dict
+from cospa_core.tasks import TASKS, task_from_dict
 from cospa_ros.bag_format import (
     _read_mcap,
     cache_dir,
@@ -25,7 +20,7 @@ from cospa_ros.bag_format import (
     read_archive,
     write_deployments,
 )
-from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.bag_writer import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
@@ -47,77 +42,7 @@ from cospa_ros.observations import (
     observation_from_joint_states,
 )
 
-Message = tuple[str, int, bytes]  # topic, receive time, CDR bytes
-
-
-def small_task(task: PointMassTask, horizon: int = 5, episodes: int = 3) -> PointMassTask:
-    return dataclasses.replace(task, horizon=horizon, episodes_per_deployment=episodes)
-
-
-def make_deployments(task: PointMassTask, n: int, seed: int = 0) -> Deployments:
-    """Random float32 trajectories of the task's shape (no JAX: fast), next_obs[k] = obs[k+1]."""
-    rng = np.random.default_rng(seed)
-    m, h = task.episodes_per_deployment, task.horizon
-    states = rng.uniform(-2, 2, (n, m, h + 1, task.obs_dim)).astype(np.float32)
-    action = rng.uniform(-0.1, 0.1, (n, m, h, task.act_dim)).astype(np.float32)
-    mask = np.ones((n, m, h), bool)
-    return Deployments(states[:, :, :-1], action, rng.normal(size=(n, m, h)).astype(np.float32),
-                       states[:, :, 1:], mask, ~mask,
-                       rng.uniform(0, 6, (n, m)).astype(np.float32))
-
-
-def make_archive(path: Path, task: PointMassTask, n: int = 2, seed: int = 0) -> Deployments:
-    d = make_deployments(task, n, seed)
-    write_deployments(d, task, path, progress=False)
-    return d
-
-
-def read_bag(bag: Path) -> tuple[list[Message], dict[str, str], dict[str, str]]:
-    """(messages in bag order, topic types, custom metadata) of a bag, via rosbags."""
-    from rosbags.rosbag2 import Reader
-
-    with Reader(bag) as reader:
-        types = {c.topic: c.msgtype for c in reader.connections}
-        messages = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
-    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
-    return messages, types, dict(info['custom_data'])
-
-
-def rewrite_bag(src: Path, dst: Path,
-                edit: Callable[[list[Message], dict, dict], None]) -> Path:
-    """Copy bag `src` to `dst`, letting `edit` change its messages, types and metadata in place."""
-    messages, types, metadata = read_bag(src)
-    edit(messages, types, metadata)
-    with DeploymentBagWriter(dst, topics=types) as bag:
-        for key, value in metadata.items():
-            bag.set_metadata(key, value)
-        for topic, t, raw in messages:
-            if topic in types:
-                bag.write(topic, t, raw)
-    return dst
-
-
-def task_json(task: PointMassTask) -> str:
-    from cospa_core.tasks import task_to_dict
-
-    return json.dumps(task_to_dict(task), sort_keys=True)
-
-
-def masked_equal(a: Deployments, b: Deployments) -> bool:
-    """Equal bit for bit on valid steps, with equal masks and hidden (NaN == NaN)."""
-    a, b = Deployments(*map(np.asarray, a)), Deployments(*map(np.asarray, b))
-    if not (np.array_equal(a.mask, b.mask) and np.array_equal(a.hidden, b.hidden, equal_nan=True)):
-        return False
-    m = a.mask
-    return all(np.array_equal(getattr(a, k)[m], getattr(b, k)[m])
-               for k in ('obs', 'action', 'reward', 'next_obs'))
-
-
-# -- tests ---------------------------------------------------------------------------------------
-
-@pytest.fixture(autouse=True)
-def private_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'cache'))
+pytestmark = pytest.mark.usefixtures('private_cache')
 
 
 @pytest.mark.parametrize('name', sorted(TASKS))

@@ -15,8 +15,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from conftest import REPO, needs_netns, run_in_netns
 
-REPO = Path(__file__).resolve().parents[1]
 PACKAGE = 'cospa_ros'
 EXECUTABLES = ('logger_node', 'trainer', 'point_mass_sim')
 COLCON = shutil.which('colcon') or shutil.which('colcon', path=str(Path(sys.executable).parent))
@@ -73,8 +73,7 @@ def test_executables_resolve_like_ros2run(install: Path) -> None:
         assert report['found'][name] == [str(install / 'lib' / PACKAGE / name)], name
 
 
-@pytest.mark.skipif(subprocess.run(['unshare', '-n', 'true']).returncode != 0,
-                    reason='needs `unshare -n` (root)')
+@needs_netns
 def test_installed_logger_node_starts_and_stops_on_sigint(install: Path, tmp_path: Path) -> None:
     script = textwrap.dedent(f'''
         import signal, subprocess, sys, time
@@ -88,9 +87,7 @@ def test_installed_logger_node_starts_and_stops_on_sigint(install: Path, tmp_pat
         print(p.communicate(timeout=20)[0])
         sys.exit(p.returncode if 'recording' in line else 3)
     ''')
-    env = {**_env(install), 'ROS_DOMAIN_ID': '35', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-    result = subprocess.run(['unshare', '-n', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"',
-                             sys.executable, '-c', script], env=env, capture_output=True,
-                            text=True, timeout=60)
+    result = run_in_netns([sys.executable, '-c', script], domain=35, timeout=60,
+                          env=_env(install))
     assert result.returncode == 0, result.stdout + result.stderr
     assert 'logger closed: 0 bag(s)' in result.stdout

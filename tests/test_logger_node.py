@@ -12,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-import yaml
+from conftest import REPO, bag_metadata, needs_netns, run_bags_cli, run_in_netns
 from rosbags.highlevel import AnyReader
 
 from cospa_ros.bag_writer import TYPESTORE
@@ -29,19 +29,12 @@ from cospa_ros.contract import (
     META_JOINT_NAMES,
     META_TASK,
     REWARD_TOPIC,
+    STEP_TOPICS,
     EpisodeEvent,
 )
 from cospa_ros.logger_node import DeploymentRecorder, bag_path
 
-REPO = Path(__file__).resolve().parents[1]
 MS = 1_000_000
-
-
-def _can_unshare() -> bool:
-    return subprocess.run(['unshare', '-n', 'true'], capture_output=True).returncode == 0
-
-
-needs_netns = pytest.mark.skipif(not _can_unshare(), reason='needs `unshare -n` (root)')
 
 
 # -- (a) the recorder without a graph -----------------------------------------------------------
@@ -55,11 +48,6 @@ def _event(name: str, deployment: int, episode: int = -1, **fields: object) -> b
 def _reward(value: float) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types['std_msgs/msg/Float64'](value),
                                          'std_msgs/msg/Float64'))
-
-
-def _custom_data(bag: Path) -> dict:
-    return yaml.safe_load((bag / 'metadata.yaml').read_text())[
-        'rosbag2_bagfile_information']['custom_data']
 
 
 def _read(bag: Path) -> list[tuple[str, int, object]]:
@@ -100,11 +88,11 @@ def test_recorder_orders_by_publication_and_rotates_bags(tmp_path: Path) -> None
         == [DEPLOYMENT_START, EPISODE_START, EPISODE_END, DEPLOYMENT_END]
     times = [t for _, t, _ in messages]
     assert times == sorted(times) and len(set(times)) == len(times)  # publication order
-    meta = _custom_data(first)
+    meta = bag_metadata(first)
     assert json.loads(meta[META_TASK]) == task
     assert json.loads(meta[META_JOINT_NAMES]) == ['x']
     assert meta[META_DEPLOYMENT_ID] == '7' and meta[META_HIDDEN_RECORDED] == 'true'
-    assert _custom_data(second)[META_HIDDEN_RECORDED] == 'false'  # closed at shutdown
+    assert bag_metadata(second)[META_HIDDEN_RECORDED] == 'false'  # closed at shutdown
     assert [m.data for topic, _, m in _read(second) if topic == REWARD_TOPIC] == [3.0]
     assert rec.received[REWARD_TOPIC] == 4
     assert rec.written[REWARD_TOPIC] == 2 and rec.unrecorded[REWARD_TOPIC] == 2
@@ -160,13 +148,8 @@ def run_graph(script: str, out: Path, domain: int, timeout: float) -> None:
     out.mkdir(parents=True, exist_ok=True)
     path = out / 'scenario.py'
     path.write_text(PRELUDE + textwrap.dedent(script))
-    env = {**os.environ, 'ROS_DOMAIN_ID': str(domain),
-           'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'PYTHONUNBUFFERED': '1'}
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    result = subprocess.run(
-        ['unshare', '-n', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"', sys.executable,
-         str(path), str(out)], env=env, cwd=REPO, capture_output=True, text=True,
-        timeout=timeout)
+    result = run_in_netns([sys.executable, str(path), str(out)], domain, timeout,
+                          env={**os.environ, 'PYTHONUNBUFFERED': '1'}, cwd=REPO)
     logs = '\n'.join(f'--- {p.name}\n{p.read_text()[-3000:]}' for p in sorted(out.glob('*.log')))
     assert result.returncode == 0, f'{result.stdout}\n{result.stderr}\n{logs}'
 
@@ -191,7 +174,7 @@ def _episodes(bag: Path) -> list[dict[str, int]]:
                 windows.append((t_start, t))
     for lo, hi in windows:
         counts.append({topic: sum(1 for tp, t, _ in messages if tp == topic and lo <= t <= hi)
-                       for topic in (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC)})
+                       for topic in STEP_TOPICS})
     return counts
 
 
@@ -215,7 +198,7 @@ def test_sim_commander_logger_record_two_deployments(tmp_path: Path) -> None:
     bags = sorted((tmp_path / 'bags').iterdir())
     assert [b.name for b in bags] == ['deployment_00003', 'deployment_00004']
     for deployment, bag in enumerate(bags, start=3):
-        meta = _custom_data(bag)
+        meta = bag_metadata(bag)
         assert meta[META_DEPLOYMENT_ID] == str(deployment)
         assert json.loads(meta[META_JOINT_NAMES]) == ['x', 'y']
         assert json.loads(meta[META_TASK])['horizon'] == horizon
@@ -248,7 +231,7 @@ def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> N
 
     bag = bag_path(tmp_path / 'bags', 0)
     assert (bag / 'metadata.yaml').exists()
-    meta = _custom_data(bag)
+    meta = bag_metadata(bag)
     assert meta[META_DEPLOYMENT_ID] == '0' and json.loads(meta[META_JOINT_NAMES]) == ['x']
     with AnyReader([bag], default_typestore=TYPESTORE) as reader:
         in_bag = {c.topic: c.msgcount for c in reader.connections}
@@ -270,7 +253,7 @@ def test_soak_500_hz_loses_nothing(tmp_path: Path) -> None:
     with AnyReader([tmp_path / 'rate_500' / 'deployment_00000'],
                    default_typestore=TYPESTORE) as reader:
         in_bag = {c.topic: c.msgcount for c in reader.connections}
-    for topic in (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC):
+    for topic in STEP_TOPICS:
         assert case['sent'][topic] == in_bag[topic] >= 0.95 * 500 * 30
     assert case['logger_rc'] == 0
 
@@ -311,10 +294,10 @@ def publish():
     import rclpy
     from builtin_interfaces.msg import Time
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, Float64MultiArray, String
     from cospa_core.tasks import get_task
+    from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
     from sim_nodes.point_mass_node import LockstepRun
 
     task = dataclasses.replace(get_task('goal1d'), horizon=HORIZON,
@@ -323,13 +306,10 @@ def publish():
     run.warm_up()
     rclpy.init()
     node = rclpy.create_node('deployment_publisher', enable_rosout=False)
-    data_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    state_pub = node.create_publisher(JointState, TOPICS[0], data_qos)
-    command_pub = node.create_publisher(Float64MultiArray, TOPICS[1], data_qos)
-    reward_pub = node.create_publisher(Float64, TOPICS[2], data_qos)
-    event_pub = node.create_publisher(String, TOPICS[3], QoSProfile(
-        depth=100, reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    state_pub = node.create_publisher(JointState, TOPICS[0], DATA_QOS)
+    command_pub = node.create_publisher(Float64MultiArray, TOPICS[1], DATA_QOS)
+    reward_pub = node.create_publisher(Float64, TOPICS[2], DATA_QOS)
+    event_pub = node.create_publisher(String, TOPICS[3], EPISODE_QOS)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + 30
@@ -425,11 +405,6 @@ def _complete_chunk_contents(mcap_file: Path) -> tuple[int, dict[str, int], int]
     return chunks, counts, episode_ends
 
 
-def _bags_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, '-m', 'cospa_ros.bags_cli', *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
-
-
 @needs_netns
 def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     """SIGKILL the logger after >= 2 chunks reached the disk: no metadata.yaml, and --salvage
@@ -448,11 +423,11 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     with pytest.raises(BagError, match='metadata.yaml is missing') as error:
         read_archive(archive, cache=False, progress=False)
     assert '--salvage' in str(error.value)
-    plain = _bags_cli('validate', str(archive))
+    plain = run_bags_cli('validate', str(archive))
     assert plain.returncode == 2, plain
     assert '--salvage' in plain.stderr and 'metadata.yaml is missing' in plain.stderr
     assert 'Traceback' not in plain.stdout + plain.stderr
-    salvaged = _bags_cli('validate', str(archive), '--salvage')
+    salvaged = run_bags_cli('validate', str(archive), '--salvage')
     assert salvaged.returncode == 0 and 'OK' in salvaged.stdout, salvaged
     assert validate_archive(archive, salvage=True) == []
 

@@ -1,0 +1,48 @@
+"""What the package's nodes share on the ROS side: the contract QoS and the `main()` lifecycle.
+
+The QoS profiles live here rather than in `contract`, which stays importable without rclpy (the
+bag reader and the trainer use it); their depths are the contract's. Publisher and subscriber
+sides built from the same profile cannot end up incompatible.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TypeVar
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from cospa_ros.contract import DATA_DEPTH, EPISODE_DEPTH
+
+DATA_QOS = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+EPISODE_QOS = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+N = TypeVar('N', bound=Node)
+
+
+def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
+             spin: Callable[[N], object] = rclpy.spin,
+             close: Callable[[N], object] | None = None) -> None:
+    """Init rclpy, build and spin a node, and tear it all down however the spin ends.
+
+    Ctrl-C (KeyboardInterrupt) and a shutdown from outside, e.g. SIGTERM
+    (ExternalShutdownException), are a normal stop: the process exits 0 without a traceback.
+    `close` runs before the node is destroyed (the logger closes its bag there); a node whose
+    construction was interrupted has nothing to close.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            if close is not None:
+                close(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
