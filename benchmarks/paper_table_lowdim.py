@@ -71,14 +71,14 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path) -> dict:
                '--worker', '--task', task_name, '--data', str(data_path), '--methods',
                ','.join(methods), '--seeds', str(seeds), '--seed', str(seed), '--out', str(out)]
         procs.append((subprocess.Popen(cmd, env=env), out))
-    merged = {}
+    merged, worker_seconds = {}, []
     for proc, out in procs:
         if proc.wait() != 0:
             raise SystemExit(f'worker for {task_name} failed with exit code {proc.returncode}')
         part = json.loads(out.read_text())
-        part.pop('_seconds')
+        worker_seconds.append(part.pop('_seconds'))
         merged.update(part)
-    return {'methods': merged, 'data_seconds': data_seconds,
+    return {'methods': merged, 'data_seconds': data_seconds, 'worker_seconds': worker_seconds,
             'wall_seconds': time.perf_counter() - start,
             'n_deployments': config.n_deployments,
             'budgets': {'td3bc_steps': config.td3bc.train_steps,
@@ -87,12 +87,43 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path) -> dict:
                         'behaviour_env_steps': config.behaviour.total_env_steps}}
 
 
+def table_lines(table: dict) -> list[str]:
+    """The markdown rows of every task in `table`, beside the paper's numbers."""
+    from cospa_core.report import paper_results
+    paper = paper_results()['final_reward']
+    lines = ['| task | method | this run (mean ± 95% CI) | IQM | seeds | closed loop | paper | '
+             'COSPA target |', '|---|---|---|---|---|---|---|---|']
+    for task_name, methods in table['tasks'].items():
+        for method, row in methods.items():
+            ref = paper[task_name][method]
+            closed = row.get('closed_loop')
+            closed_text = f'{closed["mean"]:.2f} ± {closed["ci95"]:.2f}' if closed else '='
+            target = f'>= {PAPER_TARGETS[task_name]}' if method == 'cospa' else ''
+            lines.append(f'| {task_name} | {method} | {row["mean"]:.2f} ± {row["ci95"]:.2f} | '
+                         f'{row["iqm"]:.2f} | {row["seeds"]} | {closed_text} | '
+                         f'{ref[0]:.2f} ± {ref[1]:.2f} | {target} |')
+    return lines
+
+
+def write_table(table: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(table, indent=1))
+    md = ['# Low-dimensional tasks: this run beside the paper', '', *table_lines(table), '']
+    for task_name, timing in table['timing'].items():
+        md.append(f'- {task_name}: {timing["wall_seconds"]:.0f} s wall for behaviour policy, '
+                  f'data and all methods and seeds; budgets {table["budgets"][task_name]}')
+    out.with_suffix('.md').write_text('\n'.join(md) + '\n')
+    print(f'wrote {out} and {out.with_suffix(".md")}')
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--tasks', default='goal1d,goal2d,wind2d')
     parser.add_argument('--seeds', type=int, default=5)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_lowdim.json')
+    parser.add_argument('--merge', nargs='+', type=Path, metavar='JSON',
+                        help='combine the tables of earlier runs (e.g. one task each) into --out')
     parser.add_argument('--worker', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--task', help=argparse.SUPPRESS)
     parser.add_argument('--data', help=argparse.SUPPRESS)
@@ -100,13 +131,16 @@ def main() -> None:
     args = parser.parse_args()
     if args.worker:
         return worker(args)
-
-    from cospa_core.report import paper_results
-    from cospa_core.stats import summarize
-    paper = paper_results()['final_reward']
     table = {'tasks': {}, 'timing': {}, 'budgets': {}}
-    lines = ['| task | method | this run (mean ± 95% CI) | IQM | seeds | paper | target |',
-             '|---|---|---|---|---|---|---|']
+    if args.merge:
+        for path in args.merge:
+            part = json.loads(path.read_text())
+            for section in table:
+                table[section].update(part[section])
+        print('\n'.join(table_lines(table)))
+        return write_table(table, args.out)
+
+    from cospa_core.stats import summarize
     with tempfile.TemporaryDirectory() as tmp:
         for task_name in args.tasks.split(','):
             run = run_task(task_name, args.seeds, args.seed, Path(tmp))
@@ -114,31 +148,22 @@ def main() -> None:
             for method, entry in run['methods'].items():
                 s = summarize(np.array(entry['per_seed']))
                 row = {'mean': s['mean'], 'ci95': s['ci95'], 'seeds': s['seeds'],
-                       'iqm': s['iqm']}
+                       'iqm': s['iqm'], 'seconds': entry['seconds']}
                 if entry['closed_loop'] is not None:
                     row['closed_loop'] = summarize(np.array(entry['closed_loop']))
                 if entry['probe_accuracy'] is not None:
                     row['probe_accuracy'] = entry['probe_accuracy']
                 table['tasks'][task_name][method] = row
-                ref = paper[task_name][method]
-                target = f'>= {PAPER_TARGETS[task_name]}' if method == 'cospa' else ''
-                lines.append(f'| {task_name} | {method} | {s["mean"]:.2f} ± {s["ci95"]:.2f} | '
-                             f'{s["iqm"]:.2f} | {s["seeds"]} | {ref[0]:.2f} ± {ref[1]:.2f} | '
-                             f'{target} |')
             table['timing'][task_name] = {'wall_seconds': run['wall_seconds'],
-                                          'data_seconds': run['data_seconds']}
+                                          'data_seconds': run['data_seconds'],
+                                          'worker_seconds': dict(zip(
+                                              ['+'.join(g) for g in WORKER_GROUPS],
+                                              run['worker_seconds'], strict=True))}
             table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
-            print('\n'.join(lines), flush=True)
+            print('\n'.join(table_lines(table)), flush=True)
             print(f'{task_name}: {run["wall_seconds"]:.0f} s wall for the whole pipeline '
                   f'({run["data_seconds"]:.0f} s behaviour policy + data)', flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(table, indent=1))
-    md = ['# Low-dimensional tasks: this run beside the paper', '', *lines, '']
-    for task_name, timing in table['timing'].items():
-        md.append(f'- {task_name}: {timing["wall_seconds"]:.0f} s wall, all methods and seeds, '
-                  f'budgets {table["budgets"][task_name]}')
-    args.out.with_suffix('.md').write_text('\n'.join(md) + '\n')
-    print(f'wrote {args.out} and {args.out.with_suffix(".md")}')
+    write_table(table, args.out)
 
 
 if __name__ == '__main__':
