@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 
 DEFAULT_ARCHIVE = Path(__file__).resolve().parent.parent / 'bags' / 'goal2d'
+# The demo's budget: 2 seeds and 6k TD3+BC updates (the paper: 10k) keep it near 5 minutes.
+DEMO_SEEDS, DEMO_TD3BC_STEPS = 2, 6_000
 
 EPILOG = """\
 typical use:
@@ -110,7 +112,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not args.bags.exists():
         raise UsageError(f'{args.bags}: the shipped archive is missing; regenerate it with '
                          '`make bags`')
-    args.seeds = args.seeds or 2
+    args.seeds = args.seeds or DEMO_SEEDS
+    args.td3bc_steps = args.td3bc_steps or DEMO_TD3BC_STEPS
     args.out = args.out or Path('runs') / 'demo'
     return cmd_train(args)
 
@@ -169,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser('demo', help='train on the shipped archive and print the table',
                                description='Train COSPA, Blind and Oracle on the shipped '
                                            'archive (bags/goal2d) and print the results table. '
-                                           'About 5-10 minutes on a 2-core CPU.')
+                                           f'Defaults: {DEMO_SEEDS} seeds, {DEMO_TD3BC_STEPS} '
+                                           'TD3+BC updates; about 5-10 minutes on a 2-core CPU.')
     demo.add_argument('--bags', type=Path, default=DEFAULT_ARCHIVE,
                       help='archive to train on. Default: the shipped bags/goal2d')
     demo.add_argument('--task', help=argparse.SUPPRESS)
