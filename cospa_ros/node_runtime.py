@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -40,6 +41,11 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # A signal can shut the context down while the executor builds its wait set; that is
+        # the same normal stop, surfacing as an RCLError. Anything else is a real error.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             if close is not None:
