@@ -16,7 +16,12 @@ in a deployment exactly when it was published between the deployment's start and
 Before each release the node takes everything waiting in its DDS reader queues: when the
 executor lags (a loaded CPU), the dense data topics can sit there longer than the window while
 the sparse episode events are taken at once, and the window alone would then let an event
-overtake the data published before it.
+overtake the data published before it. A window cannot cover a lost UDP datagram, though: the
+reliable writer resends it after its next heartbeat, seconds later. So the recorder also follows
+each topic's DDS publication sequence numbers: while a number is missing, no message published
+after its predecessor is released, until it arrives or `gap_timeout` passes (then it is counted
+as lost and logged). A topic with two publishers at once defeats the numbering (each restarts);
+the recorder then treats every restart as a new stream and relies on the window.
 
 Bag time. Each message is written at its receive time on the node clock (sim time under
 `use_sim_time`), raised where needed to 1 ns after the previous message, so that bag time
@@ -92,28 +97,72 @@ class _Deployment:
     hidden_recorded: bool = False
 
 
+class _SequenceGaps:
+    """One topic's publication sequence numbers: where the stream has a hole, and since when."""
+
+    def __init__(self) -> None:
+        self.next: int | None = None    # the next number in order
+        self.last_source_ns = 0         # source time of number next - 1
+        self.ahead: list[tuple[int, int]] = []  # (number, source time) received past a hole
+        self.since_ns = 0               # arrival of the first message past the current hole
+
+    def add(self, sequence: int, source_ns: int, arrival_ns: int) -> None:
+        if self.next is None or sequence < self.next:  # first message, or a new publisher
+            self.next, self.last_source_ns, self.ahead = sequence + 1, source_ns, []
+        elif sequence == self.next:
+            self.next, self.last_source_ns = sequence + 1, source_ns
+            self._advance()
+        else:
+            if not self.ahead:
+                self.since_ns = arrival_ns
+            heapq.heappush(self.ahead, (sequence, source_ns))
+
+    @property
+    def bound_ns(self) -> int | None:
+        """Messages published after this may be overtaken by the missing one; None: no hole."""
+        return self.last_source_ns if self.ahead else None
+
+    def give_up(self, now_ns: int) -> int:
+        """Skip the current hole; returns how many numbers were in it."""
+        lost = self.ahead[0][0] - self.next
+        self.next = self.ahead[0][0]
+        self._advance()
+        self.since_ns = now_ns
+        return lost
+
+    def _advance(self) -> None:
+        while self.ahead and self.ahead[0][0] <= self.next:
+            sequence, source_ns = heapq.heappop(self.ahead)
+            if sequence == self.next:
+                self.next, self.last_source_ns = sequence + 1, source_ns
+
+
 class DeploymentRecorder:
     """Routes received messages to the bag of the current deployment; ROS-free.
 
-    `push` queues a message with its times; `release(now_ns)` processes, in source-timestamp
-    order, those that arrived at least `window_ns` before `now_ns`; `close` processes the rest
-    and closes the bag. `record` processes one message at once (already in order).
+    `push` queues a message with its times and DDS sequence number; `release(now_ns)` processes,
+    in source-timestamp order, those that arrived at least `window_ns` before `now_ns` and that
+    no missing sequence number can precede; `close` processes the rest and closes the bag.
+    `record` processes one message at once (already in order).
     A bag is opened at the first data message after `deployment_start`, so the latched
     history a late-joining logger receives (finished deployments: events only) makes no bags.
     """
 
     def __init__(self, output_dir: Path | str, log: Log, compress: bool = True,
-                 window_ns: int = 200_000_000) -> None:
+                 window_ns: int = 200_000_000, gap_timeout_ns: int = 5_000_000_000) -> None:
         self.output_dir = Path(output_dir)
         self.compress = compress
         self.window_ns = window_ns
+        self.gap_timeout_ns = gap_timeout_ns
         self.received = dict.fromkeys(TOPIC_TYPES, 0)
+        self.lost = dict.fromkeys(TOPIC_TYPES, 0)  # sequence numbers that never arrived
         self.written = dict.fromkeys(TOPIC_TYPES, 0)
         self.unrecorded = dict.fromkeys(TOPIC_TYPES, 0)  # received outside any deployment's bag
         self.bags: list[Path] = []
         self._log = log
         self._current: _Deployment | None = None
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
+        self._gaps = {topic: _SequenceGaps() for topic in TOPIC_TYPES}
         self._seq = 0
         self._last_time_ns = -1
         self._warned_outside = False
@@ -122,21 +171,42 @@ class DeploymentRecorder:
     def active(self) -> bool:
         return self._current is not None
 
-    def push(self, topic: str, data: bytes, time_ns: int, source_ns: int,
-             arrival_ns: int) -> None:
-        """Queue a message received at `time_ns` (bag time), published at `source_ns`."""
+    def push(self, topic: str, data: bytes, time_ns: int, source_ns: int, arrival_ns: int,
+             sequence: int | None = None) -> None:
+        """Queue a message received at `time_ns` (bag time), published at `source_ns` with
+        DDS publication sequence number `sequence` (None where the middleware has none)."""
         self.received[topic] += 1
         self._seq += 1
+        if sequence is not None:
+            self._gaps[topic].add(sequence, source_ns, arrival_ns)
         heapq.heappush(self._queue, (source_ns, self._seq, arrival_ns, topic, time_ns, data))
 
     def release(self, now_ns: int) -> int:
-        """Process the queued messages that have waited out the window; returns how many."""
+        """Process the queued messages that are safe to write now; returns how many."""
+        bound = self._gap_bound(now_ns)
         n = 0
-        while self._queue and self._queue[0][2] + self.window_ns <= now_ns:
+        while self._queue and self._queue[0][2] + self.window_ns <= now_ns and (
+                bound is None or self._queue[0][0] <= bound):
             _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
             self._process(topic, time_ns, data)
             n += 1
         return n
+
+    def _gap_bound(self, now_ns: int) -> int | None:
+        """The latest source time that no missing message can precede; None: no limit."""
+        bounds = []
+        for topic, gaps in self._gaps.items():
+            while gaps.bound_ns is not None and now_ns - gaps.since_ns > self.gap_timeout_ns:
+                missing = gaps.next
+                lost = gaps.give_up(now_ns)
+                self.lost[topic] += lost
+                self._log.warning(f'{topic}: {lost} message(s) from sequence number {missing} '
+                                  f'never arrived within {self.gap_timeout_ns / 1e9:g} s; '
+                                  'counted as lost (publisher history overflow, or two '
+                                  'publishers on the topic)')
+            if gaps.bound_ns is not None:
+                bounds.append(gaps.bound_ns)
+        return min(bounds, default=None)
 
     def record(self, topic: str, time_ns: int, data: bytes) -> None:
         """Process one message now, bypassing the reorder queue."""
@@ -151,7 +221,8 @@ class DeploymentRecorder:
         self._finish('shutdown')
         self._log.info(f'logger closed: {len(self.bags)} bag(s) in {self.output_dir}; '
                        f'received {self.received}, written {self.written}, '
-                       f'not recorded (outside a deployment) {self.unrecorded}')
+                       f'not recorded (outside a deployment) {self.unrecorded}, '
+                       f'lost before reception (sequence gaps) {self.lost}')
 
     # -- processing in publication order ---------------------------------------------------
 
@@ -261,8 +332,12 @@ class LoggerNode(Node):
         window = self.declare_parameter('reorder_window', 0.2, ParameterDescriptor(
             description='seconds a message waits so that all topics are written in publication '
                         'order; longer than any delivery delay', read_only=True)).value
+        gap_timeout = self.declare_parameter('gap_timeout', 5.0, ParameterDescriptor(
+            description='seconds to wait for a missing sequence number (a DDS resend) before '
+                        'counting it as lost; longer than the publishers\' heartbeat period',
+            read_only=True)).value
         self.recorder = DeploymentRecorder(output_dir, self.get_logger(), compress,
-                                           round(window * 1e9))
+                                           round(window * 1e9), round(gap_timeout * 1e9))
         self.topics: dict[str, str] = {}
         self._recorded_subscriptions: list[tuple[str, Subscription]] = []
         # The episode subscription comes first, so that the executor takes an event before the
@@ -285,7 +360,8 @@ class LoggerNode(Node):
 
     def _push(self, topic: str, data: bytes, info: dict) -> None:
         self.recorder.push(topic, data, self.get_clock().now().nanoseconds,
-                           info['source_timestamp'], info['received_timestamp'])
+                           info['source_timestamp'], info['received_timestamp'],
+                           info.get('publication_sequence_number') or None)
 
     def _matched(self, name: str) -> Callable[[QoSSubscriptionMatchedInfo], None]:
         def on_matched(info: QoSSubscriptionMatchedInfo) -> None:

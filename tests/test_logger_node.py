@@ -98,6 +98,40 @@ def test_recorder_orders_by_publication_and_rotates_bags(tmp_path: Path) -> None
     assert rec.written[REWARD_TOPIC] == 2 and rec.unrecorded[REWARD_TOPIC] == 2
 
 
+def test_recorder_holds_back_what_a_resent_message_must_precede(tmp_path: Path) -> None:
+    """A lost datagram is resent seconds later, far past the window: the sequence numbers keep
+    the bag in publication order meanwhile, and a number that never comes is counted lost."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    task = {'name': 'goal1d', 'horizon': 1}
+    rec.push(EPISODE_TOPIC, _event(DEPLOYMENT_START, 3, task=task, joint_names=['x']),
+             1, source_ns=10, arrival_ns=0, sequence=1)
+    rec.push(EPISODE_TOPIC, _event(EPISODE_START, 3, 0), 2, source_ns=11, arrival_ns=0,
+             sequence=2)
+    rec.push(REWARD_TOPIC, _reward(1.0), 3, source_ns=12, arrival_ns=0, sequence=1)
+    # reward 2 (source 13) is lost on the wire; reward 3 and the episode's end come through.
+    rec.push(REWARD_TOPIC, _reward(3.0), 5, source_ns=14, arrival_ns=0, sequence=3)
+    rec.push(EPISODE_TOPIC, _event(EPISODE_END, 3, 0, steps=3), 6, source_ns=15, arrival_ns=0,
+             sequence=3)
+    assert rec.release(now_ns=1000 * MS) == 3  # up to reward 1: the hole follows it
+    rec.push(REWARD_TOPIC, _reward(2.0), 7, source_ns=13, arrival_ns=1500 * MS, sequence=2)
+    assert rec.release(now_ns=1550 * MS) == 0  # the resent reward waits out its window
+    assert rec.release(now_ns=1600 * MS) == 3
+    # A hole that never fills: released after gap_timeout, and counted.
+    rec.push(REWARD_TOPIC, _reward(5.0), 8, source_ns=17, arrival_ns=2000 * MS, sequence=5)
+    rec.push(EPISODE_TOPIC, _event(DEPLOYMENT_END, 3, episodes=1), 9, source_ns=18,
+             arrival_ns=2000 * MS, sequence=4)
+    assert rec.release(now_ns=3000 * MS) == 0
+    assert rec.release(now_ns=4001 * MS) == 2 and rec.lost[REWARD_TOPIC] == 1
+    assert not rec.active  # closed at its deployment_end
+    messages = _read(bag_path(tmp_path, 3))
+    assert [m.data for topic, _, m in messages if topic == REWARD_TOPIC] == [1.0, 2.0, 3.0, 5.0]
+    assert [json.loads(m.data)['event'] for topic, _, m in messages
+            if topic == EPISODE_TOPIC][-2:] == [EPISODE_END, DEPLOYMENT_END]
+    times = [t for _, t, _ in messages]
+    assert times == sorted(times)
+
+
 def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path: Path) -> None:
     bag_path(tmp_path, 1).mkdir()
     rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False)
@@ -406,8 +440,6 @@ def _complete_chunk_contents(mcap_file: Path) -> tuple[int, dict[str, int], int]
 
 
 @needs_netns
-@pytest.mark.xfail(strict=False, reason='known bug, open in issue 3: under load, salvage of a '
-                   'bag cut by kill -9 can keep an episode whose commands/rewards were cut off')
 def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     """SIGKILL the logger after >= 2 chunks reached the disk: no metadata.yaml, and --salvage
     gives back exactly the complete episodes of the complete chunks, bit for bit."""
