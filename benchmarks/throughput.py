@@ -2,9 +2,12 @@
 
     .venv/bin/python benchmarks/throughput.py [--seconds 10]
 
-FLOPs per update are XLA's own count for the compiled update (cost_analysis), so GFLOP/s is
-comparable with the matmul peak measured here, on this machine, in the same process.
-Writes results/throughput.json and prints a table.
+TD3+BC's FLOPs per update are XLA's own count for the compiled update (cost_analysis). CPC's
+are counted analytically: its pair scoring runs in a lax.map, whose body XLA counts once, and
+the count is of the plain computation of the same loss (every (row, candidate) pair through
+the classifier f, concat input included), so that a cheaper way to score the pairs shows as a
+higher effective rate. Training counts as 3x the forward pass. GFLOP/s is comparable with the
+matmul peak measured in the same process. Writes results/throughput.json and prints a table.
 """
 from __future__ import annotations
 
@@ -73,6 +76,22 @@ def td3bc_rate(seconds: float, obs_dim: int = 6, act_dim: int = 2, size: int = 2
     return config, rate * config.updates_per_call, flops
 
 
+def dense_flops(sizes: list[int]) -> int:
+    """Forward FLOPs of one input through an MLP of layer widths `sizes` (input first)."""
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
+
+
+def cpc_flops_per_update(config: cpc.CPCConfig, feature_dim: int) -> float:
+    """3x the forward FLOPs of the plain CPC loss on one batch (see the module docstring)."""
+    b, d, g = config.batch, config.latent_dim, config.gru_size
+    candidates = b if config.n_negatives is None else config.n_negatives + 1
+    steps = b * (config.context + 1) * config.steps_per_episode
+    encoder = steps * dense_flops([feature_dim, config.hidden, config.hidden, d])
+    gru = b * config.context * 3 * (dense_flops([d, g]) + dense_flops([g, g]))
+    classifier = b * candidates * dense_flops([g + d, config.hidden, config.hidden, 1])
+    return 3.0 * (encoder + gru + classifier)
+
+
 def cpc_rate(seconds: float, batch: int = 1024, n: int = 800, m: int = 20, h: int = 50):
     """The paper's low-dimensional CPC: 2x128 MLPs, GRU 16, d = 4, batch 1024 (reference)."""
     config = default_config('goal2d', 'paper').cpc
@@ -82,8 +101,7 @@ def cpc_rate(seconds: float, batch: int = 1024, n: int = 800, m: int = 20, h: in
     mask = jnp.ones((n, m, h), bool)
     state = cpc.init(config, jax.random.key(1), 7)
     rate = timed(cpc.make_update(config), (state, features, mask), seconds)
-    flops = flops_per_update(cpc.make_update, config, 1, (state, features, mask))
-    return config, rate * config.updates_per_call, flops
+    return config, rate * config.updates_per_call, cpc_flops_per_update(config, 7)
 
 
 def main() -> None:

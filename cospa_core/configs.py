@@ -47,7 +47,7 @@ _TD3BC_PAPER = {
     'goal2d': dict(layer_norm=False, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000,
                    **_NO_SMOOTHING),
     'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
-                   **_NO_SMOOTHING),
+                   policy_freq=1, **_NO_SMOOTHING),  # the reference YAML's policy_freq
 }
 # The reference code's CPC step counts (notes §3).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000}
@@ -55,11 +55,14 @@ _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000}
 # CPU budgets: a larger learning rate and a subset of in-batch negatives (the paper's own
 # N^- negatives) cut CPC's cost ~10x; the 2D-Goal probe still reaches >= 0.99.
 _CPC_FAST = dict(lr=1e-3, batch=128, n_negatives=32, steps_per_episode=8)
+# Deployments: what the reference trained on (2D-Goal keeps every 10th of 10000); recording is
+# cheap, and on 1D-Goal 10000 made both COSPA and Blind more stable than 1000 (docs/results.md).
 _FAST = {
-    'goal1d': dict(td3bc_steps=10_000, cpc_steps=1_000, predictor_steps=1_000, n_deployments=1000),
+    'goal1d': dict(td3bc_steps=10_000, cpc_steps=1_000, predictor_steps=1_000,
+                   n_deployments=10_000),
     'goal2d': dict(td3bc_steps=10_000, cpc_steps=1_500, predictor_steps=1_000, n_deployments=1000),
     'wind2d': dict(td3bc_steps=10_000, cpc_steps=2_000, predictor_steps=1_000,
-                   n_deployments=1000),
+                   n_deployments=10_000),
 }
 
 

@@ -36,14 +36,16 @@ def actor_act_dim(actor_params) -> int:
 
 
 class QNetwork(nn.Module):
-    """Q(s, a) as an MLP on concat(s, a); Dense -> LayerNorm -> ReLU when layer_norm."""
+    """Q(s, a) as an MLP on concat(s, action_scale * a); Dense -> LayerNorm -> ReLU when
+    layer_norm. action_scale = the task's max_action feeds the action in the task's units."""
 
     hidden: tuple[int, ...]
     layer_norm: bool = False
+    action_scale: float = 1.0
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs, action], -1)
+        x = jnp.concatenate([obs, self.action_scale * action], -1)
         for width in self.hidden:
             x = nn.Dense(width, kernel_init=HIDDEN_INIT)(x)
             if self.layer_norm:
@@ -57,9 +59,10 @@ class DoubleCritic(nn.Module):
 
     hidden: tuple[int, ...]
     layer_norm: bool = False
+    action_scale: float = 1.0
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:
-        q1 = QNetwork(self.hidden, self.layer_norm, name='q1')(obs, action)
-        q2 = QNetwork(self.hidden, self.layer_norm, name='q2')(obs, action)
+        q1 = QNetwork(self.hidden, self.layer_norm, self.action_scale, name='q1')(obs, action)
+        q2 = QNetwork(self.hidden, self.layer_norm, self.action_scale, name='q2')(obs, action)
         return q1, q2

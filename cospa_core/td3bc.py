@@ -6,10 +6,15 @@ device. Each scan body runs policy_freq critic updates, then one actor update an
 target update, unrolled statically: under vmap a lax.cond would become a select and run both
 branches.
 
-Differences from the reference code (reference-notes.md section 5), on purpose: target policy
-smoothing is on (0.2 / 0.5, as in the original TD3+BC; the reference's 0 / 0 is available via the
-config), and the targets move with the actor, every policy_freq critic steps, not after every
-critic step. Bootstrapping stops only where `terminal` is True, never at a time limit.
+The critic takes the action in the task's units, as the reference code's does: for a bound of
+0.1 that enters its first layer 10x below the standardised state, a prior that Q varies
+smoothly in a. With the action in [-1, 1] instead, the 1D-Goal Blind and Oracle both fell far
+below the behaviour policy, maximising the critic's extrapolation (docs/results.md).
+
+Target policy smoothing defaults to the original TD3+BC's 0.2 / 0.5; the per-task configs
+(configs.py) use the reference's 0 / 0, which measured better here. Unlike the reference code
+(reference-notes.md section 5), the targets move with the actor, every policy_freq critic
+steps, and bootstrapping stops only where `terminal` is True, never at a time limit.
 """
 from __future__ import annotations
 
@@ -41,8 +46,8 @@ class TD3BCConfig:
     policy_freq: int = 2
     policy_noise: float = 0.2   # target smoothing, normalised action units
     noise_clip: float = 0.5
-    max_action: float = 1.0     # the task's action bound: the BC penalty is measured in the
-    #                             task's units, which is what the paper's alpha assumes
+    max_action: float = 1.0     # the task's action bound: the critic's action input and the BC
+    #                             penalty are in the task's units, as the paper's alpha assumes
     train_steps: int = 100_000  # critic updates
     updates_per_call: int = 500
 
@@ -77,7 +82,8 @@ class TD3BCState(NamedTuple):
 
 
 def _networks(config: TD3BCConfig, act_dim: int) -> tuple[Actor, DoubleCritic]:
-    return Actor(config.hidden, act_dim), DoubleCritic(config.hidden, config.layer_norm)
+    return Actor(config.hidden, act_dim), DoubleCritic(config.hidden, config.layer_norm,
+                                                       config.max_action)
 
 
 def _optimizers(config: TD3BCConfig) -> tuple[optax.GradientTransformation, ...]:

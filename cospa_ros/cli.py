@@ -198,7 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
                                           'memory (no bags) and train every method on them.')
     run.add_argument('--task', default='goal2d',
                      help='goal1d, goal2d, wind2d or a task YAML. Default: %(default)s')
-    run.add_argument('--deployments', type=int, help='deployments to record')
+    run.add_argument('--deployments', type=int,
+                     help='deployments to record. Default: the budget\'s (fast: 10000 for '
+                          'goal1d and wind2d, 1000 for goal2d, as the paper trained on)')
     run.add_argument('--random-phase', action='store_true',
                      help='start each deployment at a random phase of the schedule')
     _add_training_options(run)
