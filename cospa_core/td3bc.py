@@ -48,6 +48,7 @@ class TD3BCConfig:
     noise_clip: float = 0.5
     max_action: float = 1.0     # the task's action bound: the critic's action input and the BC
     #                             penalty are in the task's units, as the paper's alpha assumes
+    critic_action_scale: float | None = None  # None: max_action; 1.0: the ablation in [-1, 1]
     train_steps: int = 100_000  # critic updates
     updates_per_call: int = 500
 
@@ -82,8 +83,8 @@ class TD3BCState(NamedTuple):
 
 
 def _networks(config: TD3BCConfig, act_dim: int) -> tuple[Actor, DoubleCritic]:
-    return Actor(config.hidden, act_dim), DoubleCritic(config.hidden, config.layer_norm,
-                                                       config.max_action)
+    scale = config.max_action if config.critic_action_scale is None else config.critic_action_scale
+    return Actor(config.hidden, act_dim), DoubleCritic(config.hidden, config.layer_norm, scale)
 
 
 def _optimizers(config: TD3BCConfig) -> tuple[optax.GradientTransformation, ...]:

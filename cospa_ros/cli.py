@@ -173,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
                                description='Train COSPA, Blind and Oracle on the shipped '
                                            'archive (bags/goal2d) and print the results table. '
                                            f'Defaults: {DEMO_SEEDS} seeds, {DEMO_TD3BC_STEPS} '
-                                           'TD3+BC updates; about 5-10 minutes on a 2-core CPU.')
+                                           'TD3+BC updates; about 5 minutes on a 2-core CPU.')
     demo.add_argument('--bags', type=Path, default=DEFAULT_ARCHIVE,
                       help='archive to train on. Default: the shipped bags/goal2d')
     demo.add_argument('--task', help=argparse.SUPPRESS)

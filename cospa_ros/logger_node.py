@@ -331,7 +331,8 @@ class LoggerNode(Node):
             description='zstd chunk compression of the bags', read_only=True)).value
         window = self.declare_parameter('reorder_window', 0.2, ParameterDescriptor(
             description='seconds a message waits so that all topics are written in publication '
-                        'order; longer than any delivery delay', read_only=True)).value
+                        'order; longer than the delivery jitter (resends: gap_timeout)',
+            read_only=True)).value
         gap_timeout = self.declare_parameter('gap_timeout', 5.0, ParameterDescriptor(
             description='seconds to wait for a missing sequence number (a DDS resend) before '
                         'counting it as lost; longer than the publishers\' heartbeat period',
