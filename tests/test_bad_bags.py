@@ -6,7 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import (
+from helpers import (
     make_archive,
     masked_equal,
     rewrite_bag,

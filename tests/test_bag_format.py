@@ -8,7 +8,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from conftest import make_archive, make_deployments, masked_equal, read_bag, rewrite_bag, small_task
+from helpers import make_archive, make_deployments, masked_equal, read_bag, rewrite_bag, small_task
 
 from cospa_core.deployments import Deployments
 from cospa_core.tasks import TASKS, task_from_dict

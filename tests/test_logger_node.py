@@ -12,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from conftest import REPO, bag_metadata, needs_netns, run_bags_cli, run_in_netns
+from helpers import REPO, bag_metadata, needs_netns, run_bags_cli, run_in_netns
 from rosbags.highlevel import AnyReader
 
 from cospa_ros.bag_writer import TYPESTORE
