@@ -5,19 +5,24 @@ episodes of H steps, with z following the task's schedule from phase 0 in every 
 The policy never sees z, so it learns the best z-averaged behaviour (the paper's Blind level);
 its noisy rollouts are the offline dataset.
 
-Two jitted functions: `start` runs the warmup (a lax.scan of uniform random actions, no
-updates); `iteration` collects steps_per_iteration steps per env and runs the updates that keep
-the update-to-data ratio at 1 / update_every. It is called in a Python loop with a progress bar
-and its state donated, so the preallocated replay buffer is updated in place. (One lax.scan over
-all iterations runs as fast but compiles more slowly and shows no progress.)
+A pure `init` / `make_update` pair, like td3bc.py and cpc.py, over a NamedTuple state that
+holds the envs and a replay buffer preallocated for the whole run. `init` builds the networks
+and envs and runs the warmup (a lax.scan of uniform random actions, no updates); each `update`
+collects steps_per_iteration steps per env and runs the updates that keep the update-to-data
+ratio at 1 / update_every. `train_behaviour` compiles `update` once and calls it in a Python
+loop with a progress bar and its state donated, so the buffer is updated in place. (One
+lax.scan over all iterations runs as fast but compiles more slowly and shows no progress.) The
+behaviour policy is trained once per dataset, so nothing here is vmapped over seeds.
 
-Fixes to the reference code (reference-notes.md section 2): the rng is split every iteration,
-exploration noise is added once, warmup is counted in env transitions like total_env_steps, and
-the time limit is a truncation (the target bootstraps through it; point masses never terminate).
-Noise is in normalised action units [-1, 1]; the task sees max_action times the actor's output.
+Fixes to the reference code (docs/architecture.md, "Deviations from the reference code"): the
+rng is split every iteration, exploration noise is added once, warmup is counted in env
+transitions like total_env_steps, and the time limit is a truncation (the target bootstraps
+through it; point masses never terminate). Noise is in normalised action units [-1, 1]; the
+task sees max_action times the actor's output.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -60,6 +65,20 @@ class TD3Config:
     @property
     def updates_per_iteration(self) -> int:
         return self.transitions_per_iteration // self.update_every
+
+    @property
+    def warmup_iterations(self) -> int:
+        """Iterations of random actions that cover warmup_env_steps (rounded up)."""
+        return -(-self.warmup_env_steps // self.transitions_per_iteration)
+
+    @property
+    def total_iterations(self) -> int:
+        return self.total_env_steps // self.transitions_per_iteration
+
+    @property
+    def train_iterations(self) -> int:
+        """Calls of `update` after the warmup."""
+        return self.total_iterations - self.warmup_iterations
 
     def __post_init__(self) -> None:
         if self.updates_per_iteration % self.policy_freq:
@@ -145,37 +164,65 @@ def _explore(key: jax.Array, action: jax.Array, std: float, clip: float) -> jax.
     return jnp.clip(action + noise, -1.0, 1.0)
 
 
-def _make_train(task: PointMassTask, config: TD3Config):
-    actor = Actor(config.hidden, task.act_dim)
-    critic = DoubleCritic(config.hidden)
+def _networks(task: PointMassTask, config: TD3Config) -> tuple[Actor, DoubleCritic]:
+    return Actor(config.hidden, task.act_dim), DoubleCritic(config.hidden)
+
+
+def _collect(task: PointMassTask, config: TD3Config, state: TrainState,
+             random_actions: bool) -> TrainState:
+    """steps_per_iteration steps of every env, written into the buffer after what it holds."""
+    actor, _ = _networks(task, config)
+
+    def step(env: EnvState, key: jax.Array) -> tuple[EnvState, Transition]:
+        act_key, step_key = jax.random.split(key)
+        if random_actions:
+            action = jax.random.uniform(act_key, (config.n_envs, task.act_dim),
+                                        minval=-1.0, maxval=1.0)
+        else:
+            action = _explore(act_key, actor.apply(state.learner.actor, env.obs),
+                              config.expl_noise, config.expl_noise_clip)
+        return _env_step(task, env, action, step_key)
+
+    rng, key = jax.random.split(state.rng)
+    env, batch = jax.lax.scan(step, state.env, jax.random.split(key, config.steps_per_iteration))
+    batch = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch)
+    buffer = jax.tree.map(
+        lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, state.size, 0),
+        state.buffer, batch)
+    return state._replace(env=env, buffer=buffer,
+                          size=state.size + config.transitions_per_iteration, rng=rng)
+
+
+def init(task: PointMassTask, config: TD3Config, key: jax.Array) -> TrainState:
+    """Fresh networks and envs, a buffer sized for the whole run, then the warmup's
+    uniform random transitions (a lax.scan, no updates)."""
+    actor, critic = _networks(task, config)
     tx = optax.adam(config.lr)
-    n_warmup = -(-config.warmup_env_steps // config.transitions_per_iteration)
-    n_iterations = config.total_env_steps // config.transitions_per_iteration - n_warmup
-    capacity = (n_warmup + n_iterations) * config.transitions_per_iteration  # never overwritten
+    actor_key, critic_key, env_key, rng = jax.random.split(key, 4)
+    obs = jnp.zeros((1, task.obs_dim))
+    action = jnp.zeros((1, task.act_dim))
+    actor_params = actor.init(actor_key, obs)
+    critic_params = critic.init(critic_key, obs, action)
+    learner = Learner(actor_params, critic_params, actor_params, critic_params,
+                      tx.init(actor_params), tx.init(critic_params))
+    capacity = config.total_iterations * config.transitions_per_iteration  # never overwritten
+    buffer = Transition(jnp.zeros((capacity, task.obs_dim)), jnp.zeros((capacity, task.act_dim)),
+                        jnp.zeros(capacity), jnp.zeros((capacity, task.obs_dim)),
+                        jnp.zeros(capacity, bool))
+    state = TrainState(learner, _env_reset(task, config.n_envs, env_key), buffer,
+                       jnp.zeros((), jnp.int32), rng)
+    state, _ = jax.lax.scan(lambda s, _: (_collect(task, config, s, random_actions=True), None),
+                            state, length=config.warmup_iterations)
+    return state
 
-    def collect(state: TrainState, random_actions: bool) -> TrainState:
-        """steps_per_iteration steps of every env, written into the buffer."""
 
-        def step(carry, key):
-            env = carry
-            act_key, step_key = jax.random.split(key)
-            if random_actions:
-                action = jax.random.uniform(act_key, (config.n_envs, task.act_dim),
-                                            minval=-1.0, maxval=1.0)
-            else:
-                action = _explore(act_key, actor.apply(state.learner.actor, env.obs),
-                                  config.expl_noise, config.expl_noise_clip)
-            return _env_step(task, env, action, step_key)
-
-        rng, key = jax.random.split(state.rng)
-        env, batch = jax.lax.scan(step, state.env,
-                                  jax.random.split(key, config.steps_per_iteration))
-        batch = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), batch)
-        buffer = jax.tree.map(
-            lambda buf, x: jax.lax.dynamic_update_slice_in_dim(buf, x, state.size, 0),
-            state.buffer, batch)
-        return state._replace(env=env, buffer=buffer,
-                              size=state.size + config.transitions_per_iteration, rng=rng)
+def make_update(task: PointMassTask,
+                config: TD3Config) -> Callable[[TrainState], tuple[TrainState, dict]]:
+    """update(state) -> (state, metrics): one iteration, i.e. steps_per_iteration noisy steps
+    of every env, then updates_per_iteration critic updates (a lax.scan; policy_freq critic
+    steps per actor step), batches sampled on the device."""
+    actor, critic = _networks(task, config)
+    tx = optax.adam(config.lr)
 
     def critic_step(learner: Learner, batch: Transition, key: jax.Array):
         next_action = _explore(key, actor.apply(learner.actor_target, batch.next_obs),
@@ -207,9 +254,7 @@ def _make_train(task: PointMassTask, config: TD3Config):
                                                    config.tau),
         ), loss
 
-    def update(state: TrainState) -> tuple[TrainState, dict]:
-        """updates_per_iteration critic updates; policy_freq critic steps per actor step."""
-
+    def train_networks(state: TrainState) -> tuple[TrainState, dict]:
         def sample(key: jax.Array) -> Transition:
             index = jax.random.randint(key, (config.batch_size,), 0, state.size)
             return jax.tree.map(lambda x: x[index], state.buffer)
@@ -232,32 +277,14 @@ def _make_train(task: PointMassTask, config: TD3Config):
                    'q': q.mean()}
         return state._replace(learner=learner, rng=rng), metrics
 
-    def iteration(state: TrainState) -> tuple[TrainState, dict]:
-        state = collect(state, random_actions=False)
-        state, metrics = update(state)
+    def update(state: TrainState) -> tuple[TrainState, dict]:
+        state = _collect(task, config, state, random_actions=False)
+        state, metrics = train_networks(state)
         metrics['episode_return'] = jnp.nanmean(state.env.last_return)
         metrics['env_steps'] = state.size
         return state, metrics
 
-    def start(key: jax.Array) -> TrainState:
-        """Fresh networks and envs, an empty buffer, then the warmup's random transitions."""
-        actor_key, critic_key, env_key, rng = jax.random.split(key, 4)
-        obs = jnp.zeros((1, task.obs_dim))
-        action = jnp.zeros((1, task.act_dim))
-        actor_params = actor.init(actor_key, obs)
-        critic_params = critic.init(critic_key, obs, action)
-        learner = Learner(actor_params, critic_params, actor_params, critic_params,
-                          tx.init(actor_params), tx.init(critic_params))
-        buffer = Transition(jnp.zeros((capacity, task.obs_dim)),
-                            jnp.zeros((capacity, task.act_dim)), jnp.zeros(capacity),
-                            jnp.zeros((capacity, task.obs_dim)), jnp.zeros(capacity, bool))
-        state = TrainState(learner, _env_reset(task, config.n_envs, env_key), buffer,
-                           jnp.zeros((), jnp.int32), rng)
-        state, _ = jax.lax.scan(lambda s, _: (collect(s, random_actions=True), None), state,
-                                length=n_warmup)
-        return state
-
-    return start, iteration, n_iterations
+    return update
 
 
 def train_behaviour(task: PointMassTask, config: TD3Config, key: jax.Array,
@@ -268,12 +295,12 @@ def train_behaviour(task: PointMassTask, config: TD3Config, key: jax.Array,
     steps of the latest finished episode's return at that step, with exploration noise: a
     moving window of one deployment, as z depends on the step), critic_loss, actor_loss, q.
     """
-    start, iteration, n_iterations = _make_train(task, config)
-    iteration = jax.jit(iteration, donate_argnums=0)
-    state = jax.jit(start)(key)
+    update = jax.jit(make_update(task, config), donate_argnums=0)
+    state = jax.jit(init, static_argnums=(0, 1))(task, config, key)
     history = []
-    for _ in tqdm(range(n_iterations), desc=f'TD3 {task.name}', disable=not progress):
-        state, metrics = iteration(state)
+    for _ in tqdm(range(config.train_iterations), desc=f'TD3 {task.name}',
+                  disable=not progress):
+        state, metrics = update(state)
         history.append(metrics)
     history = jax.device_get(history)
     metrics = {name: np.array([m[name] for m in history]) for name in history[0]}

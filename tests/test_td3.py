@@ -30,6 +30,34 @@ def test_td3_beats_random_policy_on_goal1d():
     assert learned > random + 6.0, (learned, random)    # about -53 against -66 (Blind: -51)
 
 
+def test_init_and_update_are_pure_and_append_to_the_buffer():
+    config = td3.TD3Config(n_envs=4, total_env_steps=256, warmup_env_steps=64, hidden=(16, 16))
+    update = jax.jit(td3.make_update(TASK, config))
+
+    def run(seed: int) -> td3.TrainState:
+        state = td3.init(TASK, config, jax.random.key(seed))
+        assert int(state.size) == config.warmup_iterations * config.transitions_per_iteration
+        for _ in range(2):
+            state, metrics = update(state)
+        assert int(metrics['env_steps']) == int(state.size)
+        return state
+
+    state = run(0)
+    same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b, equal_nan=True)), state,
+                        run(0))
+    assert all(jax.tree.leaves(same))                     # a seed fixes the whole run
+    assert not jnp.array_equal(state.learner.actor['params']['Dense_0']['kernel'],
+                               run(1).learner.actor['params']['Dense_0']['kernel'])
+    size = int(state.size)
+    assert size == 4 * config.transitions_per_iteration < TASK.horizon * config.n_envs
+    # Row t * n_envs + e is env e's step t: within an episode each s' is the next row's s,
+    # across the warmup/update boundary too. Rows past `size` are untouched.
+    steps = jax.tree.map(lambda x: x[:size].reshape(-1, config.n_envs, *x.shape[1:]),
+                         state.buffer)
+    assert np.array_equal(steps.next_obs[:-1], steps.obs[1:])
+    assert not np.any(np.asarray(state.buffer.obs[size:]))
+
+
 def test_act_fn_respects_action_bounds():
     key = jax.random.key(3)
     params = Actor(CONFIG.hidden, 2).init(key, jnp.zeros((1, 2)))
