@@ -34,7 +34,7 @@ def worker(args: argparse.Namespace) -> None:
     from cospa_core.pipeline import fit_and_evaluate
     from cospa_core.tasks import get_task
     task = get_task(args.task)
-    config = default_config(task.name, 'fast', seeds=args.seeds)
+    config = default_config(task, 'fast', seeds=args.seeds)
     with np.load(args.data) as data:
         deployments = Deployments(*(data[name] for name in Deployments._fields))
     start = time.perf_counter()
@@ -55,7 +55,7 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path) -> dict:
     from cospa_core.pipeline import generate_deployments
     from cospa_core.tasks import get_task
     task = get_task(task_name)
-    config = default_config(task_name, 'fast', seeds=seeds)
+    config = default_config(task, 'fast', seeds=seeds)
     start = time.perf_counter()
     deployments, _, _ = generate_deployments(task, config, jax.random.key(seed + 1000),
                                              progress=False)

@@ -39,7 +39,7 @@ def main() -> None:
     overrides = {'seeds': args.seeds}
     if args.deployments:
         overrides['n_deployments'] = args.deployments
-    base = default_config(task.name, args.budget, **overrides)
+    base = default_config(task, args.budget, **overrides)
     deployments, _, _ = generate_deployments(task, base, jax.random.key(1000), progress=False)
     behaviour = float((deployments.reward * deployments.mask).sum(-1).mean())
     print(f'{task.name}: {base.n_deployments} deployments, behaviour return {behaviour:.1f}')

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from cospa_core.cpc import CPCConfig
 from cospa_core.predictor import PredictorConfig
-from cospa_core.tasks import TASKS
+from cospa_core.tasks import PointMassTask, get_task
 from cospa_core.td3 import TD3Config
 from cospa_core.td3bc import TD3BCConfig
 
@@ -37,6 +37,7 @@ class PipelineConfig:
         return dataclasses.asdict(self)
 
 
+# Every table below is keyed by dynamics (each built-in task is named after its own).
 # The paper's TD3+BC table (appendix); the reference code's target smoothing (none: std 0,
 # clip 0), which measured better here than the original TD3+BC's 0.2 / 0.5 (docs/results.md);
 # the original TD3+BC values for the rest.
@@ -49,7 +50,7 @@ _TD3BC_PAPER = {
     'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
                    policy_freq=1, **_NO_SMOOTHING),  # the reference YAML's policy_freq
 }
-# The reference code's CPC step counts (notes §3).
+# The reference code's CPC step counts (its YAML's vae.train_steps).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000}
 
 # CPU budgets: a larger learning rate and a subset of in-batch negatives (the paper's own
@@ -66,15 +67,21 @@ _FAST = {
 }
 
 
-def default_config(task_name: str, budget: str = 'fast', **overrides: object) -> PipelineConfig:
-    """The configuration for a built-in task (custom tasks use their `dynamics`' defaults)."""
+def default_config(task: PointMassTask | str, budget: str = 'fast',
+                   **overrides: object) -> PipelineConfig:
+    """The configuration for a task, or a task name or YAML path (see tasks.get_task).
+
+    Settings follow the task's dynamics, so a custom task gets the defaults of the built-in task
+    with the same dynamics; TD3+BC's action bound is the task's own.
+    """
     if budget not in BUDGETS:
         raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
-    base = task_name if task_name in _TD3BC_PAPER else 'goal2d'
-    td3bc = dict(_TD3BC_PAPER[base], max_action=TASKS[base].max_action)
-    cpc_steps, predictor_steps, n_deployments = _CPC_PAPER_STEPS[base], 5_000, 10_000
+    if isinstance(task, str):
+        task = get_task(task)
+    td3bc = dict(_TD3BC_PAPER[task.dynamics], max_action=task.max_action)
+    cpc_steps, predictor_steps, n_deployments = _CPC_PAPER_STEPS[task.dynamics], 5_000, 10_000
     if budget == 'fast':
-        fast = _FAST[base]
+        fast = _FAST[task.dynamics]
         td3bc['train_steps'] = fast['td3bc_steps']
         cpc_steps, predictor_steps = fast['cpc_steps'], fast['predictor_steps']
         n_deployments = fast['n_deployments']

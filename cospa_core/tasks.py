@@ -91,7 +91,7 @@ TASKS: dict[str, PointMassTask] = {
 
 
 def get_task(name_or_path: str) -> PointMassTask:
-    """A built-in task by name, or a task defined in a YAML file (see configs/custom_task.yaml)."""
+    """A built-in task by name, or a task defined in a YAML file (see config/custom_task.yaml)."""
     if name_or_path in TASKS:
         return TASKS[name_or_path]
     path = Path(name_or_path)

@@ -1,0 +1,16 @@
+# A custom task: 2D-Wind's dynamics under a wind that turns through three directions only.
+#
+#   cospa run --task config/custom_task.yaml
+#   cospa bags generate --task config/custom_task.yaml --out my_bags
+#   ros2 run cospa_ros point_mass_sim --ros-args -p task:=<path of this file>
+#
+# `base` names a built-in task (goal1d, goal2d, wind2d) whose fields the rest override; without
+# it, `dynamics` picks the base. Training defaults (configs.default_config) follow `dynamics`.
+base: wind2d
+name: wind_three_way
+episodes_per_deployment: 12  # M
+horizon: 50                  # H, steps per episode
+max_action: 0.1              # commands are clipped to [-max_action, max_action] per joint
+schedule:                    # z, the wind's direction in radians, per episode
+  shape: cycle               # sawtooth | triangle | flipflop | cycle (see cospa_core/schedules.py)
+  values: [0.0, 2.094, 4.189]

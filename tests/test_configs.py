@@ -1,0 +1,45 @@
+"""Per-task defaults follow the dynamics, and the shipped custom-task example loads."""
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from cospa_core.configs import BUDGETS, default_config
+from cospa_core.tasks import TASKS, get_task, task_from_dict
+
+CUSTOM_TASK = Path(__file__).resolve().parents[1] / 'config' / 'custom_task.yaml'
+
+
+def test_shipped_custom_task_yaml_is_a_wind2d_variant():
+    task = get_task(str(CUSTOM_TASK))
+    assert task.name not in TASKS and task.dynamics == 'wind2d'
+    assert task != dataclasses.replace(TASKS['wind2d'], name=task.name)  # it changes something
+
+
+@pytest.mark.parametrize('budget', BUDGETS)
+def test_custom_wind2d_task_gets_wind2d_settings(budget):
+    task = task_from_dict({'base': 'wind2d', 'name': 'breeze', 'episodes_per_deployment': 12})
+    config = default_config(task, budget)
+    assert config == default_config('wind2d', budget)
+    assert config.td3bc != default_config('goal2d', budget).td3bc  # what keying on the name gave
+    assert default_config(str(CUSTOM_TASK), budget) == config       # a YAML path works too
+
+
+def test_td3bc_action_bound_is_the_tasks_own():
+    task = dataclasses.replace(TASKS['goal1d'], name='strong', max_action=0.3)
+    assert default_config(task).td3bc.max_action == 0.3
+    assert default_config('goal1d').td3bc.max_action == TASKS['goal1d'].max_action
+
+
+@pytest.mark.parametrize('name', sorted(TASKS))
+def test_builtin_name_equals_its_task_and_has_no_target_smoothing(name):
+    config = default_config(name)
+    assert config == default_config(TASKS[name])
+    assert config.td3bc.policy_noise == config.td3bc.noise_clip == 0.0  # docs/architecture.md
+
+
+def test_unknown_task_name_and_budget_are_refused():
+    with pytest.raises(ValueError, match='unknown task'):
+        default_config('no_such_task')
+    with pytest.raises(ValueError, match='budget'):
+        default_config('goal2d', 'huge')
