@@ -12,9 +12,11 @@ smoothly in a. With the action in [-1, 1] instead, the 1D-Goal Blind and Oracle 
 below the behaviour policy, maximising the critic's extrapolation (docs/results.md).
 
 Target policy smoothing defaults to the original TD3+BC's 0.2 / 0.5; the per-task configs
-(configs.py) use the reference's 0 / 0, which measured better here. Unlike the reference code
-(reference-notes.md section 5), the targets move with the actor, every policy_freq critic
-steps, and bootstrapping stops only where `terminal` is True, never at a time limit.
+(configs.py) use the reference code's 0 / 0, which measured better here. Unlike the reference
+code, which moves its Polyak targets after every critic step and treats the time limit as
+terminal, the targets move with the actor, every policy_freq critic steps, and bootstrapping
+stops only where `terminal` is True, never at a time limit (docs/architecture.md, "Deviations
+from the reference code").
 """
 from __future__ import annotations
 
