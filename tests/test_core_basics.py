@@ -1,12 +1,16 @@
-"""Tasks and schedules against the paper's appendix; statistics; checkpoints."""
+"""Tasks and schedules against the paper's appendix; statistics; checkpoints; imports."""
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import cospa_core
 from cospa_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from cospa_core.schedules import Schedule, sample_hidden_parameters
 from cospa_core.stats import ci95, iqm, summarize
@@ -125,3 +129,15 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match='not a cospa checkpoint'):
         load_checkpoint(tmp_path)
+
+
+def test_cospa_core_imports_neither_rclpy_nor_mujoco():
+    """docs/architecture.md's imports column: never rclpy; MuJoCo pinned, not imported yet."""
+    modules = sorted(f'cospa_core.{p.stem}' for p in Path(cospa_core.__file__).parent.glob('*.py'))
+    code = ('import importlib, sys\n'
+            f'for name in {modules!r}: importlib.import_module(name)\n'
+            'print(sorted({m.split(".")[0] for m in sys.modules} & {"rclpy", "mujoco"}))')
+    result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ['[]'], 'update the imports column of docs/architecture.md'
