@@ -84,18 +84,24 @@ class Episode:
     slices: dict[str, slice]     # STEP_TOPICS -> the episode's messages in bag order
 
 
-def check_finite(bag: Path, topic: str, times: np.ndarray, values: np.ndarray,
-                 what: str) -> list[BagProblem]:
-    """NaN or infinite values in `values` [n, ...] (message i was received at times[i])."""
+def check_finite(bag: Path, topic: str, times: np.ndarray, values: np.ndarray, what: str,
+                 recorded: np.ndarray | None = None) -> list[BagProblem]:
+    """NaN or infinite `values` [n, ...] (message i was received at times[i]).
+
+    `values` are what training gets (float32); `recorded` [n, ...] are the values as the bag
+    holds them (float64), so that a finite value beyond float32's range is named as recorded.
+    """
     bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
     if not bad.any():
         return []
+    recorded = values if recorded is None else recorded
     first = int(np.argmax(bad))
     return [BagProblem(bag, topic, int(times[first]),
-                       f'{int(bad.sum())} message(s) with NaN or infinite {what}, the first '
-                       f'{values[first].tolist()}',
-                       'fix the source of the values (a sensor fault or a diverged simulator) '
-                       'or drop this deployment with --skip-bad')]
+                       f'{int(bad.sum())} message(s) with NaN, infinite or beyond-float32 '
+                       f'(|x| > {np.finfo(np.float32).max:.4g}) {what}, the first '
+                       f'{recorded[first].tolist()}',
+                       'fix the source of the values (a sensor fault or a diverged simulator), '
+                       'or leave the deployment out with `cospa train --skip-bad`')]
 
 
 def check_increasing(bag: Path, topic: str, times: np.ndarray,

@@ -4,29 +4,26 @@ The format is documented in docs/bag-format.md. Both directions work on whole to
 every message of a topic in one bag has the same CDR layout (same joint names, same lengths),
 so the values sit at fixed byte offsets and numpy reads or writes them for all messages in one
 go; any message that breaks the pattern sends the topic through per-message (de)serialization.
-CDR, not storage, is the bottleneck of bags in Python (docs/ros-notes.md, section 3).
+CDR, not storage, is the bottleneck of bags in Python (docs/bag-format.md, "Recording with
+logger_node"). The bytes themselves are read by cospa_ros.bag_storage, and decoded archives are
+cached by cospa_ros.bag_cache.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import struct
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
-from rosbags.rosbag2 import ReaderError
-from rosbags.rosbag2.storage_mcap import decompress
-from rosbags.serde import SerdeError
 from tqdm import tqdm
 
 from cospa_core.deployments import Deployments
 from cospa_core.tasks import PointMassTask, get_task, task_from_dict, task_to_dict
+from cospa_ros import bag_cache
 from cospa_ros.bag_checks import (
-    SALVAGE_HINT,
     BagError,
     BagProblem,
     Episode,
@@ -35,7 +32,8 @@ from cospa_ros.bag_checks import (
     format_time,
     segment_episodes,
 )
-from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.bag_storage import RECORD_HINT, RawBag, read_storage
+from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter, event_message
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     COMMANDS_TYPE,
@@ -55,6 +53,7 @@ from cospa_ros.contract import (
     META_TASK,
     REWARD_TOPIC,
     REWARD_TYPE,
+    STEP_TOPICS,
     TOPIC_TYPES,
     EpisodeEvent,
 )
@@ -66,9 +65,8 @@ from cospa_ros.observations import (
     observation_from_joint_states,
 )
 
-CACHE_VERSION = '1'
+CACHE_VERSION = '2'  # bump when a change of the reader changes what it accepts
 CDR_LE = b'\x00\x01\x00\x00'
-RECORD_HINT = 'record with the cospa logger or write_deployments (see docs/bag-format.md)'
 
 
 # -- CDR layouts: where the values of a message sit, learned from one message ------------------
@@ -97,10 +95,19 @@ class _Cursor:
     def uint32(self) -> int:
         self.align(4)
         self.pos += 4
+        if self.pos > len(self.raw):
+            raise ValueError('CDR ends inside a length')
         return int.from_bytes(self.raw[self.pos - 4:self.pos], 'little')
 
-    def string(self) -> str:
+    def count(self) -> int:
+        """A sequence length, which no message can exceed in bytes."""
         n = self.uint32()
+        if n > len(self.raw) - self.pos:
+            raise ValueError(f'a sequence of {n} elements in {len(self.raw)} bytes')
+        return n
+
+    def string(self) -> str:
+        n = self.count()
         self.pos += n
         return bytes(self.raw[self.pos - n:self.pos - 1]).decode()
 
@@ -109,11 +116,12 @@ class _Cursor:
         self.fields.append((name, fmt, self.align(size), size))
         self.pos += size
 
-    def float64s(self, name: str) -> None:
-        n = self.uint32()
+    def float64s(self, name: str) -> int:
+        n = self.count()
         if n:
             self.fields.append((name, ('<f8', (n,)), self.align(8), 8 * n))
             self.pos += 8 * n
+        return n
 
     def layout(self) -> _Layout:
         if self.pos != len(self.raw):
@@ -127,20 +135,20 @@ class _Cursor:
         return _Layout(self.pos, dtype, variable)
 
 
-def _joint_state_layout(raw: bytes) -> tuple[tuple[str, ...], _Layout]:
+def _joint_state_layout(raw: bytes) -> tuple[tuple[str, ...], tuple[int, ...], _Layout]:
+    """(names, lengths of position, velocity and effort, layout) of a JointState."""
     c = _Cursor(raw)
     c.scalar('sec', '<i4')
     c.scalar('nanosec', '<u4')
     c.string()  # frame_id
-    names = tuple(c.string() for _ in range(c.uint32()))
-    for name in ('position', 'velocity', 'effort'):
-        c.float64s(name)
-    return names, c.layout()
+    names = tuple(c.string() for _ in range(c.count()))
+    lengths = tuple(c.float64s(name) for name in ('position', 'velocity', 'effort'))
+    return names, lengths, c.layout()
 
 
 def _multiarray_layout(raw: bytes) -> _Layout:
     c = _Cursor(raw)
-    for _ in range(c.uint32()):  # layout.dim: label, size, stride
+    for _ in range(c.count()):  # layout.dim: label, size, stride
         c.string()
         c.uint32()
         c.uint32()
@@ -187,7 +195,7 @@ def _joint_state_template(names: Sequence[str]) -> tuple[bytes, _Layout]:
         types['std_msgs/msg/Header'](types['builtin_interfaces/msg/Time'](0, 0), ''),
         list(names), np.zeros(len(names)), np.zeros(0), np.zeros(0))
     raw = _serialize(msg, JOINT_STATE_TYPE)
-    return raw, _joint_state_layout(raw)[1]
+    return raw, _joint_state_layout(raw)[2]
 
 
 def _command_template(n: int) -> tuple[bytes, _Layout]:
@@ -195,10 +203,6 @@ def _command_template(n: int) -> tuple[bytes, _Layout]:
     msg = types[COMMANDS_TYPE](types['std_msgs/msg/MultiArrayLayout']([], 0), np.zeros(n))
     raw = _serialize(msg, COMMANDS_TYPE)
     return raw, _multiarray_layout(raw)
-
-
-def _event_message(event: EpisodeEvent) -> bytes:
-    return _serialize(TYPESTORE.types[EPISODE_TYPE](event.to_json()), EPISODE_TYPE)
 
 
 # -- writing --------------------------------------------------------------------------------
@@ -276,13 +280,13 @@ def _write_deployment(path: Path, deployment: int, d: Deployments, task: PointMa
         bag.set_metadata(META_JOINT_NAMES, json.dumps(list(task.joint_names)))
         bag.set_metadata(META_DEPLOYMENT_ID, str(deployment))
         bag.set_metadata(META_HIDDEN_RECORDED, 'true' if recorded else 'false')
-        bag.write(EPISODE_TOPIC, start_ns, _event_message(EpisodeEvent(
+        bag.write(EPISODE_TOPIC, start_ns, event_message(EpisodeEvent(
             DEPLOYMENT_START, deployment,
             fields=(('joint_names', list(task.joint_names)), ('task', task_to_dict(task))))))
         state, action = 0, 0
         for j, (t0, s) in enumerate(zip(episode_start.tolist(), steps.tolist(), strict=True)):
             z = () if np.isnan(hidden[j]) else (('hidden', float(hidden[j])),)
-            bag.write(EPISODE_TOPIC, t0, _event_message(EpisodeEvent(EPISODE_START, deployment,
+            bag.write(EPISODE_TOPIC, t0, event_message(EpisodeEvent(EPISODE_START, deployment,
                                                                      j, z)))
             for k in range(s + 1):
                 t = t0 + k * dt_ns
@@ -292,25 +296,14 @@ def _write_deployment(path: Path, deployment: int, d: Deployments, task: PointMa
                 if k < s:
                     bag.write(COMMANDS_TOPIC, t, command_msgs[action + k])
             state, action = state + s + 1, action + s
-            bag.write(EPISODE_TOPIC, t0 + s * dt_ns, _event_message(EpisodeEvent(
+            bag.write(EPISODE_TOPIC, t0 + s * dt_ns, event_message(EpisodeEvent(
                 EPISODE_END, deployment, j, (('steps', s),))))
         end_ns = int(episode_start[-1] + (steps[-1] + 1) * dt_ns) if len(steps) else start_ns + 1
-        bag.write(EPISODE_TOPIC, end_ns, _event_message(EpisodeEvent(
+        bag.write(EPISODE_TOPIC, end_ns, event_message(EpisodeEvent(
             DEPLOYMENT_END, deployment, fields=(('episodes', len(steps)),))))
 
 
 # -- reading one bag -------------------------------------------------------------------------
-
-@dataclass
-class _RawBag:
-    """The undecoded messages of one bag, by topic, in receive-time order."""
-
-    types: dict[str, str]
-    times: dict[str, np.ndarray]
-    raws: dict[str, list[bytes]]
-    metadata: dict[str, str] | None  # custom_data; None when metadata.yaml is missing
-    salvaged: bool = False
-
 
 @dataclass
 class _LoadedBag:
@@ -325,153 +318,14 @@ class _LoadedBag:
     types: dict[str, str] = field(default_factory=dict)
     span_ns: tuple[int, int] | None = None
     salvaged: bool = False
+    digest: bytes = b''  # sha256 of the step topics' messages: one recording, one digest
+
+    def refuse(self, problem: BagProblem) -> None:
+        self.problems.append(problem)
+        self.arrays = None
 
 
-def _group(triples: list[tuple[str, list[int], list[bytes]]]) -> tuple[dict, dict]:
-    """Merge the messages of each topic across files, sorted by receive time."""
-    times: dict[str, list[int]] = {}
-    raws: dict[str, list[bytes]] = {}
-    for topic, ts, rs in triples:
-        times.setdefault(topic, []).extend(ts)
-        raws.setdefault(topic, []).extend(rs)
-    out_times = {}
-    for topic, ts in times.items():
-        t = np.asarray(ts, np.int64)
-        if (np.diff(t) < 0).any():
-            order = np.argsort(t, kind='stable')
-            t, raws[topic] = t[order], [raws[topic][i] for i in order]
-        out_times[topic] = t
-    return out_times, raws
-
-
-MCAP_MAGIC = b'\x89MCAP0\r\n'
-_U32, _U64, _MESSAGE = struct.Struct('<I'), struct.Struct('<Q'), struct.Struct('<HIQ')
-_CHUNK = struct.Struct('<QQQI')
-_YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
-
-
-def _mcap_string(buf: bytes, pos: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, pos)
-    return bytes(buf[pos + 4:pos + 4 + n]).decode(), pos + 4 + n
-
-
-def _walk_records(buf: bytes, pos: int, end: int, channels: dict, messages: dict) -> None:
-    """Collect the schema, channel and message records of buf[pos:end] (a chunk's records).
-
-    Raises ValueError (or KeyError, struct.error) on anything else: the chunk is broken.
-    """
-    schemas = channels.setdefault('schemas', {})
-    while pos < end:
-        op = buf[pos]
-        (length,) = _U64.unpack_from(buf, pos + 1)
-        body, pos = pos + 9, pos + 9 + length
-        if op == 0x05:
-            channel, _, t = _MESSAGE.unpack_from(buf, body)
-            times, raws = messages[channel]
-            times.append(t)
-            raws.append(buf[body + 22:pos])
-        elif op == 0x03:
-            schemas[struct.unpack_from('<H', buf, body)[0]] = _mcap_string(buf, body + 2)[0]
-        elif op == 0x04:
-            channel, schema = struct.unpack_from('<HH', buf, body)
-            channels[channel] = (_mcap_string(buf, body + 4)[0], schema)
-            messages.setdefault(channel, ([], []))
-        else:
-            raise ValueError(f'unexpected record opcode {op:#x} at byte {body - 9}')
-    if pos != end:
-        raise ValueError(f'a record overruns its chunk by {pos - end} bytes')
-
-
-def _read_mcap(path: Path) -> tuple[dict[str, str], dict[str, tuple[list, list]], str | None]:
-    """(topic types, topic -> (times, raw messages), why it stops early or None) of an mcap file.
-
-    Reads chunk by chunk, in file order, and stops at the first record that is cut or broken,
-    so a file cut off mid-write gives every message of its complete chunks.
-    """
-    data = path.read_bytes()
-    channels: dict = {}
-    messages: dict = {}
-    if not data.startswith(MCAP_MAGIC):
-        return {}, {}, f'{path.name} is not an mcap file (bad magic)'
-    pos, cut = len(MCAP_MAGIC), None
-    while cut is None:
-        if pos + 9 > len(data):
-            cut = f'{path.name} ends at byte {len(data)} without its footer'
-            break
-        op = data[pos]
-        (length,) = _U64.unpack_from(data, pos + 1)
-        body, end = pos + 9, pos + 9 + length
-        if end > len(data):
-            cut = f'{path.name} is cut off inside a record at byte {pos} of {len(data)}'
-        elif op == 0x06:
-            _, _, size, crc = _CHUNK.unpack_from(data, body)
-            compression, at = _mcap_string(data, body + _CHUNK.size)
-            (n,) = _U64.unpack_from(data, at)
-            try:
-                records = decompress(data[at + 8:at + 8 + n], compression, size, crc)
-                _walk_records(records, 0, len(records), channels, messages)
-            except (ReaderError, struct.error, ValueError, KeyError, IndexError) as error:
-                cut = f'{path.name}: broken chunk at byte {pos}: {error}'
-        elif op in (0x03, 0x04, 0x05):
-            _walk_records(data, pos, end, channels, messages)
-        elif op == 0x02:  # footer: the summary after it is not needed
-            if not data.endswith(MCAP_MAGIC):
-                cut = f'{path.name}: File end magic is invalid'
-            break
-        pos = end
-    schemas = channels.pop('schemas', {})
-    types = {topic: schemas.get(schema, '') for topic, schema in channels.values()}
-    by_topic = {channels[c][0]: messages[c] for c in channels}
-    return types, by_topic, cut
-
-
-def _read_raw(bag: Path, salvage: bool) -> _RawBag:
-    """Every message of `bag`; with `salvage`, a cut-off bag up to its last complete chunk."""
-    mcaps = sorted(bag.glob('*.mcap'))
-    metadata, files = None, mcaps[:1]
-    if (bag / 'metadata.yaml').exists():
-        try:
-            info = yaml.load((bag / 'metadata.yaml').read_text(),
-                             _YAML_LOADER)['rosbag2_bagfile_information']
-            metadata = {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
-            files = [bag / Path(x).name for x in info['relative_file_paths']]
-            storage, mode = info['storage_identifier'], info.get('compression_mode') or 'none'
-        except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as error:
-            raise BagError([BagProblem(bag, None, None, f'metadata.yaml is unreadable: {error}',
-                                       RECORD_HINT)]) from None
-        if storage != 'mcap' or mode.lower() not in ('none', ''):
-            raise BagError([BagProblem(bag, None, None, f'storage {storage!r} with compression '
-                                       f'mode {mode!r}; cospa bags are mcap with zstd chunks',
-                                       'convert with rosbags-convert or re-record with '
-                                       '--storage mcap --storage-preset-profile zstd_small')])
-        if missing := [f.name for f in files if not f.exists()]:
-            raise BagError([BagProblem(bag, None, None, f'bag files {missing} are missing',
-                                       'copy the whole bag directory')])
-    elif not mcaps:
-        raise BagError([BagProblem(bag, None, None, 'not a bag directory: no metadata.yaml and '
-                                   'no .mcap file', 'an archive is a directory of deployment '
-                                   'bag directories; remove anything else')])
-    elif not salvage:
-        raise BagError([BagProblem(bag, None, None, 'metadata.yaml is missing (the recorder '
-                                   'was killed before it closed the bag?)', SALVAGE_HINT)])
-    types, triples, salvaged = {}, [], False
-    for path in files:
-        file_types, by_topic, cut = _read_mcap(path)
-        if cut and not salvage:
-            raise BagError([BagProblem(bag, None, None, f'cut off mid-write or corrupt: {cut}',
-                                       SALVAGE_HINT)])
-        salvaged |= cut is not None
-        types.update(file_types)
-        for topic, (times, raws) in by_topic.items():
-            triples.append((topic, times, raws))
-    if salvaged and not any(times for _, times, _ in triples):
-        raise BagError([BagProblem(bag, None, None, 'no complete messages to salvage',
-                                   'the file holds no complete chunk; re-record')])
-    times, raws = _group(triples)
-    return _RawBag(types, times, raws, metadata, salvaged)
-
-
-def _decode_events(bag: Path, raw: _RawBag) -> tuple[list[tuple[int, EpisodeEvent]],
+def _decode_events(bag: Path, raw: RawBag) -> tuple[list[tuple[int, EpisodeEvent]],
                                                       list[BagProblem]]:
     events, problems = [], []
     for t, data in zip(raw.times[EPISODE_TOPIC].tolist(), raw.raws[EPISODE_TOPIC],
@@ -479,13 +333,13 @@ def _decode_events(bag: Path, raw: _RawBag) -> tuple[list[tuple[int, EpisodeEven
         try:
             text = TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data
             events.append((t, EpisodeEvent.from_json(text)))
-        except (SerdeError, ValueError, AssertionError, IndexError, struct.error) as error:
+        except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad CDR
             problems.append(BagProblem(bag, EPISODE_TOPIC, t, f'bad episode event: {error}',
                                        'send the events of cospa_ros.contract as JSON'))
     return events, problems
 
 
-def _identity(bag: Path, raw: _RawBag, events: list[tuple[int, EpisodeEvent]],
+def _identity(bag: Path, raw: RawBag, events: list[tuple[int, EpisodeEvent]],
               task: PointMassTask | None) -> tuple[PointMassTask | None, int | None,
                                                    list[BagProblem]]:
     """The bag's task and deployment id, from its custom metadata (or, salvaged, its events)."""
@@ -542,37 +396,41 @@ def _identity(bag: Path, raw: _RawBag, events: list[tuple[int, EpisodeEvent]],
     return bag_task, deployment, problems
 
 
+def _check_joint_state_lengths(bag: Path, time_ns: int, names: Sequence[str],
+                               lengths: Sequence[int]) -> None:
+    """A JointState's position has one value per name; velocity and effort one each or none."""
+    n, (position, velocity, effort) = len(names), lengths
+    if position != n or velocity not in (0, n) or effort not in (0, n):
+        raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, time_ns,
+                                   f'{position} positions, {velocity} velocities and {effort} '
+                                   f'efforts for {n} names', 'the arrays of a JointState must '
+                                   'have one value per name (velocity and effort may be empty)')])
+
+
 def _decode_states(bag: Path, times: np.ndarray, raws: list[bytes], bulk: bool):
-    """(names, stamps int64 ns, position [n, J], velocity [n, V]) of the JointStates."""
-    first = TYPESTORE.deserialize_cdr(raws[0], JOINT_STATE_TYPE)
-    names = tuple(first.name)
+    """(names, stamps int64 ns, position [n, J]) of the JointStates."""
     if bulk:
         try:
-            layout_names, layout = _joint_state_layout(raws[0])
+            names, lengths, layout = _joint_state_layout(raws[0])
         except ValueError:
-            layout_names, layout = (), None
-        records = _bulk_decode(raws, layout) if layout and layout_names == names else None
-        fields = records.dtype.names if records is not None else ()
-        if records is not None and 'position' in fields and np.array_equal(
-                records['position'][0], first.position):
+            layout = None
+        records = _bulk_decode(raws, layout) if layout else None
+        if records is not None:
+            _check_joint_state_lengths(bag, int(times[0]), names, lengths)
             stamps = records['sec'].astype(np.int64) * 10**9 + records['nanosec']
-            velocity = records['velocity'] if 'velocity' in fields else np.zeros((len(raws), 0))
-            return names, stamps, records['position'], velocity
+            position = records['position'] if lengths[0] else np.zeros((len(raws), 0))
+            return names, stamps, position
     msgs = [TYPESTORE.deserialize_cdr(r, JOINT_STATE_TYPE) for r in raws]
+    names = tuple(msgs[0].name)
     for t, msg in zip(times.tolist(), msgs, strict=True):
         if tuple(msg.name) != names:
             raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, t, f'joint names change from '
                                        f'{list(names)} to {list(msg.name)}',
                                        'keep one fixed joint order for the whole deployment')])
-        if len(msg.position) != len(names) or len(msg.velocity) not in (0, len(names)):
-            raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, t, f'{len(msg.position)} '
-                                       f'positions and {len(msg.velocity)} velocities for '
-                                       f'{len(names)} names', 'the arrays of a JointState must '
-                                       'have one value per name (velocity may be empty)')])
+        _check_joint_state_lengths(bag, t, names, (len(msg.position), len(msg.velocity),
+                                                   len(msg.effort)))
     stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
-    velocity = (np.stack([m.velocity for m in msgs]) if len({len(m.velocity) for m in msgs}) == 1
-                else np.zeros((len(msgs), 0)))
-    return names, stamps, np.stack([m.position for m in msgs]), velocity
+    return names, stamps, np.stack([m.position for m in msgs])
 
 
 def _decode_commands(raws: list[bytes], bulk: bool) -> list[np.ndarray] | np.ndarray:
@@ -599,11 +457,25 @@ def _decode_rewards(raws: list[bytes], bulk: bool) -> np.ndarray:
     return np.array([TYPESTORE.deserialize_cdr(r, REWARD_TYPE).data for r in raws], np.float64)
 
 
+def _first_undecodable(bag: Path, raw: RawBag) -> BagProblem | None:
+    """The first message of a contract topic that its type cannot deserialize, if any."""
+    for topic, msgtype in TOPIC_TYPES.items():
+        for i, (t, data) in enumerate(zip(raw.times[topic].tolist(), raw.raws[topic],
+                                          strict=True)):
+            try:
+                TYPESTORE.deserialize_cdr(data, msgtype)
+            except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad CDR
+                return BagProblem(bag, topic, t, f'undecodable {msgtype} message ({len(data)} '
+                                  f'bytes, in {raw.file_of(topic, i)}): '
+                                  f'{type(error).__name__}: {error}', RECORD_HINT)
+    return None
+
+
 def _load_bag(bag: Path, task: PointMassTask | None, salvage: bool, bulk: bool) -> _LoadedBag:
     """Decode and check one deployment bag: every check of the format happens here."""
     out = _LoadedBag(bag)
     try:
-        raw = _read_raw(bag, salvage)
+        raw = read_storage(bag, salvage)
     except BagError as error:
         out.problems = error.problems
         return out
@@ -624,6 +496,8 @@ def _load_bag(bag: Path, task: PointMassTask | None, salvage: bool, bulk: bool) 
                                            f'record {topic}; {RECORD_HINT}'))
     if out.problems:
         return out
+    out.digest = hashlib.sha256(b''.join(r for topic in STEP_TOPICS
+                                         for r in raw.raws[topic])).digest()
     events, out.problems = _decode_events(bag, raw)
     out.task, out.deployment_id, problems = _identity(bag, raw, events, task)
     out.problems += problems
@@ -634,22 +508,33 @@ def _load_bag(bag: Path, task: PointMassTask | None, salvage: bool, bulk: bool) 
     except BagError as error:
         out.problems += error.problems
         return out
-    except (SerdeError, ValueError, AssertionError, IndexError, struct.error) as error:
-        out.problems.append(BagProblem(bag, None, None, f'undecodable message: {error}',
-                                       RECORD_HINT))
+    except Exception:
+        undecodable = _first_undecodable(bag, raw)
+        if undecodable is None:
+            raise  # every message decodes: this is a bug of the reader, not of the bag
+        out.problems.append(undecodable)
         return out
     if not out.problems:
         out.arrays = arrays
     return out
 
 
-def _decode_and_check(bag: Path, raw: _RawBag, events: list, task: PointMassTask,
+def _float32_values(bag: Path, topic: str, times: np.ndarray, values: np.ndarray,
+                    what: str, problems: list[BagProblem]) -> np.ndarray:
+    """float32 values, with a problem for any that are NaN, infinite or beyond float32."""
+    with np.errstate(over='ignore'):
+        single = np.asarray(values, np.float64).astype(np.float32)
+    problems += check_finite(bag, topic, times, single, what, np.asarray(values, np.float64))
+    return single
+
+
+def _decode_and_check(bag: Path, raw: RawBag, events: list, task: PointMassTask,
                       salvage: bool, bulk: bool, problems: list[BagProblem]) -> dict:
     times = raw.times
-    names, stamps, position, velocity = _decode_states(bag, times[JOINT_STATES_TOPIC],
-                                                       raw.raws[JOINT_STATES_TOPIC], bulk)
+    names, stamps, position = _decode_states(bag, times[JOINT_STATES_TOPIC],
+                                             raw.raws[JOINT_STATES_TOPIC], bulk)
     try:
-        obs = observation_from_joint_states(names, position, velocity, task)
+        check_joint_names(names, task)
     except ValueError as error:
         raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, int(times[JOINT_STATES_TOPIC][0]),
                                    str(error), 'publish the task joints in the task order '
@@ -664,13 +549,14 @@ def _decode_and_check(bag: Path, raw: _RawBag, events: list, task: PointMassTask
                                        f'{len(bad)} command(s) of the wrong length: {error}',
                                        'send one value per joint (forward_command_controller '
                                        'ignores other lengths)')]) from None
-    action = action_from_command(np.asarray(commands), task)
-    rewards = _decode_rewards(raw.raws[REWARD_TOPIC], bulk)
-    problems += check_finite(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], position,
-                             'positions')
-    problems += check_finite(bag, COMMANDS_TOPIC, times[COMMANDS_TOPIC], np.asarray(commands),
-                             'commands')
-    problems += check_finite(bag, REWARD_TOPIC, times[REWARD_TOPIC], rewards, 'rewards')
+    obs = observation_from_joint_states(
+        names, _float32_values(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], position,
+                               'positions', problems), None, task)
+    action = action_from_command(_float32_values(bag, COMMANDS_TOPIC, times[COMMANDS_TOPIC],
+                                                 np.asarray(commands), 'commands', problems),
+                                 task)
+    rewards = _float32_values(bag, REWARD_TOPIC, times[REWARD_TOPIC],
+                              _decode_rewards(raw.raws[REWARD_TOPIC], bulk), 'rewards', problems)
     problems += check_increasing(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], stamps)
     episodes, segment_problems = segment_episodes(bag, events, times, salvage)
     problems += segment_problems
@@ -681,7 +567,14 @@ def _decode_and_check(bag: Path, raw: _RawBag, events: list, task: PointMassTask
                                    f'{task.name!r} has horizon {task.horizon}',
                                    'end episodes at the task horizon, or use a task (YAML) '
                                    'with a longer horizon'))
-    return _episode_arrays(episodes, obs, action, rewards.astype(np.float32), task)
+    if len(episodes) > task.episodes_per_deployment:
+        extra = episodes[task.episodes_per_deployment]
+        problems.append(BagProblem(bag, EPISODE_TOPIC, extra.start_ns,
+                                   f'{len(episodes)} episodes; task {task.name!r} has '
+                                   f'{task.episodes_per_deployment} per deployment (M)',
+                                   'end the deployment after M episodes, or use a task (YAML) '
+                                   'with a larger episodes_per_deployment'))
+    return _episode_arrays(episodes, obs, action, rewards, task)
 
 
 def _episode_arrays(episodes: list[Episode], obs: np.ndarray, action: np.ndarray,
@@ -734,19 +627,60 @@ def find_bags(path: Path) -> list[Path]:
     return bags
 
 
+def task_difference(a: PointMassTask, b: PointMassTask) -> str:
+    """The fields in which two tasks differ, e.g. "horizon 50 vs 5"."""
+    x, y = task_to_dict(a), task_to_dict(b)
+    return ', '.join(f'{k} {x.get(k)!r} vs {y.get(k)!r}' for k in sorted(set(x) | set(y))
+                     if x.get(k) != y.get(k))
+
+
+def _check_one_task(loaded: list[_LoadedBag]) -> None:
+    """Bags whose task differs from the one most bags hold are the odd ones out."""
+    tasks = Counter(json.dumps(task_to_dict(x.task), sort_keys=True)
+                    for x in loaded if x.task is not None)
+    if len(tasks) < 2:
+        return
+    majority, n = tasks.most_common(1)[0]
+    holders = [x for x in loaded if x.task is not None
+               and json.dumps(task_to_dict(x.task), sort_keys=True) == majority]
+    main = holders[0].task
+    for x in loaded:
+        if x.task is not None and x.task != main:
+            x.refuse(BagProblem(x.path, None, None, f'task {x.task.name!r} differs from the '
+                                f'task {main.name!r} of {n} of the {sum(tasks.values())} bags '
+                                f'(e.g. {holders[0].path.name}) in '
+                                f'{task_difference(x.task, main)}',
+                                'keep one task per archive, or pass --task'))
+
+
+def _check_duplicates(loaded: list[_LoadedBag]) -> None:
+    """One deployment, one bag: among the readable bags, refuse repeated ids, and copies of
+    another bag's recording (a bag refused for other reasons spoils no good one)."""
+    by_id: dict[int, list[_LoadedBag]] = {}
+    first_of: dict[bytes, _LoadedBag] = {}
+    for x in (x for x in loaded if x.arrays is not None):
+        by_id.setdefault(x.deployment_id, []).append(x)
+        if first_of.setdefault(x.digest, x) is not x:
+            x.refuse(BagProblem(x.path, None, None, f'holds the same states, commands and '
+                                f'rewards as {first_of[x.digest].path.name}: a copy of that '
+                                'recording', 'remove the copy from the archive'))
+    for deployment, holders in by_id.items():
+        names = [x.path.name for x in holders]
+        for x in holders if len(holders) > 1 else ():
+            x.refuse(BagProblem(x.path, None, None, f'deployment id {deployment} is in '
+                                f'{len(holders)} bags ({", ".join(names)})',
+                                'give each deployment its own id (cospa.deployment_id and '
+                                'the events), or remove the wrong bag'))
+
+
 def _scan(bags: list[Path], task: PointMassTask | None, salvage: bool, bulk: bool,
           progress: bool) -> list[_LoadedBag]:
-    """Load every bag; the first readable bag fixes the task when none is given."""
-    loaded = []
-    for bag in tqdm(bags, 'reading bags', unit='bag', disable=not progress):
-        item = _load_bag(bag, task, salvage, bulk)
-        first = next((x for x in loaded if x.task is not None), None)
-        if task is None and first and item.task is not None and item.task != first.task:
-            item.problems.append(BagProblem(bag, None, None, f'task {item.task.name!r} differs '
-                                            f'from the task {first.task.name!r} of {first.path}',
-                                            'keep one task per archive, or pass --task'))
-            item.arrays = None
-        loaded.append(item)
+    """Load every bag, then check the archive as a whole: one task, each deployment once."""
+    loaded = [_load_bag(bag, task, salvage, bulk)
+              for bag in tqdm(bags, 'reading bags', unit='bag', disable=not progress)]
+    if task is None:
+        _check_one_task(loaded)
+    _check_duplicates(loaded)
     return loaded
 
 
@@ -763,27 +697,46 @@ def validate_archive(path: Path, task: PointMassTask | str | None = None,
 
 def read_archive(path: Path, task: PointMassTask | str | None = None, skip_bad: bool = False,
                  salvage: bool = False, cache: bool = True, progress: bool = True,
-                 bulk: bool = True) -> ArchiveData:
+                 bulk: bool = True, train_fraction: float | None = None) -> ArchiveData:
     """Decode an archive into Deployments [N, M, H, ...], checking every bag.
 
     A bad bag raises BagError, or with `skip_bad` is left out and listed in `skipped`.
     Episodes shorter than H and deployments with fewer than M episodes are padded with
     mask False; hidden is NaN where it was not recorded. `salvage` reads bags that were cut
     off up to their last complete chunk and keeps their complete episodes. Decoded archives
-    are cached by content under $XDG_CACHE_HOME/cospa_ros. `bulk=False` decodes message by
-    message (the reference path, for tests and benchmarks). `task` may be a name or YAML path.
+    are cached by content (cospa_ros.bag_cache). `bulk=False` decodes message by message (the
+    reference path, for tests and benchmarks). `task` may be a name or YAML path. With
+    `train_fraction`, too few readable deployments to split into training and held-out ones
+    is a BagError too.
     """
     task = get_task(task) if isinstance(task, str) else task
     bags = find_bags(path)
-    key = _cache_key(bags, task, salvage) if cache else None
-    data = _cache_load(key, bags) if key else None
+    key = bag_cache.cache_key([CACHE_VERSION, FORMAT_VERSION, salvage,
+                               task and task_to_dict(task)], bags) if cache else None
+    data = _from_cache(key, bags) if key else None
     if data is None:
         data = _assemble(_scan(bags, task, salvage, bulk, progress), task)
         if key:
-            _cache_save(key, bags, data)
+            _to_cache(key, bags, data)
     if data.skipped and not skip_bad:
         raise BagError(data.skipped)
+    if train_fraction is not None:
+        _check_split(path, data, train_fraction)
     return data
+
+
+def _check_split(path: Path, data: ArchiveData, fraction: float) -> None:
+    n = len(data.bags)
+    if 0 < round(n * fraction) < n:
+        return
+    need = next(k for k in range(2, 10**6) if 0 < round(k * fraction) < k)
+    skipped = sorted({p.bag.name for p in data.skipped})
+    raise BagError([BagProblem(Path(path), None, None, f'{n} readable deployment(s)'
+                               + (f' ({len(skipped)} bad bag(s) skipped: {", ".join(skipped)})'
+                                  if skipped else '')
+                               + f'; a train fraction of {fraction} needs at least {need}, so '
+                               'that training and held-out evaluation each get one',
+                               'record more deployments, or fix the skipped bags')])
 
 
 def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveData:
@@ -792,7 +745,7 @@ def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveDa
     if not good:
         raise BagError(skipped or [BagProblem(loaded[0].path, None, None, 'no deployments')])
     task = task or good[0].task
-    m = max(task.episodes_per_deployment, *(len(x.arrays['mask']) for x in good))
+    m = task.episodes_per_deployment
     arrays = {}
     for name in ('obs', 'action', 'reward', 'next_obs', 'mask', 'hidden'):
         parts = []
@@ -808,60 +761,30 @@ def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveDa
                        [x.deployment_id for x in good], [x.path for x in good if x.salvaged])
 
 
-# -- cache -------------------------------------------------------------------------------------
-
-def cache_dir() -> Path:
-    base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
-    return Path(base) / 'cospa_ros'
-
-
-def _cache_key(bags: list[Path], task: PointMassTask | None, salvage: bool) -> str:
-    """sha256 over the reader version, the request and every file of every bag."""
-    h = hashlib.sha256(json.dumps([CACHE_VERSION, FORMAT_VERSION, salvage,
-                                   task and task_to_dict(task)]).encode())
-    for bag in bags:
-        h.update(str(bag.resolve()).encode() + b'\0')
-        for f in sorted(p for p in bag.iterdir() if p.is_file()):
-            with f.open('rb') as stream:
-                h.update(f.name.encode() + b'\0' + hashlib.file_digest(stream, 'sha256').digest())
-    return h.hexdigest()
-
-
-def _cache_load(key: str, bags: list[Path]) -> ArchiveData | None:
-    """The cached decode of `key`, or None when absent, unreadable or not for these bags."""
-    path = cache_dir() / key
+def _from_cache(key: str, bags: list[Path]) -> ArchiveData | None:
+    """The cached decode of `key`, or None when absent, broken or not for these bags."""
+    entry = bag_cache.load(key)
+    if entry is None:
+        return None
+    arrays, info = entry
     try:
-        info = json.loads(path.with_suffix('.json').read_text())
-        if info['key'] != key or info['bags'] != [str(b) for b in bags]:
-            return None
-        with np.load(path.with_suffix('.npz'), allow_pickle=False) as npz:
-            deployments = Deployments(*(npz[name] for name in Deployments._fields))
-        n = len(info['good'])
-        if any(len(x) != n for x in deployments):
+        deployments = Deployments(*(arrays[name] for name in Deployments._fields))
+        if info['bags'] != [str(b) for b in bags] or any(len(x) != len(info['good'])
+                                                         for x in deployments):
             return None
         return ArchiveData(deployments, task_from_dict(info['task']),
                            [Path(b) for b in info['good']],
                            [BagProblem.from_dict(p) for p in info['skipped']],
                            info['deployment_ids'], [Path(b) for b in info['salvaged']])
-    except (OSError, ValueError, KeyError, TypeError, EOFError):
+    except (KeyError, TypeError, ValueError):
         return None
 
 
-def _cache_save(key: str, bags: list[Path], data: ArchiveData) -> None:
-    """Write the npz and then the JSON that makes it valid; a failed write leaves no entry."""
-    path = cache_dir() / key
-    info = {'key': key, 'bags': [str(b) for b in bags], 'good': [str(b) for b in data.bags],
-            'task': task_to_dict(data.task), 'skipped': [p.to_dict() for p in data.skipped],
-            'deployment_ids': data.deployment_ids, 'salvaged': [str(b) for b in data.salvaged]}
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix('.tmp.npz')
-        np.savez(tmp, **data.deployments._asdict())
-        os.replace(tmp, path.with_suffix('.npz'))
-        path.with_suffix('.json.tmp').write_text(json.dumps(info))
-        os.replace(path.with_suffix('.json.tmp'), path.with_suffix('.json'))
-    except OSError:
-        return
+def _to_cache(key: str, bags: list[Path], data: ArchiveData) -> None:
+    bag_cache.save(key, data.deployments._asdict(), {
+        'bags': [str(b) for b in bags], 'good': [str(b) for b in data.bags],
+        'task': task_to_dict(data.task), 'skipped': [p.to_dict() for p in data.skipped],
+        'deployment_ids': data.deployment_ids, 'salvaged': [str(b) for b in data.salvaged]})
 
 
 # -- inspection --------------------------------------------------------------------------------
@@ -903,10 +826,14 @@ def format_inspection(info: dict) -> str:
              f'bags      {info["bags"]} ({info["deployments"]} readable deployments)',
              f'episodes  {info["episodes"]} ({info["steps"]} steps)',
              f'duration  {info["duration_s"]:.3f} s (mean {info["deployment_duration_s"]:.3f} s '
-             'per deployment)', '', f'{"topic":<18}{"type":<34}{"count":>10}{"rate Hz":>10}']
-    for topic, entry in info['topics'].items():
-        rate = f'{entry["rate_hz"]:.1f}' if entry['rate_hz'] is not None else '-'
-        lines.append(f'{topic:<18}{entry["type"] or "?":<34}{entry["count"]:>10}{rate:>10}')
+             'per deployment)', '']
+    rows = [('topic', 'type', 'count', 'rate Hz')] + [
+        (topic, entry['type'] or '?', str(entry['count']),
+         '-' if entry['rate_hz'] is None else f'{entry["rate_hz"]:.1f}')
+        for topic, entry in info['topics'].items()]
+    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    lines += ['  '.join([row[0].ljust(widths[0]), row[1].ljust(widths[1]),
+                         row[2].rjust(widths[2]), row[3].rjust(widths[3])]) for row in rows]
     if info['hidden'] is not None:
         lines += ['', 'z per episode (recorded in simulation):']
         lines += [f'  {i:5d}: ' + ' '.join('-' if z is None else f'{z:.3g}' for z in zs)
@@ -921,6 +848,6 @@ def format_inspection(info: dict) -> str:
     return '\n'.join(lines)
 
 
-__all__ = ['ArchiveData', 'BagError', 'BagProblem', 'cache_dir', 'find_bags', 'format_inspection',
-           'format_time', 'inspect_archive', 'read_archive', 'validate_archive',
+__all__ = ['ArchiveData', 'BagError', 'BagProblem', 'find_bags', 'format_inspection', 'format_time',
+           'inspect_archive', 'read_archive', 'task_difference', 'validate_archive',
            'write_deployments']

@@ -1,53 +1,231 @@
-"""Open one deployment's bag with the project's storage options and write serialized messages.
+"""Write one deployment's bag: rosbag2 metadata v9 and an MCAP file of zstd chunks with CRCs.
 
 Shared by the logger node (bytes straight from `raw=True` subscriptions) and by the fast path
-that writes generated deployment arrays. rosbag2 metadata v9, mcap storage, zstd chunks.
+that writes generated deployment arrays. The MCAP records are written here rather than by
+rosbags' writer for three reasons that the bag format promises (docs/bag-format.md):
+
+- every chunk carries the CRC32 of its records, so a reader detects a flipped bit instead of
+  decoding a wrong value (rosbags writes CRC 0);
+- a chunk closes after `chunk_seconds` of wall time as well as after `chunk_bytes`, so a
+  recorder killed with kill -9 loses at most about that much;
+- a message costs one struct pack and two appends, which keeps the logger's CPU low.
 """
 from __future__ import annotations
 
+import struct
+import time
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 
-from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+import yaml
+import zstandard
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from cospa_ros.contract import FORMAT_VERSION, META_FORMAT_VERSION, TOPIC_TYPES
+from cospa_ros.contract import (
+    EPISODE_TYPE,
+    FORMAT_VERSION,
+    META_FORMAT_VERSION,
+    TOPIC_TYPES,
+    EpisodeEvent,
+)
 
 TYPESTORE: Typestore = get_typestore(Stores.ROS2_JAZZY)
 
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+ROSBAG2_VERSION = 9
+CHUNK_BYTES = 2**20      # close a chunk past 1 MiB of records ...
+CHUNK_SECONDS = 0.5      # ... or once it has been open this long
+ZSTD_LEVEL = 3
+
+_RECORD = struct.Struct('<BQ')
+_MESSAGE = struct.Struct('<BQHIQQ')            # record header + channel, sequence, times
+_STR = struct.Struct('<I')
+_U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
+
+
+def _string(text: str) -> bytes:
+    data = text.encode()
+    return _STR.pack(len(data)) + data
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return _RECORD.pack(op, len(body)) + body
+
+
+def event_message(event: EpisodeEvent) -> bytes:
+    """The CDR bytes of an episode event (a std_msgs/String of its JSON)."""
+    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types[EPISODE_TYPE](event.to_json()),
+                                         EPISODE_TYPE))
+
 
 class DeploymentBagWriter:
-    """A bag directory for one deployment, with a connection per contract topic."""
+    """A bag directory for one deployment, with a channel per topic; messages are CDR bytes.
+
+    The bag is `path/metadata.yaml` plus `path/<name>.mcap`. metadata.yaml is written at
+    `close`; until then the mcap holds every closed chunk, and `tick` (called by a recorder
+    between messages) closes a chunk that has been open for `chunk_seconds`.
+    """
 
     def __init__(self, path: Path | str, topics: Mapping[str, str] = TOPIC_TYPES,
-                 compress: bool = True) -> None:
+                 compress: bool = True, chunk_bytes: int = CHUNK_BYTES,
+                 chunk_seconds: float = CHUNK_SECONDS) -> None:
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f'{self.path}: a bag is already there; choose a new directory')
-        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-        if compress:
-            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        self._writer.open()
-        self._connections = {topic: self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
-                             for topic, msgtype in topics.items()}
-        self._writer.set_custom_data(META_FORMAT_VERSION, FORMAT_VERSION)
-        self.counts = dict.fromkeys(topics, 0)
+        self.path.mkdir(parents=True)
+        self.topics = dict(topics)
+        self.counts = dict.fromkeys(self.topics, 0)
         self.closed = False
+        self._metadata = {META_FORMAT_VERSION: FORMAT_VERSION}
+        self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL) if compress else None
+        self._chunk_bytes, self._chunk_ns = chunk_bytes, round(chunk_seconds * 1e9)
+        self._file = (self.path / f'{self.path.name}.mcap').open('xb', buffering=0)
+        self._channels = {topic: i + 1 for i, topic in enumerate(self.topics)}
+        self._schemas = b''.join(self._schema(i, self.topics[t]) for t, i in self._channels.items())
+        self._channel_records = b''.join(self._channel(i, t) for t, i in self._channels.items())
+        self._offset = 0
+        self._write_out(MCAP_MAGIC + _record(0x01, _string('ros2') + _string('cospa_ros')))
+        self._chunk_indexes: list[bytes] = []
+        self._first_ns, self._last_ns = 2**63 - 1, 0
+        self._new_chunk()
+        self._chunk.extend(self._schemas + self._channel_records)  # first chunk: definitions
+
+    @staticmethod
+    def _schema(i: int, msgtype: str) -> bytes:
+        definition = TYPESTORE.generate_msgdef(msgtype, ros_version=2)[0].encode()
+        return _record(0x03, _U16.pack(i) + _string(msgtype) + _string('ros2msg') +
+                       _STR.pack(len(definition)) + definition)
+
+    @staticmethod
+    def _channel(i: int, topic: str) -> bytes:
+        metadata = _string('offered_qos_profiles') + _string('')
+        return _record(0x04, _U16.pack(i) + _U16.pack(i) + _string(topic) + _string('cdr') +
+                       _STR.pack(len(metadata)) + metadata)
+
+    def _write_out(self, data: bytes) -> None:
+        self._file.write(data)
+        self._offset += len(data)
+
+    def _new_chunk(self) -> None:
+        self._chunk = bytearray()
+        self._index: dict[int, list[int]] = {}   # channel -> [time, offset, time, offset, ...]
+        self._chunk_first_ns, self._chunk_last_ns = 2**63 - 1, 0
+        self._chunk_opened = 0  # monotonic time of the chunk's first message
 
     def write(self, topic: str, time_ns: int, data: bytes) -> None:
         """Write one CDR-serialized message received (or stamped) at `time_ns`."""
-        self._writer.write(self._connections[topic], time_ns, data)
+        channel = self._channels[topic]
+        chunk = self._chunk
+        if not self._index:
+            self._chunk_opened = time.monotonic_ns()
+        self._index.setdefault(channel, []).extend((time_ns, len(chunk)))
+        chunk += _MESSAGE.pack(0x05, 22 + len(data), channel, 0, time_ns, time_ns)
+        chunk += data
+        self._chunk_first_ns = min(self._chunk_first_ns, time_ns)
+        self._chunk_last_ns = max(self._chunk_last_ns, time_ns)
         self.counts[topic] += 1
+        if len(chunk) > self._chunk_bytes:
+            self._close_chunk()
+
+    def tick(self) -> None:
+        """Close the open chunk when it holds messages and has been open `chunk_seconds`."""
+        if self._index and time.monotonic_ns() - self._chunk_opened >= self._chunk_ns:
+            self._close_chunk()
+
+    def _close_chunk(self) -> None:
+        if not self._index:
+            return
+        records = bytes(self._chunk)
+        compressed = self._compressor.compress(records) if self._compressor else records
+        compression = 'zstd' if self._compressor else ''
+        start, end = self._chunk_first_ns, self._chunk_last_ns
+        chunk = _record(0x06, struct.pack('<QQQI', start, end, len(records), zlib.crc32(records))
+                        + _string(compression) + _U64.pack(len(compressed)) + compressed)
+        chunk_offset = self._offset
+        indexes, offsets = [], []
+        position = chunk_offset + len(chunk)
+        for channel, pairs in sorted(self._index.items()):
+            entries = struct.pack(f'<{len(pairs)}Q', *pairs)
+            index = _record(0x07, _U16.pack(channel) + _STR.pack(len(entries)) + entries)
+            offsets.append(_U16.pack(channel) + _U64.pack(position))
+            position += len(index)
+            indexes.append(index)
+        index_bytes = b''.join(indexes)
+        self._write_out(chunk + index_bytes)  # one write: the chunk reaches the OS whole
+        offset_map = b''.join(offsets)
+        self._chunk_indexes.append(_record(0x08, struct.pack('<QQQQ', start, end, chunk_offset,
+                                                             len(chunk))
+                                           + _STR.pack(len(offset_map)) + offset_map
+                                           + _U64.pack(len(index_bytes)) + _string(compression)
+                                           + _U64.pack(len(compressed))
+                                           + _U64.pack(len(records))))
+        self._first_ns, self._last_ns = min(self._first_ns, start), max(self._last_ns, end)
+        self._new_chunk()
 
     def set_metadata(self, key: str, value: str) -> None:
-        self._writer.set_custom_data(key, value)
+        """Set one entry of the bag's custom metadata (rosbag2 custom_data, string values)."""
+        if not isinstance(value, str):
+            raise TypeError(f'custom metadata {key!r} must be a str, not {value!r}')
+        self._metadata[key] = value
 
     def close(self) -> None:
-        """Flush and write metadata.yaml; safe to call twice."""
-        if not self.closed:
-            self._writer.close()
-            self.closed = True
+        """Write the last chunk, the MCAP summary and footer, then metadata.yaml; idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        self._close_chunk()
+        self._write_out(_record(0x0F, _U32.pack(0)))
+        summary_start = self._offset
+        groups = [(0x03, self._schemas), (0x04, self._channel_records),
+                  (0x08, b''.join(self._chunk_indexes))]
+        total = sum(self.counts.values())
+        counts = b''.join(_U16.pack(self._channels[t]) + _U64.pack(n)
+                          for t, n in self.counts.items())
+        statistics = _record(0x0B, struct.pack('<QHIIII', total, len(self.topics),
+                                               len(self.topics), 0, 0, len(self._chunk_indexes))
+                             + struct.pack('<QQ', *self._times()) + _STR.pack(len(counts))
+                             + counts)
+        groups.append((0x0B, statistics))
+        summary, offsets = b'', b''
+        for op, data in groups:
+            if data:
+                offsets += _record(0x0E, struct.pack('<BQQ', op, summary_start + len(summary),
+                                                     len(data)))
+                summary += data
+        offset_start = summary_start + len(summary)
+        footer = _record(0x02, struct.pack('<QQI', summary_start, offset_start, 0))
+        self._write_out(summary + offsets + footer + MCAP_MAGIC)
+        self._file.close()
+        self._write_metadata()
+
+    def _times(self) -> tuple[int, int]:
+        return (self._first_ns, self._last_ns) if self._chunk_indexes else (0, 0)
+
+    def _write_metadata(self) -> None:
+        start, end = self._times()
+        mcap = f'{self.path.name}.mcap'
+        total = sum(self.counts.values())
+        info = {
+            'version': ROSBAG2_VERSION, 'storage_identifier': 'mcap', 'ros_distro': 'jazzy',
+            'relative_file_paths': [mcap],
+            'duration': {'nanoseconds': end - start},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': total,
+            'topics_with_message_count': [
+                {'message_count': self.counts[topic], 'topic_metadata': {
+                    'name': topic, 'type': msgtype, 'serialization_format': 'cdr',
+                    'offered_qos_profiles': [],
+                    'type_description_hash': TYPESTORE.hash_rihs01(msgtype)}}
+                for topic, msgtype in self.topics.items()],
+            'compression_format': '', 'compression_mode': '',
+            'files': [{'path': mcap, 'starting_time': {'nanoseconds_since_epoch': start},
+                       'duration': {'nanoseconds': end - start}, 'message_count': total}],
+            'custom_data': dict(sorted(self._metadata.items())),
+        }
+        text = yaml.safe_dump({'rosbag2_bagfile_information': info}, sort_keys=False)
+        (self.path / 'metadata.yaml').write_text(text)
 
     def __enter__(self) -> DeploymentBagWriter:
         return self

@@ -12,14 +12,14 @@ from helpers import make_archive, make_deployments, masked_equal, read_bag, rewr
 
 from cospa_core.deployments import Deployments
 from cospa_core.tasks import TASKS, task_from_dict
+from cospa_ros.bag_cache import cache_dir
 from cospa_ros.bag_format import (
-    _read_mcap,
-    cache_dir,
     format_inspection,
     inspect_archive,
     read_archive,
     write_deployments,
 )
+from cospa_ros.bag_storage import read_storage
 from cospa_ros.bag_writer import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -147,12 +147,12 @@ def test_own_mcap_walker_matches_rosbags_reader(tmp_path):
     task = small_task(TASKS['goal1d'])
     make_archive(tmp_path / 'a', task, n=1)
     bag = tmp_path / 'a' / 'deployment_00000'
-    types, by_topic, cut = _read_mcap(next(bag.glob('*.mcap')))
+    raw = read_storage(bag, salvage=False)
     messages, rosbags_types, _ = read_bag(bag)
-    assert cut is None and types == rosbags_types
-    for topic in types:
-        assert by_topic[topic][0] == [t for x, t, _ in messages if x == topic]
-        assert [bytes(r) for r in by_topic[topic][1]] == [r for x, _, r in messages if x == topic]
+    assert not raw.salvaged and raw.types == rosbags_types
+    for topic in raw.types:
+        assert raw.times[topic].tolist() == [t for x, t, _ in messages if x == topic]
+        assert [bytes(r) for r in raw.raws[topic]] == [r for x, _, r in messages if x == topic]
 
 
 def test_bulk_decode_equals_per_message_decode(tmp_path):
