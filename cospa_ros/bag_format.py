@@ -370,6 +370,8 @@ def _identity(bag: Path, raw: RawBag, events: list[tuple[int, EpisodeEvent]],
         bag_task = task_from_dict(json.loads(meta[META_TASK]), source=f'{META_TASK} metadata')
         names = json.loads(meta[META_JOINT_NAMES])
         deployment = int(meta[META_DEPLOYMENT_ID])
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise ValueError(f'{META_JOINT_NAMES} is {names!r}, not a JSON list of names')
     except (ValueError, TypeError, AttributeError) as error:
         problems.append(BagProblem(bag, None, None, f'malformed or unknown task metadata: {error}',
                                    'cospa.task must be the JSON of task_to_dict of a known task'))

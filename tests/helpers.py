@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import struct
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
@@ -20,7 +21,8 @@ import yaml
 from cospa_core.deployments import Deployments
 from cospa_core.tasks import PointMassTask, task_to_dict
 from cospa_ros.bag_format import write_deployments
-from cospa_ros.bag_writer import DeploymentBagWriter
+from cospa_ros.bag_writer import DeploymentBagWriter, event_message
+from cospa_ros.contract import EpisodeEvent
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -125,3 +127,143 @@ def masked_equal(a: Deployments, b: Deployments) -> bool:
     m = a.mask
     return all(np.array_equal(getattr(a, k)[m], getattr(b, k)[m])
                for k in ('obs', 'action', 'reward', 'next_obs'))
+
+
+def event_bytes(name: str, deployment: int, episode: int = -1, **fields: object) -> bytes:
+    """The CDR bytes of an episode event, as the simulator publishes it."""
+    return event_message(EpisodeEvent(name, deployment, episode, tuple(sorted(fields.items()))))
+
+
+def mcap_chunks(mcap_file: Path) -> list[list[tuple[str, bytes]]]:
+    """The (topic, CDR bytes) of every message of every complete chunk of an MCAP file, by the
+    `mcap` library's StreamReader: an independent reader that stops at a cut."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    chunks, topics = [], {}
+    try:
+        with mcap_file.open('rb') as f:
+            for record in StreamReader(f, emit_chunks=True).records:
+                if not isinstance(record, Chunk):
+                    continue
+                chunk = []
+                for inner in breakup_chunk(record):
+                    if isinstance(inner, Channel):
+                        topics[inner.id] = inner.topic
+                    elif isinstance(inner, Message):
+                        chunk.append((topics[inner.channel_id], inner.data))
+                chunks.append(chunk)
+    except (McapError, OSError, ValueError, struct.error):  # the cut
+        pass
+    return chunks
+
+
+# -- damaged copies of a bag (the fuzz test and benchmarks/bag_fuzz.py) -------------------------
+
+FUZZ_KINDS = ('flip', 'truncate', 'insert', 'delete', 'record', 'yaml')
+
+
+def fuzz_clean_archive(path: Path, task: PointMassTask) -> Deployments:
+    """A one-bag archive of several small chunks, so that record mutations can hit each."""
+    d = make_deployments(task, 1, seed=3)
+    write_deployments(d, task, path / 'src', progress=False)
+    messages, types, metadata = read_bag(path / 'src' / 'deployment_00000')
+    with DeploymentBagWriter(path / 'clean' / 'deployment_00000', types,
+                             chunk_bytes=1500) as bag:
+        for key, value in metadata.items():
+            bag.set_metadata(key, value)
+        for topic, t, raw in messages:
+            bag.write(topic, t, raw)
+    return d
+
+
+def _mcap_records(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of each top-level record, up to the first that does not parse."""
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        (length,) = struct.unpack_from('<Q', data, pos + 1)
+        if pos + 9 + length > len(data):
+            break
+        out.append((pos, pos + 9 + length))
+        pos += 9 + length
+    return out
+
+
+def _mutate_records(data: bytes, draw: Callable[[int], int]) -> bytes:
+    records = _mcap_records(data)
+    (a, b), (c, e) = records[draw(len(records))], records[draw(len(records))]
+    op = draw(5)
+    if op == 0:                                      # delete a record
+        return data[:a] + data[b:]
+    if op == 1:                                      # repeat a record
+        return data[:b] + data[a:b] + data[b:]
+    if op == 2 and b <= c:                           # swap two records
+        return data[:a] + data[c:e] + data[b:c] + data[a:b] + data[e:]
+    if op == 3:                                      # another opcode
+        return data[:a] + bytes([draw(256)]) + data[a + 1:]
+    length = max(0, b - a - 9 + draw(17) - 8)        # a length off by -8 .. +8
+    return data[:a + 1] + struct.pack('<Q', length) + data[a + 9:]
+
+
+def _mutate_yaml(text: str, draw: Callable[[int], int]) -> str:
+    info = yaml.safe_load(text)
+    body = info['rosbag2_bagfile_information']
+    paths = [(body, k) for k in body]
+    for k in ('custom_data',):
+        paths += [(body[k], j) for j in body[k]]
+    for entry in body['topics_with_message_count']:
+        paths += [(entry, 'message_count'), (entry['topic_metadata'], 'name'),
+                  (entry['topic_metadata'], 'type')]
+    parent, key = paths[draw(len(paths))]
+    values = [None, 0, -1, 10, 99, '', 'x', [], {}, [''], '.', 'deployment_00000',
+              '{"name": "goal2d"}', True, 2**70, 'zstd', 'file']
+    if draw(4) == 0:
+        del parent[key]
+    else:
+        parent[key] = values[draw(len(values))]
+    return yaml.safe_dump(info)
+
+
+def mutate_bag(bag: Path, kind: str, draw: Callable[[int], int]) -> None:
+    """Damage `bag` in place; `draw(n)` picks an integer in [0, n) (hypothesis or numpy)."""
+    if kind == 'yaml':
+        meta = bag / 'metadata.yaml'
+        meta.write_text(_mutate_yaml(meta.read_text(), draw))
+        return
+    mcap = next(bag.glob('*.mcap'))
+    target = bag / 'metadata.yaml' if kind != 'record' and draw(8) == 0 else mcap
+    data = target.read_bytes()
+    at = draw(len(data))
+    if kind == 'flip':
+        data = data[:at] + bytes([data[at] ^ (1 << draw(8))]) + data[at + 1:]
+    elif kind == 'truncate':
+        data = data[:at]
+    elif kind == 'insert':
+        data = data[:at] + bytes(draw(256) for _ in range(1 + draw(16))) + data[at:]
+    elif kind == 'delete':
+        data = data[:at] + data[at + 1 + draw(16):]
+    else:
+        data = _mutate_records(data, draw)
+    target.write_bytes(data)
+
+
+def fuzz_outcome(archive: Path, clean: Deployments) -> tuple[str, str]:
+    """('identical' | 'refused' | 'wrong' | 'crashed', detail) of reading a damaged archive.
+
+    Refused means a BagError naming the bag, which the CLI turns into exit code 2.
+    """
+    from cospa_ros.bag_format import BagError, read_archive
+
+    bag = archive / 'deployment_00000'
+    try:
+        data = read_archive(archive, cache=False, progress=False)
+    except BagError as error:
+        named = all(p.bag == bag for p in error.problems) and str(bag) in str(error)
+        return ('refused' if named else 'wrong'), str(error)
+    except Exception as error:  # noqa: BLE001 - what the fuzz test exists to find
+        return 'crashed', f'{type(error).__name__}: {error}'
+    same = data.deployment_ids == [0] and not data.salvaged and all(
+        a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+        for a, b in zip(data.deployments, clean, strict=True))
+    return ('identical' if same else 'wrong'), 'read'
