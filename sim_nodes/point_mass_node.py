@@ -3,12 +3,14 @@
 `ros2 run cospa_ros point_mass_sim --ros-args -p task:=goal2d -p deployments:=3`
 
 Lockstep: the node publishes a state and steps only when the command for it has arrived, so a
-run is deterministic and as fast as the graph allows. Per step it publishes /clock, then
+run is deterministic and as fast as the graph allows. Per step it publishes /clock first, then
 /reward r_t and the state s_{t+1} (sensor_msgs/JointState, header.stamp = sim time, names =
-the task's joint names, position = observation). Episodes and deployments are announced on
-the episode topic as the contract says; z follows the task's schedule and goes out with each
-episode_start (simulation records the hidden parameter). The stepping is cospa_core's own
-PointMassTask.step/reset, jitted and compiled before the node spins.
+the task's joint names, position = observation), so that a node on sim time receives r_t and
+s_{t+1} at the time of s_{t+1}. Episodes and deployments are announced on the episode topic as
+the contract says; z follows the task's schedule and goes out with each episode_start
+(simulation records the hidden parameter), unless `hidden_in_events` is false: then the
+events carry no z, and a recorded archive holds none, as on a real robot. The stepping is
+cospa_core's own PointMassTask.step/reset, jitted and compiled before the node spins.
 """
 from __future__ import annotations
 
@@ -24,7 +26,6 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
@@ -52,15 +53,18 @@ class LockstepRun:
     """Deployments of episodes of steps, one command at a time; ROS-free.
 
     `begin()` and `command(action)` return what to publish, in order: ('event', EpisodeEvent),
-    ('reward', float) and ('state', (obs, stamp_ns)). Sim time advances by `step_ns` with each
-    state.
+    ('reward', float) and ('state', (obs, stamp_ns)); each reward is followed by the state of
+    its step. Sim time advances by `step_ns` with each state. With `hidden_in_events` false,
+    the events do not reveal z (`hidden` stays the schedule's truth, for tests).
     """
 
     def __init__(self, task: PointMassTask, deployments: int, first_deployment: int = 0,
-                 seed: int = 0, random_phase: bool = False, step_ns: int = 20_000_000) -> None:
+                 seed: int = 0, random_phase: bool = False, step_ns: int = 20_000_000,
+                 hidden_in_events: bool = True) -> None:
         self.task = task
         self.first_deployment = first_deployment
         self.step_ns = step_ns
+        self.hidden_in_events = hidden_in_events
         hidden_key, self._reset_key = jax.random.split(jax.random.PRNGKey(seed))
         self.hidden = np.asarray(sample_hidden_parameters(
             hidden_key, task.schedule, deployments, task.episodes_per_deployment, random_phase))
@@ -108,7 +112,8 @@ class LockstepRun:
 
     def _start_deployment(self) -> Iterator[tuple[str, object]]:
         yield 'event', self._event(DEPLOYMENT_START, task=task_to_dict(self.task),
-                                   joint_names=list(self.task.joint_names), hidden_recorded=True)
+                                   joint_names=list(self.task.joint_names),
+                                   hidden_recorded=self.hidden_in_events)
         yield from self._start_episode(0)
 
     def _start_episode(self, episode: int) -> Iterator[tuple[str, object]]:
@@ -116,7 +121,8 @@ class LockstepRun:
         z = self.hidden[self.deployment, episode]
         key = jax.random.fold_in(jax.random.fold_in(self._reset_key, self.deployment), episode)
         self.obs = np.asarray(self._reset(key, z))
-        yield 'event', self._event(EPISODE_START, episode, hidden=float(z))
+        fields = {'hidden': float(z)} if self.hidden_in_events else {}
+        yield 'event', self._event(EPISODE_START, episode, **fields)
         yield self._state()
         self.waiting = True
 
@@ -149,7 +155,9 @@ class PointMassSimNode(Node):
             param('first_deployment', 0, 'id of the first deployment'),
             param('seed', 0, 'seed of the schedule phase and the initial states'),
             param('random_phase', False, 'draw the schedule phase per deployment'),
-            round(param('step_period', 0.02, 'sim time per step, seconds') * 1e9))
+            round(param('step_period', 0.02, 'sim time per step, seconds') * 1e9),
+            param('hidden_in_events', True, 'send z with each episode_start (false: record '
+                  'no z, as on a real robot)'))
         self.wait_for = param('wait_for_subscribers', 1,
                               f'subscriptions {JOINT_STATES_TOPIC} must have (and a '
                               f'{COMMANDS_TOPIC} publisher) before the first deployment')
@@ -160,10 +168,11 @@ class PointMassSimNode(Node):
 
         self.state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, DATA_QOS)
         self.reward_pub = self.create_publisher(Float64, REWARD_TOPIC, DATA_QOS)
+        # Not a contract topic: only the latest time matters (rclpy's time source subscribes
+        # best effort, depth 1).
         self.clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, 10)
         self.episode_pub = self.create_publisher(String, EPISODE_TOPIC, EPISODE_QOS)
-        self.create_subscription(Float64MultiArray, COMMANDS_TOPIC, self._on_command,
-                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        self.create_subscription(Float64MultiArray, COMMANDS_TOPIC, self._on_command, DATA_QOS)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.run.warm_up()
         self.matched_at = None
@@ -209,15 +218,20 @@ class PointMassSimNode(Node):
                                    ('' if self.exit_when_done else '; idling'))
 
     def _publish(self, outputs: list[tuple[str, object]]) -> None:
+        """Publish in order, except that a reward waits for its state's /clock."""
+        reward = None
         for kind, value in outputs:
             if kind == 'event':
                 self.episode_pub.publish(String(data=value.to_json()))
             elif kind == 'reward':
-                self.reward_pub.publish(Float64(data=value))
+                reward = value
             else:
                 obs, stamp_ns = value
                 stamp = Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
                 self.clock_pub.publish(ClockMsg(clock=stamp))
+                if reward is not None:
+                    self.reward_pub.publish(Float64(data=reward))
+                    reward = None
                 msg = JointState(name=list(self.run.task.joint_names),
                                  position=obs.astype(float).tolist())
                 msg.header.stamp = stamp

@@ -7,7 +7,7 @@ value per joint in the state's order (the forward_command_controller contract), 
 lockstep simulator waits for. An episode of H steps has H+1 states but only H commands, so it
 leaves every (H+1)-th state unanswered, counting states from its start: it must be running
 before the first state, and H comes from the `horizon` parameter or else from the latest
-deployment_start event.
+deployment_start event. Its parameters are read once, at start, and so are read-only.
 """
 from __future__ import annotations
 
@@ -15,7 +15,6 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 
@@ -26,7 +25,7 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import EPISODE_QOS, run_node
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, run_node
 
 
 class RandomCommander(Node):
@@ -35,17 +34,18 @@ class RandomCommander(Node):
     def __init__(self) -> None:
         super().__init__('random_commander')
         self.max_action = self.declare_parameter('max_action', 0.1, ParameterDescriptor(
-            description='commands are uniform in [-max_action, max_action]')).value
+            description='commands are uniform in [-max_action, max_action]',
+            read_only=True)).value
         seed = self.declare_parameter('seed', 0, ParameterDescriptor(
             description='seed of the command stream', read_only=True)).value
         self.rng = np.random.default_rng(seed)
         self.horizon = self.declare_parameter('horizon', 0, ParameterDescriptor(
             description='steps per episode (0: from the deployment_start events)',
             read_only=True)).value
+        self.horizon_from_events = not self.horizon
         self.states = 0
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, reliable)
-        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, reliable)
+        self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
+        self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)
         self.create_subscription(String, EPISODE_TOPIC, self._on_event, EPISODE_QOS)
         # A command sent before this side has matched the simulator would be lost, and a
         # lockstep simulator would wait for it forever: hold it until the match.
@@ -58,7 +58,7 @@ class RandomCommander(Node):
         except ValueError as error:
             self.get_logger().warning(str(error))
             return
-        if event.event == DEPLOYMENT_START and not self.get_parameter('horizon').value:
+        if event.event == DEPLOYMENT_START and self.horizon_from_events:
             self.horizon = int(event.get('task', {}).get('horizon', 0))
 
     def _on_state(self, msg: JointState) -> None:

@@ -1,0 +1,192 @@
+"""The simulator nodes: LockstepRun's events through the logger's recorder, and the nodes'
+parameters, QoS and publishing order in a ROS graph of their own."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import REPO, bag_metadata, needs_netns, run_in_netns
+
+from cospa_core.tasks import TASKS
+from cospa_ros.bag_format import read_archive
+from cospa_ros.bag_writer import TYPESTORE, event_message
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    COMMANDS_TYPE,
+    DEPLOYMENT_START,
+    EPISODE_START,
+    EPISODE_TOPIC,
+    JOINT_STATE_TYPE,
+    JOINT_STATES_TOPIC,
+    META_HIDDEN_RECORDED,
+    REWARD_TOPIC,
+    REWARD_TYPE,
+)
+from cospa_ros.logger_node import DeploymentRecorder
+from sim_nodes.point_mass_node import LockstepRun
+
+TASK = dataclasses.replace(TASKS['goal2d'], horizon=3, episodes_per_deployment=4)
+
+
+def _cdr(msgtype: str, **fields: object) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types[msgtype](**fields), msgtype))
+
+
+def _joint_state(obs: np.ndarray, stamp_ns: int) -> bytes:
+    stamp = TYPESTORE.types['builtin_interfaces/msg/Time'](stamp_ns // 10**9, stamp_ns % 10**9)
+    header = TYPESTORE.types['std_msgs/msg/Header'](stamp, '')
+    return _cdr(JOINT_STATE_TYPE, header=header, name=list(TASK.joint_names),
+                position=obs.astype(np.float64), velocity=np.zeros(0), effort=np.zeros(0))
+
+
+def _command(action: np.ndarray) -> bytes:
+    layout = TYPESTORE.types['std_msgs/msg/MultiArrayLayout']([], 0)
+    return _cdr(COMMANDS_TYPE, layout=layout, data=action.astype(np.float64))
+
+
+def _record(run: LockstepRun, recorder: DeploymentRecorder) -> list:
+    """Play `run` with random commands, recording what a logger would receive; its events."""
+    rng = np.random.default_rng(0)
+    events, time_ns = [], 0
+    outputs = run.begin()
+    while True:
+        for kind, value in outputs:
+            time_ns += 1
+            if kind == 'event':
+                events.append(value)
+                recorder.record(EPISODE_TOPIC, time_ns, event_message(value))
+            elif kind == 'reward':
+                recorder.record(REWARD_TOPIC, time_ns, _cdr(REWARD_TYPE, data=value))
+            else:
+                recorder.record(JOINT_STATES_TOPIC, time_ns, _joint_state(*value))
+        if run.done:
+            return events
+        action = rng.uniform(-TASK.max_action, TASK.max_action, TASK.act_dim)
+        time_ns += 1
+        recorder.record(COMMANDS_TOPIC, time_ns, _command(action))
+        outputs = run.command(action)
+
+
+@pytest.mark.parametrize('hidden_in_events', [True, False])
+def test_hidden_in_events_decides_whether_a_recorded_bag_holds_z(tmp_path: Path,
+                                                                   hidden_in_events: bool):
+    run = LockstepRun(TASK, deployments=2, hidden_in_events=hidden_in_events)
+    recorder = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False)
+    events = _record(run, recorder)
+    recorder.close()
+
+    starts = [e for e in events if e.event == DEPLOYMENT_START]
+    assert [e.get('hidden_recorded') for e in starts] == [hidden_in_events] * 2
+    episodes = [e for e in events if e.event == EPISODE_START]
+    assert len(episodes) == 2 * TASK.episodes_per_deployment
+    assert all((e.get('hidden') is not None) == hidden_in_events for e in episodes)
+    assert [bag_metadata(bag)[META_HIDDEN_RECORDED] for bag in recorder.bags] == \
+        [str(hidden_in_events).lower()] * 2
+    hidden = read_archive(tmp_path, TASK, cache=False, progress=False).deployments.hidden
+    if hidden_in_events:
+        assert np.array_equal(hidden, run.hidden)
+    else:
+        assert hidden.shape == run.hidden.shape and np.isnan(hidden).all()  # as from a robot
+
+
+# In its own netns: both nodes' parameters, the QoS of their contract endpoints, and the topics
+# the simulator publishes, in order, for the first state and the steps of one episode.
+NODES_SCRIPT = '''
+import json
+import sys
+
+import numpy as np
+import rclpy
+from rclpy.parameter import Parameter
+
+from cospa_ros.contract import EPISODE_TOPIC, TOPIC_TYPES
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
+from sim_nodes.point_mass_node import PointMassSimNode
+from sim_nodes.random_commander import RandomCommander
+
+
+def changed(value):
+    return not value if isinstance(value, bool) else value + type(value)(1)
+
+
+def parameters(node, rclpy_own):
+    out = {}
+    for name, param in node.get_parameters_by_prefix('').items():
+        if name in rclpy_own:
+            continue
+        result = node.set_parameters([Parameter(name, value=changed(param.value))])[0]
+        out[name] = {'read_only': node.describe_parameter(name).read_only,
+                     'refused': not result.successful,
+                     'unchanged': node.get_parameter(name).value == param.value}
+    return out
+
+
+def endpoint_qos(node):
+    endpoints = [*node.publishers, *node.subscriptions]
+    return sorted([e.topic_name, e.qos_profile == (EPISODE_QOS if e.topic_name == EPISODE_TOPIC
+                                                   else DATA_QOS)]
+                  for e in endpoints if e.topic_name in TOPIC_TYPES)
+
+
+class Recorder:
+    def __init__(self, order, topic):
+        self.order, self.topic = order, topic
+
+    def publish(self, msg):
+        self.order.append(self.topic)
+
+
+rclpy.init(args=['--ros-args', '-p', 'task:=goal1d', '-p', 'horizon:=2'])
+sim, commander, bare = PointMassSimNode(), RandomCommander(), rclpy.create_node('bare')
+rclpy_own = set(bare.get_parameters_by_prefix(''))  # e.g. use_sim_time, honoured while running
+report = {'parameters': {'sim': parameters(sim, rclpy_own),
+                         'commander': parameters(commander, rclpy_own)},
+          'qos': {'sim': endpoint_qos(sim), 'commander': endpoint_qos(commander)}}
+order = []
+for name, topic in (('clock_pub', 'clock'), ('reward_pub', 'reward'), ('state_pub', 'state'),
+                    ('episode_pub', 'event')):
+    setattr(sim, name, Recorder(order, topic))
+sim._publish(sim.run.begin())
+for _ in range(2):
+    order.append('|')
+    sim._publish(sim.run.command(np.zeros(1)))
+report['order'] = order
+for node in (sim, commander, bare):
+    node.destroy_node()
+rclpy.try_shutdown()
+print(json.dumps(report))
+'''
+
+
+@needs_netns
+def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
+    script = tmp_path / 'nodes.py'
+    script.write_text(textwrap.dedent(NODES_SCRIPT))
+    env = {**os.environ, 'PYTHONPATH': os.pathsep.join(filter(None, [
+        str(REPO), os.environ.get('PYTHONPATH')]))}  # this checkout's nodes, wherever installed
+    result = run_in_netns([sys.executable, str(script)], domain=41, timeout=120, env=env)
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+
+    assert {'max_action', 'seed', 'horizon'} == set(report['parameters']['commander'])
+    assert {'task', 'hidden_in_events', 'step_period'} < set(report['parameters']['sim'])
+    for node, params in report['parameters'].items():
+        for name, outcome in params.items():
+            assert outcome == {'read_only': True, 'refused': True, 'unchanged': True}, \
+                (node, name)  # read once at start: a change would be silently ignored
+    assert report['qos']['sim'] == [['/commands', True], ['/cospa/episode', True],
+                                    ['/joint_states', True], ['/reward', True]]
+    assert report['qos']['commander'] == [['/commands', True], ['/cospa/episode', True],
+                                          ['/joint_states', True]]
+    # /clock first in every step, then r_t, then s_{t+1}; the episode of H = 2 ends after step 2
+    assert report['order'] == ['event', 'event', 'clock', 'state',
+                               '|', 'clock', 'reward', 'state',
+                               '|', 'clock', 'reward', 'state', 'event', 'event', 'clock',
+                               'state']
