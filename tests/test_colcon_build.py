@@ -1,4 +1,5 @@
-"""colcon builds the package, and `ros2 run cospa_ros <exe>` would find what it installed.
+"""colcon builds the package, `ros2 run cospa_ros <exe>` would find what it installed, and
+package.xml declares the ROS packages the code imports.
 
 There is no ros2cli wheel, so the executables are resolved here the way ros2run does
 (ros2pkg.api.get_executable_paths): the package prefix from the ament index, then the
@@ -6,22 +7,22 @@ executable files under <prefix>/lib/<package> whose basename matches.
 """
 from __future__ import annotations
 
+import ast
 import json
 import os
 import shutil
 import subprocess
 import sys
 import textwrap
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-from conftest import REPO, needs_netns, run_in_netns
+from helpers import REPO, needs_netns, run_in_netns
 
 PACKAGE = 'cospa_ros'
 EXECUTABLES = ('logger_node', 'trainer', 'point_mass_sim')
 COLCON = shutil.which('colcon') or shutil.which('colcon', path=str(Path(sys.executable).parent))
-
-pytestmark = pytest.mark.skipif(COLCON is None, reason='colcon is not installed')
 
 RESOLVE = '''
 import json, os, sys
@@ -42,6 +43,8 @@ print(json.dumps({'prefix': prefix, 'found': found}))
 @pytest.fixture(scope='module')
 def install(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """colcon build of the repository (the repository root is the package) into a temp dir."""
+    if COLCON is None:
+        pytest.skip('colcon is not installed')
     base = tmp_path_factory.mktemp('colcon')
     result = subprocess.run(
         [COLCON, '--log-base', str(base / 'log'), 'build', '--base-paths', str(REPO),
@@ -61,6 +64,41 @@ def _env(install: Path) -> dict[str, str]:
 def test_install_layout(install: Path) -> None:
     assert (install / 'share/ament_index/resource_index/packages' / PACKAGE).is_file()
     assert (install / 'share' / PACKAGE / 'package.xml').is_file()
+    assert (install / 'share' / PACKAGE / 'config' / 'custom_task.yaml').is_file()
+
+
+def test_setup_bash_puts_the_package_on_the_ament_path(install: Path) -> None:
+    """What ROS users source (colcon-bash); colcon-core alone writes only setup.sh."""
+    setup = install.parent / 'setup.bash'
+    assert setup.is_file()
+    result = subprocess.run(['bash', '-c', f'source {setup} && echo "$AMENT_PREFIX_PATH"'],
+                            env={k: v for k, v in os.environ.items() if k != 'AMENT_PREFIX_PATH'},
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert str(install) in result.stdout.strip().split(os.pathsep)
+
+
+def _ament_packages() -> set[str]:
+    index = Path(sys.prefix) / 'share/ament_index/resource_index/packages'
+    return {p.name for p in index.iterdir()}
+
+
+def _imported_top_level(*dirs: str) -> set[str]:
+    names = set()
+    for path in (p for d in dirs for p in (REPO / d).rglob('*.py')):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {alias.name.split('.')[0] for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                names.add(node.module.split('.')[0])
+    return names
+
+
+def test_package_xml_declares_every_ros_package_the_code_imports() -> None:
+    root = ET.parse(REPO / 'package.xml').getroot()
+    declared = {e.text for e in root if e.tag in ('depend', 'exec_depend')}
+    imported = _imported_top_level('cospa_core', 'cospa_ros', 'sim_nodes') & _ament_packages()
+    assert 'rclpy' in imported and imported <= declared, imported - declared
 
 
 def test_executables_resolve_like_ros2run(install: Path) -> None:
