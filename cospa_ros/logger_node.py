@@ -4,9 +4,13 @@
 
 It subscribes with `raw=True` to the contract topics (joint states, commands, reward, episode
 events) and writes the CDR bytes as they came, so nothing is deserialized on the hot path but
-the episode events (docs/ros-notes.md, section 3). A `deployment_start` event opens
-`<output_dir>/deployment_<id:05d>` (custom metadata from the event), `deployment_end` closes it,
-and so do SIGINT and SIGTERM: the bag is valid and readable afterwards.
+the episode events (docs/bag-format.md, "Recording with logger_node"). A `deployment_start`
+event starts a deployment; its bag `<output_dir>/deployment_<id:05d>` (custom metadata from the
+event) opens at the first state, command or reward after it, so that a latched history of
+finished deployments makes no bags. `deployment_end` closes it, and so do the next
+`deployment_start`, SIGINT and SIGTERM: the bag is valid and readable afterwards. A chunk of
+the bag reaches the disk at least every 0.5 s, so a kill -9 loses about that and the
+reorder window.
 
 Ordering. Messages of different topics reach the executor in no guaranteed order (the sim
 publishes the last state of a deployment, its `deployment_end` and the next `deployment_start`
@@ -190,6 +194,8 @@ class DeploymentRecorder:
             _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
             self._process(topic, time_ns, data)
             n += 1
+        if self._current is not None and self._current.bag is not None:
+            self._current.bag.tick()  # a chunk open for CHUNK_SECONDS goes to the disk
         return n
 
     def _gap_bound(self, now_ns: int) -> int | None:

@@ -12,7 +12,15 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from helpers import REPO, bag_metadata, needs_netns, run_bags_cli, run_in_netns
+from helpers import (
+    REPO,
+    bag_metadata,
+    event_bytes,
+    mcap_chunks,
+    needs_netns,
+    run_bags_cli,
+    run_in_netns,
+)
 from rosbags.highlevel import AnyReader
 
 from cospa_ros.bag_writer import TYPESTORE
@@ -39,12 +47,6 @@ MS = 1_000_000
 
 # -- (a) the recorder without a graph -----------------------------------------------------------
 
-def _event(name: str, deployment: int, episode: int = -1, **fields: object) -> bytes:
-    text = EpisodeEvent(name, deployment, episode, tuple(sorted(fields.items()))).to_json()
-    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types['std_msgs/msg/String'](text),
-                                         'std_msgs/msg/String'))
-
-
 def _reward(value: float) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types['std_msgs/msg/Float64'](value),
                                          'std_msgs/msg/Float64'))
@@ -62,13 +64,13 @@ def test_recorder_orders_by_publication_and_rotates_bags(tmp_path: Path) -> None
     # (topic, data, source time); arrival order below is shuffled against the source order.
     published = [
         (REWARD_TOPIC, _reward(-1.0), 1),                       # before any deployment
-        (EPISODE_TOPIC, _event(DEPLOYMENT_START, 7, task=task, joint_names=['x']), 10),
-        (EPISODE_TOPIC, _event(EPISODE_START, 7, 0, hidden=0.5), 11),
+        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 7, task=task, joint_names=['x']), 10),
+        (EPISODE_TOPIC, event_bytes(EPISODE_START, 7, 0, hidden=0.5), 11),
         (REWARD_TOPIC, _reward(1.0), 12),
-        (EPISODE_TOPIC, _event(EPISODE_END, 7, 0, steps=1), 13),
-        (EPISODE_TOPIC, _event(DEPLOYMENT_END, 7, episodes=1), 14),
+        (EPISODE_TOPIC, event_bytes(EPISODE_END, 7, 0, steps=1), 13),
+        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 7, episodes=1), 14),
         (REWARD_TOPIC, _reward(2.0), 15),                       # between deployments
-        (EPISODE_TOPIC, _event(DEPLOYMENT_START, 8, task=task, joint_names=['x']), 16),
+        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 8, task=task, joint_names=['x']), 16),
         (REWARD_TOPIC, _reward(3.0), 17),
     ]
     for i in (0, 3, 1, 2, 6, 5, 4, 8, 7):  # the executor's order across topics
@@ -104,14 +106,14 @@ def test_recorder_holds_back_what_a_resent_message_must_precede(tmp_path: Path) 
     rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
                              window_ns=100 * MS, gap_timeout_ns=2000 * MS)
     task = {'name': 'goal1d', 'horizon': 1}
-    rec.push(EPISODE_TOPIC, _event(DEPLOYMENT_START, 3, task=task, joint_names=['x']),
+    rec.push(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 3, task=task, joint_names=['x']),
              1, source_ns=10, arrival_ns=0, sequence=1)
-    rec.push(EPISODE_TOPIC, _event(EPISODE_START, 3, 0), 2, source_ns=11, arrival_ns=0,
+    rec.push(EPISODE_TOPIC, event_bytes(EPISODE_START, 3, 0), 2, source_ns=11, arrival_ns=0,
              sequence=2)
     rec.push(REWARD_TOPIC, _reward(1.0), 3, source_ns=12, arrival_ns=0, sequence=1)
     # reward 2 (source 13) is lost on the wire; reward 3 and the episode's end come through.
     rec.push(REWARD_TOPIC, _reward(3.0), 5, source_ns=14, arrival_ns=0, sequence=3)
-    rec.push(EPISODE_TOPIC, _event(EPISODE_END, 3, 0, steps=3), 6, source_ns=15, arrival_ns=0,
+    rec.push(EPISODE_TOPIC, event_bytes(EPISODE_END, 3, 0, steps=3), 6, source_ns=15, arrival_ns=0,
              sequence=3)
     assert rec.release(now_ns=1000 * MS) == 3  # up to reward 1: the hole follows it
     rec.push(REWARD_TOPIC, _reward(2.0), 7, source_ns=13, arrival_ns=1500 * MS, sequence=2)
@@ -119,7 +121,7 @@ def test_recorder_holds_back_what_a_resent_message_must_precede(tmp_path: Path) 
     assert rec.release(now_ns=1600 * MS) == 3
     # A hole that never fills: released after gap_timeout, and counted.
     rec.push(REWARD_TOPIC, _reward(5.0), 8, source_ns=17, arrival_ns=2000 * MS, sequence=5)
-    rec.push(EPISODE_TOPIC, _event(DEPLOYMENT_END, 3, episodes=1), 9, source_ns=18,
+    rec.push(EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 3, episodes=1), 9, source_ns=18,
              arrival_ns=2000 * MS, sequence=4)
     assert rec.release(now_ns=3000 * MS) == 0
     assert rec.release(now_ns=4001 * MS) == 2 and rec.lost[REWARD_TOPIC] == 1
@@ -137,12 +139,12 @@ def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path:
     rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False)
     start = {'task': {'name': 't'}, 'joint_names': ['x']}
     # Deployment 0: events only (the latched history a late logger gets): no bag.
-    rec.record(EPISODE_TOPIC, 1, _event(DEPLOYMENT_START, 0, **start))
-    rec.record(EPISODE_TOPIC, 2, _event(DEPLOYMENT_END, 0, episodes=0))
+    rec.record(EPISODE_TOPIC, 1, event_bytes(DEPLOYMENT_START, 0, **start))
+    rec.record(EPISODE_TOPIC, 2, event_bytes(DEPLOYMENT_END, 0, episodes=0))
     # Deployment 1: its directory exists, so nothing of it is written and all is counted.
-    rec.record(EPISODE_TOPIC, 3, _event(DEPLOYMENT_START, 1, **start))
+    rec.record(EPISODE_TOPIC, 3, event_bytes(DEPLOYMENT_START, 1, **start))
     rec.record(REWARD_TOPIC, 4, _reward(0.0))
-    rec.record(EPISODE_TOPIC, 5, _event(DEPLOYMENT_END, 1, episodes=0))
+    rec.record(EPISODE_TOPIC, 5, event_bytes(DEPLOYMENT_END, 1, episodes=0))
     rec.close()
     assert rec.bags == [] and not bag_path(tmp_path, 0).exists()
     assert list(bag_path(tmp_path, 1).iterdir()) == []
@@ -295,7 +297,7 @@ def test_soak_500_hz_loses_nothing(tmp_path: Path) -> None:
 # -- kill -9 mid-deployment: what is on disk, and what salvage gets back -----------------------
 
 KILL_HORIZON, KILL_EPISODES, KILL_RATE_HZ = 50, 1000, 1000.0
-MCAP_CHUNK_BYTES = 2**20  # rosbags' McapWriter closes a chunk past 1 MiB of records (uncompressed)
+KILL_EPISODES_ON_DISK = 100  # the kill comes once complete chunks hold this many episodes
 
 # The deployment publisher (`scenario.py OUT publish`): the simulator's own LockstepRun (goal1d)
 # stepped with random commands, every state, command, reward and event published in contract
@@ -308,18 +310,13 @@ HORIZON, EPISODES, RATE = {KILL_HORIZON}, {KILL_EPISODES}, {KILL_RATE_HZ}
 TOPICS = ('/joint_states', '/commands', '/reward', '/cospa/episode')
 
 
-def complete_chunks(path):
-    from mcap.exceptions import EndOfFile
-    from mcap.records import Chunk
-    from mcap.stream_reader import StreamReader
-    n = 0
-    try:
-        with open(path, 'rb') as f:
-            for record in StreamReader(f, emit_chunks=True).records:
-                n += isinstance(record, Chunk)
-    except (EndOfFile, OSError, ValueError, struct.error):
-        pass
-    return n
+sys.path.insert(0, 'tests')
+from helpers import mcap_chunks
+
+
+def episodes_on_disk(path):
+    return sum(topic == '/cospa/episode' and b'episode_end' in data
+               for chunk in mcap_chunks(path) for topic, data in chunk)
 
 
 def publish():
@@ -398,45 +395,15 @@ wait_for(lambda: all(log_has('logger', f'{{t}}: 1 publisher(s) matched') for t i
 publisher.stdin.write('go\\n')
 publisher.stdin.flush()
 wait_for(lambda: log_has('logger', 'recording deployment 0'), 20, 'the recording')
-t_go = time.monotonic()
 mcap = OUT / 'bags/deployment_00000/deployment_00000.mcap'
-wait_for(lambda: complete_chunks(mcap) >= 2, 60, 'two complete chunks on disk')
+wait_for(lambda: episodes_on_disk(mcap) >= {KILL_EPISODES_ON_DISK}, 60, 'episodes on disk')
+kill_ns = time.time_ns()
 logger.send_signal(signal.SIGKILL)  # kill -9 mid-deployment, mid-chunk
 assert logger.wait(timeout=10) == -signal.SIGKILL
-(OUT / 'progress.txt').write_text(f'{{time.monotonic() - t_go:.1f}} s recorded, '
-                                  f'{{complete_chunks(mcap)}} complete chunks on disk\\n')
+(OUT / 'kill_ns.txt').write_text(str(kill_ns))
 (OUT / 'stop').touch()
 assert publisher.wait(timeout=20) == 0, 'publisher rc'
 '''
-
-
-def _complete_chunk_contents(mcap_file: Path) -> tuple[int, dict[str, int], int]:
-    """(complete chunks, messages per topic in them, episode_end events in them), by the `mcap`
-    library's StreamReader: an independent reader that stops at the cut (docs/ros-notes.md §8)."""
-    from mcap.exceptions import EndOfFile
-    from mcap.records import Channel, Chunk, Message
-    from mcap.stream_reader import StreamReader, breakup_chunk
-
-    chunks, counts, episode_ends, topics = 0, {}, 0, {}
-    with mcap_file.open('rb') as f:
-        try:
-            for record in StreamReader(f, emit_chunks=True).records:
-                if not isinstance(record, Chunk):
-                    continue
-                chunks += 1
-                for inner in breakup_chunk(record):
-                    if isinstance(inner, Channel):
-                        topics[inner.id] = inner.topic
-                    elif isinstance(inner, Message):
-                        topic = topics[inner.channel_id]
-                        counts[topic] = counts.get(topic, 0) + 1
-                        if topic == EPISODE_TOPIC:
-                            text = TYPESTORE.deserialize_cdr(inner.data,
-                                                             'std_msgs/msg/String').data
-                            episode_ends += EpisodeEvent.from_json(text).event == EPISODE_END
-        except EndOfFile:
-            pass
-    return chunks, counts, episode_ends
 
 
 @needs_netns
@@ -447,6 +414,7 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
 
     from cospa_ros.bag_checks import BagError
     from cospa_ros.bag_format import read_archive, validate_archive
+    from cospa_ros.bag_storage import read_storage
 
     run_graph(KILL_SCENARIO, tmp_path, domain=36, timeout=150)
     archive, bag = tmp_path / 'bags', bag_path(tmp_path / 'bags', 0)
@@ -474,10 +442,13 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     assert d.mask[0, :n].all() and not d.mask[0, n:].any()  # n complete episodes, then padding
 
     # Every complete episode of the complete chunks comes back, and nothing after the cut.
-    chunks, in_chunks, episode_ends = _complete_chunk_contents(bag / 'deployment_00000.mcap')
-    assert chunks >= 2
-    assert n == episode_ends >= 2 * MCAP_CHUNK_BYTES // (200 * (KILL_HORIZON + 1))
-    assert in_chunks[JOINT_STATES_TOPIC] >= n * (KILL_HORIZON + 1)
+    chunks = mcap_chunks(bag / 'deployment_00000.mcap')
+    episode_ends = sum(t == EPISODE_TOPIC and b'episode_end' in m for c in chunks for t, m in c)
+    assert len(chunks) >= 2 and n == episode_ends >= KILL_EPISODES_ON_DISK
+    assert sum(t == JOINT_STATES_TOPIC for c in chunks for t, _ in c) >= n * (KILL_HORIZON + 1)
+    # What the kill cost: the time between the last message on disk and the kill (<= 1 s).
+    last_ns = max(int(t[-1]) for t in read_storage(bag, salvage=True).times.values())
+    assert int((tmp_path / 'kill_ns.txt').read_text()) - last_ns <= 1_000_000_000
 
     # Bit-exact: what the publisher sent, and the goal1d dynamics next = clip(s + clip(a)).
     sent = np.load(tmp_path / 'sent.npz')
@@ -499,3 +470,58 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     np.testing.assert_array_equal(
         next_obs, np.clip(obs + np.clip(action, -max_action, max_action), -2.0, 2.0))
     np.testing.assert_array_equal(reward, -np.abs(obs[..., 0] - hidden[:, None]))
+
+
+# The recorder fed at 1,000 steps/s of wall time (bag time = wall time), released every 50 ms
+# as the node's timer does; `feeder.py BAG_DIR` runs until it is killed.
+FEEDER = '''
+import logging, sys, time
+from cospa_ros.logger_node import DeploymentRecorder
+from helpers import event_bytes
+rec = DeploymentRecorder(sys.argv[1], logging.getLogger('feeder'))
+start = event_bytes('deployment_start', 0, task={'name': 'goal1d'}, joint_names=['x'])
+now = time.time_ns()
+rec.push('/cospa/episode', start, now, now, now)
+state, value = b'\\0\\1\\0\\0' + bytes(60), b'\\0\\1\\0\\0' + bytes(8)
+step, t0 = 0, time.monotonic()
+while True:
+    now = time.time_ns()
+    for topic, data in (('/joint_states', state), ('/commands', value), ('/reward', value)):
+        rec.push(topic, data, now, now, now)
+    step += 1
+    if step % 50 == 0:
+        rec.release(time.time_ns())
+    time.sleep(max(0.0, t0 + step / 1000 - time.monotonic()))
+'''
+
+
+def test_kill_9_at_any_moment_loses_at_most_one_second(tmp_path: Path) -> None:
+    """Kill the recording process at points spread over the chunk cycle: what reached the disk
+    ends at most 1 s (reorder window 0.2 s + chunk age 0.5 s + release period) before the kill."""
+    import signal
+    import time
+
+    from cospa_ros.bag_storage import read_storage
+
+    feeder = tmp_path / 'feeder.py'
+    feeder.write_text(FEEDER)
+    env = {**os.environ, 'PYTHONPATH': os.pathsep.join([str(REPO / 'tests'),
+                                                        os.environ.get('PYTHONPATH', '')])}
+    runs = [tmp_path / f'run{i}' for i in range(8)]
+    processes = [subprocess.Popen([sys.executable, str(feeder), str(out)], cwd=REPO, env=env)
+                 for out in runs]
+    mcaps = [bag_path(out, 0) / 'deployment_00000.mcap' for out in runs]
+    deadline = time.monotonic() + 60
+    while not all(m.exists() for m in mcaps) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    kills, t0 = [], time.monotonic()
+    for i, process in enumerate(processes):  # kills 0.07 s apart: 0.49 s of chunk phases
+        time.sleep(max(0.0, t0 + 1.0 + 0.07 * i - time.monotonic()))
+        kills.append(time.time_ns())
+        process.send_signal(signal.SIGKILL)
+    losses = []
+    for out, process, kill_ns in zip(runs, processes, kills, strict=True):
+        assert process.wait(timeout=10) == -signal.SIGKILL
+        raw = read_storage(bag_path(out, 0), salvage=True)
+        losses.append((kill_ns - max(int(t[-1]) for t in raw.times.values())) / 1e9)
+    assert max(losses) <= 1.0, losses
