@@ -193,10 +193,14 @@ def _read_metadata(bag: Path) -> _Metadata:
         mode = info.get('compression_mode') or 'none'
         custom = {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
         files = [str(x) for x in info['relative_file_paths']]
-        topics = {}
-        for entry in info['topics_with_message_count']:
+        topics: dict[str, tuple[str, int]] = {}
+        for entry in info['topics_with_message_count']:  # one entry per connection
             meta = entry['topic_metadata']
-            topics[str(meta['name'])] = (str(meta['type']), int(entry['message_count']))
+            name, msgtype = str(meta['name']), str(meta['type'])
+            _, count = topics.get(name, (msgtype, 0))
+            topics[name] = (msgtype if name not in topics or topics[name][0] == msgtype
+                            else f'{topics[name][0]} and {msgtype}',
+                            count + int(entry['message_count']))
         total = int(info['message_count'])
     except Exception as error:  # noqa: BLE001 - YAML of any shape: a broken file, not a bug
         raise _problem(bag, f'metadata.yaml is unreadable: {type(error).__name__}: '

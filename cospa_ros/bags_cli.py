@@ -1,8 +1,9 @@
-"""`cospa bags validate|inspect`: check and summarise a bag archive before training on it.
+"""`cospa bags validate|inspect`: check and summarise a bag archive before training on it;
+`cospa cache clear`: empty the cache of decoded archives.
 
-`register` adds the subcommands to the `cospa bags` group of cospa_ros.cli; each sets
-`func(args) -> exit code`. Problems print as text, never as a traceback: exit 2 on problems,
-0 on a clean archive.
+`register` adds the bag subcommands to the `cospa bags` group of cospa_ros.cli, and
+`register_cache` the `cospa cache` group; each sets `func(args) -> exit code`. Problems print
+as text, never as a traceback: exit 2 on problems, 0 on a clean archive.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import sys
 from pathlib import Path
 
 from cospa_core.tasks import get_task
+from cospa_ros import bag_cache
 from cospa_ros.bag_format import (
     BagError,
     format_inspection,
@@ -48,6 +50,25 @@ def register(bags_subparsers: argparse._SubParsersAction) -> None:
     inspect.add_argument('--salvage', action='store_true', help='as for validate')
     inspect.add_argument('--json', action='store_true', help='print the summary as JSON')
     inspect.set_defaults(func=run_inspect)
+
+
+def register_cache(commands: argparse._SubParsersAction) -> None:
+    """Add the `cache` group (`cospa cache clear`) to the top-level commands."""
+    cache = commands.add_parser(
+        'cache', help='the cache of decoded archives',
+        description='read_archive keeps each decoded archive under $XDG_CACHE_HOME/cospa_ros '
+        f'(now {bag_cache.cache_dir()}), at most $COSPA_CACHE_MAX_BYTES (default '
+        f'{bag_cache.DEFAULT_MAX_BYTES // 2**30} GiB), least recently used first out.',
+        epilog=EPILOG)
+    actions = cache.add_subparsers(dest='cache_command', required=True, metavar='ACTION')
+    actions.add_parser('clear', help='remove every cached decode').set_defaults(
+        func=run_cache_clear)
+
+
+def run_cache_clear(args: argparse.Namespace) -> int:
+    removed, freed = bag_cache.clear()
+    print(f'{bag_cache.cache_dir()}: removed {removed} cached archive(s), {freed / 1e6:.1f} MB')
+    return 0
 
 
 def _fail(text: str) -> int:

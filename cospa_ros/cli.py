@@ -222,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     generate.set_defaults(func=cmd_generate)
     from cospa_ros import bags_cli
     bags_cli.register(bag_commands)
+    bags_cli.register_cache(commands)
     return parser
 
 
@@ -237,6 +238,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('cospa: interrupted', file=sys.stderr)
         return 130
+    except Exception as error:  # noqa: BLE001 - a bug: one line here, the traceback in a file
+        import tempfile
+        import traceback
+        fd, log = tempfile.mkstemp(prefix='cospa-traceback-', suffix='.log')
+        with open(fd, 'w') as stream:
+            traceback.print_exc(file=stream)
+        print(f'cospa {args.command}: internal error {type(error).__name__}: {error}; the '
+              f'full traceback is in {log} (please report it)', file=sys.stderr)
+        return 1
 
 
 if __name__ == '__main__':

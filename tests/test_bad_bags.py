@@ -17,6 +17,7 @@ from helpers import (
 
 from cospa_core.tasks import TASKS
 from cospa_ros import bags_cli
+from cospa_ros.bag_cache import cache_dir
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
 from cospa_ros.bag_writer import TYPESTORE
 from cospa_ros.contract import (
@@ -76,11 +77,11 @@ def _events(name):
     return lambda m: m[0] == EPISODE_TOPIC and name.encode() in m[2]
 
 
-def _nth_episode_end(m, state={'n': 0}):  # noqa: B006 - drop only the second episode_end
-    if _events('episode_end')(m):
-        state['n'] += 1
-        return state['n'] == 2
-    return False
+def _drop_nth(predicate, n):
+    """An edit that drops the n-th message (from 0) that `predicate` matches."""
+    def edit(messages, types, metadata):
+        del messages[[i for i, m in enumerate(messages) if predicate(m)][n]]
+    return edit
 
 
 def _wrong_reward_type(messages, types, metadata):
@@ -160,7 +161,7 @@ REWRITES = {  # name: (edit, text the error must hold, topic it must name or Non
     'joint names change': (_edit_messages(JOINT_STATES_TOPIC,
                                           lambda msg, i: i == 7 and _names(['y', 'x'])(msg, i)),
                            'joint names change', JOINT_STATES_TOPIC),
-    'missing episode_end': (_drop(_nth_episode_end), 'no episode_end', EPISODE_TOPIC),
+    'missing episode_end': (_drop_nth(_events('episode_end'), 1), 'no episode_end', EPISODE_TOPIC),
     'missing episode_start': (_drop(_events('episode_start')), 'without its episode_start',
                               EPISODE_TOPIC),
     'stamps backwards': (_edit_messages(JOINT_STATES_TOPIC, _stamps_back), 'goes backwards',
@@ -260,8 +261,9 @@ def test_skip_bad_keeps_good_deployments(good, tmp_path):
         'deployment_00000', 'deployment_00002']
     assert {p.bag for p in data.skipped} == {archive / BAG}
     assert masked_equal(data.deployments, good[1].select(np.array([0, 2])))
-    cached = read_archive(archive, skip_bad=True, progress=False)   # cached with its skips
-    cached = read_archive(archive, skip_bad=True, progress=False)
+    read_archive(archive, skip_bad=True, progress=False)            # fills the cache ...
+    assert len(list(cache_dir().glob('*.npz'))) == 1
+    cached = read_archive(archive, skip_bad=True, progress=False)   # ... with its skips
     assert cached.skipped == data.skipped
     with pytest.raises(BagError):
         read_archive(archive, progress=False)                       # cache hit, still an error
