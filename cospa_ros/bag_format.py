@@ -382,9 +382,10 @@ def _identity(bag: Path, raw: RawBag, events: list[tuple[int, EpisodeEvent]],
         problems.append(BagProblem(bag, None, None, f'{META_JOINT_NAMES} metadata: {error}',
                                    RECORD_HINT))
     if task is not None and bag_task != task:
-        problems.append(BagProblem(bag, None, None, f'recorded for task {bag_task.name!r} '
-                                   f'({task_to_dict(bag_task)}), not for the requested task '
-                                   f'{task.name!r}', 'pass the task the archive was recorded '
+        problems.append(BagProblem(bag, None, None, f'recorded for task {bag_task.name!r}, '
+                                   f'not for the requested task {task.name!r}: they differ in '
+                                   f'{task_difference(bag_task, task)}', 'pass the task the '
+                                   'archive was recorded '
                                    'for (--task), or choose the archive of this task'))
     if start is not None and (start.deployment != deployment or
                               start.get('task') != task_to_dict(bag_task)):

@@ -300,7 +300,7 @@ def _check_against_metadata(bag: Path, meta: _Metadata, types: dict[str, str],
         listed, stored = meta.topics.get(topic), types.get(topic)
         count = len(times.get(topic, ()))
         if listed is None or stored is None:
-            where = 'metadata.yaml' if stored is None else 'the storage'
+            where = 'metadata.yaml' if listed is None else 'the storage'
             problems.append(BagProblem(bag, topic, None, f'topic {topic} is missing from '
                                        f'{where}', 'metadata.yaml and the .mcap files disagree; '
                                        'restore the bag from a copy, or delete metadata.yaml '
