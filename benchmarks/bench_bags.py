@@ -1,9 +1,11 @@
 """Bag archive throughput: fast (bulk numpy) read vs a per-message deserialize loop, and writes.
 
     .venv/bin/python benchmarks/bench_bags.py [--deployments N] [--task goal2d]
+        [--logger-soak /tmp/soak.json]
 
 Both reads walk the same bytes and run the same checks; they differ only in decoding CDR.
-Writes results/bags.json and prints a table.
+Writes results/bags.json and prints a table. `--logger-soak` adds the logger's figures from a
+`benchmarks/logger_soak.py --rates 700` result (an external publisher at 2.1 kHz in all).
 """
 from __future__ import annotations
 
@@ -47,6 +49,7 @@ def main() -> None:
     parser.add_argument('--task', default='goal2d', choices=sorted(TASKS))
     parser.add_argument('--repeats', type=int, default=3)
     parser.add_argument('--out', type=Path, default=Path('results/bags.json'))
+    parser.add_argument('--logger-soak', type=Path, help='a logger_soak.py result to include')
     args = parser.parse_args()
     task = TASKS[args.task]
     d = synthetic(task, args.deployments)
@@ -73,6 +76,12 @@ def main() -> None:
         'read_fast_msgs_per_s': n_msgs / fast_s, 'read_loop_msgs_per_s': n_msgs / loop_s,
         'read_speedup': loop_s / fast_s, 'write_msgs_per_s': n_msgs / write_s,
     }
+    if args.logger_soak:
+        soak = json.loads(args.logger_soak.read_text())
+        result['logger'] = {'command': soak['command'], 'cpus': soak['cpus'], **{
+            k: soak['cases'][0][k] for k in (
+                'total_achieved_hz', 'seconds', 'lost', 'logger_cpu_fraction_of_one_core',
+                'publisher_cpu_fraction_of_one_core')}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + '\n')
     print(f'{n_msgs} messages in {args.deployments} bags ({size / 1e6:.1f} MB), best of '

@@ -37,14 +37,12 @@ from __future__ import annotations
 import heapq
 import json
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import QoSSubscriptionMatchedInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.subscription import Subscription
@@ -346,48 +344,51 @@ class LoggerNode(Node):
         self.recorder = DeploymentRecorder(output_dir, self.get_logger(), compress,
                                            round(window * 1e9), round(gap_timeout * 1e9))
         self.topics: dict[str, str] = {}
+        # The subscriptions live on a node that no executor spins: the timer below takes their
+        # messages in batches, so a message costs no executor wake-up (the executor's wait-set
+        # rebuild per message was 80% of the logger's CPU at 2 kHz).
+        self._readers = Node(f'{self.get_name()}_readers', context=self.context,
+                             enable_rosout=False, start_parameter_services=False)
         self._recorded_subscriptions: list[tuple[str, Subscription]] = []
-        # The episode subscription comes first, so that the executor takes an event before the
-        # data that became ready with it (the reorder window does the rest).
+        self._matched: dict[str, int] = {}
         for param, topic in TOPIC_PARAMETERS.items():
             name = self.declare_parameter(param, topic, ParameterDescriptor(
                 description=f'topic recorded as {topic} in the bag', read_only=True)).value
             self.topics[topic] = name
-            self._recorded_subscriptions.append((topic, self.create_subscription(
-                _MSG_CLASSES[topic], name, self._callback(topic),
-                EPISODE_QOS if topic == EPISODE_TOPIC else DATA_QOS, raw=True,
-                event_callbacks=SubscriptionEventCallbacks(matched=self._matched(name)))))
+            self._recorded_subscriptions.append((topic, self._readers.create_subscription(
+                _MSG_CLASSES[topic], name, lambda *_: None,
+                EPISODE_QOS if topic == EPISODE_TOPIC else DATA_QOS, raw=True)))
         self.create_timer(0.05, self._release, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'recording {self.topics} to {output_dir}')
 
-    def _callback(self, topic: str) -> Callable[[bytes, dict], None]:
-        def on_message(data: bytes, info: dict) -> None:
-            self._push(topic, data, info)
-        return on_message
-
-    def _push(self, topic: str, data: bytes, info: dict) -> None:
-        self.recorder.push(topic, data, self.get_clock().now().nanoseconds,
-                           info['source_timestamp'], info['received_timestamp'],
-                           info.get('publication_sequence_number') or None)
-
-    def _matched(self, name: str) -> Callable[[QoSSubscriptionMatchedInfo], None]:
-        def on_matched(info: QoSSubscriptionMatchedInfo) -> None:
-            self.get_logger().info(f'{name}: {info.current_count} publisher(s) matched')
-        return on_matched
-
     def _release(self) -> None:
-        # Drain the reader queues first (the executor's own take, for every waiting message):
-        # then every message that arrived before `now` is queued, and a message released at
-        # arrival + window can only be overtaken by one delayed longer than the window.
+        # Take everything waiting in the reader queues: then every message that arrived before
+        # `now` is queued, and one released at arrival + window can only be overtaken by one
+        # delayed longer than the window. Bag time is the DDS reception time on the node clock.
         now = time.time_ns()
+        offset = self.get_clock().now().nanoseconds - now
         for topic, sub in self._recorded_subscriptions:
             try:
                 with sub.handle:
                     while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
-                        self._push(topic, *taken)
+                        data, info = taken
+                        self.recorder.push(topic, data, info['received_timestamp'] + offset,
+                                           info['source_timestamp'], info['received_timestamp'],
+                                           info.get('publication_sequence_number') or None)
+                self._log_matches(sub)
             except InvalidHandle:  # destroyed during shutdown
                 continue
         self.recorder.release(now)
+
+    def _log_matches(self, sub: Subscription) -> None:
+        count = sub.get_publisher_count()
+        if self._matched.get(sub.topic_name) != count:
+            self._matched[sub.topic_name] = count
+            self.get_logger().info(f'{sub.topic_name}: {count} publisher(s) matched')
+
+    def destroy_node(self) -> None:
+        self._readers.destroy_node()
+        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
