@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from cospa_core.deployments import Deployments
 from cospa_core.tasks import TASKS, task_from_dict
 from cospa_ros.bag_cache import cache_dir
 from cospa_ros.bag_format import (
+    CACHE_VERSION,
     format_inspection,
     inspect_archive,
     read_archive,
@@ -25,6 +27,7 @@ from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
     EPISODE_TYPE,
+    FORMAT_VERSION,
     JOINT_STATE_TYPE,
     JOINT_STATES_TOPIC,
     META_DEPLOYMENT_ID,
@@ -242,3 +245,39 @@ def test_inspect_summarises(tmp_path):
     assert info['task']['name'] == 'goal2d' and len(info['hidden'][0]) == 3
     text = format_inspection(info)
     assert '/joint_states' in text and 'goal2d' in text and 'z per episode' in text
+
+
+def test_cache_is_bounded_and_clears(tmp_path, monkeypatch, capsys):
+    from cospa_ros import bag_cache
+
+    task = small_task(TASKS['goal1d'])
+    for name in ('a', 'b'):
+        make_archive(tmp_path / name, task, n=1)
+        read_archive(tmp_path / name, progress=False)
+    assert len(list(cache_dir().glob('*.npz'))) == 2
+    read_archive(tmp_path / 'a', progress=False)           # a is now the most recently used
+    size = sum(f.stat().st_size for f in cache_dir().iterdir())
+    monkeypatch.setenv('COSPA_CACHE_MAX_BYTES', str(size + size // 4))  # room for two
+    make_archive(tmp_path / 'c', task, n=1, seed=4)
+    read_archive(tmp_path / 'c', progress=False)            # evicts b, the least recently used
+    keys = {n: bag_cache.cache_key([CACHE_VERSION, FORMAT_VERSION, False, None],
+                                   [tmp_path / n / 'deployment_00000']) for n in 'abc'}
+    assert {p.stem for p in cache_dir().glob('*.npz')} == {keys['a'], keys['c']}
+    from cospa_ros import cli
+    assert cli.main(['cache', 'clear']) == 0
+    assert 'removed 2 cached archive(s)' in capsys.readouterr().out
+    assert not any(cache_dir().iterdir())
+
+
+def test_cli_last_resort_is_one_line_and_a_log(monkeypatch, capsys):
+    from cospa_ros import bags_cli, cli
+
+    def broken(args):
+        raise ZeroDivisionError('a bug')
+    monkeypatch.setattr(bags_cli, 'run_cache_clear', broken)
+    assert cli.main(['cache', 'clear']) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and 'ZeroDivisionError: a bug' in err
+    log = err.split('traceback is in ')[1].split(' ')[0]
+    assert 'Traceback' in Path(log).read_text() and 'broken' in Path(log).read_text()
+    Path(log).unlink()
