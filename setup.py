@@ -1,9 +1,18 @@
 """ament_python package: installable with pip (for the `cospa` CLI) and buildable with colcon."""
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
 
 PACKAGE = 'cospa_ros'
+
+
+def shipped_archive(root: str = 'bags') -> list[tuple[str, list[str]]]:
+    """The shipped archive's files, for share/cospa_ros/bags: `cospa demo` finds it there."""
+    return [(os.path.join('share', PACKAGE, directory), [os.path.join(directory, f)
+                                                         for f in files])
+            for directory, _, files in sorted(os.walk(root)) if files]
+
 
 setup(
     name=PACKAGE,
@@ -15,6 +24,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
+        *shipped_archive(),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -28,6 +39,7 @@ setup(
             'cospa = cospa_ros.cli:main',
             'logger_node = cospa_ros.logger_node:main',
             'trainer = cospa_ros.trainer:main',
+            'policy_node = cospa_ros.policy_node:main',
             'point_mass_sim = sim_nodes.point_mass_node:main',
             'random_commander = sim_nodes.random_commander:main',
         ],

@@ -38,12 +38,13 @@ def worker(args: argparse.Namespace) -> None:
     with np.load(args.data) as data:
         deployments = Deployments(*(data[name] for name in Deployments._fields))
     start = time.perf_counter()
-    results = fit_and_evaluate(task, deployments, config, tuple(args.methods.split(',')),
-                               jax.random.key(args.seed), progress=False)
+    results, _ = fit_and_evaluate(task, deployments, config, tuple(args.methods.split(',')),
+                                  jax.random.key(args.seed), progress=False)
     out = {name: {'per_seed': r.open_loop.tolist(),
                   'closed_loop': None if r.closed_loop is None else r.closed_loop.tolist(),
-                  'probe_accuracy': r.extras.get('probe_accuracy'),
-                  'seconds': r.extras['seconds']} for name, r in results.items()}
+                  'probe_accuracy': r.diagnostics.get('probe_accuracy'),
+                  'failed_seeds': [s for s, h in enumerate(r.health) if not h['healthy']],
+                  'seconds': r.diagnostics['seconds']} for name, r in results.items()}
     out['_seconds'] = time.perf_counter() - start
     Path(args.out).write_text(json.dumps(out))
 

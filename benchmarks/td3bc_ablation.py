@@ -48,8 +48,9 @@ def main() -> None:
         changes = eval(spec, {'__builtins__': {}, 'dict': dict})  # a trusted CLI argument
         config = dataclasses.replace(base, td3bc=dataclasses.replace(base.td3bc, **changes))
         start = time.perf_counter()
-        results = fit_and_evaluate(task, deployments, config, tuple(args.methods.split(',')),
-                                   jax.random.key(0), progress=False)
+        results, _ = fit_and_evaluate(task, deployments, config,
+                                      tuple(args.methods.split(',')), jax.random.key(0),
+                                      progress=False)
         run = {'spec': spec, 'seconds': time.perf_counter() - start, 'methods': {
             name: {'final': r.open_loop.tolist(), 'curve_steps': r.curve_steps.tolist(),
                    'curve': r.curve_returns.mean(1).tolist()} for name, r in results.items()}}

@@ -6,7 +6,7 @@ and for evaluation only, and NaN where unknown (a real robot).
 """
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
@@ -42,11 +42,30 @@ class Deployments(NamedTuple):
         return Deployments(*(np.asarray(x) for x in self))
 
 
-def split(deployments: Deployments, fraction: float) -> tuple[Deployments, Deployments]:
-    """(first, rest) by deployment index; the first `fraction` of deployments go to training."""
+def join(parts: Sequence[Deployments]) -> Deployments:
+    """Several datasets of the same M and H as one, in order."""
+    shapes = {p.shape[1:] for p in parts}
+    if len(shapes) != 1:
+        raise ValueError(f'datasets of different episodes x steps {sorted(shapes)} cannot be '
+                         'trained together')
+    fields = zip(*parts, strict=True)
+    return Deployments(*(np.concatenate([np.asarray(x) for x in xs]) for xs in fields))
+
+
+def split(deployments: Deployments | Sequence[Deployments],
+          fraction: float) -> tuple[Deployments, Deployments]:
+    """(first, rest) by deployment index; the first `fraction` of deployments go to training.
+
+    Several datasets (archives trained together) are split each and joined, so that each is
+    held out in the same proportion, whatever their sizes.
+    """
+    if not isinstance(deployments, Deployments):
+        pairs = [split(part, fraction) for part in deployments]
+        return join([p[0] for p in pairs]), join([p[1] for p in pairs])
     n_first = int(round(deployments.shape[0] * fraction))
     if not 0 < n_first < deployments.shape[0]:
-        raise ValueError(f'cannot split {deployments.shape[0]} deployments at {fraction}')
+        raise ValueError(f'cannot split {deployments.shape[0]} deployments at {fraction}: '
+                         f'training and evaluation each need at least one')
     return deployments.select(slice(0, n_first)), deployments.select(slice(n_first, None))
 
 

@@ -1,20 +1,24 @@
-"""COSPA and its baselines end to end on deployment arrays: fit, evaluate, and report.
+"""COSPA and its baselines on deployment arrays: fit, then evaluate in simulation.
 
 The data comes either from bags (the trainer) or from `generate_deployments` (the fast
 in-process path); both give `Deployments`, and everything below only sees those.
 
-Evaluation never selects episodes by their true z. Deployments are split by index: the first
-`train_fraction` train every learned part, the rest are held out. Each evaluated episode i of
-a held-out deployment gets as its context the N_c episodes before it *in that deployment*,
-played by the behaviour policy (the paper's problem formulation); the policy then plays
-episode i in the simulator under that episode's true z. `closed_loop` instead feeds back the
-policy's own previous episodes, as on a robot.
+`fit` needs no z: COSPA and Blind train on what a robot records; only the Oracle reads the
+true z. It reports diagnostics that need no z (held-out CPC accuracy and predictor error, the
+TD3+BC losses, how well the codes cluster) and flags seeds whose policy collapsed.
+
+`evaluate` replays held-out deployments in simulation and never selects episodes by their true
+z. Deployments are split by index: the first `train_fraction` train every learned part, the
+rest are held out. Each evaluated episode i of a held-out deployment gets as its context the
+N_c episodes before it *in that deployment*, played by the behaviour policy (the paper's
+problem formulation); the policy then plays episode i under that episode's z. `closed_loop`
+instead feeds back the policy's own previous episodes, as on a robot.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from cospa_core import cpc, predictor, td3, td3bc
+from cospa_core import cpc, diagnostics, predictor, td3, td3bc
 from cospa_core.configs import PipelineConfig
 from cospa_core.deployments import Deployments, Normalizer, rollout, split, transition_features
 from cospa_core.probe import class_ids, linear_probe_accuracy
@@ -32,19 +36,27 @@ from cospa_core.stats import summarize
 from cospa_core.tasks import PointMassTask
 
 METHODS = ('cospa', 'blind', 'oracle', 'noisy_oracle')
+NEEDS_Z = ('oracle', 'noisy_oracle')
+CPC_EVAL_BATCHES = 8  # held-out CPC accuracy: the mean over this many sampled batches
 
 
 @dataclass
 class MethodResult:
-    """One method's trained seeds and their scores."""
+    """One method's trained seeds: their policies, diagnostics and (once evaluated) scores."""
 
     method: str
-    open_loop: np.ndarray                   # [seeds] mean return per seed
+    policy: dict[str, Any]                  # arrays, leading axis = seed
+    diagnostics: dict[str, Any]             # z-free training diagnostics
+    health: list[dict[str, Any]]            # per seed: diagnostics.seed_health
     curve_steps: np.ndarray                 # [evals] TD3+BC updates at each evaluation
-    curve_returns: np.ndarray               # [evals, seeds]
+    curve_returns: np.ndarray               # [evals, seeds]; empty without z
+    open_loop: np.ndarray | None = None     # [seeds] mean return per seed
     closed_loop: np.ndarray | None = None   # [seeds], COSPA only
     extras: dict[str, Any] = field(default_factory=dict)
-    policy: dict[str, Any] = field(default_factory=dict)  # seed 0's arrays, for the checkpoint
+
+    @property
+    def healthy_seeds(self) -> list[int]:
+        return [s for s, h in enumerate(self.health) if h['healthy']]
 
 
 def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.Array,
@@ -52,56 +64,41 @@ def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.A
     """Train the behaviour policy (blind to z) and record `config.n_deployments` with noise."""
     train_key, z_key, record_key = jax.random.split(key, 3)
     params, metrics = td3.train_behaviour(task, config.behaviour, train_key, progress=progress)
+    deployments = record_deployments(task, config, params, z_key, record_key)
+    return deployments, params, metrics
+
+
+def record_deployments(task: PointMassTask, config: PipelineConfig, behaviour: dict,
+                       z_key: jax.Array, record_key: jax.Array) -> Deployments:
+    """`config.n_deployments` played by the behaviour policy with its exploration noise."""
     hidden = sample_hidden_parameters(z_key, task.schedule, config.n_deployments,
                                       task.episodes_per_deployment, config.random_phase)
-    act_fn = td3.behaviour_act_fn(config.behaviour, params, task.max_action,
+    act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action,
                                   config.behaviour.expl_noise)
-    deployments = jax.jit(lambda k, z: rollout(task, act_fn, k, z))(record_key, hidden)
-    return deployments.to_numpy(), params, metrics
+    return jax.jit(lambda k, z: rollout(task, act_fn, k, z))(record_key, hidden).to_numpy()
 
 
-# ----------------------------------------------------------------------------- augmentations
+# ----------------------------------------------------------------------------- episode inputs
 # Each method augments the state with a per-episode vector: COSPA's code, the true z, or none.
 
-@dataclass
-class Augmentation:
-    """Per-episode state augmentation for training ([S, N, M, k]) and evaluation contexts."""
-
-    train: np.ndarray                        # [S, N_train, M, k]
-    evaluate: np.ndarray                     # [S, N_eval, M - N_c, k], for episodes N_c..M-1
-    extras: dict[str, Any] = field(default_factory=dict)
-    arrays: list[dict[str, Any]] = field(default_factory=list)  # per seed, for checkpoints
-
-
-def _hidden_feature(task: PointMassTask, hidden: np.ndarray) -> tuple[np.ndarray, Normalizer]:
+def hidden_feature(task: PointMassTask, hidden: np.ndarray) -> np.ndarray:
+    """z standardised over the schedule's support, [..., 1]."""
     support = task.schedule.support()
-    norm = Normalizer(jnp.asarray([support.mean()]), jnp.asarray([support.std() + 1e-6]))
-    return np.asarray(norm(hidden[..., None])), norm
+    return ((np.asarray(hidden)[..., None] - support.mean()) / (support.std() + 1e-6)
+            ).astype(np.float32)
 
 
-def augment_oracle(task: PointMassTask, train: Deployments, held: Deployments, n_context: int,
-                   seeds: int, noise_p: float | None = None, key: jax.Array | None = None
-                   ) -> Augmentation:
-    """The true z, standardised; with `noise_p`, replaced per episode so that P(z~ = z) = p."""
-    z_train, z_eval = train.hidden, held.hidden[:, n_context:]
-    if noise_p is None:
-        feature = _hidden_feature(task, z_train)[0]
-        return Augmentation(np.repeat(feature[None], seeds, 0),
-                            np.repeat(_hidden_feature(task, z_eval)[0][None], seeds, 0))
+def noisy_hidden(task: PointMassTask, hidden: np.ndarray, p: float, seeds: int,
+                 key: jax.Array) -> np.ndarray:
+    """[seeds, *hidden.shape]: z replaced per episode by a uniform draw from the support, with
+    the probability that makes P(z~ = z) = p."""
     support = task.schedule.support()
     k = support.size
-    sigma = min(1.0, (1.0 - noise_p) * k / (k - 1))   # P(z~ = z) = 1 - sigma (k - 1) / k
-
-    def noisy(key: jax.Array, z: np.ndarray) -> np.ndarray:
-        swap_key, pick_key = jax.random.split(key)
-        swap = jax.random.bernoulli(swap_key, sigma, (seeds, *z.shape))
-        pick = jax.random.choice(pick_key, jnp.asarray(support), (seeds, *z.shape))
-        return np.asarray(jnp.where(swap, pick, z[None]))
-
-    train_key, eval_key = jax.random.split(key)
-    return Augmentation(_hidden_feature(task, noisy(train_key, z_train))[0],
-                        _hidden_feature(task, noisy(eval_key, z_eval))[0],
-                        extras={'noisy_oracle_p': noise_p, 'sigma': sigma})
+    sigma = min(1.0, (1.0 - p) * k / (k - 1))   # P(z~ = z) = 1 - sigma (k - 1) / k
+    swap_key, pick_key = jax.random.split(key)
+    swap = jax.random.bernoulli(swap_key, sigma, (seeds, *hidden.shape))
+    pick = jax.random.choice(pick_key, jnp.asarray(support), (seeds, *hidden.shape))
+    return np.asarray(jnp.where(swap, pick, jnp.asarray(hidden)[None]))
 
 
 def context_windows(latents: jax.Array, n_context: int) -> jax.Array:
@@ -109,6 +106,19 @@ def context_windows(latents: jax.Array, n_context: int) -> jax.Array:
     m = latents.shape[1]
     index = jnp.arange(n_context, m)[:, None] + jnp.arange(-n_context, 0)[None]
     return latents[:, index]
+
+
+def episode_codes(config: PipelineConfig, arrays: dict, deployments: Deployments) -> jax.Array:
+    """One seed's standardised CPC code of every episode, [N, M, d]."""
+    features = Normalizer(**arrays['feature_norm'])(transition_features(deployments))
+    latents = cpc.encode_episodes(config.cpc, arrays['cpc'], features, deployments.mask)
+    return Normalizer(**arrays['latent_norm'])(latents)
+
+
+def predicted_codes(config: PipelineConfig, arrays: dict, codes: jax.Array) -> jax.Array:
+    """One seed's predicted code of each episode i >= N_c from the codes before it."""
+    windows = context_windows(codes, config.predictor.context)
+    return predictor.predict(config.predictor, arrays['predictor'], windows)
 
 
 def train_seeds(make_update: Callable, state: Any, data: tuple, data_axes: tuple, n_calls: int,
@@ -122,13 +132,26 @@ def train_seeds(make_update: Callable, state: Any, data: tuple, data_axes: tuple
     return state, jax.device_get(history)
 
 
-def augment_cospa(task: PointMassTask, train: Deployments, held: Deployments,
-                  config: PipelineConfig, key: jax.Array, progress: bool) -> Augmentation:
-    """All seeds at once: CPC on the training deployments, every episode's code, the predictor."""
+def _held_out_cpc_accuracy(config: PipelineConfig, params: dict, features: jax.Array,
+                           mask: jax.Array, key: jax.Array) -> jax.Array:
+    """One seed's CPC accuracy on batches drawn from held-out deployments."""
+    def one(k: jax.Array) -> jax.Array:
+        batch = cpc.sample_batch(config.cpc, k, features, mask)
+        return cpc.loss_fn(params, config.cpc, batch)[1]['accuracy']
+    return jax.vmap(one)(jax.random.split(key, CPC_EVAL_BATCHES)).mean()
+
+
+def fit_cospa(task: PointMassTask, train: Deployments, held: Deployments,
+              config: PipelineConfig, key: jax.Array, progress: bool
+              ) -> tuple[np.ndarray, dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """CPC and the predictor for all seeds at once, on the training deployments.
+
+    Returns (training codes [S, N, M, d], arrays with a seed axis, diagnostics, plot extras).
+    """
     feature_norm = Normalizer.fit(transition_features(train), train.mask)
     features_train = feature_norm(transition_features(train))
     features_held = feature_norm(transition_features(held))
-    n_context, seeds = config.predictor.context, config.seeds
+    seeds = config.seeds
     cpc_keys, pred_keys = jax.random.split(key, (2, seeds))
 
     cpc_state = jax.vmap(lambda k: cpc.init(config.cpc, k, features_train.shape[-1]))(cpc_keys)
@@ -148,35 +171,46 @@ def augment_cospa(task: PointMassTask, train: Deployments, held: Deployments,
 
     pred_state = jax.vmap(lambda k: predictor.init(config.predictor, k, config.cpc.latent_dim))(
         pred_keys)
-    pred_state, _ = train_seeds(
+    pred_state, pred_history = train_seeds(
         predictor.make_update(config.predictor), pred_state, (codes_train,), (0,),
         config.predictor.train_steps // config.predictor.updates_per_call, 'predictor', progress)
+    n_context = config.predictor.context
     prediction = jax.vmap(lambda p, c: predictor.predict(
         config.predictor, p, context_windows(c, n_context)))(pred_state.params, codes_held)
     target = codes_held[:, :, n_context:]
+    held_accuracy = jax.vmap(_held_out_cpc_accuracy, in_axes=(None, 0, None, None, 0))(
+        config, cpc_state.params, features_held, jnp.asarray(held.mask),
+        jax.random.split(key, seeds))
 
-    extras = {
-        'predictor_mse': summarize(np.asarray(((prediction - target) ** 2).mean((1, 2, 3)))),
-        'cpc_accuracy': summarize(np.array([h['accuracy'] for h in cpc_history[-1:]])[0]
-                                  .mean(-1)),
-        'inferred': np.asarray(target[0]), 'predicted': np.asarray(prediction[0]),
-        'held_full_hidden': held.hidden, 'held_latents': np.asarray(latents_held[0]),
-        'held_codes': np.asarray(codes_held)}
-    if np.isfinite(train.hidden).all():
+    references = [diagnostics.drift_reference(np.asarray(codes_train[s]),
+                                              np.asarray(codes_held[s]), seed=s)
+                  for s in range(seeds)]
+    arrays = {'cpc': cpc_state.params, 'predictor': pred_state.params,
+              'feature_norm': {k: jnp.broadcast_to(v, (seeds, *v.shape))
+                               for k, v in feature_norm._asdict().items()},
+              'latent_norm': latent_norm._asdict(),
+              'drift': {'codes': np.stack([r[0] for r in references]),
+                        'threshold': np.array([r[1] for r in references], np.float32)}}
+    arrays = jax.tree.map(np.asarray, arrays)
+    report = {
+        'cpc_accuracy_train': summarize(np.asarray(cpc_history[-1]['accuracy']).mean(-1)),
+        'cpc_accuracy_held_out': summarize(np.asarray(held_accuracy)),
+        'predictor_mse_train': summarize(np.asarray(pred_history[-1]['loss']).mean(-1)),
+        'predictor_mse_held_out': summarize(np.asarray(((prediction - target) ** 2)
+                                                       .mean((1, 2, 3)))),
+        'code_separation': [diagnostics.code_separation(np.asarray(codes_held[s]), seed=s)
+                            for s in range(seeds)]}
+    if np.isfinite(train.hidden).all() and np.isfinite(held.hidden).all():
         support = task.schedule.support()
         d = config.cpc.latent_dim
-        extras['probe_accuracy'] = summarize(np.array([linear_probe_accuracy(
-            np.asarray(latents_train[s]).reshape(-1, d), class_ids(train.hidden.reshape(-1),
-                                                                   support),
-            np.asarray(latents_held[s]).reshape(-1, d), class_ids(held.hidden.reshape(-1),
-                                                                  support))
-            for s in range(seeds)]))
-    arrays = [{'cpc': jax.tree.map(lambda x, s=s: np.asarray(x[s]), cpc_state.params),
-               'predictor': jax.tree.map(lambda x, s=s: np.asarray(x[s]), pred_state.params),
-               'feature_norm': {k: np.asarray(v) for k, v in feature_norm._asdict().items()},
-               'latent_norm': {k: np.asarray(v[s]) for k, v in latent_norm._asdict().items()}}
-              for s in range(seeds)]
-    return Augmentation(np.asarray(codes_train), np.asarray(prediction), extras, arrays)
+        report['probe_accuracy'] = summarize(np.array([linear_probe_accuracy(
+            np.asarray(latents_train[s]).reshape(-1, d),
+            class_ids(train.hidden.reshape(-1), support),
+            np.asarray(latents_held[s]).reshape(-1, d),
+            class_ids(held.hidden.reshape(-1), support)) for s in range(seeds)]))
+    extras = {'inferred': np.asarray(target[0]), 'predicted': np.asarray(prediction[0]),
+              'held_full_hidden': held.hidden, 'held_latents': np.asarray(latents_held[0])}
+    return np.asarray(codes_train), arrays, report, extras
 
 
 # ----------------------------------------------------------------------------- offline RL
@@ -235,6 +269,79 @@ def make_policy(task: PointMassTask, config: td3bc.TD3BCConfig, actor: dict,
     return act_fn
 
 
+def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
+                   evaluate: Callable | None, key: jax.Array, desc: str, progress: bool
+                   ) -> tuple[td3bc.TD3BCState, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """TD3+BC for all seeds at once (vmap); with `evaluate`, a learning curve every
+    `eval_every` calls. Returns (state, curve steps, curve [evals, S], losses [calls, S])."""
+    cfg = config.td3bc
+    obs_dim, act_dim = buffer.obs.shape[-1], buffer.action.shape[-1]
+    state = jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim))(
+        jax.random.split(key, config.seeds))
+    update = jax.jit(jax.vmap(td3bc.make_update(cfg), in_axes=(0, None if shared else 0)),
+                     donate_argnums=0)
+    n_calls = cfg.train_steps // cfg.updates_per_call
+    steps, curve, losses = [], [], []
+    for call in tqdm(range(1, n_calls + 1), desc=f'TD3+BC {desc}', disable=not progress):
+        state, metrics = update(state, buffer)
+        losses.append(metrics)
+        if evaluate is not None and (call % config.eval_every == 0 or call == n_calls):
+            steps.append(call * cfg.updates_per_call)
+            curve.append(np.asarray(evaluate(state.actor)))
+    losses = jax.device_get(losses)
+    losses = {name: np.stack([m[name] for m in losses]) for name in losses[0]}
+    curve = np.stack(curve) if curve else np.zeros((0, config.seeds), np.float32)
+    return state, np.array(steps, int), curve, losses
+
+
+def _policy_health(task: PointMassTask, config: PipelineConfig, state: td3bc.TD3BCState,
+                   buffer: td3bc.Buffer, shared: bool, max_rows: int = 20_000
+                   ) -> list[dict[str, Any]]:
+    """diagnostics.seed_health of every seed on (up to max_rows of) its training buffer."""
+    rows = np.linspace(0, buffer.reward.shape[-1] - 1, min(max_rows, buffer.reward.shape[-1]),
+                       dtype=int)
+    sample = jax.tree.map(lambda x: x[rows] if shared else x[:, rows], buffer)
+
+    def one(actor: dict, critic: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        pi = td3bc.act(config.td3bc, actor, obs)
+        return pi, td3bc.q_value(config.td3bc, critic, obs, pi)
+
+    pi, q = jax.vmap(one, in_axes=(0, 0, None if shared else 0))(state.actor, state.critic,
+                                                                 sample.obs)
+    data_actions = np.broadcast_to(np.asarray(sample.action), pi.shape)
+    reward = np.asarray(buffer.reward)
+    return [diagnostics.seed_health(np.asarray(pi[s]), data_actions[s], np.asarray(q[s]),
+                                    (float(reward.min()), float(reward.max())),
+                                    config.td3bc.gamma)
+            for s in range(config.seeds)]
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+def episode_inputs(task: PointMassTask, config: PipelineConfig, result: MethodResult,
+                   held: Deployments, key: jax.Array) -> np.ndarray:
+    """Each seed's input for every held-out episode i >= N_c: [S, N, M - N_c, k].
+
+    COSPA: the code predicted from the (behaviour policy's) episodes before i; Oracle: the
+    episode's z; Blind: nothing.
+    """
+    n_context = config.predictor.context
+    seeds = result.policy['state_norm']['mean'].shape[0]
+    hidden = np.asarray(held.hidden)[:, n_context:]
+    if result.method == 'cospa':
+        def one(arrays: dict) -> jax.Array:
+            return predicted_codes(config, arrays, episode_codes(config, arrays, held))
+        arrays = {k: result.policy[k] for k in ('cpc', 'predictor', 'feature_norm',
+                                                'latent_norm')}
+        return np.asarray(jax.vmap(one)(arrays))
+    if result.method == 'oracle':
+        return np.repeat(hidden_feature(task, hidden)[None], seeds, 0)
+    if result.method == 'noisy_oracle':
+        return hidden_feature(task, noisy_hidden(task, hidden, config.noisy_oracle_p, seeds,
+                                                  key))
+    return np.zeros((seeds, *hidden.shape, 0), np.float32)
+
+
 def evaluate_open_loop(task: PointMassTask, config: td3bc.TD3BCConfig, actors: dict,
                        norms: Normalizer, held: Deployments, inputs: np.ndarray, n_context: int,
                        key: jax.Array) -> jax.Array:
@@ -249,110 +356,189 @@ def evaluate_open_loop(task: PointMassTask, config: td3bc.TD3BCConfig, actors: d
     return jax.vmap(one_seed)(actors, norms, jnp.asarray(inputs))
 
 
-def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
-                   evaluate: Callable, key: jax.Array, desc: str, progress: bool
-                   ) -> tuple[td3bc.TD3BCState, np.ndarray, np.ndarray]:
-    """TD3+BC for all seeds at once (vmap), evaluated every `eval_every` calls."""
-    cfg = config.td3bc
-    obs_dim, act_dim = buffer.obs.shape[-1], buffer.action.shape[-1]
-    state = jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim))(
-        jax.random.split(key, config.seeds))
-    update = jax.jit(jax.vmap(td3bc.make_update(cfg), in_axes=(0, None if shared else 0)),
-                     donate_argnums=0)
-    n_calls = cfg.train_steps // cfg.updates_per_call
-    steps, curve = [], []
-    for call in tqdm(range(1, n_calls + 1), desc=f'TD3+BC {desc}', disable=not progress):
-        state, _ = update(state, buffer)
-        if call % config.eval_every == 0 or call == n_calls:
-            steps.append(call * cfg.updates_per_call)
-            curve.append(np.asarray(evaluate(state.actor)))
-    return state, np.array(steps), np.stack(curve)
+def padded_window(codes: np.ndarray, n_context: int) -> np.ndarray:
+    """The predictor's window [..., N_c, d] from the latest k codes [..., k, d].
+
+    With k < N_c (the first episodes of a deployment) the window is left-padded with the
+    oldest code, and with no code at all it is the zero code, the training codes' mean (codes
+    are standardised). The policy node and the closed-loop rollouts share this fallback.
+    """
+    codes = np.asarray(codes, np.float32)[..., -n_context:, :]
+    k = codes.shape[-2]
+    if k == 0:
+        return np.zeros((*codes.shape[:-2], n_context, codes.shape[-1]), np.float32)
+    pad = np.repeat(codes[..., :1, :], n_context - k, -2)
+    return np.concatenate([pad, codes], -2)
 
 
-def closed_loop_returns(task: PointMassTask, config: PipelineConfig, state: td3bc.TD3BCState,
-                        norms: Normalizer, augmentation: Augmentation, held: Deployments,
-                        key: jax.Array) -> np.ndarray:
+def play_closed_loop(task: PointMassTask, config: PipelineConfig, policy: dict,
+                     hidden: np.ndarray, key: jax.Array, context: Deployments | None = None
+                     ) -> Deployments:
+    """Every seed of a COSPA policy on its own episodes, as on a robot: [S, N, M', H, ...].
+
+    Episode i's code is predicted from the codes of the policy's own episodes before it. With
+    `context` (the behaviour policy's first N_c episodes of each deployment, the evaluation
+    protocol) the policy plays episodes N_c.. of `hidden` [N, M]; without, it plays them all,
+    the first N_c from the `padded_window` fallback, as the policy node does.
+    """
+    n_context = config.predictor.context
+    norms = Normalizer(**policy['state_norm'])
+
+    def episode(actor: dict, norm: Normalizer, arrays: dict, window: jax.Array,
+                hidden: jax.Array, key: jax.Array) -> tuple[Deployments, jax.Array]:
+        code = predictor.predict(config.predictor, arrays['predictor'], window)
+        played = rollout(task, make_policy(task, config.td3bc, actor, norm), key,
+                         hidden[:, None], code[:, None])
+        return played, episode_codes(config, arrays, played)[:, 0]
+
+    step = jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None, None)))
+    seeds = norms.mean.shape[0]
+    if context is None:
+        first, codes = 0, np.zeros((seeds, hidden.shape[0], 0, config.cpc.latent_dim))
+    else:
+        context = Deployments(*(np.asarray(x)[:, :n_context] for x in context))
+        first = n_context
+        codes = np.asarray(jax.vmap(lambda a: episode_codes(config, a, context))(policy))
+    played = []
+    for i in range(first, hidden.shape[1]):
+        window = jnp.asarray(padded_window(codes, n_context))
+        episode_played, code = step(policy['actor'], norms, policy, window,
+                                    jnp.asarray(hidden[:, i]), jax.random.fold_in(key, i))
+        played.append(jax.tree.map(np.asarray, episode_played))
+        codes = np.concatenate([codes, np.asarray(code)[:, :, None]], 2)[:, :, -n_context:]
+    return Deployments(*(np.concatenate(xs, 2) for xs in zip(*played, strict=True)))
+
+
+def closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dict,
+                        held: Deployments, key: jax.Array) -> np.ndarray:
     """COSPA on its own episodes: the context of episode i is the policy's episodes before it.
 
     The first N_c episodes of each held-out deployment are the behaviour policy's (there is
     nothing to predict from yet); from then on the policy plays, its episodes are encoded and
     fed back to the predictor. Mean return per seed over episodes N_c..M-1.
     """
-    n_context = config.predictor.context
-    arrays = jax.tree.map(lambda *xs: jnp.stack(xs), *augmentation.arrays)
-
-    def episode(actor: dict, norm: Normalizer, arrays: dict, history: jax.Array,
-                hidden: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        code = predictor.predict(config.predictor, arrays['predictor'], history)
-        played = rollout(task, make_policy(task, config.td3bc, actor, norm), key,
-                         hidden[:, None], code[:, None])
-        features = Normalizer(**arrays['feature_norm'])(transition_features(played))
-        new = Normalizer(**arrays['latent_norm'])(
-            cpc.encode_episodes(config.cpc, arrays['cpc'], features, played.mask))
-        return jnp.concatenate([history[:, 1:], new], 1), played.reward.sum(-1).mean()
-
-    step = jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None, None)))
-    history = jnp.asarray(augmentation.extras['held_codes'])[:, :, :n_context]  # [S, N, N_c, d]
-    returns = []
-    for i in range(n_context, held.shape[1]):
-        history, mean_return = step(state.actor, norms, arrays, history,
-                                    jnp.asarray(held.hidden[:, i]), jax.random.fold_in(key, i))
-        returns.append(mean_return)
-    return np.asarray(jnp.stack(returns).mean(0))
+    played = play_closed_loop(task, config, policy, np.asarray(held.hidden), key, held)
+    return np.asarray(played.reward.sum(-1).mean((1, 2)))
 
 
-def fit_and_evaluate(task: PointMassTask, deployments: Deployments, config: PipelineConfig,
-                     methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'),
-                     key: jax.Array | None = None, progress: bool = True
-                     ) -> dict[str, MethodResult]:
-    """Train each method for `config.seeds` seeds on the same data and evaluate it."""
-    unknown = set(methods) - set(METHODS)
-    if unknown:
-        raise ValueError(f'unknown methods {sorted(unknown)}; choose from {METHODS}')
-    needs_z = {'oracle', 'noisy_oracle'} & set(methods)
-    if needs_z and not np.isfinite(deployments.hidden).all():
-        raise ValueError(f'{sorted(needs_z)} need the true hidden parameter, which these '
-                         'deployments do not record (only simulated bags have it)')
-    if not np.isfinite(deployments.hidden).all():
+def evaluate(task: PointMassTask, config: PipelineConfig, result: MethodResult,
+             held: Deployments, key: jax.Array, closed_loop: bool = True) -> MethodResult:
+    """Score every seed on the held-out deployments in simulation (needs their z)."""
+    if not np.isfinite(held.hidden).all():
         raise ValueError('evaluation replays held-out deployments in simulation under their '
-                         'true z, which these deployments do not record')
-    key = jax.random.key(0) if key is None else key
-    # The actor acts in [-1, 1]; its BC penalty is measured in this task's action units.
-    config = dataclasses.replace(config, td3bc=dataclasses.replace(
-        config.td3bc, max_action=task.max_action))
-    train, held = split(deployments, config.train_fraction)
+                         'z, which these deployments do not record; take z from the task\'s '
+                         'schedule instead (cospa evaluate --z schedule)')
     n_context = config.predictor.context
     if held.shape[1] <= n_context:
         raise ValueError(f'deployments of {held.shape[1]} episodes leave none to evaluate after '
                          f'a context of {n_context}')
+    input_key, eval_key, loop_key = jax.random.split(key, 3)
+    config = with_task_action_units(task, config)
+    inputs = episode_inputs(task, config, result, held, input_key)
+    norms = Normalizer(**result.policy['state_norm'])
+    open_loop = np.asarray(jax.jit(lambda a: evaluate_open_loop(
+        task, config.td3bc, a, norms, held, inputs, n_context, eval_key))(result.policy['actor']))
+    loop = (closed_loop_returns(task, config, result.policy, held, loop_key)
+            if closed_loop and result.method == 'cospa' else None)
+    return dataclasses.replace(result, open_loop=open_loop, closed_loop=loop)
+
+
+# ----------------------------------------------------------------------------- fit
+
+def with_task_action_units(task: PointMassTask, config: PipelineConfig) -> PipelineConfig:
+    """The actor acts in [-1, 1]; its BC penalty and critic input are in the task's units."""
+    return dataclasses.replace(config, td3bc=dataclasses.replace(
+        config.td3bc, max_action=task.max_action))
+
+
+def records_z(deployments: Deployments | Sequence[Deployments]) -> bool:
+    """True when every episode records its true z (simulated data)."""
+    parts = [deployments] if isinstance(deployments, Deployments) else deployments
+    return all(np.isfinite(p.hidden).all() for p in parts)
+
+
+def check_methods(methods: tuple[str, ...],
+                  deployments: Deployments | Sequence[Deployments]) -> None:
+    """Raise ValueError for an unknown method, or one that needs z the data lacks."""
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f'unknown methods {sorted(unknown)}; choose from {METHODS}')
+    needs_z = [m for m in methods if m in NEEDS_Z]
+    if needs_z and not records_z(deployments):
+        raise ValueError(f'{", ".join(needs_z)} need the true hidden parameter, which these '
+                         'deployments do not record (only simulated bags have it); train '
+                         'cospa and blind instead')
+
+
+def fit(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
+        config: PipelineConfig,
+        methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'), key: jax.Array | None = None,
+        progress: bool = True, curves: bool | None = None
+        ) -> tuple[dict[str, MethodResult], Deployments]:
+    """Train each method for `config.seeds` seeds on the same data; (results, held out).
+
+    Several datasets (a behaviour archive and the policy's own deployments) train together,
+    each split by `config.train_fraction`. `curves` (default: when every held-out episode
+    records z) evaluates the policies in simulation during training, for learning curves; it
+    never changes what is trained.
+    """
+    check_methods(methods, deployments)
+    key = jax.random.key(0) if key is None else key
+    config = with_task_action_units(task, config)
+    train, held = split(deployments, config.train_fraction)
+    n_context = config.predictor.context
+    if curves is None:
+        curves = records_z(held)
     results = {}
     for method in methods:
         start = time.perf_counter()
-        method_key, rl_key, eval_key, loop_key = jax.random.split(jax.random.fold_in(
+        method_key, rl_key, eval_key, _ = jax.random.split(jax.random.fold_in(
             key, METHODS.index(method)), 4)
+        report, extras, arrays = {}, {}, {}
         if method == 'cospa':
-            aug = augment_cospa(task, train, held, config, method_key, progress)
+            augmentation, arrays, report, extras = fit_cospa(task, train, held, config,
+                                                             method_key, progress)
         elif method == 'blind':
-            empty = np.zeros((config.seeds, *train.hidden.shape, 0), np.float32)
-            aug = Augmentation(empty, np.zeros((config.seeds, held.shape[0],
-                                                held.shape[1] - n_context, 0), np.float32))
+            augmentation = np.zeros((config.seeds, *train.hidden.shape, 0), np.float32)
+        elif method == 'oracle':
+            augmentation = np.repeat(hidden_feature(task, train.hidden)[None], config.seeds, 0)
         else:
-            aug = augment_oracle(task, train, held, n_context, config.seeds,
-                                 config.noisy_oracle_p if method == 'noisy_oracle' else None,
-                                 method_key)
-        buffer, norms, shared = build_buffers(task, train, aug.train)
-        evaluate = jax.jit(lambda actors, norms=norms, aug=aug, k=eval_key: evaluate_open_loop(
-            task, config.td3bc, actors, norms, held, aug.evaluate, n_context, k))
-        state, steps, curve = train_policies(config, buffer, shared, evaluate, rl_key, method,
-                                             progress)
-        result = MethodResult(method, curve[-1], steps, curve, extras=dict(aug.extras))
-        if method == 'cospa':
-            result.closed_loop = closed_loop_returns(task, config, state, norms, aug, held,
-                                                     loop_key)
-        result.extras['seconds'] = time.perf_counter() - start
-        result.policy = {'actor': jax.tree.map(lambda x: np.asarray(x[0]), state.actor),
-                         'state_norm': {'mean': np.asarray(norms.mean[0]),
-                                        'std': np.asarray(norms.std[0])},
-                         **(aug.arrays[0] if aug.arrays else {})}
-        results[method] = result
-    return results
+            train_key, eval_key = jax.random.split(method_key)
+            augmentation = hidden_feature(task, noisy_hidden(
+                task, train.hidden, config.noisy_oracle_p, config.seeds, train_key))
+            extras['noisy_oracle_p'] = config.noisy_oracle_p
+        buffer, norms, shared = build_buffers(task, train, augmentation)
+        partial = MethodResult(method, {**arrays, 'state_norm': norms._asdict()}, {}, [],
+                               np.zeros(0, int), np.zeros((0, config.seeds)))
+        evaluate_curve = None
+        if curves:
+            inputs = episode_inputs(task, config, partial, held, eval_key)
+            evaluate_curve = jax.jit(lambda actors, norms=norms, inputs=inputs, k=eval_key:
+                                     evaluate_open_loop(task, config.td3bc, actors, norms, held,
+                                                        inputs, n_context, k))
+        state, steps, curve, losses = train_policies(config, buffer, shared, evaluate_curve,
+                                                     rl_key, method, progress)
+        report['td3bc_losses'] = {name: value[-1].tolist() for name, value in losses.items()}
+        report['td3bc_loss_curves'] = {name: value.tolist() for name, value in losses.items()}
+        report['seconds'] = time.perf_counter() - start
+        results[method] = dataclasses.replace(
+            partial, policy=jax.tree.map(np.asarray, {**partial.policy, 'actor': state.actor}),
+            diagnostics=report, health=_policy_health(task, config, state, buffer, shared),
+            curve_steps=steps, curve_returns=curve, extras=extras)
+    return results, held
+
+
+def fit_and_evaluate(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
+                     config: PipelineConfig,
+                     methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'),
+                     key: jax.Array | None = None, progress: bool = True
+                     ) -> tuple[dict[str, MethodResult], Deployments]:
+    """`fit`, then, where the data records z, `evaluate` every method on the held-out
+    deployments in simulation; (results, held out)."""
+    key = jax.random.key(0) if key is None else key
+    results, held = fit(task, deployments, config, methods, key, progress)
+    if not np.isfinite(held.hidden).all():
+        return results, held
+    return {method: evaluate(task, config, result, held,
+                             jax.random.fold_in(key, 1000 + METHODS.index(method)))
+            for method, result in results.items()}, held

@@ -9,9 +9,9 @@ from typing import Any
 import matplotlib
 import numpy as np
 
-from cospa_core.checkpoint import save_checkpoint
 from cospa_core.configs import PipelineConfig
 from cospa_core.pipeline import MethodResult
+from cospa_core.policy import save_policy_checkpoint
 from cospa_core.stats import summarize
 from cospa_core.tasks import PointMassTask, task_to_dict
 
@@ -29,26 +29,69 @@ def paper_results() -> dict[str, Any]:
 
 def metrics_of(task: PointMassTask, results: dict[str, MethodResult], config: PipelineConfig,
                extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON form of a run: per method mean, 95% CI and IQM across seeds, curves, timings."""
+    """The JSON form of a run: per method the z-free diagnostics and seed health; where the
+    run was evaluated, the mean, 95% CI and IQM across seeds, and the learning curves."""
     methods = {}
     for name, result in results.items():
-        entry = {'open_loop': summarize(result.open_loop),
-                 'per_seed': result.open_loop.tolist(),
-                 'curve': {'steps': result.curve_steps.tolist(),
-                           'returns': result.curve_returns.tolist()},
-                 'seconds': result.extras.get('seconds')}
+        failed = [s for s, h in enumerate(result.health) if not h['healthy']]
+        entry = {'diagnostics': result.diagnostics, 'health': result.health,
+                 'failed_seeds': failed, 'seconds': result.diagnostics.get('seconds')}
+        if result.open_loop is not None:
+            entry.update(open_loop=summarize(result.open_loop),
+                         per_seed=result.open_loop.tolist())
+        if result.curve_steps.size:
+            entry['curve'] = {'steps': result.curve_steps.tolist(),
+                              'returns': result.curve_returns.tolist()}
         if result.closed_loop is not None:
             entry['closed_loop'] = summarize(result.closed_loop)
-        for key in ('probe_accuracy', 'predictor_mse', 'cpc_accuracy', 'noisy_oracle_p'):
-            if key in result.extras:
-                entry[key] = result.extras[key]
+            entry['closed_loop_per_seed'] = result.closed_loop.tolist()
+        for key in ('probe_accuracy', 'predictor_mse_held_out', 'cpc_accuracy_held_out'):
+            if key in result.diagnostics:
+                entry[key] = result.diagnostics[key]
+        if 'noisy_oracle_p' in result.extras:
+            entry['noisy_oracle_p'] = result.extras['noisy_oracle_p']
         methods[name] = entry
     return {'task': task_to_dict(task), 'methods': methods, 'config': config.to_dict(),
             **(extra or {})}
 
 
+def _failed_lines(metrics: dict[str, Any]) -> list[str]:
+    lines = []
+    for name, entry in metrics['methods'].items():
+        for seed in entry['failed_seeds']:
+            reasons = '; '.join(entry['health'][seed]['reasons'])
+            lines.append(f'{LABELS.get(name, name)} seed {seed} FAILED (no checkpoint kept): '
+                         f'{reasons}')
+    return lines
+
+
+def format_diagnostics(metrics: dict[str, Any]) -> str:
+    """What training tells without z: held-out CPC and predictor figures, losses, health."""
+    lines = ['Training diagnostics (no z needed; mean over seeds)', '',
+             '| method | healthy seeds | critic loss | actor loss | Q | CPC acc. (held out) '
+             '| predictor MSE (held out) | code silhouette |', '|---|---|---|---|---|---|---|---|']
+    for name, entry in metrics['methods'].items():
+        d = entry['diagnostics']
+        losses = {k: float(np.mean(v)) for k, v in d['td3bc_losses'].items()}
+        healthy = len(entry['health']) - len(entry['failed_seeds'])
+        cpc_acc = d.get('cpc_accuracy_held_out')
+        mse = d.get('predictor_mse_held_out')
+        separation = d.get('code_separation')
+        lines.append(
+            f'| {LABELS.get(name, name)} | {healthy}/{len(entry["health"])} | '
+            f'{losses["critic_loss"]:.4g} | {losses["actor_loss"]:.4g} | {losses["q"]:.4g} | '
+            f'{f"{cpc_acc['mean']:.3f}" if cpc_acc else "-"} | '
+            f'{f"{mse['mean']:.4f}" if mse else "-"} | '
+            + (f'{np.mean([s["silhouette"] for s in separation]):.3f}' if separation else '-')
+            + ' |')
+    return '\n'.join(lines + [''] + _failed_lines(metrics)).rstrip()
+
+
 def format_table(metrics: dict[str, Any]) -> str:
-    """A markdown table of the run beside the paper's numbers for the same task."""
+    """A markdown table of the run beside the paper's numbers for the same task; the
+    diagnostics alone where the run could not be evaluated (no z, no simulator)."""
+    if not any('open_loop' in entry for entry in metrics['methods'].values()):
+        return format_diagnostics(metrics)
     task = metrics['task']['name']
     paper = paper_results()['final_reward'].get(task, {})
     lines = [f'Final return on {task} (mean ± 95% CI over seeds; evaluation contexts are '
@@ -68,7 +111,7 @@ def format_table(metrics: dict[str, Any]) -> str:
         p = cospa['probe_accuracy']
         lines += ['', f'Linear probe of the CPC code -> true z (disjoint deployments): '
                       f'{p["mean"]:.3f} ± {p["ci95"]:.3f}']
-    return '\n'.join(lines)
+    return '\n'.join(lines + [''] + _failed_lines(metrics)).rstrip()
 
 
 def _plot_curves(results: dict[str, MethodResult], path: Path, title: str) -> None:
@@ -85,6 +128,22 @@ def _plot_curves(results: dict[str, MethodResult], path: Path, title: str) -> No
     plt.close(fig)
 
 
+def _plot_losses(results: dict[str, MethodResult], path: Path, title: str) -> None:
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    for name, result in results.items():
+        curves = result.diagnostics['td3bc_loss_curves']
+        for ax, key in zip(axes, ('critic_loss', 'actor_loss', 'q'), strict=True):
+            values = np.asarray(curves[key])  # [calls, seeds]
+            ax.plot(np.arange(1, len(values) + 1), values.mean(1), label=LABELS.get(name, name))
+            ax.set(title=key.replace('_', ' '), xlabel='TD3+BC calls')
+    axes[0].set_yscale('log')
+    axes[0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _plot_latents(extras: dict[str, Any], path: Path) -> None:
     latents = extras['held_latents'].reshape(-1, extras['held_latents'].shape[-1])
     hidden = extras['held_full_hidden'].reshape(-1)
@@ -92,8 +151,11 @@ def _plot_latents(extras: dict[str, Any], path: Path) -> None:
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     xy = centred @ vt[:2].T if vt.shape[0] > 1 else np.c_[centred[:, 0], np.zeros(len(centred))]
     fig, ax = plt.subplots(figsize=(5, 4))
-    points = ax.scatter(xy[:, 0], xy[:, 1], c=hidden, s=4, cmap='viridis')
-    fig.colorbar(points, label='true z')
+    if np.isfinite(hidden).all():
+        points = ax.scatter(xy[:, 0], xy[:, 1], c=hidden, s=4, cmap='viridis')
+        fig.colorbar(points, label='true z')
+    else:  # a field archive: no z to colour by
+        ax.scatter(xy[:, 0], xy[:, 1], s=4)
     ax.set(title='CPC episode codes (PCA), held-out deployments', xlabel='PC 1', ylabel='PC 2')
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -118,19 +180,25 @@ def _plot_prediction(extras: dict[str, Any], path: Path) -> None:
 
 def write_run(out_dir: Path, task: PointMassTask, results: dict[str, MethodResult],
               config: PipelineConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Write metrics.json, table.md, the plots and one checkpoint per method; return metrics."""
+    """Write metrics.json, table.md, the plots and one checkpoint per method; return metrics.
+
+    A method's checkpoint holds its healthy seeds only, stacked along the first axis of every
+    array; a method with no healthy seed gets none.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = metrics_of(task, results, config, extra)
     (out_dir / 'metrics.json').write_text(json.dumps(metrics, indent=1))
     (out_dir / 'table.md').write_text(format_table(metrics) + '\n')
-    _plot_curves(results, out_dir / 'learning_curves.png', f'TD3+BC on {task.name}')
+    if any(r.curve_steps.size for r in results.values()):
+        _plot_curves(results, out_dir / 'learning_curves.png', f'TD3+BC on {task.name}')
+    _plot_losses(results, out_dir / 'td3bc_losses.png', f'TD3+BC losses on {task.name}')
     if 'cospa' in results:
         extras = results['cospa'].extras
         _plot_latents(extras, out_dir / 'latents.png')
         _plot_prediction(extras, out_dir / 'predicted_vs_inferred.png')
     for name, result in results.items():
-        save_checkpoint(out_dir / 'checkpoints' / name, result.policy,
-                        {'kind': 'cospa_policy', 'method': name, 'task': task.name,
-                         'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
-                         'config': config.to_dict()})
+        kept = result.healthy_seeds
+        if kept:
+            save_policy_checkpoint(out_dir / 'checkpoints' / name, task, config, result, kept,
+                                   (extra or {}).get('source'))
     return metrics

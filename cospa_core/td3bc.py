@@ -179,6 +179,12 @@ def act(config: TD3BCConfig, actor_params: dict, obs: jax.Array) -> jax.Array:
     return Actor(config.hidden, actor_act_dim(actor_params)).apply(actor_params, obs)
 
 
+def q_value(config: TD3BCConfig, critic_params: dict, obs: jax.Array,
+            action: jax.Array) -> jax.Array:
+    """Q1(s, a) for standardised `obs` and an action in normalised units."""
+    return _networks(config, action.shape[-1])[1].apply(critic_params, obs, action)[0]
+
+
 def train(config: TD3BCConfig, key: jax.Array, buffer: Buffer, obs_dim: int, act_dim: int,
           progress: bool = True) -> tuple[TD3BCState, dict[str, np.ndarray]]:
     """One seed, config.train_steps updates: a jitted update called in a loop with a progress bar.

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-DEFAULT_ARCHIVE = Path(__file__).resolve().parent.parent / 'bags' / 'goal2d'
+SHIPPED_ARCHIVE = Path('bags') / 'goal2d'
 # The demo's budget: 2 seeds and 6k TD3+BC updates (the paper: 10k) keep it near 5 minutes.
 DEMO_SEEDS, DEMO_TD3BC_STEPS = 2, 6_000
 
@@ -20,6 +20,9 @@ typical use:
   cospa bags inspect bags/goal2d          what is in an archive
   cospa bags validate my_archive/         check an archive before training (exit 2 on problems)
   cospa train --bags my_archive/ --out runs/mine
+  cospa train --bags behaviour_archive/ --bags policy_archive/   retrain on the policy's own
+  cospa evaluate runs/mine/checkpoints/cospa --closed-loop
+  cospa behaviour --task goal1d --out policies/goal1d_behaviour   a policy to record with
   cospa run --task wind2d --seeds 5       generate data in-process and train (benchmarks)
   cospa bags generate --task goal1d --out my_bags/goal1d --deployments 200
 """
@@ -30,9 +33,10 @@ class UsageError(Exception):
 
 
 def _add_training_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('--methods', default='cospa,blind,oracle',
+    parser.add_argument('--methods',
                         help='comma-separated: cospa, blind (no z), oracle (true z), '
-                             'noisy_oracle (true z, P(z~=z) = --noisy-p). Default: %(default)s')
+                             'noisy_oracle (true z, P(z~=z) = --noisy-p). Default: cospa, '
+                             'blind and, where the data records z, oracle')
     parser.add_argument('--seeds', type=int, help='training seeds per method (default: 5; '
                         'demo: 2). All seeds train in one vmapped program')
     parser.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
@@ -48,74 +52,195 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
 
-def _config(args: argparse.Namespace, task_name: str, **overrides: object):
+def _config(args: argparse.Namespace, task, **overrides: object):
     from cospa_core.configs import default_config
-    config = default_config(task_name, args.budget, noisy_oracle_p=args.noisy_p, **overrides)
-    if args.seeds is not None:
+    config = default_config(task, getattr(args, 'budget', 'fast'),
+                            noisy_oracle_p=getattr(args, 'noisy_p', 0.84), **overrides)
+    if getattr(args, 'seeds', None) is not None:
         if args.seeds < 1:
             raise UsageError('--seeds must be at least 1')
         config = dataclasses.replace(config, seeds=args.seeds)
-    if args.td3bc_steps:
+    if getattr(args, 'td3bc_steps', None):
         steps = max(1, args.td3bc_steps // config.td3bc.updates_per_call)
         config = dataclasses.replace(config, td3bc=dataclasses.replace(
             config.td3bc, train_steps=steps * config.td3bc.updates_per_call))
-    if args.cpc_steps:
+    if getattr(args, 'cpc_steps', None):
         steps = max(1, args.cpc_steps // config.cpc.updates_per_call)
         config = dataclasses.replace(config, cpc=dataclasses.replace(
             config.cpc, train_steps=steps * config.cpc.updates_per_call))
     return config
 
 
-def _methods(text: str) -> tuple[str, ...]:
-    from cospa_core.pipeline import METHODS
+def _methods(text: str | None, records_z: bool) -> tuple[str, ...]:
+    from cospa_core.pipeline import METHODS, NEEDS_Z
+    if text is None:
+        return ('cospa', 'blind', 'oracle') if records_z else ('cospa', 'blind')
     methods = tuple(m.strip() for m in text.split(',') if m.strip())
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise UsageError(f'--methods: unknown {bad}; choose from {", ".join(METHODS)}')
+    needs_z = [m for m in methods if m in NEEDS_Z]
+    if needs_z and not records_z:
+        raise UsageError(f'--methods {",".join(needs_z)} needs the true z, which this archive '
+                         'does not record (a robot never does); train cospa,blind')
     return methods
 
 
-def _fit_and_report(task, deployments, config, methods, args, out: Path, source: str) -> dict:
+def _fit_and_report(task, deployments, config, methods, args, out: Path,
+                    archives: list[str]) -> dict:
     import jax
 
+    from cospa_core.deployments import join
     from cospa_core.pipeline import fit_and_evaluate
     from cospa_core.report import format_table, write_run
     start = time.perf_counter()
-    results = fit_and_evaluate(task, deployments, config, methods, jax.random.key(args.seed),
-                               progress=not args.quiet)
-    metrics = write_run(out, task, results, config, {'source': source,
-                        'train_seconds': time.perf_counter() - start,
-                        'deployments': list(deployments.shape)})
+    results, _ = fit_and_evaluate(task, deployments, config, methods,
+                                  jax.random.key(args.seed), progress=not args.quiet)
+    shape = join(deployments).shape if isinstance(deployments, list) else deployments.shape
+    metrics = write_run(out, task, results, config, {
+        'archives': archives, 'train_seconds': time.perf_counter() - start,
+        'deployments': list(shape)})
     print()
     print(format_table(metrics))
     print(f'\nresults, plots and checkpoints: {out}/')
     return metrics
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    """Train from a bag archive."""
+def _read_archives(paths: list[Path], args: argparse.Namespace):
+    """(task, [Deployments] one per archive) of archives that must hold the same task."""
     from cospa_ros.bag_format import read_archive
-    archive = read_archive(args.bags, task=args.task, skip_bad=args.skip_bad,
-                           salvage=args.salvage, progress=not args.quiet)
-    for problem in archive.skipped:
-        print(f'skipped: {problem}', file=sys.stderr)
-    task = archive.task
-    config = _config(args, task.name)
+    task, parts = None, []
+    for path in paths:
+        archive = read_archive(path, task=args.task, skip_bad=args.skip_bad,
+                               salvage=args.salvage, progress=not args.quiet)
+        for problem in archive.skipped:
+            print(f'skipped: {problem}', file=sys.stderr)
+        if task is not None and archive.task != task:
+            raise UsageError(f'{path}: its task {archive.task.name!r} differs from that of '
+                             f'{paths[0]} ({task.name!r}); train archives of one task together')
+        task = archive.task
+        parts.append(archive.deployments)
+    return task, parts
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train from one or more bag archives."""
+    from cospa_core.pipeline import records_z
+    task, parts = _read_archives(args.bags, args)
+    config = _config(args, task)
     out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
-    _fit_and_report(task, archive.deployments, config, _methods(args.methods), args, out,
-                    f'bags:{args.bags}')
+    try:
+        _fit_and_report(task, parts if len(parts) > 1 else parts[0], config,
+                        _methods(args.methods, records_z(parts)), args, out,
+                        [str(p.resolve()) for p in args.bags])
+    except ValueError as error:  # data that cannot be trained as asked, e.g. too few deployments
+        raise UsageError(str(error)) from None
     return 0
+
+
+def shipped_archive() -> Path:
+    """The archive `cospa demo` trains on: beside the sources, or in a colcon/pip install."""
+    candidates = [Path(__file__).resolve().parent.parent / SHIPPED_ARCHIVE]
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            candidates.append(Path(get_package_share_directory('cospa_ros')) / SHIPPED_ARCHIVE)
+        except PackageNotFoundError:
+            pass
+    except ImportError:  # a pip install without the ROS wheels
+        pass
+    candidates.append(Path(sys.prefix) / 'share' / 'cospa_ros' / SHIPPED_ARCHIVE)
+    return next((c for c in candidates if c.is_dir()), candidates[0])
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train on the shipped archive and print the table."""
-    if not args.bags.exists():
-        raise UsageError(f'{args.bags}: the shipped archive is missing; regenerate it with '
+    args.bags = [args.bags or shipped_archive()]
+    if not args.bags[0].exists():
+        raise UsageError(f'{args.bags[0]}: the shipped archive is missing; regenerate it with '
                          '`make bags`')
     args.seeds = args.seeds or DEMO_SEEDS
     args.td3bc_steps = args.td3bc_steps or DEMO_TD3BC_STEPS
     args.out = args.out or Path('runs') / 'demo'
     return cmd_train(args)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Score a checkpoint's seeds in simulation on held-out deployments."""
+    import json
+
+    import jax
+    import numpy as np
+
+    from cospa_core.checkpoint import load_checkpoint
+    from cospa_core.deployments import split
+    from cospa_core.pipeline import MethodResult, evaluate
+    from cospa_core.policy import POLICY_KIND, config_from_dict
+    from cospa_core.schedules import sample_hidden_parameters
+    from cospa_core.stats import summarize
+    from cospa_core.tasks import get_task, task_from_dict
+    trees, meta = load_checkpoint(args.checkpoint)
+    if meta.get('kind') != POLICY_KIND:
+        raise UsageError(f'{args.checkpoint}: a {meta.get("kind")!r} checkpoint; evaluate takes '
+                         'a trained method, <run>/checkpoints/<method>')
+    task = task_from_dict(meta['task_spec'], source=str(args.checkpoint))
+    if args.task and get_task(args.task) != task:
+        raise UsageError(f'{args.checkpoint} was trained for task {task.name!r}, not '
+                         f'{args.task!r}')
+    config = config_from_dict(meta['config'])
+    args.task = task_from_dict(meta['task_spec'])
+    if args.bags:  # another archive: all of it provides contexts
+        _, parts = _read_archives(args.bags, args)
+        from cospa_core.deployments import join
+        held = join(parts)
+    else:  # the training archives' held-out deployments, as in training
+        archives = meta.get('archives') or []
+        if not archives:
+            raise UsageError(f'{args.checkpoint} records no training archive; pass --bags')
+        _, parts = _read_archives([Path(a) for a in archives], args)
+        held = split(parts, config.train_fraction)[1]
+    z = args.z or ('recorded' if np.isfinite(held.hidden).all() else 'schedule')
+    if z == 'recorded' and not np.isfinite(held.hidden).all():
+        raise UsageError('--z recorded: the archive does not record z; use --z schedule, the '
+                         "task's schedule from phase 0, as the simulator plays it")
+    if z == 'schedule':
+        n, m = held.hidden.shape
+        held = held._replace(hidden=np.asarray(sample_hidden_parameters(
+            jax.random.key(0), task.schedule, n, m, random_phase=False)))
+    result = MethodResult(meta['method'], trees, {}, [], np.zeros(0, int), np.zeros((0, 0)))
+    scored = evaluate(task, config, result, held, jax.random.key(args.seed),
+                      closed_loop=args.closed_loop)
+    report = {'checkpoint': str(args.checkpoint), 'method': meta['method'], 'task': task.name,
+              'z': z, 'held_out_deployments': int(held.shape[0]), 'seeds': meta['seeds'],
+              'open_loop': summarize(scored.open_loop), 'per_seed': scored.open_loop.tolist()}
+    print(f'{meta["method"]} on {task.name}, {held.shape[0]} held-out deployments, z {z}: '
+          f'open loop {report["open_loop"]["mean"]:.2f} ± {report["open_loop"]["ci95"]:.2f}')
+    if scored.closed_loop is not None:
+        report['closed_loop'] = summarize(scored.closed_loop)
+        report['closed_loop_per_seed'] = scored.closed_loop.tolist()
+        print(f'closed loop {report["closed_loop"]["mean"]:.2f} ± '
+              f'{report["closed_loop"]["ci95"]:.2f}')
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=1))
+        print(f'wrote {args.out}')
+    return 0
+
+
+def cmd_behaviour(args: argparse.Namespace) -> int:
+    """Train a behaviour policy in simulation and save it for the policy node."""
+    import jax
+
+    from cospa_core import td3
+    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.tasks import get_task
+    task = get_task(args.task)
+    config = _config(args, task)
+    actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
+                                         progress=not args.quiet)
+    save_behaviour_checkpoint(args.out, task, config, actor)
+    print(f'behaviour policy for {task.name} (final training return '
+          f'{float(metrics["episode_return"][-1]):.1f} with noise): {args.out}/')
+    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -128,11 +253,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     overrides = {'random_phase': args.random_phase}
     if args.deployments:
         overrides['n_deployments'] = args.deployments
-    config = _config(args, task.name, **overrides)
+    config = _config(args, task, **overrides)
     deployments, _, _ = generate_deployments(task, config, jax.random.key(args.seed + 1000),
                                              progress=not args.quiet)
     out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
-    _fit_and_report(task, deployments, config, _methods(args.methods), args, out, 'generated')
+    _fit_and_report(task, deployments, config, _methods(args.methods, True), args, out, [])
     return 0
 
 
@@ -141,9 +266,11 @@ def cmd_generate(args: argparse.Namespace) -> int:
     import shutil
 
     import jax
+    import numpy as np
 
     from cospa_core.configs import default_config
     from cospa_core.pipeline import generate_deployments
+    from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     from cospa_ros.bag_format import write_deployments
     task = get_task(args.task)
@@ -151,12 +278,17 @@ def cmd_generate(args: argparse.Namespace) -> int:
         if not args.force:
             raise UsageError(f'{args.out} exists; pass --force to replace it')
         shutil.rmtree(args.out)
-    config = default_config(task.name, n_deployments=args.deployments,
+    config = default_config(task, n_deployments=args.deployments,
                             random_phase=args.random_phase)
-    deployments, _, _ = generate_deployments(task, config, jax.random.key(args.seed),
-                                             progress=not args.quiet)
+    deployments, behaviour, _ = generate_deployments(task, config, jax.random.key(args.seed),
+                                                     progress=not args.quiet)
+    if args.without_z:
+        deployments = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
     paths = write_deployments(deployments, task, args.out, progress=not args.quiet)
     print(f'wrote {len(paths)} deployment bags to {args.out}/')
+    if args.behaviour_out:
+        save_behaviour_checkpoint(args.behaviour_out, task, config, behaviour)
+        print(f'behaviour policy: {args.behaviour_out}/')
     return 0
 
 
@@ -174,17 +306,32 @@ def build_parser() -> argparse.ArgumentParser:
                                            'archive (bags/goal2d) and print the results table. '
                                            f'Defaults: {DEMO_SEEDS} seeds, {DEMO_TD3BC_STEPS} '
                                            'TD3+BC updates; about 5 minutes on a 2-core CPU.')
-    demo.add_argument('--bags', type=Path, default=DEFAULT_ARCHIVE,
-                      help='archive to train on. Default: the shipped bags/goal2d')
+    demo.add_argument('--bags', type=Path,
+                      help='archive to train on. Default: the shipped bags/goal2d (beside the '
+                           'sources, or in share/cospa_ros of a colcon or pip install)')
     demo.add_argument('--task', help=argparse.SUPPRESS)
     demo.set_defaults(func=cmd_demo, skip_bad=False, salvage=False)
     _add_training_options(demo)
 
-    train = commands.add_parser('train', help='train from a bag archive',
-                                description='Train from an archive of deployment bags (one bag '
-                                            'directory per deployment; see docs/bag-format.md). '
-                                            'Writes metrics.json, plots and checkpoints.')
-    train.add_argument('--bags', type=Path, required=True, help='archive directory')
+    train = commands.add_parser(
+        'train', help='train from bag archives',
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description='Train from archives of deployment bags (one bag directory per deployment; '
+                    'see docs/bag-format.md). Writes metrics.json, table.md, plots and one '
+                    'checkpoint per method (its healthy seeds).\n\n'
+                    'A robot\'s archive records no z: COSPA and Blind train on it, and the run '
+                    'reports what needs no z (held-out CPC accuracy and predictor error, the '
+                    'TD3+BC losses, how well the codes cluster) and flags collapsed seeds. '
+                    'Where z is recorded (simulation), every method is also scored on held-out '
+                    'deployments in simulation.',
+        epilog='examples:\n'
+               '  cospa train --bags field_archive/ --out runs/field\n'
+               '  cospa train --bags behaviour/ --bags policy_runs/   retrain on the policy\'s '
+               'own deployments\n'
+               '  cospa train --bags sim_archive/ --methods cospa,blind,oracle --seeds 5')
+    train.add_argument('--bags', type=Path, required=True, action='append',
+                       help='archive directory; repeat to train on several archives of one task '
+                            '(each is split into training and held-out deployments alike)')
     train.add_argument('--task', help='expected task (name or YAML); default: from the bags')
     train.add_argument('--skip-bad', action='store_true',
                        help='skip deployments that fail validation and list them')
@@ -206,6 +353,39 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_options(run)
     run.set_defaults(func=cmd_run)
 
+    evaluate = commands.add_parser(
+        'evaluate', help='score a checkpoint in simulation',
+        description='Play a trained method\'s seeds in simulation on held-out deployments: the '
+                    'context of each episode is the episodes before it in its deployment '
+                    '(open loop), or the policy\'s own episodes (--closed-loop, COSPA).')
+    evaluate.add_argument('checkpoint', type=Path, help='a <run>/checkpoints/<method> directory')
+    evaluate.add_argument('--task', help='the task it must have been trained for (a check)')
+    evaluate.add_argument('--bags', type=Path, action='append',
+                          help='archive whose deployments all serve as held-out contexts. '
+                               'Default: the held-out part of the training archives')
+    evaluate.add_argument('--z', choices=('recorded', 'schedule'),
+                          help="where each episode's z comes from: the archive's record, or the "
+                               "task's schedule from phase 0 (as the simulator plays it). "
+                               'Default: recorded when the archive has it')
+    evaluate.add_argument('--closed-loop', action='store_true',
+                          help="also feed COSPA its own episodes, as on a robot")
+    evaluate.add_argument('--out', type=Path, help='write the figures as JSON here')
+    evaluate.add_argument('--seed', type=int, default=0)
+    evaluate.add_argument('--quiet', action='store_true')
+    evaluate.set_defaults(func=cmd_evaluate, skip_bad=False, salvage=False)
+
+    behaviour = commands.add_parser(
+        'behaviour', help='train a behaviour policy to record datasets with',
+        description='Train TD3 online in simulation, blind to z (the policy node\'s behaviour '
+                    'mode plays it with its exploration noise to record deployments).')
+    behaviour.add_argument('--task', default='goal2d', help='task name or YAML')
+    behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')
+    behaviour.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
+                           help="'tiny' trains for 20k steps (a smoke test). Default: %(default)s")
+    behaviour.add_argument('--seed', type=int, default=0)
+    behaviour.add_argument('--quiet', action='store_true')
+    behaviour.set_defaults(func=cmd_behaviour)
+
     bags = commands.add_parser('bags', help='generate, validate and inspect bag archives')
     bag_commands = bags.add_subparsers(dest='bags_command', required=True, metavar='ACTION')
     generate = bag_commands.add_parser(
@@ -217,6 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
     generate.add_argument('--random-phase', action='store_true')
     generate.add_argument('--force', action='store_true', help='replace an existing --out')
+    generate.add_argument('--without-z', action='store_true',
+                          help='record no z, as a robot would')
+    generate.add_argument('--behaviour-out', type=Path,
+                          help='also save the behaviour policy here (for the policy node)')
     generate.add_argument('--seed', type=int, default=0)
     generate.add_argument('--quiet', action='store_true')
     generate.set_defaults(func=cmd_generate)

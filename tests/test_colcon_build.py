@@ -21,7 +21,7 @@ import pytest
 from helpers import REPO, needs_netns, run_in_netns
 
 PACKAGE = 'cospa_ros'
-EXECUTABLES = ('logger_node', 'trainer', 'point_mass_sim')
+EXECUTABLES = ('logger_node', 'trainer', 'policy_node', 'point_mass_sim', 'random_commander')
 COLCON = shutil.which('colcon') or shutil.which('colcon', path=str(Path(sys.executable).parent))
 
 RESOLVE = '''
@@ -65,6 +65,19 @@ def test_install_layout(install: Path) -> None:
     assert (install / 'share/ament_index/resource_index/packages' / PACKAGE).is_file()
     assert (install / 'share' / PACKAGE / 'package.xml').is_file()
     assert (install / 'share' / PACKAGE / 'config' / 'custom_task.yaml').is_file()
+
+
+def test_cospa_demo_finds_the_shipped_archive_in_the_install(install: Path,
+                                                             tmp_path: Path) -> None:
+    """From a colcon install, away from the sources, the demo trains on share/cospa_ros/bags."""
+    code = 'from cospa_ros.cli import shipped_archive; print(shipped_archive())'
+    result = subprocess.run([sys.executable, '-c', code], env=_env(install), cwd=tmp_path,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    found = Path(result.stdout.strip())
+    assert found == install / 'share' / PACKAGE / 'bags' / 'goal2d'
+    assert len(list(found.glob('deployment_*/metadata.yaml'))) == len(
+        list((REPO / 'bags' / 'goal2d').glob('deployment_*/metadata.yaml')))
 
 
 def test_setup_bash_puts_the_package_on_the_ament_path(install: Path) -> None:

@@ -6,25 +6,42 @@ import jax
 import numpy as np
 import pytest
 
-from cospa_core.checkpoint import load_checkpoint
+from cospa_core.checkpoint import CheckpointError, load_checkpoint
 from cospa_core.configs import default_config
-from cospa_core.pipeline import context_windows, fit_and_evaluate, generate_deployments
+from cospa_core.deployments import split
+from cospa_core.diagnostics import code_separation, drift_reference, seed_health
+from cospa_core.pipeline import (
+    MethodResult,
+    context_windows,
+    evaluate,
+    fit,
+    fit_and_evaluate,
+    generate_deployments,
+)
+from cospa_core.policy import load_policy
 from cospa_core.report import write_run
+from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.tasks import TASKS
 
 
 @pytest.fixture(scope='module')
-def tiny_run():
+def tiny_data():
     task = TASKS['goal1d']
     config = default_config('goal1d', 'tiny')
     deployments, _, _ = generate_deployments(task, config, jax.random.key(0), progress=False)
-    results = fit_and_evaluate(task, deployments, config, ('cospa', 'blind', 'oracle'),
-                               jax.random.key(1), progress=False)
+    return task, config, deployments
+
+
+@pytest.fixture(scope='module')
+def tiny_run(tiny_data):
+    task, config, deployments = tiny_data
+    results, held = fit_and_evaluate(task, deployments, config, ('cospa', 'blind', 'oracle'),
+                                     jax.random.key(1), progress=False)
     return task, config, deployments, results
 
 
-def test_generated_deployments_have_the_schedules_z(tiny_run):
-    task, config, deployments, _ = tiny_run
+def test_generated_deployments_have_the_schedules_z(tiny_data):
+    task, config, deployments = tiny_data
     assert deployments.shape == (config.n_deployments, task.episodes_per_deployment, task.horizon)
     assert np.array_equal(deployments.hidden[0], [-1, 1] * 5)
     assert np.all(np.abs(deployments.action) <= task.max_action + 1e-7)
@@ -38,6 +55,7 @@ def test_pipeline_scores_every_method_and_oracle_beats_blind(tiny_run):
         assert results[name].open_loop.shape == (config.seeds,)
         assert np.isfinite(results[name].open_loop).all()
         assert results[name].curve_returns.shape[1] == config.seeds
+        assert len(results[name].health) == config.seeds
     assert results['cospa'].closed_loop.shape == (config.seeds,)
     # Knowing the goal helps even with a tiny budget: Oracle above Blind on 1D-Goal.
     assert results['oracle'].open_loop.mean() > results['blind'].open_loop.mean()
@@ -57,17 +75,116 @@ def test_results_folder_has_metrics_plots_and_loadable_checkpoints(tiny_run, tmp
     saved = json.loads((tmp_path / 'metrics.json').read_text())
     assert saved['methods']['oracle']['open_loop']['seeds'] == config.seeds
     assert metrics['methods']['cospa']['closed_loop']['seeds'] == config.seeds
-    for png in ('learning_curves.png', 'latents.png', 'predicted_vs_inferred.png'):
+    for png in ('learning_curves.png', 'td3bc_losses.png', 'latents.png',
+                'predicted_vs_inferred.png'):
         assert (tmp_path / png).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     trees, meta = load_checkpoint(tmp_path / 'checkpoints' / 'cospa',
                                   expect={'task': 'goal1d', 'method': 'cospa'})
-    assert {'actor', 'cpc', 'predictor', 'state_norm'} <= set(trees)
+    assert {'actor', 'cpc', 'predictor', 'state_norm', 'drift'} <= set(trees)
     assert meta['joint_names'] == ['x']
+    assert meta['seeds'] == results['cospa'].healthy_seeds
 
 
-def test_oracle_requires_recorded_z(tiny_run):
-    task, config, deployments, _ = tiny_run
+def test_fitting_without_z_gives_the_same_policies_and_evaluation(tiny_data):
+    """A robot records no z: the same seeds train to the same checkpoint, bit for bit, and
+    evaluating that checkpoint with the schedule's z scores it as with z recorded."""
+    task, config, deployments = tiny_data
+    config = dataclasses.replace(config, seeds=1)
+    key = jax.random.key(7)
+    with_z, held = fit(task, deployments, config, ('cospa', 'blind'), key, progress=False)
+    blind_robot = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
+    without_z, held_robot = fit(task, blind_robot, config, ('cospa', 'blind'), key,
+                                progress=False)
+    assert np.isnan(held_robot.hidden).all()
+    for method in ('cospa', 'blind'):
+        a, b = jax.tree.leaves(with_z[method].policy), jax.tree.leaves(without_z[method].policy)
+        assert len(a) == len(b)
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), method
+        # z from the task's schedule (phase 0, as the simulator plays it) is what was recorded
+        schedule_z = np.asarray(sample_hidden_parameters(jax.random.key(0), task.schedule,
+                                                         *held_robot.hidden.shape))
+        assert np.array_equal(schedule_z, held.hidden)
+        robot = evaluate(task, config, without_z[method], held_robot._replace(hidden=schedule_z),
+                         jax.random.key(3))
+        simulated = evaluate(task, config, with_z[method], held, jax.random.key(3))
+        assert np.array_equal(robot.open_loop, simulated.open_loop)
+    assert 'cpc_accuracy_held_out' in without_z['cospa'].diagnostics
+    assert 'probe_accuracy' not in without_z['cospa'].diagnostics
+
+
+def test_oracle_requires_recorded_z(tiny_data):
+    task, config, deployments = tiny_data
     unknown = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
     with pytest.raises(ValueError, match='true hidden parameter'):
-        fit_and_evaluate(task, unknown, dataclasses.replace(config, seeds=1), ('oracle',),
-                         progress=False)
+        fit(task, unknown, dataclasses.replace(config, seeds=1), ('oracle',), progress=False)
+
+
+def test_several_archives_are_held_out_alike(tiny_data):
+    _, _, deployments = tiny_data
+    first, second = deployments.select(slice(0, 20)), deployments.select(slice(20, 60))
+    train, held = split([first, second], 0.75)
+    assert train.shape[0] == 15 + 30 and held.shape[0] == 5 + 10
+    assert np.array_equal(held.obs[:5], first.obs[15:])
+    assert np.array_equal(held.obs[5:], second.obs[30:])
+
+
+def test_seed_health_flags_a_parked_policy_and_passes_a_responsive_one():
+    rng = np.random.default_rng(0)
+    data = np.clip(rng.normal(0, 0.5, (1000, 2)), -1, 1)
+    reward_range = (-2.8, 0.0)
+    responsive = seed_health(np.clip(data + rng.normal(0, 0.2, data.shape), -1, 1), data,
+                             rng.uniform(-150, -20, 1000), reward_range, 0.99)
+    assert responsive['healthy'], responsive['reasons']
+    parked = seed_health(np.ones_like(data), data, np.full(1000, -120.0), reward_range, 0.99)
+    assert not parked['healthy']
+    assert any('action bound' in r for r in parked['reasons'])
+    assert any('same action' in r for r in parked['reasons'])
+    optimistic = seed_health(data, data, np.full(1000, 50.0), reward_range, 0.99)
+    assert [r for r in optimistic['reasons'] if 'mean Q' in r]
+
+
+def test_code_separation_tells_clusters_from_noise():
+    rng = np.random.default_rng(0)
+    clusters = np.concatenate([rng.normal(c, 0.05, (100, 2)) for c in ((0, 0), (3, 0), (0, 3))])
+    assert code_separation(clusters)['silhouette'] > 0.8
+    assert code_separation(clusters)['clusters'] == 3
+    assert code_separation(rng.normal(size=(300, 2)))['silhouette'] < 0.5
+
+
+def test_drift_threshold_separates_far_codes():
+    rng = np.random.default_rng(0)
+    train = rng.normal(size=(2000, 2))
+    reference, threshold = drift_reference(train, rng.normal(size=(500, 2)))
+    assert len(reference) <= 1024
+    far = np.sqrt(((np.array([8.0, 8.0]) - reference) ** 2).sum(-1)).min()
+    assert far > threshold
+
+
+def test_deployed_policy_acts_in_bounds_and_refuses_another_robot(tiny_run, tmp_path):
+    task, config, _, results = tiny_run
+    write_run(tmp_path, task, results, config)
+    if not results['cospa'].healthy_seeds:
+        pytest.skip('no healthy COSPA seed at the tiny budget')
+    policy = load_policy(tmp_path / 'checkpoints' / 'cospa', task)
+    policy.warm_up()
+    code = policy.predict(np.zeros((0, policy.latent_dim)))
+    for x in (-3.0, 0.0, 3.0):
+        action = policy.act(np.array([x], np.float32), code)
+        assert action.shape == (1,) and np.all(np.abs(action) <= task.max_action)
+    h = task.horizon
+    episode = policy.encode(np.zeros((h, 1)), np.zeros((h, 1)), np.zeros(h), np.zeros((h, 1)))
+    assert episode.shape == (policy.latent_dim,) and np.isfinite(episode).all()
+    with pytest.raises(CheckpointError, match='joints'):
+        load_policy(tmp_path / 'checkpoints' / 'cospa', TASKS['goal2d'])
+    with pytest.raises(CheckpointError, match='seed index'):
+        load_policy(tmp_path / 'checkpoints' / 'cospa', task, seed=99)
+
+
+def test_a_method_without_healthy_seeds_writes_no_checkpoint(tiny_run, tmp_path):
+    task, config, _, results = tiny_run
+    failed = [{**h, 'healthy': False, 'reasons': ['test']} for h in results['blind'].health]
+    blind: MethodResult = dataclasses.replace(results['blind'], health=failed)
+    metrics = write_run(tmp_path, task, {'blind': blind}, config)
+    assert metrics['methods']['blind']['failed_seeds'] == list(range(config.seeds))
+    assert not (tmp_path / 'checkpoints' / 'blind').exists()
+    assert 'FAILED' in (tmp_path / 'table.md').read_text()

@@ -35,9 +35,10 @@ def test_bag_arrays_equal_the_in_memory_arrays(archive):
 def test_trainer_on_bags_matches_in_memory_pipeline(archive):
     task, config, deployments, out = archive
     key = jax.random.key(11)
-    memory = fit_and_evaluate(task, deployments, config, ('cospa', 'blind'), key, progress=False)
-    bags = fit_and_evaluate(task, read_archive(out, progress=False).deployments, config,
-                            ('cospa', 'blind'), key, progress=False)
+    memory, _ = fit_and_evaluate(task, deployments, config, ('cospa', 'blind'), key,
+                                 progress=False)
+    bags, _ = fit_and_evaluate(task, read_archive(out, progress=False).deployments, config,
+                               ('cospa', 'blind'), key, progress=False)
     for method in ('cospa', 'blind'):
         assert np.allclose(memory[method].open_loop, bags[method].open_loop, rtol=1e-5), method
 
@@ -51,8 +52,8 @@ def test_cospa_train_cli_on_bags_writes_the_same_numbers(archive, tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     assert '| Blind |' in run.stdout
     metrics = json.loads((tmp_path / 'run' / 'metrics.json').read_text())
-    memory = fit_and_evaluate(task, deployments, config, ('blind',), jax.random.key(0),
-                              progress=False)
+    memory, _ = fit_and_evaluate(task, deployments, config, ('blind',), jax.random.key(0),
+                                 progress=False)
     assert metrics['methods']['blind']['per_seed'] == pytest.approx(
         memory['blind'].open_loop.tolist(), rel=1e-5)
 

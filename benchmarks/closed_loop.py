@@ -1,0 +1,121 @@
+"""The closed loop as a robot sees it: does COSPA keep its gain when fed its own episodes?
+
+    .venv/bin/python benchmarks/closed_loop.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
+        [--budget fast] [--policy-deployments 0.5]
+
+Per task, in one run:
+1. the behaviour policy records the dataset (as `cospa bags generate`); COSPA and Blind train
+   on it (round 1) and are scored on its held-out deployments: `cospa_open` (the behaviour
+   policy's episodes as context) and `cospa_closed` (the policy's own episodes);
+2. the first healthy COSPA seed is deployed, as on a robot, on new deployments of the same
+   schedule, its first episodes from the predictor's fallback (as the policy node does), and
+   its own deployments are recorded;
+3. COSPA retrains on both archives together (round 2, as `cospa train --bags A --bags B`) and
+   is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`.
+
+The retained gain is (cospa_closed_retrained - blind) / (cospa_open - blind). Writes
+results/closed_loop.json: {"tasks": {task: {method: {"mean", "ci95", "seeds", ...}}}}.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
+             seed: int) -> dict:
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.deployments import episode_returns
+    from cospa_core.pipeline import (
+        evaluate,
+        fit,
+        fit_and_evaluate,
+        generate_deployments,
+        play_closed_loop,
+    )
+    from cospa_core.schedules import sample_hidden_parameters
+    from cospa_core.stats import summarize
+    from cospa_core.tasks import get_task
+    task = get_task(task_name)
+    config = default_config(task, budget, seeds=seeds)
+    key = jax.random.key(seed)
+    start = time.perf_counter()
+    deployments, _, _ = generate_deployments(task, config, jax.random.fold_in(key, 0),
+                                             progress=False)
+    behaviour_return = float(np.asarray(episode_returns(deployments)).mean())
+    round1, held = fit_and_evaluate(task, deployments, config, ('cospa', 'blind'),
+                                    jax.random.fold_in(key, 1), progress=False)
+    cospa = round1['cospa']
+    deployed = cospa.healthy_seeds[0] if cospa.healthy_seeds else 0
+    n_policy = max(10, int(policy_fraction * deployments.shape[0]))
+    hidden = np.asarray(sample_hidden_parameters(jax.random.fold_in(key, 2), task.schedule,
+                                                 n_policy, task.episodes_per_deployment,
+                                                 config.random_phase))
+    one_seed = jax.tree.map(lambda x: np.asarray(x)[deployed:deployed + 1], cospa.policy)
+    recorded = play_closed_loop(task, config, one_seed, hidden, jax.random.fold_in(key, 3))
+    recorded = type(recorded)(*(np.asarray(x)[0] for x in recorded))
+    round2, _ = fit(task, [deployments, recorded], config, ('cospa',),
+                    jax.random.fold_in(key, 4), progress=False, curves=False)
+    retrained = evaluate(task, config, round2['cospa'], held, jax.random.fold_in(key, 5))
+
+    def entry(values: np.ndarray, result) -> dict:
+        return {**summarize(values), 'per_seed': np.asarray(values).tolist(),
+                'failed_seeds': [s for s, h in enumerate(result.health) if not h['healthy']]}
+
+    methods = {'cospa_open': entry(cospa.open_loop, cospa),
+               'cospa_closed': entry(cospa.closed_loop, cospa),
+               'cospa_closed_retrained': entry(retrained.closed_loop, retrained),
+               'cospa_open_retrained': entry(retrained.open_loop, retrained),
+               'blind': entry(round1['blind'].open_loop, round1['blind'])}
+    open_gain = methods['cospa_open']['mean'] - methods['blind']['mean']
+    return {**methods, 'behaviour': {'mean': behaviour_return},
+            'retained_gain': {
+                'closed': (methods['cospa_closed']['mean'] - methods['blind']['mean'])
+                / open_gain,
+                'closed_retrained': (methods['cospa_closed_retrained']['mean']
+                                     - methods['blind']['mean']) / open_gain},
+            'deployed_seed': deployed, 'policy_deployments': n_policy,
+            'behaviour_deployments': int(deployments.shape[0]),
+            'policy_recorded_return': float(np.asarray(episode_returns(recorded)).mean()),
+            'seconds': time.perf_counter() - start}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', default='goal1d,goal2d,wind2d')
+    parser.add_argument('--seeds', type=int, default=5)
+    parser.add_argument('--budget', default='fast', choices=('fast', 'paper', 'tiny'))
+    parser.add_argument('--policy-deployments', type=float, default=0.5,
+                        help='deployments the policy records, as a fraction of the '
+                             "behaviour archive's. Default: %(default)s")
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'closed_loop.json')
+    args = parser.parse_args()
+    results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
+    for name in args.tasks.split(','):
+        task = run_task(name, args.seeds, args.budget, args.policy_deployments, args.seed)
+        results['tasks'][name] = task
+        results['command'] = ('benchmarks/closed_loop.py ' + ' '.join(
+            f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items() if k != 'out'))
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=1))
+        gains = task['retained_gain']
+        print(f'{name}: ' + ', '.join(f'{m} {task[m]["mean"]:.2f} ± {task[m]["ci95"]:.2f}'
+                                      for m in ('cospa_open', 'cospa_closed',
+                                                'cospa_closed_retrained', 'blind'))
+              + f'; behaviour {task["behaviour"]["mean"]:.2f}; retained gain closed '
+              f'{gains["closed"]:.2f}, retrained {gains["closed_retrained"]:.2f} '
+              f'({task["seconds"]:.0f} s)', flush=True)
+
+
+if __name__ == '__main__':
+    main()

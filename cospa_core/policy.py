@@ -1,0 +1,206 @@
+"""Trained policies as checkpoints, and one seed of one loaded for deployment; ROS-free.
+
+A policy checkpoint (`cospa_core.checkpoint`) holds one method's healthy seeds, stacked along
+the first axis of every array, and in its JSON the task, the joint names, the sizes and the
+pipeline configuration. `load_policy` checks all of it and returns a `DeployedPolicy`: one
+seed, with the jitted, pre-compiled calls a controller needs (act every step; encode an
+episode and predict the next code once per episode). The policy node is thin glue over it.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cospa_core import pipeline, predictor, td3bc
+from cospa_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cospa_core.configs import PipelineConfig
+from cospa_core.cpc import CPCConfig
+from cospa_core.deployments import Deployments, Normalizer
+from cospa_core.diagnostics import nearest_distances
+from cospa_core.networks import Actor
+from cospa_core.predictor import PredictorConfig
+from cospa_core.tasks import PointMassTask, task_from_dict, task_to_dict
+from cospa_core.td3 import TD3Config
+from cospa_core.td3bc import TD3BCConfig
+
+POLICY_KIND = 'cospa_policy'
+BEHAVIOUR_KIND = 'behaviour_policy'
+MODES = ('cospa', 'blind', 'oracle', 'noisy_oracle', 'behaviour')
+
+
+def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
+    """The PipelineConfig whose `to_dict()` is `spec` (as stored in a checkpoint)."""
+    def build(cls: type, values: dict) -> Any:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v
+                      for k, v in values.items() if k in fields})
+    nested = {'cpc': CPCConfig, 'predictor': PredictorConfig, 'td3bc': TD3BCConfig,
+              'behaviour': TD3Config}
+    top = {k: v for k, v in spec.items() if k not in nested}
+    return PipelineConfig(**{name: build(cls, spec[name]) for name, cls in nested.items()},
+                          **top)
+
+
+def save_policy_checkpoint(path: Path, task: PointMassTask, config: PipelineConfig,
+                           result: pipeline.MethodResult, seeds: list[int],
+                           source: str | None = None) -> Path:
+    """One method's `seeds` (indices into the result's seed axis) as a checkpoint."""
+    index = np.asarray(seeds)
+    arrays = jax.tree.map(lambda x: np.asarray(x)[index], result.policy)
+    input_dim = result.policy['actor']['params']['Dense_0']['kernel'].shape[-2] - task.obs_dim
+    return save_checkpoint(path, arrays, {
+        'kind': POLICY_KIND, 'method': result.method, 'task': task.name,
+        'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
+        'obs_dim': task.obs_dim, 'act_dim': task.act_dim, 'input_dim': int(input_dim),
+        'seeds': [int(s) for s in seeds], 'config': config.to_dict(), 'source': source})
+
+
+def save_behaviour_checkpoint(path: Path, task: PointMassTask, config: PipelineConfig,
+                              actor: dict) -> Path:
+    """The behaviour policy (TD3, blind to z) that records datasets, with its noise."""
+    # One seed, stacked like a policy checkpoint's seeds (DeployedPolicy takes arrays[seed]).
+    return save_checkpoint(path, {'actor': jax.tree.map(lambda x: np.asarray(x)[None], actor)}, {
+        'kind': BEHAVIOUR_KIND, 'method': 'behaviour', 'task': task.name,
+        'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
+        'obs_dim': task.obs_dim, 'act_dim': task.act_dim, 'input_dim': 0, 'seeds': [0],
+        'config': config.to_dict(), 'expl_noise': config.behaviour.expl_noise})
+
+
+class DeployedPolicy:
+    """One seed of a trained policy, ready to drive: `act` per step, `encode`/`predict` per
+    episode. Every call is jitted and compiled by `warm_up`, before the first state."""
+
+    def __init__(self, meta: dict[str, Any], arrays: dict[str, Any], seed: int) -> None:
+        self.meta = meta
+        self.method: str = meta['method']
+        self.task = task_from_dict(meta['task_spec'], source='checkpoint')
+        self.config = pipeline.with_task_action_units(self.task, config_from_dict(meta['config']))
+        self.seed = seed
+        self.arrays = jax.tree.map(lambda x: jnp.asarray(x[seed]), arrays)
+        self.input_dim: int = meta['input_dim']
+        self.noise_std = float(meta.get('expl_noise', 0.0))
+        self._rng = np.random.default_rng(seed)
+        if self.method == 'behaviour':
+            actor = Actor(self.config.behaviour.hidden, self.task.act_dim)
+            self._act = jax.jit(lambda obs, _: actor.apply(self.arrays['actor'], obs))
+        else:
+            norm = Normalizer(**self.arrays['state_norm'])
+            self._act = jax.jit(lambda obs, episode_input: td3bc.act(
+                self.config.td3bc, self.arrays['actor'],
+                norm(jnp.concatenate([obs, episode_input]))))
+        if self.method == 'cospa':
+            self._encode = jax.jit(lambda d: pipeline.episode_codes(self.config, self.arrays,
+                                                                    d)[0, 0])
+            self._predict = jax.jit(lambda window: predictor.predict(
+                self.config.predictor, self.arrays['predictor'], window))
+            self.drift_codes = np.asarray(self.arrays['drift']['codes'])
+            self.drift_threshold = float(self.arrays['drift']['threshold'])
+
+    @property
+    def uses_context(self) -> bool:
+        return self.method == 'cospa'
+
+    @property
+    def n_context(self) -> int:
+        return self.config.predictor.context
+
+    @property
+    def latent_dim(self) -> int:
+        return self.config.cpc.latent_dim
+
+    def warm_up(self) -> None:
+        """Compile every call now, so the first state is answered at full speed."""
+        obs = np.zeros(self.task.obs_dim, np.float32)
+        self.act(obs, self.fallback_input())
+        if self.uses_context:
+            self.predict(np.zeros((0, self.latent_dim), np.float32))
+            h = self.task.horizon
+            self.encode(np.zeros((h, self.task.obs_dim)), np.zeros((h, self.task.act_dim)),
+                        np.zeros(h), np.zeros((h, self.task.obs_dim)))
+
+    def fallback_input(self) -> np.ndarray:
+        """The episode input before any context: the training codes' mean (zero: codes are
+        standardised), or the middle of the schedule for the Oracle."""
+        return np.zeros(self.input_dim, np.float32)
+
+    def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
+        """The command for `obs` in the task's units, inside the action bounds, never NaN."""
+        action = np.asarray(self._act(jnp.asarray(obs, jnp.float32),
+                                      jnp.asarray(episode_input, jnp.float32)), np.float64)
+        if self.noise_std > 0:
+            action = action + self.noise_std * self._rng.standard_normal(action.shape)
+        action = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
+        return self.task.max_action * action
+
+    def oracle_input(self, z: float) -> np.ndarray:
+        """The Oracle's episode input: z standardised over the schedule's support."""
+        return pipeline.hidden_feature(self.task, np.float32(z))
+
+    def encode(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
+               next_obs: np.ndarray) -> np.ndarray:
+        """The standardised code [d] of one episode's transitions (any length)."""
+        n = len(reward)
+        length = max(self.task.horizon, 1 << max(n - 1, 0).bit_length())  # few compiles
+
+        def pad(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+            out = np.zeros((length, *shape), np.float32)
+            out[:n] = np.asarray(x, np.float32).reshape(n, *shape)
+            return out[None, None]
+
+        o, a = self.task.obs_dim, self.task.act_dim
+        mask = np.zeros((1, 1, length), bool)
+        mask[..., :n] = True
+        episode = Deployments(pad(obs, (o,)), pad(action, (a,)), pad(reward, ())[..., 0],
+                              pad(next_obs, (o,)), mask, np.zeros_like(mask),
+                              np.full((1, 1), np.nan, np.float32))
+        return np.asarray(self._encode(episode))
+
+    def predict(self, codes: np.ndarray) -> np.ndarray:
+        """The next episode's code from the latest codes [k, d] (fallback for k < N_c:
+        pipeline.padded_window)."""
+        window = pipeline.padded_window(np.reshape(codes, (-1, self.latent_dim)),
+                                        self.n_context)
+        return np.asarray(self._predict(window[None]))[0]
+
+    def drift_distance(self, code: np.ndarray) -> float:
+        """Distance of an episode's code to the nearest training code (drift above threshold)."""
+        return float(nearest_distances(np.asarray(code)[None], self.drift_codes)[0])
+
+
+def load_policy(path: Path | str, task: PointMassTask | None = None,
+                seed: int = 0) -> DeployedPolicy:
+    """Load and check a policy checkpoint; refuse one for another task or robot."""
+    trees, meta = load_checkpoint(path)
+    if meta.get('kind') not in (POLICY_KIND, BEHAVIOUR_KIND):
+        raise CheckpointError(f'{path}: a {meta.get("kind")!r} checkpoint, not a policy; pass '
+                              'a directory under <run>/checkpoints/ or a behaviour policy')
+    try:
+        stored = task_from_dict(meta['task_spec'], source=str(path))
+        if meta['obs_dim'] != stored.obs_dim or meta['joint_names'] != list(stored.joint_names):
+            raise CheckpointError(f'{path}: its joint names and sizes contradict its task')
+        seeds = len(meta['seeds'])
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f'{path}: incomplete policy metadata ({error})') from None
+    if task is not None:
+        if list(task.joint_names) != meta['joint_names']:
+            raise CheckpointError(f'{path}: trained for joints {meta["joint_names"]}, this robot '
+                                  f'has {list(task.joint_names)}')
+        if task.obs_dim != stored.obs_dim or task.act_dim != stored.act_dim:
+            raise CheckpointError(f'{path}: trained for observations of {stored.obs_dim} and '
+                                  f'commands of {stored.act_dim}, the task {task.name!r} has '
+                                  f'{task.obs_dim} and {task.act_dim}')
+        if task_to_dict(task) != meta['task_spec']:
+            raise CheckpointError(f'{path}: trained for task {meta["task_spec"]}, not '
+                                  f'{task_to_dict(task)}')
+    if not 0 <= seed < seeds:
+        raise CheckpointError(f'{path}: holds {seeds} seed(s), there is no seed index {seed}')
+    try:
+        return DeployedPolicy(meta, trees, seed)
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f'{path}: arrays do not fit a {meta["method"]} policy '
+                              f'({error!r})') from None
