@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -22,6 +23,16 @@ EPISODE_QOS = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELI
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 N = TypeVar('N', bound=Node)
+V = TypeVar('V', bool, int, float, str)
+
+
+def declare_read_only(node: Node, name: str, default: V, description: str) -> V:
+    """Declare a parameter that the node reads once, at start, and return its value.
+
+    Read-only, so that `ros2 param set` is refused instead of silently ignored.
+    """
+    return node.declare_parameter(name, default, ParameterDescriptor(
+        description=description, read_only=True)).value
 
 
 def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
