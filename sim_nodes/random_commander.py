@@ -12,7 +12,6 @@ deployment_start event. Its parameters are read once, at start, and so are read-
 from __future__ import annotations
 
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -25,7 +24,7 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, run_node
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
 
 
 class RandomCommander(Node):
@@ -33,15 +32,12 @@ class RandomCommander(Node):
 
     def __init__(self) -> None:
         super().__init__('random_commander')
-        self.max_action = self.declare_parameter('max_action', 0.1, ParameterDescriptor(
-            description='commands are uniform in [-max_action, max_action]',
-            read_only=True)).value
-        seed = self.declare_parameter('seed', 0, ParameterDescriptor(
-            description='seed of the command stream', read_only=True)).value
-        self.rng = np.random.default_rng(seed)
-        self.horizon = self.declare_parameter('horizon', 0, ParameterDescriptor(
-            description='steps per episode (0: from the deployment_start events)',
-            read_only=True)).value
+        self.max_action = declare_read_only(
+            self, 'max_action', 0.1, 'commands are uniform in [-max_action, max_action]')
+        self.rng = np.random.default_rng(
+            declare_read_only(self, 'seed', 0, 'seed of the command stream'))
+        self.horizon = declare_read_only(
+            self, 'horizon', 0, 'steps per episode (0: from the deployment_start events)')
         self.horizon_from_events = not self.horizon
         self.states = 0
         self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)

@@ -40,7 +40,7 @@ from cospa_ros.contract import (
     STEP_TOPICS,
     EpisodeEvent,
 )
-from cospa_ros.logger_node import DeploymentRecorder, bag_path
+from cospa_ros.deployment_recorder import DeploymentRecorder, bag_path
 
 MS = 1_000_000
 
@@ -300,9 +300,10 @@ KILL_HORIZON, KILL_EPISODES, KILL_RATE_HZ = 50, 1000, 1000.0
 KILL_EPISODES_ON_DISK = 100  # the kill comes once complete chunks hold this many episodes
 
 # The deployment publisher (`scenario.py OUT publish`): the simulator's own LockstepRun (goal1d)
-# stepped with random commands, every state, command, reward and event published in contract
-# order at KILL_RATE_HZ steps per second (a lockstep sim + commander pair manages ~400 steps/s
-# here, and two 1 MiB chunks need ~11,000 steps). It saves everything it sent to sent.npz.
+# stepped with random commands, every state, command, reward and event published by the
+# simulator's SimPublishers in contract order at KILL_RATE_HZ steps per second (a lockstep
+# sim + commander pair manages ~400 steps/s here, and two 1 MiB chunks need ~11,000 steps). It
+# saves everything it sent to sent.npz.
 KILL_SCENARIO = f'''
 import struct
 os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'  # a SIGKILLed process leaves no /dev/shm
@@ -323,13 +324,13 @@ def publish():
     import dataclasses
     import numpy as np
     import rclpy
-    from builtin_interfaces.msg import Time
     from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64, Float64MultiArray, String
+    from std_msgs.msg import Float64MultiArray
     from cospa_core.tasks import get_task
-    from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
-    from sim_nodes.point_mass_node import LockstepRun
+    from cospa_ros.contract import EpisodeEvent
+    from cospa_ros.node_runtime import DATA_QOS
+    from sim_nodes.lockstep import LockstepRun, Reward, State
+    from sim_nodes.point_mass_node import SimPublishers
 
     task = dataclasses.replace(get_task('goal1d'), horizon=HORIZON,
                                episodes_per_deployment=EPISODES)
@@ -337,15 +338,13 @@ def publish():
     run.warm_up()
     rclpy.init()
     node = rclpy.create_node('deployment_publisher', enable_rosout=False)
-    state_pub = node.create_publisher(JointState, TOPICS[0], DATA_QOS)
+    pubs = SimPublishers(node, task.joint_names)
     command_pub = node.create_publisher(Float64MultiArray, TOPICS[1], DATA_QOS)
-    reward_pub = node.create_publisher(Float64, TOPICS[2], DATA_QOS)
-    event_pub = node.create_publisher(String, TOPICS[3], EPISODE_QOS)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + 30
     while any(p.get_subscription_count() < 1
-              for p in (state_pub, command_pub, reward_pub, event_pub)):
+              for p in (pubs.state, command_pub, pubs.reward, pubs.episode)):
         if time.monotonic() > deadline:
             raise SystemExit('publisher: the logger never matched')
         executor.spin_once(timeout_sec=0.05)
@@ -355,20 +354,15 @@ def publish():
     sent = {{'states': [], 'actions': [], 'rewards': [], 'hidden': []}}
     outputs, steps, t0 = run.begin(), 0, time.monotonic()
     while not (OUT / 'stop').exists() and not run.done:
-        for kind, value in outputs:
-            if kind == 'event':
-                event_pub.publish(String(data=value.to_json()))
-                if value.event == 'episode_start':
-                    sent['hidden'].append(value.get('hidden'))
-            elif kind == 'reward':
-                reward_pub.publish(Float64(data=value))
-                sent['rewards'].append(value)
-            else:
-                obs, stamp_ns = value
-                msg = JointState(name=['x'], position=obs.astype(float).tolist())
-                msg.header.stamp = Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
-                state_pub.publish(msg)
-                sent['states'].append(obs.copy())
+        pubs.publish(outputs)  # the simulator's own publishing, /clock included
+        for output in outputs:
+            match output:
+                case EpisodeEvent(event='episode_start'):
+                    sent['hidden'].append(output.get('hidden'))
+                case Reward(value):
+                    sent['rewards'].append(value)
+                case State(obs):
+                    sent['states'].append(obs.copy())
         action = rng.uniform(-0.2, 0.2, 1)  # beyond max_action 0.1: the step clips it
         command_pub.publish(Float64MultiArray(data=action.tolist()))
         sent['actions'].append(action)
@@ -476,7 +470,7 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
 # as the node's timer does; `feeder.py BAG_DIR` runs until it is killed.
 FEEDER = '''
 import logging, sys, time
-from cospa_ros.logger_node import DeploymentRecorder
+from cospa_ros.deployment_recorder import DeploymentRecorder
 from helpers import event_bytes
 rec = DeploymentRecorder(sys.argv[1], logging.getLogger('feeder'))
 start = event_bytes('deployment_start', 0, task={'name': 'goal1d'}, joint_names=['x'])

@@ -1,11 +1,12 @@
-"""The simulator nodes: LockstepRun's events through the logger's recorder, and the nodes'
-parameters, QoS and publishing order in a ROS graph of their own."""
+"""The simulator nodes: LockstepRun's events through the logger's recorder, the node cores free
+of rclpy, and the nodes' parameters, QoS and publishing order in a ROS graph of their own."""
 from __future__ import annotations
 
 import dataclasses
 import json
 import logging
 import os
+import subprocess
 import sys
 import textwrap
 from pathlib import Path
@@ -28,9 +29,10 @@ from cospa_ros.contract import (
     META_HIDDEN_RECORDED,
     REWARD_TOPIC,
     REWARD_TYPE,
+    EpisodeEvent,
 )
-from cospa_ros.logger_node import DeploymentRecorder
-from sim_nodes.point_mass_node import LockstepRun
+from cospa_ros.deployment_recorder import DeploymentRecorder
+from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State
 
 TASK = dataclasses.replace(TASKS['goal2d'], horizon=3, episodes_per_deployment=4)
 
@@ -57,15 +59,18 @@ def _record(run: LockstepRun, recorder: DeploymentRecorder) -> list:
     events, time_ns = [], 0
     outputs = run.begin()
     while True:
-        for kind, value in outputs:
+        for output in outputs:
             time_ns += 1
-            if kind == 'event':
-                events.append(value)
-                recorder.record(EPISODE_TOPIC, time_ns, event_message(value))
-            elif kind == 'reward':
-                recorder.record(REWARD_TOPIC, time_ns, _cdr(REWARD_TYPE, data=value))
-            else:
-                recorder.record(JOINT_STATES_TOPIC, time_ns, _joint_state(*value))
+            match output:
+                case EpisodeEvent():
+                    events.append(output)
+                    recorder.record(EPISODE_TOPIC, time_ns, event_message(output))
+                case Reward(value):
+                    recorder.record(REWARD_TOPIC, time_ns, _cdr(REWARD_TYPE, data=value))
+                case State(obs, stamp_ns):
+                    recorder.record(JOINT_STATES_TOPIC, time_ns, _joint_state(obs, stamp_ns))
+                case SimTime():
+                    pass  # /clock: the logger records no clock
         if run.done:
             return events
         action = rng.uniform(-TASK.max_action, TASK.max_action, TASK.act_dim)
@@ -94,6 +99,16 @@ def test_hidden_in_events_decides_whether_a_recorded_bag_holds_z(tmp_path: Path,
         assert np.array_equal(hidden, run.hidden)
     else:
         assert hidden.shape == run.hidden.shape and np.isnan(hidden).all()  # as from a robot
+
+
+@pytest.mark.parametrize('module', ['cospa_ros.deployment_recorder', 'sim_nodes.lockstep'])
+def test_node_cores_import_no_rclpy(module: str):
+    """The cores that the nodes glue to the graph run, and are tested, without ROS."""
+    code = f'import sys, {module}; print("rclpy" in sys.modules)'
+    result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                            timeout=120, cwd=REPO)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ['False']
 
 
 # In its own netns: both nodes' parameters, the QoS of their contract endpoints, and the topics
@@ -150,13 +165,12 @@ report = {'parameters': {'sim': parameters(sim, rclpy_own),
                          'commander': parameters(commander, rclpy_own)},
           'qos': {'sim': endpoint_qos(sim), 'commander': endpoint_qos(commander)}}
 order = []
-for name, topic in (('clock_pub', 'clock'), ('reward_pub', 'reward'), ('state_pub', 'state'),
-                    ('episode_pub', 'event')):
-    setattr(sim, name, Recorder(order, topic))
-sim._publish(sim.run.begin())
+for topic in ('clock', 'reward', 'state', 'episode'):
+    setattr(sim.pubs, topic, Recorder(order, topic))
+sim.pubs.publish(sim.run.begin())
 for _ in range(2):
     order.append('|')
-    sim._publish(sim.run.command(np.zeros(1)))
+    sim.pubs.publish(sim.run.command(np.zeros(1)))
 report['order'] = order
 for node in (sim, commander, bare):
     node.destroy_node()
@@ -186,7 +200,7 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
     assert report['qos']['commander'] == [['/commands', True], ['/cospa/episode', True],
                                           ['/joint_states', True]]
     # /clock first in every step, then r_t, then s_{t+1}; the episode of H = 2 ends after step 2
-    assert report['order'] == ['event', 'event', 'clock', 'state',
+    assert report['order'] == ['episode', 'episode', 'clock', 'state',
                                '|', 'clock', 'reward', 'state',
-                               '|', 'clock', 'reward', 'state', 'event', 'event', 'clock',
+                               '|', 'clock', 'reward', 'state', 'episode', 'episode', 'clock',
                                'state']

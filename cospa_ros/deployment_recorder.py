@@ -1,0 +1,298 @@
+"""The logger's core: routes received messages to one bag per deployment; imports no rclpy.
+
+`DeploymentRecorder` is what cospa_ros.logger_node feeds, and what a plain unit test drives. A
+`deployment_start` event starts a deployment; its bag `<output_dir>/deployment_<id:05d>`
+(custom metadata from the event) opens at the first state, command or reward after it, so that
+a latched history of finished deployments makes no bags. `deployment_end` closes it, and so do
+the next `deployment_start` and `close`: the bag is valid and readable afterwards. A chunk of
+the bag reaches the disk at least every 0.5 s, so a kill -9 loses about that and the
+reorder window.
+
+Ordering. Messages of different topics reach the node in no guaranteed order (the sim
+publishes the last state of a deployment, its `deployment_end` and the next `deployment_start`
+within microseconds), so the recorder holds every message for `window_ns` after its arrival
+and processes them in the order of their DDS source timestamps. A message is then in a
+deployment exactly when it was published between the deployment's start and end events. A
+window cannot cover a lost UDP datagram, though: the reliable writer resends it after its next
+heartbeat, seconds later. So the recorder also follows each topic's DDS publication sequence
+numbers: while a number is missing, no message published after its predecessor is released,
+until it arrives or `gap_timeout_ns` passes (then it is counted as lost and logged). A topic
+with two publishers at once defeats the numbering (each restarts); the recorder then treats
+every restart as a new stream and relies on the window.
+
+Bag time. Each message is written at the time it is given (the node gives its receive time),
+raised where needed to 1 ns after the previous message, so that bag time follows publication
+order and the episode windows [episode_start, episode_end] of the bag reader hold exactly their
+states, commands and rewards. Header stamps stay in the messages.
+"""
+from __future__ import annotations
+
+import heapq
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.contract import (
+    DEPLOYMENT_END,
+    DEPLOYMENT_START,
+    EPISODE_START,
+    EPISODE_TOPIC,
+    EPISODE_TYPE,
+    META_DEPLOYMENT_ID,
+    META_HIDDEN_RECORDED,
+    META_JOINT_NAMES,
+    META_TASK,
+    TOPIC_TYPES,
+    EpisodeEvent,
+)
+
+
+class Log(Protocol):
+    """The part of a logger the recorder uses (rclpy's node logger or `logging.Logger`)."""
+
+    def info(self, message: str) -> object: ...
+    def warning(self, message: str) -> object: ...
+    def error(self, message: str) -> object: ...
+
+
+def bag_path(output_dir: Path | str, deployment: int) -> Path:
+    """Where the bag of a deployment goes."""
+    return Path(output_dir) / f'deployment_{deployment:05d}'
+
+
+@dataclass
+class _Deployment:
+    """The deployment being recorded; its bag opens with the first data message."""
+
+    start: EpisodeEvent
+    pending: list[tuple[int, bytes]] = field(default_factory=list)  # events before the bag
+    bag: DeploymentBagWriter | None = None
+    refused: bool = False
+    hidden_recorded: bool = False
+
+
+class _SequenceGaps:
+    """One topic's publication sequence numbers: where the stream has a hole, and since when."""
+
+    def __init__(self) -> None:
+        self.next: int | None = None    # the next number in order
+        self.last_source_ns = 0         # source time of number next - 1
+        self.ahead: list[tuple[int, int]] = []  # (number, source time) received past a hole
+        self.since_ns = 0               # arrival of the first message past the current hole
+
+    def add(self, sequence: int, source_ns: int, arrival_ns: int) -> None:
+        if self.next is None or sequence < self.next:  # first message, or a new publisher
+            self.next, self.last_source_ns, self.ahead = sequence + 1, source_ns, []
+        elif sequence == self.next:
+            self.next, self.last_source_ns = sequence + 1, source_ns
+            self._advance()
+        else:
+            if not self.ahead:
+                self.since_ns = arrival_ns
+            heapq.heappush(self.ahead, (sequence, source_ns))
+
+    @property
+    def bound_ns(self) -> int | None:
+        """Messages published after this may be overtaken by the missing one; None: no hole."""
+        return self.last_source_ns if self.ahead else None
+
+    def give_up(self, now_ns: int) -> int:
+        """Skip the current hole; returns how many numbers were in it."""
+        lost = self.ahead[0][0] - self.next
+        self.next = self.ahead[0][0]
+        self._advance()
+        self.since_ns = now_ns
+        return lost
+
+    def _advance(self) -> None:
+        while self.ahead and self.ahead[0][0] <= self.next:
+            sequence, source_ns = heapq.heappop(self.ahead)
+            if sequence == self.next:
+                self.next, self.last_source_ns = sequence + 1, source_ns
+
+
+class DeploymentRecorder:
+    """Routes received messages to the bag of the current deployment; ROS-free.
+
+    `push` queues a message with its times and DDS sequence number; `release(now_ns)` processes,
+    in source-timestamp order, those that arrived at least `window_ns` before `now_ns` and that
+    no missing sequence number can precede; `close` processes the rest and closes the bag.
+    `record` processes one message at once (already in order).
+    A bag is opened at the first data message after `deployment_start`, so the latched
+    history a late-joining logger receives (finished deployments: events only) makes no bags.
+    """
+
+    def __init__(self, output_dir: Path | str, log: Log, compress: bool = True,
+                 window_ns: int = 200_000_000, gap_timeout_ns: int = 5_000_000_000) -> None:
+        self.output_dir = Path(output_dir)
+        self.compress = compress
+        self.window_ns = window_ns
+        self.gap_timeout_ns = gap_timeout_ns
+        self.received = dict.fromkeys(TOPIC_TYPES, 0)
+        self.lost = dict.fromkeys(TOPIC_TYPES, 0)  # sequence numbers that never arrived
+        self.written = dict.fromkeys(TOPIC_TYPES, 0)
+        self.unrecorded = dict.fromkeys(TOPIC_TYPES, 0)  # received outside any deployment's bag
+        self.bags: list[Path] = []
+        self._log = log
+        self._current: _Deployment | None = None
+        self._queue: list[tuple[int, int, int, str, int, bytes]] = []
+        self._gaps = {topic: _SequenceGaps() for topic in TOPIC_TYPES}
+        self._seq = 0
+        self._last_time_ns = -1
+        self._warned_outside = False
+
+    @property
+    def active(self) -> bool:
+        return self._current is not None
+
+    def push(self, topic: str, data: bytes, time_ns: int, source_ns: int, arrival_ns: int,
+             sequence: int | None = None) -> None:
+        """Queue a message received at `time_ns` (bag time), published at `source_ns` with
+        DDS publication sequence number `sequence` (None where the middleware has none)."""
+        self.received[topic] += 1
+        self._seq += 1
+        if sequence is not None:
+            self._gaps[topic].add(sequence, source_ns, arrival_ns)
+        heapq.heappush(self._queue, (source_ns, self._seq, arrival_ns, topic, time_ns, data))
+
+    def release(self, now_ns: int) -> int:
+        """Process the queued messages that are safe to write now; returns how many."""
+        bound = self._gap_bound(now_ns)
+        n = 0
+        while self._queue and self._queue[0][2] + self.window_ns <= now_ns and (
+                bound is None or self._queue[0][0] <= bound):
+            _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
+            self._process(topic, time_ns, data)
+            n += 1
+        if self._current is not None and self._current.bag is not None:
+            self._current.bag.tick()  # a chunk open for CHUNK_SECONDS goes to the disk
+        return n
+
+    def _gap_bound(self, now_ns: int) -> int | None:
+        """The latest source time that no missing message can precede; None: no limit."""
+        bounds = []
+        for topic, gaps in self._gaps.items():
+            while gaps.bound_ns is not None and now_ns - gaps.since_ns > self.gap_timeout_ns:
+                missing = gaps.next
+                lost = gaps.give_up(now_ns)
+                self.lost[topic] += lost
+                self._log.warning(f'{topic}: {lost} message(s) from sequence number {missing} '
+                                  f'never arrived within {self.gap_timeout_ns / 1e9:g} s; '
+                                  'counted as lost (publisher history overflow, or two '
+                                  'publishers on the topic)')
+            if gaps.bound_ns is not None:
+                bounds.append(gaps.bound_ns)
+        return min(bounds, default=None)
+
+    def record(self, topic: str, time_ns: int, data: bytes) -> None:
+        """Process one message now, bypassing the reorder queue."""
+        self.received[topic] += 1
+        self._process(topic, time_ns, data)
+
+    def close(self) -> None:
+        """Process everything queued, close the open bag and log the per-topic counts."""
+        while self._queue:
+            _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
+            self._process(topic, time_ns, data)
+        self._finish('shutdown')
+        self._log.info(f'logger closed: {len(self.bags)} bag(s) in {self.output_dir}; '
+                       f'received {self.received}, written {self.written}, '
+                       f'not recorded (outside a deployment) {self.unrecorded}, '
+                       f'lost before reception (sequence gaps) {self.lost}')
+
+    # -- processing in publication order ---------------------------------------------------
+
+    def _process(self, topic: str, time_ns: int, data: bytes) -> None:
+        time_ns = max(time_ns, self._last_time_ns + 1)
+        self._last_time_ns = time_ns
+        if topic != EPISODE_TOPIC:
+            self._data(topic, time_ns, data)
+            return
+        try:
+            event = EpisodeEvent.from_json(TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data)
+        except (ValueError, AssertionError) as error:  # rosbags raises AssertionError on bad CDR
+            self._log.warning(f'{EPISODE_TOPIC}: {error}; recorded as is')
+            event = None
+        if event is not None and event.event == DEPLOYMENT_START:
+            self._finish(f'deployment {event.deployment} started')
+            self._current = _Deployment(event)
+            self._warned_outside = False
+        current = self._current
+        if current is None:
+            self._outside(topic)
+            return
+        if event is not None and event.deployment != current.start.deployment:
+            self._log.warning(f'{event.event} of deployment {event.deployment} during '
+                              f'deployment {current.start.deployment}; recorded in its bag')
+        if event is not None and event.event == EPISODE_START and event.get('hidden') is not None:
+            current.hidden_recorded = True
+        if current.bag is not None:
+            self._write(topic, time_ns, data)
+        elif not current.refused:
+            current.pending.append((time_ns, data))
+        else:
+            self._outside(topic)
+        if event is not None and event.event == DEPLOYMENT_END and (
+                event.deployment == current.start.deployment):
+            self._finish('deployment_end')
+
+    def _data(self, topic: str, time_ns: int, data: bytes) -> None:
+        current = self._current
+        if current is not None and current.bag is None and not current.refused:
+            self._open(current)
+        if current is None or current.bag is None:
+            self._outside(topic)
+            return
+        self._write(topic, time_ns, data)
+
+    def _write(self, topic: str, time_ns: int, data: bytes) -> None:
+        self._current.bag.write(topic, time_ns, data)
+        self.written[topic] += 1
+
+    def _outside(self, topic: str) -> None:
+        self.unrecorded[topic] += 1
+        if not self._warned_outside:
+            self._warned_outside = True
+            self._log.warning(f'{topic}: message outside a recorded deployment (no '
+                              'deployment_start yet, or its bag was refused); counting these')
+
+    def _open(self, current: _Deployment) -> None:
+        start = current.start
+        path = bag_path(self.output_dir, start.deployment)
+        try:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+            current.bag = DeploymentBagWriter(path, compress=self.compress)
+        except FileExistsError as error:
+            current.refused = True
+            self._log.error(f'{error}: deployment {start.deployment} is not recorded')
+            for _ in current.pending:
+                self._outside(EPISODE_TOPIC)
+            return
+        current.bag.set_metadata(META_TASK, json.dumps(start.get('task'), sort_keys=True))
+        current.bag.set_metadata(META_JOINT_NAMES, json.dumps(start.get('joint_names')))
+        current.bag.set_metadata(META_DEPLOYMENT_ID, str(start.deployment))
+        current.hidden_recorded |= bool(start.get('hidden_recorded', False))
+        for time_ns, data in current.pending:
+            self._write(EPISODE_TOPIC, time_ns, data)
+        current.pending.clear()
+        self._log.info(f'recording deployment {start.deployment} to {path}')
+
+    def _finish(self, reason: str) -> None:
+        current, self._current = self._current, None
+        if current is None:
+            return
+        if current.bag is None:
+            if not current.refused:
+                self._log.info(f'deployment {current.start.deployment}: no data received '
+                               f'before {reason}; no bag written')
+                for _ in current.pending:
+                    self._outside(EPISODE_TOPIC)
+            return
+        current.bag.set_metadata(META_HIDDEN_RECORDED,
+                                 'true' if current.hidden_recorded else 'false')
+        current.bag.close()
+        self.bags.append(current.bag.path)
+        counts = ', '.join(f'{t}: {n}' for t, n in current.bag.counts.items())
+        self._log.info(f'closed {current.bag.path} ({reason}): {counts}')
