@@ -155,7 +155,7 @@ class DeployedPolicy:
         o, a = self.task.obs_dim, self.task.act_dim
         mask = np.zeros((1, 1, length), bool)
         mask[..., :n] = True
-        episode = Deployments(pad(obs, (o,)), pad(action, (a,)), pad(reward, ())[..., 0],
+        episode = Deployments(pad(obs, (o,)), pad(action, (a,)), pad(reward, ()),
                               pad(next_obs, (o,)), mask, np.zeros_like(mask),
                               np.full((1, 1), np.nan, np.float32))
         return np.asarray(self._encode(episode))

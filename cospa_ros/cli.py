@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -50,6 +51,9 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--out', type=Path, help='results folder (default: runs/<task>-<time>)')
     parser.add_argument('--seed', type=int, default=0, help='master random seed')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
+    parser.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1),
+                        help='processes to train in: 2 trains COSPA beside the baselines (the '
+                             'same results, about half the time on 2 cores). Default: %(default)s')
 
 
 def _config(args: argparse.Namespace, task, **overrides: object):
@@ -86,16 +90,45 @@ def _methods(text: str | None, records_z: bool) -> tuple[str, ...]:
     return methods
 
 
-def _fit_and_report(task, deployments, config, methods, args, out: Path,
-                    archives: list[str]) -> dict:
+def _fit_group(task, deployments, config, methods: tuple[str, ...], seed: int,
+               progress: bool) -> dict:
+    """One worker's share of the methods (a separate process: picklable in and out)."""
     import jax
 
-    from cospa_core.deployments import join
     from cospa_core.pipeline import fit_and_evaluate
+    return fit_and_evaluate(task, deployments, config, methods, jax.random.key(seed),
+                            progress=progress)[0]
+
+
+def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: int,
+                     progress: bool, workers: int) -> dict:
+    """COSPA in one process, the baselines in another: one per core on a 2-core machine.
+
+    Every method's random keys derive from its name, so the results are those of one process.
+    Progress bars come from the COSPA process only, the longest.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    cospa = tuple(m for m in methods if m == 'cospa')
+    groups = [g for g in (cospa, tuple(m for m in methods if m != 'cospa')) if g]
+    if workers < 2 or len(groups) < 2:
+        return _fit_group(task, deployments, config, methods, seed, progress)
+    print(f'training {", ".join(groups[1])} in a second process beside {", ".join(groups[0])}',
+          file=sys.stderr)
+    with ProcessPoolExecutor(len(groups), mp_context=multiprocessing.get_context('spawn')) as pool:
+        futures = [pool.submit(_fit_group, task, deployments, config, group, seed,
+                               progress and i == 0) for i, group in enumerate(groups)]
+        done = {name: r for future in futures for name, r in future.result().items()}
+    return {m: done[m] for m in methods}
+
+
+def _fit_and_report(task, deployments, config, methods, args, out: Path,
+                    archives: list[str]) -> dict:
+    from cospa_core.deployments import join
     from cospa_core.report import format_table, write_run
     start = time.perf_counter()
-    results, _ = fit_and_evaluate(task, deployments, config, methods,
-                                  jax.random.key(args.seed), progress=not args.quiet)
+    results = _fit_in_parallel(task, deployments, config, methods, args.seed, not args.quiet,
+                               getattr(args, 'workers', 1))
     shape = join(deployments).shape if isinstance(deployments, list) else deployments.shape
     metrics = write_run(out, task, results, config, {
         'archives': archives, 'train_seconds': time.perf_counter() - start,

@@ -1,0 +1,96 @@
+"""`cospa train` on a robot's archive (no z), `cospa evaluate` of its checkpoint, and the
+refusals a user meets: the Oracle without z, too few deployments to hold any out."""
+import dataclasses
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from helpers import REPO
+
+from cospa_core.configs import default_config
+from cospa_core.pipeline import generate_deployments
+from cospa_core.tasks import TASKS
+from cospa_ros.bag_format import write_deployments
+
+
+def cospa(*args: object, timeout: float = 900) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'cospa_ros.cli', *map(str, args)], cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope='module')
+def robot_archive(tmp_path_factory):
+    """A goal1d archive as a robot records it: z is not in the bags."""
+    task = dataclasses.replace(TASKS['goal1d'], horizon=20)
+    config = dataclasses.replace(default_config(task, 'tiny'), n_deployments=30)
+    deployments, _, _ = generate_deployments(task, config, jax.random.key(5), progress=False)
+    out = tmp_path_factory.mktemp('robot') / 'goal1d'
+    write_deployments(deployments._replace(hidden=np.full_like(deployments.hidden, np.nan)),
+                      task, out, progress=False)
+    return task, deployments, out
+
+
+@pytest.fixture(scope='module')
+def robot_run(robot_archive, tmp_path_factory):
+    _, _, archive = robot_archive
+    out = tmp_path_factory.mktemp('run') / 'run'
+    run = cospa('train', '--bags', archive, '--budget', 'tiny', '--seeds', '1', '--quiet',
+                '--workers', '2', '--out', out)
+    return run, out
+
+
+def test_an_archive_without_z_trains_cospa_and_blind(robot_run):
+    run, out = robot_run
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert 'Training diagnostics (no z needed' in run.stdout
+    metrics = json.loads((out / 'metrics.json').read_text())
+    assert sorted(metrics['methods']) == ['blind', 'cospa']
+    cospa_entry = metrics['methods']['cospa']
+    assert 'open_loop' not in cospa_entry  # no z: nothing to replay in simulation
+    for key in ('cpc_accuracy_held_out', 'predictor_mse_held_out', 'code_separation',
+                'td3bc_losses'):
+        assert key in cospa_entry['diagnostics'], key
+    assert 0.0 <= cospa_entry['diagnostics']['cpc_accuracy_held_out']['mean'] <= 1.0
+    kept = {m: (out / 'checkpoints' / m).is_dir() for m in ('cospa', 'blind')}
+    for method, entry in metrics['methods'].items():
+        assert kept[method] == (len(entry['failed_seeds']) < len(entry['health'])), method
+    assert (out / 'td3bc_losses.png').read_bytes()[:4] == b'\x89PNG'
+
+
+def test_the_checkpoint_evaluates_with_the_schedules_z(robot_run, tmp_path):
+    _, out = robot_run
+    checkpoint = out / 'checkpoints' / 'cospa'
+    if not checkpoint.is_dir():
+        pytest.skip('the tiny budget left no healthy COSPA seed')
+    report = tmp_path / 'evaluation.json'
+    run = cospa('evaluate', checkpoint, '--closed-loop', '--out', report)
+    assert run.returncode == 0, run.stderr[-3000:]
+    figures = json.loads(report.read_text())
+    assert figures['z'] == 'schedule' and figures['held_out_deployments'] == 6
+    assert np.isfinite(figures['open_loop']['mean'])
+    assert np.isfinite(figures['closed_loop']['mean'])
+    refused = cospa('evaluate', checkpoint, '--z', 'recorded')
+    assert refused.returncode == 2 and 'does not record z' in refused.stderr
+
+
+def test_oracle_on_an_archive_without_z_is_one_clear_line(robot_archive, tmp_path):
+    _, _, archive = robot_archive
+    run = cospa('train', '--bags', archive, '--methods', 'oracle', '--budget', 'tiny',
+                '--out', tmp_path / 'run', timeout=300)
+    assert run.returncode == 2
+    assert run.stderr.strip().count('\n') == 0, run.stderr
+    assert 'oracle' in run.stderr and 'does not record' in run.stderr
+    assert 'Traceback' not in run.stderr
+
+
+def test_too_few_deployments_to_hold_any_out_is_a_usage_error(robot_archive, tmp_path):
+    task, deployments, _ = robot_archive
+    small = tmp_path / 'two'
+    write_deployments(deployments.select(slice(0, 1)), task, small, progress=False)
+    run = cospa('train', '--bags', small, '--budget', 'tiny', '--out', tmp_path / 'run',
+                timeout=300)
+    assert run.returncode == 2, run.stderr
+    assert 'cannot split 1 deployments' in run.stderr and 'Traceback' not in run.stderr
