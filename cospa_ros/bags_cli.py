@@ -1,9 +1,11 @@
-"""`cospa bags validate|inspect`: check and summarise a bag archive before training on it;
+"""`cospa bags generate|validate|inspect`: make, check and summarise bag archives;
 `cospa cache clear`: empty the cache of decoded archives.
 
-`register` adds the bag subcommands to the `cospa bags` group of cospa_ros.cli, and
-`register_cache` the `cospa cache` group; each sets `func(args) -> exit code`. Problems print
-as text, never as a traceback: exit 2 on problems, 0 on a clean archive.
+`register` adds the `bags` group to the commands of cospa_ros.cli, and `register_cache` the
+`cache` group; each command sets `func(args) -> exit code`. What the user can fix is raised,
+as a UsageError or the reader's BagError, and cospa_ros.cli.main prints it once, as
+`cospa: error: ...`, with exit 2 and no traceback. `inspect` prints its summary, and exits 2
+when the summary lists problems.
 """
 from __future__ import annotations
 
@@ -12,21 +14,41 @@ import json
 import sys
 from pathlib import Path
 
-from cospa_core.tasks import get_task
-from cospa_ros import bag_cache
+from cospa_core.tasks import PointMassTask, get_task
+from cospa_ros import bag_cache, cli
 from cospa_ros.bag_format import (
     BagError,
     format_inspection,
     inspect_archive,
     validate_archive,
+    write_deployments,
 )
 
 EPILOG = 'The bag format, its checks and salvage are described in docs/bag-format.md.'
 
 
-def register(bags_subparsers: argparse._SubParsersAction) -> None:
-    """Add `validate` and `inspect` to the subparsers of the `cospa bags` group."""
-    validate = bags_subparsers.add_parser(
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the `bags` group (`generate`, `validate`, `inspect`) to the top-level commands."""
+    bags = commands.add_parser('bags', help='generate, validate and inspect bag archives')
+    actions = bags.add_subparsers(dest='bags_command', required=True, metavar='ACTION')
+    generate = actions.add_parser(
+        'generate', help='simulate deployments and write them as bags',
+        description='Train the behaviour policy (blind to z) in simulation, record deployments '
+                    'with exploration noise and write one bag per deployment.')
+    generate.add_argument('--task', default='goal2d', help='task name or YAML')
+    generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
+    generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
+    generate.add_argument('--random-phase', action='store_true')
+    generate.add_argument('--force', action='store_true', help='replace an existing --out')
+    generate.add_argument('--without-z', action='store_true',
+                          help='record no z, as a robot would')
+    generate.add_argument('--behaviour-out', type=Path,
+                          help='also save the behaviour policy here (for the policy node)')
+    generate.add_argument('--seed', type=int, default=0)
+    generate.add_argument('--quiet', action='store_true')
+    generate.set_defaults(func=run_generate)
+
+    validate = actions.add_parser(
         'validate', help='check every bag of an archive against the cospa bag format',
         description='Decode every deployment bag of DIR with the same checks as training '
         '(topics, types, metadata, joint names, episode boundaries, NaN/inf, stamps, '
@@ -42,7 +64,7 @@ def register(bags_subparsers: argparse._SubParsersAction) -> None:
                           'up to their last complete chunk, keeping complete episodes')
     validate.set_defaults(func=run_validate)
 
-    inspect = bags_subparsers.add_parser(
+    inspect = actions.add_parser(
         'inspect', help='summarise an archive: deployments, episodes, topics, rates, task, z',
         description='Print deployments, episodes, topics with counts and rates, durations, '
         'the task and, for simulated archives, the recorded z of each episode.', epilog=EPILOG)
@@ -65,44 +87,66 @@ def register_cache(commands: argparse._SubParsersAction) -> None:
         func=run_cache_clear)
 
 
+def _task(spec: str) -> PointMassTask:
+    try:
+        return get_task(spec)
+    except ValueError as error:
+        raise cli.UsageError(str(error)) from None
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    """Train a behaviour policy in simulation and record deployments as bags."""
+    import shutil
+
+    import jax
+    import numpy as np
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import generate_deployments
+    from cospa_core.policy import save_behaviour_checkpoint
+    task = _task(args.task)
+    if args.out.exists():
+        if not args.force:
+            raise cli.UsageError(f'{args.out} exists; pass --force to replace it')
+        shutil.rmtree(args.out)
+    config = default_config(task, n_deployments=args.deployments,
+                            random_phase=args.random_phase)
+    deployments, behaviour, _ = generate_deployments(task, config, jax.random.key(args.seed),
+                                                     progress=not args.quiet)
+    if args.without_z:
+        deployments = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
+    paths = write_deployments(deployments, task, args.out, progress=not args.quiet)
+    print(f'wrote {len(paths)} deployment bags to {args.out}/')
+    if args.behaviour_out:
+        save_behaviour_checkpoint(args.behaviour_out, task, config, behaviour)
+        print(f'behaviour policy: {args.behaviour_out}/')
+    return 0
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    problems = validate_archive(args.dir, _task(args.task) if args.task else None,
+                                salvage=args.salvage)
+    if problems:
+        raise BagError(problems)
+    print(f'{args.dir}: OK')
+    return 0
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    info = inspect_archive(args.dir, salvage=args.salvage)
+    print(json.dumps(info, indent=2) if args.json else format_inspection(info))
+    return 2 if info['problems'] else 0
+
+
 def run_cache_clear(args: argparse.Namespace) -> int:
     removed, freed = bag_cache.clear()
     print(f'{bag_cache.cache_dir()}: removed {removed} cached archive(s), {freed / 1e6:.1f} MB')
     return 0
 
 
-def _fail(text: str) -> int:
-    print(text, file=sys.stderr)
-    return 2
-
-
-def run_validate(args: argparse.Namespace) -> int:
-    try:
-        task = get_task(args.task) if args.task else None
-    except ValueError as error:
-        return _fail(f'error: {error}')
-    problems = validate_archive(args.dir, task, salvage=args.salvage)
-    if problems:
-        return _fail(str(BagError(problems)))
-    print(f'{args.dir}: OK')
-    return 0
-
-
-def run_inspect(args: argparse.Namespace) -> int:
-    try:
-        info = inspect_archive(args.dir, salvage=args.salvage)
-    except BagError as error:
-        return _fail(str(error))
-    print(json.dumps(info, indent=2) if args.json else format_inspection(info))
-    return 2 if info['problems'] else 0
-
-
 def main(argv: list[str] | None = None) -> int:
-    """`python -m cospa_ros.bags_cli validate|inspect ...`, the same as `cospa bags ...`."""
-    parser = argparse.ArgumentParser(prog='cospa bags', description=__doc__.splitlines()[0])
-    register(parser.add_subparsers(dest='command', required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    """`python -m cospa_ros.bags_cli ACTION ...`: the same as `cospa bags ACTION ...`."""
+    return cli.main(['bags', *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == '__main__':

@@ -294,37 +294,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_generate(args: argparse.Namespace) -> int:
-    """Train a behaviour policy in simulation and record deployments as bags."""
-    import shutil
-
-    import jax
-    import numpy as np
-
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import generate_deployments
-    from cospa_core.policy import save_behaviour_checkpoint
-    from cospa_core.tasks import get_task
-    from cospa_ros.bag_format import write_deployments
-    task = get_task(args.task)
-    if args.out.exists():
-        if not args.force:
-            raise UsageError(f'{args.out} exists; pass --force to replace it')
-        shutil.rmtree(args.out)
-    config = default_config(task, n_deployments=args.deployments,
-                            random_phase=args.random_phase)
-    deployments, behaviour, _ = generate_deployments(task, config, jax.random.key(args.seed),
-                                                     progress=not args.quiet)
-    if args.without_z:
-        deployments = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
-    paths = write_deployments(deployments, task, args.out, progress=not args.quiet)
-    print(f'wrote {len(paths)} deployment bags to {args.out}/')
-    if args.behaviour_out:
-        save_behaviour_checkpoint(args.behaviour_out, task, config, behaviour)
-        print(f'behaviour policy: {args.behaviour_out}/')
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='cospa', formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
@@ -419,26 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)
 
-    bags = commands.add_parser('bags', help='generate, validate and inspect bag archives')
-    bag_commands = bags.add_subparsers(dest='bags_command', required=True, metavar='ACTION')
-    generate = bag_commands.add_parser(
-        'generate', help='simulate deployments and write them as bags',
-        description='Train the behaviour policy (blind to z) in simulation, record deployments '
-                    'with exploration noise and write one bag per deployment.')
-    generate.add_argument('--task', default='goal2d', help='task name or YAML')
-    generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
-    generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
-    generate.add_argument('--random-phase', action='store_true')
-    generate.add_argument('--force', action='store_true', help='replace an existing --out')
-    generate.add_argument('--without-z', action='store_true',
-                          help='record no z, as a robot would')
-    generate.add_argument('--behaviour-out', type=Path,
-                          help='also save the behaviour policy here (for the policy node)')
-    generate.add_argument('--seed', type=int, default=0)
-    generate.add_argument('--quiet', action='store_true')
-    generate.set_defaults(func=cmd_generate)
     from cospa_ros import bags_cli
-    bags_cli.register(bag_commands)
+    bags_cli.register(commands)
     bags_cli.register_cache(commands)
     return parser
 

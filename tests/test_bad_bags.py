@@ -16,7 +16,7 @@ from helpers import (
 )
 
 from cospa_core.tasks import TASKS
-from cospa_ros import bags_cli
+from cospa_ros import bags_cli, cli
 from cospa_ros.bag_cache import cache_dir
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
 from cospa_ros.bag_writer import TYPESTORE
@@ -324,6 +324,42 @@ def test_cli_reports_without_traceback(good, tmp_path, capsys):
     assert bags_cli.main(['validate', str(tmp_path / 'nowhere')]) == 2
     assert 'does not exist' in capsys.readouterr().err
     assert bags_cli.main(['inspect', str(tmp_path / 'nowhere')]) == 2
+
+
+def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch, capsys):
+    """`cospa bags generate` with the simulation stubbed out: --without-z, --behaviour-out,
+    --force, and its refusal printed as every bags command prints one."""
+    import cospa_core.pipeline
+    import cospa_core.policy
+    saved = []
+    monkeypatch.setattr(bags_cli, 'get_task', lambda name: TASK)
+    monkeypatch.setattr(cospa_core.pipeline, 'generate_deployments',
+                        lambda task, config, key, progress: (good[1], 'actor', None))
+    monkeypatch.setattr(cospa_core.policy, 'save_behaviour_checkpoint',
+                        lambda path, task, config, actor: saved.append((path, task, actor)))
+    out, policy = tmp_path / 'generated', tmp_path / 'policy'
+    generate = ['bags', 'generate', '--out', str(out), '--quiet']
+    assert cli.main([*generate, '--without-z', '--behaviour-out', str(policy)]) == 0
+    assert np.isnan(read_archive(out, cache=False, progress=False).deployments.hidden).all()
+    assert saved == [(policy, TASK, 'actor')]
+
+    capsys.readouterr()
+    assert cli.main(generate) == 2
+    assert capsys.readouterr().err == f'cospa: error: {out} exists; pass --force to replace it\n'
+    assert cli.main([*generate, '--force']) == 0
+    hidden = read_archive(out, cache=False, progress=False).deployments.hidden
+    assert np.array_equal(hidden, good[1].hidden)
+
+
+def test_bags_commands_print_errors_once_as_cospa_does(good, tmp_path, capsys):
+    archive = _broken_archive(good, tmp_path / 'nan', 'NaN reward')
+    for argv in (['validate', str(archive)], ['validate', str(good[0]), '--task', 'nope'],
+                 ['inspect', str(tmp_path / 'nowhere')]):
+        capsys.readouterr()
+        assert bags_cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith('cospa: error: ') and err.count('cospa: error: ') == 1, err
+        assert cli.main(['bags', *argv]) == 2 and capsys.readouterr().err == err
 
 
 def test_write_then_validate_with_salvage_flag_is_clean(good, tmp_path):
