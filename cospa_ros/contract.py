@@ -18,6 +18,11 @@ REWARD_TOPIC = '/reward'
 EPISODE_TOPIC = '/cospa/episode'
 CLOCK_TOPIC = '/clock'
 
+# The policy node's monitoring topics (not recorded in bags).
+PREDICTED_CODE_TOPIC = '/cospa/predicted_code'   # std_msgs/Float64MultiArray, once per episode
+EPISODE_RETURN_TOPIC = '/cospa/episode_return'   # std_msgs/Float64, each finished episode
+DIAGNOSTICS_TOPIC = '/diagnostics'               # diagnostic_msgs/DiagnosticArray (ROS standard)
+
 JOINT_STATE_TYPE = 'sensor_msgs/msg/JointState'
 COMMANDS_TYPE = 'std_msgs/msg/Float64MultiArray'
 REWARD_TYPE = 'std_msgs/msg/Float64'

@@ -1,0 +1,296 @@
+"""The policy node: drives a robot (or a simulator) with a trained checkpoint.
+
+`ros2 run cospa_ros policy_node --ros-args -p checkpoint:=runs/mine/checkpoints/cospa`
+
+A managed (lifecycle) node, as ros2_control's controllers are, and thin glue over
+`cospa_ros.policy_core.PolicyController`, which holds every rule (lockstep counting, context,
+watchdog, drift alarm):
+
+* configure: load and check the checkpoint (a refusal is one error line; with `autostart`
+  the process then exits with code 2), compile the policy, prime the context from
+  `context_bag`, create the topics;
+* activate: command (in lockstep, a state already waiting is answered at once);
+* deactivate: publish the safe command once, then publish no commands (the robot holds);
+  states are still counted, so that lockstep stays in step;
+* cleanup / shutdown: stop the context worker and remove the topics.
+
+With `autostart` (default true) the node configures and activates itself, so a plain
+`ros2 run` drives at once; otherwise drive it through its `change_state` service.
+
+Topics: subscribes to the contract's /joint_states, /reward and /cospa/episode, publishes
+/commands (std_msgs/Float64MultiArray in the checkpoint's joint order; remap it onto a
+ros2_control command topic with `-r /commands:=/forward_position_controller/commands`),
+/cospa/predicted_code and /cospa/episode_return for monitoring, and /diagnostics: one
+DiagnosticStatus whose message is "ok", or the conditions that hold ("stale state", "drift
+alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep, the
+simulator's mode); otherwise a timer on the node clock (sim time under `use_sim_time`)
+commands from the latest state. The watchdog runs on the steady clock.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from cospa_core.checkpoint import CheckpointError
+from cospa_core.policy import MODES, load_policy
+from cospa_core.tasks import get_task
+from cospa_ros.bag_checks import BagError
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    EPISODE_RETURN_TOPIC,
+    EPISODE_TOPIC,
+    JOINT_STATES_TOPIC,
+    PREDICTED_CODE_TOPIC,
+    REWARD_TOPIC,
+    EpisodeEvent,
+)
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, run_node
+from cospa_ros.policy_core import PolicyController, context_codes_from_archive
+
+DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
+FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
+LEVELS = {'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus.WARN,
+          'no context yet': DiagnosticStatus.WARN}
+
+
+class ConfigureError(Exception):
+    """A checkpoint, mode or context the node refuses: one line for the log."""
+
+
+class PolicyNode(LifecycleNode):
+    """Callbacks over a PolicyController; the parameters are read once, at configure."""
+
+    def __init__(self) -> None:
+        super().__init__('policy_node')
+
+        def param(name: str, default: object, description: str, **range_: float) -> None:
+            ranges = ({'floating_point_range': [FloatingPointRange(**range_)]}
+                      if range_ else {})
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=description, read_only=True, **ranges))
+
+        param('checkpoint', '', 'policy checkpoint directory (<run>/checkpoints/<method>)')
+        param('mode', '', f'one of {", ".join(MODES)}; it must be the checkpoint\'s method '
+              '(empty: the checkpoint\'s)')
+        param('task', '', 'the robot\'s task (name or YAML): refuse a checkpoint of another '
+              '(empty: no check beyond the states\' joint names)')
+        param('seed', 0, 'which of the checkpoint\'s seeds drives (it also seeds the '
+              'behaviour policy\'s exploration noise)')
+        param('control_rate', 0.0, 'commands per second from the latest state; 0: one per '
+              'state, lockstep (the last state of each episode gets none)',
+              from_value=0.0, to_value=10_000.0)
+        param('state_timeout', 0.5, 'seconds without a valid state before the safe command '
+              '(in lockstep it must exceed the simulator\'s longest step)',
+              from_value=0.001, to_value=3600.0)
+        param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
+        param('autostart', True, 'configure and activate at start')
+        self.controller: PolicyController | None = None
+        self._unsent: list[Float64MultiArray] = []
+        self._last_conditions: list[str] | None = None
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+
+    # -- transitions -----------------------------------------------------------------------
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except ConfigureError as error:
+            self.get_logger().error(str(error))
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        result = super().on_activate(state)  # enables the command publisher
+        self._publish(self.controller.activate(time.monotonic_ns()))
+        self.get_logger().info(f'active: {self.controller.policy.method} policy commanding '
+                               f'{COMMANDS_TOPIC}')
+        self._diagnose()
+        return result
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._publish(self.controller.deactivate())
+        self.get_logger().info('inactive: published the safe command; holding')
+        self._diagnose()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.controller is not None and self.controller.active:
+            self._publish(self.controller.deactivate())
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        value = {p: self.get_parameter(p).value for p in (
+            'checkpoint', 'mode', 'task', 'seed', 'control_rate', 'state_timeout',
+            'context_bag')}
+        if not value['checkpoint']:
+            raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
+                                 '<run>/checkpoints/, or a behaviour policy)')
+        try:
+            task = get_task(value['task']) if value['task'] else None
+            policy = load_policy(value['checkpoint'], task=task, seed=value['seed'])
+        except (CheckpointError, ValueError) as error:
+            raise ConfigureError(f'checkpoint refused: {error}') from None
+        if value['mode'] and value['mode'] != policy.method:
+            raise ConfigureError(f'checkpoint refused: {value["checkpoint"]} holds a '
+                                 f'{policy.method!r} policy, not the {value["mode"]!r} mode; '
+                                 f'pass a checkpoints/{value["mode"]} directory')
+        context = None
+        if value['context_bag'] and policy.uses_context:
+            try:
+                context = context_codes_from_archive(policy, value['context_bag'])
+            except (BagError, ValueError) as error:
+                raise ConfigureError(f'context_bag refused: {error}') from None
+        policy.warm_up()
+        rate = value['control_rate']
+        self.controller = PolicyController(policy, self.get_logger(), lockstep=rate == 0,
+                                           state_timeout=value['state_timeout'],
+                                           context=context)
+
+        self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
+                                                           DATA_QOS)
+        self.code_pub = self.create_publisher(Float64MultiArray, PREDICTED_CODE_TOPIC, 10)
+        self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._policy_subscriptions = [
+            self.create_subscription(String, EPISODE_TOPIC, self._on_event, EPISODE_QOS),
+            self.create_subscription(Float64, REWARD_TOPIC, self._on_reward, DATA_QOS),
+            self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)]
+        watchdog_period = 1.0 / rate if rate else min(0.05, value['state_timeout'] / 2)
+        self._policy_timers = [
+            self.create_timer(watchdog_period, self._on_watchdog, clock=self._steady),
+            self.create_timer(DIAGNOSTICS_PERIOD, self._diagnose, clock=self._steady),
+            self.create_timer(FLUSH_PERIOD, self._flush, clock=self._steady)]
+        if rate:
+            self._policy_timers.append(self.create_timer(1.0 / rate, self._on_tick))
+        what = f'{rate:g} Hz' if rate else 'one command per state (lockstep)'
+        context_text = (f', context primed with {len(context)} episode(s)'
+                        if context is not None else '')
+        self.get_logger().info(
+            f'configured: {policy.method} policy for {policy.task.name} (joints '
+            f'{", ".join(policy.task.joint_names)}) from {value["checkpoint"]}, seed '
+            f'{value["seed"]}, {what}{context_text}')
+
+    def _teardown(self) -> None:
+        if self.controller is None:
+            return
+        for timer in self._policy_timers:
+            self.destroy_timer(timer)
+        for subscription in self._policy_subscriptions:
+            self.destroy_subscription(subscription)
+        self.destroy_lifecycle_publisher(self.command_pub)
+        for publisher in (self.code_pub, self.return_pub, self.diagnostics_pub):
+            self.destroy_publisher(publisher)
+        self.controller.close()
+        self.controller = None
+
+    def stop_worker(self) -> None:
+        """At exit: let the context worker finish. (After SIGINT or SIGTERM the context is
+        already shut down, so no safe command can go out: the robot's own timeout holds.)"""
+        if self.controller is not None:
+            self.controller.close()
+
+    # -- callbacks -------------------------------------------------------------------------
+
+    def _on_state(self, msg: JointState) -> None:
+        self._publish(self.controller.on_state(msg.name, msg.position, msg.velocity,
+                                               time.monotonic_ns()))
+        self._report()
+
+    def _on_reward(self, msg: Float64) -> None:
+        self.controller.on_reward(msg.data)
+
+    def _on_event(self, msg: String) -> None:
+        try:
+            event = EpisodeEvent.from_json(msg.data)
+        except ValueError as error:
+            self.get_logger().warning(str(error))
+            return
+        self.controller.on_event(event)
+
+    def _on_tick(self) -> None:
+        self._publish(self.controller.tick(time.monotonic_ns()))
+
+    def _on_watchdog(self) -> None:
+        self._publish(self.controller.watchdog(time.monotonic_ns()))
+        self._report()
+        if self.controller.status(time.monotonic_ns()).conditions != self._last_conditions:
+            self._diagnose()
+
+    # -- outputs ---------------------------------------------------------------------------
+
+    def _publish(self, command: np.ndarray | None) -> None:
+        """Publish a command, or hold it until /commands has a subscriber: a command sent
+        before the match is lost, and a lockstep simulator would wait for it forever."""
+        if command is None:
+            return
+        self._unsent.append(Float64MultiArray(data=command.tolist()))
+        self._flush()
+
+    def _flush(self) -> None:
+        if self._unsent and self.command_pub.get_subscription_count() > 0:
+            for msg in self._unsent:
+                self.command_pub.publish(msg)
+            self._unsent.clear()
+
+    def _report(self) -> None:
+        for report in self.controller.take_reports():
+            self.return_pub.publish(Float64(data=report.episode_return))
+            if report.next_input is not None:
+                self.code_pub.publish(Float64MultiArray(
+                    data=np.asarray(report.next_input, float).tolist()))
+
+    def _diagnose(self) -> None:
+        status = self.controller.status(time.monotonic_ns())
+        conditions = status.conditions
+        self._last_conditions = conditions
+        policy = self.controller.policy
+        values = {'mode': policy.method, 'active': status.active,
+                  'state_age_s': 'none yet' if status.state_age is None
+                  else f'{status.state_age:.3f}',
+                  'episodes': status.episodes, 'dropped_states': status.dropped_states}
+        if status.needs_context:
+            values.update(context_episodes=status.context_episodes,
+                          drift_distance='none yet' if status.drift_distance is None
+                          else f'{status.drift_distance:.4f}',
+                          drift_threshold=f'{policy.drift_threshold:.4f}')
+        diagnostic = DiagnosticStatus(
+            level=max((LEVELS[c] for c in conditions), default=DiagnosticStatus.OK),
+            name=f'{self.get_name()}: policy', message=', '.join(conditions) or 'ok',
+            hardware_id=self.get_parameter('checkpoint').value,
+            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        array = DiagnosticArray(status=[diagnostic])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
+
+
+def spin(node: PolicyNode) -> None:
+    """With autostart, configure (exit 2 if refused) and activate; then spin."""
+    if node.get_parameter('autostart').value:
+        if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            raise SystemExit(2)
+        node.trigger_activate()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    executor.spin()
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(PolicyNode, args, spin=spin, close=PolicyNode.stop_worker)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,311 @@
+"""The policy node's controller without ROS: lockstep counting, context, watchdog, drops, drift.
+
+Most tests drive `PolicyController` with a stand-in policy whose calls are plain arithmetic,
+so that each rule is checked exactly; the last ones use a real (tiny) COSPA checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cospa_core.tasks import get_task
+from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
+from cospa_ros.policy_core import PolicyController, context_codes_from_archive, safe_command
+
+MS = 1_000_000
+TASK = dataclasses.replace(get_task('goal1d'), horizon=3, episodes_per_deployment=4)
+
+
+class StandIn:
+    """A DeployedPolicy with arithmetic calls: act = 0.01 * input, code = mean reward."""
+
+    uses_context, n_context, latent_dim, drift_threshold = True, 2, 1, 5.0
+
+    def __init__(self, method: str = 'cospa', task=TASK) -> None:
+        self.method, self.task = method, task
+        self.uses_context = method == 'cospa'
+        self.encoded: list[tuple[np.ndarray, ...]] = []
+        self.gate = threading.Event()
+        self.gate.set()
+
+    def fallback_input(self) -> np.ndarray:
+        return np.zeros(1 if self.method in ('cospa', 'oracle') else 0, np.float32)
+
+    def oracle_input(self, z: float) -> np.ndarray:
+        return np.array([z], np.float32)
+
+    def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
+        return np.full(self.task.act_dim, 0.01 * float(np.sum(episode_input)))
+
+    def encode(self, obs, action, reward, next_obs) -> np.ndarray:
+        self.gate.wait(10)
+        self.encoded.append((obs, action, reward, next_obs))
+        return np.array([np.mean(reward)], np.float32)
+
+    def predict(self, codes: np.ndarray) -> np.ndarray:
+        return np.asarray(codes)[-1] + 0.5
+
+    def drift_distance(self, code: np.ndarray) -> float:
+        return abs(float(code[0]))
+
+
+def controller(policy: StandIn | None = None, **kwargs: object) -> PolicyController:
+    c = PolicyController(policy or StandIn(), logging.getLogger('test'), **kwargs)
+    c.activate(0)
+    return c
+
+
+def state(c: PolicyController, x: float, now: int = 0) -> np.ndarray | None:
+    return c.on_state(['x'], [x], [], now)
+
+
+def wait_reports(c: PolicyController, n: int) -> list:
+    reports, deadline = [], time.monotonic() + 10
+    while len(reports) < n and time.monotonic() < deadline:
+        reports += c.take_reports()
+        time.sleep(0.005)
+    return reports
+
+
+def play_episode(c: PolicyController, rewards: list[float], start: float = 0.0) -> list:
+    """H+1 states, a reward after each command; the commands returned (None for s_H)."""
+    commands = [state(c, start)]
+    for k, r in enumerate(rewards):
+        c.on_reward(r)
+        commands.append(state(c, start + k + 1))
+    return commands
+
+
+def test_lockstep_answers_every_state_but_the_last_of_each_episode() -> None:
+    c = controller()
+    for _ in range(2):
+        commands = play_episode(c, [-1.0, -2.0, -3.0])
+        assert [cmd is None for cmd in commands] == [False, False, False, True]
+        assert all(cmd.dtype == np.float64 and cmd.shape == (1,) for cmd in commands[:3])
+    c.close()
+
+
+def test_horizon_follows_deployment_start() -> None:
+    c = controller()
+    task = {**dataclasses.asdict(TASK), 'horizon': 1}
+    c.on_event(EpisodeEvent(DEPLOYMENT_START, 0, fields=(('task', task),)))
+    assert [cmd is None for cmd in play_episode(c, [-1.0])] == [False, True]
+    c.close()
+
+
+def test_rewards_pair_with_commands_in_any_topic_order() -> None:
+    """The reward of a step may arrive after the next episode's first state."""
+    policy = StandIn()
+    c = controller(policy)
+    state(c, 0.0)
+    for k in (1, 2, 3):
+        state(c, float(k))          # s_1 .. s_3 first ...
+    state(c, 10.0)                  # ... and s_0 of the next episode
+    for r in (-1.0, -2.0, -3.0, -4.0):
+        c.on_reward(r)              # then the rewards: the 4th is the next episode's r_0
+    report, = wait_reports(c, 1)
+    obs, action, reward, next_obs = policy.encoded[0]
+    np.testing.assert_array_equal(obs[:, 0], [0, 1, 2])
+    np.testing.assert_array_equal(next_obs[:, 0], [1, 2, 3])
+    np.testing.assert_array_equal(reward, [-1, -2, -3])
+    assert action.shape == (3, 1)
+    assert report.episode_return == -6.0 and report.steps == 3
+    c.close()
+
+
+def test_context_codes_feed_the_next_input_and_fallbacks_come_first() -> None:
+    c = controller()
+    assert c.status(0).conditions == ['no context yet']
+    np.testing.assert_array_equal(c.episode_input(), [0.0])          # the fallback
+    play_episode(c, [-2.0, -2.0, -2.0])
+    report, = wait_reports(c, 1)
+    assert report.code[0] == -2.0 and report.next_input[0] == -1.5  # predict = last + 0.5
+    state(c, 0.0)
+    np.testing.assert_array_equal(c.episode_input(), [-1.5])
+    assert c.status(0).conditions == [] and c.status(0).context_episodes == 1
+    c.close()
+
+
+def test_encoding_never_stalls_commands() -> None:
+    """While the worker encodes, states are answered with the previous input."""
+    policy = StandIn()
+    policy.gate.clear()
+    c = controller(policy)
+    play_episode(c, [-2.0, -2.0, -2.0])
+    t0 = time.perf_counter()
+    commands = play_episode(c, [-1.0, -1.0, -1.0])
+    assert time.perf_counter() - t0 < 0.5
+    assert [cmd[0] for cmd in commands[:3]] == [0.0, 0.0, 0.0]  # still the fallback
+    policy.gate.set()
+    assert len(wait_reports(c, 2)) == 2
+    assert state(c, 0.0)[0] == pytest.approx(0.01 * (-1.0 + 0.5))
+    c.close()
+
+
+def test_primed_context_predicts_from_the_start() -> None:
+    c = controller(context=np.array([[1.0], [3.0]]))
+    np.testing.assert_array_equal(c.episode_input(), [3.5])
+    assert c.status(0).context_episodes == 2 and c.status(0).conditions == []
+    c.close()
+
+
+def test_oracle_takes_z_from_episode_start() -> None:
+    c = controller(StandIn('oracle'))
+    c.on_event(EpisodeEvent(EPISODE_START, 0, 0, (('hidden', 2.0),)))
+    assert state(c, 0.0)[0] == pytest.approx(0.02)
+    c.on_event(EpisodeEvent(EPISODE_START, 0, 1))            # no z: the input stays
+    assert state(c, 0.0)[0] == pytest.approx(0.02)
+    assert c.status(0).conditions == []                       # no context needed
+    c.close()
+
+
+@pytest.mark.parametrize('names, position', [(['x'], [float('nan')]), (['x'], [1.0, 2.0]),
+                                             (['y'], [1.0]), (['x'], [float('inf')])])
+def test_bad_states_are_dropped_and_counted(names, position, caplog) -> None:
+    c = controller()
+    with caplog.at_level(logging.WARNING):
+        assert c.on_state(names, position, [], 0) is None
+    assert c.dropped_states == 1 and 'dropped a state' in caplog.text
+    # The episode count is not disturbed: the next three valid states are commanded.
+    assert all(cmd is not None for cmd in play_episode(c, [0.0, 0.0, 0.0])[:3])
+    c.close()
+
+
+def test_lockstep_watchdog_sends_the_safe_command_once_when_stale() -> None:
+    c = controller(state_timeout=0.1)
+    assert c.watchdog(10_000 * MS) is None          # never before the first state
+    state(c, 0.0, now=0)
+    assert c.watchdog(100 * MS) is None             # not yet older than the timeout
+    np.testing.assert_array_equal(c.watchdog(101 * MS), safe_command(TASK))
+    assert c.status(101 * MS).conditions[0] == 'stale state'
+    assert c.watchdog(200 * MS) is None             # once: a lockstep sim takes every command
+    state(c, 0.0, now=300 * MS)
+    assert c.status(300 * MS).stale is False
+    c.close()
+
+
+def test_control_rate_ticks_command_and_watchdog_repeats_safe_command() -> None:
+    c = controller(StandIn('blind'), lockstep=False, state_timeout=0.05)
+    assert c.tick(0) is None and c.watchdog(10 * MS) is None  # fresh since activation
+    np.testing.assert_array_equal(c.watchdog(60 * MS), [0.0])  # no state since activation
+    assert c.on_state(['x'], [0.5], [], 70 * MS) is None        # no command per state
+    assert c.tick(80 * MS) is not None and c.tick(90 * MS) is not None
+    assert c.watchdog(90 * MS) is None
+    assert c.tick(130 * MS) is None                             # stale: no policy command
+    assert c.watchdog(130 * MS) is not None and c.watchdog(140 * MS) is not None
+    c.close()
+
+
+def test_control_rate_episodes_come_from_events() -> None:
+    policy = StandIn()
+    c = controller(policy, lockstep=False)
+    c.on_event(EpisodeEvent(EPISODE_START, 0, 0))
+    for k in range(3):
+        c.on_state(['x'], [float(k)], [], k * MS)
+        c.tick(k * MS)
+        c.on_reward(-1.0)
+    c.on_state(['x'], [3.0], [], 3 * MS)
+    c.on_event(EpisodeEvent(EPISODE_END, 0, 0, (('steps', 3),)))
+    report, = wait_reports(c, 1)
+    assert report.steps == 3 and report.episode_return == -3.0
+    np.testing.assert_array_equal(policy.encoded[0][3][:, 0], [1, 2, 3])
+    c.close()
+
+
+def test_inactive_controller_holds_then_answers_the_waiting_state() -> None:
+    c = PolicyController(StandIn(), logging.getLogger('test'))
+    assert state(c, 0.0) is None                    # configured, not active
+    assert c.activate(0) is not None                # the waiting s_0 is answered now
+    np.testing.assert_array_equal(c.deactivate(), safe_command(TASK))
+    assert state(c, 1.0) is None and not c.status(0).stale
+    c.close()
+
+
+def test_drift_alarm_rises_and_clears() -> None:
+    c = controller()
+    play_episode(c, [-9.0] * 3)                     # |code| 9 > threshold 5
+    wait_reports(c, 1)
+    assert c.status(0).drift_alarm and 'drift alarm' in c.status(0).conditions
+    play_episode(c, [-1.0] * 3)
+    wait_reports(c, 1)
+    assert not c.status(0).drift_alarm
+    c.close()
+
+
+# -- a real checkpoint ---------------------------------------------------------------------------
+
+def random_episodes(task, hidden: np.ndarray, seed: int):
+    """Deployments [N, M] of goal1d played with uniform random commands (no behaviour TD3:
+    cheap, and the encoder's training distribution for `cospa_checkpoint`)."""
+    import jax
+
+    from cospa_core.deployments import rollout
+
+    def act(obs, episode_input, key):
+        return jax.random.uniform(key, (task.act_dim,), minval=-task.max_action,
+                                  maxval=task.max_action)
+    return rollout(task, act, jax.random.key(seed), np.asarray(hidden, np.float32)).to_numpy()
+
+
+@pytest.fixture(scope='module')
+def cospa_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One seed of COSPA at the tiny budget on 40 random-command goal1d deployments, no z."""
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import fit
+    from cospa_core.policy import save_policy_checkpoint
+    from cospa_core.schedules import sample_hidden_parameters
+
+    task = get_task('goal1d')
+    config = default_config(task, 'tiny', n_deployments=40, seeds=1)
+    hidden = sample_hidden_parameters(jax.random.key(1), task.schedule, 40,
+                                      task.episodes_per_deployment, False)
+    d = random_episodes(task, hidden, seed=2)
+    d = d._replace(hidden=np.full_like(d.hidden, np.nan))   # as a robot records it
+    results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
+    path = tmp_path_factory.mktemp('policy') / 'cospa'
+    return save_policy_checkpoint(path, task, config, results['cospa'], [0])
+
+
+def test_drift_alarm_fires_out_of_support_and_stays_quiet_in_support(cospa_checkpoint) -> None:
+    from cospa_core.policy import load_policy
+
+    policy = load_policy(cospa_checkpoint)
+
+    def distances(z: float) -> list[float]:
+        d = random_episodes(policy.task, np.full((1, 4), z), seed=int(abs(z) * 10) + 7)
+        return [policy.drift_distance(policy.encode(d.obs[0, i], d.action[0, i],
+                                                    d.reward[0, i], d.next_obs[0, i]))
+                for i in range(4)]
+
+    in_support = distances(-1.0) + distances(1.0)
+    out_of_support = distances(6.0) + distances(-6.0)
+    assert max(in_support) <= policy.drift_threshold < min(out_of_support), \
+        (in_support, policy.drift_threshold, out_of_support)
+
+
+def test_context_primed_from_an_archive(cospa_checkpoint, tmp_path: Path,
+                                        private_cache) -> None:
+    from cospa_core.policy import load_policy
+    from cospa_ros.bag_format import write_deployments
+
+    policy = load_policy(cospa_checkpoint)
+    task = policy.task
+    hidden = np.tile(np.array([-1.0, 1.0], np.float32), (1, task.episodes_per_deployment // 2))
+    d = random_episodes(task, hidden, seed=3)
+    write_deployments(d, task, tmp_path / 'bags', progress=False)
+    codes = context_codes_from_archive(policy, tmp_path / 'bags')
+    assert codes.shape == (policy.n_context, policy.latent_dim)
+    last = policy.encode(d.obs[0, -1], d.action[0, -1], d.reward[0, -1], d.next_obs[0, -1])
+    np.testing.assert_allclose(codes[-1], last, rtol=1e-5, atol=1e-5)
+    c = PolicyController(policy, logging.getLogger('test'), context=codes)
+    assert c.status(0).conditions == []
+    np.testing.assert_allclose(c.episode_input(), policy.predict(codes), rtol=1e-5, atol=1e-6)
+    c.close()
