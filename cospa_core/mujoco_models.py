@@ -1,0 +1,66 @@
+"""The shipped MJCF models, compiled once per hidden parameter z.
+
+z is applied by editing the model's specification and recompiling (0.5 ms), not by patching a
+compiled MjModel: masses, inertias and every constant MuJoCo derives from them (subtree masses,
+the solver's inverse weights) then follow the edit exactly as they would a hand-written file.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import mujoco
+
+MODELS = Path(__file__).parent / 'models'
+HIDDEN = ('torso_mass', 'leg_length', 'chassis_mass')
+
+
+def spec(robot: str) -> mujoco.MjSpec:
+    """A fresh specification of a shipped model: 'ant' or 'barkour'."""
+    return mujoco.MjSpec.from_file(str(MODELS / f'{robot}.xml'))
+
+
+def scale_torso_density(model_spec: mujoco.MjSpec, z: float) -> None:
+    """Ant-Weight: the torso sphere's density x z, so its mass and inertia scale by z."""
+    model_spec.geom('torso_geom').density *= z
+
+
+def scale_leg_length(model_spec: mujoco.MjSpec, z: float) -> None:
+    """Ant-Leg: every leg segment, joint position and foot x z; radii are kept.
+
+    The capsules keep their density, so each segment's mass follows its new volume.
+    """
+    torso = model_spec.body('torso')
+    for body in torso.find_all(mujoco.mjtObj.mjOBJ_BODY):
+        body.pos = body.pos * z
+    for geom in torso.find_all(mujoco.mjtObj.mjOBJ_GEOM):
+        if geom.name == 'torso_geom':
+            continue
+        if geom.type == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            geom.fromto = geom.fromto * z
+        else:
+            geom.pos = geom.pos * z
+
+
+def scale_chassis_mass(model_spec: mujoco.MjSpec, z: float) -> None:
+    """Barkour-Weight: the torso's mass and inertia x z (a payload spread like the chassis)."""
+    torso = model_spec.body('torso')
+    torso.mass *= z
+    torso.fullinertia = torso.fullinertia * z
+
+
+EDITS = {'torso_mass': scale_torso_density, 'leg_length': scale_leg_length,
+         'chassis_mass': scale_chassis_mass}
+
+
+@functools.lru_cache(maxsize=64)
+def compiled(robot: str, hidden: str, z: float) -> mujoco.MjModel:
+    """The model of `robot` with hidden parameter `hidden` set to z (1.0: the file as shipped).
+
+    Cached: every simulation of one z shares one MjModel, which must then not be edited.
+    """
+    if hidden not in EDITS:
+        raise ValueError(f'unknown hidden parameter {hidden!r}; choose one of {HIDDEN}')
+    model_spec = spec(robot)
+    EDITS[hidden](model_spec, float(z))
+    return model_spec.compile()
