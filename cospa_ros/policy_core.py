@@ -268,7 +268,7 @@ class PolicyController:
 
     def tick(self, now_ns: int) -> np.ndarray | None:
         """Control-rate mode: the command for the latest state, unless it is stale."""
-        if self.lockstep or self._latest is None or self.stale(now_ns):
+        if self.lockstep or not self.active or self._latest is None or self.stale(now_ns):
             return None
         self._adopt_results()
         command = self._act(self._latest)

@@ -1,7 +1,8 @@
 """The policy node's controller without ROS: lockstep counting, context, watchdog, drops, drift.
 
-Most tests drive `PolicyController` with a stand-in policy whose calls are plain arithmetic,
-so that each rule is checked exactly; the last ones use a real (tiny) COSPA checkpoint.
+The tests drive `PolicyController` with a stand-in policy whose calls are plain arithmetic, so
+that each rule is checked exactly and nothing is trained; tests/test_policy_node.py runs the
+controller with a real checkpoint (drift alarm, context from an archive) and in ROS graphs.
 """
 from __future__ import annotations
 
@@ -9,14 +10,13 @@ import dataclasses
 import logging
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cospa_core.tasks import get_task
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
-from cospa_ros.policy_core import PolicyController, context_codes_from_archive, safe_command
+from cospa_ros.policy_core import PolicyController, safe_command
 
 MS = 1_000_000
 TASK = dataclasses.replace(get_task('goal1d'), horizon=3, episodes_per_deployment=4)
@@ -235,77 +235,4 @@ def test_drift_alarm_rises_and_clears() -> None:
     play_episode(c, [-1.0] * 3)
     wait_reports(c, 1)
     assert not c.status(0).drift_alarm
-    c.close()
-
-
-# -- a real checkpoint ---------------------------------------------------------------------------
-
-def random_episodes(task, hidden: np.ndarray, seed: int):
-    """Deployments [N, M] of goal1d played with uniform random commands (no behaviour TD3:
-    cheap, and the encoder's training distribution for `cospa_checkpoint`)."""
-    import jax
-
-    from cospa_core.deployments import rollout
-
-    def act(obs, episode_input, key):
-        return jax.random.uniform(key, (task.act_dim,), minval=-task.max_action,
-                                  maxval=task.max_action)
-    return rollout(task, act, jax.random.key(seed), np.asarray(hidden, np.float32)).to_numpy()
-
-
-@pytest.fixture(scope='module')
-def cospa_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One seed of COSPA at the tiny budget on 40 random-command goal1d deployments, no z."""
-    import jax
-
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import fit
-    from cospa_core.policy import save_policy_checkpoint
-    from cospa_core.schedules import sample_hidden_parameters
-
-    task = get_task('goal1d')
-    config = default_config(task, 'tiny', n_deployments=40, seeds=1)
-    hidden = sample_hidden_parameters(jax.random.key(1), task.schedule, 40,
-                                      task.episodes_per_deployment, False)
-    d = random_episodes(task, hidden, seed=2)
-    d = d._replace(hidden=np.full_like(d.hidden, np.nan))   # as a robot records it
-    results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
-    path = tmp_path_factory.mktemp('policy') / 'cospa'
-    return save_policy_checkpoint(path, task, config, results['cospa'], [0])
-
-
-def test_drift_alarm_fires_out_of_support_and_stays_quiet_in_support(cospa_checkpoint) -> None:
-    from cospa_core.policy import load_policy
-
-    policy = load_policy(cospa_checkpoint)
-
-    def distances(z: float) -> list[float]:
-        d = random_episodes(policy.task, np.full((1, 4), z), seed=int(abs(z) * 10) + 7)
-        return [policy.drift_distance(policy.encode(d.obs[0, i], d.action[0, i],
-                                                    d.reward[0, i], d.next_obs[0, i]))
-                for i in range(4)]
-
-    in_support = distances(-1.0) + distances(1.0)
-    out_of_support = distances(6.0) + distances(-6.0)
-    assert max(in_support) <= policy.drift_threshold < min(out_of_support), \
-        (in_support, policy.drift_threshold, out_of_support)
-
-
-def test_context_primed_from_an_archive(cospa_checkpoint, tmp_path: Path,
-                                        private_cache) -> None:
-    from cospa_core.policy import load_policy
-    from cospa_ros.bag_format import write_deployments
-
-    policy = load_policy(cospa_checkpoint)
-    task = policy.task
-    hidden = np.tile(np.array([-1.0, 1.0], np.float32), (1, task.episodes_per_deployment // 2))
-    d = random_episodes(task, hidden, seed=3)
-    write_deployments(d, task, tmp_path / 'bags', progress=False)
-    codes = context_codes_from_archive(policy, tmp_path / 'bags')
-    assert codes.shape == (policy.n_context, policy.latent_dim)
-    last = policy.encode(d.obs[0, -1], d.action[0, -1], d.reward[0, -1], d.next_obs[0, -1])
-    np.testing.assert_allclose(codes[-1], last, rtol=1e-5, atol=1e-5)
-    c = PolicyController(policy, logging.getLogger('test'), context=codes)
-    assert c.status(0).conditions == []
-    np.testing.assert_allclose(c.episode_input(), policy.predict(codes), rtol=1e-5, atol=1e-6)
     c.close()

@@ -1,0 +1,354 @@
+"""The policy node with a real (tiny) checkpoint: the fault tests.
+
+In process: the drift alarm (out-of-support z fires it, in-support z does not) and a context
+primed from an archive. In real graphs on loopback, each in its own netns: lockstep against
+the simulator (s_H unanswered, context, monitoring, the stale safe command, SIGINT); a
+robot-like client at a control rate (lifecycle transitions through the change_state service,
+bad states dropped, the watchdog within 2 control periods, SIGTERM); refused checkpoints (one
+error line, exit 2, no traceback).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import REPO, needs_netns, run_in_netns
+
+from cospa_core.deployments import Deployments
+from cospa_core.policy import load_policy
+from cospa_core.tasks import PointMassTask, get_task
+from cospa_ros.policy_core import PolicyController, context_codes_from_archive
+
+PRELUDE = '''
+import json, os, signal, subprocess, sys, time
+from pathlib import Path
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+OUT, CHECKPOINT = Path(sys.argv[1]), sys.argv[2]
+
+def start(name, module, *params):
+    args = [sys.executable, '-m', module, '--ros-args']
+    for p in params:
+        args += ['-p', p]
+    return subprocess.Popen(args, stdout=open(OUT / f'{name}.log', 'w'),
+                            stderr=subprocess.STDOUT)
+
+def log_has(name, text):
+    return text in (OUT / f'{name}.log').read_text()
+
+def spin_until(executor, predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise SystemExit(f'timed out waiting for {what}')
+        executor.spin_once(timeout_sec=0.01)
+
+def spin_for(executor, seconds):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.01)
+'''
+
+
+def run_graph(script: str, out: Path, checkpoint: Path, domain: int, timeout: float) -> None:
+    """Run `script` (after PRELUDE) in its own netns; fail with every log on a non-zero exit."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / 'scenario.py'
+    path.write_text(PRELUDE + textwrap.dedent(script))
+    result = run_in_netns([sys.executable, str(path), str(out), str(checkpoint)], domain,
+                          timeout, env={**os.environ, 'PYTHONUNBUFFERED': '1'}, cwd=REPO)
+    logs = '\n'.join(f'--- {p.name}\n{p.read_text()[-4000:]}' for p in sorted(out.glob('*.log')))
+    assert result.returncode == 0, f'{result.stdout}\n{result.stderr}\n{logs}'
+
+
+def random_episodes(task: PointMassTask, hidden: np.ndarray, seed: int) -> Deployments:
+    """Deployments [N, M] played with uniform random commands (no behaviour TD3: cheap), the
+    encoder's training distribution for `checkpoint`."""
+    import jax
+
+    from cospa_core.deployments import rollout
+
+    def act(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
+        return jax.random.uniform(key, (task.act_dim,), minval=-task.max_action,
+                                  maxval=task.max_action)
+    return rollout(task, act, jax.random.key(seed), np.asarray(hidden, np.float32)).to_numpy()
+
+
+@pytest.fixture(scope='module')
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One seed of COSPA at the tiny budget on 40 random-command goal1d deployments, no z."""
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import fit
+    from cospa_core.policy import save_policy_checkpoint
+    from cospa_core.schedules import sample_hidden_parameters
+
+    task = get_task('goal1d')
+    config = default_config(task, 'tiny', n_deployments=40, seeds=1)
+    hidden = sample_hidden_parameters(jax.random.key(1), task.schedule, 40,
+                                      task.episodes_per_deployment, False)
+    d = random_episodes(task, hidden, seed=2)
+    d = d._replace(hidden=np.full_like(d.hidden, np.nan))   # as a robot records it
+    results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
+    path = tmp_path_factory.mktemp('policy') / 'cospa'
+    return save_policy_checkpoint(path, task, config, results['cospa'], [0])
+
+
+# -- in process ----------------------------------------------------------------------------------
+
+def test_drift_alarm_fires_out_of_support_and_stays_quiet_in_support(checkpoint: Path) -> None:
+    """Episodes under the schedule's z (-1, 1) stay under the threshold, z = +-6 exceed it."""
+    policy = load_policy(checkpoint)
+
+    def episodes(z: float) -> Deployments:
+        return random_episodes(policy.task, np.full((1, 4), z), seed=int(abs(z) * 10) + 7)
+
+    def distances(d: Deployments) -> list[float]:
+        return [policy.drift_distance(policy.encode(d.obs[0, i], d.action[0, i],
+                                                    d.reward[0, i], d.next_obs[0, i]))
+                for i in range(d.obs.shape[1])]
+
+    in_support = distances(episodes(-1.0)) + distances(episodes(1.0))
+    out_of_support = distances(episodes(6.0)) + distances(episodes(-6.0))
+    assert max(in_support) <= policy.drift_threshold < min(out_of_support), \
+        (in_support, policy.drift_threshold, out_of_support)
+
+    # The controller raises it from an episode it drives itself under z = 6.
+    c = PolicyController(policy, logging.getLogger('test'))
+    c.activate(0)
+    obs = np.array([0.5], np.float32)
+    command = c.on_state(['x'], obs, [], 0)
+    while command is not None:
+        obs, reward = policy.task.step(obs, np.asarray(command, np.float32), 6.0)
+        c.on_reward(float(reward))
+        command = c.on_state(['x'], np.asarray(obs), [], 0)
+    deadline, reports = time.monotonic() + 30, []
+    while not reports and time.monotonic() < deadline:
+        reports = c.take_reports()
+        time.sleep(0.01)
+    assert reports[0].drift_distance > policy.drift_threshold and c.status(0).drift_alarm
+    assert 'drift alarm' in c.status(0).conditions
+    c.close()
+
+
+def test_context_primed_from_an_archive(checkpoint: Path, tmp_path: Path,
+                                        private_cache: None) -> None:
+    from cospa_ros.bag_format import write_deployments
+
+    policy = load_policy(checkpoint)
+    task = policy.task
+    hidden = np.tile(np.array([-1.0, 1.0], np.float32), (1, task.episodes_per_deployment // 2))
+    d = random_episodes(task, hidden, seed=3)
+    write_deployments(d, task, tmp_path / 'bags', progress=False)
+    codes = context_codes_from_archive(policy, tmp_path / 'bags')
+    assert codes.shape == (policy.n_context, policy.latent_dim)
+    last = policy.encode(d.obs[0, -1], d.action[0, -1], d.reward[0, -1], d.next_obs[0, -1])
+    np.testing.assert_allclose(codes[-1], last, rtol=1e-5, atol=1e-5)
+    c = PolicyController(policy, logging.getLogger('test'), context=codes)
+    assert c.status(0).conditions == []
+    np.testing.assert_allclose(c.episode_input(), policy.predict(codes), rtol=1e-5, atol=1e-6)
+    c.close()
+
+
+# -- graphs in a network namespace ---------------------------------------------------------------
+
+@needs_netns
+def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
+        checkpoint: Path, tmp_path: Path) -> None:
+    """3 episodes of 10 steps (the sim's horizon, not the checkpoint's 50): every state but
+    s_H answered, a return and a predicted code per episode, diagnostics from "no context
+    yet" to "ok", and once the sim is gone one safe command and "stale state"."""
+    run_graph('''
+        from diagnostic_msgs.msg import DiagnosticArray
+        from std_msgs.msg import Float64, Float64MultiArray
+        from cospa_ros.node_runtime import DATA_QOS
+        policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
+                       'state_timeout:=1.0')
+        sim = start('sim', 'sim_nodes.point_mass_node', 'task:=goal1d', 'episodes:=3',
+                    'horizon:=10', 'start_delay:=3.0')
+        rclpy.init()
+        mon = rclpy.create_node('monitor')
+        got = {'commands': [], 'returns': [], 'codes': [], 'diagnostics': []}
+        mon.create_subscription(Float64MultiArray, '/commands', lambda m: got['commands']
+                                .append((time.monotonic(), list(m.data))), DATA_QOS)
+        mon.create_subscription(Float64, '/cospa/episode_return',
+                                lambda m: got['returns'].append(m.data), 10)
+        mon.create_subscription(Float64MultiArray, '/cospa/predicted_code',
+                                lambda m: got['codes'].append(list(m.data)), 10)
+        mon.create_subscription(DiagnosticArray, '/diagnostics', lambda m: got['diagnostics']
+                                .append([(s.level, s.message) for s in m.status]), 10)
+        ex = SingleThreadedExecutor()
+        ex.add_node(mon)
+        spin_until(ex, lambda: sim.poll() is not None, 120, 'the simulator to finish')
+        t_end = time.monotonic()
+        assert sim.returncode == 0, 'sim rc'
+        spin_for(ex, 2.5)
+        policy.send_signal(signal.SIGINT)
+        got['policy_rc'] = policy.wait(timeout=30)
+        got['t_end'] = t_end
+        (OUT / 'got.json').write_text(json.dumps(got))
+    ''', tmp_path, checkpoint, domain=41, timeout=200)
+
+    got = json.loads((tmp_path / 'got.json').read_text())
+    policy_log, sim_log = (tmp_path / 'policy.log').read_text(), (tmp_path / 'sim.log').read_text()
+    assert got['policy_rc'] == 0 and 'Traceback' not in policy_log
+    assert 'ignored' not in sim_log          # no command without a state awaiting one
+    during = [c for t, c in got['commands'] if t <= got['t_end']]
+    after = [(t, c) for t, c in got['commands'] if t > got['t_end']]
+    assert len(during) == 3 * 10
+    assert all(0 < abs(c[0]) <= 0.1 for c in during)
+    assert [c for _, c in after] == [[0.0]]  # the safe command, once
+    assert after[0][0] - got['t_end'] < 1.0 + 0.5
+    assert len(got['returns']) == 3 and all(r < 0 for r in got['returns'])
+    assert len(got['codes']) == 3 and len({len(c) for c in got['codes']}) == 1
+    messages = [s[0][1] for s in got['diagnostics']]
+    assert 'no context yet' in messages[0]
+    assert any('no context yet' not in m for m in messages[1:])   # context after episode 0
+    assert 'stale state' in messages[-1] and got['diagnostics'][-1][0][0] == 2  # ERROR
+    assert 'stale state' in policy_log
+
+
+@needs_netns
+def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path,
+                                                                 tmp_path: Path) -> None:
+    """A robot-like client at 50 Hz drives the node's lifecycle through its services."""
+    rate, timeout = 20.0, 0.1
+    run_graph(f'''
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState, GetState
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        from cospa_ros.node_runtime import DATA_QOS
+        policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
+                       'control_rate:={rate}', 'state_timeout:={timeout}', 'autostart:=false')
+        rclpy.init()
+        mon = rclpy.create_node('robot')
+        commands, sent = [], {{'last': None}}
+        mon.create_subscription(Float64MultiArray, '/commands',
+                                lambda m: commands.append((time.monotonic(), list(m.data))),
+                                DATA_QOS)
+        state_pub = mon.create_publisher(JointState, '/joint_states', DATA_QOS)
+        mode = {{'publish': True, 'bad': []}}
+
+        def publish_state():
+            if not mode['publish']:
+                return
+            names, position = mode['bad'].pop(0) if mode['bad'] else (['x'], [0.5])
+            state_pub.publish(JointState(name=names, position=position))
+            sent['last'] = time.monotonic()
+        mon.create_timer(1 / 50, publish_state)
+        change = mon.create_client(ChangeState, '/policy_node/change_state')
+        get_state = mon.create_client(GetState, '/policy_node/get_state')
+        ex = SingleThreadedExecutor()
+        ex.add_node(mon)
+        result = {{}}
+
+        def call(client, request, what):
+            future = client.call_async(request)
+            spin_until(ex, future.done, 120, what)
+            return future.result()
+
+        def transition(tid, what):
+            return call(change, ChangeState.Request(transition=Transition(id=tid)), what).success
+
+        def state_label():
+            return call(get_state, GetState.Request(), 'get_state').current_state.label
+
+        spin_until(ex, lambda: change.service_is_ready() and get_state.service_is_ready(), 60,
+                   'the lifecycle services')
+        result['initial'] = state_label()
+        result['configure'] = transition(Transition.TRANSITION_CONFIGURE, 'configure')
+        result['after_configure'] = state_label()
+        spin_until(ex, lambda: state_pub.get_subscription_count() > 0, 30, 'the state match')
+        spin_for(ex, 3.0)
+        result['inactive_commands'] = len(commands)
+        result['activate'] = transition(Transition.TRANSITION_ACTIVATE, 'activate')
+        spin_for(ex, 2.0)
+        mode['bad'] = [(['x'], [float('nan')]), (['x'], [0.5, 0.5]), (['y'], [0.5])]
+        spin_for(ex, 1.0)
+        result['active_commands'] = [c for _, c in commands]
+        mode['publish'] = False
+        spin_for(ex, 1.0)
+        result['stop'] = sent['last']
+        result['stale_commands'] = [(t, c) for t, c in commands if t > sent['last']]
+        mode['publish'] = True
+        spin_for(ex, 1.0)
+        n = len(commands)
+        result['resumed'] = [c for _, c in commands[-5:]]
+        result['deactivate'] = transition(Transition.TRANSITION_DEACTIVATE, 'deactivate')
+        spin_for(ex, 1.5)
+        result['after_deactivate'] = [c for _, c in commands[n:]]
+        result['cleanup'] = transition(Transition.TRANSITION_CLEANUP, 'cleanup')
+        result['after_cleanup'] = state_label()
+        result['reconfigure'] = (transition(Transition.TRANSITION_CONFIGURE, 'configure') and
+                                 transition(Transition.TRANSITION_ACTIVATE, 'activate'))
+        n = len(commands)
+        spin_for(ex, 2.0)
+        result['reactivated_commands'] = len(commands) - n
+        policy.send_signal(signal.SIGTERM)
+        result['rc'] = policy.wait(timeout=30)
+        (OUT / 'result.json').write_text(json.dumps(result))
+    ''', tmp_path, checkpoint, domain=42, timeout=240)
+
+    r = json.loads((tmp_path / 'result.json').read_text())
+    log = (tmp_path / 'policy.log').read_text()
+    assert r['initial'] == 'unconfigured' and r['configure'] and r['after_configure'] == \
+        'inactive'
+    assert r['inactive_commands'] == 0                   # configured: no commands yet
+    assert r['activate'] and len(r['active_commands']) >= 2.0 * rate
+    assert all(c != [0.0] and abs(c[0]) <= 0.1 for c in r['active_commands'])
+    assert log.count('dropped a state') >= 2 and 'NaN' in log  # 1st and 2nd are logged
+    # Watchdog: the first safe command within 2 control periods of the state turning stale,
+    # then one every period; no policy command from a stale state.
+    after_stop = r['stale_commands']
+    first = next(i for i, (_, c) in enumerate(after_stop) if c == [0.0])
+    assert all(t <= r['stop'] + timeout + 1 / rate for t, _ in after_stop[:first])
+    safe = after_stop[first:]
+    assert all(c == [0.0] for _, c in safe)
+    assert safe[0][0] - (r['stop'] + timeout) <= 2 / rate, safe[0][0] - r['stop']
+    assert len(safe) >= 0.5 * rate * (1.0 - timeout)
+    assert all(c != [0.0] for c in r['resumed'])           # commanding again
+    assert r['deactivate'] and r['after_deactivate'] == [[0.0]]  # once, then holds
+    assert r['cleanup'] and r['after_cleanup'] == 'unconfigured'
+    assert r['reconfigure'] and r['reactivated_commands'] >= rate
+    assert r['rc'] == 0 and 'Traceback' not in log
+
+
+def _corrupt(checkpoint: Path, out: Path) -> Path:
+    copy = shutil.copytree(checkpoint, out)
+    data = bytearray((copy / 'arrays.npz').read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (copy / 'arrays.npz').write_bytes(bytes(data))
+    return copy
+
+
+@needs_netns
+@pytest.mark.parametrize('case', ['corrupt', 'other_task', 'other_mode', 'missing'])
+def test_refused_checkpoint_is_one_error_line_and_exit_2(checkpoint: Path, tmp_path: Path,
+                                                         case: str) -> None:
+    params = {'corrupt': [f'checkpoint:={_corrupt(checkpoint, tmp_path / "bad")}'],
+              'other_task': [f'checkpoint:={checkpoint}', 'task:=goal2d'],
+              'other_mode': [f'checkpoint:={checkpoint}', 'mode:=behaviour'],
+              'missing': [f'checkpoint:={tmp_path / "nowhere"}']}[case]
+    argv = [sys.executable, '-m', 'cospa_ros.policy_node', '--ros-args']
+    for p in params:
+        argv += ['-p', p]
+    domain = 43 + ['corrupt', 'other_task', 'other_mode', 'missing'].index(case)
+    result = run_in_netns(argv, domain, timeout=120, cwd=REPO)
+    output = result.stdout + result.stderr
+    assert result.returncode == 2, output
+    assert 'Traceback' not in output
+    errors = [line for line in output.splitlines() if 'ERROR' in line]
+    assert len(errors) == 1 and 'refused' in errors[0], output
+    expected = {'corrupt': 'arrays.npz', 'other_task': 'goal2d', 'other_mode': "'behaviour'",
+                'missing': 'nowhere'}[case]
+    assert expected in errors[0], errors[0]
