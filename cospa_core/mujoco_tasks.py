@@ -237,15 +237,33 @@ class MujocoTask:
 
     def initial_state(self, model: mujoco.MjModel,
                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """(qpos, qvel) at an episode's start: the model's home keyframe, and for the Ant
-        Brax's noise (the quaternion renormalised); Barkour starts at home, as the tutorial."""
+        """(qpos, qvel) at an episode's start: the home keyframe, for the Ant with Brax's noise
+        (the quaternion renormalised), then lifted or lowered until the lowest foot touches
+        the floor.
+
+        Brax drops the Ant from a torso height of 0.55 +- 0.1 m whatever its legs: in MuJoCo
+        that sinks the feet up to 0.1 m into the floor, and the contact launches light or
+        long-legged Ants past the 1.0 m termination height in their first steps. Barkour
+        starts at home, as in the tutorial (its feet are 0.2 mm above the floor there).
+        """
         qpos = model.key('home').qpos.copy()
         qvel = np.zeros(model.nv)
         if self.robot == 'ant':
             qpos += rng.uniform(-ANT_RESET_NOISE, ANT_RESET_NOISE, model.nq)
             qpos[3:7] /= np.linalg.norm(qpos[3:7])
             qvel = ANT_RESET_NOISE * rng.standard_normal(model.nv)
+        qpos[2] -= lowest_foot(model, qpos)
         return qpos, qvel
+
+
+def lowest_foot(model: mujoco.MjModel, qpos: np.ndarray) -> float:
+    """The height of the lowest point of the feet (the colliding geoms of the robot) at qpos."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    feet = np.flatnonzero((model.geom_bodyid > 0)
+                          & ((model.geom_contype | model.geom_conaffinity) > 0))
+    return float(np.min(data.geom_xpos[feet, 2] - model.geom_size[feet, 0]))
 
 
 MUJOCO_TASKS: dict[str, MujocoTask] = {

@@ -16,6 +16,7 @@ from cospa_core.mujoco_tasks import (
     BARKOUR_JOINTS,
     MUJOCO_TASKS,
     RobotState,
+    lowest_foot,
     odometry_of,
     quat_rotate,
 )
@@ -190,6 +191,22 @@ def test_random_actions_stay_finite(task):
     states, _, obs, rewards, _ = rollout(task, 5, 60, 1.0, seed=3)
     assert np.isfinite(obs).all() and np.isfinite(rewards).all()
     assert all(np.isfinite(x).all() for x in states)
+
+
+@pytest.mark.parametrize('task', [ANT_WEIGHT, ANT_LEG], ids=lambda t: t.name)
+def test_ants_start_on_the_floor_and_stand_without_torque(task):
+    """Brax's fixed drop height would sink long legs into the floor and launch light Ants."""
+    support = task.schedule.support()
+    rng = np.random.default_rng(0)
+    for z in support:
+        model = task.model(z)
+        qpos, _ = task.initial_state(model, rng)
+        assert lowest_foot(model, qpos) == pytest.approx(0.0, abs=1e-12)
+    env = BatchedEnv(task, len(support), nthread=1)
+    env.reset(support)
+    for _ in range(20):
+        _, _, done = env.step(np.zeros((len(support), task.act_dim)))
+    assert not done.any()
 
 
 def test_safe_commands():
