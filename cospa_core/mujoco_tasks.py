@@ -1,4 +1,4 @@
-"""The paper's legged tasks (appendix A.2): Ant-Weight, Ant-Leg and Barkour-Weight in MuJoCo.
+"""The paper's legged tasks, Ant-Weight, Ant-Leg and Barkour-Weight, in MuJoCo.
 
 A task is what the pipeline needs to know about a robot, as pure NumPy functions of what the
 robot publishes: JointState (position, velocity, in `joint_names` order) and, for the floating
@@ -11,8 +11,8 @@ Timing, and why:
 * Ant: physics step 0.01 s (Brax's ant.xml), 5 per control step of 0.05 s (Brax's n_frames, the
   paper's control step); H = 1000 control steps (50 s), the paper's and Brax's episode.
 * Barkour: physics step 0.004 s and control step 0.02 s (the MJX tutorial that trained the
-  paper's Barkour policy); H = 1000 control steps (20 s), the tutorial's episode, whose reward
-  (scaled by the control step) matches the paper's returns of about 18.
+  paper's Barkour policy); H = 1000 control steps (20 s), the tutorial's episode. Its reward,
+  scaled by the control step, is at most 30 per episode: the paper reports about 18.
 
 z is set at an episode's start (the stepper in cospa_core/mujoco_batch.py swaps the model)
 and never changes within an episode.
@@ -27,8 +27,6 @@ import numpy as np
 
 from cospa_core.mujoco_models import compiled
 from cospa_core.schedules import Schedule
-
-ODOMETRY_DIM = 13  # position xyz, orientation xyzw, twist linear xyz, twist angular xyz
 
 ANT_JOINTS = ('hip_1', 'ankle_1', 'hip_2', 'ankle_2', 'hip_3', 'ankle_3', 'hip_4', 'ankle_4')
 ANT_HEALTHY_Z = (0.2, 1.0)   # Brax Ant: the episode ends when the torso leaves this band
@@ -275,6 +273,9 @@ MUJOCO_TASKS: dict[str, MujocoTask] = {
     'ant_leg': MujocoTask(
         'ant_leg', 'ant', 'leg_length', horizon=1000, episodes_per_deployment=20,
         schedule=Schedule('cycle', values=(0.75, 0.875, 1.0, 1.125, 1.25))),
+    # Measured: holding the home targets (the safe command), the robot sinks below the 0.18 m
+    # termination height within 2 s for z >= 1.75, and at z = 4 the knees saturate at 18 N m
+    # in every constant posture the actions reach; a policy has to carry the payload.
     'barkour_weight': MujocoTask(
         'barkour_weight', 'barkour', 'chassis_mass', horizon=1000, episodes_per_deployment=15,
         schedule=Schedule('cycle', values=(1.0, 1.75, 2.5, 3.25, 4.0))),
