@@ -275,7 +275,7 @@ MUJOCO_TASKS: dict[str, MujocoTask] = {
         schedule=Schedule('cycle', values=(0.75, 0.875, 1.0, 1.125, 1.25))),
     # Measured: holding the home targets (the safe command), the robot sinks below the 0.18 m
     # termination height within 2 s for z >= 1.75, and at z = 4 the knees saturate at 18 N m
-    # in every constant posture the actions reach; a policy has to carry the payload.
+    # in each constant posture of a 5 x 5 grid of hip and knee actions: a policy must carry it.
     'barkour_weight': MujocoTask(
         'barkour_weight', 'barkour', 'chassis_mass', horizon=1000, episodes_per_deployment=15,
         schedule=Schedule('cycle', values=(1.0, 1.75, 2.5, 3.25, 4.0))),
