@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -40,6 +41,13 @@ def cache_key(request: object, bags: list[Path]) -> str:
     return h.hexdigest()
 
 
+def _touch(path: Path) -> None:
+    """Mark an entry used now, to the nanosecond: the kernel's own file times tick coarsely
+    (milliseconds), and two entries used within one tick would tie in the LRU order."""
+    now = time.time_ns()
+    os.utime(path, ns=(now, now))
+
+
 def load(key: str) -> tuple[dict[str, np.ndarray], dict] | None:
     """(arrays, info) of entry `key`, or None when it is absent or unreadable."""
     path = cache_dir() / key
@@ -47,7 +55,7 @@ def load(key: str) -> tuple[dict[str, np.ndarray], dict] | None:
         info = json.loads(path.with_suffix('.json').read_text())
         with np.load(path.with_suffix('.npz'), allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in npz.files}
-        os.utime(path.with_suffix('.json'))  # recently used: evicted last
+        _touch(path.with_suffix('.json'))  # recently used: evicted last
     except (OSError, ValueError, EOFError):
         return None
     return (arrays, info) if info.get('key') == key else None
@@ -63,6 +71,7 @@ def save(key: str, arrays: Mapping[str, np.ndarray], info: dict) -> None:
         os.replace(tmp, path.with_suffix('.npz'))
         path.with_suffix('.json.tmp').write_text(json.dumps({**info, 'key': key}))
         os.replace(path.with_suffix('.json.tmp'), path.with_suffix('.json'))
+        _touch(path.with_suffix('.json'))
         evict(max_bytes())
     except OSError:
         return

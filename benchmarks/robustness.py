@@ -1,0 +1,82 @@
+"""Does any seed fail? Every method and seed against the behaviour policy that recorded the data.
+
+    .venv/bin/python benchmarks/robustness.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
+        [--phases fixed,random] [--budget fast]
+
+On a robot's archive no return can be measured, so a seed that ends below the behaviour policy
+that recorded the data must be caught by training's own diagnostics. Per task and schedule
+phase (fixed: every deployment starts at phase 0, as in the paper; random: a phase drawn per
+deployment), one dataset trains COSPA, Blind and Oracle; a seed counts as failed when it ends
+more than 10% below the behaviour policy's return (with its noise, as recorded), or when
+training flagged it (it then keeps no checkpoint). Writes results/robustness.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+MARGIN = 0.10  # a seed may end at most this fraction of |behaviour return| below it
+
+
+def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int) -> dict:
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.deployments import episode_returns
+    from cospa_core.pipeline import fit_and_evaluate, generate_deployments
+    from cospa_core.tasks import get_task
+    task = get_task(task_name)
+    config = default_config(task, budget, seeds=seeds, random_phase=random_phase)
+    start = time.perf_counter()
+    key = jax.random.key(seed)
+    deployments, _, _ = generate_deployments(task, config, jax.random.fold_in(key, 0),
+                                             progress=False)
+    behaviour = float(np.asarray(episode_returns(deployments)).mean())
+    threshold = behaviour - MARGIN * abs(behaviour)
+    results, _ = fit_and_evaluate(task, deployments, config, ('cospa', 'blind', 'oracle'),
+                                  jax.random.fold_in(key, 1), progress=False)
+    methods = {}
+    for name, result in results.items():
+        flagged = [s for s, h in enumerate(result.health) if not h['healthy']]
+        below = [s for s, r in enumerate(result.open_loop) if r < threshold]
+        methods[name] = {'per_seed': result.open_loop.tolist(), 'flagged_seeds': flagged,
+                         'below_behaviour_seeds': below,
+                         'undetected_failures': sorted(set(below) - set(flagged)),
+                         'reasons': {s: result.health[s]['reasons'] for s in flagged}}
+    return {'behaviour': behaviour, 'threshold': threshold, 'methods': methods,
+            'ok': not any(m['flagged_seeds'] or m['below_behaviour_seeds']
+                          for m in methods.values()),
+            'seconds': time.perf_counter() - start}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', default='goal1d,goal2d,wind2d')
+    parser.add_argument('--phases', default='fixed,random')
+    parser.add_argument('--seeds', type=int, default=5)
+    parser.add_argument('--budget', default='fast', choices=('fast', 'paper', 'tiny'))
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'robustness.json')
+    args = parser.parse_args()
+    results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
+    for task in args.tasks.split(','):
+        for phase in args.phases.split(','):
+            entry = run(task, phase == 'random', args.seeds, args.budget, args.seed)
+            results['tasks'].setdefault(task, {})[phase] = entry
+            results['margin'] = MARGIN
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(results, indent=1))
+            print(f'{task} {phase}: behaviour {entry["behaviour"]:.2f}, ' + ', '.join(
+                f'{m} {np.round(e["per_seed"], 1).tolist()} flagged {e["flagged_seeds"]} '
+                f'below {e["below_behaviour_seeds"]}' for m, e in entry['methods'].items())
+                + f' ({entry["seconds"]:.0f} s)', flush=True)
+
+
+if __name__ == '__main__':
+    main()
