@@ -32,10 +32,13 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
+from cospa_core import td3_core
 from cospa_core.deployments import ActFn
 from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
 from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.tasks import PointMassTask
+
+Learner = td3_core.Learner  # networks, targets and Adam states
 
 
 @dataclass(frozen=True)
@@ -105,17 +108,8 @@ class EnvState(NamedTuple):
     last_return: jax.Array     # [n_envs, M]: latest return at each deployment step (NaN: none)
 
 
-class Learner(NamedTuple):
-    actor: dict
-    critic: dict
-    actor_target: dict
-    critic_target: dict
-    actor_opt: optax.OptState
-    critic_opt: optax.OptState
-
-
 class TrainState(NamedTuple):
-    learner: Learner
+    learner: td3_core.Learner
     env: EnvState
     buffer: Transition  # preallocated, [capacity, ...]
     size: jax.Array     # transitions stored so far
@@ -159,13 +153,12 @@ def _env_step(task: PointMassTask, env: EnvState, action: jax.Array,
     return env, transition
 
 
-def _explore(key: jax.Array, action: jax.Array, std: float, clip: float) -> jax.Array:
-    noise = jnp.clip(std * jax.random.normal(key, action.shape), -clip, clip)
-    return jnp.clip(action + noise, -1.0, 1.0)
-
-
 def _networks(task: PointMassTask, config: TD3Config) -> tuple[Actor, DoubleCritic]:
     return Actor(config.hidden, task.act_dim), DoubleCritic(config.hidden)
+
+
+def _optimizers(config: TD3Config) -> tuple[optax.GradientTransformation, ...]:
+    return optax.adam(config.lr), optax.adam(config.lr)
 
 
 def _collect(task: PointMassTask, config: TD3Config, state: TrainState,
@@ -179,8 +172,8 @@ def _collect(task: PointMassTask, config: TD3Config, state: TrainState,
             action = jax.random.uniform(act_key, (config.n_envs, task.act_dim),
                                         minval=-1.0, maxval=1.0)
         else:
-            action = _explore(act_key, actor.apply(state.learner.actor, env.obs),
-                              config.expl_noise, config.expl_noise_clip)
+            action = td3_core.perturb(act_key, actor.apply(state.learner.actor, env.obs),
+                                      config.expl_noise, config.expl_noise_clip)
         return _env_step(task, env, action, step_key)
 
     rng, key = jax.random.split(state.rng)
@@ -196,15 +189,9 @@ def _collect(task: PointMassTask, config: TD3Config, state: TrainState,
 def init(task: PointMassTask, config: TD3Config, key: jax.Array) -> TrainState:
     """Fresh networks and envs, a buffer sized for the whole run, then the warmup's
     uniform random transitions (a lax.scan, no updates)."""
-    actor, critic = _networks(task, config)
-    tx = optax.adam(config.lr)
     actor_key, critic_key, env_key, rng = jax.random.split(key, 4)
-    obs = jnp.zeros((1, task.obs_dim))
-    action = jnp.zeros((1, task.act_dim))
-    actor_params = actor.init(actor_key, obs)
-    critic_params = critic.init(critic_key, obs, action)
-    learner = Learner(actor_params, critic_params, actor_params, critic_params,
-                      tx.init(actor_params), tx.init(critic_params))
+    learner = td3_core.init_learner(*_networks(task, config), *_optimizers(config), actor_key,
+                                    critic_key, task.obs_dim, task.act_dim)
     capacity = config.total_iterations * config.transitions_per_iteration  # never overwritten
     buffer = Transition(jnp.zeros((capacity, task.obs_dim)), jnp.zeros((capacity, task.act_dim)),
                         jnp.zeros(capacity), jnp.zeros((capacity, task.obs_dim)),
@@ -222,52 +209,20 @@ def make_update(task: PointMassTask,
     of every env, then updates_per_iteration critic updates (a lax.scan; policy_freq critic
     steps per actor step), batches sampled on the device."""
     actor, critic = _networks(task, config)
-    tx = optax.adam(config.lr)
 
-    def critic_step(learner: Learner, batch: Transition, key: jax.Array):
-        next_action = _explore(key, actor.apply(learner.actor_target, batch.next_obs),
-                               config.policy_noise, config.noise_clip)
-        next_q = jnp.minimum(*critic.apply(learner.critic_target, batch.next_obs, next_action))
-        target = batch.reward + config.gamma * jnp.where(batch.terminal, 0.0, next_q)
+    def policy_loss(params: dict, critic_params: dict, batch: Transition) -> jax.Array:
+        q1, _ = critic.apply(critic_params, batch.obs, actor.apply(params, batch.obs))
+        return -q1.mean()
 
-        def loss_fn(params):
-            q1, q2 = critic.apply(params, batch.obs, batch.action)
-            return ((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean(), q1.mean()
-
-        (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(learner.critic)
-        updates, critic_opt = tx.update(grads, learner.critic_opt)
-        return learner._replace(critic=optax.apply_updates(learner.critic, updates),
-                                critic_opt=critic_opt), loss, q
-
-    def actor_step(learner: Learner, batch: Transition):
-        def loss_fn(params):
-            q1, _ = critic.apply(learner.critic, batch.obs, actor.apply(params, batch.obs))
-            return -q1.mean()
-
-        loss, grads = jax.value_and_grad(loss_fn)(learner.actor)
-        updates, actor_opt = tx.update(grads, learner.actor_opt)
-        actor_params = optax.apply_updates(learner.actor, updates)
-        return learner._replace(
-            actor=actor_params, actor_opt=actor_opt,
-            actor_target=optax.incremental_update(actor_params, learner.actor_target, config.tau),
-            critic_target=optax.incremental_update(learner.critic, learner.critic_target,
-                                                   config.tau),
-        ), loss
+    iteration = td3_core.make_iteration(config, actor, critic, *_optimizers(config), policy_loss)
 
     def train_networks(state: TrainState) -> tuple[TrainState, dict]:
         def sample(key: jax.Array) -> Transition:
             index = jax.random.randint(key, (config.batch_size,), 0, state.size)
             return jax.tree.map(lambda x: x[index], state.buffer)
 
-        def body(learner, key):
-            keys = jax.random.split(key, 2 * config.policy_freq + 1)
-            losses, qs = [], []
-            for i in range(config.policy_freq):
-                learner, loss, q = critic_step(learner, sample(keys[2 * i]), keys[2 * i + 1])
-                losses.append(loss)
-                qs.append(q)
-            learner, actor_loss = actor_step(learner, sample(keys[-1]))
-            return learner, (jnp.stack(losses).mean(), actor_loss, jnp.stack(qs).mean())
+        def body(learner: td3_core.Learner, key: jax.Array):
+            return iteration(learner, sample, jax.random.split(key, 2 * config.policy_freq + 1))
 
         rng, key = jax.random.split(state.rng)
         n_bodies = config.updates_per_iteration // config.policy_freq

@@ -2,9 +2,9 @@
 
 Pure functions over a NamedTuple state, so a caller can jax.vmap `init` and the update over
 seeds (the buffer shared, in_axes None, or one per seed, in_axes 0). Batches are sampled on the
-device. Each scan body runs policy_freq critic updates, then one actor update and one Polyak
-target update, unrolled statically: under vmap a lax.cond would become a select and run both
-branches.
+device. Each scan body is one td3_core iteration (policy_freq critic updates, then one actor
+update and one Polyak target update, unrolled statically) with TD3+BC's actor loss,
+-lambda Q(s, pi(s)) + (pi(s) - a)^2, lambda = alpha / mean |Q|.
 
 The critic takes the action in the task's units, as the reference code's does: for a bound of
 0.1 that enters its first layer 10x below the standardised state, a prior that Q varies
@@ -30,6 +30,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
+from cospa_core import td3_core
 from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
 
 
@@ -73,15 +74,10 @@ class Buffer(NamedTuple):
     terminal: jax.Array  # bool [T]: no bootstrap from next_obs
 
 
-class TD3BCState(NamedTuple):
-    actor: dict
-    critic: dict
-    actor_target: dict
-    critic_target: dict
-    actor_opt: optax.OptState
-    critic_opt: optax.OptState
-    step: jax.Array      # critic updates done
-    rng: jax.Array
+# td3_core.Learner's fields (networks, targets, Adam states), then the critic updates done and
+# the key: flat, so that callers read state.actor and state.critic.
+TD3BCState = NamedTuple('TD3BCState', [*td3_core.Learner.__annotations__.items(),
+                                       ('step', jax.Array), ('rng', jax.Array)])
 
 
 def _networks(config: TD3BCConfig, act_dim: int) -> tuple[Actor, DoubleCritic]:
@@ -95,74 +91,34 @@ def _optimizers(config: TD3BCConfig) -> tuple[optax.GradientTransformation, ...]
 
 def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3BCState:
     """Fresh networks, targets as copies, Adam states; vmappable over `key`."""
-    actor, critic = _networks(config, act_dim)
     actor_key, critic_key, rng = jax.random.split(key, 3)
-    obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
-    actor_params = actor.init(actor_key, obs)
-    critic_params = critic.init(critic_key, obs, action)
-    actor_tx, critic_tx = _optimizers(config)
-    # Targets are copies, not aliases, so that the whole state can be donated.
-    actor_target, critic_target = jax.tree.map(jnp.copy, (actor_params, critic_params))
-    return TD3BCState(actor_params, critic_params, actor_target, critic_target,
-                      actor_tx.init(actor_params), critic_tx.init(critic_params),
-                      jnp.zeros((), jnp.int32), rng)
+    learner = td3_core.init_learner(*_networks(config, act_dim), *_optimizers(config), actor_key,
+                                    critic_key, obs_dim, act_dim)
+    return TD3BCState(*learner, jnp.zeros((), jnp.int32), rng)
 
 
 def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3BCState, dict]]:
     """update(state, buffer) -> (state, metrics): config.updates_per_call critic updates."""
-    actor_tx, critic_tx = _optimizers(config)
 
-    def sample(key: jax.Array, buffer: Buffer) -> Buffer:
-        index = jax.random.randint(key, (config.batch_size,), 0, buffer.reward.shape[0])
-        return jax.tree.map(lambda x: x[index], buffer)
+    def body(state: TD3BCState, buffer: Buffer):
+        actor, critic = _networks(config, buffer.action.shape[-1])
 
-    def critic_step(actor: Actor, critic: DoubleCritic, state: TD3BCState, batch: Buffer,
-                    noise_key: jax.Array):
-        noise = jnp.clip(config.policy_noise * jax.random.normal(noise_key, batch.action.shape),
-                         -config.noise_clip, config.noise_clip)
-        next_action = jnp.clip(actor.apply(state.actor_target, batch.next_obs) + noise, -1, 1)
-        next_q = jnp.minimum(*critic.apply(state.critic_target, batch.next_obs, next_action))
-        target = batch.reward + config.gamma * jnp.where(batch.terminal, 0.0, next_q)
-
-        def loss_fn(params):
-            q1, q2 = critic.apply(params, batch.obs, batch.action)
-            return ((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean(), q1.mean()
-
-        (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
-        updates, critic_opt = critic_tx.update(grads, state.critic_opt)
-        state = state._replace(critic=optax.apply_updates(state.critic, updates),
-                               critic_opt=critic_opt, step=state.step + 1)
-        return state, loss, q
-
-    def actor_step(actor: Actor, critic: DoubleCritic, state: TD3BCState, batch: Buffer):
-        def loss_fn(params):
+        def policy_loss(params: dict, critic_params: dict, batch: Buffer) -> jax.Array:
             pi = actor.apply(params, batch.obs)
-            q = critic.apply(state.critic, batch.obs, pi)[0]
+            q = critic.apply(critic_params, batch.obs, pi)[0]
             lmbda = config.alpha / jax.lax.stop_gradient(jnp.abs(q).mean())
             bc = config.max_action ** 2 * ((pi - batch.action) ** 2).mean()
             return -lmbda * q.mean() + bc
 
-        loss, grads = jax.value_and_grad(loss_fn)(state.actor)
-        updates, actor_opt = actor_tx.update(grads, state.actor_opt)
-        actor_params = optax.apply_updates(state.actor, updates)
-        return state._replace(
-            actor=actor_params, actor_opt=actor_opt,
-            actor_target=optax.incremental_update(actor_params, state.actor_target, config.tau),
-            critic_target=optax.incremental_update(state.critic, state.critic_target, config.tau),
-        ), loss
+        def sample(key: jax.Array) -> Buffer:
+            index = jax.random.randint(key, (config.batch_size,), 0, buffer.reward.shape[0])
+            return jax.tree.map(lambda x: x[index], buffer)
 
-    def body(state: TD3BCState, buffer: Buffer):
-        nets = _networks(config, buffer.action.shape[-1])
+        iteration = td3_core.make_iteration(config, actor, critic, *_optimizers(config),
+                                            policy_loss)
         rng, *keys = jax.random.split(state.rng, 2 * config.policy_freq + 2)
-        state = state._replace(rng=rng)
-        critic_losses, qs = [], []
-        for i in range(config.policy_freq):
-            batch = sample(keys[2 * i], buffer)
-            state, loss, q = critic_step(*nets, state, batch, keys[2 * i + 1])
-            critic_losses.append(loss)
-            qs.append(q)
-        state, actor_loss = actor_step(*nets, state, sample(keys[-1], buffer))
-        return state, (jnp.stack(critic_losses).mean(), actor_loss, jnp.stack(qs).mean())
+        learner, metrics = iteration(td3_core.Learner(*state[:6]), sample, keys)
+        return TD3BCState(*learner, state.step + config.policy_freq, rng), metrics
 
     def update(state: TD3BCState, buffer: Buffer) -> tuple[TD3BCState, dict]:
         n_bodies = config.updates_per_call // config.policy_freq
