@@ -185,16 +185,14 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
         mon.create_subscription(Float64MultiArray, '/cospa/predicted_code',
                                 lambda m: got['codes'].append(list(m.data)), 10)
         mon.create_subscription(DiagnosticArray, '/diagnostics', lambda m: got['diagnostics']
-                                .append([(s.level, s.message) for s in m.status]), 10)
+                                .append([(ord(s.level), s.message) for s in m.status]), 10)
         ex = SingleThreadedExecutor()
         ex.add_node(mon)
         spin_until(ex, lambda: sim.poll() is not None, 120, 'the simulator to finish')
-        t_end = time.monotonic()
         assert sim.returncode == 0, 'sim rc'
         spin_for(ex, 2.5)
         policy.send_signal(signal.SIGINT)
         got['policy_rc'] = policy.wait(timeout=30)
-        got['t_end'] = t_end
         (OUT / 'got.json').write_text(json.dumps(got))
     ''', tmp_path, checkpoint, domain=41, timeout=200)
 
@@ -202,12 +200,11 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
     policy_log, sim_log = (tmp_path / 'policy.log').read_text(), (tmp_path / 'sim.log').read_text()
     assert got['policy_rc'] == 0 and 'Traceback' not in policy_log
     assert 'ignored' not in sim_log          # no command without a state awaiting one
-    during = [c for t, c in got['commands'] if t <= got['t_end']]
-    after = [(t, c) for t, c in got['commands'] if t > got['t_end']]
-    assert len(during) == 3 * 10
-    assert all(0 < abs(c[0]) <= 0.1 for c in during)
-    assert [c for _, c in after] == [[0.0]]  # the safe command, once
-    assert after[0][0] - got['t_end'] < 1.0 + 0.5
+    # 10 commands per episode (none for s_H), then once the states stop the safe command, once.
+    times, commands = zip(*got['commands'])
+    assert len(commands) == 3 * 10 + 1 and commands[-1] == [0.0]
+    assert all(0 < abs(c[0]) <= 0.1 for c in commands[:-1])
+    assert 1.0 <= times[-1] - times[-2] < 1.0 + 0.5       # state_timeout, and a watchdog tick
     assert len(got['returns']) == 3 and all(r < 0 for r in got['returns'])
     assert len(got['codes']) == 3 and len({len(c) for c in got['codes']}) == 1
     messages = [s[0][1] for s in got['diagnostics']]
@@ -349,6 +346,6 @@ def test_refused_checkpoint_is_one_error_line_and_exit_2(checkpoint: Path, tmp_p
     assert 'Traceback' not in output
     errors = [line for line in output.splitlines() if 'ERROR' in line]
     assert len(errors) == 1 and 'refused' in errors[0], output
-    expected = {'corrupt': 'arrays.npz', 'other_task': 'goal2d', 'other_mode': "'behaviour'",
+    expected = {'corrupt': 'arrays.npz', 'other_task': "['x', 'y']", 'other_mode': "'behaviour'",
                 'missing': 'nowhere'}[case]
     assert expected in errors[0], errors[0]
