@@ -201,7 +201,7 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
     assert got['policy_rc'] == 0 and 'Traceback' not in policy_log
     assert 'ignored' not in sim_log          # no command without a state awaiting one
     # 10 commands per episode (none for s_H), then once the states stop the safe command, once.
-    times, commands = zip(*got['commands'])
+    times, commands = zip(*got['commands'], strict=True)
     assert len(commands) == 3 * 10 + 1 and commands[-1] == [0.0]
     assert all(0 < abs(c[0]) <= 0.1 for c in commands[:-1])
     assert 1.0 <= times[-1] - times[-2] < 1.0 + 0.5       # state_timeout, and a watchdog tick
