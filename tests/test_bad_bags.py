@@ -36,12 +36,6 @@ BAG = 'deployment_00001'
 pytestmark = pytest.mark.usefixtures('private_cache')
 
 
-@pytest.fixture(scope='module')
-def good(tmp_path_factory):
-    path = tmp_path_factory.mktemp('good') / 'archive'
-    return path, make_archive(path, TASK, n=3)
-
-
 def _edit_messages(topic, change):
     """An edit that applies change(msg, index) to each deserialized message of `topic`."""
     def edit(messages, types, metadata):

@@ -40,12 +40,6 @@ BAG = 'deployment_00001'
 pytestmark = pytest.mark.usefixtures('private_cache')
 
 
-@pytest.fixture(scope='module')
-def good(tmp_path_factory):
-    path = tmp_path_factory.mktemp('good') / 'archive'
-    return path, make_archive(path, TASK, n=3)
-
-
 def _copy(good, tmp_path):
     archive = tmp_path / 'archive'
     shutil.copytree(good[0], archive)

@@ -131,13 +131,21 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
         load_checkpoint(tmp_path)
 
 
-def test_cospa_core_imports_neither_rclpy_nor_mujoco():
-    """docs/architecture.md's imports column: never rclpy; MuJoCo pinned, not imported yet."""
+def test_cospa_core_imports_no_rclpy_and_mujoco_only_for_its_robots():
+    """docs/architecture.md's imports column: never rclpy; MuJoCo only in the mujoco_* modules,
+    so that the point-mass pipeline loads without it."""
     modules = sorted(f'cospa_core.{p.stem}' for p in Path(cospa_core.__file__).parent.glob('*.py'))
     code = ('import importlib, sys\n'
-            f'for name in {modules!r}: importlib.import_module(name)\n'
+            'names = sys.argv[1:]\n'
+            'for name in names: importlib.import_module(name)\n'
             'print(sorted({m.split(".")[0] for m in sys.modules} & {"rclpy", "mujoco"}))')
-    result = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                            timeout=120)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ['[]'], 'update the imports column of docs/architecture.md'
+
+    def imported(names: list[str]) -> list[str]:
+        result = subprocess.run([sys.executable, '-c', code, *names], capture_output=True,
+                                text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+        return result.stdout.split()
+
+    point_mass = [m for m in modules if not m.startswith('cospa_core.mujoco')]
+    assert imported(point_mass) == ['[]'], 'update the imports column of docs/architecture.md'
+    assert imported(modules) == ["['mujoco']"]
