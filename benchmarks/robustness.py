@@ -1,7 +1,7 @@
 """Does any seed fail? Every method and seed against the behaviour policy that recorded the data.
 
     .venv/bin/python benchmarks/robustness.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
-        [--phases fixed,random] [--budget fast]
+        [--phases fixed,random] [--budget fast] [--set td3bc.layer_norm=True]
 
 On a robot's archive no return can be measured, so a seed that ends below the behaviour policy
 that recorded the data must be caught by training's own diagnostics. Per task and schedule
@@ -13,6 +13,8 @@ training flagged it (it then keeps no checkpoint). Writes results/robustness.jso
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -23,7 +25,18 @@ ROOT = Path(__file__).resolve().parent.parent
 MARGIN = 0.10  # a seed may end at most this fraction of |behaviour return| below it
 
 
-def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int) -> dict:
+def overridden(config, settings: list[str]):
+    """`config` with `section.field=value` settings applied (values as Python literals)."""
+    for setting in settings:
+        path, value = setting.split('=', 1)
+        section, name = path.split('.')
+        part = dataclasses.replace(getattr(config, section), **{name: ast.literal_eval(value)})
+        config = dataclasses.replace(config, **{section: part})
+    return config
+
+
+def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
+        settings: list[str]) -> dict:
     import jax
 
     from cospa_core.configs import default_config
@@ -31,7 +44,8 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int) 
     from cospa_core.pipeline import fit_and_evaluate, generate_deployments
     from cospa_core.tasks import get_task
     task = get_task(task_name)
-    config = default_config(task, budget, seeds=seeds, random_phase=random_phase)
+    config = overridden(default_config(task, budget, seeds=seeds, random_phase=random_phase),
+                        settings)
     start = time.perf_counter()
     key = jax.random.key(seed)
     deployments, _, _ = generate_deployments(task, config, jax.random.fold_in(key, 0),
@@ -62,12 +76,15 @@ def main() -> None:
     parser.add_argument('--seeds', type=int, default=5)
     parser.add_argument('--budget', default='fast', choices=('fast', 'paper', 'tiny'))
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
+                        help='override a setting, e.g. td3bc.layer_norm=True')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'robustness.json')
     args = parser.parse_args()
     results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for task in args.tasks.split(','):
         for phase in args.phases.split(','):
-            entry = run(task, phase == 'random', args.seeds, args.budget, args.seed)
+            entry = run(task, phase == 'random', args.seeds, args.budget, args.seed, args.set)
+            entry['settings'] = args.set
             results['tasks'].setdefault(task, {})[phase] = entry
             results['margin'] = MARGIN
             args.out.parent.mkdir(parents=True, exist_ok=True)
