@@ -38,10 +38,10 @@ def config_file(bringup: str) -> Path:
     else next to the source tree."""
     name = Path('config') / f'{bringup}.yaml'
     candidates = []
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    try:  # no ament index (AMENT_PREFIX_PATH unset), or not a colcon install: look further
+        from ament_index_python.packages import get_package_share_directory
         candidates.append(Path(get_package_share_directory(PACKAGE)) / name)
-    except (ImportError, PackageNotFoundError, ValueError):
+    except (ImportError, LookupError, OSError):
         pass
     candidates += [Path(sys.prefix) / 'share' / PACKAGE / name,
                    Path(__file__).resolve().parent.parent / name]
