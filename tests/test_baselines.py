@@ -1,0 +1,118 @@
+"""The baselines' representation learners (VRNN, BOReL--, ContraBAR--) on a toy 1D-Goal dataset.
+
+Random actions on 1D-Goal with z flipping between -1 and 1 every episode: the reward -|s - z|
+at a known s gives z away, so every learner can recover the episode's z. Each learner trains
+two seeds in one vmapped program for a few hundred updates with tiny networks.
+"""
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from cospa_core import borel, contrabar, vrnn
+from cospa_core.deployments import Normalizer, rollout, transition_features
+from cospa_core.probe import linear_probe_accuracy
+from cospa_core.schedules import sample_hidden_parameters
+from cospa_core.tasks import TASKS
+
+N, M, H, TRAIN = 64, 6, 20, 48   # deployments, episodes, steps; the first TRAIN train the probe
+UPDATES = 100
+CALLS = 6
+
+# Tiny networks; BOReL's beta is above the paper's grid, which makes its belief linear in z
+# within this short training (1e-4: probe about 0.67).
+CONFIGS = {
+    'borel': borel.BORELConfig(hidden=32, gru_size=16, decode_steps=8, batch=32, beta=1e-2,
+                               lr=3e-3, train_steps=CALLS * UPDATES, updates_per_call=UPDATES),
+    'contrabar': contrabar.ContraBARConfig(hidden=32, lookahead=5, batch=32, lr=3e-3,
+                                           train_steps=CALLS * UPDATES,
+                                           updates_per_call=UPDATES),
+    'vrnn': vrnn.VRNNConfig(hidden=32, lstm_size=16, decode_steps=4, batch=8, lr=3e-3,
+                            train_steps=CALLS * UPDATES, updates_per_call=UPDATES),
+}
+MODULES = {'borel': borel, 'contrabar': contrabar, 'vrnn': vrnn}
+
+
+def toy_deployments():
+    """Standardised transition features [N, M, H, F], the mask and z's class [N, M]."""
+    task = dataclasses.replace(TASKS['goal1d'], horizon=H, episodes_per_deployment=M)
+    hidden = sample_hidden_parameters(jax.random.key(0), task.schedule, N, M, True)
+
+    def act(obs, episode_input, key):
+        return jax.random.uniform(key, obs.shape, minval=-task.max_action,
+                                  maxval=task.max_action)
+
+    d = rollout(task, act, jax.random.key(1), hidden)
+    features = transition_features(d)
+    return Normalizer.fit(features, d.mask)(features), d.mask, np.asarray(hidden > 0, int)
+
+
+def learner(method: str):
+    """(init(key), update) of a method on the toy's features (obs_dim 1)."""
+    config, module = CONFIGS[method], MODULES[method]
+    if method == 'contrabar':
+        return (lambda key, f: module.init(config, key, f)), module.make_update(config)
+    return (lambda key, f: module.init(config, key, f, 1)), module.make_update(config, 1)
+
+
+@pytest.fixture(scope='module')
+def data():
+    return toy_deployments()
+
+
+@pytest.fixture(scope='module', params=sorted(MODULES))
+def trained(request, data):
+    method = request.param
+    features, mask, _ = data
+    init, update = learner(method)
+    state = jax.vmap(lambda k: init(k, features.shape[-1]))(jax.random.split(jax.random.key(2), 2))
+    update = jax.jit(jax.vmap(update, in_axes=(0, None, None)))
+    losses = []
+    for _ in range(CALLS):
+        state, metrics = update(state, features, mask)
+        losses.append(np.asarray(metrics['loss']))
+    return method, state, np.concatenate(losses, 1)
+
+
+def test_trains_two_seeds_in_one_vmapped_program(trained):
+    _, state, losses = trained
+    assert losses.shape == (2, CALLS * UPDATES) and np.isfinite(losses).all()
+    first, second = (jax.tree.map(lambda x, s=s: x[s], state.params) for s in range(2))
+    differs = jax.tree.map(lambda a, b: not np.array_equal(a, b), first, second)
+    assert all(jax.tree.leaves(differs))                       # each seed its own networks
+
+
+def test_loss_decreases(trained):
+    _, _, losses = trained
+    start, end = losses[:, :10].mean(1), losses[:, -100:].mean(1)
+    assert np.all(end < 0.5 * start), (start, end)
+
+
+def test_encode_gives_a_finite_latent_per_episode_and_ignores_padding(trained, data):
+    method, state, _ = trained
+    features, mask, _ = data
+    config, module = CONFIGS[method], MODULES[method]
+    params = jax.tree.map(lambda x: x[0], state.params)
+    codes = module.encode_episodes(config, params, features, mask)
+    assert codes.shape == (N, M, config.latent_dim) and np.isfinite(codes).all()
+    short = mask & (np.arange(H) < 5)          # episodes ended inside the inference window ...
+    padded = np.where(short[..., None], features, np.nan)  # ... and NaN after the end
+    np.testing.assert_allclose(module.encode_episodes(config, params, padded, short),
+                               module.encode_episodes(config, params, features, short),
+                               rtol=1e-5, atol=1e-6)
+    if method == 'vrnn':                                       # its learned prior's forecast
+        forecast = vrnn.predict_next(config, params, features[:, :-1], mask[:, :-1])
+        assert forecast.shape == (N, config.latent_dim) and np.isfinite(forecast).all()
+
+
+def test_linear_probe_separates_the_two_z_values(trained, data):
+    method, state, _ = trained
+    features, mask, labels = data
+    config, module = CONFIGS[method], MODULES[method]
+    codes = np.asarray(module.encode_episodes(config, jax.tree.map(lambda x: x[0], state.params),
+                                              features, mask))
+    d = config.latent_dim
+    accuracy = linear_probe_accuracy(codes[:TRAIN].reshape(-1, d), labels[:TRAIN].ravel(),
+                                     codes[TRAIN:].reshape(-1, d), labels[TRAIN:].ravel())
+    assert accuracy > 0.6, (method, accuracy)                  # chance: 0.5
