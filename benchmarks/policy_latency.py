@@ -1,0 +1,225 @@
+"""The policy node's state -> command latency at 50 Hz and 500 Hz, across episode boundaries.
+
+    nice .venv/bin/python benchmarks/policy_latency.py [--checkpoint DIR] [--seconds 60]
+
+Inside its own network namespace (loopback only) it starts `policy_node` (cospa mode,
+lockstep: one command per state, none for s_H) and a client process, an rclpy node that plays
+a robot: per episode an `episode_start` event, H+1 JointStates at a fixed rate from a
+dedicated thread (r_k published just before s_{k+1}, as the simulator does), then
+`episode_end`. So every episode boundary makes the node encode the episode and predict the
+next code on its worker thread while it keeps commanding. The client's executor thread
+stamps each command as it arrives; the k-th command answers the k-th commanded state (the
+contract topics are reliable and ordered).
+
+Per rate, over `--seconds` of whole episodes:
+* latency: command receipt - state publication (the client's monotonic clock): p50, p99, max;
+* dropped: commanded states (H per episode) that got no command by 2 s after the last state;
+* longest_gap_periods (500 Hz): the longest gap in the command stream, in control periods,
+  with the state stream's own spacing taken out: 1 + max over consecutive commands of the
+  growth of latency, divided by the period. It is 1 for a stream that keeps pace with the
+  states and counts s_H's slot (no command due) as no gap; a command held back by encoding
+  or prediction raises it.
+Targets (issue 7): p99 <= 2 ms at 50 Hz; 0 dropped at 500 Hz; longest gap <= 2 periods.
+
+Without --checkpoint it first trains a tiny COSPA checkpoint on random-command goal1d
+deployments (latency does not depend on how good the policy is). Results go to
+results/policy_latency.json as {"<task>": {"hz50": {...}, "hz500": {...}}}.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+MATCH_TIMEOUT_S = 60.0
+WARM_UP_EPISODES = 3
+
+
+def train_checkpoint(out: Path) -> Path:
+    """A one-seed COSPA checkpoint at the tiny budget, from random-command goal1d data."""
+    import jax
+    import numpy as np
+
+    from cospa_core.configs import default_config
+    from cospa_core.deployments import rollout
+    from cospa_core.pipeline import fit
+    from cospa_core.policy import save_policy_checkpoint
+    from cospa_core.schedules import sample_hidden_parameters
+    from cospa_core.tasks import get_task
+
+    task = get_task('goal1d')
+    config = default_config(task, 'tiny', n_deployments=40, seeds=1)
+    hidden = sample_hidden_parameters(jax.random.key(1), task.schedule, 40,
+                                      task.episodes_per_deployment, False)
+    d = rollout(task, lambda obs, _, key: jax.random.uniform(key, (1,), minval=-0.1,
+                                                             maxval=0.1),
+                jax.random.key(2), hidden).to_numpy()
+    d = d._replace(hidden=np.full_like(d.hidden, np.nan))
+    results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
+    return save_policy_checkpoint(out, task, config, results['cospa'], [0])
+
+
+def client(task_name: str, rates: list[float], seconds: float) -> None:
+    """The robot side: match, then whole episodes at each rate; JSON figures on stdout."""
+    import numpy as np
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, Float64MultiArray, String
+
+    from cospa_core.tasks import get_task, task_to_dict
+    from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
+    from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
+
+    task = get_task(task_name)
+    h = task.horizon
+    rclpy.init()
+    node = rclpy.create_node('latency_client')
+    state_pub = node.create_publisher(JointState, '/joint_states', DATA_QOS)
+    reward_pub = node.create_publisher(Float64, '/reward', DATA_QOS)
+    event_pub = node.create_publisher(String, '/cospa/episode', EPISODE_QOS)
+    received: list[int] = []
+    node.create_subscription(Float64MultiArray, '/commands',
+                             lambda _: received.append(time.monotonic_ns()), DATA_QOS)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    deadline = time.monotonic() + MATCH_TIMEOUT_S
+    while (state_pub.get_subscription_count() < 1 or event_pub.get_subscription_count() < 1
+           or node.count_publishers('/commands') < 1):
+        if time.monotonic() > deadline:
+            raise SystemExit('client: the policy node never matched')
+        executor.spin_once(timeout_sec=0.05)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    event_pub.publish(String(data=EpisodeEvent(DEPLOYMENT_START, 0, fields=(
+        ('joint_names', list(task.joint_names)), ('task', task_to_dict(task)))).to_json()))
+    names = list(task.joint_names)
+    rng = np.random.default_rng(0)
+    episode = 0
+
+    def play(rate: float, episodes: int) -> list[tuple[int, int]]:
+        """Publish whole episodes at `rate`; (publication time, state slot) of each commanded
+        state."""
+        nonlocal episode
+        period_ns = round(1e9 / rate)
+        commanded, slot, t_next = [], 0, time.monotonic_ns()
+        for _ in range(episodes):
+            z = float(rng.choice([-1.0, 1.0]))
+            event_pub.publish(String(data=EpisodeEvent(
+                EPISODE_START, 0, episode, (('hidden', z),)).to_json()))
+            x = rng.uniform(-2, 2, task.obs_dim)
+            for k in range(h + 1):
+                while (wait := t_next - time.monotonic_ns()) > 0:  # sleep, then spin briefly
+                    time.sleep((wait - 300_000) / 1e9 if wait > 400_000 else 0)
+                if k:
+                    reward_pub.publish(Float64(data=-float(np.abs(x[0] - z))))
+                msg = JointState(name=names, position=x.tolist())
+                t = time.monotonic_ns()
+                state_pub.publish(msg)
+                if k < h:
+                    commanded.append((t, slot))
+                x = np.clip(x + rng.uniform(-0.1, 0.1, task.obs_dim), -2, 2)
+                slot += 1
+                t_next += period_ns
+            event_pub.publish(String(data=EpisodeEvent(EPISODE_END, 0, episode,
+                                                       (('steps', h),)).to_json()))
+            episode += 1
+        return commanded
+
+    def settle(expected: int) -> list[int]:
+        """The command stamps of a phase, once `expected` arrived or 2 s passed."""
+        deadline = time.monotonic() + 2.0
+        while len(received) < expected and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # a late command still lands in its own phase
+        stamps = list(received)
+        received.clear()
+        return stamps
+
+    settle(len(play(50.0, WARM_UP_EPISODES)))  # discovery, the first encodings, predictions
+    results = {}
+    for rate in rates:
+        episodes = max(1, round(seconds * rate / (h + 1)))
+        commanded = play(rate, episodes)
+        stamps = settle(len(commanded))
+        n = min(len(stamps), len(commanded))
+        latency = np.array([stamps[i] - commanded[i][0] for i in range(n)]) / 1e6
+        period_ms = 1e3 / rate
+        figures = {'p50_ms': float(np.percentile(latency, 50)),
+                   'p99_ms': float(np.percentile(latency, 99)),
+                   'max_ms': float(latency.max()),
+                   'dropped': len(commanded) - len(stamps)}
+        if rate >= 500:
+            figures['longest_gap_periods'] = float(1 + np.diff(latency).max() / period_ms)
+        figures.update(states=episodes * (h + 1), commands=len(stamps),
+                       achieved_hz=float(1e9 * (episodes * (h + 1) - 1) /
+                                         (commanded[-1][0] - commanded[0][0])))
+        results[f'hz{rate:g}'] = figures
+        print(json.dumps({f'hz{rate:g}': figures}), file=sys.stderr, flush=True)
+    print(json.dumps(results), flush=True)
+    executor.shutdown(timeout_sec=1.0)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--checkpoint', type=Path, help='COSPA checkpoint (default: train a '
+                        'tiny one on random-command goal1d data first)')
+    parser.add_argument('--seconds', type=float, default=60.0, help='per rate')
+    parser.add_argument('--out', type=Path, default=REPO / 'results' / 'policy_latency.json')
+    parser.add_argument('--domain', type=int, default=62, help='ROS_DOMAIN_ID of the run')
+    parser.add_argument('--role', choices=('main', 'client'), default='main',
+                        help=argparse.SUPPRESS)
+    parser.add_argument('--task', default='goal1d', help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.role == 'client':
+        client(args.task, [50.0, 500.0], args.seconds)
+        return
+    if os.environ.get('COSPA_LATENCY_NETNS') != '1':  # re-run this script in its own netns
+        env = {**os.environ, 'COSPA_LATENCY_NETNS': '1', 'ROS_DOMAIN_ID': str(args.domain),
+               'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+        env.pop('ROS_LOCALHOST_ONLY', None)
+        raise SystemExit(subprocess.call(['unshare', '-n', 'sh', '-c',
+                                          'ip link set lo up && exec "$0" "$@"',
+                                          sys.executable, *sys.argv], env=env))
+    work = Path(tempfile.mkdtemp(prefix='policy_latency_'))
+    checkpoint = args.checkpoint or train_checkpoint(work / 'cospa')
+    from cospa_core.policy import load_policy
+    task = load_policy(checkpoint).task.name
+    policy = subprocess.Popen(
+        [sys.executable, '-m', 'cospa_ros.policy_node', '--ros-args', '-p',
+         f'checkpoint:={checkpoint}', '-p', 'state_timeout:=30.0'],
+        stdout=open(work / 'policy.log', 'w'), stderr=subprocess.STDOUT)
+    try:
+        out = subprocess.run([sys.executable, __file__, '--role', 'client', '--task', task,
+                              '--seconds', str(args.seconds)], capture_output=True, text=True,
+                             timeout=args.seconds * 4 + 300)
+    finally:
+        policy.send_signal(signal.SIGINT)
+        policy_rc = policy.wait(timeout=30)
+    sys.stderr.write(out.stderr)
+    if out.returncode != 0:
+        raise SystemExit(f'client failed ({out.returncode}); policy log: {work / "policy.log"}')
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
+                                                     'longest_gap_periods')}
+             for k, f in figures.items()}
+    results = json.loads(args.out.read_text()) if args.out.exists() else {}
+    results[task] = shown
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + '\n')
+    print(json.dumps(figures, indent=1))
+    print(f'policy node exit {policy_rc}; wrote {args.out}')
+
+
+if __name__ == '__main__':
+    main()
