@@ -23,7 +23,9 @@ from cospa_ros.bag_format import read_archive
 from cospa_ros.contract import META_HIDDEN_RECORDED
 
 RECORDED, DEPLOYED = 60, 4        # deployments of 10 x 50 steps
-TRAINING = ['--budget', 'tiny', '--methods', 'cospa', '--seeds', '2', '--cpc-steps', '1000',
+# The fast budget's predictor (1000 updates; tiny's 200 left its held-out MSE at ~1, i.e. no
+# prediction), with fewer CPC and TD3+BC updates: about 3 minutes of training on 2 busy cores.
+TRAINING = ['--budget', 'fast', '--methods', 'cospa', '--seeds', '1', '--cpc-steps', '1000',
             '--td3bc-steps', '3000']
 
 
