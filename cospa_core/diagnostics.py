@@ -4,15 +4,15 @@ On a field archive no return can be measured, so a seed is judged by what traini
 TD3+BC policy on the buffer's own states, the critic's values against the range the rewards
 allow, and how separable the CPC codes are. `seed_health` flags a seed whose policy has
 collapsed (the failure seen on 2D-Goal: a policy parked at a wall, far from every goal): one
-that sits at the action bound where the data does not, that answers every state alike, or
-whose critic claims returns the rewards cannot give.
+that answers every state alike, or whose critic claims returns the rewards cannot give. How
+often the actor sits at the action bound is reported beside them.
 """
 from __future__ import annotations
 
 import numpy as np
 
-# A seed fails when any of these holds (each measured on the training buffer):
-SATURATION_EXCESS = 0.3  # its actions sit at the bound on 30 points more states than the data's
+# A seed fails when either holds (each measured on the training buffer). Sitting at the action
+# bound alone is no failure: a good point-mass policy drives at full speed towards its goal.
 Q_RANGE_SLACK = 0.1      # its mean Q leaves [r_min, r_max] / (1 - gamma) by 10% of that width
 COLLAPSE_RATIO = 0.05    # its actions vary across states by under 5% of the data's variance
 SATURATED = 0.99         # |a| / max_action at or beyond this counts as the bound
@@ -38,9 +38,6 @@ def seed_health(policy_actions: np.ndarray, data_actions: np.ndarray, q: np.ndar
     data_variance = float(np.sum(np.var(data_actions, 0)))
     policy_variance = float(np.sum(np.var(policy_actions, 0)))
     reasons = []
-    if saturation > data_saturation + SATURATION_EXCESS:
-        reasons.append(f'actor at the action bound on {saturation:.0%} of states '
-                       f'(data: {data_saturation:.0%})')
     if not q_low - slack <= q_mean <= q_high + slack:
         reasons.append(f'mean Q {q_mean:.3g} outside the range the rewards allow '
                        f'[{q_low:.3g}, {q_high:.3g}]')

@@ -16,13 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cospa_core import pipeline, predictor, td3bc
+from cospa_core import pipeline, predictor
 from cospa_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from cospa_core.configs import PipelineConfig
 from cospa_core.cpc import CPCConfig
-from cospa_core.deployments import Deployments, Normalizer
+from cospa_core.deployments import Deployments
 from cospa_core.diagnostics import nearest_distances
-from cospa_core.networks import Actor
 from cospa_core.predictor import PredictorConfig
 from cospa_core.tasks import PointMassTask, task_from_dict, task_to_dict
 from cospa_core.td3 import TD3Config
@@ -71,6 +70,24 @@ def save_behaviour_checkpoint(path: Path, task: PointMassTask, config: PipelineC
         'config': config.to_dict(), 'expl_noise': config.behaviour.expl_noise})
 
 
+def actor_layers(actor: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(kernel, bias) of each Dense layer of `networks.Actor`'s parameters, in order."""
+    params = actor['params']
+    hidden = sorted((k for k in params if k.startswith('Dense_')), key=lambda k: int(k[6:]))
+    return [(np.asarray(params[k]['kernel'], np.float64), np.asarray(params[k]['bias'],
+                                                                     np.float64))
+            for k in (*hidden, 'out')]
+
+
+def actor_forward(layers: list[tuple[np.ndarray, np.ndarray]], state: np.ndarray) -> np.ndarray:
+    """`networks.Actor` in NumPy: ReLU hidden layers, a tanh output in [-1, 1]."""
+    x = state
+    for kernel, bias in layers[:-1]:
+        x = np.maximum(x @ kernel + bias, 0.0)
+    kernel, bias = layers[-1]
+    return np.tanh(x @ kernel + bias)
+
+
 class DeployedPolicy:
     """One seed of a trained policy, ready to drive: `act` per step, `encode`/`predict` per
     episode. Every call is jitted and compiled by `warm_up`, before the first state."""
@@ -85,14 +102,12 @@ class DeployedPolicy:
         self.input_dim: int = meta['input_dim']
         self.noise_std = float(meta.get('expl_noise', 0.0))
         self._rng = np.random.default_rng(seed)
-        if self.method == 'behaviour':
-            actor = Actor(self.config.behaviour.hidden, self.task.act_dim)
-            self._act = jax.jit(lambda obs, _: actor.apply(self.arrays['actor'], obs))
-        else:
-            norm = Normalizer(**self.arrays['state_norm'])
-            self._act = jax.jit(lambda obs, episode_input: td3bc.act(
-                self.config.td3bc, self.arrays['actor'],
-                norm(jnp.concatenate([obs, episode_input]))))
+        # The per-step forward pass runs in NumPy: for these small MLPs it takes tens of
+        # microseconds, where a jitted call's dispatch and return cost half a millisecond.
+        self._layers = actor_layers(jax.tree.map(np.asarray, self.arrays['actor']))
+        norm = self.arrays.get('state_norm')
+        self._state_mean = None if norm is None else np.asarray(norm['mean'], np.float64)
+        self._state_std = None if norm is None else np.asarray(norm['std'], np.float64)
         if self.method == 'cospa':
             self._encode = jax.jit(lambda d: pipeline.episode_codes(self.config, self.arrays,
                                                                     d)[0, 0])
@@ -130,8 +145,11 @@ class DeployedPolicy:
 
     def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
         """The command for `obs` in the task's units, inside the action bounds, never NaN."""
-        action = np.asarray(self._act(jnp.asarray(obs, jnp.float32),
-                                      jnp.asarray(episode_input, jnp.float32)), np.float64)
+        state = np.concatenate([np.asarray(obs, np.float64).ravel(),
+                                np.asarray(episode_input, np.float64).ravel()])
+        if self._state_mean is not None:
+            state = (state - self._state_mean) / self._state_std
+        action = actor_forward(self._layers, state)
         if self.noise_std > 0:
             action = action + self.noise_std * self._rng.standard_normal(action.shape)
         action = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)

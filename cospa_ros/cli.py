@@ -390,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from cospa_ros import bags_cli
     bags_cli.register(commands)
+    from cospa_ros import launcher
+    launcher.register(commands)
     bags_cli.register_cache(commands)
     return parser
 

@@ -41,8 +41,8 @@ def cospa(*args: object, timeout: float = 900) -> str:
 def launch(bringup: str, checkpoint: Path, out: Path, deployments: int, domain: int,
            *params: str) -> str:
     """`cospa launch` in its own netns; its output (every node's log), asserting exit 0."""
-    argv = [sys.executable, '-m', 'cospa_ros.launcher', bringup, '--checkpoint', str(checkpoint),
-            '--output-dir', str(out), '--deployments', str(deployments),
+    argv = [sys.executable, '-m', 'cospa_ros.cli', 'launch', bringup, '--checkpoint',
+            str(checkpoint), '--output-dir', str(out), '--deployments', str(deployments),
             '--param', 'point_mass_sim:seed:=0']
     for p in params:
         argv += ['--param', p]
@@ -74,12 +74,6 @@ def test_record_train_deploy_closed_loop_over_ros(tmp_path: Path, private_cache:
     cospa('train', '--bags', recorded, *TRAINING, '--out', run, '--quiet')
     metrics = json.loads((run / 'metrics.json').read_text())
     checkpoint = run / 'checkpoints' / 'cospa'
-    reasons = [r for h in metrics['methods']['cospa']['health'] for r in h['reasons']]
-    if not checkpoint.exists() and reasons and all('at the action bound' in r for r in reasons):
-        # Known, open: diagnostics.seed_health fails a seed whose actor sits at the action
-        # bound far more often than the data, which is what a good goal1d policy does on the
-        # way to its goal (bang-bang), so `cospa train` keeps no checkpoint.
-        pytest.xfail(f'every COSPA seed flagged for saturation: {reasons}')
     assert (checkpoint / 'checkpoint.json').is_file(), metrics
 
     output = launch('deploy', checkpoint, deployed, DEPLOYED, 52,

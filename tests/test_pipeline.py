@@ -8,7 +8,7 @@ import pytest
 
 from cospa_core.checkpoint import CheckpointError, load_checkpoint
 from cospa_core.configs import default_config
-from cospa_core.deployments import split
+from cospa_core.deployments import Normalizer, split
 from cospa_core.diagnostics import code_separation, drift_reference, seed_health
 from cospa_core.pipeline import (
     MethodResult,
@@ -17,6 +17,7 @@ from cospa_core.pipeline import (
     fit,
     fit_and_evaluate,
     generate_deployments,
+    make_policy,
 )
 from cospa_core.policy import load_policy
 from cospa_core.report import write_run
@@ -136,9 +137,11 @@ def test_seed_health_flags_a_parked_policy_and_passes_a_responsive_one():
                              rng.uniform(-150, -20, 1000), reward_range, 0.99)
     assert responsive['healthy'], responsive['reasons']
     parked = seed_health(np.ones_like(data), data, np.full(1000, -120.0), reward_range, 0.99)
-    assert not parked['healthy']
-    assert any('action bound' in r for r in parked['reasons'])
+    assert not parked['healthy'] and parked['actor_saturation'] == 1.0
     assert any('same action' in r for r in parked['reasons'])
+    # driving at full speed towards the goal, as a good point-mass policy does, is healthy
+    bang_bang = seed_health(np.sign(data), data, np.full(1000, -60.0), reward_range, 0.99)
+    assert bang_bang['healthy'] and bang_bang['actor_saturation'] == 1.0
     optimistic = seed_health(data, data, np.full(1000, 50.0), reward_range, 0.99)
     assert [r for r in optimistic['reasons'] if 'mean Q' in r]
 
@@ -168,9 +171,14 @@ def test_deployed_policy_acts_in_bounds_and_refuses_another_robot(tiny_run, tmp_
     policy = load_policy(tmp_path / 'checkpoints' / 'cospa', task)
     policy.warm_up()
     code = policy.predict(np.zeros((0, policy.latent_dim)))
+    act_fn = make_policy(task, policy.config.td3bc, policy.arrays['actor'],
+                         Normalizer(**policy.arrays['state_norm']))
     for x in (-3.0, 0.0, 3.0):
-        action = policy.act(np.array([x], np.float32), code)
+        obs = np.array([x], np.float32)
+        action = policy.act(obs, code)
         assert action.shape == (1,) and np.all(np.abs(action) <= task.max_action)
+        # the NumPy forward pass is the jitted actor's, to float32 precision
+        assert np.allclose(action, act_fn(obs, code, None), atol=1e-5)
     h = task.horizon
     episode = policy.encode(np.zeros((h, 1)), np.zeros((h, 1)), np.zeros(h), np.zeros((h, 1)))
     assert episode.shape == (policy.latent_dim,) and np.isfinite(episode).all()
