@@ -15,8 +15,10 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
+from std_msgs.msg import String
 
-from cospa_ros.contract import DATA_DEPTH, EPISODE_DEPTH
+from cospa_ros.contract import DATA_DEPTH, EPISODE_DEPTH, EPISODE_TOPIC, EpisodeEvent
 
 DATA_QOS = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 EPISODE_QOS = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
@@ -33,6 +35,20 @@ def declare_read_only(node: Node, name: str, default: V, description: str) -> V:
     """
     return node.declare_parameter(name, default, ParameterDescriptor(
         description=description, read_only=True)).value
+
+
+def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], object]
+                             ) -> Subscription:
+    """Subscribe `on_event` to the episode topic; a message that is not an episode event is
+    logged and dropped, so a foreign publisher cannot stop the node."""
+    def parse(msg: String) -> None:
+        try:
+            event = EpisodeEvent.from_json(msg.data)
+        except ValueError as error:
+            node.get_logger().warning(str(error))
+            return
+        on_event(event)
+    return node.create_subscription(String, EPISODE_TOPIC, parse, EPISODE_QOS)
 
 
 def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,

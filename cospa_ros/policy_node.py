@@ -37,7 +37,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, String
+from std_msgs.msg import Float64, Float64MultiArray
 
 from cospa_core.checkpoint import CheckpointError
 from cospa_core.policy import MODES, load_policy
@@ -47,13 +47,11 @@ from cospa_ros.contract import (
     COMMANDS_TOPIC,
     DIAGNOSTICS_TOPIC,
     EPISODE_RETURN_TOPIC,
-    EPISODE_TOPIC,
     JOINT_STATES_TOPIC,
     PREDICTED_CODE_TOPIC,
     REWARD_TOPIC,
-    EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, run_node
+from cospa_ros.node_runtime import DATA_QOS, run_node, subscribe_episode_events
 from cospa_ros.policy_core import PolicyController, context_codes_from_archive
 
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
@@ -166,7 +164,7 @@ class PolicyNode(LifecycleNode):
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._policy_subscriptions = [
-            self.create_subscription(String, EPISODE_TOPIC, self._on_event, EPISODE_QOS),
+            subscribe_episode_events(self, self.controller.on_event),
             self.create_subscription(Float64, REWARD_TOPIC, self._on_reward, DATA_QOS),
             self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)]
         watchdog_period = 1.0 / rate if rate else min(0.05, value['state_timeout'] / 2)
@@ -212,14 +210,6 @@ class PolicyNode(LifecycleNode):
 
     def _on_reward(self, msg: Float64) -> None:
         self.controller.on_reward(msg.data)
-
-    def _on_event(self, msg: String) -> None:
-        try:
-            event = EpisodeEvent.from_json(msg.data)
-        except ValueError as error:
-            self.get_logger().warning(str(error))
-            return
-        self.controller.on_event(event)
 
     def _on_tick(self) -> None:
         self._publish(self.controller.tick(time.monotonic_ns()))

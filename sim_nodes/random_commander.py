@@ -15,16 +15,15 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray
 
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     DEPLOYMENT_START,
-    EPISODE_TOPIC,
     JOINT_STATES_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
+from cospa_ros.node_runtime import DATA_QOS, declare_read_only, run_node, subscribe_episode_events
 
 
 class RandomCommander(Node):
@@ -42,18 +41,13 @@ class RandomCommander(Node):
         self.states = 0
         self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
         self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)
-        self.create_subscription(String, EPISODE_TOPIC, self._on_event, EPISODE_QOS)
+        subscribe_episode_events(self, self._on_event)
         # A command sent before this side has matched the simulator would be lost, and a
         # lockstep simulator would wait for it forever: hold it until the match.
         self.pending: Float64MultiArray | None = None
         self.create_timer(0.05, self._flush, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
-    def _on_event(self, msg: String) -> None:
-        try:
-            event = EpisodeEvent.from_json(msg.data)
-        except ValueError as error:
-            self.get_logger().warning(str(error))
-            return
+    def _on_event(self, event: EpisodeEvent) -> None:
         if event.event == DEPLOYMENT_START and self.horizon_from_events:
             self.horizon = int(event.get('task', {}).get('horizon', 0))
 
