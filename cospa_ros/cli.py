@@ -100,6 +100,18 @@ def _fit_group(task, deployments, config, methods: tuple[str, ...], seed: int,
                             progress=progress)[0]
 
 
+def _exit_with_parent(parent: int) -> None:
+    """A worker's initializer: end the worker once the trainer that started it is gone (a
+    kill -9 or a timeout would otherwise leave it training for nobody)."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: int,
                      progress: bool, workers: int) -> dict:
     """COSPA in one process, the baselines in another: one per core on a 2-core machine.
@@ -115,7 +127,8 @@ def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: 
         return _fit_group(task, deployments, config, methods, seed, progress)
     print(f'training {", ".join(groups[1])} in a second process beside {", ".join(groups[0])}',
           file=sys.stderr)
-    with ProcessPoolExecutor(len(groups), mp_context=multiprocessing.get_context('spawn')) as pool:
+    with ProcessPoolExecutor(len(groups), mp_context=multiprocessing.get_context('spawn'),
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(_fit_group, task, deployments, config, group, seed,
                                progress and i == 0) for i, group in enumerate(groups)]
         done = {name: r for future in futures for name, r in future.result().items()}

@@ -4,6 +4,8 @@ import dataclasses
 import json
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -94,3 +96,38 @@ def test_too_few_deployments_to_hold_any_out_is_a_usage_error(robot_archive, tmp
                 timeout=300)
     assert run.returncode == 2, run.stderr
     assert 'cannot split 1 deployments' in run.stderr and 'Traceback' not in run.stderr
+
+
+def _children(pid: int) -> list[int]:
+    """The pids whose parent is `pid` (Linux /proc)."""
+    found = []
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            fields = stat.read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_killing_the_trainer_ends_its_worker_processes(robot_archive, tmp_path):
+    """A trainer killed with SIGKILL (or by a timeout) leaves no worker training for nobody."""
+    _, _, archive = robot_archive
+    trainer = subprocess.Popen([sys.executable, '-m', 'cospa_ros.cli', 'train', '--bags',
+                                str(archive), '--budget', 'tiny', '--workers', '2', '--quiet',
+                                '--out', str(tmp_path / 'run')], cwd=REPO,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    workers: list[int] = []
+    while len(workers) < 2 and time.monotonic() < deadline and trainer.poll() is None:
+        time.sleep(0.5)
+        workers = [p for p in _children(trainer.pid)
+                   if b'spawn_main' in Path(f'/proc/{p}/cmdline').read_bytes()]
+    assert len(workers) == 2, 'the trainer never started its two workers'
+    trainer.kill()
+    trainer.wait()
+    deadline = time.monotonic() + 30
+    while any(Path(f'/proc/{p}').exists() for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not [p for p in workers if Path(f'/proc/{p}').exists()]
