@@ -47,8 +47,9 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
 
 def save_policy_checkpoint(path: Path, task: PointMassTask, config: PipelineConfig,
                            result: pipeline.MethodResult, seeds: list[int],
-                           source: str | None = None) -> Path:
-    """One method's `seeds` (indices into the result's seed axis) as a checkpoint."""
+                           archives: list[str] | None = None) -> Path:
+    """One method's `seeds` (indices into the result's seed axis) as a checkpoint, naming the
+    archives it trained on (`cospa evaluate` holds out the same deployments)."""
     index = np.asarray(seeds)
     arrays = jax.tree.map(lambda x: np.asarray(x)[index], result.policy)
     input_dim = result.policy['actor']['params']['Dense_0']['kernel'].shape[-2] - task.obs_dim
@@ -56,7 +57,8 @@ def save_policy_checkpoint(path: Path, task: PointMassTask, config: PipelineConf
         'kind': POLICY_KIND, 'method': result.method, 'task': task.name,
         'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
         'obs_dim': task.obs_dim, 'act_dim': task.act_dim, 'input_dim': int(input_dim),
-        'seeds': [int(s) for s in seeds], 'config': config.to_dict(), 'source': source})
+        'seeds': [int(s) for s in seeds], 'config': config.to_dict(),
+        'archives': list(archives or [])})
 
 
 def save_behaviour_checkpoint(path: Path, task: PointMassTask, config: PipelineConfig,

@@ -200,5 +200,5 @@ def write_run(out_dir: Path, task: PointMassTask, results: dict[str, MethodResul
         kept = result.healthy_seeds
         if kept:
             save_policy_checkpoint(out_dir / 'checkpoints' / name, task, config, result, kept,
-                                   (extra or {}).get('source'))
+                                   (extra or {}).get('archives'))
     return metrics
