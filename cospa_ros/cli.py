@@ -137,12 +137,12 @@ def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: 
 
 def _fit_and_report(task, deployments, config, methods, args, out: Path,
                     archives: list[str]) -> dict:
-    from cospa_core.deployments import join
     from cospa_core.report import format_table, write_run
     start = time.perf_counter()
     results = _fit_in_parallel(task, deployments, config, methods, args.seed, not args.quiet,
                                getattr(args, 'workers', 1))
-    shape = join(deployments).shape if isinstance(deployments, list) else deployments.shape
+    parts = deployments if isinstance(deployments, list) else [deployments]
+    shape = [sum(p.shape[0] for p in parts), *parts[0].shape[1:]]  # no copy of the data
     metrics = write_run(out, task, results, config, {
         'archives': archives, 'train_seconds': time.perf_counter() - start,
         'deployments': list(shape)})
@@ -219,7 +219,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from cospa_core.checkpoint import load_checkpoint
-    from cospa_core.deployments import split
+    from cospa_core.deployments import join, split
     from cospa_core.pipeline import MethodResult, evaluate
     from cospa_core.policy import POLICY_KIND, config_from_dict
     from cospa_core.schedules import sample_hidden_parameters
@@ -234,10 +234,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise UsageError(f'{args.checkpoint} was trained for task {task.name!r}, not '
                          f'{args.task!r}')
     config = config_from_dict(meta['config'])
-    args.task = task_from_dict(meta['task_spec'])
+    args.task = task  # every archive read below must hold the checkpoint's task
     if args.bags:  # another archive: all of it provides contexts
         _, parts = _read_archives(args.bags, args)
-        from cospa_core.deployments import join
         held = join(parts)
     else:  # the training archives' held-out deployments, as in training
         archives = meta.get('archives') or []
