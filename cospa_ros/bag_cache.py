@@ -5,12 +5,18 @@ times, so `read_archive` keeps each decode as `<key>.npz` (the arrays) plus `<ke
 was read, skipped and salvaged). The key is a sha256 over the content of every bag file, so a
 changed bag misses. The cache holds at most `COSPA_CACHE_MAX_BYTES` (default 2 GiB): after each
 write the least recently used entries go first. `cospa cache clear` empties it.
+
+The same folder's `xla/` holds XLA's persistent compilation cache (`use_compilation_cache`):
+on a CPU, compiling the vmapped training programs is most of a short run, and users retrain
+the same shapes on new archives again and again. JAX keys each entry by the program, its
+shapes and the machine, so a changed configuration simply misses.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -18,12 +24,26 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_MAX_BYTES = 2 * 2**30
+COMPILATION_CACHE_ENV = 'JAX_COMPILATION_CACHE_DIR'
 
 
 def cache_dir() -> Path:
     """Where the entries live; XDG_CACHE_HOME moves it (tests give each test its own)."""
     base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
     return Path(base) / 'cospa_ros'
+
+
+def compilation_cache_dir() -> Path:
+    return cache_dir() / 'xla'
+
+
+def use_compilation_cache() -> None:
+    """Let JAX keep compiled programs in `compilation_cache_dir()`, unless
+    JAX_COMPILATION_CACHE_DIR names another folder (worker processes inherit the choice)."""
+    os.environ.setdefault(COMPILATION_CACHE_ENV, str(compilation_cache_dir()))
+    jax = sys.modules.get('jax')
+    if jax is not None and not jax.config.jax_compilation_cache_dir:
+        jax.config.update('jax_compilation_cache_dir', os.environ[COMPILATION_CACHE_ENV])
 
 
 def max_bytes() -> int:
@@ -108,5 +128,11 @@ def evict(limit: int) -> tuple[int, int]:
 
 
 def clear() -> tuple[int, int]:
-    """Empty the cache; returns (entries removed, bytes freed)."""
-    return evict(0)
+    """Empty the cache of decoded archives and of compiled programs; returns (archives
+    removed, bytes freed)."""
+    import shutil
+    programs = compilation_cache_dir()
+    program_bytes = sum(f.stat().st_size for f in programs.rglob('*') if f.is_file())
+    shutil.rmtree(programs, ignore_errors=True)
+    removed, freed = evict(0)
+    return removed, freed + program_bytes

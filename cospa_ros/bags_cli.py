@@ -77,13 +77,16 @@ def register(commands: argparse._SubParsersAction) -> None:
 def register_cache(commands: argparse._SubParsersAction) -> None:
     """Add the `cache` group (`cospa cache clear`) to the top-level commands."""
     cache = commands.add_parser(
-        'cache', help='the cache of decoded archives',
+        'cache', help='the caches of decoded archives and compiled programs',
         description='read_archive keeps each decoded archive under $XDG_CACHE_HOME/cospa_ros '
         f'(now {bag_cache.cache_dir()}), at most $COSPA_CACHE_MAX_BYTES (default '
-        f'{bag_cache.DEFAULT_MAX_BYTES // 2**30} GiB), least recently used first out.',
+        f'{bag_cache.DEFAULT_MAX_BYTES // 2**30} GiB), least recently used first out. '
+        'Compiled training programs are kept in its xla/ folder (or in '
+        f'${bag_cache.COMPILATION_CACHE_ENV}), so a rerun skips compiling.',
         epilog=EPILOG)
     actions = cache.add_subparsers(dest='cache_command', required=True, metavar='ACTION')
-    actions.add_parser('clear', help='remove every cached decode').set_defaults(
+    actions.add_parser('clear', help='remove every cached decode and compiled program'
+                       ).set_defaults(
         func=run_cache_clear)
 
 
@@ -140,7 +143,8 @@ def run_inspect(args: argparse.Namespace) -> int:
 
 def run_cache_clear(args: argparse.Namespace) -> int:
     removed, freed = bag_cache.clear()
-    print(f'{bag_cache.cache_dir()}: removed {removed} cached archive(s), {freed / 1e6:.1f} MB')
+    print(f'{bag_cache.cache_dir()}: removed {removed} cached archive(s) and the compiled '
+          f'programs, {freed / 1e6:.1f} MB')
     return 0
 
 

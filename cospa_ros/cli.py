@@ -410,8 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from cospa_core.checkpoint import CheckpointError
+    from cospa_ros import bag_cache
     from cospa_ros.bag_checks import BagError
     args = build_parser().parse_args(argv)
+    bag_cache.use_compilation_cache()
     try:
         return args.func(args)
     except (UsageError, BagError, CheckpointError) as error:

@@ -14,8 +14,11 @@ Context. Each episode's transitions (what was observed, what was commanded, the 
 kept; the k-th reward of an episode belongs to its k-th command, whatever order the topics
 arrive in. A finished episode goes to one background worker thread, which encodes it with
 the checkpoint's CPC encoder and predicts the next episode's code from the last N_c codes.
-The command stream never waits for it: the previous episode input is used until the new code
-is ready (in lockstep, typically the first few steps of the next episode). Before the first
+Within an episode the command stream never waits for it: the previous episode input is used
+until the new code is ready. In lockstep the first state of an episode is the exception: its
+command waits up to `code_wait` for the code of the episode before, as a robot's reset between
+episodes would (without it, the first few steps would be steered by the code of the episode
+before, which on a schedule that alternates is the other goal). Before the first
 code the input is the policy's fallback (the training codes' mean); with fewer than N_c codes
 the predictor's window is padded with the oldest code (`DeployedPolicy.predict`), and the
 status says "no context yet". A context can be primed from an archive (`context_codes`).
@@ -39,6 +42,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -183,18 +187,21 @@ class PolicyController:
     """
 
     def __init__(self, policy: DeployedPolicy, log: Log, *, lockstep: bool = True,
-                 state_timeout: float = 0.5, context: np.ndarray | None = None) -> None:
+                 state_timeout: float = 0.5, context: np.ndarray | None = None,
+                 code_wait: float = 0.1) -> None:
         self.policy = policy
         self.task = policy.task
         self.log = log
         self.lockstep = lockstep
         self.timeout_ns = round(state_timeout * 1e9)
+        self.code_wait = code_wait
         self.horizon = policy.task.horizon
         self.active = False
         self.needs_context = policy.uses_context
         codes = np.zeros((0, policy.latent_dim)) if context is None else np.asarray(context)
         self._context_episodes = len(codes)
         self._worker = _ContextWorker(policy, codes) if self.needs_context else None
+        self._encoding = 0                      # episodes handed to the worker, not yet adopted
         self._input = policy.fallback_input()
         if self.needs_context and len(codes):
             self._input = policy.predict(codes)
@@ -248,6 +255,8 @@ class PolicyController:
             self._open.append(_Episode([], [], []))
         episode = self._open[-1]
         episode.obs.append(obs)
+        if len(episode.obs) == 1:
+            self._await_code()
         if len(episode.obs) == self.horizon + 1:   # s_H: the episode is over, no command due
             self._pending = None
             self._complete_lockstep_episodes()
@@ -393,27 +402,41 @@ class PolicyController:
             return
         if self._worker is not None:
             self._worker.submit(number, episode, steps)
+            self._encoding += 1
             return
         self._reports.append(EpisodeReport(number, steps, float(np.sum(episode.rewards[:steps])),
                                            None, None, False, None))
+
+    def _await_code(self) -> None:
+        """Lockstep, at an episode's first state: up to `code_wait` for the worker's codes."""
+        deadline = time.monotonic() + self.code_wait
+        while self._encoding and (left := deadline - time.monotonic()) > 0:
+            try:
+                self._adopt(self._worker.results.get(timeout=left))
+            except queue.Empty:
+                return
 
     def _adopt_results(self) -> None:
         if self._worker is None:
             return
         while True:
             try:
-                report = self._worker.results.get_nowait()
+                self._adopt(self._worker.results.get_nowait())
             except queue.Empty:
                 return
-            if isinstance(report, Exception):
-                self.log.warning(f'encoding an episode failed ({report!r}); the input stays')
-                continue
-            self._context_episodes += 1
-            self._input = report.next_input
-            self._drift_distance = report.drift_distance
-            if report.drift_alarm and not self._drift_alarm:
-                self.log.warning(f'drift alarm: episode {report.episode} code is '
-                                 f'{report.drift_distance:.3f} from the training codes '
-                                 f'(threshold {self.policy.drift_threshold:.3f})')
-            self._drift_alarm = report.drift_alarm
-            self._reports.append(report)
+
+    def _adopt(self, report: EpisodeReport | Exception) -> None:
+        """Take the worker's result: the next input, the drift state and the report."""
+        self._encoding -= 1
+        if isinstance(report, Exception):
+            self.log.warning(f'encoding an episode failed ({report!r}); the input stays')
+            return
+        self._context_episodes += 1
+        self._input = report.next_input
+        self._drift_distance = report.drift_distance
+        if report.drift_alarm and not self._drift_alarm:
+            self.log.warning(f'drift alarm: episode {report.episode} code is '
+                             f'{report.drift_distance:.3f} from the training codes '
+                             f'(threshold {self.policy.drift_threshold:.3f})')
+        self._drift_alarm = report.drift_alarm
+        self._reports.append(report)

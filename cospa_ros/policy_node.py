@@ -42,6 +42,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 from cospa_core.checkpoint import CheckpointError
 from cospa_core.policy import MODES, load_policy
 from cospa_core.tasks import get_task
+from cospa_ros.bag_cache import use_compilation_cache
 from cospa_ros.bag_checks import BagError
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -89,6 +90,9 @@ class PolicyNode(LifecycleNode):
         param('state_timeout', 0.5, 'seconds without a valid state before the safe command '
               '(in lockstep it must exceed the simulator\'s longest step)',
               from_value=0.001, to_value=3600.0)
+        param('code_wait', 0.1, 'lockstep: seconds the first state of an episode may wait for '
+              'the code of the episode before (the reset between episodes; 0: never wait)',
+              from_value=0.0, to_value=10.0)
         param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
         param('autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None
@@ -133,7 +137,7 @@ class PolicyNode(LifecycleNode):
     def _configure(self) -> None:
         value = {p: self.get_parameter(p).value for p in (
             'checkpoint', 'mode', 'task', 'seed', 'control_rate', 'state_timeout',
-            'context_bag')}
+            'context_bag', 'code_wait')}
         if not value['checkpoint']:
             raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
                                  '<run>/checkpoints/, or a behaviour policy)')
@@ -156,7 +160,7 @@ class PolicyNode(LifecycleNode):
         rate = value['control_rate']
         self.controller = PolicyController(policy, self.get_logger(), lockstep=rate == 0,
                                            state_timeout=value['state_timeout'],
-                                           context=context)
+                                           context=context, code_wait=value['code_wait'])
 
         self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
                                                            DATA_QOS)
@@ -279,6 +283,7 @@ def spin(node: PolicyNode) -> None:
 
 
 def main(args: list[str] | None = None) -> None:
+    use_compilation_cache()  # the encoder and predictor compile once per machine, not per start
     run_node(PolicyNode, args, spin=spin, close=PolicyNode.stop_worker)
 
 

@@ -1,12 +1,24 @@
 """Fixtures shared by the tests; plain helper functions are in tests/helpers.py."""
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
-import pytest
-from helpers import make_archive, small_task
+# One XLA compilation cache for the whole run, set before JAX is imported: the tests, and the
+# CLI and node processes they start, compile many of the same small programs. Each run starts
+# with an empty cache, so no test depends on an earlier run.
+_COMPILED = tempfile.mkdtemp(prefix='cospa-test-xla-')
+atexit.register(shutil.rmtree, _COMPILED, ignore_errors=True)
+os.environ['JAX_COMPILATION_CACHE_DIR'] = _COMPILED
+os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0.2'
 
-from cospa_core.tasks import TASKS
+import pytest  # noqa: E402
+from helpers import make_archive, small_task  # noqa: E402
+
+from cospa_core.tasks import TASKS  # noqa: E402
 
 
 @pytest.fixture
@@ -21,3 +33,20 @@ def good(tmp_path_factory: pytest.TempPathFactory):
     bad-bag tests), which those tests damage copies of."""
     path = tmp_path_factory.mktemp('good') / 'archive'
     return path, make_archive(path, small_task(TASKS['goal2d']), n=3)
+
+
+@pytest.fixture(scope='session')
+def short_goal1d():
+    """(task, config, deployments): 30 goal1d deployments of 20-step episodes, recorded with z
+    by the tiny behaviour policy; the trainer tests write them as bags, with z or without."""
+    import dataclasses
+
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import generate_deployments
+
+    task = dataclasses.replace(TASKS['goal1d'], horizon=20)
+    config = dataclasses.replace(default_config(task, 'tiny'), n_deployments=30, seeds=1)
+    deployments, _, _ = generate_deployments(task, config, jax.random.key(5), progress=False)
+    return task, config, deployments

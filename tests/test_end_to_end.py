@@ -1,13 +1,18 @@
-"""Acceptance 1, end to end over ROS on goal1d: record, train without z, deploy, record again.
+"""Acceptance 1, end to end over ROS on goal1d: record, train without z, deploy, retrain, deploy.
 
 1. `cospa behaviour` trains the behaviour policy;
 2. `cospa launch record`: the simulator (no z in its events), the policy node in behaviour mode
    and the logger record an archive, as on a robot;
-3. `cospa train --bags` trains COSPA on it (tiny budget);
+3. `cospa train --bags` trains COSPA on it (a small budget);
 4. `cospa launch deploy`: the policy node in cospa mode drives the simulator in closed loop,
-   its context primed from the recorded archive, while the logger records;
-5. that recording is a valid archive, and its return beats the behaviour policy's on the same
-   schedule (same simulator seed: the same z and initial states, deployment by deployment).
+   its context primed from the recorded archive, while the logger records the policy's own
+   deployments (other initial states than the final comparison's);
+5. `cospa train --bags recorded --bags own` retrains on both: the round that keeps COSPA's
+   gain in the closed loop (docs/results.md; a first-round policy's own episodes are off the
+   behaviour data its encoder was trained on, and its return is near the behaviour's);
+6. the retrained policy drives the simulator again; that recording is a valid archive, and
+   its return beats the behaviour policy's on the same schedule (same simulator seed: the same
+   z and initial states, deployment by deployment).
 """
 from __future__ import annotations
 
@@ -22,7 +27,7 @@ from helpers import REPO, bag_metadata, needs_netns, run_in_netns
 from cospa_ros.bag_format import read_archive
 from cospa_ros.contract import META_HIDDEN_RECORDED
 
-RECORDED, DEPLOYED = 60, 4        # deployments of 10 x 50 steps
+RECORDED, OWN, DEPLOYED = 60, 20, 4    # deployments of 10 x 50 steps
 # The fast budget's predictor (1000 updates; tiny's 200 left its held-out MSE at ~1, i.e. no
 # prediction), with fewer CPC and TD3+BC updates: about 3 minutes of training on 2 busy cores.
 TRAINING = ['--budget', 'fast', '--methods', 'cospa', '--seeds', '1', '--cpc-steps', '1000',
@@ -39,11 +44,11 @@ def cospa(*args: object, timeout: float = 900) -> str:
 
 
 def launch(bringup: str, checkpoint: Path, out: Path, deployments: int, domain: int,
-           *params: str) -> str:
+           *params: str, seed: int = 0) -> str:
     """`cospa launch` in its own netns; its output (every node's log), asserting exit 0."""
     argv = [sys.executable, '-m', 'cospa_ros.cli', 'launch', bringup, '--checkpoint',
             str(checkpoint), '--output-dir', str(out), '--deployments', str(deployments),
-            '--param', 'point_mass_sim:seed:=0']
+            '--param', f'point_mass_sim:seed:={seed}']
     for p in params:
         argv += ['--param', p]
     result = run_in_netns(argv, domain, timeout=600, cwd=REPO)
@@ -61,8 +66,8 @@ def mean_return(archive: Path, deployments: int) -> float:
 
 @needs_netns
 def test_record_train_deploy_closed_loop_over_ros(tmp_path: Path, private_cache: None) -> None:
-    behaviour, recorded, run, deployed = (tmp_path / n for n in ('behaviour', 'recorded', 'run',
-                                                                 'deployed'))
+    behaviour, recorded, run, own, rerun, deployed = (
+        tmp_path / n for n in ('behaviour', 'recorded', 'run', 'own', 'rerun', 'deployed'))
     cospa('behaviour', '--task', 'goal1d', '--budget', 'tiny', '--out', behaviour, '--quiet')
 
     launch('record', behaviour, recorded, RECORDED, 51)
@@ -76,9 +81,13 @@ def test_record_train_deploy_closed_loop_over_ros(tmp_path: Path, private_cache:
     checkpoint = run / 'checkpoints' / 'cospa'
     assert (checkpoint / 'checkpoint.json').is_file(), metrics
 
-    output = launch('deploy', checkpoint, deployed, DEPLOYED, 52,
-                    f'policy_node:context_bag:={recorded}')
+    output = launch('deploy', checkpoint, own, OWN, 52, f'policy_node:context_bag:={recorded}',
+                    f'point_mass_sim:first_deployment:={RECORDED}', seed=1)
     assert 'context primed with 5 episode(s)' in output
+
+    cospa('train', '--bags', recorded, '--bags', own, *TRAINING, '--out', rerun, '--quiet')
+    launch('deploy', rerun / 'checkpoints' / 'cospa', deployed, DEPLOYED, 53,
+           f'policy_node:context_bag:={own}')
     assert 'OK' in cospa('bags', 'validate', deployed)
 
     closed, behaviour_return = mean_return(deployed, DEPLOYED), mean_return(recorded, DEPLOYED)

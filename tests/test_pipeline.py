@@ -11,6 +11,7 @@ from cospa_core.configs import default_config
 from cospa_core.deployments import Normalizer, split
 from cospa_core.diagnostics import code_separation, drift_reference, seed_health
 from cospa_core.pipeline import (
+    METHODS,
     MethodResult,
     context_windows,
     evaluate,
@@ -33,12 +34,15 @@ def tiny_data():
     return task, config, deployments
 
 
+TINY_RUN_KEY = jax.random.key(1)
+
+
 @pytest.fixture(scope='module')
 def tiny_run(tiny_data):
     task, config, deployments = tiny_data
     results, held = fit_and_evaluate(task, deployments, config, ('cospa', 'blind', 'oracle'),
-                                     jax.random.key(1), progress=False)
-    return task, config, deployments, results
+                                     TINY_RUN_KEY, progress=False)
+    return task, config, deployments, results, held
 
 
 def test_generated_deployments_have_the_schedules_z(tiny_data):
@@ -51,7 +55,7 @@ def test_generated_deployments_have_the_schedules_z(tiny_data):
 
 
 def test_pipeline_scores_every_method_and_oracle_beats_blind(tiny_run):
-    _, config, _, results = tiny_run
+    _, config, _, results, _ = tiny_run
     for name in ('cospa', 'blind', 'oracle'):
         assert results[name].open_loop.shape == (config.seeds,)
         assert np.isfinite(results[name].open_loop).all()
@@ -71,7 +75,7 @@ def test_context_windows_are_the_previous_episodes():
 
 
 def test_results_folder_has_metrics_plots_and_loadable_checkpoints(tiny_run, tmp_path):
-    task, config, deployments, results = tiny_run
+    task, config, deployments, results, _ = tiny_run
     metrics = write_run(tmp_path, task, results, config)
     saved = json.loads((tmp_path / 'metrics.json').read_text())
     assert saved['methods']['oracle']['open_loop']['seeds'] == config.seeds
@@ -86,29 +90,25 @@ def test_results_folder_has_metrics_plots_and_loadable_checkpoints(tiny_run, tmp
     assert meta['seeds'] == results['cospa'].healthy_seeds
 
 
-def test_fitting_without_z_gives_the_same_policies_and_evaluation(tiny_data):
+def test_fitting_without_z_gives_the_same_policies_and_evaluation(tiny_run):
     """A robot records no z: the same seeds train to the same checkpoint, bit for bit, and
     evaluating that checkpoint with the schedule's z scores it as with z recorded."""
-    task, config, deployments = tiny_data
-    config = dataclasses.replace(config, seeds=1)
-    key = jax.random.key(7)
-    with_z, held = fit(task, deployments, config, ('cospa', 'blind'), key, progress=False)
+    task, config, deployments, results, held = tiny_run
     blind_robot = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
-    without_z, held_robot = fit(task, blind_robot, config, ('cospa', 'blind'), key,
+    without_z, held_robot = fit(task, blind_robot, config, ('cospa', 'blind'), TINY_RUN_KEY,
                                 progress=False)
     assert np.isnan(held_robot.hidden).all()
+    # z from the task's schedule (phase 0, as the simulator plays it) is what was recorded
+    schedule_z = np.asarray(sample_hidden_parameters(jax.random.key(0), task.schedule,
+                                                     *held_robot.hidden.shape))
+    assert np.array_equal(schedule_z, held.hidden)
     for method in ('cospa', 'blind'):
-        a, b = jax.tree.leaves(with_z[method].policy), jax.tree.leaves(without_z[method].policy)
+        a, b = jax.tree.leaves(results[method].policy), jax.tree.leaves(without_z[method].policy)
         assert len(a) == len(b)
         assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), method
-        # z from the task's schedule (phase 0, as the simulator plays it) is what was recorded
-        schedule_z = np.asarray(sample_hidden_parameters(jax.random.key(0), task.schedule,
-                                                         *held_robot.hidden.shape))
-        assert np.array_equal(schedule_z, held.hidden)
         robot = evaluate(task, config, without_z[method], held_robot._replace(hidden=schedule_z),
-                         jax.random.key(3))
-        simulated = evaluate(task, config, with_z[method], held, jax.random.key(3))
-        assert np.array_equal(robot.open_loop, simulated.open_loop)
+                         jax.random.fold_in(TINY_RUN_KEY, 1000 + METHODS.index(method)))
+        assert np.array_equal(robot.open_loop, results[method].open_loop), method
     assert 'cpc_accuracy_held_out' in without_z['cospa'].diagnostics
     assert 'probe_accuracy' not in without_z['cospa'].diagnostics
 
@@ -164,7 +164,7 @@ def test_drift_threshold_separates_far_codes():
 
 
 def test_deployed_policy_acts_in_bounds_and_refuses_another_robot(tiny_run, tmp_path):
-    task, config, _, results = tiny_run
+    task, config, _, results, _ = tiny_run
     write_run(tmp_path, task, results, config)
     if not results['cospa'].healthy_seeds:
         pytest.skip('no healthy COSPA seed at the tiny budget')
@@ -189,7 +189,7 @@ def test_deployed_policy_acts_in_bounds_and_refuses_another_robot(tiny_run, tmp_
 
 
 def test_a_method_without_healthy_seeds_writes_no_checkpoint(tiny_run, tmp_path):
-    task, config, _, results = tiny_run
+    task, config, _, results, _ = tiny_run
     failed = [{**h, 'healthy': False, 'reasons': ['test']} for h in results['blind'].health]
     blind: MethodResult = dataclasses.replace(results['blind'], health=failed)
     metrics = write_run(tmp_path, task, {'blind': blind}, config)

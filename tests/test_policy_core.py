@@ -132,19 +132,48 @@ def test_context_codes_feed_the_next_input_and_fallbacks_come_first() -> None:
     c.close()
 
 
-def test_encoding_never_stalls_commands() -> None:
-    """While the worker encodes, states are answered with the previous input."""
+def test_encoding_never_stalls_commands_within_an_episode() -> None:
+    """While the worker encodes, states are answered with the previous input; only an
+    episode's first state waits, and no longer than `code_wait`."""
     policy = StandIn()
     policy.gate.clear()
-    c = controller(policy)
+    c = controller(policy, code_wait=0.05)
     play_episode(c, [-2.0, -2.0, -2.0])
     t0 = time.perf_counter()
-    commands = play_episode(c, [-1.0, -1.0, -1.0])
-    assert time.perf_counter() - t0 < 0.5
-    assert [cmd[0] for cmd in commands[:3]] == [0.0, 0.0, 0.0]  # still the fallback
+    first = state(c, 0.0)
+    waited = time.perf_counter() - t0
+    assert 0.05 <= waited < 0.5
+    t0 = time.perf_counter()
+    rest = [first]
+    for k, r in enumerate([-1.0, -1.0, -1.0]):
+        c.on_reward(r)
+        rest.append(state(c, k + 1.0))
+    assert time.perf_counter() - t0 < 0.05
+    assert [cmd[0] for cmd in rest[:3]] == [0.0, 0.0, 0.0]  # still the fallback
     policy.gate.set()
     assert len(wait_reports(c, 2)) == 2
     assert state(c, 0.0)[0] == pytest.approx(0.01 * (-1.0 + 0.5))
+    c.close()
+
+
+@pytest.mark.parametrize('code_wait', [0.0, 2.0])
+def test_lockstep_first_state_waits_for_the_code_of_the_episode_before(code_wait) -> None:
+    """A reset's worth of waiting: the next episode starts on its own code, not the last one."""
+    policy = StandIn()
+    c = controller(policy, code_wait=code_wait)
+    play_episode(c, [-2.0, -2.0, -2.0])
+    assert len(wait_reports(c, 1)) == 1
+    policy.gate.clear()
+    play_episode(c, [-1.0, -1.0, -1.0])                  # encoded once the gate opens
+    threading.Timer(0.05, policy.gate.set).start()
+    t0 = time.perf_counter()
+    first = state(c, 0.0)
+    if code_wait:
+        assert time.perf_counter() - t0 >= 0.04
+        assert first[0] == pytest.approx(0.01 * (-1.0 + 0.5))  # episode 2's prediction
+    else:
+        assert time.perf_counter() - t0 < 0.04
+        assert first[0] == pytest.approx(0.01 * (-2.0 + 0.5))  # still episode 1's
     c.close()
 
 

@@ -1,20 +1,15 @@
 """`cospa train` on a robot's archive (no z), `cospa evaluate` of its checkpoint, and the
 refusals a user meets: the Oracle without z, too few deployments to hold any out."""
-import dataclasses
 import json
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 from helpers import REPO
 
-from cospa_core.configs import default_config
-from cospa_core.pipeline import generate_deployments
-from cospa_core.tasks import TASKS
 from cospa_ros.bag_format import write_deployments
 
 
@@ -24,11 +19,9 @@ def cospa(*args: object, timeout: float = 900) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope='module')
-def robot_archive(tmp_path_factory):
+def robot_archive(short_goal1d, tmp_path_factory):
     """A goal1d archive as a robot records it: z is not in the bags."""
-    task = dataclasses.replace(TASKS['goal1d'], horizon=20)
-    config = dataclasses.replace(default_config(task, 'tiny'), n_deployments=30)
-    deployments, _, _ = generate_deployments(task, config, jax.random.key(5), progress=False)
+    task, _, deployments = short_goal1d
     out = tmp_path_factory.mktemp('robot') / 'goal1d'
     write_deployments(deployments._replace(hidden=np.full_like(deployments.hidden, np.nan)),
                       task, out, progress=False)

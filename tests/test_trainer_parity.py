@@ -1,5 +1,4 @@
 """The trainer on bags gives the same result as the in-memory pipeline on the same data."""
-import dataclasses
 import json
 import subprocess
 import sys
@@ -8,17 +7,13 @@ import jax
 import numpy as np
 import pytest
 
-from cospa_core.configs import default_config
-from cospa_core.pipeline import fit_and_evaluate, generate_deployments
-from cospa_core.tasks import TASKS
+from cospa_core.pipeline import fit_and_evaluate
 from cospa_ros.bag_format import read_archive, write_deployments
 
 
 @pytest.fixture(scope='module')
-def archive(tmp_path_factory):
-    task = dataclasses.replace(TASKS['goal1d'], horizon=20)
-    config = dataclasses.replace(default_config('goal1d', 'tiny'), n_deployments=30, seeds=1)
-    deployments, _, _ = generate_deployments(task, config, jax.random.key(5), progress=False)
+def archive(short_goal1d, tmp_path_factory):
+    task, config, deployments = short_goal1d
     out = tmp_path_factory.mktemp('archive') / 'goal1d'
     write_deployments(deployments, task, out, progress=False)
     return task, config, deployments, out
@@ -32,18 +27,9 @@ def test_bag_arrays_equal_the_in_memory_arrays(archive):
         assert np.array_equal(np.asarray(a), np.asarray(b)), name
 
 
-def test_trainer_on_bags_matches_in_memory_pipeline(archive):
-    task, config, deployments, out = archive
-    key = jax.random.key(11)
-    memory, _ = fit_and_evaluate(task, deployments, config, ('cospa', 'blind'), key,
-                                 progress=False)
-    bags, _ = fit_and_evaluate(task, read_archive(out, progress=False).deployments, config,
-                               ('cospa', 'blind'), key, progress=False)
-    for method in ('cospa', 'blind'):
-        assert np.allclose(memory[method].open_loop, bags[method].open_loop, rtol=1e-5), method
-
-
 def test_cospa_train_cli_on_bags_writes_the_same_numbers(archive, tmp_path):
+    """The bags hold the arrays bit for bit (above), and `cospa train` on them scores as the
+    in-memory pipeline does on the arrays."""
     task, config, deployments, out = archive
     run = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'train', '--bags', str(out),
                           '--budget', 'tiny', '--seeds', '1', '--methods', 'blind', '--quiet',
