@@ -20,7 +20,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PYTHON) -m pytest -q tests
+	$(PYTHON) -m pytest -q -n 2 --dist loadfile tests
 
 bags: $(STAMP)
 	$(VENV)/bin/cospa bags generate --task goal2d --out bags/goal2d --deployments 150 --force

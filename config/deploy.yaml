@@ -15,7 +15,6 @@ policy_node:
     checkpoint: runs/latest/checkpoints/cospa
     mode: cospa
     state_timeout: 2.0
-    code_wait: 0.1      # lockstep: the first state of an episode waits this long for its code
 logger_node:
   ros__parameters:
     output_dir: bags/deployed

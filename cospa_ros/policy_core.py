@@ -14,11 +14,11 @@ Context. Each episode's transitions (what was observed, what was commanded, the 
 kept; the k-th reward of an episode belongs to its k-th command, whatever order the topics
 arrive in. A finished episode goes to one background worker thread, which encodes it with
 the checkpoint's CPC encoder and predicts the next episode's code from the last N_c codes.
-Within an episode the command stream never waits for it: the previous episode input is used
-until the new code is ready. In lockstep the first state of an episode is the exception: its
-command waits up to `code_wait` for the code of the episode before, as a robot's reset between
-episodes would (without it, the first few steps would be steered by the code of the episode
-before, which on a schedule that alternates is the other goal). Before the first
+The command stream never waits for it: the previous episode input is used until the new code
+is ready (in lockstep, typically the first few steps of the next episode, which on a schedule
+that alternates are steered toward the other goal). A lockstep simulator may grant the wait
+a robot's reset between episodes would: with `code_wait` > 0 the first state of an episode
+waits up to that long for the code of the episode before. Before the first
 code the input is the policy's fallback (the training codes' mean); with fewer than N_c codes
 the predictor's window is padded with the oldest code (`DeployedPolicy.predict`), and the
 status says "no context yet". A context can be primed from an archive (`context_codes`).
@@ -188,7 +188,7 @@ class PolicyController:
 
     def __init__(self, policy: DeployedPolicy, log: Log, *, lockstep: bool = True,
                  state_timeout: float = 0.5, context: np.ndarray | None = None,
-                 code_wait: float = 0.1) -> None:
+                 code_wait: float = 0.0) -> None:
         self.policy = policy
         self.task = policy.task
         self.log = log

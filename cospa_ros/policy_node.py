@@ -90,8 +90,8 @@ class PolicyNode(LifecycleNode):
         param('state_timeout', 0.5, 'seconds without a valid state before the safe command '
               '(in lockstep it must exceed the simulator\'s longest step)',
               from_value=0.001, to_value=3600.0)
-        param('code_wait', 0.1, 'lockstep: seconds the first state of an episode may wait for '
-              'the code of the episode before (the reset between episodes; 0: never wait)',
+        param('code_wait', 0.0, 'lockstep: seconds the first state of an episode may wait for '
+              'the code of the episode before, as in a reset between episodes (0: never wait)',
               from_value=0.0, to_value=10.0)
         param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
         param('autostart', True, 'configure and activate at start')

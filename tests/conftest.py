@@ -20,6 +20,14 @@ from helpers import make_archive, small_task  # noqa: E402
 
 from cospa_core.tasks import TASKS  # noqa: E402
 
+LONGEST_FIRST = ('test_end_to_end.py',)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The end-to-end test (minutes) first: with `-n 2 --dist loadfile` it runs beside the
+    rest of the suite instead of after it."""
+    items.sort(key=lambda item: item.path.name not in LONGEST_FIRST)
+
 
 @pytest.fixture
 def private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
