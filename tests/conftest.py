@@ -8,11 +8,13 @@ import tempfile
 from pathlib import Path
 
 # One XLA compilation cache for the whole run, set before JAX is imported: the tests, and the
-# CLI and node processes they start, compile many of the same small programs. Each run starts
-# with an empty cache, so no test depends on an earlier run.
-_COMPILED = tempfile.mkdtemp(prefix='cospa-test-xla-')
-atexit.register(shutil.rmtree, _COMPILED, ignore_errors=True)
-os.environ['JAX_COMPILATION_CACHE_DIR'] = _COMPILED
+# CLI and node processes they start, compile many of the same small programs. The first pytest
+# process makes it and xdist's workers inherit it; each run starts empty, so no test depends
+# on an earlier run.
+if 'COSPA_TEST_XLA_CACHE' not in os.environ:
+    os.environ['COSPA_TEST_XLA_CACHE'] = tempfile.mkdtemp(prefix='cospa-test-xla-')
+    atexit.register(shutil.rmtree, os.environ['COSPA_TEST_XLA_CACHE'], ignore_errors=True)
+os.environ['JAX_COMPILATION_CACHE_DIR'] = os.environ['COSPA_TEST_XLA_CACHE']
 os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0.2'
 
 import pytest  # noqa: E402
