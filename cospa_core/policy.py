@@ -94,7 +94,8 @@ class DeployedPolicy:
     """One seed of a trained policy, ready to drive: `act` per step, `encode`/`predict` per
     episode. Every call is jitted and compiled by `warm_up`, before the first state."""
 
-    def __init__(self, meta: dict[str, Any], arrays: dict[str, Any], seed: int) -> None:
+    def __init__(self, meta: dict[str, Any], arrays: dict[str, Any], seed: int,
+                 noise_seed: int | None = None) -> None:
         self.meta = meta
         self.method: str = meta['method']
         self.task = task_from_dict(meta['task_spec'], source='checkpoint')
@@ -103,7 +104,7 @@ class DeployedPolicy:
         self.arrays = jax.tree.map(lambda x: jnp.asarray(x[seed]), arrays)
         self.input_dim: int = meta['input_dim']
         self.noise_std = float(meta.get('expl_noise', 0.0))
-        self._rng = np.random.default_rng(seed)
+        self._rng = np.random.default_rng(seed if noise_seed is None else noise_seed)
         # The per-step forward pass runs in NumPy: for these small MLPs it takes tens of
         # microseconds, where a jitted call's dispatch and return cost half a millisecond.
         self._layers = actor_layers(jax.tree.map(np.asarray, self.arrays['actor']))
@@ -192,9 +193,12 @@ class DeployedPolicy:
         return float(nearest_distances(np.asarray(code)[None], self.drift_codes)[0])
 
 
-def load_policy(path: Path | str, task: PointMassTask | None = None,
-                seed: int = 0) -> DeployedPolicy:
-    """Load and check a policy checkpoint; refuse one for another task or robot."""
+def load_policy(path: Path | str, task: PointMassTask | None = None, seed: int = 0,
+                noise_seed: int | None = None) -> DeployedPolicy:
+    """Load and check a policy checkpoint; refuse one for another task or robot.
+
+    `noise_seed` seeds a behaviour policy's exploration noise (default: `seed`); recording
+    sessions that should not replay the same noise each take their own."""
     trees, meta = load_checkpoint(path)
     if meta.get('kind') not in (POLICY_KIND, BEHAVIOUR_KIND):
         raise CheckpointError(f'{path}: a {meta.get("kind")!r} checkpoint, not a policy; pass '
@@ -220,7 +224,7 @@ def load_policy(path: Path | str, task: PointMassTask | None = None,
     if not 0 <= seed < seeds:
         raise CheckpointError(f'{path}: holds {seeds} seed(s), there is no seed index {seed}')
     try:
-        return DeployedPolicy(meta, trees, seed)
+        return DeployedPolicy(meta, trees, seed, noise_seed)
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f'{path}: arrays do not fit a {meta["method"]} policy '
                               f'({error!r})') from None

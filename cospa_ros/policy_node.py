@@ -82,8 +82,9 @@ class PolicyNode(LifecycleNode):
               '(empty: the checkpoint\'s)')
         param('task', '', 'the robot\'s task (name or YAML): refuse a checkpoint of another '
               '(empty: no check beyond the states\' joint names)')
-        param('seed', 0, 'which of the checkpoint\'s seeds drives (it also seeds the '
-              'behaviour policy\'s exploration noise)')
+        param('seed', 0, 'which of the checkpoint\'s seeds drives')
+        param('noise_seed', -1, 'seed of the behaviour mode\'s exploration noise (-1: the seed '
+              'parameter); give each recording session its own, or it replays the same noise')
         param('control_rate', 0.0, 'commands per second from the latest state; 0: one per '
               'state, lockstep (the last state of each episode gets none)',
               from_value=0.0, to_value=10_000.0)
@@ -136,14 +137,16 @@ class PolicyNode(LifecycleNode):
 
     def _configure(self) -> None:
         value = {p: self.get_parameter(p).value for p in (
-            'checkpoint', 'mode', 'task', 'seed', 'control_rate', 'state_timeout',
+            'checkpoint', 'mode', 'task', 'seed', 'noise_seed', 'control_rate', 'state_timeout',
             'context_bag', 'code_wait')}
         if not value['checkpoint']:
             raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
                                  '<run>/checkpoints/, or a behaviour policy)')
         try:
             task = get_task(value['task']) if value['task'] else None
-            policy = load_policy(value['checkpoint'], task=task, seed=value['seed'])
+            policy = load_policy(value['checkpoint'], task=task, seed=value['seed'],
+                                 noise_seed=None if value['noise_seed'] < 0 else
+                                 value['noise_seed'])
         except (CheckpointError, ValueError) as error:
             raise ConfigureError(f'checkpoint refused: {error}') from None
         if value['mode'] and value['mode'] != policy.method:

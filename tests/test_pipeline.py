@@ -196,3 +196,24 @@ def test_a_method_without_healthy_seeds_writes_no_checkpoint(tiny_run, tmp_path)
     assert metrics['methods']['blind']['failed_seeds'] == list(range(config.seeds))
     assert not (tmp_path / 'checkpoints' / 'blind').exists()
     assert 'FAILED' in (tmp_path / 'table.md').read_text()
+
+
+def test_behaviour_noise_has_its_own_seed(tmp_path):
+    """Two recording sessions of one behaviour checkpoint replay the same exploration noise
+    unless each takes its own noise_seed."""
+    from cospa_core import td3
+    from cospa_core.policy import save_behaviour_checkpoint
+
+    task, config = TASKS['goal1d'], default_config('goal1d', 'tiny')
+    actor = td3.init(task, config.behaviour, jax.random.key(0)).learner.actor
+    path = save_behaviour_checkpoint(tmp_path / 'behaviour', task, config, actor)
+    obs, nothing = np.zeros(1, np.float32), np.zeros(0, np.float32)
+
+    def session(**seeds) -> list[float]:
+        policy = load_policy(path, task, **seeds)
+        assert policy.noise_std > 0
+        return [float(policy.act(obs, nothing)[0]) for _ in range(20)]
+
+    assert session() == session(seed=0) == session(noise_seed=0)
+    assert session(noise_seed=1) != session(noise_seed=2)
+    assert session(noise_seed=1) == session(noise_seed=1)
