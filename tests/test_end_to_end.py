@@ -29,7 +29,8 @@ from cospa_ros.contract import META_HIDDEN_RECORDED
 
 RECORDED, OWN, DEPLOYED = 60, 20, 4    # deployments of 10 x 50 steps
 # The fast budget's predictor (1000 updates; tiny's 200 left its held-out MSE at ~1, i.e. no
-# prediction), with fewer CPC and TD3+BC updates: about 3 minutes of training on 2 busy cores.
+# prediction), with fewer CPC and TD3+BC updates: about a minute per round on 2 quiet cores
+# (the whole test: about 4 minutes).
 TRAINING = ['--budget', 'fast', '--methods', 'cospa', '--seeds', '1', '--cpc-steps', '1000',
             '--td3bc-steps', '3000']
 
