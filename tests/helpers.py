@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
 import struct
 import subprocess
 import sys
@@ -50,9 +51,27 @@ def run_in_netns(argv: Sequence[str], domain: int, timeout: float,
     env = {**(os.environ if env is None else env), 'ROS_DOMAIN_ID': str(domain),
            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
     env.pop('ROS_LOCALHOST_ONLY', None)
-    return subprocess.run(['unshare', '-n', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"',
-                           *argv], env=env, cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout)
+    # Its own process group: whatever it leaves running (a node that ignored its signal in a
+    # failing test) is killed here, instead of spinning on the CI machine's cores.
+    with subprocess.Popen(['unshare', '-n', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"',
+                           *argv], env=env, cwd=cwd, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, start_new_session=True) as process:
+        try:
+            stdout, stderr = process.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            _kill_group(process.pid)
+            process.communicate()
+            raise
+        finally:
+            _kill_group(process.pid)
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+
+
+def _kill_group(pgid: int) -> None:
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except ProcessLookupError:  # nothing of it is left
+        pass
 
 
 def run_bags_cli(*args: object) -> subprocess.CompletedProcess:
