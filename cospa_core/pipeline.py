@@ -528,6 +528,11 @@ def fit(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
     return results, held
 
 
+def evaluation_key(key: jax.Array, method: str) -> jax.Array:
+    """The key `fit_and_evaluate` scores `method` with, after fitting with `key`."""
+    return jax.random.fold_in(key, 1000 + METHODS.index(method))
+
+
 def fit_and_evaluate(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
                      config: PipelineConfig,
                      methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'),
@@ -539,6 +544,5 @@ def fit_and_evaluate(task: PointMassTask, deployments: Deployments | Sequence[De
     results, held = fit(task, deployments, config, methods, key, progress)
     if not np.isfinite(held.hidden).all():
         return results, held
-    return {method: evaluate(task, config, result, held,
-                             jax.random.fold_in(key, 1000 + METHODS.index(method)))
+    return {method: evaluate(task, config, result, held, evaluation_key(key, method))
             for method, result in results.items()}, held

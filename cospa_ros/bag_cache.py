@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Mapping
@@ -40,7 +41,15 @@ def compilation_cache_dir() -> Path:
 def use_compilation_cache() -> None:
     """Let JAX keep compiled programs in `compilation_cache_dir()`, unless
     JAX_COMPILATION_CACHE_DIR names another folder (worker processes inherit the choice)."""
-    os.environ.setdefault(COMPILATION_CACHE_ENV, str(compilation_cache_dir()))
+    directory = Path(os.environ.setdefault(COMPILATION_CACHE_ENV, str(compilation_cache_dir())))
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        del os.environ[COMPILATION_CACHE_ENV]
+        print(f'cospa: compiled programs are not cached ({directory}: {error.strerror}); '
+              f'set {COMPILATION_CACHE_ENV} or XDG_CACHE_HOME to a writable folder',
+              file=sys.stderr)
+        return
     jax = sys.modules.get('jax')
     if jax is not None and not jax.config.jax_compilation_cache_dir:
         jax.config.update('jax_compilation_cache_dir', os.environ[COMPILATION_CACHE_ENV])
@@ -129,8 +138,7 @@ def evict(limit: int) -> tuple[int, int]:
 
 def clear() -> tuple[int, int]:
     """Empty the cache of decoded archives and of compiled programs; returns (archives
-    removed, bytes freed)."""
-    import shutil
+    removed, bytes freed). A JAX_COMPILATION_CACHE_DIR of the user's own is left alone."""
     programs = compilation_cache_dir()
     program_bytes = sum(f.stat().st_size for f in programs.rglob('*') if f.is_file())
     shutil.rmtree(programs, ignore_errors=True)

@@ -144,7 +144,7 @@ def run_inspect(args: argparse.Namespace) -> int:
 def run_cache_clear(args: argparse.Namespace) -> int:
     removed, freed = bag_cache.clear()
     print(f'{bag_cache.cache_dir()}: removed {removed} cached archive(s) and the compiled '
-          f'programs, {freed / 1e6:.1f} MB')
+          f'programs in {bag_cache.compilation_cache_dir()}, {freed / 1e6:.1f} MB')
     return 0
 
 

@@ -83,8 +83,8 @@ class PolicyNode(LifecycleNode):
         param('task', '', 'the robot\'s task (name or YAML): refuse a checkpoint of another '
               '(empty: no check beyond the states\' joint names)')
         param('seed', 0, 'which of the checkpoint\'s seeds drives')
-        param('noise_seed', -1, 'seed of the behaviour mode\'s exploration noise (-1: the seed '
-              'parameter); give each recording session its own, or it replays the same noise')
+        param('noise_seed', -1, 'seed of the behaviour mode\'s exploration noise (negative: the '
+              'seed parameter); give each recording session its own, or it replays the same noise')
         param('control_rate', 0.0, 'commands per second from the latest state; 0: one per '
               'state, lockstep (the last state of each episode gets none)',
               from_value=0.0, to_value=10_000.0)

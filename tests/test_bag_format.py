@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -13,6 +14,7 @@ from helpers import make_archive, make_deployments, masked_equal, read_bag, rewr
 
 from cospa_core.deployments import Deployments
 from cospa_core.tasks import TASKS, task_from_dict
+from cospa_ros import bag_cache
 from cospa_ros.bag_cache import cache_dir
 from cospa_ros.bag_format import (
     CACHE_VERSION,
@@ -281,3 +283,15 @@ def test_cli_last_resort_is_one_line_and_a_log(monkeypatch, capsys):
     log = err.split('traceback is in ')[1].split(' ')[0]
     assert 'Traceback' in Path(log).read_text() and 'broken' in Path(log).read_text()
     Path(log).unlink()
+
+
+def test_an_unwritable_cache_folder_turns_the_compilation_cache_off(tmp_path, monkeypatch,
+                                                                     capsys):
+    """A cache under a file: one line that says so, and no cache folder handed to JAX."""
+    (tmp_path / 'file').write_text('')
+    monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'file' / 'cache'))
+    monkeypatch.delenv(bag_cache.COMPILATION_CACHE_ENV, raising=False)
+    bag_cache.use_compilation_cache()
+    assert bag_cache.COMPILATION_CACHE_ENV not in os.environ
+    err = capsys.readouterr().err
+    assert 'compiled programs are not cached' in err and str(tmp_path / 'file') in err

@@ -11,10 +11,10 @@ from cospa_core.configs import default_config
 from cospa_core.deployments import Normalizer, split
 from cospa_core.diagnostics import code_separation, drift_reference, seed_health
 from cospa_core.pipeline import (
-    METHODS,
     MethodResult,
     context_windows,
     evaluate,
+    evaluation_key,
     fit,
     fit_and_evaluate,
     generate_deployments,
@@ -107,7 +107,7 @@ def test_fitting_without_z_gives_the_same_policies_and_evaluation(tiny_run):
         assert len(a) == len(b)
         assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)), method
         robot = evaluate(task, config, without_z[method], held_robot._replace(hidden=schedule_z),
-                         jax.random.fold_in(TINY_RUN_KEY, 1000 + METHODS.index(method)))
+                         evaluation_key(TINY_RUN_KEY, method))
         assert np.array_equal(robot.open_loop, results[method].open_loop), method
     assert 'cpc_accuracy_held_out' in without_z['cospa'].diagnostics
     assert 'probe_accuracy' not in without_z['cospa'].diagnostics
