@@ -282,8 +282,9 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         n = len(commands)
         result['resumed'] = [c for _, c in commands[-5:]]
         result['deactivate'] = transition(Transition.TRANSITION_DEACTIVATE, 'deactivate')
+        result['deactivated_at'] = time.monotonic()
         spin_for(ex, 1.5)
-        result['after_deactivate'] = [c for _, c in commands[n:]]
+        result['after_deactivate'] = commands[n:]
         result['cleanup'] = transition(Transition.TRANSITION_CLEANUP, 'cleanup')
         result['after_cleanup'] = state_label()
         result['reconfigure'] = (transition(Transition.TRANSITION_CONFIGURE, 'configure') and
@@ -314,7 +315,12 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     assert safe[0][0] - (r['stop'] + timeout) <= 2 / rate, safe[0][0] - r['stop']
     assert len(safe) >= 0.5 * rate * (1.0 - timeout)
     assert all(c != [0.0] for c in r['resumed'])           # commanding again
-    assert r['deactivate'] and r['after_deactivate'] == [[0.0]]  # once, then holds
+    # Deactivated: the safe command once, then silence. Policy commands sent while the request
+    # was in flight may still arrive, but none after the safe command or after the reply.
+    assert r['deactivate']
+    *in_flight, (_, last) = r['after_deactivate']
+    assert last == [0.0]
+    assert all(c != [0.0] and t <= r['deactivated_at'] + 1 / rate for t, c in in_flight)
     assert r['cleanup'] and r['after_cleanup'] == 'unconfigured'
     assert r['reconfigure'] and r['reactivated_commands'] >= rate
     assert r['rc'] == 0 and 'Traceback' not in log
