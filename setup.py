@@ -40,7 +40,7 @@ setup(
             'logger_node = cospa_ros.logger_node:main',
             'trainer = cospa_ros.trainer:main',
             'policy_node = cospa_ros.policy_node:main',
-            'point_mass_sim = sim_nodes.point_mass_node:main',
+            'sim_node = sim_nodes.sim_node:main',
             'random_commander = sim_nodes.random_commander:main',
         ],
     },

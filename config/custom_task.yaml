@@ -2,7 +2,7 @@
 #
 #   cospa run --task config/custom_task.yaml
 #   cospa bags generate --task config/custom_task.yaml --out my_bags
-#   ros2 run cospa_ros point_mass_sim --ros-args -p task:=<path of this file>
+#   ros2 run cospa_ros sim_node --ros-args -p task:=<path of this file>
 #
 # `base` names a built-in task (goal1d, goal2d, wind2d) whose fields the rest override; without
 # it, `dynamics` picks the base. Training defaults (configs.default_config) follow `dynamics`.

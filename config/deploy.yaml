@@ -2,7 +2,7 @@
 # the lockstep simulator from its own context while the logger records its deployments (the
 # archive for the next round of `cospa train --bags A --bags B`).
 # Pass the checkpoint (<run>/checkpoints/cospa) and the archive directory on the command line.
-point_mass_sim:
+sim_node:
   ros__parameters:
     task: goal1d
     deployments: 5

@@ -2,7 +2,7 @@
 # the lockstep simulator and the logger records a dataset, with no z (as on a robot).
 # Pass the behaviour checkpoint (`cospa behaviour --out DIR`) and the archive directory on the
 # command line (--checkpoint, --output-dir; launch: checkpoint:=DIR output_dir:=DIR).
-point_mass_sim:
+sim_node:
   ros__parameters:
     task: goal1d
     deployments: 20

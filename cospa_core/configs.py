@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 from cospa_core.cpc import CPCConfig
 from cospa_core.predictor import PredictorConfig
-from cospa_core.tasks import PointMassTask, get_task
+from cospa_core.task_interface import Task
+from cospa_core.tasks import get_task
 from cospa_core.td3 import TD3Config
 from cospa_core.td3bc import TD3BCConfig
 
@@ -50,8 +51,14 @@ _TD3BC_PAPER = {
     'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
                    policy_freq=1, **_NO_SMOOTHING),  # the reference YAML's policy_freq
 }
+# The legged robots: the reference's Ant settings (2 x 128 units, layer norm, 2M updates), which
+# the paper also used for Barkour; TD3+BC's original alpha and learning rate.
+_TD3BC_PAPER.update(dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), dict(
+    layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=2_000_000,
+    hidden=(128, 128), **_NO_SMOOTHING)))
 # The reference code's CPC step counts (its YAML's vae.train_steps).
-_CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000}
+_CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000,
+                    'ant_weight': 300_000, 'ant_leg': 300_000, 'barkour_weight': 300_000}
 
 # CPU budgets: a larger learning rate and a subset of in-batch negatives (the paper's own
 # N^- negatives) cut CPC's cost ~10x; the 2D-Goal probe still reaches >= 0.99.
@@ -64,10 +71,13 @@ _FAST = {
     'goal2d': dict(td3bc_steps=10_000, cpc_steps=1_500, predictor_steps=1_000, n_deployments=1000),
     'wind2d': dict(td3bc_steps=10_000, cpc_steps=2_000, predictor_steps=1_000,
                    n_deployments=10_000),
+    # The reference's Ant archive keeps 100 deployments of 20 x 1000 steps (2M transitions).
+    **dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), dict(
+        td3bc_steps=20_000, cpc_steps=3_000, predictor_steps=1_000, n_deployments=100)),
 }
 
 
-def default_config(task: PointMassTask | str, budget: str = 'fast',
+def default_config(task: Task | str, budget: str = 'fast',
                    **overrides: object) -> PipelineConfig:
     """The configuration for a task, or a task name or YAML path (see tasks.get_task).
 

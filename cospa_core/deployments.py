@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cospa_core.tasks import PointMassTask
+from cospa_core.point_mass import PointMassTask
 
 # act_fn(obs [obs_dim], episode_input [k], key) -> action [act_dim]
 ActFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]

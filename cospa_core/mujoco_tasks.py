@@ -20,13 +20,15 @@ and never changes within an episode.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
 
-from cospa_core.mujoco_models import compiled
 from cospa_core.schedules import Schedule
+from cospa_core.task_interface import RobotState
+
+if TYPE_CHECKING:  # MuJoCo loads with the first model, so that the task registry needs none
+    import mujoco
 
 ANT_JOINTS = ('hip_1', 'ankle_1', 'hip_2', 'ankle_2', 'hip_3', 'ankle_3', 'hip_4', 'ankle_4')
 ANT_HEALTHY_Z = (0.2, 1.0)   # Brax Ant: the episode ends when the torso leaves this band
@@ -44,14 +46,6 @@ BARKOUR_MIN_HEIGHT = 0.18                             # tutorial: ends below thi
 BARKOUR_VELOCITY = 0.5   # m/s forward; the paper gives no value: inside the tutorial's range
 BARKOUR_FRAME_DIM = 16   # yaw rate, projected gravity, joint angles - home
 BARKOUR_STACK = 3        # (o_{t-2}, a_{t-2}, o_{t-1}, a_{t-1}, o_t)
-
-
-class RobotState(NamedTuple):
-    """What a robot publishes per control step, [..., n] each; the measurement after a step."""
-
-    position: np.ndarray  # JointState.position [..., J], in the task's joint order
-    velocity: np.ndarray  # JointState.velocity [..., J]
-    odometry: np.ndarray  # Odometry [..., 13]: pose (xyz, quaternion xyzw), twist in the base frame
 
 
 def quat_rotate(quat_xyzw: np.ndarray, vector: np.ndarray) -> np.ndarray:
@@ -104,7 +98,7 @@ def _stack(frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MujocoTask:
-    """One legged DP-MDP. Field and property names follow PointMassTask where they agree."""
+    """One legged DP-MDP; implements cospa_core.task_interface.Task."""
 
     name: str
     robot: str       # 'ant' or 'barkour': cospa_core/models/<robot>.xml
@@ -117,7 +111,22 @@ class MujocoTask:
 
     def model(self, z: float) -> mujoco.MjModel:
         """The compiled model under hidden parameter z (shared, read-only)."""
+        from cospa_core.mujoco_models import compiled
         return compiled(self.robot, self.hidden, float(z))
+
+    needs_velocity = True
+    reward_observable = True  # forward progress and posture: the messages determine it
+
+    @property
+    def dynamics(self) -> str:
+        """The built-in task of this robot and hidden parameter."""
+        return next(name for name, task in MUJOCO_TASKS.items()
+                    if (task.robot, task.hidden) == (self.robot, self.hidden))
+
+    @property
+    def history(self) -> int:
+        """Barkour stacks its last three states; the Ant's observation is of one."""
+        return 1 if self.robot == 'ant' else BARKOUR_STACK
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -256,6 +265,7 @@ class MujocoTask:
 
 def lowest_foot(model: mujoco.MjModel, qpos: np.ndarray) -> float:
     """The height of the lowest point of the feet (the colliding geoms of the robot) at qpos."""
+    import mujoco
     data = mujoco.MjData(model)
     data.qpos[:] = qpos
     mujoco.mj_kinematics(model, data)

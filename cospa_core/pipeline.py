@@ -30,10 +30,11 @@ from tqdm import tqdm
 from cospa_core import cpc, diagnostics, predictor, td3, td3bc
 from cospa_core.configs import PipelineConfig
 from cospa_core.deployments import Deployments, Normalizer, rollout, split, transition_features
+from cospa_core.point_mass import PointMassTask
 from cospa_core.probe import class_ids, linear_probe_accuracy
 from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.stats import summarize
-from cospa_core.tasks import PointMassTask
+from cospa_core.task_interface import Task
 
 METHODS = ('cospa', 'blind', 'oracle', 'noisy_oracle')
 NEEDS_Z = ('oracle', 'noisy_oracle')
@@ -59,9 +60,23 @@ class MethodResult:
         return [s for s, h in enumerate(self.health) if h['healthy']]
 
 
+def simulates(task: Task) -> bool:
+    """True when the pipeline can play the task in process (the point masses' JAX dynamics)."""
+    return isinstance(task, PointMassTask)
+
+
+def require_simulator(task: Task, what: str) -> None:
+    """Raise ValueError, saying what to do instead, unless the task `simulates`."""
+    if not simulates(task):
+        raise ValueError(f'{what} plays the task in process, which the point-mass tasks '
+                         f'support and {task.name!r} does not yet: record its deployments '
+                         'through the simulator node and the logger, then `cospa train --bags`')
+
+
 def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.Array,
                          progress: bool = True) -> tuple[Deployments, dict, dict]:
     """Train the behaviour policy (blind to z) and record `config.n_deployments` with noise."""
+    require_simulator(task, 'generating deployments')
     train_key, z_key, record_key = jax.random.split(key, 3)
     params, metrics = td3.train_behaviour(task, config.behaviour, train_key, progress=progress)
     deployments = record_deployments(task, config, params, z_key, record_key)
@@ -81,14 +96,14 @@ def record_deployments(task: PointMassTask, config: PipelineConfig, behaviour: d
 # ----------------------------------------------------------------------------- episode inputs
 # Each method augments the state with a per-episode vector: COSPA's code, the true z, or none.
 
-def hidden_feature(task: PointMassTask, hidden: np.ndarray) -> np.ndarray:
+def hidden_feature(task: Task, hidden: np.ndarray) -> np.ndarray:
     """z standardised over the schedule's support, [..., 1]."""
     support = task.schedule.support()
     return ((np.asarray(hidden)[..., None] - support.mean()) / (support.std() + 1e-6)
             ).astype(np.float32)
 
 
-def noisy_hidden(task: PointMassTask, hidden: np.ndarray, p: float, seeds: int,
+def noisy_hidden(task: Task, hidden: np.ndarray, p: float, seeds: int,
                  key: jax.Array) -> np.ndarray:
     """[seeds, *hidden.shape]: z replaced per episode by a uniform draw from the support, with
     the probability that makes P(z~ = z) = p."""
@@ -141,7 +156,7 @@ def _held_out_cpc_accuracy(config: PipelineConfig, params: dict, features: jax.A
     return jax.vmap(one)(jax.random.split(key, CPC_EVAL_BATCHES)).mean()
 
 
-def fit_cospa(task: PointMassTask, train: Deployments, held: Deployments,
+def fit_cospa(task: Task, train: Deployments, held: Deployments,
               config: PipelineConfig, key: jax.Array, progress: bool
               ) -> tuple[np.ndarray, dict[str, Any], dict[str, Any], dict[str, Any]]:
     """CPC and the predictor for all seeds at once, on the training deployments.
@@ -221,7 +236,7 @@ def _states(obs: np.ndarray, augmentation: np.ndarray) -> np.ndarray:
     return np.concatenate([obs, tiled], -1)
 
 
-def build_buffers(task: PointMassTask, train: Deployments, augmentation: np.ndarray
+def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray
                   ) -> tuple[td3bc.Buffer, Normalizer, bool]:
     """TD3+BC buffers of standardised states and actions in [-1, 1], and the state normalisers.
 
@@ -259,7 +274,7 @@ def build_buffers(task: PointMassTask, train: Deployments, augmentation: np.ndar
     return buffer, norm, shared
 
 
-def make_policy(task: PointMassTask, config: td3bc.TD3BCConfig, actor: dict,
+def make_policy(task: Task, config: td3bc.TD3BCConfig, actor: dict,
                 norm: Normalizer) -> Callable:
     """act_fn for `rollout`: standardise (s, augmentation), act, scale to the task's units."""
     def act_fn(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
@@ -294,7 +309,7 @@ def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
     return state, np.array(steps, int), curve, losses
 
 
-def _policy_health(task: PointMassTask, config: PipelineConfig, state: td3bc.TD3BCState,
+def _policy_health(task: Task, config: PipelineConfig, state: td3bc.TD3BCState,
                    buffer: td3bc.Buffer, shared: bool, max_rows: int = 20_000
                    ) -> list[dict[str, Any]]:
     """diagnostics.seed_health of every seed on (up to max_rows of) its training buffer."""
@@ -318,7 +333,7 @@ def _policy_health(task: PointMassTask, config: PipelineConfig, state: td3bc.TD3
 
 # ----------------------------------------------------------------------------- evaluation
 
-def episode_inputs(task: PointMassTask, config: PipelineConfig, result: MethodResult,
+def episode_inputs(task: Task, config: PipelineConfig, result: MethodResult,
                    held: Deployments, key: jax.Array) -> np.ndarray:
     """Each seed's input for every held-out episode i >= N_c: [S, N, M - N_c, k].
 
@@ -424,6 +439,7 @@ def closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dic
 def evaluate(task: PointMassTask, config: PipelineConfig, result: MethodResult,
              held: Deployments, key: jax.Array, closed_loop: bool = True) -> MethodResult:
     """Score every seed on the held-out deployments in simulation (needs their z)."""
+    require_simulator(task, 'evaluation')
     if not np.isfinite(held.hidden).all():
         raise ValueError('evaluation replays held-out deployments in simulation under their '
                          'z, which these deployments do not record; take z from the task\'s '
@@ -445,7 +461,7 @@ def evaluate(task: PointMassTask, config: PipelineConfig, result: MethodResult,
 
 # ----------------------------------------------------------------------------- fit
 
-def with_task_action_units(task: PointMassTask, config: PipelineConfig) -> PipelineConfig:
+def with_task_action_units(task: Task, config: PipelineConfig) -> PipelineConfig:
     """The actor acts in [-1, 1]; its BC penalty and critic input are in the task's units."""
     return dataclasses.replace(config, td3bc=dataclasses.replace(
         config.td3bc, max_action=task.max_action))
@@ -470,7 +486,7 @@ def check_methods(methods: tuple[str, ...],
                          'cospa and blind instead')
 
 
-def fit(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
+def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         config: PipelineConfig,
         methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'), key: jax.Array | None = None,
         progress: bool = True, curves: bool | None = None
@@ -488,7 +504,7 @@ def fit(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
     train, held = split(deployments, config.train_fraction)
     n_context = config.predictor.context
     if curves is None:
-        curves = records_z(held)
+        curves = records_z(held) and simulates(task)
     results = {}
     for method in methods:
         start = time.perf_counter()
@@ -538,11 +554,11 @@ def fit_and_evaluate(task: PointMassTask, deployments: Deployments | Sequence[De
                      methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'),
                      key: jax.Array | None = None, progress: bool = True
                      ) -> tuple[dict[str, MethodResult], Deployments]:
-    """`fit`, then, where the data records z, `evaluate` every method on the held-out
-    deployments in simulation; (results, held out)."""
+    """`fit`, then, where the data records z and the task `simulates`, `evaluate` every method
+    on the held-out deployments in simulation; (results, held out)."""
     key = jax.random.key(0) if key is None else key
     results, held = fit(task, deployments, config, methods, key, progress)
-    if not np.isfinite(held.hidden).all():
+    if not np.isfinite(held.hidden).all() or not simulates(task):
         return results, held
     return {method: evaluate(task, config, result, held, evaluation_key(key, method))
             for method, result in results.items()}, held

@@ -23,7 +23,8 @@ from cospa_core.cpc import CPCConfig
 from cospa_core.deployments import Deployments
 from cospa_core.diagnostics import nearest_distances
 from cospa_core.predictor import PredictorConfig
-from cospa_core.tasks import PointMassTask, task_from_dict, task_to_dict
+from cospa_core.task_interface import Task
+from cospa_core.tasks import task_from_dict, task_to_dict
 from cospa_core.td3 import TD3Config
 from cospa_core.td3bc import TD3BCConfig
 
@@ -45,7 +46,7 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
                           **top)
 
 
-def save_policy_checkpoint(path: Path, task: PointMassTask, config: PipelineConfig,
+def save_policy_checkpoint(path: Path, task: Task, config: PipelineConfig,
                            result: pipeline.MethodResult, seeds: list[int],
                            archives: list[str] | None = None) -> Path:
     """One method's `seeds` (indices into the result's seed axis) as a checkpoint, naming the
@@ -61,7 +62,7 @@ def save_policy_checkpoint(path: Path, task: PointMassTask, config: PipelineConf
         'archives': list(archives or [])})
 
 
-def save_behaviour_checkpoint(path: Path, task: PointMassTask, config: PipelineConfig,
+def save_behaviour_checkpoint(path: Path, task: Task, config: PipelineConfig,
                               actor: dict) -> Path:
     """The behaviour policy (TD3, blind to z) that records datasets, with its noise."""
     # One seed, stacked like a policy checkpoint's seeds (DeployedPolicy takes arrays[seed]).
@@ -193,7 +194,7 @@ class DeployedPolicy:
         return float(nearest_distances(np.asarray(code)[None], self.drift_codes)[0])
 
 
-def load_policy(path: Path | str, task: PointMassTask | None = None, seed: int = 0,
+def load_policy(path: Path | str, task: Task | None = None, seed: int = 0,
                 noise_seed: int | None = None) -> DeployedPolicy:
     """Load and check a policy checkpoint; refuse one for another task or robot.
 

@@ -13,7 +13,8 @@ from cospa_core.configs import PipelineConfig
 from cospa_core.pipeline import MethodResult
 from cospa_core.policy import save_policy_checkpoint
 from cospa_core.stats import summarize
-from cospa_core.tasks import PointMassTask, task_to_dict
+from cospa_core.task_interface import Task
+from cospa_core.tasks import task_to_dict
 
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
@@ -27,7 +28,7 @@ def paper_results() -> dict[str, Any]:
     return json.loads(text)
 
 
-def metrics_of(task: PointMassTask, results: dict[str, MethodResult], config: PipelineConfig,
+def metrics_of(task: Task, results: dict[str, MethodResult], config: PipelineConfig,
                extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The JSON form of a run: per method the z-free diagnostics and seed health; where the
     run was evaluated, the mean, 95% CI and IQM across seeds, and the learning curves."""
@@ -178,7 +179,7 @@ def _plot_prediction(extras: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def write_run(out_dir: Path, task: PointMassTask, results: dict[str, MethodResult],
+def write_run(out_dir: Path, task: Task, results: dict[str, MethodResult],
               config: PipelineConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write metrics.json, table.md, the plots and one checkpoint per method; return metrics.
 

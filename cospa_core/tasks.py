@@ -1,96 +1,26 @@
-"""The paper's point-mass tasks (appendix A.1), as pure JAX functions vmappable over episodes.
+"""Every task by name: the point-mass tasks and the MuJoCo robots, and custom tasks from YAML.
 
-State = observation = position. z never appears in the observation. Reward is computed on the
-pre-step state, as in the paper: r_t = R(s_t, a_t, z). Actions are clipped to the action box.
-The only episode end is the time limit H, which is a truncation, not a terminal state.
+A task's dictionary form (`task_to_dict`) is what checkpoints and bag metadata store; it names
+the robot for a MuJoCo task and the dynamics for a point mass, so that `task_from_dict` builds
+the same class back. Point-mass dictionaries written before the MuJoCo tasks existed read
+unchanged.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
-from dataclasses import dataclass
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import yaml
 
+from cospa_core.mujoco_tasks import MUJOCO_TASKS, MujocoTask
+from cospa_core.point_mass import POINT_MASS_TASKS, PointMassTask
 from cospa_core.schedules import Schedule
+from cospa_core.task_interface import Task
 
-DYNAMICS = ('goal1d', 'goal2d', 'wind2d')
-POSITION_BOUND = 2.0
-WIND_STRENGTH = 0.09
-WIND_GOAL_RADIUS = 0.2
+TASKS: dict[str, Task] = {**POINT_MASS_TASKS, **MUJOCO_TASKS}
 
 
-@dataclass(frozen=True)
-class PointMassTask:
-    """One DP-MDP: dynamics, horizon H, episodes per deployment M and the schedule of z."""
-
-    name: str
-    dynamics: str
-    horizon: int
-    episodes_per_deployment: int
-    schedule: Schedule
-    max_action: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.dynamics not in DYNAMICS:
-            raise ValueError(f'unknown dynamics {self.dynamics!r}; choose one of {DYNAMICS}')
-
-    @property
-    def obs_dim(self) -> int:
-        return 1 if self.dynamics == 'goal1d' else 2
-
-    @property
-    def act_dim(self) -> int:
-        return self.obs_dim
-
-    @property
-    def joint_names(self) -> tuple[str, ...]:
-        """The point mass as prismatic joints, in the fixed order of observations and commands."""
-        return ('x',) if self.obs_dim == 1 else ('x', 'y')
-
-    def reset(self, key: jax.Array, z: jax.Array) -> jax.Array:
-        """Initial state s_0 (independent of z)."""
-        del z
-        if self.dynamics == 'wind2d':
-            return jnp.zeros(2, jnp.float32)
-        return jax.random.uniform(key, (self.obs_dim,), jnp.float32, -POSITION_BOUND,
-                                  POSITION_BOUND)
-
-    def step(self, obs: jax.Array, action: jax.Array, z: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(s_{t+1}, r_t) for one step under hidden parameter z."""
-        action = jnp.clip(action, -self.max_action, self.max_action)
-        if self.dynamics == 'goal1d':
-            reward = -jnp.abs(obs[0] - z)
-            drift = jnp.zeros_like(obs)
-        elif self.dynamics == 'goal2d':
-            goal = jnp.stack([jnp.sin(z), jnp.cos(z)])
-            reward = -jnp.linalg.norm(obs - goal)
-            drift = jnp.zeros_like(obs)
-        else:
-            goal = jnp.array([1.0, 0.0], jnp.float32)
-            reward = (jnp.linalg.norm(obs - goal) < WIND_GOAL_RADIUS).astype(jnp.float32)
-            drift = WIND_STRENGTH * jnp.stack([jnp.sin(z), jnp.cos(z)])
-        next_obs = jnp.clip(obs + action + drift, -POSITION_BOUND, POSITION_BOUND)
-        return next_obs.astype(jnp.float32), reward.astype(jnp.float32)
-
-
-TASKS: dict[str, PointMassTask] = {
-    'goal1d': PointMassTask(
-        'goal1d', 'goal1d', horizon=50, episodes_per_deployment=10,
-        schedule=Schedule('flipflop', low=-1.0, high=1.0, sigma=0.0)),
-    'goal2d': PointMassTask(
-        'goal2d', 'goal2d', horizon=50, episodes_per_deployment=20,
-        schedule=Schedule('triangle', low=0.0, high=1.5 * math.pi, period=8)),
-    'wind2d': PointMassTask(
-        'wind2d', 'wind2d', horizon=50, episodes_per_deployment=20,
-        schedule=Schedule('sawtooth', low=0.0, high=2 * math.pi, period=5)),
-}
-
-
-def get_task(name_or_path: str) -> PointMassTask:
+def get_task(name_or_path: str) -> Task:
     """A built-in task by name, or a task defined in a YAML file (see config/custom_task.yaml)."""
     if name_or_path in TASKS:
         return TASKS[name_or_path]
@@ -101,23 +31,28 @@ def get_task(name_or_path: str) -> PointMassTask:
     return task_from_dict(yaml.safe_load(path.read_text()), source=str(path))
 
 
-def task_from_dict(spec: dict, source: str = '<dict>') -> PointMassTask:
-    """Build a task from a mapping: optional `base` task, overrides, and a `schedule` mapping."""
-    spec = dict(spec)
-    base = TASKS.get(spec.pop('base', None) or spec.get('dynamics', ''), None)
-    schedule_spec = spec.pop('schedule', None)
+def task_from_dict(spec: dict, source: str = '<dict>') -> Task:
+    """Build a task from a mapping: optional `base` task, overrides, and a `schedule` mapping.
+
+    Without `base`, a point-mass mapping's `dynamics` names its base (goal1d, goal2d, wind2d);
+    a mapping with a `robot` is a MuJoCo task.
+    """
     try:
+        spec = dict(spec)
+        base = TASKS.get(spec.pop('base', None) or spec.get('dynamics', ''), None)
+        kind = MujocoTask if 'robot' in spec or isinstance(base, MujocoTask) else PointMassTask
+        schedule_spec = spec.pop('schedule', None)
         schedule = (Schedule(**{**schedule_spec, 'values': tuple(schedule_spec.get('values', ()))})
                     if schedule_spec else base.schedule)
         fields = dataclasses.asdict(base) if base else {}
         fields.pop('schedule', None)
         fields.update(spec)
-        return PointMassTask(schedule=schedule, **fields)
+        return kind(schedule=schedule, **fields)
     except (TypeError, ValueError, AttributeError) as error:
         raise ValueError(f'{source}: invalid task definition: {error}') from None
 
 
-def task_to_dict(task: PointMassTask) -> dict:
+def task_to_dict(task: Task) -> dict:
     """The JSON/YAML form of a task, stored in checkpoints and bag metadata."""
     fields = dataclasses.asdict(task)
     fields['schedule']['values'] = list(fields['schedule']['values'])

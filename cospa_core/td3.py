@@ -35,8 +35,8 @@ from tqdm import tqdm
 from cospa_core import td3_core
 from cospa_core.deployments import ActFn
 from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
+from cospa_core.point_mass import PointMassTask
 from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.tasks import PointMassTask
 
 Learner = td3_core.Learner  # networks, targets and Adam states
 

@@ -18,8 +18,7 @@ from cospa_ros.contract import (
     EPISODE_END,
     EPISODE_START,
     EPISODE_TOPIC,
-    JOINT_STATES_TOPIC,
-    REWARD_TOPIC,
+    STATE_TOPICS,
     STEP_TOPICS,
     EpisodeEvent,
 )
@@ -81,7 +80,7 @@ class Episode:
     end_ns: int
     steps: int
     hidden: float                # NaN when not recorded
-    slices: dict[str, slice]     # STEP_TOPICS -> the episode's messages in bag order
+    slices: dict[str, slice]     # each step topic -> the episode's messages in bag order
 
 
 def check_finite(bag: Path, topic: str, times: np.ndarray, values: np.ndarray, what: str,
@@ -123,10 +122,11 @@ def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
                      ) -> tuple[list[Episode], list[BagProblem]]:
     """Split the step topics into episodes by the episode events, checking every boundary.
 
-    `times` holds the sorted receive times of each of STEP_TOPICS. An episode is the window
-    [episode_start, episode_end] (inclusive); it must hold steps+1 states, steps commands and
-    steps rewards. With `salvage`, an episode left open at the end of the bag (the cut) is
-    dropped with its messages instead of being a problem.
+    `times` holds the sorted receive times of each step topic the bag records (STEP_TOPICS: the
+    states, the commands and, where recorded, the rewards and the odometry). An episode is the
+    window [episode_start, episode_end] (inclusive); it must hold steps+1 messages of each
+    state topic (STATE_TOPICS) and steps of the others. With `salvage`, an episode left open at
+    the end of the bag (the cut) is dropped with its messages instead of being a problem.
     """
     problems: list[BagProblem] = []
     windows: list[tuple[int, int, EpisodeEvent, EpisodeEvent]] = []
@@ -170,8 +170,9 @@ def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
 
     starts = np.array([w[0] for w in windows], np.int64)
     ends = np.array([w[1] for w in windows], np.int64)
+    topics = [t for t in STEP_TOPICS if t in times]
     bounds = {}
-    for topic in STEP_TOPICS:
+    for topic in topics:
         t = times[topic]
         first, last = np.searchsorted(t, starts, 'left'), np.searchsorted(t, ends, 'right')
         bounds[topic] = first, last
@@ -188,25 +189,26 @@ def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
 
     episodes = []
     for k, (t_start, t_end, start, end) in enumerate(windows):
-        counts = {topic: int(bounds[topic][1][k] - bounds[topic][0][k]) for topic in STEP_TOPICS}
+        counts = {topic: int(bounds[topic][1][k] - bounds[topic][0][k]) for topic in topics}
         steps, hidden = end.get('steps', counts[COMMANDS_TOPIC]), start.get('hidden')
         if not isinstance(steps, int) or not isinstance(hidden, int | float | None):
             problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
                                        f'episode {start.episode}: malformed steps {steps!r} or '
                                        f'hidden {hidden!r}', 'steps is an int, hidden a number'))
             continue
-        expected = {JOINT_STATES_TOPIC: steps + 1, COMMANDS_TOPIC: steps, REWARD_TOPIC: steps}
+        expected = {t: steps + (t in STATE_TOPICS) for t in topics}
         if counts != expected:
-            got = ', '.join(f'{counts[x]} on {x}' for x in STEP_TOPICS)
+            got = ', '.join(f'{counts[x]} on {x}' for x in topics)
+            want = ', '.join(f'{expected[x]} on {x}' for x in topics)
             problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
                                        f'episode {start.episode} of {steps} steps has {got}; '
-                                       f'expected {steps + 1} states and {steps} commands and '
-                                       'rewards', 'publish H+1 states (s_0..s_H), H commands '
-                                       'and H rewards between the episode events'))
+                                       f'expected {steps + 1} states and {steps} commands '
+                                       f'({want})', 'publish H+1 states (s_0..s_H), H '
+                                       'commands and H rewards between the episode events'))
             continue
         episodes.append(Episode(
             start.episode, t_start, t_end, steps,
             float('nan') if hidden is None else float(hidden),
             {topic: slice(int(bounds[topic][0][k]), int(bounds[topic][1][k]))
-             for topic in STEP_TOPICS}))
+             for topic in topics}))
     return episodes, problems

@@ -21,7 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from cospa_core.deployments import Deployments
-from cospa_core.tasks import PointMassTask, get_task, task_from_dict, task_to_dict
+from cospa_core.task_interface import RobotState, Task
+from cospa_core.tasks import get_task, task_from_dict, task_to_dict
 from cospa_ros import bag_cache
 from cospa_ros.bag_checks import (
     BagError,
@@ -51,6 +52,9 @@ from cospa_ros.contract import (
     META_HIDDEN_RECORDED,
     META_JOINT_NAMES,
     META_TASK,
+    ODOMETRY_TOPIC,
+    ODOMETRY_TYPE,
+    READABLE_FORMAT_VERSIONS,
     REWARD_TOPIC,
     REWARD_TYPE,
     STEP_TOPICS,
@@ -62,10 +66,11 @@ from cospa_ros.observations import (
     check_joint_names,
     command_from_action,
     joint_state_arrays,
-    observation_from_joint_states,
+    odometry_values,
+    robot_state,
 )
 
-CACHE_VERSION = '2'  # bump when a change of the reader changes what it accepts
+CACHE_VERSION = '3'  # bump when a change of the reader changes what it accepts
 CDR_LE = b'\x00\x01\x00\x00'
 
 
@@ -116,6 +121,10 @@ class _Cursor:
         self.fields.append((name, fmt, self.align(size), size))
         self.pos += size
 
+    def fixed_float64s(self, name: str, n: int) -> None:
+        self.fields.append((name, ('<f8', (n,)), self.align(8), 8 * n))
+        self.pos += 8 * n
+
     def float64s(self, name: str) -> int:
         n = self.count()
         if n:
@@ -144,6 +153,20 @@ def _joint_state_layout(raw: bytes) -> tuple[tuple[str, ...], tuple[int, ...], _
     names = tuple(c.string() for _ in range(c.count()))
     lengths = tuple(c.float64s(name) for name in ('position', 'velocity', 'effort'))
     return names, lengths, c.layout()
+
+
+def _odometry_layout(raw: bytes) -> _Layout:
+    """An Odometry: header, child_frame_id, pose (7 values, covariance), twist (6, covariance)."""
+    c = _Cursor(raw)
+    c.scalar('sec', '<i4')
+    c.scalar('nanosec', '<u4')
+    c.string()  # frame_id
+    c.string()  # child_frame_id
+    c.fixed_float64s('pose', 7)
+    c.fixed_float64s('pose_covariance', 36)
+    c.fixed_float64s('twist', 6)
+    c.fixed_float64s('twist_covariance', 36)
+    return c.layout()
 
 
 def _multiarray_layout(raw: bytes) -> _Layout:
@@ -207,7 +230,7 @@ def _command_template(n: int) -> tuple[bytes, _Layout]:
 
 # -- writing --------------------------------------------------------------------------------
 
-def _check_writable(d: Deployments, task: PointMassTask) -> None:
+def _check_writable(d: Deployments, task: Task) -> None:
     """Refuse arrays the format cannot hold, or that the reader would reject."""
     n, m, h = d.reward.shape
     if d.obs.shape != (n, m, h, task.obs_dim) or d.action.shape != (n, m, h, task.act_dim):
@@ -227,7 +250,7 @@ def _check_writable(d: Deployments, task: PointMassTask) -> None:
             raise ValueError(f'{name} holds NaN or infinite values on valid steps')
 
 
-def write_deployments(deployments: Deployments, task: PointMassTask, out_dir: Path,
+def write_deployments(deployments: Deployments, task: Task, out_dir: Path,
                       dt: float = 0.02, start_ns: int = 0, first_id: int = 0,
                       progress: bool = True) -> list[Path]:
     """Write each deployment to its own bag, out_dir/deployment_{id:05d}; returns their paths.
@@ -256,7 +279,7 @@ def write_deployments(deployments: Deployments, task: PointMassTask, out_dir: Pa
     return paths
 
 
-def _write_deployment(path: Path, deployment: int, d: Deployments, task: PointMassTask,
+def _write_deployment(path: Path, deployment: int, d: Deployments, task: Task,
                       templates: dict, dt_ns: int, start_ns: int) -> None:
     steps = d.mask.sum(-1)
     states = np.concatenate([np.concatenate([d.obs[j, :max(s, 1)], d.next_obs[j, s - 1:s]])
@@ -311,7 +334,7 @@ class _LoadedBag:
 
     path: Path
     problems: list[BagProblem] = field(default_factory=list)
-    task: PointMassTask | None = None
+    task: Task | None = None
     deployment_id: int | None = None
     arrays: dict[str, np.ndarray] | None = None
     counts: dict[str, int] = field(default_factory=dict)
@@ -340,7 +363,7 @@ def _decode_events(bag: Path, raw: RawBag) -> tuple[list[tuple[int, EpisodeEvent
 
 
 def _identity(bag: Path, raw: RawBag, events: list[tuple[int, EpisodeEvent]],
-              task: PointMassTask | None) -> tuple[PointMassTask | None, int | None,
+              task: Task | None) -> tuple[Task | None, int | None,
                                                    list[BagProblem]]:
     """The bag's task and deployment id, from its custom metadata (or, salvaged, its events)."""
     problems = []
@@ -363,9 +386,10 @@ def _identity(bag: Path, raw: RawBag, events: list[tuple[int, EpisodeEvent]],
         problems.append(BagProblem(bag, None, None, f'custom metadata {missing} missing',
                                    RECORD_HINT))
         return None, None, problems
-    if meta[META_FORMAT_VERSION] != FORMAT_VERSION:
+    if meta[META_FORMAT_VERSION] not in READABLE_FORMAT_VERSIONS:
         problems.append(BagProblem(bag, None, None, f'format version {meta[META_FORMAT_VERSION]!r}'
-                                   f'; this reader reads {FORMAT_VERSION!r}', RECORD_HINT))
+                                   f'; this reader reads {READABLE_FORMAT_VERSIONS}',
+                                   RECORD_HINT))
     try:
         bag_task = task_from_dict(json.loads(meta[META_TASK]), source=f'{META_TASK} metadata')
         names = json.loads(meta[META_JOINT_NAMES])
@@ -411,7 +435,7 @@ def _check_joint_state_lengths(bag: Path, time_ns: int, names: Sequence[str],
 
 
 def _decode_states(bag: Path, times: np.ndarray, raws: list[bytes], bulk: bool):
-    """(names, stamps int64 ns, position [n, J]) of the JointStates."""
+    """(names, stamps int64 ns, position [n, J], velocity [n, J or 0]) of the JointStates."""
     if bulk:
         try:
             names, lengths, layout = _joint_state_layout(raws[0])
@@ -421,8 +445,10 @@ def _decode_states(bag: Path, times: np.ndarray, raws: list[bytes], bulk: bool):
         if records is not None:
             _check_joint_state_lengths(bag, int(times[0]), names, lengths)
             stamps = records['sec'].astype(np.int64) * 10**9 + records['nanosec']
-            position = records['position'] if lengths[0] else np.zeros((len(raws), 0))
-            return names, stamps, position
+            position, velocity = (records[name] if n else np.zeros((len(raws), 0))
+                                  for name, n in zip(('position', 'velocity'), lengths[:2],
+                                                     strict=True))
+            return names, stamps, position, velocity
     msgs = [TYPESTORE.deserialize_cdr(r, JOINT_STATE_TYPE) for r in raws]
     names = tuple(msgs[0].name)
     for t, msg in zip(times.tolist(), msgs, strict=True):
@@ -433,7 +459,30 @@ def _decode_states(bag: Path, times: np.ndarray, raws: list[bytes], bulk: bool):
         _check_joint_state_lengths(bag, t, names, (len(msg.position), len(msg.velocity),
                                                    len(msg.effort)))
     stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
-    return names, stamps, np.stack([m.position for m in msgs])
+    velocity = (np.stack([m.velocity for m in msgs]) if len({len(m.velocity) for m in msgs}) == 1
+                else None)
+    if velocity is None:  # some messages carry velocities and some none
+        first = next(t for t, m in zip(times.tolist(), msgs, strict=True)
+                     if len(m.velocity) != len(msgs[0].velocity))
+        raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, first, 'some JointStates carry '
+                                   'velocities and some none', 'publish velocities in every '
+                                   'state or in none')])
+    return names, stamps, np.stack([m.position for m in msgs]), velocity
+
+
+def _decode_odometry(raws: list[bytes], bulk: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps int64 ns, values [n, 13] in observations.odometry_values' order)."""
+    if bulk:
+        try:
+            records = _bulk_decode(raws, _odometry_layout(raws[0]))
+        except ValueError:
+            records = None
+        if records is not None:
+            stamps = records['sec'].astype(np.int64) * 10**9 + records['nanosec']
+            return stamps, np.concatenate([records['pose'], records['twist']], -1)
+    msgs = [TYPESTORE.deserialize_cdr(r, ODOMETRY_TYPE) for r in raws]
+    stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
+    return stamps, np.stack([odometry_values(m) for m in msgs])
 
 
 def _decode_commands(raws: list[bytes], bulk: bool) -> list[np.ndarray] | np.ndarray:
@@ -463,8 +512,8 @@ def _decode_rewards(raws: list[bytes], bulk: bool) -> np.ndarray:
 def _first_undecodable(bag: Path, raw: RawBag) -> BagProblem | None:
     """The first message of a contract topic that its type cannot deserialize, if any."""
     for topic, msgtype in TOPIC_TYPES.items():
-        for i, (t, data) in enumerate(zip(raw.times[topic].tolist(), raw.raws[topic],
-                                          strict=True)):
+        for i, (t, data) in enumerate(zip(raw.times.get(topic, np.zeros(0)).tolist(),
+                                          raw.raws.get(topic, []), strict=True)):
             try:
                 TYPESTORE.deserialize_cdr(data, msgtype)
             except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad CDR
@@ -474,7 +523,37 @@ def _first_undecodable(bag: Path, raw: RawBag) -> BagProblem | None:
     return None
 
 
-def _load_bag(bag: Path, task: PointMassTask | None, salvage: bool, bulk: bool) -> _LoadedBag:
+def _task_topics(task: Task, counts: dict[str, int]) -> list[str]:
+    """The topics a bag of `task` must hold beside the states, commands and events: /odom for a
+    floating base, and /reward unless the task computes it from the states."""
+    return ([ODOMETRY_TOPIC] if task.needs_odometry else []) + (
+        [] if task.reward_observable and not counts.get(REWARD_TOPIC) else [REWARD_TOPIC])
+
+
+def _step_topics(task: Task, counts: dict[str, int]) -> list[str]:
+    """The step topics this bag of `task` is read from (STEP_TOPICS that it must hold)."""
+    needed = {JOINT_STATES_TOPIC, COMMANDS_TOPIC, *_task_topics(task, counts)}
+    return [t for t in STEP_TOPICS if t in needed]
+
+
+def _missing_topics(bag: Path, types: dict[str, str], counts: dict[str, int],
+                    topics: Sequence[str]) -> list[BagProblem]:
+    """A problem for each of `topics` that the bag lacks or holds no message of."""
+    problems = []
+    for topic in topics:
+        hint = f'record {topic}; {RECORD_HINT}'
+        if topic == REWARD_TOPIC:
+            hint = (f'record {topic}: the reward of this task depends on z, so the states do '
+                    f'not determine it; {RECORD_HINT}')
+        if topic not in types:
+            problems.append(BagProblem(bag, topic, None, f'topic {topic} ({TOPIC_TYPES[topic]}) '
+                                       'is missing', hint))
+        elif not counts.get(topic):
+            problems.append(BagProblem(bag, topic, None, 'no messages', hint))
+    return problems
+
+
+def _load_bag(bag: Path, task: Task | None, salvage: bool, bulk: bool) -> _LoadedBag:
     """Decode and check one deployment bag: every check of the format happens here."""
     out = _LoadedBag(bag)
     try:
@@ -488,24 +567,24 @@ def _load_bag(bag: Path, task: PointMassTask | None, salvage: bool, bulk: bool) 
         out.span_ns = min(a for a, _ in spans), max(b for _, b in spans)
     for topic, msgtype in TOPIC_TYPES.items():
         got = raw.types.get(topic)
-        if got is None:
-            out.problems.append(BagProblem(bag, topic, None, f'topic {topic} ({msgtype}) is '
-                                           'missing', f'record {topic}; {RECORD_HINT}'))
-        elif got != msgtype:
+        if got is not None and got != msgtype:
             out.problems.append(BagProblem(bag, topic, None, f'type {got}; expected {msgtype}',
                                            f'publish {msgtype} on {topic}'))
-        elif not out.counts.get(topic):
-            out.problems.append(BagProblem(bag, topic, None, 'no messages',
-                                           f'record {topic}; {RECORD_HINT}'))
+    out.problems += _missing_topics(bag, raw.types, out.counts,
+                                    (JOINT_STATES_TOPIC, COMMANDS_TOPIC, EPISODE_TOPIC))
     if out.problems:
         return out
-    out.digest = hashlib.sha256(b''.join(r for topic in STEP_TOPICS
-                                         for r in raw.raws[topic])).digest()
     events, out.problems = _decode_events(bag, raw)
     out.task, out.deployment_id, problems = _identity(bag, raw, events, task)
     out.problems += problems
     if out.task is None:
         return out
+    out.problems += _missing_topics(bag, raw.types, out.counts,
+                                    _task_topics(out.task, out.counts))
+    if out.problems:
+        return out
+    out.digest = hashlib.sha256(b''.join(r for topic in _step_topics(out.task, out.counts)
+                                         for r in raw.raws[topic])).digest()
     try:
         arrays = _decode_and_check(bag, raw, events, out.task, salvage, bulk, out.problems)
     except BagError as error:
@@ -531,17 +610,35 @@ def _float32_values(bag: Path, topic: str, times: np.ndarray, values: np.ndarray
     return single
 
 
-def _decode_and_check(bag: Path, raw: RawBag, events: list, task: PointMassTask,
+def _decode_and_check(bag: Path, raw: RawBag, events: list, task: Task,
                       salvage: bool, bulk: bool, problems: list[BagProblem]) -> dict:
-    times = raw.times
-    names, stamps, position = _decode_states(bag, times[JOINT_STATES_TOPIC],
-                                             raw.raws[JOINT_STATES_TOPIC], bulk)
+    times = {topic: raw.times[topic] for topic in _step_topics(task, {
+        t: len(x) for t, x in raw.times.items()})}
+    state_times = times[JOINT_STATES_TOPIC]
+    names, stamps, position, velocity = _decode_states(bag, state_times,
+                                                       raw.raws[JOINT_STATES_TOPIC], bulk)
+    odometry = None
+    if ODOMETRY_TOPIC in times:
+        odometry_stamps, odometry = _decode_odometry(raw.raws[ODOMETRY_TOPIC], bulk)
+        odometry = _float32_values(bag, ODOMETRY_TOPIC, times[ODOMETRY_TOPIC], odometry,
+                                   'poses or twists', problems)
+        problems += check_increasing(bag, ODOMETRY_TOPIC, times[ODOMETRY_TOPIC],
+                                     odometry_stamps)
+        if len(odometry_stamps) == len(stamps) and (odometry_stamps != stamps).any():
+            k = int(np.argmax(odometry_stamps != stamps))
+            problems.append(BagProblem(bag, ODOMETRY_TOPIC, int(times[ODOMETRY_TOPIC][k]),
+                                       f'odometry stamped {format_time(int(odometry_stamps[k]))}'
+                                       f' beside the JointState of {format_time(int(stamps[k]))}',
+                                       'stamp each /odom with the time of its JointState'))
     try:
-        check_joint_names(names, task)
+        states = robot_state(names, _float32_values(bag, JOINT_STATES_TOPIC, state_times,
+                                                    position, 'positions', problems),
+                             _float32_values(bag, JOINT_STATES_TOPIC, state_times, velocity,
+                                             'velocities', problems), odometry, task)
     except ValueError as error:
-        raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, int(times[JOINT_STATES_TOPIC][0]),
-                                   str(error), 'publish the task joints in the task order '
-                                   '(cospa_ros.observations.joint_state_arrays)')]) from None
+        raise BagError([BagProblem(bag, JOINT_STATES_TOPIC, int(state_times[0]), str(error),
+                                   'publish the task joints in the task order, with what the '
+                                   'task observes (docs/bag-format.md)')]) from None
     commands = _decode_commands(raw.raws[COMMANDS_TOPIC], bulk)
     bad = [i for i, c in enumerate(commands) if len(c) != task.act_dim]
     if bad:
@@ -552,15 +649,12 @@ def _decode_and_check(bag: Path, raw: RawBag, events: list, task: PointMassTask,
                                        f'{len(bad)} command(s) of the wrong length: {error}',
                                        'send one value per joint (forward_command_controller '
                                        'ignores other lengths)')]) from None
-    obs = observation_from_joint_states(
-        names, _float32_values(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], position,
-                               'positions', problems), None, task)
-    action = action_from_command(_float32_values(bag, COMMANDS_TOPIC, times[COMMANDS_TOPIC],
-                                                 np.asarray(commands), 'commands', problems),
-                                 task)
-    rewards = _float32_values(bag, REWARD_TOPIC, times[REWARD_TOPIC],
-                              _decode_rewards(raw.raws[REWARD_TOPIC], bulk), 'rewards', problems)
-    problems += check_increasing(bag, JOINT_STATES_TOPIC, times[JOINT_STATES_TOPIC], stamps)
+    commands = _float32_values(bag, COMMANDS_TOPIC, times[COMMANDS_TOPIC],
+                               np.asarray(commands), 'commands', problems)
+    rewards = (_float32_values(bag, REWARD_TOPIC, times[REWARD_TOPIC],
+                               _decode_rewards(raw.raws[REWARD_TOPIC], bulk), 'rewards', problems)
+               if REWARD_TOPIC in times else None)
+    problems += check_increasing(bag, JOINT_STATES_TOPIC, state_times, stamps)
     episodes, segment_problems = segment_episodes(bag, events, times, salvage)
     problems += segment_problems
     long = [e for e in episodes if e.steps > task.horizon]
@@ -577,25 +671,38 @@ def _decode_and_check(bag: Path, raw: RawBag, events: list, task: PointMassTask,
                                    f'{task.episodes_per_deployment} per deployment (M)',
                                    'end the deployment after M episodes, or use a task (YAML) '
                                    'with a larger episodes_per_deployment'))
-    return _episode_arrays(episodes, obs, action, rewards, task)
+    if problems or long:
+        return {}
+    return _episode_arrays(episodes, states, commands, rewards, task)
 
 
-def _episode_arrays(episodes: list[Episode], obs: np.ndarray, action: np.ndarray,
-                    reward: np.ndarray, task: PointMassTask) -> dict[str, np.ndarray]:
+def _episode_arrays(episodes: list[Episode], states: RobotState, commands: np.ndarray,
+                    rewards: np.ndarray | None, task: Task) -> dict[str, np.ndarray]:
+    """[M, H, ...] arrays of the episodes, through the task's own functions of the messages:
+    observations, rewards where /reward is not recorded, and falls (steps after one are
+    masked; the transition into it is terminal)."""
     m, h = len(episodes), task.horizon
     out = {'obs': np.zeros((m, h, task.obs_dim), np.float32),
            'action': np.zeros((m, h, task.act_dim), np.float32),
            'reward': np.zeros((m, h), np.float32),
            'next_obs': np.zeros((m, h, task.obs_dim), np.float32),
            'mask': np.zeros((m, h), bool),
+           'terminal': np.zeros((m, h), bool),
            'hidden': np.array([e.hidden for e in episodes], np.float32)}
     for j, e in enumerate(episodes):
-        s = obs[e.slices[JOINT_STATES_TOPIC]]
-        k = min(e.steps, h)
-        out['obs'][j, :k], out['next_obs'][j, :k] = s[:k], s[1:k + 1]
-        out['action'][j, :k] = action[e.slices[COMMANDS_TOPIC]][:k]
-        out['reward'][j, :k] = reward[e.slices[REWARD_TOPIC]][:k]
+        s = RobotState(*(x[e.slices[JOINT_STATES_TOPIC]] for x in states[:2]),
+                       states.odometry[e.slices[ODOMETRY_TOPIC]] if task.needs_odometry
+                       else states.odometry[e.slices[JOINT_STATES_TOPIC]])
+        c = commands[e.slices[COMMANDS_TOPIC]]
+        obs = task.observation(s, c)
+        r = (rewards[e.slices[REWARD_TOPIC]] if rewards is not None else task.reward(s, c))
+        fell = np.flatnonzero(task.terminated(RobotState(*(x[1:] for x in s))))
+        k = e.steps if not len(fell) else int(fell[0]) + 1
+        out['obs'][j, :k], out['next_obs'][j, :k] = obs[:k], obs[1:k + 1]
+        out['action'][j, :k] = action_from_command(c[:k], task)
+        out['reward'][j, :k] = r[:k]
         out['mask'][j, :k] = True
+        out['terminal'][j, k - 1] = bool(len(fell))
     return out
 
 
@@ -606,7 +713,7 @@ class ArchiveData:
     """The deployments of an archive as arrays, and what was read, skipped or salvaged."""
 
     deployments: Deployments       # numpy arrays [N, M, H, ...]
-    task: PointMassTask
+    task: Task
     bags: list[Path]               # the bag of each deployment, in order
     skipped: list[BagProblem]      # problems of the bags left out (skip_bad)
     deployment_ids: list[int]
@@ -630,7 +737,7 @@ def find_bags(path: Path) -> list[Path]:
     return bags
 
 
-def task_difference(a: PointMassTask, b: PointMassTask) -> str:
+def task_difference(a: Task, b: Task) -> str:
     """The fields in which two tasks differ, e.g. "horizon 50 vs 5"."""
     x, y = task_to_dict(a), task_to_dict(b)
     return ', '.join(f'{k} {x.get(k)!r} vs {y.get(k)!r}' for k in sorted(set(x) | set(y))
@@ -676,7 +783,7 @@ def _check_duplicates(loaded: list[_LoadedBag]) -> None:
                                 'the events), or remove the wrong bag'))
 
 
-def _scan(bags: list[Path], task: PointMassTask | None, salvage: bool, bulk: bool,
+def _scan(bags: list[Path], task: Task | None, salvage: bool, bulk: bool,
           progress: bool) -> list[_LoadedBag]:
     """Load every bag, then check the archive as a whole: one task, each deployment once."""
     loaded = [_load_bag(bag, task, salvage, bulk)
@@ -687,7 +794,7 @@ def _scan(bags: list[Path], task: PointMassTask | None, salvage: bool, bulk: boo
     return loaded
 
 
-def validate_archive(path: Path, task: PointMassTask | str | None = None,
+def validate_archive(path: Path, task: Task | str | None = None,
                      salvage: bool = False) -> list[BagProblem]:
     """Every problem that `read_archive` would raise or skip; [] for a clean archive."""
     task = get_task(task) if isinstance(task, str) else task
@@ -698,7 +805,7 @@ def validate_archive(path: Path, task: PointMassTask | str | None = None,
     return [p for x in _scan(bags, task, salvage, True, False) for p in x.problems]
 
 
-def read_archive(path: Path, task: PointMassTask | str | None = None, skip_bad: bool = False,
+def read_archive(path: Path, task: Task | str | None = None, skip_bad: bool = False,
                  salvage: bool = False, cache: bool = True, progress: bool = True,
                  bulk: bool = True, train_fraction: float | None = None) -> ArchiveData:
     """Decode an archive into Deployments [N, M, H, ...], checking every bag.
@@ -742,7 +849,7 @@ def _check_split(path: Path, data: ArchiveData, fraction: float) -> None:
                                'record more deployments, or fix the skipped bags')])
 
 
-def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveData:
+def _assemble(loaded: list[_LoadedBag], task: Task | None) -> ArchiveData:
     good = [x for x in loaded if x.arrays is not None]
     skipped = [p for x in loaded for p in x.problems]
     if not good:
@@ -750,7 +857,7 @@ def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveDa
     task = task or good[0].task
     m = task.episodes_per_deployment
     arrays = {}
-    for name in ('obs', 'action', 'reward', 'next_obs', 'mask', 'hidden'):
+    for name in ('obs', 'action', 'reward', 'next_obs', 'mask', 'terminal', 'hidden'):
         parts = []
         for x in good:
             a = x.arrays[name]
@@ -758,7 +865,7 @@ def _assemble(loaded: list[_LoadedBag], task: PointMassTask | None) -> ArchiveDa
             parts.append(np.pad(a, pad, constant_values=np.nan if name == 'hidden' else 0))
         arrays[name] = np.stack(parts)
     deployments = Deployments(arrays['obs'], arrays['action'], arrays['reward'],
-                              arrays['next_obs'], arrays['mask'], np.zeros_like(arrays['mask']),
+                              arrays['next_obs'], arrays['mask'], arrays['terminal'],
                               arrays['hidden'])
     return ArchiveData(deployments, task, [x.path for x in good], skipped,
                        [x.deployment_id for x in good], [x.path for x in good if x.salvaged])

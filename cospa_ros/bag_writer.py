@@ -27,8 +27,8 @@ from cospa_ros.contract import (
     EPISODE_TYPE,
     FORMAT_VERSION,
     META_FORMAT_VERSION,
-    TOPIC_TYPES,
     EpisodeEvent,
+    recorded_topics,
 )
 
 TYPESTORE: Typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -68,7 +68,8 @@ class DeploymentBagWriter:
     between messages) closes a chunk that has been open for `chunk_seconds`.
     """
 
-    def __init__(self, path: Path | str, topics: Mapping[str, str] = TOPIC_TYPES,
+    def __init__(self, path: Path | str,
+                 topics: Mapping[str, str] = recorded_topics(odometry=False),
                  compress: bool = True, chunk_bytes: int = CHUNK_BYTES,
                  chunk_seconds: float = CHUNK_SECONDS) -> None:
         self.path = Path(path)

@@ -14,7 +14,8 @@ import json
 import sys
 from pathlib import Path
 
-from cospa_core.tasks import PointMassTask, get_task
+from cospa_core.task_interface import Task
+from cospa_core.tasks import get_task
 from cospa_ros import bag_cache, cli
 from cospa_ros.bag_format import (
     BagError,
@@ -90,7 +91,7 @@ def register_cache(commands: argparse._SubParsersAction) -> None:
         func=run_cache_clear)
 
 
-def _task(spec: str) -> PointMassTask:
+def _task(spec: str) -> Task:
     try:
         return get_task(spec)
     except ValueError as error:

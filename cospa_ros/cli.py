@@ -220,7 +220,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from cospa_core.checkpoint import load_checkpoint
     from cospa_core.deployments import join, split
-    from cospa_core.pipeline import MethodResult, evaluate
+    from cospa_core.pipeline import MethodResult, evaluate, require_simulator
     from cospa_core.policy import POLICY_KIND, config_from_dict
     from cospa_core.schedules import sample_hidden_parameters
     from cospa_core.stats import summarize
@@ -233,6 +233,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.task and get_task(args.task) != task:
         raise UsageError(f'{args.checkpoint} was trained for task {task.name!r}, not '
                          f'{args.task!r}')
+    try:
+        require_simulator(task, '`cospa evaluate`')
+    except ValueError as error:
+        raise UsageError(f'{args.checkpoint}: {error}') from None
     config = config_from_dict(meta['config'])
     args.task = task  # every archive read below must hold the checkpoint's task
     if args.bags:  # another archive: all of it provides contexts
@@ -271,14 +275,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _simulated_task(spec: str, what: str):
+    """The task named `spec`, which `what` must be able to simulate in process."""
+    from cospa_core.pipeline import require_simulator
+    from cospa_core.tasks import get_task
+    try:
+        task = get_task(spec)
+        require_simulator(task, what)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    return task
+
+
 def cmd_behaviour(args: argparse.Namespace) -> int:
     """Train a behaviour policy in simulation and save it for the policy node."""
     import jax
 
     from cospa_core import td3
     from cospa_core.policy import save_behaviour_checkpoint
-    from cospa_core.tasks import get_task
-    task = get_task(args.task)
+    task = _simulated_task(args.task, '`cospa behaviour`')
     config = _config(args, task)
     actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
                                          progress=not args.quiet)
@@ -293,8 +308,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     import jax
 
     from cospa_core.pipeline import generate_deployments
-    from cospa_core.tasks import get_task
-    task = get_task(args.task)
+    task = _simulated_task(args.task, '`cospa run`')
     overrides = {'random_phase': args.random_phase}
     if args.deployments:
         overrides['n_deployments'] = args.deployments

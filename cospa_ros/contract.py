@@ -10,13 +10,18 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-FORMAT_VERSION = '1'
+# 2 added /odom (nav_msgs/Odometry, for a floating base), JointState velocities for the legged
+# robots, and bags without /reward where the task computes its reward from the states. A bag
+# of version 1 (point masses only) reads unchanged.
+FORMAT_VERSION = '2'
+READABLE_FORMAT_VERSIONS = ('1', '2')
 
 JOINT_STATES_TOPIC = '/joint_states'
 COMMANDS_TOPIC = '/commands'
 REWARD_TOPIC = '/reward'
 EPISODE_TOPIC = '/cospa/episode'
 CLOCK_TOPIC = '/clock'
+ODOMETRY_TOPIC = '/odom'   # a floating base's pose and twist, beside each JointState
 
 # The policy node's monitoring topics (not recorded in bags).
 PREDICTED_CODE_TOPIC = '/cospa/predicted_code'   # std_msgs/Float64MultiArray, once per episode
@@ -27,14 +32,23 @@ JOINT_STATE_TYPE = 'sensor_msgs/msg/JointState'
 COMMANDS_TYPE = 'std_msgs/msg/Float64MultiArray'
 REWARD_TYPE = 'std_msgs/msg/Float64'
 EPISODE_TYPE = 'std_msgs/msg/String'
+ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
 
-TOPIC_TYPES = {
+TOPIC_TYPES = {  # every recorded topic
     JOINT_STATES_TOPIC: JOINT_STATE_TYPE,
     COMMANDS_TOPIC: COMMANDS_TYPE,
     REWARD_TOPIC: REWARD_TYPE,
     EPISODE_TOPIC: EPISODE_TYPE,
+    ODOMETRY_TOPIC: ODOMETRY_TYPE,
 }
-STEP_TOPICS = (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC)  # s_t, a_t, r_t of each step
+STEP_TOPICS = (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC,  # s_t, a_t, r_t of each step
+               ODOMETRY_TOPIC)                                   # and s_t's base, if floating
+STATE_TOPICS = (JOINT_STATES_TOPIC, ODOMETRY_TOPIC)  # one message per state: H+1 per episode
+
+
+def recorded_topics(odometry: bool) -> dict[str, str]:
+    """The topics (and types) a bag of a task records: /odom for a floating base only."""
+    return {t: m for t, m in TOPIC_TYPES.items() if odometry or t != ODOMETRY_TOPIC}
 
 # QoS of the contract topics, all reliable: a lost state or command stalls a lockstep simulator
 # and a lost message breaks a bag's episode. The episode topic is also transient_local, so that

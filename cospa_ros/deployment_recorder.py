@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from cospa_core.tasks import task_from_dict
 from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
 from cospa_ros.contract import (
     DEPLOYMENT_END,
@@ -46,6 +47,7 @@ from cospa_ros.contract import (
     META_TASK,
     TOPIC_TYPES,
     EpisodeEvent,
+    recorded_topics,
 )
 
 
@@ -55,6 +57,15 @@ class Log(Protocol):
     def info(self, message: str) -> object: ...
     def warning(self, message: str) -> object: ...
     def error(self, message: str) -> object: ...
+
+
+def _floating_base(start: EpisodeEvent) -> bool:
+    """Whether the deployment's task has a floating base (its bags record /odom); True when its
+    task cannot be read, so that nothing the robot sends is left out."""
+    try:
+        return task_from_dict(start.get('task')).needs_odometry
+    except (ValueError, TypeError):
+        return True
 
 
 def bag_path(output_dir: Path | str, deployment: int) -> Path:
@@ -248,6 +259,9 @@ class DeploymentRecorder:
         self._write(topic, time_ns, data)
 
     def _write(self, topic: str, time_ns: int, data: bytes) -> None:
+        if topic not in self._current.bag.topics:
+            self.unrecorded[topic] += 1  # /odom beside a fixed-base task: not part of its bags
+            return
         self._current.bag.write(topic, time_ns, data)
         self.written[topic] += 1
 
@@ -263,7 +277,8 @@ class DeploymentRecorder:
         path = bag_path(self.output_dir, start.deployment)
         try:
             self.output_dir.mkdir(parents=True, exist_ok=True)
-            current.bag = DeploymentBagWriter(path, compress=self.compress)
+            current.bag = DeploymentBagWriter(path, recorded_topics(_floating_base(start)),
+                                              compress=self.compress)
         except FileExistsError as error:
             current.refused = True
             self._log.error(f'{error}: deployment {start.deployment} is not recorded')

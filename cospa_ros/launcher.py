@@ -27,7 +27,7 @@ PACKAGE = 'cospa_ros'
 BRINGUPS = {'record': 'the behaviour policy records a dataset',
             'deploy': 'a trained COSPA policy drives while its deployments are recorded'}
 # (node name, executable, module): the node names key the YAML files.
-NODES = (('point_mass_sim', 'point_mass_sim', 'sim_nodes.point_mass_node'),
+NODES = (('sim_node', 'sim_node', 'sim_nodes.sim_node'),
          ('policy_node', 'policy_node', 'cospa_ros.policy_node'),
          ('logger_node', 'logger_node', 'cospa_ros.logger_node'))
 STOP_TIMEOUT = 30.0  # seconds a node may take to close after SIGINT (the logger flushes its bag)
@@ -151,7 +151,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if args.output_dir:
         params.setdefault('logger_node', []).append(f'output_dir:={args.output_dir}')
     if args.deployments:
-        params.setdefault('point_mass_sim', []).append(f'deployments:={args.deployments}')
+        params.setdefault('sim_node', []).append(f'deployments:={args.deployments}')
     print(f'cospa launch {args.bringup}: parameters from {config}', flush=True)
     return run(node_commands(args.bringup, params, config))
 
@@ -167,13 +167,13 @@ def register(commands: argparse._SubParsersAction) -> None:
                     + '. Each node reads config/<bringup>.yaml; it ends when the simulator '
                       'has run its last deployment.',
         epilog='example:\n  cospa launch record --checkpoint runs/behaviour '
-               '--output-dir bags/recorded --param point_mass_sim:seed:=3')
+               '--output-dir bags/recorded --param sim_node:seed:=3')
     parser.add_argument('bringup', choices=sorted(BRINGUPS))
     parser.add_argument('--checkpoint', help='policy checkpoint (overrides the YAML)')
     parser.add_argument('--output-dir', help='archive the logger writes (overrides the YAML)')
     parser.add_argument('--deployments', type=int, help='deployments the simulator runs')
     parser.add_argument('--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
-                        help='any other parameter of one node, e.g. point_mass_sim:seed:=3 '
+                        help='any other parameter of one node, e.g. sim_node:seed:=3 '
                              '(repeatable)')
     parser.add_argument('--config', type=Path, help='another YAML file instead of '
                         'config/<bringup>.yaml')

@@ -3,10 +3,11 @@
 `ros2 run cospa_ros logger_node --ros-args -p output_dir:=bags/field`
 
 It subscribes with `raw=True` to the contract topics (joint states, commands, reward, episode
-events) and hands the CDR bytes as they came, with their DDS times and sequence numbers, to a
-`DeploymentRecorder` (cospa_ros.deployment_recorder: when a bag opens and closes, the reorder
-window, sequence gaps), so nothing is deserialized on the hot path but the episode events
-(docs/bag-format.md, "Recording with logger_node"). SIGINT and SIGTERM close the open bag.
+events, and odometry, which a bag keeps for a floating-base task) and hands the CDR bytes as
+they came, with their DDS times and sequence numbers, to a `DeploymentRecorder`
+(cospa_ros.deployment_recorder: when a bag opens and closes, the reorder window, sequence
+gaps), so nothing is deserialized on the hot path but the episode events (docs/bag-format.md,
+"Recording with logger_node"). SIGINT and SIGTERM close the open bag.
 
 Before each release the node takes everything waiting in its DDS reader queues: when the
 executor lags (a loaded CPU), the dense data topics can sit there longer than the window while
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import time
 
+from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
@@ -25,15 +27,22 @@ from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from cospa_ros.contract import COMMANDS_TOPIC, EPISODE_TOPIC, JOINT_STATES_TOPIC, REWARD_TOPIC
+from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    EPISODE_TOPIC,
+    JOINT_STATES_TOPIC,
+    ODOMETRY_TOPIC,
+    REWARD_TOPIC,
+)
 from cospa_ros.deployment_recorder import DeploymentRecorder
 from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
 
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
 TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
-                    'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC}
+                    'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC,
+                    'odom_topic': ODOMETRY_TOPIC}
 _MSG_CLASSES = {JOINT_STATES_TOPIC: JointState, COMMANDS_TOPIC: Float64MultiArray,
-                REWARD_TOPIC: Float64, EPISODE_TOPIC: String}
+                REWARD_TOPIC: Float64, EPISODE_TOPIC: String, ODOMETRY_TOPIC: Odometry}
 
 
 class LoggerNode(Node):

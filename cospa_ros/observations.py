@@ -1,8 +1,9 @@
 """Messages <-> observation and action vectors: the one conversion for bags and live nodes.
 
 The bag reader and the policy node both call these functions, so training and deployment can
-never disagree on what a state is. For the point-mass tasks the observation is the position of
-the task's joints, in `task.joint_names` order; velocity is not part of the state.
+never disagree on what a state is. A state is the task's JointState arrays, in
+`task.joint_names` order, plus Odometry for a floating base (`robot_state`); the task's own
+`observation` turns states into the policy's input (the point masses: the position alone).
 """
 from __future__ import annotations
 
@@ -10,10 +11,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cospa_core.tasks import PointMassTask
+from cospa_core.task_interface import ODOMETRY_DIM, RobotState, Task
 
 
-def check_joint_names(names: Sequence[str], task: PointMassTask) -> None:
+def check_joint_names(names: Sequence[str], task: Task) -> None:
     """Raise ValueError unless `names` are exactly the task's joints, in the task's order."""
     got, expected = list(names), list(task.joint_names)
     if got == expected:
@@ -26,26 +27,64 @@ def check_joint_names(names: Sequence[str], task: PointMassTask) -> None:
                      f'expected {expected}, in this order')
 
 
-def observation_from_joint_states(names: Sequence[str], position: np.ndarray,
-                                  velocity: np.ndarray | None,
-                                  task: PointMassTask) -> np.ndarray:
-    """The observation float32 [..., obs_dim] of JointState arrays position [..., J].
+def robot_state(names: Sequence[str], position: np.ndarray, velocity: np.ndarray | None,
+                odometry: np.ndarray | None, task: Task) -> RobotState:
+    """The checked float64 arrays [..., n] of JointState (and Odometry) messages.
 
-    `velocity` [..., J] (or None, or empty) is accepted for every task and unused by the
-    point-mass tasks, whose state is the position alone.
+    `velocity` may be None or empty unless the task uses it; `odometry` [..., 13] (pose, then
+    twist, as cospa_core.mujoco_tasks.odometry_of lays it out) is required for a floating base
+    and ignored otherwise. Raises ValueError naming what is wrong.
     """
-    del velocity  # the point-mass state is its position
     check_joint_names(names, task)
-    position = np.asarray(position)
-    if position.shape[-1] != task.obs_dim:
-        raise ValueError(f'JointState has {position.shape[-1]} positions for '
-                         f'{len(task.joint_names)} names; the arrays must have equal length')
-    return position.astype(np.float32)
+    position = np.asarray(position, np.float64)
+    joints, batch = len(task.joint_names), position.shape[:-1]
+    if position.shape[-1] != joints:
+        raise ValueError(f'JointState has {position.shape[-1]} positions for {joints} names; '
+                         'the arrays must have equal length')
+    velocity = (np.zeros((*batch, 0)) if velocity is None else np.asarray(velocity, np.float64))
+    allowed = (joints,) if task.needs_velocity else (0, joints)
+    if velocity.shape[-1] not in allowed:
+        need = 'needs one per joint' if task.needs_velocity else 'takes none or one per joint'
+        raise ValueError(f'JointState has {velocity.shape[-1]} velocities for {joints} names; '
+                         f'task {task.name!r} {need}')
+    if not task.needs_velocity:
+        velocity = np.zeros((*batch, 0))
+    if not task.needs_odometry:
+        return RobotState(position, velocity, np.zeros((*batch, 0)))
+    if odometry is None or np.shape(odometry)[-1] != ODOMETRY_DIM:
+        raise ValueError(f'task {task.name!r} has a floating base: every state needs its '
+                         'nav_msgs/Odometry (/odom) beside the JointState')
+    return RobotState(position, velocity, np.asarray(odometry, np.float64))
+
+
+def odometry_values(msg: object) -> np.ndarray:
+    """The 13 values [x y z, qx qy qz qw, vx vy vz, wx wy wz] of a nav_msgs/Odometry (an rclpy
+    or a rosbags message alike); the twist is in the base frame (child_frame_id), as REP 105."""
+    pose, twist = msg.pose.pose, msg.twist.twist
+    p, q, v, w = pose.position, pose.orientation, twist.linear, twist.angular
+    return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w, v.x, v.y, v.z, w.x, w.y, w.z])
+
+
+def fill_odometry(msg: object, values: np.ndarray) -> object:
+    """Set a nav_msgs/Odometry's pose and twist from 13 values (`odometry_values`' order)."""
+    pose, twist = msg.pose.pose, msg.twist.twist
+    x = [float(v) for v in values]
+    pose.position.x, pose.position.y, pose.position.z = x[0:3]
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = x[3:7]
+    twist.linear.x, twist.linear.y, twist.linear.z = x[7:10]
+    twist.angular.x, twist.angular.y, twist.angular.z = x[10:13]
+    msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+    return msg
 
 
 def joint_state_arrays(obs: np.ndarray,
-                       task: PointMassTask) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
-    """(names, position float64 [..., J], velocity float64 [..., 0]) of observations."""
+                       task: Task) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """(names, position float64 [..., J], velocity float64 [..., 0]) of observations, for a
+    task whose observation is its joint positions (the point masses)."""
+    if task.needs_odometry or task.needs_velocity or task.history > 1:
+        raise ValueError(f'the observations of task {task.name!r} are not its joint positions, '
+                         'so they do not determine the messages: record the robot\'s own '
+                         'states (the simulator node and the logger)')
     obs = np.asarray(obs)
     if obs.shape[-1] != task.obs_dim:
         raise ValueError(f'observation has {obs.shape[-1]} values; task {task.name!r} has '
@@ -53,19 +92,20 @@ def joint_state_arrays(obs: np.ndarray,
     return task.joint_names, obs.astype(np.float64), np.zeros((*obs.shape[:-1], 0))
 
 
-def action_from_command(data: np.ndarray | Sequence[float], task: PointMassTask) -> np.ndarray:
-    """The action float32 [..., act_dim] of Float64MultiArray data [..., J]."""
+def action_from_command(data: np.ndarray | Sequence[float], task: Task) -> np.ndarray:
+    """The action float32 [..., act_dim] that Float64MultiArray data [..., J] carried out."""
     data = np.asarray(data)
     if data.shape[-1] != task.act_dim:
         raise ValueError(f'command has {data.shape[-1]} values; task {task.name!r} expects '
                          f'{task.act_dim}, one per joint in the order {list(task.joint_names)}')
-    return data.astype(np.float32)
+    return np.asarray(task.action(data), np.float32)
 
 
-def command_from_action(action: np.ndarray, task: PointMassTask) -> np.ndarray:
-    """Float64MultiArray data float64 [..., J] of an action [..., act_dim], joint order."""
+def command_from_action(action: np.ndarray, task: Task) -> np.ndarray:
+    """Float64MultiArray data float64 [..., J] of an action [..., act_dim], in joint order and
+    inside the task's bounds."""
     action = np.asarray(action)
     if action.shape[-1] != task.act_dim:
         raise ValueError(f'action has {action.shape[-1]} values; task {task.name!r} has '
                          f'act_dim {task.act_dim}')
-    return action.astype(np.float64)
+    return np.asarray(task.command(action), np.float64)

@@ -28,7 +28,7 @@ Safety. Commands come from `DeployedPolicy.act`: clipped to the action bounds, n
 state with other joint names, another length, or a NaN or infinite value is dropped and
 counted. The watchdog measures state age in wall time (the caller's steady clock, so a stopped
 /clock cannot hide a dead stream): once the latest state is older than `state_timeout`, the
-safe command (`safe_command`) is due. With a control rate it is repeated on every watchdog
+safe command (`Task.safe_command`) is due. With a control rate it is repeated on every watchdog
 tick; in lockstep it is sent once when the stream turns stale, and never before the first
 state, because any extra command would be taken by a lockstep simulator as the answer to its
 next state. `state_timeout` must therefore exceed the simulator's longest step.
@@ -51,9 +51,9 @@ from typing import Protocol
 import numpy as np
 
 from cospa_core.policy import DeployedPolicy
-from cospa_core.tasks import PointMassTask
+from cospa_core.task_interface import RobotState
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
-from cospa_ros.observations import command_from_action, observation_from_joint_states
+from cospa_ros.observations import command_from_action, robot_state
 
 ORACLE_MODES = ('oracle', 'noisy_oracle')
 
@@ -63,16 +63,6 @@ class Log(Protocol):
 
     def info(self, message: str) -> object: ...
     def warning(self, message: str) -> object: ...
-
-
-def safe_command(task: PointMassTask) -> np.ndarray:
-    """The command that holds a point mass where it is: zero displacement on every joint.
-
-    The point-mass step is s' = clip(s + a + drift), so zero adds nothing of the policy's own
-    (on wind2d the wind still pushes). It is also the centre of every action box, so it is
-    inside the bounds for any task.
-    """
-    return np.zeros(task.act_dim, np.float64)
 
 
 @dataclass(frozen=True)
@@ -178,6 +168,39 @@ class _ContextWorker:
                              self.policy.predict(np.asarray(self.codes[-self.policy.n_context:])))
 
 
+class OdometryPairing:
+    """Pairs each JointState with the Odometry stamped nearest to it, within `tolerance_ns`,
+    whichever of the two arrives first: a floating base's state is the pair.
+
+    The last `keep` odometry messages are kept; a JointState whose odometry has not arrived
+    waits for it (the latest such state only: a newer one replaces it).
+    """
+
+    def __init__(self, tolerance_ns: int, keep: int = 16) -> None:
+        self.tolerance_ns = tolerance_ns
+        self.keep = keep
+        self._odometry: dict[int, np.ndarray] = {}
+        self._waiting: tuple[int, object] | None = None
+
+    def on_odometry(self, stamp_ns: int, values: np.ndarray) -> tuple[object, np.ndarray] | None:
+        """Keep an odometry; (the waiting state, its odometry) when it completes that one."""
+        self._odometry[stamp_ns] = values
+        while len(self._odometry) > self.keep:
+            del self._odometry[next(iter(self._odometry))]
+        if self._waiting is not None and abs(self._waiting[0] - stamp_ns) <= self.tolerance_ns:
+            state, self._waiting = self._waiting[1], None
+            return state, values
+        return None
+
+    def on_joint_state(self, stamp_ns: int, state: object) -> np.ndarray | None:
+        """The odometry of a JointState, or None: then the state waits for it."""
+        near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
+        if near:
+            return self._odometry[min(near, key=lambda t: abs(t - stamp_ns))]
+        self._waiting = (stamp_ns, state)
+        return None
+
+
 class PolicyController:
     """The controller of one deployed policy; see the module docstring for the rules.
 
@@ -209,6 +232,10 @@ class PolicyController:
         self._episode: _Episode | None = None  # control-rate mode: the current episode
         self._pending: np.ndarray | None = None  # lockstep: a state that awaits its command
         self._latest: np.ndarray | None = None
+        # This episode's latest states and the commands after them: what an observation of
+        # `task.history` states needs (Barkour stacks three).
+        self._states: list[RobotState] = []
+        self._commands: list[np.ndarray] = []
         self._latest_fresh = False              # control-rate mode: not yet used by a tick
         self._last_state_ns: int | None = None
         self._active_since_ns: int | None = None
@@ -233,15 +260,20 @@ class PolicyController:
             if not self.lockstep:
                 self._finish_timed_episode()
                 self._episode = _Episode([], [], [])
+                self._states, self._commands = [], []
         elif event.event == EPISODE_END and not self.lockstep:
             if self._episode is not None and self._latest_fresh:
                 self._episode.obs.append(self._latest)
             self._finish_timed_episode()
 
     def on_state(self, names: Sequence[str], position: Sequence[float],
-                 velocity: Sequence[float] | None, now_ns: int) -> np.ndarray | None:
-        """Take a JointState; in lockstep, the command to publish for it (None: none due)."""
-        obs = self._observation(names, position, velocity)
+                 velocity: Sequence[float] | None, now_ns: int,
+                 odometry: Sequence[float] | None = None) -> np.ndarray | None:
+        """Take a JointState (with its Odometry, for a floating base); in lockstep, the command
+        to publish for it (None: none due)."""
+        new_episode = self.lockstep and (not self._open or
+                                         len(self._open[-1].obs) >= self.horizon + 1)
+        obs = self._observation(names, position, velocity, odometry, new_episode)
         if obs is None:
             return None
         self._adopt_results()
@@ -251,7 +283,7 @@ class PolicyController:
         if not self.lockstep:
             self._latest_fresh = True
             return None
-        if not self._open or len(self._open[-1].obs) >= self.horizon + 1:
+        if new_episode:
             self._open.append(_Episode([], [], []))
         episode = self._open[-1]
         episode.obs.append(obs)
@@ -281,6 +313,7 @@ class PolicyController:
             return None
         self._adopt_results()
         command = self._act(self._latest)
+        self._commands = [*self._commands, command][-self.task.history:]
         self._latest_fresh = False
         if self._episode is not None:
             self._episode.obs.append(self._latest)
@@ -300,7 +333,7 @@ class PolicyController:
             self.log.warning(f'stale state ({age}, timeout {self.timeout_ns / 1e9:g} s): '
                              'publishing the safe command')
         self._stale_sent = True
-        return safe_command(self.task)
+        return self.task.safe_command.copy()
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -312,7 +345,7 @@ class PolicyController:
     def deactivate(self) -> np.ndarray:
         """Stop commanding; the safe command to publish last, so the robot holds still."""
         self.active = False
-        return safe_command(self.task)
+        return self.task.safe_command.copy()
 
     def close(self) -> None:
         """Stop the context worker (it finishes the episode it is encoding)."""
@@ -348,21 +381,36 @@ class PolicyController:
     # -- internals -------------------------------------------------------------------------
 
     def _observation(self, names: Sequence[str], position: Sequence[float],
-                     velocity: Sequence[float] | None) -> np.ndarray | None:
+                     velocity: Sequence[float] | None, odometry: Sequence[float] | None,
+                     new_episode: bool) -> np.ndarray | None:
+        """The observation of this state and the episode's states before it; None (counted,
+        logged) for a state that is not one of the task's, or not finite."""
         try:
-            obs = observation_from_joint_states(names, np.asarray(position, np.float64),
-                                                None if velocity is None else
-                                                np.asarray(velocity), self.task)
+            state = robot_state(names, position, velocity, odometry, self.task)
         except ValueError as error:
             reason = str(error)
         else:
-            if np.isfinite(obs).all():
-                return obs
-            reason = f'state {obs.tolist()} holds NaN or infinite values'
+            if all(np.isfinite(x).all() for x in state):
+                if new_episode:
+                    self._states, self._commands = [], []
+                self._states = [*self._states, state][-self.task.history:]
+                return self._window_observation()
+            reason = (f'state {np.concatenate(state).tolist()} holds NaN or infinite values')
         self.dropped_states += 1
         if self.dropped_states & (self.dropped_states - 1) == 0:  # 1st, 2nd, 4th, 8th, ...
             self.log.warning(f'dropped a state ({self.dropped_states} so far): {reason}')
         return None
+
+    def _window_observation(self) -> np.ndarray:
+        """task.observation of the latest states and the commands between them, the same
+        function the bag reader applies to whole episodes (the episode's start pads alike)."""
+        n = len(self._states)
+        states = RobotState(*(np.stack(x) for x in zip(*self._states, strict=True)))
+        commands = self._commands[-(n - 1):] if n > 1 else []
+        commands = [self.task.safe_command] * (n - 1 - len(commands)) + commands
+        commands = (np.stack(commands) if commands else
+                    np.zeros((0, self.task.act_dim)))
+        return self.task.observation(states, commands)[-1]
 
     def _act(self, obs: np.ndarray) -> np.ndarray:
         return command_from_action(self.policy.act(obs, self._input), self.task)
@@ -370,6 +418,7 @@ class PolicyController:
     def _answer_pending(self) -> np.ndarray:
         command = self._act(self._pending)
         self._open[-1].commands.append(command)
+        self._commands = [*self._commands, command][-self.task.history:]
         self._pending = None
         return command
 

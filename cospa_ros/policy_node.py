@@ -17,7 +17,9 @@ watchdog, drift alarm):
 With `autostart` (default true) the node configures and activates itself, so a plain
 `ros2 run` drives at once; otherwise drive it through its `change_state` service.
 
-Topics: subscribes to the contract's /joint_states, /reward and /cospa/episode, publishes
+Topics: subscribes to the contract's /joint_states, /reward and /cospa/episode (and, for a
+floating base, /odom: each JointState is paired with the Odometry stamped nearest to it, within
+`odom_tolerance`, and waits for it if it comes later), publishes
 /commands (std_msgs/Float64MultiArray in the checkpoint's joint order; remap it onto a
 ros2_control command topic with `-r /commands:=/forward_position_controller/commands`),
 /cospa/predicted_code and /cospa/episode_return for monitoring, and /diagnostics: one
@@ -32,6 +34,7 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
@@ -49,16 +52,22 @@ from cospa_ros.contract import (
     DIAGNOSTICS_TOPIC,
     EPISODE_RETURN_TOPIC,
     JOINT_STATES_TOPIC,
+    ODOMETRY_TOPIC,
     PREDICTED_CODE_TOPIC,
     REWARD_TOPIC,
 )
 from cospa_ros.node_runtime import DATA_QOS, run_node, subscribe_episode_events
-from cospa_ros.policy_core import PolicyController, context_codes_from_archive
+from cospa_ros.observations import odometry_values
+from cospa_ros.policy_core import OdometryPairing, PolicyController, context_codes_from_archive
 
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
 LEVELS = {'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus.WARN,
           'no context yet': DiagnosticStatus.WARN}
+
+
+def _stamp_ns(msg: JointState | Odometry) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
 
 
 class ConfigureError(Exception):
@@ -94,6 +103,8 @@ class PolicyNode(LifecycleNode):
         param('code_wait', 0.0, 'lockstep: seconds the first state of an episode may wait for '
               'the code of the episode before, as in a reset between episodes (0: never wait)',
               from_value=0.0, to_value=10.0)
+        param('odom_tolerance', 0.01, 'floating base: seconds between the stamps of a JointState '
+              'and of the /odom it is paired with', from_value=0.0, to_value=1.0)
         param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
         param('autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None
@@ -138,7 +149,7 @@ class PolicyNode(LifecycleNode):
     def _configure(self) -> None:
         value = {p: self.get_parameter(p).value for p in (
             'checkpoint', 'mode', 'task', 'seed', 'noise_seed', 'control_rate', 'state_timeout',
-            'context_bag', 'code_wait')}
+            'context_bag', 'code_wait', 'odom_tolerance')}
         if not value['checkpoint']:
             raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
                                  '<run>/checkpoints/, or a behaviour policy)')
@@ -174,6 +185,11 @@ class PolicyNode(LifecycleNode):
             subscribe_episode_events(self, self.controller.on_event),
             self.create_subscription(Float64, REWARD_TOPIC, self._on_reward, DATA_QOS),
             self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)]
+        self._pairing = None
+        if policy.task.needs_odometry:
+            self._pairing = OdometryPairing(round(value['odom_tolerance'] * 1e9))
+            self._policy_subscriptions.append(self.create_subscription(
+                Odometry, ODOMETRY_TOPIC, self._on_odometry, DATA_QOS))
         watchdog_period = 1.0 / rate if rate else min(0.05, value['state_timeout'] / 2)
         self._policy_timers = [
             self.create_timer(watchdog_period, self._on_watchdog, clock=self._steady),
@@ -211,8 +227,21 @@ class PolicyNode(LifecycleNode):
     # -- callbacks -------------------------------------------------------------------------
 
     def _on_state(self, msg: JointState) -> None:
+        odometry = None
+        if self._pairing is not None:
+            odometry = self._pairing.on_joint_state(_stamp_ns(msg), msg)
+            if odometry is None:
+                return  # it waits for its /odom
+        self._take_state(msg, odometry)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        paired = self._pairing.on_odometry(_stamp_ns(msg), odometry_values(msg))
+        if paired is not None:
+            self._take_state(*paired)
+
+    def _take_state(self, msg: JointState, odometry: np.ndarray | None) -> None:
         self._publish(self.controller.on_state(msg.name, msg.position, msg.velocity,
-                                               time.monotonic_ns()))
+                                               time.monotonic_ns(), odometry))
         self._report()
 
     def _on_reward(self, msg: Float64) -> None:

@@ -1,7 +1,8 @@
-"""The point-mass simulator's core: deployments of episodes of steps, one command at a time.
+"""The simulator node's core: deployments of episodes of steps, one command at a time.
 
-ROS-free (it imports no rclpy): sim_nodes.point_mass_node publishes what it returns, and a plain
-unit test plays it. The stepping is cospa_core's own PointMassTask.step/reset, jitted.
+ROS-free (it imports no rclpy): sim_nodes.sim_node publishes what it returns, and a plain unit
+test plays it. The stepping is the task's simulator (sim_nodes.simulators): the point masses'
+jitted JAX dynamics, or MuJoCo for the legged robots.
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import jax
 import numpy as np
 
 from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.tasks import PointMassTask, task_to_dict
+from cospa_core.task_interface import RobotState, Task
+from cospa_core.tasks import task_to_dict
 from cospa_ros.contract import (
     DEPLOYMENT_END,
     DEPLOYMENT_START,
@@ -20,6 +22,7 @@ from cospa_ros.contract import (
     EPISODE_START,
     EpisodeEvent,
 )
+from sim_nodes.simulators import simulator_for
 
 
 @dataclass(frozen=True)
@@ -38,9 +41,9 @@ class Reward:
 
 @dataclass(frozen=True, eq=False)
 class State:
-    """The observation s_t (/joint_states), sampled at sim time `stamp_ns`."""
+    """The state s_t (/joint_states, and /odom for a floating base) at sim time `stamp_ns`."""
 
-    obs: np.ndarray
+    state: RobotState
     stamp_ns: int
 
 
@@ -54,33 +57,34 @@ class LockstepRun:
     `begin()` and `command(action)` return the outputs to publish, in order. A step returns
     SimTime, Reward r_t, State s_{t+1}, so that a node on sim time receives r_t and s_{t+1} at
     the time of s_{t+1}; the first state of an episode comes as SimTime, State. Sim time advances
-    by `step_ns` with each state. With `hidden_in_events` false, the events do not reveal z
-    (`hidden` stays the schedule's truth, for tests).
+    by `step_ns` with each state. An episode always has H steps, so a commander can count them:
+    a robot that falls stays as it fell until the episode's end (the state repeats, the reward
+    is 0), and the task's `terminated` finds the fall in the recorded states. With
+    `hidden_in_events` false, the events do not reveal z (`hidden` stays the schedule's truth,
+    for tests).
     """
 
-    def __init__(self, task: PointMassTask, deployments: int, first_deployment: int = 0,
+    def __init__(self, task: Task, deployments: int, first_deployment: int = 0,
                  seed: int = 0, random_phase: bool = False, step_ns: int = 20_000_000,
                  hidden_in_events: bool = True) -> None:
         self.task = task
         self.first_deployment = first_deployment
         self.step_ns = step_ns
         self.hidden_in_events = hidden_in_events
-        hidden_key, self._reset_key = jax.random.split(jax.random.PRNGKey(seed))
+        hidden_key, _ = jax.random.split(jax.random.PRNGKey(seed))  # the second: the simulator
         self.hidden = np.asarray(sample_hidden_parameters(
             hidden_key, task.schedule, deployments, task.episodes_per_deployment, random_phase))
-        self._step = jax.jit(task.step)
-        self._reset = jax.jit(task.reset)
+        self.simulator = simulator_for(task, seed)
         self.deployment = self.episode = self.t = 0
-        self.obs = np.zeros(task.obs_dim, np.float32)
         self.time_ns = 0
         self.waiting = False  # a state is out and its command is awaited
+        self.fallen = False   # the robot fell in this episode
+        self.state: RobotState | None = None
         self.done = False
 
     def warm_up(self) -> None:
-        """Compile step and reset now, not on the first command."""
-        z = self.hidden[0, 0]
-        obs = self._reset(self._reset_key, z)
-        jax.block_until_ready(self._step(obs, np.zeros(self.task.act_dim, np.float32), z))
+        """Compile the simulator now, not on the first command."""
+        self.simulator.warm_up()
 
     def begin(self) -> list[Output]:
         """Start the first deployment."""
@@ -91,13 +95,16 @@ class LockstepRun:
         return list(self._command(action))
 
     def _command(self, action: np.ndarray) -> Iterator[Output]:
-        z = self.hidden[self.deployment, self.episode]
-        obs, reward = self._step(self.obs, np.asarray(action, np.float32), z)
-        self.obs, self.t, self.waiting = np.asarray(obs), self.t + 1, False
+        if not self.fallen:
+            self.state, reward, self.fallen = self.simulator.step(np.asarray(action, np.float64))
+        else:
+            reward = 0.0
+        state = self.state
+        self.t, self.waiting = self.t + 1, False
         self.time_ns += self.step_ns
         yield SimTime(self.time_ns)
-        yield Reward(float(reward))
-        yield State(self.obs, self.time_ns)
+        yield Reward(reward)
+        yield State(state, self.time_ns)
         if self.t < self.task.horizon:
             self.waiting = True
             return
@@ -121,13 +128,13 @@ class LockstepRun:
     def _start_episode(self, episode: int) -> Iterator[Output]:
         self.episode, self.t = episode, 0
         z = self.hidden[self.deployment, episode]
-        key = jax.random.fold_in(jax.random.fold_in(self._reset_key, self.deployment), episode)
-        self.obs = np.asarray(self._reset(key, z))
+        self.state = state = self.simulator.reset(float(z), self.deployment, episode)
+        self.fallen = False
         fields = {'hidden': float(z)} if self.hidden_in_events else {}
         yield self._event(EPISODE_START, episode, **fields)
         self.time_ns += self.step_ns
         yield SimTime(self.time_ns)
-        yield State(self.obs, self.time_ns)
+        yield State(state, self.time_ns)
         self.waiting = True
 
     def _event(self, name: str, episode: int = -1, **fields: object) -> EpisodeEvent:

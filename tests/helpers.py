@@ -12,6 +12,7 @@ import signal
 import struct
 import subprocess
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -20,7 +21,9 @@ import pytest
 import yaml
 
 from cospa_core.deployments import Deployments
-from cospa_core.tasks import PointMassTask, task_to_dict
+from cospa_core.point_mass import PointMassTask
+from cospa_core.task_interface import Task
+from cospa_core.tasks import task_to_dict
 from cospa_ros.bag_format import write_deployments
 from cospa_ros.bag_writer import DeploymentBagWriter, event_message
 from cospa_ros.contract import EpisodeEvent
@@ -67,6 +70,52 @@ def run_in_netns(argv: Sequence[str], domain: int, timeout: float,
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
+# What every graph script of run_graph starts with: its output folder and arguments, and ways to
+# start a node (its log in OUT/<name>.log) and to spin until something happens.
+GRAPH_PRELUDE = '''
+import json, os, signal, subprocess, sys, time
+from pathlib import Path
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+OUT, ARGS = Path(sys.argv[1]), sys.argv[2:]
+
+def start(name, module, *params):
+    args = [sys.executable, '-m', module, '--ros-args']
+    for p in params:  # a parameter, or a remapping of the node's name (__node:=NAME)
+        args += ['-r' if p.startswith('__') else '-p', p]
+    return subprocess.Popen(args, stdout=open(OUT / f'{name}.log', 'w'),
+                            stderr=subprocess.STDOUT)
+
+def log_has(name, text):
+    return text in (OUT / f'{name}.log').read_text()
+
+def spin_until(executor, predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise SystemExit(f'timed out waiting for {what}')
+        executor.spin_once(timeout_sec=0.01)
+
+def spin_for(executor, seconds):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.01)
+'''
+
+
+def run_graph(script: str, out: Path, domain: int, timeout: float,
+              args: Sequence[str] = ()) -> None:
+    """Run `script` (after GRAPH_PRELUDE) in its own netns; fail with every log on a non-zero
+    exit."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / 'scenario.py'
+    path.write_text(GRAPH_PRELUDE + textwrap.dedent(script))
+    result = run_in_netns([sys.executable, str(path), str(out), *args], domain, timeout,
+                          env={**os.environ, 'PYTHONUNBUFFERED': '1'}, cwd=REPO)
+    logs = '\n'.join(f'--- {p.name}\n{p.read_text()[-4000:]}' for p in sorted(out.glob('*.log')))
+    assert result.returncode == 0, f'{result.stdout}\n{result.stderr}\n{logs}'
+
+
 def _kill_group(pgid: int) -> None:
     try:
         os.killpg(pgid, signal.SIGKILL)
@@ -82,7 +131,7 @@ def run_bags_cli(*args: object) -> subprocess.CompletedProcess:
 
 # -- small archives ------------------------------------------------------------------------------
 
-def small_task(task: PointMassTask, horizon: int = 5, episodes: int = 3) -> PointMassTask:
+def small_task(task: Task, horizon: int = 5, episodes: int = 3) -> Task:
     return dataclasses.replace(task, horizon=horizon, episodes_per_deployment=episodes)
 
 

@@ -13,6 +13,7 @@ import pytest
 from helpers import make_archive, make_deployments, masked_equal, read_bag, rewrite_bag, small_task
 
 from cospa_core.deployments import Deployments
+from cospa_core.point_mass import POINT_MASS_TASKS
 from cospa_core.tasks import TASKS, task_from_dict
 from cospa_ros import bag_cache
 from cospa_ros.bag_cache import cache_dir
@@ -37,20 +38,20 @@ from cospa_ros.contract import (
     META_JOINT_NAMES,
     META_TASK,
     REWARD_TOPIC,
-    TOPIC_TYPES,
     EpisodeEvent,
+    recorded_topics,
 )
 from cospa_ros.observations import (
     action_from_command,
     command_from_action,
     joint_state_arrays,
-    observation_from_joint_states,
+    robot_state,
 )
 
 pytestmark = pytest.mark.usefixtures('private_cache')
 
 
-@pytest.mark.parametrize('name', sorted(TASKS))
+@pytest.mark.parametrize('name', sorted(POINT_MASS_TASKS))
 def test_round_trip_is_bit_exact_for_every_task(tmp_path, name):
     task = small_task(TASKS[name])
     d = make_archive(tmp_path / 'archive', task, n=3)
@@ -98,7 +99,7 @@ def test_writer_emits_the_contract(tmp_path):
     task = small_task(TASKS['goal2d'])
     make_archive(tmp_path / 'a', task, n=1)
     messages, types, metadata = read_bag(tmp_path / 'a' / 'deployment_00000')
-    assert types == TOPIC_TYPES
+    assert types == recorded_topics(odometry=False)  # a point mass has no /odom
     assert json.loads(metadata[META_JOINT_NAMES]) == ['x', 'y']
     assert metadata[META_DEPLOYMENT_ID] == '0' and metadata[META_HIDDEN_RECORDED] == 'true'
     assert task_from_dict(json.loads(metadata[META_TASK])) == task
@@ -214,12 +215,13 @@ def test_cache_hit_is_identical_and_a_changed_bag_invalidates_it(tmp_path):
 def test_observation_conversion_checks_names():
     task = TASKS['goal2d']
     names, position, velocity = joint_state_arrays(np.ones((3, 2), np.float32), task)
-    obs = observation_from_joint_states(names, position, velocity, task)
+    states = robot_state(names, position, velocity, None, task)
+    obs = task.observation(states, np.zeros((2, 2)))
     assert obs.dtype == np.float32 and obs.shape == (3, 2)
     with pytest.raises(ValueError, match=r"wrong order.*expected \['x', 'y'\]"):
-        observation_from_joint_states(['y', 'x'], position, None, task)
+        robot_state(['y', 'x'], position, None, None, task)
     with pytest.raises(ValueError, match='different joints'):
-        observation_from_joint_states(['a', 'b'], position, None, task)
+        robot_state(['a', 'b'], position, None, None, task)
     with pytest.raises(ValueError, match='expects 2'):
         action_from_command([0.1], task)
     assert command_from_action(np.zeros(2, np.float32), task).dtype == np.float64

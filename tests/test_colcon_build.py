@@ -21,7 +21,7 @@ import pytest
 from helpers import REPO, needs_netns, run_in_netns
 
 PACKAGE = 'cospa_ros'
-EXECUTABLES = ('logger_node', 'trainer', 'policy_node', 'point_mass_sim', 'random_commander')
+EXECUTABLES = ('logger_node', 'trainer', 'policy_node', 'sim_node', 'random_commander')
 COLCON = shutil.which('colcon') or shutil.which('colcon', path=str(Path(sys.executable).parent))
 
 RESOLVE = '''

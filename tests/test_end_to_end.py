@@ -49,7 +49,7 @@ def launch(bringup: str, checkpoint: Path, out: Path, deployments: int, domain: 
     """`cospa launch` in its own netns; its output (every node's log), asserting exit 0."""
     argv = [sys.executable, '-m', 'cospa_ros.cli', 'launch', bringup, '--checkpoint',
             str(checkpoint), '--output-dir', str(out), '--deployments', str(deployments),
-            '--param', f'point_mass_sim:seed:={seed}']
+            '--param', f'sim_node:seed:={seed}']
     for p in params:
         argv += ['--param', p]
     result = run_in_netns(argv, domain, timeout=600, cwd=REPO)
@@ -83,7 +83,7 @@ def test_record_train_deploy_closed_loop_over_ros(tmp_path: Path, private_cache:
     assert (checkpoint / 'checkpoint.json').is_file(), metrics
 
     output = launch('deploy', checkpoint, own, OWN, 52, f'policy_node:context_bag:={recorded}',
-                    f'point_mass_sim:first_deployment:={RECORDED}', seed=1)
+                    f'sim_node:first_deployment:={RECORDED}', seed=1)
     assert 'context primed with 5 episode(s)' in output
 
     cospa('train', '--bags', recorded, '--bags', own, *TRAINING, '--out', rerun, '--quiet')
@@ -108,7 +108,7 @@ def test_launch_files_describe_the_same_bringup(bringup: str) -> None:
     spec.loader.exec_module(module)
     description = module.generate_launch_description()
     executables = [getattr(e, 'node_executable', None) for e in description.entities]
-    assert [e for e in executables if e] == ['point_mass_sim', 'policy_node', 'logger_node']
+    assert [e for e in executables if e] == ['sim_node', 'policy_node', 'logger_node']
 
 
 @pytest.mark.parametrize('bringup', ['record', 'deploy'])
@@ -123,7 +123,7 @@ def test_launch_starts_each_node_with_the_bringup_yaml(bringup: str) -> None:
     assert sorted(sections) == sorted(name for name, _, _ in NODES)
     assert sections['policy_node']['ros__parameters']['mode'] == \
         {'record': 'behaviour', 'deploy': 'cospa'}[bringup]
-    assert sections['point_mass_sim']['ros__parameters']['hidden_in_events'] is False
+    assert sections['sim_node']['ros__parameters']['hidden_in_events'] is False
     commands = dict(node_commands(bringup, {'policy_node': ['seed:=1']}))
     assert commands['policy_node'][-5:] == ['--ros-args', '--params-file', str(config), '-p',
                                             'seed:=1']

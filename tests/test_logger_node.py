@@ -208,9 +208,10 @@ def _episodes(bag: Path) -> list[dict[str, int]]:
                 t_start = t
             elif event.event == EPISODE_END:
                 windows.append((t_start, t))
+    recorded = [topic for topic in STEP_TOPICS if any(tp == topic for tp, _, _ in messages)]
     for lo, hi in windows:
         counts.append({topic: sum(1 for tp, t, _ in messages if tp == topic and lo <= t <= hi)
-                       for topic in STEP_TOPICS})
+                       for topic in recorded})
     return counts
 
 
@@ -221,7 +222,7 @@ def test_sim_commander_logger_record_two_deployments(tmp_path: Path) -> None:
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags',
                        'use_sim_time:=true')
         commander = start('commander', 'sim_nodes.random_commander')
-        sim = start('sim', 'sim_nodes.point_mass_node', 'task:=goal2d', 'deployments:=2',
+        sim = start('sim', 'sim_nodes.sim_node', 'task:=goal2d', 'deployments:=2',
                     'episodes:={episodes}', 'horizon:={horizon}', 'wait_for_subscribers:=2',
                     'first_deployment:=3')
         assert sim.wait(timeout=90) == 0, 'sim failed'
@@ -254,7 +255,7 @@ def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> N
     run_graph(f'''
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags')
         commander = start('commander', 'sim_nodes.random_commander')
-        sim = start('sim', 'sim_nodes.point_mass_node', 'task:=goal1d', 'episodes:=100000',
+        sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=100000',
                     'wait_for_subscribers:=2')
         wait_for(lambda: log_has('logger', 'recording deployment 0'), 60, 'the recording')
         time.sleep(1.0)
@@ -289,7 +290,7 @@ def test_soak_500_hz_loses_nothing(tmp_path: Path) -> None:
     with AnyReader([tmp_path / 'rate_500' / 'deployment_00000'],
                    default_typestore=TYPESTORE) as reader:
         in_bag = {c.topic: c.msgcount for c in reader.connections}
-    for topic in STEP_TOPICS:
+    for topic in ('/joint_states', '/commands', '/reward'):
         assert case['sent'][topic] == in_bag[topic] >= 0.95 * 500 * 30
     assert case['logger_rc'] == 0
 
@@ -330,7 +331,7 @@ def publish():
     from cospa_ros.contract import EpisodeEvent
     from cospa_ros.node_runtime import DATA_QOS
     from sim_nodes.lockstep import LockstepRun, Reward, State
-    from sim_nodes.point_mass_node import SimPublishers
+    from sim_nodes.sim_node import SimPublishers
 
     task = dataclasses.replace(get_task('goal1d'), horizon=HORIZON,
                                episodes_per_deployment=EPISODES)
@@ -338,7 +339,7 @@ def publish():
     run.warm_up()
     rclpy.init()
     node = rclpy.create_node('deployment_publisher', enable_rosout=False)
-    pubs = SimPublishers(node, task.joint_names)
+    pubs = SimPublishers(node, task)
     command_pub = node.create_publisher(Float64MultiArray, TOPICS[1], DATA_QOS)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
@@ -361,8 +362,8 @@ def publish():
                     sent['hidden'].append(output.get('hidden'))
                 case Reward(value):
                     sent['rewards'].append(value)
-                case State(obs):
-                    sent['states'].append(obs.copy())
+                case State(state):
+                    sent["states"].append(state.position.copy())
         action = rng.uniform(-0.2, 0.2, 1)  # beyond max_action 0.1: the step clips it
         command_pub.publish(Float64MultiArray(data=action.tolist()))
         sent['actions'].append(action)

@@ -15,11 +15,11 @@ from cospa_core.mujoco_tasks import (
     BARKOUR_HOME,
     BARKOUR_JOINTS,
     MUJOCO_TASKS,
-    RobotState,
     lowest_foot,
     odometry_of,
     quat_rotate,
 )
+from cospa_core.task_interface import RobotState
 
 ANT_WEIGHT, ANT_LEG, BARKOUR = (MUJOCO_TASKS[n] for n in ('ant_weight', 'ant_leg',
                                                           'barkour_weight'))

@@ -16,7 +16,7 @@ import pytest
 
 from cospa_core.tasks import get_task
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
-from cospa_ros.policy_core import PolicyController, safe_command
+from cospa_ros.policy_core import PolicyController
 
 MS = 1_000_000
 TASK = dataclasses.replace(get_task('goal1d'), horizon=3, episodes_per_deployment=4)
@@ -211,7 +211,7 @@ def test_lockstep_watchdog_sends_the_safe_command_once_when_stale() -> None:
     assert c.watchdog(10_000 * MS) is None          # never before the first state
     state(c, 0.0, now=0)
     assert c.watchdog(100 * MS) is None             # not yet older than the timeout
-    np.testing.assert_array_equal(c.watchdog(101 * MS), safe_command(TASK))
+    np.testing.assert_array_equal(c.watchdog(101 * MS), TASK.safe_command)
     assert c.status(101 * MS).conditions[0] == 'stale state'
     assert c.watchdog(200 * MS) is None             # once: a lockstep sim takes every command
     state(c, 0.0, now=300 * MS)
@@ -251,7 +251,7 @@ def test_inactive_controller_holds_then_answers_the_waiting_state() -> None:
     c = PolicyController(StandIn(), logging.getLogger('test'))
     assert state(c, 0.0) is None                    # configured, not active
     assert c.activate(0) is not None                # the waiting s_0 is answered now
-    np.testing.assert_array_equal(c.deactivate(), safe_command(TASK))
+    np.testing.assert_array_equal(c.deactivate(), TASK.safe_command)
     assert state(c, 1.0) is None and not c.status(0).stale
     c.close()
 
@@ -265,3 +265,50 @@ def test_drift_alarm_rises_and_clears() -> None:
     wait_reports(c, 1)
     assert not c.status(0).drift_alarm
     c.close()
+
+
+class Recording(StandIn):
+    """Records each observation it acts on; acts with varied actions in [-1, 1]."""
+
+    def __init__(self, task) -> None:
+        super().__init__('blind', task)
+        self.seen: list[np.ndarray] = []
+
+    def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
+        self.seen.append(obs)
+        return np.sin(np.arange(self.task.act_dim) + len(self.seen))
+
+
+def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
+    """Barkour observes its last three states and the two commands between them: the live
+    window at each step equals the task's observation of the whole episode, as in training."""
+    from cospa_core.task_interface import RobotState
+    from sim_nodes.lockstep import LockstepRun, State
+
+    task = dataclasses.replace(get_task('barkour_weight'), horizon=6, episodes_per_deployment=2)
+    policy = Recording(task)
+    c = controller(policy)
+    run = LockstepRun(task, deployments=1)
+    episodes, outputs = [[]], run.begin()
+    commands = [[]]
+    while True:
+        command = None
+        for output in outputs:
+            if isinstance(output, State):
+                if len(episodes[-1]) == task.horizon + 1:
+                    episodes.append([])
+                    commands.append([])
+                episodes[-1].append(output.state)
+                s = output.state
+                command = c.on_state(task.joint_names, s.position, s.velocity, 0,
+                                     s.odometry) if command is None else command
+        if run.done:
+            break
+        commands[-1].append(command)
+        outputs = run.command(command)
+    assert len(policy.seen) == 2 * task.horizon
+    for k, (states, sent) in enumerate(zip(episodes, commands, strict=True)):
+        whole = task.observation(RobotState(*(np.stack(x) for x in zip(*states, strict=True))),
+                                 np.stack(sent))
+        np.testing.assert_allclose(np.stack(policy.seen[k * task.horizon:(k + 1) * task.horizon]),
+                                   whole[:task.horizon], rtol=1e-6, atol=1e-6)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import sys
 import textwrap
@@ -21,52 +20,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import REPO, needs_netns, run_in_netns
+from helpers import run_graph as helpers_run_graph
 
 from cospa_core.deployments import Deployments
+from cospa_core.point_mass import PointMassTask
 from cospa_core.policy import load_policy
-from cospa_core.tasks import PointMassTask, get_task
+from cospa_core.tasks import get_task
 from cospa_ros.policy_core import PolicyController, context_codes_from_archive
-
-PRELUDE = '''
-import json, os, signal, subprocess, sys, time
-from pathlib import Path
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
-OUT, CHECKPOINT = Path(sys.argv[1]), sys.argv[2]
-
-def start(name, module, *params):
-    args = [sys.executable, '-m', module, '--ros-args']
-    for p in params:
-        args += ['-p', p]
-    return subprocess.Popen(args, stdout=open(OUT / f'{name}.log', 'w'),
-                            stderr=subprocess.STDOUT)
-
-def log_has(name, text):
-    return text in (OUT / f'{name}.log').read_text()
-
-def spin_until(executor, predicate, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise SystemExit(f'timed out waiting for {what}')
-        executor.spin_once(timeout_sec=0.01)
-
-def spin_for(executor, seconds):
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.01)
-'''
 
 
 def run_graph(script: str, out: Path, checkpoint: Path, domain: int, timeout: float) -> None:
-    """Run `script` (after PRELUDE) in its own netns; fail with every log on a non-zero exit."""
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / 'scenario.py'
-    path.write_text(PRELUDE + textwrap.dedent(script))
-    result = run_in_netns([sys.executable, str(path), str(out), str(checkpoint)], domain,
-                          timeout, env={**os.environ, 'PYTHONUNBUFFERED': '1'}, cwd=REPO)
-    logs = '\n'.join(f'--- {p.name}\n{p.read_text()[-4000:]}' for p in sorted(out.glob('*.log')))
-    assert result.returncode == 0, f'{result.stdout}\n{result.stderr}\n{logs}'
+    """helpers.run_graph with the checkpoint as CHECKPOINT."""
+    helpers_run_graph('CHECKPOINT = ARGS[0]\n' + textwrap.dedent(script), out, domain, timeout,
+                      [str(checkpoint)])
 
 
 def random_episodes(task: PointMassTask, hidden: np.ndarray, seed: int) -> Deployments:
@@ -173,7 +139,7 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
         from cospa_ros.node_runtime import DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
                        'state_timeout:=1.0')
-        sim = start('sim', 'sim_nodes.point_mass_node', 'task:=goal1d', 'episodes:=3',
+        sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=3',
                     'horizon:=10', 'start_delay:=3.0')
         rclpy.init()
         mon = rclpy.create_node('monitor')

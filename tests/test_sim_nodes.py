@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import REPO, bag_metadata, needs_netns, run_in_netns
+from helpers import REPO, bag_metadata, needs_netns, run_graph, run_in_netns
 
 from cospa_core.tasks import TASKS
 from cospa_ros.bag_format import read_archive
@@ -67,8 +67,9 @@ def _record(run: LockstepRun, recorder: DeploymentRecorder) -> list:
                     recorder.record(EPISODE_TOPIC, time_ns, event_message(output))
                 case Reward(value):
                     recorder.record(REWARD_TOPIC, time_ns, _cdr(REWARD_TYPE, data=value))
-                case State(obs, stamp_ns):
-                    recorder.record(JOINT_STATES_TOPIC, time_ns, _joint_state(obs, stamp_ns))
+                case State(state, stamp_ns):
+                    recorder.record(JOINT_STATES_TOPIC, time_ns,
+                                    _joint_state(state.position, stamp_ns))
                 case SimTime():
                     pass  # /clock: the logger records no clock
         if run.done:
@@ -123,7 +124,7 @@ from rclpy.parameter import Parameter
 
 from cospa_ros.contract import EPISODE_TOPIC, TOPIC_TYPES
 from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
-from sim_nodes.point_mass_node import PointMassSimNode
+from sim_nodes.sim_node import SimNode
 from sim_nodes.random_commander import RandomCommander
 
 
@@ -159,7 +160,7 @@ class Recorder:
 
 
 rclpy.init(args=['--ros-args', '-p', 'task:=goal1d', '-p', 'horizon:=2'])
-sim, commander, bare = PointMassSimNode(), RandomCommander(), rclpy.create_node('bare')
+sim, commander, bare = SimNode(), RandomCommander(), rclpy.create_node('bare')
 rclpy_own = set(bare.get_parameters_by_prefix(''))  # e.g. use_sim_time, honoured while running
 report = {'parameters': {'sim': parameters(sim, rclpy_own),
                          'commander': parameters(commander, rclpy_own)},
@@ -185,7 +186,7 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
     script.write_text(textwrap.dedent(NODES_SCRIPT))
     env = {**os.environ, 'PYTHONPATH': os.pathsep.join(filter(None, [
         str(REPO), os.environ.get('PYTHONPATH')]))}  # this checkout's nodes, wherever installed
-    result = run_in_netns([sys.executable, str(script)], domain=41, timeout=120, env=env)
+    result = run_in_netns([sys.executable, str(script)], domain=62, timeout=120, env=env)
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
 
@@ -204,3 +205,55 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
                                '|', 'clock', 'reward', 'state',
                                '|', 'clock', 'reward', 'state', 'episode', 'episode', 'clock',
                                'state']
+
+
+@needs_netns
+def test_the_legged_robot_over_ros_in_lockstep_and_in_real_time(tmp_path: Path):
+    """sim_node on the Ant: /odom beside each /joint_states (one stamp, velocity included); in
+    lockstep driven by a commander, in real time on its own clock with no commander at all."""
+    run_graph('''
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import JointState
+        from cospa_ros.node_runtime import DATA_QOS
+
+        def stamp(msg):
+            return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+        rclpy.init()
+        mon = rclpy.create_node('monitor')
+        got = {}
+        mon.create_subscription(Odometry, '/odom', lambda m: got['odom'].append(
+            [stamp(m), m.child_frame_id, m.pose.pose.orientation.w]), DATA_QOS)
+        mon.create_subscription(JointState, '/joint_states', lambda m: got['joint'].append(
+            [stamp(m), list(m.name), len(m.position), len(m.velocity), time.monotonic()]),
+            DATA_QOS)
+        ex = SingleThreadedExecutor()
+        ex.add_node(mon)
+        report = {}
+        for mode in ('lockstep', 'realtime'):
+            got.update(odom=[], joint=[])
+            sim = start(f'sim_{mode}', 'sim_nodes.sim_node', 'task:=ant_weight', 'horizon:=10',
+                        'episodes:=2', f'mode:={mode}', 'real_time_factor:=2.0')
+            commander = (start('commander', 'sim_nodes.random_commander', 'max_action:=1.0')
+                         if mode == 'lockstep' else None)
+            spin_until(ex, lambda: sim.poll() is not None, 120, f'the {mode} simulator')
+            spin_for(ex, 0.5)
+            if commander:
+                commander.send_signal(signal.SIGINT)
+                commander.wait(timeout=30)
+            report[mode] = {**got, 'rc': sim.returncode}
+        (OUT / 'report.json').write_text(json.dumps(report))
+    ''', tmp_path, domain=60, timeout=240)
+    report = json.loads((tmp_path / 'report.json').read_text())
+    ant = TASKS['ant_weight']
+    for mode, got in report.items():
+        assert got['rc'] == 0, mode
+        assert len(got['joint']) == len(got['odom']) == 2 * (10 + 1), mode   # H+1 per episode
+        assert [j[0] for j in got['joint']] == [o[0] for o in got['odom']]   # one stamp each
+        assert all(j[1:4] == [list(ant.joint_names), 8, 8] for j in got['joint'])
+        assert all(o[1] == 'base_link' and 0 < abs(o[2]) <= 1 for o in got['odom'])
+        stamps = np.diff([j[0] for j in got['joint']])
+        assert np.all(stamps == round(ant.control_dt * 1e9)), mode          # its control step
+    arrivals = [j[4] for j in report['realtime']['joint']]
+    expected = (len(arrivals) - 1) * ant.control_dt / 2.0                     # factor 2
+    assert 0.8 * expected <= arrivals[-1] - arrivals[0] <= 10 * expected

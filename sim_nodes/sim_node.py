@@ -1,0 +1,229 @@
+"""Every task behind one simulator node: the point masses, the Ant and the Barkour-like robot.
+
+`ros2 run cospa_ros sim_node --ros-args -p task:=ant_weight -p deployments:=3`
+
+It stands in for the robot. Per step it publishes /clock, then /reward r_t, then the state
+s_{t+1}: /odom (nav_msgs/Odometry, for a floating base) and /joint_states (sensor_msgs/JointState:
+the task's joint names, position and, for the legged robots, velocity), all stamped with sim
+time, so that a node on sim time receives r_t and s_{t+1} at the time of s_{t+1}. It takes
+/commands (std_msgs/Float64MultiArray, one value per joint in the task's order): a command of
+the wrong length or holding NaN is refused with a warning, and values are clipped to the task's
+bounds. Episodes and deployments are announced on the episode topic as the contract says; z
+follows the task's schedule, applied at each episode's start (the payload, or the legs), and
+goes out with each episode_start unless `hidden_in_events` is false, as on a real robot.
+
+Modes:
+* `lockstep` (default): a state goes out and the node steps when its command arrives, so a run
+  is deterministic and as fast as the graph allows;
+* `realtime`: the node steps on a steady timer, every control step divided by
+  `real_time_factor`, holding the last command (the safe command until one arrives), as a robot
+  does.
+
+The simulation is sim_nodes.lockstep.LockstepRun (ROS-free), compiled before the node spins.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Iterable
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from cospa_core.task_interface import Task
+from cospa_core.tasks import get_task
+from cospa_ros.contract import (
+    CLOCK_TOPIC,
+    COMMANDS_TOPIC,
+    EPISODE_TOPIC,
+    JOINT_STATES_TOPIC,
+    ODOMETRY_TOPIC,
+    REWARD_TOPIC,
+    EpisodeEvent,
+)
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
+from cospa_ros.observations import fill_odometry
+from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State
+
+ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
+MODES = ('lockstep', 'realtime')
+POINT_MASS_STEP = 0.02  # s of sim time per point-mass step (the paper's tasks have none)
+
+
+def _stamp(time_ns: int) -> Time:
+    return Time(sec=time_ns // 10**9, nanosec=time_ns % 10**9)
+
+
+class SimPublishers:
+    """The simulator's publishers on `node`; `publish` sends each output to its topic."""
+
+    def __init__(self, node: Node, task: Task) -> None:
+        # /clock is not a contract topic: only the latest time matters (rclpy's time source
+        # subscribes best effort, depth 1).
+        self.clock = node.create_publisher(ClockMsg, CLOCK_TOPIC, 10)
+        self.reward = node.create_publisher(Float64, REWARD_TOPIC, DATA_QOS)
+        self.odometry = (node.create_publisher(Odometry, ODOMETRY_TOPIC, DATA_QOS)
+                         if task.needs_odometry else None)
+        self.state = node.create_publisher(JointState, JOINT_STATES_TOPIC, DATA_QOS)
+        self.episode = node.create_publisher(String, EPISODE_TOPIC, EPISODE_QOS)
+        self.joint_names = list(task.joint_names)
+
+    @property
+    def reliable(self) -> list:
+        """The publishers whose every message a recording needs."""
+        return [p for p in (self.episode, self.odometry, self.state, self.reward) if p]
+
+    def publish(self, outputs: Iterable[Output]) -> None:
+        """Publish a LockstepRun's outputs in the order it returned them."""
+        for output in outputs:
+            match output:
+                case SimTime(stamp_ns):
+                    self.clock.publish(ClockMsg(clock=_stamp(stamp_ns)))
+                case Reward(value):
+                    self.reward.publish(Float64(data=value))
+                case State(state, stamp_ns):
+                    if self.odometry is not None:
+                        odometry = fill_odometry(Odometry(), state.odometry)
+                        odometry.header.stamp = _stamp(stamp_ns)
+                        self.odometry.publish(odometry)
+                    msg = JointState(name=self.joint_names, position=state.position.tolist(),
+                                     velocity=state.velocity.tolist())
+                    msg.header.stamp = _stamp(stamp_ns)
+                    self.state.publish(msg)
+                case EpisodeEvent():
+                    self.episode.publish(String(data=output.to_json()))
+
+
+class SimNode(Node):
+    """Publishes the contract topics of a LockstepRun and feeds it the commands."""
+
+    def __init__(self) -> None:
+        super().__init__('sim_node')
+        param = functools.partial(declare_read_only, self)
+        task = get_task(param('task', 'goal2d', 'goal1d, goal2d, wind2d, ant_weight, ant_leg, '
+                              'barkour_weight, or a task YAML path'))
+        episodes = param('episodes', 0, 'episodes per deployment (0: the task\'s M)')
+        horizon = param('horizon', 0, 'steps per episode (0: the task\'s H)')
+        task = dataclasses.replace(task, episodes_per_deployment=episodes or
+                                   task.episodes_per_deployment, horizon=horizon or task.horizon)
+        self.task = task
+        self.mode = param('mode', 'lockstep', 'lockstep (step on each command) or realtime '
+                          '(step on the clock, holding the last command)')
+        if self.mode not in MODES:
+            raise ValueError(f'mode {self.mode!r} is not one of {MODES}')
+        control_step = getattr(task, 'control_dt', POINT_MASS_STEP)
+        step_period = param('step_period', 0.0, 'sim time per step, seconds (0: the task\'s '
+                            f'control step, here {control_step:g})') or control_step
+        self.real_time_factor = param('real_time_factor', 1.0, 'realtime mode: sim seconds per '
+                                      'wall second')
+        self.run = LockstepRun(
+            task, param('deployments', 1, 'deployments to run'),
+            param('first_deployment', 0, 'id of the first deployment'),
+            param('seed', 0, 'seed of the schedule phase and the initial states'),
+            param('random_phase', False, 'draw the schedule phase per deployment'),
+            round(step_period * 1e9),
+            param('hidden_in_events', True, 'send z with each episode_start (false: record '
+                  'no z, as on a real robot)'))
+        self.wait_for = param('wait_for_subscribers', 1,
+                              f'subscriptions {JOINT_STATES_TOPIC} must have (and, in lockstep, '
+                              f'a {COMMANDS_TOPIC} publisher) before the first deployment')
+        self.start_delay = param('start_delay', 1.0,
+                                 'seconds to wait after matching, for the far sides to match')
+        self.exit_when_done = param('exit_when_done', True,
+                                    'exit after the last deployment (else idle)')
+
+        self.pubs = SimPublishers(self, task)
+        self.create_subscription(Float64MultiArray, COMMANDS_TOPIC, self._on_command, DATA_QOS)
+        self.last_command = task.safe_command
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.run.warm_up()
+        self.matched_at = None
+        self.step_timer = None
+        self.start_timer = self.create_timer(0.1, self._try_start, clock=self.steady)
+        self.get_logger().info(
+            f'task {task.name}, {self.mode}: {len(self.run.hidden)} deployment(s) of '
+            f'{task.episodes_per_deployment} x {task.horizon} steps of {step_period:g} s; '
+            f'waiting for {self.wait_for} state subscriber(s)'
+            + (' and a commander' if self.mode == 'lockstep' else ''))
+
+    def finished(self) -> bool:
+        """True once the last deployment has ended and the node should exit."""
+        return self.exit_when_done and self.run.done
+
+    def wait_for_delivery(self) -> None:
+        """Block until every subscriber acknowledged everything: a sample lost on the way is
+        only resent at the next heartbeat, seconds later, and exiting first would lose it."""
+        for pub in self.pubs.reliable:
+            pub.wait_for_all_acked(ACK_TIMEOUT)
+
+    def _try_start(self) -> None:
+        now = self.steady.now()
+        if self.matched_at is None:
+            if (self.pubs.state.get_subscription_count() >= self.wait_for and
+                    (self.mode == 'realtime' or self.count_publishers(COMMANDS_TOPIC) >= 1)):
+                self.matched_at = now
+            return
+        if (now - self.matched_at).nanoseconds >= self.start_delay * 1e9:
+            self.start_timer.cancel()
+            self.pubs.publish(self.run.begin())
+            if self.mode == 'realtime':
+                period = self.run.step_ns / 1e9 / self.real_time_factor
+                self.step_timer = self.create_timer(period, self._on_tick, clock=self.steady)
+
+    def _on_tick(self) -> None:
+        if self.run.waiting:
+            self._step(self.last_command)
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        command = np.asarray(msg.data, np.float64)
+        joints = self.task.joint_names
+        if command.shape != (len(joints),):
+            self.get_logger().warning(
+                f'command of length {command.size}; expected {len(joints)} '
+                f'({", ".join(joints)}): ignored', throttle_duration_sec=1.0)
+            return
+        if not np.isfinite(command).all():
+            self.get_logger().warning(f'command {command.tolist()} holds NaN or infinite '
+                                      'values: ignored', throttle_duration_sec=1.0)
+            return
+        if self.mode == 'realtime':
+            self.last_command = command
+        elif not self.run.waiting:
+            self.get_logger().warning('command while no state awaits one; ignored',
+                                      throttle_duration_sec=1.0)
+        else:
+            self._step(command)
+
+    def _step(self, command: np.ndarray) -> None:
+        self.pubs.publish(self.run.command(command))
+        if self.run.done:
+            if self.step_timer is not None:
+                self.step_timer.cancel()
+            self.get_logger().info('last deployment done' +
+                                   ('' if self.exit_when_done else '; idling'))
+
+
+def spin_until_done(node: SimNode) -> None:
+    """Spin until the last deployment has ended and every subscriber has all of it."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    while rclpy.ok() and not node.finished():
+        executor.spin_once(timeout_sec=0.1)
+    node.wait_for_delivery()
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(SimNode, args, spin=spin_until_done)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,123 @@
+"""One episode at a time, one command at a time: the point-mass and MuJoCo simulators.
+
+ROS-free (no rclpy). Both return what the robot would publish, a `RobotState` (JointState
+arrays and, for a floating base, Odometry), and the reward as the task defines it. The point
+mass steps with cospa_core's jitted PointMassTask.step; a MuJoCo task steps `frame_skip`
+physics steps of the model compiled for the episode's z (the payload or the legs change only
+here, at an episode's start), and its reward and falls are the task's own functions of the
+published states, the ones an archive without /reward is trained with.
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import jax
+import numpy as np
+
+from cospa_core.mujoco_tasks import MujocoTask, robot_state_of
+from cospa_core.point_mass import PointMassTask
+from cospa_core.task_interface import RobotState, Task
+
+
+class Simulator(Protocol):
+    def warm_up(self) -> None:
+        """Do the first-call work (compiling) now, not on the first command."""
+
+    def reset(self, z: float, deployment: int, episode: int) -> RobotState:
+        """Start an episode under z; its first state s_0 (reproducible per episode)."""
+
+    def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
+        """Apply a command, clipped to the task's bounds; (s_{t+1}, r_t, the episode fell)."""
+
+
+class PointMassSimulator:
+    """The paper's point masses: JointState positions only; they never fall."""
+
+    def __init__(self, task: PointMassTask, seed: int) -> None:
+        self.task = task
+        _, self._key = jax.random.split(jax.random.PRNGKey(seed))  # the first half: the schedule
+        self._step = jax.jit(task.step)
+        self._reset = jax.jit(task.reset)
+        self._obs = np.zeros(task.obs_dim, np.float32)
+        self._z = 0.0
+
+    def warm_up(self) -> None:
+        obs = self._reset(self._key, 0.0)
+        jax.block_until_ready(self._step(obs, np.zeros(self.task.act_dim, np.float32), 0.0))
+
+    def reset(self, z: float, deployment: int, episode: int) -> RobotState:
+        key = jax.random.fold_in(jax.random.fold_in(self._key, deployment), episode)
+        self._z = z
+        self._obs = np.asarray(self._reset(key, z))
+        return self._state()
+
+    def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
+        obs, reward = self._step(self._obs, np.asarray(command, np.float32), self._z)
+        self._obs = np.asarray(obs)
+        return self._state(), float(reward), False
+
+    def _state(self) -> RobotState:
+        return RobotState(self._obs.astype(np.float64), np.zeros(0), np.zeros(0))
+
+
+class MujocoSimulator:
+    """A legged robot in MuJoCo, one native call of `frame_skip` physics steps per command."""
+
+    def __init__(self, task: MujocoTask, seed: int) -> None:
+        import mujoco
+        self._mujoco = mujoco
+        self.task = task
+        self.seed = seed
+        self._model = task.model(1.0)
+        self._data = mujoco.MjData(self._model)
+        # s_{t-1}, s_t and c_{t-1}: what the task's reward needs beside the new state.
+        self._states: RobotState | None = None
+        self._previous = task.safe_command
+
+    @property
+    def model(self):
+        """The model of the running episode's z."""
+        return self._model
+
+    def warm_up(self) -> None:
+        for z in self.task.schedule.support():
+            self.task.model(float(z))  # compile every payload now
+
+    def reset(self, z: float, deployment: int, episode: int) -> RobotState:
+        mujoco = self._mujoco
+        self._model = self.task.model(z)
+        self._data = mujoco.MjData(self._model)
+        rng = np.random.default_rng([self.seed, deployment, episode])
+        self._data.qpos[:], self._data.qvel[:] = self.task.initial_state(self._model, rng)
+        self._data.ctrl[:] = self.task.safe_command
+        mujoco.mj_forward(self._model, self._data)
+        state = self._state()
+        self._states = RobotState(*(np.stack([x, x]) for x in state))
+        self._previous = self.task.safe_command
+        return state
+
+    def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
+        task = self.task
+        command = task.command(task.action(np.asarray(command, np.float64)))
+        self._data.ctrl[:] = command
+        self._mujoco.mj_step(self._model, self._data, nstep=task.frame_skip)
+        state = self._state()
+        window = RobotState(*(np.concatenate([h, x[None]]) for h, x in
+                              zip(self._states, state, strict=True)))
+        reward = task.reward(window, np.stack([self._previous, command]))[-1]
+        fell = bool(task.terminated(RobotState(*(x[None] for x in state)))[0])
+        self._states = RobotState(*(x[1:] for x in window))
+        self._previous = command
+        return state, float(reward), fell
+
+    def _state(self) -> RobotState:
+        return robot_state_of(self._data.qpos.copy(), self._data.qvel.copy())
+
+
+def simulator_for(task: Task, seed: int) -> Simulator:
+    """The simulator of a task."""
+    if isinstance(task, PointMassTask):
+        return PointMassSimulator(task, seed)
+    if isinstance(task, MujocoTask):
+        return MujocoSimulator(task, seed)
+    raise ValueError(f'no simulator for task {task.name!r}')

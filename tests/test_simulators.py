@@ -1,0 +1,87 @@
+"""The simulator node's core on the legged robots: z per episode, the task's own reward, and
+falls, without ROS (a few seconds)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cospa_core.task_interface import RobotState
+from cospa_core.tasks import TASKS
+from cospa_ros.contract import EPISODE_END, EPISODE_START, EpisodeEvent
+from sim_nodes.lockstep import LockstepRun, Reward, State
+
+
+def play(run: LockstepRun, command_of) -> list[dict]:
+    """Every episode of `run` as {'z', 'states', 'rewards', 'commands', 'models'}."""
+    episodes, outputs, t = [], run.begin(), 0
+    while True:
+        for output in outputs:
+            match output:
+                case EpisodeEvent(event=event) if event == EPISODE_START:
+                    episodes.append({'z': output.get('hidden'), 'states': [], 'rewards': [],
+                                     'commands': [], 'models': []})
+                case EpisodeEvent(event=event) if event == EPISODE_END:
+                    assert output.get('steps') == run.task.horizon
+                case Reward(value):
+                    episodes[-1]['rewards'].append(value)
+                case State(state):
+                    episodes[-1]['states'].append(state)
+        if run.done:
+            return episodes
+        command = command_of(t)
+        episodes[-1]['models'].append(run.simulator.model)  # what this command steps
+        episodes[-1]['commands'].append(run.task.command(run.task.action(command)))
+        outputs, t = run.command(command), t + 1
+
+
+def stacked(states: list[RobotState]) -> RobotState:
+    return RobotState(*(np.stack(x) for x in zip(*states, strict=True)))
+
+
+@pytest.mark.parametrize('name', ['ant_weight', 'ant_leg', 'barkour_weight'])
+def test_z_changes_between_episodes_only_and_the_reward_is_the_tasks(name):
+    task = dataclasses.replace(TASKS[name], horizon=8, episodes_per_deployment=6)
+    run = LockstepRun(task, deployments=1)
+    rng = np.random.default_rng(0)
+    episodes = play(run, lambda t: rng.uniform(-1, 1, task.act_dim) if task.robot == 'ant'
+                    else task.command(rng.uniform(-1, 1, task.act_dim)))
+    assert [e['z'] for e in episodes] == run.hidden[0].tolist()
+    assert len(set(run.hidden[0].tolist())) == 5           # the schedule's five values
+    for e in episodes:
+        assert len(e['models']) == task.horizon                    # never within an episode:
+        assert all(m is task.model(e['z']) for m in e['models'])  # the one of its z
+        states, commands = stacked(e['states']), np.stack(e['commands'])
+        assert states.position.shape == (task.horizon + 1, task.act_dim)
+        assert states.odometry.shape == (task.horizon + 1, 13)
+        np.testing.assert_allclose(e['rewards'], task.reward(states, commands), rtol=1e-5,
+                                   atol=1e-6)
+    first = episodes[0]['states'][0]
+    again = LockstepRun(task, deployments=1).simulator.reset(episodes[0]['z'], 0, 0)
+    np.testing.assert_array_equal(first.position, again.position)   # reproducible per episode
+
+
+def test_commands_are_clipped_to_the_tasks_bounds():
+    task = dataclasses.replace(TASKS['ant_weight'], horizon=2, episodes_per_deployment=1)
+    run = LockstepRun(task, deployments=1)
+    run.begin()
+    run.command(np.full(task.act_dim, 5.0))
+    np.testing.assert_array_equal(run.simulator._data.ctrl, np.ones(task.act_dim))
+
+
+def test_a_fallen_robot_stays_down_until_the_episodes_end():
+    """Barkour at z = 4 holding its home pose sinks below 0.18 m (the task's documented fall):
+    the episode still has H steps, so a lockstep commander can count them, and the task's
+    `terminated` finds the fall in the recorded states."""
+    base = TASKS['barkour_weight']
+    task = dataclasses.replace(base, horizon=150, episodes_per_deployment=1,
+                               schedule=dataclasses.replace(base.schedule, values=(4.0,)))
+    run = LockstepRun(task, deployments=1)
+    [episode] = play(run, lambda t: task.safe_command)
+    states = stacked(episode['states'])
+    fallen = task.terminated(states)
+    assert fallen.any() and not fallen[0]
+    first = int(np.argmax(fallen))
+    assert np.all(states.odometry[first:] == states.odometry[first])   # it stays as it fell
+    assert np.all(np.asarray(episode['rewards'][first:]) == 0.0)

@@ -1,0 +1,96 @@
+"""One task interface for every robot: the registry, the dictionary form, the message checks."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from helpers import make_deployments, small_task
+
+from cospa_core.configs import default_config
+from cospa_core.mujoco_tasks import MujocoTask
+from cospa_core.pipeline import require_simulator, simulates
+from cospa_core.point_mass import PointMassTask
+from cospa_core.tasks import TASKS, get_task, task_from_dict, task_to_dict
+from cospa_ros.bag_format import write_deployments
+from cospa_ros.observations import (
+    action_from_command,
+    command_from_action,
+    joint_state_arrays,
+    robot_state,
+)
+
+
+@pytest.mark.parametrize('name', sorted(TASKS))
+def test_every_task_round_trips_through_its_dictionary(name):
+    task = TASKS[name]
+    assert task_from_dict(task_to_dict(task)) == task
+    assert task.dynamics == name and default_config(task) == default_config(name)
+    assert task.safe_command.shape == (task.act_dim,) == (len(task.joint_names),)
+
+
+def test_a_custom_legged_task_keeps_its_class_and_its_robots_defaults():
+    short = task_from_dict({'base': 'ant_weight', 'name': 'short_ant', 'horizon': 20})
+    assert isinstance(short, MujocoTask) and short.robot == 'ant' and short.horizon == 20
+    assert short.dynamics == 'ant_weight' and task_from_dict(task_to_dict(short)) == short
+    assert default_config(short) == default_config('ant_weight')
+    assert isinstance(task_from_dict({'dynamics': 'goal2d', 'name': 'g', 'horizon': 7}),
+                      PointMassTask)   # a point-mass dictionary of the first format version
+    with pytest.raises(ValueError, match='invalid task definition'):
+        task_from_dict({'base': 'ant_weight', 'dynamics': 'goal2d'})
+
+
+def test_robot_state_checks_what_each_task_needs():
+    ant = TASKS['ant_weight']
+    names, j = ant.joint_names, len(ant.joint_names)
+    odom = np.zeros((4, 13))
+    state = robot_state(names, np.zeros((4, j)), np.zeros((4, j)), odom, ant)
+    assert state.odometry.shape == (4, 13) and state.velocity.shape == (4, j)
+    with pytest.raises(ValueError, match='floating base.*Odometry'):
+        robot_state(names, np.zeros((4, j)), np.zeros((4, j)), None, ant)
+    with pytest.raises(ValueError, match='0 velocities.*needs one per joint'):
+        robot_state(names, np.zeros((4, j)), np.zeros((4, 0)), odom, ant)
+    with pytest.raises(ValueError, match='wrong order'):
+        robot_state(names[::-1], np.zeros((4, j)), np.zeros((4, j)), odom, ant)
+    goal = TASKS['goal2d']
+    point = robot_state(('x', 'y'), np.ones((3, 2)), np.ones((3, 2)), odom[:3], goal)
+    assert point.velocity.shape == point.odometry.shape == (3, 0)  # not part of its state
+    with pytest.raises(ValueError, match='1 velocities.*takes none or one per joint'):
+        robot_state(('x', 'y'), np.ones((3, 2)), np.ones((3, 1)), None, goal)
+
+
+def test_commands_and_actions_are_the_tasks_own_conversion():
+    barkour = TASKS['barkour_weight']
+    action = np.linspace(-1, 1, barkour.act_dim)
+    command = command_from_action(action, barkour)
+    np.testing.assert_allclose(command, barkour.command(action))       # joint targets, rad
+    inside = np.clip(command, barkour.command(-np.ones(12)), barkour.command(np.ones(12)))
+    np.testing.assert_allclose(action_from_command(inside, barkour),
+                               barkour.action(inside), rtol=1e-6)
+    assert command_from_action(np.full(2, 5.0), TASKS['goal2d']).tolist() == [0.1, 0.1]
+
+
+def test_only_tasks_whose_observation_is_the_position_write_from_arrays(tmp_path):
+    ant = TASKS['ant_weight']
+    with pytest.raises(ValueError, match='not its joint positions'):
+        joint_state_arrays(np.zeros((2, ant.obs_dim)), ant)
+    d = make_deployments(small_task(TASKS['goal2d']), 1)
+    d = d._replace(obs=np.zeros((*d.obs.shape[:-1], ant.obs_dim), np.float32),
+                   next_obs=np.zeros((*d.obs.shape[:-1], ant.obs_dim), np.float32),
+                   action=np.zeros((*d.action.shape[:-1], ant.act_dim), np.float32))
+    with pytest.raises(ValueError, match='not its joint positions'):
+        write_deployments(d, small_task(ant), tmp_path / 'a', progress=False)
+
+
+def test_in_process_simulation_is_refused_with_what_to_do_instead(tmp_path):
+    assert simulates(TASKS['goal1d']) and not simulates(TASKS['ant_weight'])
+    with pytest.raises(ValueError, match='simulator node and the logger'):
+        require_simulator(TASKS['ant_leg'], 'evaluation')
+    result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'run', '--task', 'ant_weight',
+                             '--out', str(tmp_path / 'run')], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 2 and 'Traceback' not in result.stderr
+    assert "cospa: error: `cospa run` plays the task in process" in result.stderr
+    assert not (tmp_path / 'run').exists()
+    assert get_task('ant_weight') is TASKS['ant_weight']
