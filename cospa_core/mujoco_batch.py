@@ -45,6 +45,7 @@ class BatchedEnv:
         self.torso_rotation = self.batch.bind('xmat')[:, 1].reshape(n_envs, 3, 3)
         self.done = np.ones(n_envs, bool)
         self.z = np.ones(n_envs)
+        self.models = [task.model(1.0)] * n_envs
         # The last BARKOUR_STACK states and BARKOUR_STACK - 1 commands: the stacked history.
         self.history: RobotState | None = None
         self.commands: np.ndarray | None = None
@@ -57,21 +58,28 @@ class BatchedEnv:
         """The messages every env would publish now."""
         return robot_state_of(self.qpos.copy(), self.qvel.copy())
 
-    def reset(self, z: np.ndarray) -> np.ndarray:
-        """Start a new episode in every env under z [n_envs]; the observations [n_envs, obs]."""
-        self.z = np.broadcast_to(np.asarray(z, np.float64), (self.n_envs,)).copy()
-        models = [self.task.model(value) for value in self.z]
-        self.batch.set_models(models)
-        self.batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
-        for i, model in enumerate(models):
-            self.qpos[i], self.qvel[i] = self.task.initial_state(model, self.rng)
-        self.ctrl[:] = self.task.safe_command
-        self.batch.forward(stage=mujoco.mjtStage.mjSTAGE_POS)
-        self.done[:] = False
+    def reset(self, z: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
+        """Start a new episode in the envs `ids` (default: all) under z [n_envs] or [len(ids)];
+        the observations of every env [n_envs, obs]."""
+        ids = np.arange(self.n_envs) if ids is None else np.asarray(ids, int)
+        self.z[ids] = np.broadcast_to(np.asarray(z, np.float64), ids.shape)
+        for i in ids:
+            self.models[i] = self.task.model(self.z[i])
+        self.batch.set_models(self.models)
+        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        for i in ids:
+            self.qpos[i], self.qvel[i] = self.task.initial_state(self.models[i], self.rng)
+        self.ctrl[ids] = self.task.safe_command
+        self.batch.forward(ids, stage=mujoco.mjtStage.mjSTAGE_POS)
+        self.done[ids] = False
         now = self.state()
-        self.history = RobotState(*(np.repeat(x[:, None], BARKOUR_STACK, 1) for x in now))
-        self.commands = np.repeat(self.task.safe_command[None, None], self.n_envs, 0)
-        self.commands = np.repeat(self.commands, BARKOUR_STACK - 1, 1)
+        if self.history is None:
+            self.history = RobotState(*(np.repeat(x[:, None], BARKOUR_STACK, 1) for x in now))
+            self.commands = np.repeat(self.task.safe_command[None, None], self.n_envs, 0)
+            self.commands = np.repeat(self.commands, BARKOUR_STACK - 1, 1)
+        for h, x in zip(self.history, now, strict=True):
+            h[ids] = x[ids, None]
+        self.commands[ids] = self.task.safe_command
         return self._observation()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

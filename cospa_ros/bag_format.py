@@ -930,8 +930,9 @@ def inspect_archive(path: Path, salvage: bool = False) -> dict:
 def format_inspection(info: dict) -> str:
     """The text form of `inspect_archive`."""
     task = info['task']
+    kind = task and (task.get('dynamics') or f'{task.get("robot")}, z scales {task.get("hidden")}')
     lines = [f'archive   {info["archive"]}',
-             f'task      {task["name"]} ({task["dynamics"]}, H={task["horizon"]}, '
+             f'task      {task["name"]} ({kind}, H={task["horizon"]}, '
              f'M={task["episodes_per_deployment"]})' if task else 'task      unknown',
              f'bags      {info["bags"]} ({info["deployments"]} readable deployments)',
              f'episodes  {info["episodes"]} ({info["steps"]} steps)',

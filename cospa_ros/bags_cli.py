@@ -108,7 +108,7 @@ def run_generate(args: argparse.Namespace) -> int:
     from cospa_core.configs import default_config
     from cospa_core.pipeline import generate_deployments
     from cospa_core.policy import save_behaviour_checkpoint
-    task = _task(args.task)
+    task = cli.simulated_task(args.task, '`cospa bags generate`')
     if args.out.exists():
         if not args.force:
             raise cli.UsageError(f'{args.out} exists; pass --force to replace it')

@@ -275,7 +275,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _simulated_task(spec: str, what: str):
+def simulated_task(spec: str, what: str):
     """The task named `spec`, which `what` must be able to simulate in process."""
     from cospa_core.pipeline import require_simulator
     from cospa_core.tasks import get_task
@@ -293,7 +293,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
 
     from cospa_core import td3
     from cospa_core.policy import save_behaviour_checkpoint
-    task = _simulated_task(args.task, '`cospa behaviour`')
+    task = simulated_task(args.task, '`cospa behaviour`')
     config = _config(args, task)
     actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
                                          progress=not args.quiet)
@@ -308,7 +308,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     import jax
 
     from cospa_core.pipeline import generate_deployments
-    task = _simulated_task(args.task, '`cospa run`')
+    task = simulated_task(args.task, '`cospa run`')
     overrides = {'random_phase': args.random_phase}
     if args.deployments:
         overrides['n_deployments'] = args.deployments
@@ -448,4 +448,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    # Through the package's module, so that `python -m cospa_ros.cli` has one UsageError
+    # class, the one bags_cli raises.
+    from cospa_ros import cli as package_cli
+    sys.exit(package_cli.main())

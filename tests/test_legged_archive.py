@@ -63,6 +63,12 @@ def test_an_archive_without_reward_reads_as_the_one_with_it(ant_archives: Path):
     # The reward the task computes from the recorded states is the one the simulator sent.
     np.testing.assert_allclose(b.reward, a.reward, rtol=1e-4, atol=1e-4)
     assert np.abs(a.reward[a.mask]).max() > 0.1
+    inspection = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'inspect',
+                                 str(ant_archives / 'field')], capture_output=True, text=True,
+                                timeout=120, cwd=REPO)
+    assert inspection.returncode == 0, inspection.stderr
+    assert 'ant_weight (ant, z scales torso_mass, H=20, M=6)' in inspection.stdout
+    assert '/odom' in inspection.stdout
 
 
 @pytest.fixture(scope='module')

@@ -36,6 +36,7 @@ from cospa_ros.contract import (
     META_HIDDEN_RECORDED,
     META_JOINT_NAMES,
     META_TASK,
+    ODOMETRY_TOPIC,
     REWARD_TOPIC,
     STEP_TOPICS,
     EpisodeEvent,
@@ -149,7 +150,7 @@ def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path:
     assert rec.bags == [] and not bag_path(tmp_path, 0).exists()
     assert list(bag_path(tmp_path, 1).iterdir()) == []
     assert rec.unrecorded == {JOINT_STATES_TOPIC: 0, COMMANDS_TOPIC: 0, REWARD_TOPIC: 1,
-                              EPISODE_TOPIC: 4}
+                              EPISODE_TOPIC: 4, ODOMETRY_TOPIC: 0}
     assert sum(rec.written.values()) == 0
 
 
@@ -275,7 +276,8 @@ def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> N
         assert sum(1 for _ in reader.messages()) == reader.message_count
     assert in_bag[JOINT_STATES_TOPIC] > 50
     _, written, _ = _logger_summary(tmp_path / 'logger.log')
-    assert in_bag == written  # all it received in the deployment is in the bag
+    # All it received in the deployment is in the bag (a point mass's bag has no /odom).
+    assert in_bag == {topic: n for topic, n in written.items() if topic != ODOMETRY_TOPIC}
 
 
 @needs_netns
@@ -518,5 +520,5 @@ def test_kill_9_at_any_moment_loses_at_most_one_second(tmp_path: Path) -> None:
     for out, process, kill_ns in zip(runs, processes, kills, strict=True):
         assert process.wait(timeout=10) == -signal.SIGKILL
         raw = read_storage(bag_path(out, 0), salvage=True)
-        losses.append((kill_ns - max(int(t[-1]) for t in raw.times.values())) / 1e9)
+        losses.append((kill_ns - max(int(t[-1]) for t in raw.times.values() if len(t))) / 1e9)
     assert max(losses) <= 1.0, losses

@@ -93,4 +93,8 @@ def test_in_process_simulation_is_refused_with_what_to_do_instead(tmp_path):
     assert result.returncode == 2 and 'Traceback' not in result.stderr
     assert "cospa: error: `cospa run` plays the task in process" in result.stderr
     assert not (tmp_path / 'run').exists()
+    generate = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate',
+                               '--task', 'ant_leg', '--out', str(tmp_path / 'bags')],
+                              capture_output=True, text=True, timeout=120)
+    assert generate.returncode == 2 and 'simulator node and the logger' in generate.stderr
     assert get_task('ant_weight') is TASKS['ant_weight']

@@ -1,0 +1,272 @@
+"""The legged robots' behaviour policy: TD3 (Fujimoto et al. 2018) with MuJoCo in the loop.
+
+MuJoCo steps on the host in native code (cospa_core.mujoco_batch.BatchedEnv: n_envs
+simulations, each on the model of its episode's z), so unlike td3.py the environments cannot
+sit inside the compiled program. The Python loop alternates one control step of every env
+with one jitted `update`, which writes the step's transitions into a replay buffer
+preallocated on the device, runs the gradient updates due (update-to-data ratio 1 /
+update_every, the reference's 1/2 for the Ants) and returns the noisy actions for the next
+step. The learner is td3_core's, shared with td3.py and td3bc.py.
+
+Blind to z, as the paper's behaviour policies: each env plays deployments of M episodes whose
+z follows the task's schedule from phase 0. An episode ends at the horizon (a truncation,
+bootstrapped through) or at a fall (`terminated`: no bootstrap). `train_behaviour` saves its
+state (learner, buffer, counters) every `save_every` env steps to a directory and resumes from
+there; the simulations restart at a fresh episode on resume.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from cospa_core import td3_core
+from cospa_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cospa_core.mujoco_batch import BatchedEnv
+from cospa_core.mujoco_tasks import MujocoTask
+from cospa_core.networks import Actor, DoubleCritic
+from cospa_core.schedules import sample_hidden_parameters
+from cospa_core.td3 import Transition
+
+RESUME_KIND = 'cospa-td3-mujoco-state'
+
+
+@dataclass(frozen=True)
+class MujocoTD3Config:
+    """Hyperparameters: TD3's own for MuJoCo (networks, learning rate, noises, warmup)."""
+
+    n_envs: int = 8
+    total_env_steps: int = 300_000  # transitions, summed over envs
+    warmup_env_steps: int = 10_000  # uniform random actions, no updates
+    update_every: int = 2           # transitions per gradient update
+    hidden: tuple[int, ...] = (256, 256)
+    lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    policy_freq: int = 2
+    expl_noise: float = 0.1         # normalised action units
+    expl_noise_clip: float = 0.5
+    policy_noise: float = 0.2       # target smoothing
+    noise_clip: float = 0.5
+
+    @property
+    def updates_per_step(self) -> int:
+        """Gradient updates per control step of all envs."""
+        return self.n_envs // self.update_every
+
+    def __post_init__(self) -> None:
+        if self.updates_per_step % self.policy_freq or self.updates_per_step == 0:
+            raise ValueError(f'n_envs / update_every ({self.n_envs} / {self.update_every}) '
+                             f'must be a positive multiple of policy_freq {self.policy_freq}')
+
+
+class TrainState(NamedTuple):
+    learner: td3_core.Learner
+    buffer: Transition  # [capacity, ...], a ring
+    count: jax.Array    # transitions stored so far (the ring holds the last `capacity`)
+    rng: jax.Array
+
+
+def _networks(task: MujocoTask, config: MujocoTD3Config) -> tuple[Actor, DoubleCritic]:
+    return Actor(config.hidden, task.act_dim), DoubleCritic(config.hidden)
+
+
+def _optimizers(config: MujocoTD3Config) -> tuple[optax.GradientTransformation, ...]:
+    return optax.adam(config.lr), optax.adam(config.lr)
+
+
+def init(task: MujocoTask, config: MujocoTD3Config, key: jax.Array) -> TrainState:
+    """Fresh networks and an empty buffer that holds the whole run."""
+    actor_key, critic_key, rng = jax.random.split(key, 3)
+    learner = td3_core.init_learner(*_networks(task, config), *_optimizers(config), actor_key,
+                                    critic_key, task.obs_dim, task.act_dim)
+    capacity = config.total_env_steps
+    buffer = Transition(jnp.zeros((capacity, task.obs_dim)), jnp.zeros((capacity, task.act_dim)),
+                        jnp.zeros(capacity), jnp.zeros((capacity, task.obs_dim)),
+                        jnp.zeros(capacity, bool))
+    return TrainState(learner, buffer, jnp.zeros((), jnp.int32), rng)
+
+
+def make_update(task: MujocoTask, config: MujocoTD3Config
+                ) -> Callable[[TrainState, Transition, jax.Array, bool],
+                              tuple[TrainState, jax.Array, dict]]:
+    """update(state, step, obs, train) -> (state, actions, metrics): store one step of every env
+    (`step`, [n_envs]), run updates_per_step updates if `train` (static), and act on `obs`
+    [n_envs, obs_dim] with exploration noise (uniform random before training)."""
+    actor, critic = _networks(task, config)
+
+    def policy_loss(params: dict, critic_params: dict, batch: Transition) -> jax.Array:
+        q1, _ = critic.apply(critic_params, batch.obs, actor.apply(params, batch.obs))
+        return -q1.mean()
+
+    iteration = td3_core.make_iteration(config, actor, critic, *_optimizers(config), policy_loss)
+    capacity = config.total_env_steps
+
+    def update(state: TrainState, step: Transition, obs: jax.Array,
+               train: bool) -> tuple[TrainState, jax.Array, dict]:
+        index = (state.count + jnp.arange(config.n_envs)) % capacity
+        buffer = jax.tree.map(lambda buf, x: buf.at[index].set(x), state.buffer, step)
+        count = state.count + config.n_envs
+        size = jnp.minimum(count, capacity)
+        rng, train_key, act_key = jax.random.split(state.rng, 3)
+        learner, metrics = state.learner, {}
+        if train:
+            def sample(key: jax.Array) -> Transition:
+                rows = jax.random.randint(key, (config.batch_size,), 0, size)
+                return jax.tree.map(lambda x: x[rows], buffer)
+
+            def body(learner: td3_core.Learner, key: jax.Array):
+                return iteration(learner, sample,
+                                 jax.random.split(key, 2 * config.policy_freq + 1))
+
+            learner, (critic_loss, actor_loss, q) = jax.lax.scan(
+                body, learner, jax.random.split(train_key, config.updates_per_step
+                                                // config.policy_freq))
+            metrics = {'critic_loss': critic_loss.mean(), 'actor_loss': actor_loss.mean(),
+                       'q': q.mean()}
+            action = td3_core.perturb(act_key, actor.apply(learner.actor, obs),
+                                      config.expl_noise, config.expl_noise_clip)
+        else:
+            action = jax.random.uniform(act_key, (config.n_envs, task.act_dim), minval=-1.0,
+                                        maxval=1.0)
+        return TrainState(learner, buffer, count, rng), action, metrics
+
+    return update
+
+
+class _Deployments:
+    """Each env's place in its deployment: z per episode from the schedule, from phase 0."""
+
+    def __init__(self, task: MujocoTask, n_envs: int, seed: int) -> None:
+        self.task, self.key = task, jax.random.key(seed)
+        self.hidden = self._draw(n_envs)
+        self.episode = np.zeros(n_envs, int)
+
+    def _draw(self, n: int) -> np.ndarray:
+        self.key, key = jax.random.split(self.key)
+        return np.array(sample_hidden_parameters(key, self.task.schedule, n,
+                                                 self.task.episodes_per_deployment))
+
+    def z(self, ids: np.ndarray | None = None) -> np.ndarray:
+        ids = np.arange(len(self.episode)) if ids is None else ids
+        return self.hidden[ids, self.episode[ids]]
+
+    def next_episode(self, ids: np.ndarray) -> None:
+        self.episode[ids] += 1
+        over = ids[self.episode[ids] == self.task.episodes_per_deployment]
+        if len(over):
+            self.hidden[over], self.episode[over] = self._draw(len(over)), 0
+
+
+def train_behaviour(task: MujocoTask, config: MujocoTD3Config, seed: int = 0,
+                    state_dir: Path | None = None, save_every: int = 50_000,
+                    progress: bool = True, log: Callable[[dict], object] | None = None
+                    ) -> tuple[dict, dict[str, np.ndarray]]:
+    """Train the blind behaviour policy; (actor params, metrics per finished episode).
+
+    metrics: env_steps and wall_s at each finished episode, its return (with exploration
+    noise), its steps and z. With `state_dir`, the run resumes from the state saved there
+    (same task and config) and saves to it every `save_every` env steps and at the end.
+    `log` receives a summary dict about every 10 000 env steps.
+    """
+    update = jax.jit(make_update(task, config), static_argnums=3, donate_argnums=0)
+    state, history, wall_offset = _resume(task, config, seed, state_dir)
+    env = BatchedEnv(task, config.n_envs, seed=seed + int(state.count))
+    deployments = _Deployments(task, config.n_envs, seed + int(state.count))
+    obs = env.reset(deployments.z())
+    action = np.random.default_rng(seed + int(state.count)).uniform(
+        -1, 1, (config.n_envs, task.act_dim))
+    steps, returns = np.zeros(config.n_envs, int), np.zeros(config.n_envs)
+    count, start = int(state.count), time.perf_counter() - wall_offset
+    next_save, next_log = count + save_every, count + 10_000
+    bar = tqdm(total=config.total_env_steps, initial=count, desc=f'TD3 {task.name}',
+               unit='step', disable=not progress, smoothing=0.05)
+    while count < config.total_env_steps:
+        next_obs, reward, fell = env.step(np.asarray(action))
+        steps += 1
+        returns += reward
+        transitions = Transition(obs, np.asarray(action, np.float32), reward, next_obs, fell)
+        ended = np.flatnonzero(fell | (steps == task.horizon))
+        obs = next_obs
+        if len(ended):  # the transitions keep the true s'; the policy acts on the new s_0
+            for i in ended:
+                history.append({'env_steps': count, 'wall_s': time.perf_counter() - start,
+                                'return': float(returns[i]), 'steps': int(steps[i]),
+                                'z': float(env.z[i])})
+            deployments.next_episode(ended)
+            obs = env.reset(deployments.z(ended), ended)
+            steps[ended], returns[ended] = 0, 0.0
+        count += config.n_envs
+        state, action, metrics = update(state, transitions, obs,
+                                        count >= config.warmup_env_steps)
+        bar.update(config.n_envs)
+        if len(ended):
+            bar.set_postfix(ret=f'{np.mean([h["return"] for h in history[-20:]]):.0f}')
+        if log is not None and count >= next_log:
+            next_log += 10_000
+            log({'env_steps': count, 'wall_s': time.perf_counter() - start,
+                 'return_last_20': float(np.mean([h['return'] for h in history[-20:]]))
+                 if history else None, **{k: float(v) for k, v in metrics.items()}})
+        if state_dir is not None and (count >= next_save or count >= config.total_env_steps):
+            next_save += save_every
+            _save(state_dir, task, config, seed, state, history, time.perf_counter() - start)
+    bar.close()
+    metrics = {name: np.array([h[name] for h in history]) for name in
+               ('env_steps', 'wall_s', 'return', 'steps', 'z')}
+    return jax.device_get(state.learner.actor), metrics
+
+
+def policy_act_fn(task: MujocoTask, config: MujocoTD3Config
+                  ) -> Callable[[dict, np.ndarray], jax.Array]:
+    """act(actor params, observations [n, obs_dim]) -> the deterministic actions in [-1, 1]."""
+    return jax.jit(Actor(config.hidden, task.act_dim).apply)
+
+
+def _save(path: Path, task: MujocoTask, config: MujocoTD3Config, seed: int, state: TrainState,
+          history: list[dict], wall_s: float) -> None:
+    leaves = jax.tree.leaves(state.learner)  # networks and Adam states, in tree order
+    trees = {'learner': {str(i): leaf for i, leaf in enumerate(leaves)},
+             'buffer': state.buffer._asdict(), 'count': state.count,
+             'rng': jax.random.key_data(state.rng)}
+    tmp = path.with_name(path.name + '.tmp')
+    save_checkpoint(tmp, jax.device_get(trees), {
+        'kind': RESUME_KIND, 'task': task.name, 'config': asdict(config), 'seed': seed,
+        'history': history, 'wall_s': wall_s})
+    if path.exists():
+        import shutil
+        shutil.rmtree(path)
+    tmp.rename(path)
+
+
+def _resume(task: MujocoTask, config: MujocoTD3Config, seed: int,
+            path: Path | None) -> tuple[TrainState, list[dict], float]:
+    """The saved state at `path` if it is this run's, else a fresh one; (state, history,
+    wall seconds so far)."""
+    fresh = init(task, config, jax.random.key(seed))
+    if path is None or not path.exists():
+        return fresh, [], 0.0
+    try:
+        trees, meta = load_checkpoint(path)
+    except CheckpointError:
+        return fresh, [], 0.0
+    config_dict = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
+    if (meta.get('kind'), meta.get('task'), meta.get('config'), meta.get('seed')) != (
+            RESUME_KIND, task.name, config_dict, seed):
+        raise CheckpointError(f'{path}: the saved training state is of another run '
+                              f'({meta.get("task")}, seed {meta.get("seed")}); remove it or '
+                              'pass another directory')
+    leaves = [jnp.asarray(trees['learner'][str(i)]) for i in range(len(trees['learner']))]
+    learner = jax.tree.unflatten(jax.tree.structure(fresh.learner), leaves)
+    buffer = Transition(**{k: jnp.asarray(trees['buffer'][k]) for k in Transition._fields})
+    state = TrainState(learner, buffer, jnp.asarray(trees['count'], jnp.int32),
+                       jax.random.wrap_key_data(jnp.asarray(trees['rng'])))
+    return state, list(meta['history']), float(meta['wall_s'])

@@ -1,0 +1,34 @@
+"""The legged robots' behaviour TD3: it learns from MuJoCo in the loop, and it resumes."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from cospa_core.checkpoint import CheckpointError
+from cospa_core.tasks import TASKS
+from cospa_core.td3_mujoco import MujocoTD3Config, policy_act_fn, train_behaviour
+
+TASK = dataclasses.replace(TASKS['ant_weight'], horizon=50, episodes_per_deployment=4)
+CONFIG = MujocoTD3Config(n_envs=8, total_env_steps=2_400, warmup_env_steps=800,
+                         hidden=(32, 32), batch_size=64)
+
+
+def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path):
+    actor, metrics = train_behaviour(TASK, CONFIG, seed=3, state_dir=tmp_path / 'state',
+                                     save_every=800, progress=False)
+    assert np.all(np.diff(metrics['env_steps']) >= 0) and len(metrics['return']) >= 8 * 2
+    assert set(metrics['z'].tolist()) <= set(TASK.schedule.support().tolist())
+    assert np.all((metrics['steps'] >= 1) & (metrics['steps'] <= TASK.horizon))
+    again, resumed = train_behaviour(TASK, CONFIG, seed=3, state_dir=tmp_path / 'state',
+                                     progress=False)
+    for a, b in zip(jax.tree.leaves(actor), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)                    # nothing left to train
+    np.testing.assert_array_equal(resumed['return'], metrics['return'])
+    with pytest.raises(CheckpointError, match='another run'):
+        train_behaviour(TASK, CONFIG, seed=4, state_dir=tmp_path / 'state', progress=False)
+    obs = np.zeros((5, TASK.obs_dim), np.float32)
+    action = np.asarray(policy_act_fn(TASK, CONFIG)(actor, obs))
+    assert action.shape == (5, TASK.act_dim) and np.all(np.abs(action) <= 1)
