@@ -169,14 +169,15 @@ class _Deployments:
 
 def train_behaviour(task: MujocoTask, config: MujocoTD3Config, seed: int = 0,
                     state_dir: Path | None = None, save_every: int = 50_000,
-                    progress: bool = True, log: Callable[[dict], object] | None = None
-                    ) -> tuple[dict, dict[str, np.ndarray]]:
+                    progress: bool = True, log: Callable[[dict], object] | None = None,
+                    max_wall_s: float | None = None) -> tuple[dict, dict[str, np.ndarray]]:
     """Train the blind behaviour policy; (actor params, metrics per finished episode).
 
     metrics: env_steps and wall_s at each finished episode, its return (with exploration
     noise), its steps and z. With `state_dir`, the run resumes from the state saved there
     (same task and config) and saves to it every `save_every` env steps and at the end.
-    `log` receives a summary dict about every 10 000 env steps.
+    `log` receives a summary dict about every 10 000 env steps. With `max_wall_s`, this call
+    stops after that many seconds (saving its state, to resume with another call).
     """
     update = jax.jit(make_update(task, config), static_argnums=3, donate_argnums=0)
     state, history, wall_offset = _resume(task, config, seed, state_dir)
@@ -187,6 +188,7 @@ def train_behaviour(task: MujocoTask, config: MujocoTD3Config, seed: int = 0,
         -1, 1, (config.n_envs, task.act_dim))
     steps, returns = np.zeros(config.n_envs, int), np.zeros(config.n_envs)
     count, start = int(state.count), time.perf_counter() - wall_offset
+    stop = None if max_wall_s is None else time.perf_counter() + max_wall_s
     next_save, next_log = count + save_every, count + 10_000
     bar = tqdm(total=config.total_env_steps, initial=count, desc=f'TD3 {task.name}',
                unit='step', disable=not progress, smoothing=0.05)
@@ -216,9 +218,13 @@ def train_behaviour(task: MujocoTask, config: MujocoTD3Config, seed: int = 0,
             log({'env_steps': count, 'wall_s': time.perf_counter() - start,
                  'return_last_20': float(np.mean([h['return'] for h in history[-20:]]))
                  if history else None, **{k: float(v) for k, v in metrics.items()}})
-        if state_dir is not None and (count >= next_save or count >= config.total_env_steps):
+        out_of_time = stop is not None and time.perf_counter() > stop
+        if state_dir is not None and (count >= next_save or count >= config.total_env_steps
+                                      or out_of_time):
             next_save += save_every
             _save(state_dir, task, config, seed, state, history, time.perf_counter() - start)
+        if out_of_time:
+            break
     bar.close()
     metrics = {name: np.array([h[name] for h in history]) for name in
                ('env_steps', 'wall_s', 'return', 'steps', 'z')}

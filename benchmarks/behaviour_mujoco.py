@@ -1,0 +1,119 @@
+"""The legged robots' behaviour policies: TD3 with MuJoCo in the loop on this CPU, per z.
+
+    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--steps 300000]
+        [--hours 1.0] [--state runs/behaviour/ant_weight]
+
+Trains the blind behaviour TD3 (cospa_core/td3_mujoco.py) until --steps env steps or --hours
+of wall time, saving its state every 25k steps to --state so that a rerun resumes. Then plays
+the deterministic policy and the noisy one (the recording policy) for one full episode per z
+value and --eval-episodes seeds, and reports the return and the forward velocity per z (and,
+for Barkour, the velocity as a fraction of the command and the falls). Prints the learning
+curve (return against wall time and env steps) and writes results/sim.json's "behaviour"
+entry for the task (other entries are kept), plus a behaviour checkpoint in --state/policy
+for the policy node.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def evaluate_per_z(task, config, actor, episodes: int, noise: float, seed: int) -> dict:
+    """Return, forward velocity and falls per z value, one BatchedEnv of all z x episodes."""
+    from cospa_core.mujoco_batch import BatchedEnv
+    from cospa_core.mujoco_tasks import BARKOUR_VELOCITY
+    from cospa_core.td3_mujoco import policy_act_fn
+    act = policy_act_fn(task, config)
+    support = task.schedule.support()
+    z = np.repeat(support, episodes)
+    env = BatchedEnv(task, len(z), seed=seed)
+    obs = env.reset(z)
+    rng = np.random.default_rng(seed)
+    x0 = env.qpos[:, 0].copy()
+    returns, alive = np.zeros(len(z)), np.zeros(len(z))
+    for _ in range(task.horizon):
+        action = np.asarray(act(actor, obs))
+        if noise:
+            action = np.clip(action + noise * rng.standard_normal(action.shape), -1, 1)
+        obs, reward, done = env.step(action)
+        returns += reward
+        alive += ~done
+    velocity = (env.qpos[:, 0] - x0) / (alive * task.control_dt)
+    per_z = {}
+    for value in support:
+        rows = z == value
+        entry = {'return': float(returns[rows].mean()),
+                 'forward_velocity': float(velocity[rows].mean()),
+                 'fell': float((alive[rows] < task.horizon).mean())}
+        if task.robot == 'barkour':
+            entry['velocity_fraction'] = entry['forward_velocity'] / BARKOUR_VELOCITY
+        per_z[f'{value:g}'] = entry
+    out = {'mean_return': float(returns.mean()), 'per_z': per_z}
+    if task.robot == 'barkour':
+        out['min_velocity_fraction'] = min(e['velocity_fraction'] for e in per_z.values())
+        out['no_fall_fraction'] = float((alive == task.horizon).mean())
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--task', default='ant_weight')
+    parser.add_argument('--steps', type=int, default=300_000)
+    parser.add_argument('--hours', type=float, default=1.0,
+                        help='wall-time budget of the training (default: %(default)s)')
+    parser.add_argument('--envs', type=int, default=8)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--eval-episodes', type=int, default=2)
+    parser.add_argument('--state', type=Path, default=None,
+                        help='resumable training state (default: runs/behaviour/TASK)')
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
+    args = parser.parse_args()
+
+    from cospa_core.configs import default_config
+    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.tasks import get_task
+    from cospa_core.td3_mujoco import MujocoTD3Config, train_behaviour
+    task = get_task(args.task)
+    config = MujocoTD3Config(n_envs=args.envs, total_env_steps=args.steps)
+    state = args.state or ROOT / 'runs' / 'behaviour' / task.name
+    state.mkdir(parents=True, exist_ok=True)
+    actor, metrics = train_behaviour(task, config, args.seed, state / 'td3', 25_000,
+                                     progress=False, max_wall_s=args.hours * 3600,
+                                     log=lambda summary: print(json.dumps(summary), flush=True))
+    deterministic = evaluate_per_z(task, config, actor, args.eval_episodes, 0.0, args.seed)
+    noisy = evaluate_per_z(task, config, actor, args.eval_episodes, config.expl_noise,
+                           args.seed + 1)
+    save_behaviour_checkpoint(state / 'policy', task, default_config(task), actor)
+    wall = metrics['wall_s']
+    returns = metrics['return']
+    print(f'{task.name}: {len(returns)} training episodes, {int(metrics["env_steps"][-1])} env '
+          f'steps in {wall[-1]:.0f} s')
+    for fraction in (0.25, 0.5, 0.75, 1.0):
+        k = max(1, int(fraction * len(returns)))
+        print(f'  at {wall[k - 1]:6.0f} s, {int(metrics["env_steps"][k - 1]):7d} steps: return '
+              f'{returns[max(0, k - 20):k].mean():8.1f} (last 20 training episodes, with noise)')
+    print(f'deterministic: mean return {deterministic["mean_return"]:.1f}; per z ' + ', '.join(
+        f'{z}: {e["return"]:.0f} ({e["forward_velocity"]:.2f} m/s, fell {e["fell"]:.0%})'
+        for z, e in deterministic['per_z'].items()))
+    results = json.loads(args.out.read_text()) if args.out.exists() else {}
+    results.setdefault('behaviour', {})[task.name] = {
+        **deterministic, 'with_noise': noisy, 'env_steps': int(metrics['env_steps'][-1]),
+        'wall_s': float(wall[-1]), 'config': {k: v for k, v in vars(config).items()},
+        'curve': [{'wall_s': float(w), 'env_steps': int(s), 'return': float(r)}
+                  for w, s, r in zip(wall[::10], metrics['env_steps'][::10], returns[::10],
+                                     strict=True)],
+        'command': 'benchmarks/behaviour_mujoco.py ' + ' '.join(
+            f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items() if k != 'out')}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f'wrote {args.out}')
+
+
+if __name__ == '__main__':
+    main()
