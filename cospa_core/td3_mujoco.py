@@ -12,7 +12,8 @@ Blind to z, as the paper's behaviour policies: each env plays deployments of M e
 z follows the task's schedule from phase 0. An episode ends at the horizon (a truncation,
 bootstrapped through) or at a fall (`terminated`: no bootstrap). `train_behaviour` saves its
 state (learner, buffer, counters) every `save_every` env steps to a directory and resumes from
-there; the simulations restart at a fresh episode on resume.
+there, also into a longer run (a larger total_env_steps); the simulations restart at a fresh
+episode on resume.
 """
 from __future__ import annotations
 
@@ -265,14 +266,19 @@ def _resume(task: MujocoTask, config: MujocoTD3Config, seed: int,
     except CheckpointError:
         return fresh, [], 0.0
     config_dict = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
-    if (meta.get('kind'), meta.get('task'), meta.get('config'), meta.get('seed')) != (
-            RESUME_KIND, task.name, config_dict, seed):
+    saved = dict(meta.get('config') or {})
+    saved_total = saved.pop('total_env_steps', None)
+    config_dict.pop('total_env_steps')
+    if (meta.get('kind'), meta.get('task'), saved, meta.get('seed')) != (
+            RESUME_KIND, task.name, config_dict, seed) or saved_total > config.total_env_steps:
         raise CheckpointError(f'{path}: the saved training state is of another run '
                               f'({meta.get("task")}, seed {meta.get("seed")}); remove it or '
                               'pass another directory')
     leaves = [jnp.asarray(trees['learner'][str(i)]) for i in range(len(trees['learner']))]
     learner = jax.tree.unflatten(jax.tree.structure(fresh.learner), leaves)
-    buffer = Transition(**{k: jnp.asarray(trees['buffer'][k]) for k in Transition._fields})
+    # A longer run than the saved one (more total_env_steps) continues into a larger buffer.
+    buffer = jax.tree.map(lambda new, old: new.at[:len(old)].set(old), fresh.buffer, Transition(
+        **{k: jnp.asarray(trees['buffer'][k]) for k in Transition._fields}))
     state = TrainState(learner, buffer, jnp.asarray(trees['count'], jnp.int32),
                        jax.random.wrap_key_data(jnp.asarray(trees['rng'])))
     return state, list(meta['history']), float(meta['wall_s'])

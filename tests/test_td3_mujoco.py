@@ -27,6 +27,10 @@ def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path):
     for a, b in zip(jax.tree.leaves(actor), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)                    # nothing left to train
     np.testing.assert_array_equal(resumed['return'], metrics['return'])
+    longer, extended = train_behaviour(TASK, dataclasses.replace(CONFIG, total_env_steps=3_200),
+                                       seed=3, state_dir=tmp_path / 'state', progress=False)
+    assert extended['env_steps'][-1] > metrics['env_steps'][-1]          # it went on
+    np.testing.assert_array_equal(extended['return'][:len(metrics['return'])], metrics['return'])
     with pytest.raises(CheckpointError, match='another run'):
         train_behaviour(TASK, CONFIG, seed=4, state_dir=tmp_path / 'state', progress=False)
     obs = np.zeros((5, TASK.obs_dim), np.float32)
