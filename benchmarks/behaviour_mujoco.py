@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--steps 300000]
         [--hours 1.0] [--state runs/behaviour/ant_weight]
 
-Trains the blind behaviour TD3 (cospa_core/td3_mujoco.py) until --steps env steps or --hours
+Trains the blind behaviour TD3 (cospa_core/mujoco_td3.py) until --steps env steps or --hours
 of wall time, saving its state every 25k steps to --state so that a rerun resumes. Then plays
 the deterministic policy and the noisy one (the recording policy) for one full episode per z
 value and --eval-episodes seeds, and reports the return and the forward velocity per z (and,
@@ -27,7 +27,7 @@ def evaluate_per_z(task, config, actor, episodes: int, noise: float, seed: int) 
     """Return, forward velocity and falls per z value, one BatchedEnv of all z x episodes."""
     from cospa_core.mujoco_batch import BatchedEnv
     from cospa_core.mujoco_tasks import BARKOUR_VELOCITY
-    from cospa_core.td3_mujoco import policy_act_fn
+    from cospa_core.mujoco_td3 import policy_act_fn
     act = policy_act_fn(task, config)
     support = task.schedule.support()
     z = np.repeat(support, episodes)
@@ -76,9 +76,9 @@ def main() -> None:
     args = parser.parse_args()
 
     from cospa_core.configs import default_config
+    from cospa_core.mujoco_td3 import MujocoTD3Config, train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
-    from cospa_core.td3_mujoco import MujocoTD3Config, train_behaviour
     task = get_task(args.task)
     config = MujocoTD3Config(n_envs=args.envs, total_env_steps=args.steps)
     state = args.state or ROOT / 'runs' / 'behaviour' / task.name

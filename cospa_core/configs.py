@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from cospa_core.cpc import CPCConfig
 from cospa_core.predictor import PredictorConfig
@@ -15,6 +16,9 @@ from cospa_core.task_interface import Task
 from cospa_core.tasks import get_task
 from cospa_core.td3 import TD3Config
 from cospa_core.td3bc import TD3BCConfig
+
+if TYPE_CHECKING:  # it loads MuJoCo
+    from cospa_core.mujoco_td3 import MujocoTD3Config
 
 BUDGETS = ('fast', 'paper', 'tiny')
 
@@ -75,6 +79,22 @@ _FAST = {
     **dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), dict(
         td3bc_steps=20_000, cpc_steps=3_000, predictor_steps=1_000, n_deployments=100)),
 }
+
+
+# The legged robots' behaviour TD3 (cospa_core/mujoco_td3.py): env steps per budget. `fast` is
+# what fits an hour on 2 cores (results/sim.json); the reference trained the Ants for 2M-10M.
+_MUJOCO_BEHAVIOUR = {'tiny': dict(total_env_steps=4_000, warmup_env_steps=1_000,
+                                  hidden=(64, 64)),
+                     'fast': dict(total_env_steps=1_200_000),
+                     'paper': dict(total_env_steps=2_000_000)}
+
+
+def mujoco_behaviour_config(budget: str = 'fast') -> MujocoTD3Config:
+    """The behaviour TD3 of a legged robot at a budget."""
+    from cospa_core.mujoco_td3 import MujocoTD3Config
+    if budget not in BUDGETS:
+        raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
+    return MujocoTD3Config(**_MUJOCO_BEHAVIOUR[budget])
 
 
 def default_config(task: Task | str, budget: str = 'fast',

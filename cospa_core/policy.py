@@ -63,14 +63,16 @@ def save_policy_checkpoint(path: Path, task: Task, config: PipelineConfig,
 
 
 def save_behaviour_checkpoint(path: Path, task: Task, config: PipelineConfig,
-                              actor: dict) -> Path:
-    """The behaviour policy (TD3, blind to z) that records datasets, with its noise."""
+                              actor: dict, expl_noise: float | None = None) -> Path:
+    """The behaviour policy (TD3, blind to z) that records datasets, with its noise
+    (`expl_noise`, default the point-mass TD3's)."""
     # One seed, stacked like a policy checkpoint's seeds (DeployedPolicy takes arrays[seed]).
     return save_checkpoint(path, {'actor': jax.tree.map(lambda x: np.asarray(x)[None], actor)}, {
         'kind': BEHAVIOUR_KIND, 'method': 'behaviour', 'task': task.name,
         'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
         'obs_dim': task.obs_dim, 'act_dim': task.act_dim, 'input_dim': 0, 'seeds': [0],
-        'config': config.to_dict(), 'expl_noise': config.behaviour.expl_noise})
+        'config': config.to_dict(),
+        'expl_noise': config.behaviour.expl_noise if expl_noise is None else expl_noise})
 
 
 def actor_layers(actor: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -290,16 +290,32 @@ def simulated_task(spec: str, what: str):
 def cmd_behaviour(args: argparse.Namespace) -> int:
     """Train a behaviour policy in simulation and save it for the policy node."""
     import jax
+    import numpy as np
 
-    from cospa_core import td3
+    from cospa_core import mujoco_td3, td3
+    from cospa_core.configs import mujoco_behaviour_config
+    from cospa_core.mujoco_tasks import MujocoTask
     from cospa_core.policy import save_behaviour_checkpoint
-    task = simulated_task(args.task, '`cospa behaviour`')
+    from cospa_core.tasks import get_task
+    try:
+        task = get_task(args.task)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
     config = _config(args, task)
-    actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
-                                         progress=not args.quiet)
-    save_behaviour_checkpoint(args.out, task, config, actor)
-    print(f'behaviour policy for {task.name} (final training return '
-          f'{float(metrics["episode_return"][-1]):.1f} with noise): {args.out}/')
+    if isinstance(task, MujocoTask):  # MuJoCo in the loop; resumable from its saved state
+        behaviour = mujoco_behaviour_config(args.budget)
+        actor, metrics = mujoco_td3.train_behaviour(
+            task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
+        final = float(np.mean(metrics['return'][-20:]))
+        save_behaviour_checkpoint(args.out, task, config, actor, behaviour.expl_noise)
+    else:
+        task = simulated_task(args.task, '`cospa behaviour`')
+        actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
+                                             progress=not args.quiet)
+        final = float(metrics['episode_return'][-1])
+        save_behaviour_checkpoint(args.out, task, config, actor)
+    print(f'behaviour policy for {task.name} (final training return {final:.1f} with noise): '
+          f'{args.out}/')
     return 0
 
 
@@ -405,11 +421,15 @@ def build_parser() -> argparse.ArgumentParser:
     behaviour = commands.add_parser(
         'behaviour', help='train a behaviour policy to record datasets with',
         description='Train TD3 online in simulation, blind to z (the policy node\'s behaviour '
-                    'mode plays it with its exploration noise to record deployments).')
+                    'mode plays it with its exploration noise to record deployments). A legged '
+                    'robot trains with MuJoCo in the loop and saves its state in '
+                    'OUT/training_state, so an interrupted run resumes where it stopped.')
     behaviour.add_argument('--task', default='goal2d', help='task name or YAML')
     behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')
     behaviour.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
-                           help="'tiny' trains for 20k steps (a smoke test). Default: %(default)s")
+                           help="'tiny' trains for 20k steps (4k on a legged robot: a smoke "
+                                "test); 'fast' for a legged robot is 1.2M steps, about 45 min "
+                                "on 2 cores. Default: %(default)s")
     behaviour.add_argument('--seed', type=int, default=0)
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)

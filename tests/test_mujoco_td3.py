@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cospa_core.checkpoint import CheckpointError
+from cospa_core.mujoco_td3 import MujocoTD3Config, policy_act_fn, train_behaviour
 from cospa_core.tasks import TASKS
-from cospa_core.td3_mujoco import MujocoTD3Config, policy_act_fn, train_behaviour
 
 TASK = dataclasses.replace(TASKS['ant_weight'], horizon=50, episodes_per_deployment=4)
 CONFIG = MujocoTD3Config(n_envs=8, total_env_steps=2_400, warmup_env_steps=800,
@@ -36,3 +36,21 @@ def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path):
     obs = np.zeros((5, TASK.obs_dim), np.float32)
     action = np.asarray(policy_act_fn(TASK, CONFIG)(actor, obs))
     assert action.shape == (5, TASK.act_dim) and np.all(np.abs(action) <= 1)
+
+
+def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node(tmp_path):
+    """`cospa behaviour --task ant_weight` saves a behaviour checkpoint the policy node loads."""
+    import subprocess
+    import sys
+
+    from cospa_core.policy import load_policy
+    out = tmp_path / 'behaviour'
+    result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task',
+                             'ant_weight', '--budget', 'tiny', '--out', str(out), '--quiet'],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert (out / 'training_state' / 'checkpoint.json').exists()          # resumable
+    policy = load_policy(out)
+    assert policy.method == 'behaviour' and policy.task.name == 'ant_weight'
+    action = policy.act(np.zeros(policy.task.obs_dim, np.float32), policy.fallback_input())
+    assert action.shape == (8,) and np.all(np.abs(action) <= 1)
