@@ -16,7 +16,7 @@ from pathlib import Path
 
 from cospa_core.task_interface import Task
 from cospa_core.tasks import get_task
-from cospa_ros import bag_cache, cli
+from cospa_ros import cli
 from cospa_ros.bag_format import (
     BagError,
     format_inspection,
@@ -24,6 +24,7 @@ from cospa_ros.bag_format import (
     validate_archive,
     write_deployments,
 )
+from cospa_ros.bag_format import cache as bag_cache
 
 EPILOG = 'The bag format, its checks and salvage are described in docs/bag-format.md.'
 

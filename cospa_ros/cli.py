@@ -444,8 +444,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from cospa_core.checkpoint import CheckpointError
-    from cospa_ros import bag_cache
-    from cospa_ros.bag_checks import BagError
+    from cospa_ros.bag_format import cache as bag_cache
+    from cospa_ros.bag_format.checks import BagError
     args = build_parser().parse_args(argv)
     bag_cache.use_compilation_cache()
     try:

@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Protocol
 
 from cospa_core.tasks import task_from_dict
-from cospa_ros.bag_writer import TYPESTORE, DeploymentBagWriter
+from cospa_ros.bag_format.cdr import TYPESTORE
+from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import (
     DEPLOYMENT_END,
     DEPLOYMENT_START,

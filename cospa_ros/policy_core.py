@@ -115,7 +115,7 @@ def context_codes_from_archive(policy: DeployedPolicy, path: Path | str) -> np.n
     """The codes [k, d] of an archive's last N_c complete episodes (k <= N_c), oldest first.
 
     The archive must be of the policy's robot (joint names and sizes); its schedule and
-    episode counts may differ. Raises cospa_ros.bag_checks.BagError or ValueError.
+    episode counts may differ. Raises cospa_ros.bag_format.checks.BagError or ValueError.
     """
     from cospa_ros.bag_format import read_archive  # rosbags only when a context is primed
 

@@ -45,8 +45,8 @@ from std_msgs.msg import Float64, Float64MultiArray
 from cospa_core.checkpoint import CheckpointError
 from cospa_core.policy import MODES, load_policy
 from cospa_core.tasks import get_task
-from cospa_ros.bag_cache import use_compilation_cache
-from cospa_ros.bag_checks import BagError
+from cospa_ros.bag_format.cache import use_compilation_cache
+from cospa_ros.bag_format.checks import BagError
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     DIAGNOSTICS_TOPIC,

@@ -17,9 +17,9 @@ from helpers import (
 
 from cospa_core.tasks import TASKS
 from cospa_ros import bags_cli, cli
-from cospa_ros.bag_cache import cache_dir
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
-from cospa_ros.bag_writer import TYPESTORE
+from cospa_ros.bag_format.cache import cache_dir
+from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
@@ -326,7 +326,7 @@ def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch
     import cospa_core.pipeline
     import cospa_core.policy
     saved = []
-    monkeypatch.setattr(bags_cli, 'get_task', lambda name: TASK)
+    monkeypatch.setattr(cli, 'simulated_task', lambda name, what: TASK)
     monkeypatch.setattr(cospa_core.pipeline, 'generate_deployments',
                         lambda task, config, key, progress: (good[1], 'actor', None))
     monkeypatch.setattr(cospa_core.policy, 'save_behaviour_checkpoint',

@@ -15,17 +15,17 @@ from helpers import make_archive, make_deployments, masked_equal, read_bag, rewr
 from cospa_core.deployments import Deployments
 from cospa_core.point_mass import POINT_MASS_TASKS
 from cospa_core.tasks import TASKS, task_from_dict
-from cospa_ros import bag_cache
-from cospa_ros.bag_cache import cache_dir
+from cospa_ros.bag_format import cache as bag_cache
 from cospa_ros.bag_format import (
-    CACHE_VERSION,
     format_inspection,
     inspect_archive,
     read_archive,
     write_deployments,
 )
-from cospa_ros.bag_storage import read_storage
-from cospa_ros.bag_writer import TYPESTORE
+from cospa_ros.bag_format.archive import CACHE_VERSION
+from cospa_ros.bag_format.cache import cache_dir
+from cospa_ros.bag_format.cdr import TYPESTORE
+from cospa_ros.bag_format.storage import read_storage
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
@@ -252,7 +252,7 @@ def test_inspect_summarises(tmp_path):
 
 
 def test_cache_is_bounded_and_clears(tmp_path, monkeypatch, capsys):
-    from cospa_ros import bag_cache
+    from cospa_ros.bag_format import cache as bag_cache
 
     task = small_task(TASKS['goal1d'])
     for name in ('a', 'b'):

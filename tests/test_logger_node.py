@@ -23,7 +23,7 @@ from helpers import (
 )
 from rosbags.highlevel import AnyReader
 
-from cospa_ros.bag_writer import TYPESTORE
+from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     DEPLOYMENT_END,
@@ -409,9 +409,9 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     gives back exactly the complete episodes of the complete chunks, bit for bit."""
     import numpy as np
 
-    from cospa_ros.bag_checks import BagError
     from cospa_ros.bag_format import read_archive, validate_archive
-    from cospa_ros.bag_storage import read_storage
+    from cospa_ros.bag_format.checks import BagError
+    from cospa_ros.bag_format.storage import read_storage
 
     run_graph(KILL_SCENARIO, tmp_path, domain=36, timeout=150)
     archive, bag = tmp_path / 'bags', bag_path(tmp_path / 'bags', 0)
@@ -498,7 +498,7 @@ def test_kill_9_at_any_moment_loses_at_most_one_second(tmp_path: Path) -> None:
     import signal
     import time
 
-    from cospa_ros.bag_storage import read_storage
+    from cospa_ros.bag_format.storage import read_storage
 
     feeder = tmp_path / 'feeder.py'
     feeder.write_text(FEEDER)

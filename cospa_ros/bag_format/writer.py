@@ -12,26 +12,50 @@ rosbags' writer for three reasons that the bag format promises (docs/bag-format.
 """
 from __future__ import annotations
 
+import json
 import struct
 import time
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
 import yaml
 import zstandard
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
+from tqdm import tqdm
 
+from cospa_core.deployments import Deployments
+from cospa_core.task_interface import Task
+from cospa_core.tasks import task_to_dict
+from cospa_ros.bag_format.cdr import (
+    TYPESTORE,
+    bulk_encode,
+    command_template,
+    float64_layout,
+    joint_state_template,
+    serialize,
+)
 from cospa_ros.contract import (
+    COMMANDS_TOPIC,
+    DEPLOYMENT_END,
+    DEPLOYMENT_START,
+    EPISODE_END,
+    EPISODE_START,
+    EPISODE_TOPIC,
     EPISODE_TYPE,
     FORMAT_VERSION,
+    JOINT_STATES_TOPIC,
+    META_DEPLOYMENT_ID,
     META_FORMAT_VERSION,
+    META_HIDDEN_RECORDED,
+    META_JOINT_NAMES,
+    META_TASK,
+    REWARD_TOPIC,
+    REWARD_TYPE,
     EpisodeEvent,
     recorded_topics,
 )
-
-TYPESTORE: Typestore = get_typestore(Stores.ROS2_JAZZY)
+from cospa_ros.observations import command_from_action, joint_state_arrays
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 ROSBAG2_VERSION = 9
@@ -233,3 +257,101 @@ class DeploymentBagWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# -- deployment arrays as bags ------------------------------------------------------------
+
+def _check_writable(d: Deployments, task: Task) -> None:
+    """Refuse arrays the format cannot hold, or that the reader would reject."""
+    n, m, h = d.reward.shape
+    if d.obs.shape != (n, m, h, task.obs_dim) or d.action.shape != (n, m, h, task.act_dim):
+        raise ValueError(f'deployments of shape obs {d.obs.shape}, action {d.action.shape} do '
+                         f'not fit task {task.name!r} (obs_dim {task.obs_dim})')
+    if (d.mask[..., 1:] > d.mask[..., :-1]).any():
+        raise ValueError('mask must be a prefix per episode: steps happen until the episode ends')
+    if d.terminal.any():
+        raise ValueError('the bag format records no terminal states (episodes end by time limit)')
+    pairs = d.mask[..., 1:, None]
+    if not np.where(pairs, d.next_obs[..., :-1, :] == d.obs[..., 1:, :], True).all():
+        raise ValueError('next_obs[k] must equal obs[k+1]: a bag holds one state per step')
+    for name in ('obs', 'action', 'reward', 'next_obs'):
+        values = getattr(d, name)
+        mask = d.mask if values.ndim == 3 else d.mask[..., None]
+        if not np.where(mask, np.isfinite(values), True).all():
+            raise ValueError(f'{name} holds NaN or infinite values on valid steps')
+
+
+def write_deployments(deployments: Deployments, task: Task, out_dir: Path,
+                      dt: float = 0.02, start_ns: int = 0, first_id: int = 0,
+                      progress: bool = True) -> list[Path]:
+    """Write each deployment to its own bag, out_dir/deployment_{id:05d}; returns their paths.
+
+    Times are sim time from `start_ns` in steps of `dt`: an episode's states s_k at
+    T + k*dt, its commands a_k with s_k and its rewards r_k with s_{k+1}. The true z of each
+    episode is recorded when it is known (not NaN).
+    """
+    d = Deployments(*(np.asarray(x) for x in deployments))
+    _check_writable(d, task)
+    dt_ns = round(dt * 1e9)
+    if dt_ns <= 0:
+        raise ValueError(f'dt must be positive, got {dt}')
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names, _, _ = joint_state_arrays(d.obs[:0, 0, 0], task)
+    templates = {JOINT_STATES_TOPIC: joint_state_template(names),
+                 COMMANDS_TOPIC: command_template(task.act_dim)}
+    reward_raw = serialize(TYPESTORE.types[REWARD_TYPE](0.0), REWARD_TYPE)
+    templates[REWARD_TOPIC] = reward_raw, float64_layout(reward_raw)
+    paths = []
+    for i in tqdm(range(len(d.reward)), 'writing bags', unit='bag', disable=not progress):
+        path = out_dir / f'deployment_{first_id + i:05d}'
+        _write_deployment(path, first_id + i, d.select(i), task, templates, dt_ns, start_ns)
+        paths.append(path)
+    return paths
+
+
+def _write_deployment(path: Path, deployment: int, d: Deployments, task: Task,
+                      templates: dict, dt_ns: int, start_ns: int) -> None:
+    steps = d.mask.sum(-1)
+    states = np.concatenate([np.concatenate([d.obs[j, :max(s, 1)], d.next_obs[j, s - 1:s]])
+                             for j, s in enumerate(steps)])
+    valid = d.mask.astype(bool)
+    episode_start = start_ns + dt_ns * (1 + np.concatenate([[0], np.cumsum(steps + 1)[:-1]]))
+    stamps = np.concatenate([t + dt_ns * np.arange(s + 1)
+                             for t, s in zip(episode_start, steps, strict=True)])
+    _, position, _ = joint_state_arrays(states, task)
+    sec, nanosec = np.divmod(stamps, 10**9)
+    state_msgs = bulk_encode(*templates[JOINT_STATES_TOPIC], sec=sec, nanosec=nanosec,
+                              position=position)
+    command_msgs = bulk_encode(*templates[COMMANDS_TOPIC],
+                                data=command_from_action(d.action[valid], task))
+    reward_msgs = bulk_encode(*templates[REWARD_TOPIC], data=d.reward[valid].astype(np.float64))
+    hidden = d.hidden.astype(np.float32)
+    recorded = bool(np.isfinite(hidden).any())
+
+    with DeploymentBagWriter(path) as bag:
+        bag.set_metadata(META_TASK, json.dumps(task_to_dict(task), sort_keys=True))
+        bag.set_metadata(META_JOINT_NAMES, json.dumps(list(task.joint_names)))
+        bag.set_metadata(META_DEPLOYMENT_ID, str(deployment))
+        bag.set_metadata(META_HIDDEN_RECORDED, 'true' if recorded else 'false')
+        bag.write(EPISODE_TOPIC, start_ns, event_message(EpisodeEvent(
+            DEPLOYMENT_START, deployment,
+            fields=(('joint_names', list(task.joint_names)), ('task', task_to_dict(task))))))
+        state, action = 0, 0
+        for j, (t0, s) in enumerate(zip(episode_start.tolist(), steps.tolist(), strict=True)):
+            z = () if np.isnan(hidden[j]) else (('hidden', float(hidden[j])),)
+            bag.write(EPISODE_TOPIC, t0, event_message(EpisodeEvent(EPISODE_START, deployment,
+                                                                     j, z)))
+            for k in range(s + 1):
+                t = t0 + k * dt_ns
+                if k:
+                    bag.write(REWARD_TOPIC, t, reward_msgs[action + k - 1])
+                bag.write(JOINT_STATES_TOPIC, t, state_msgs[state + k])
+                if k < s:
+                    bag.write(COMMANDS_TOPIC, t, command_msgs[action + k])
+            state, action = state + s + 1, action + s
+            bag.write(EPISODE_TOPIC, t0 + s * dt_ns, event_message(EpisodeEvent(
+                EPISODE_END, deployment, j, (('steps', s),))))
+        end_ns = int(episode_start[-1] + (steps[-1] + 1) * dt_ns) if len(steps) else start_ns + 1
+        bag.write(EPISODE_TOPIC, end_ns, event_message(EpisodeEvent(
+            DEPLOYMENT_END, deployment, fields=(('episodes', len(steps)),))))

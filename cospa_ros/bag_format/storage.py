@@ -21,8 +21,8 @@ import numpy as np
 import yaml
 import zstandard
 
-from cospa_ros.bag_checks import SALVAGE_HINT, BagError, BagProblem
-from cospa_ros.bag_writer import MCAP_MAGIC
+from cospa_ros.bag_format.checks import SALVAGE_HINT, BagError, BagProblem
+from cospa_ros.bag_format.writer import MCAP_MAGIC
 
 RECORD_HINT = 'record with the cospa logger or write_deployments (see docs/bag-format.md)'
 ROSBAG2_VERSIONS = range(1, 10)          # the metadata versions rosbag2 (and rosbags) know

@@ -1,0 +1,28 @@
+"""Deployment arrays <-> a bag archive: one rosbag2 bag (mcap, zstd chunks) per deployment.
+
+The format is documented in docs/bag-format.md. One module per concept, as rosbags is laid out:
+
+- `cdr`: CDR layouts, so that whole topics are read and written as numpy arrays;
+- `writer`: a deployment's bag (MCAP chunks with CRCs, metadata.yaml), and
+  `write_deployments` for generated arrays;
+- `storage`: the one place where a bag's bytes are read, and salvage of a cut-off bag;
+- `checks`: the problems a bag can have, and the episode windows;
+- `bag`: one bag decoded and checked, through the task's own functions of the messages;
+- `archive`: an archive read and checked as a whole (`read_archive`, `validate_archive`);
+- `cache`: decoded archives and compiled programs, kept between runs;
+- `inspection`: what an archive holds (`cospa bags inspect`).
+"""
+from cospa_ros.bag_format.archive import (
+    ArchiveData,
+    find_bags,
+    read_archive,
+    task_difference,
+    validate_archive,
+)
+from cospa_ros.bag_format.checks import BagError, BagProblem
+from cospa_ros.bag_format.inspection import format_inspection, inspect_archive
+from cospa_ros.bag_format.writer import DeploymentBagWriter, write_deployments
+
+__all__ = ['ArchiveData', 'BagError', 'BagProblem', 'DeploymentBagWriter', 'find_bags',
+           'format_inspection', 'inspect_archive', 'read_archive', 'task_difference',
+           'validate_archive', 'write_deployments']
