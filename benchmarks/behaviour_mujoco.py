@@ -1,10 +1,11 @@
 """The legged robots' behaviour policies: TD3 with MuJoCo in the loop on this CPU, per z.
 
-    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--steps 300000]
+    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--steps 10000000]
         [--hours 1.0] [--state runs/behaviour/ant_weight]
 
-Trains the blind behaviour TD3 (cospa_core/mujoco_td3.py) until --steps env steps or --hours
-of wall time, saving its state every 25k steps to --state so that a rerun resumes. Then plays
+Trains the blind behaviour TD3 (cospa_core/mujoco_td3.py, the `fast` budget of
+configs.mujoco_behaviour_config) until --steps env steps or --hours of wall time, saving its
+state every 500k steps to --state so that a rerun resumes. Then plays
 the deterministic policy and the noisy one (the recording policy) for one full episode per z
 value and --eval-episodes seeds, and reports the return and the forward velocity per z (and,
 for Barkour, the velocity as a fraction of the command and the falls). Prints the learning
@@ -15,6 +16,7 @@ for the policy node.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -64,10 +66,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--task', default='ant_weight')
-    parser.add_argument('--steps', type=int, default=300_000)
+    parser.add_argument('--steps', type=int, default=10_000_000)
     parser.add_argument('--hours', type=float, default=1.0,
                         help='wall-time budget of the training (default: %(default)s)')
-    parser.add_argument('--envs', type=int, default=8)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--eval-episodes', type=int, default=2)
     parser.add_argument('--state', type=Path, default=None,
@@ -75,21 +76,22 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
-    from cospa_core.configs import default_config
-    from cospa_core.mujoco_td3 import MujocoTD3Config, train_behaviour
+    from cospa_core.configs import default_config, mujoco_behaviour_config
+    from cospa_core.mujoco_td3 import train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
-    config = MujocoTD3Config(n_envs=args.envs, total_env_steps=args.steps)
+    config = dataclasses.replace(mujoco_behaviour_config('fast'), total_env_steps=args.steps)
     state = args.state or ROOT / 'runs' / 'behaviour' / task.name
     state.mkdir(parents=True, exist_ok=True)
-    actor, metrics = train_behaviour(task, config, args.seed, state / 'td3', 25_000,
+    actor, metrics = train_behaviour(task, config, args.seed, state / 'td3', 500_000,
                                      progress=False, max_wall_s=args.hours * 3600,
                                      log=lambda summary: print(json.dumps(summary), flush=True))
     deterministic = evaluate_per_z(task, config, actor, args.eval_episodes, 0.0, args.seed)
     noisy = evaluate_per_z(task, config, actor, args.eval_episodes, config.expl_noise,
                            args.seed + 1)
-    save_behaviour_checkpoint(state / 'policy', task, default_config(task), actor)
+    save_behaviour_checkpoint(state / 'policy', task, default_config(task), actor,
+                              config.expl_noise)
     wall = metrics['wall_s']
     returns = metrics['return']
     print(f'{task.name}: {len(returns)} training episodes, {int(metrics["env_steps"][-1])} env '

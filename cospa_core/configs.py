@@ -81,12 +81,12 @@ _FAST = {
 }
 
 
-# The legged robots' behaviour TD3 (cospa_core/mujoco_td3.py): env steps per budget. `fast` is
-# what fits an hour on 2 cores (results/sim.json); the reference trained the Ants for 2M-10M.
-_MUJOCO_BEHAVIOUR = {'tiny': dict(total_env_steps=4_000, warmup_env_steps=1_000,
-                                  hidden=(64, 64)),
-                     'fast': dict(total_env_steps=1_200_000),
-                     'paper': dict(total_env_steps=2_000_000)}
+# The legged robots' behaviour TD3 (cospa_core/mujoco_td3.py): the reference's 10M env steps
+# with 96 envs and 0.005 updates per step fit an hour on 2 cores (results/sim.json); `tiny` is
+# a smoke test.
+_MUJOCO_BEHAVIOUR = {'tiny': dict(n_envs=8, total_env_steps=4_000, warmup_env_steps=800,
+                                  steps_per_iteration=4, update_every=8, hidden=(64, 64)),
+                     'fast': {}, 'paper': {}}
 
 
 def mujoco_behaviour_config(budget: str = 'fast') -> MujocoTD3Config:

@@ -2,11 +2,14 @@
 
 MuJoCo steps on the host in native code (cospa_core.mujoco_batch.BatchedEnv: n_envs
 simulations, each on the model of its episode's z), so unlike td3.py the environments cannot
-sit inside the compiled program. The Python loop alternates one control step of every env
-with one jitted `update`, which writes the step's transitions into a replay buffer
-preallocated on the device, runs the gradient updates due (update-to-data ratio 1 /
-update_every, the reference's 1/2 for the Ants) and returns the noisy actions for the next
-step. The learner is td3_core's, shared with td3.py and td3bc.py.
+sit inside the compiled program. The Python loop steps every env with the jitted, noisy actor
+(`make_act`) for steps_per_iteration control steps, then one jitted `update` writes those
+transitions into a ring buffer preallocated on the device and runs the gradient updates due
+(one per `update_every` transitions). The defaults are the COSPA reference's for the Ants:
+many envs and few updates (96 envs, 16 steps each, then 8 updates: about 0.005 updates per
+env step, 10M steps). With 8 envs and an update every 2 transitions, the Ant stood still for
+the whole hour (results/sim.json, docs/results.md). The learner is td3_core's, shared with
+td3.py and td3bc.py.
 
 Blind to z, as the paper's behaviour policies: each env plays deployments of M episodes whose
 z follows the task's schedule from phase 0. An episode ends at the horizon (a truncation,
@@ -42,32 +45,38 @@ RESUME_KIND = 'cospa-td3-mujoco-state'
 
 @dataclass(frozen=True)
 class MujocoTD3Config:
-    """Hyperparameters: TD3's own for MuJoCo (networks, learning rate, noises, warmup)."""
+    """Hyperparameters; the defaults are the COSPA reference's behaviour TD3 for the Ants."""
 
-    n_envs: int = 8
-    total_env_steps: int = 300_000  # transitions, summed over envs
-    warmup_env_steps: int = 10_000  # uniform random actions, no updates
-    update_every: int = 2           # transitions per gradient update
+    n_envs: int = 96
+    total_env_steps: int = 10_000_000  # transitions, summed over envs
+    warmup_env_steps: int = 25 * 96    # uniform random actions, no updates
+    steps_per_iteration: int = 16      # control steps of every env between update phases
+    update_every: int = 192            # transitions per gradient update
+    buffer_size: int = 2_000_000       # the ring keeps the latest transitions
     hidden: tuple[int, ...] = (256, 256)
-    lr: float = 3e-4
+    lr: float = 1e-3
     gamma: float = 0.99
     tau: float = 0.005
     batch_size: int = 256
     policy_freq: int = 2
-    expl_noise: float = 0.1         # normalised action units
-    expl_noise_clip: float = 0.5
-    policy_noise: float = 0.2       # target smoothing
-    noise_clip: float = 0.5
+    expl_noise: float = 0.1            # normalised action units
+    expl_noise_clip: float = 0.1
+    policy_noise: float = 0.1          # target smoothing
+    noise_clip: float = 0.1
 
     @property
-    def updates_per_step(self) -> int:
-        """Gradient updates per control step of all envs."""
-        return self.n_envs // self.update_every
+    def transitions_per_iteration(self) -> int:
+        return self.n_envs * self.steps_per_iteration
+
+    @property
+    def updates_per_iteration(self) -> int:
+        return self.transitions_per_iteration // self.update_every
 
     def __post_init__(self) -> None:
-        if self.updates_per_step % self.policy_freq or self.updates_per_step == 0:
-            raise ValueError(f'n_envs / update_every ({self.n_envs} / {self.update_every}) '
-                             f'must be a positive multiple of policy_freq {self.policy_freq}')
+        if self.updates_per_iteration % self.policy_freq or self.updates_per_iteration == 0:
+            raise ValueError(f'n_envs x steps_per_iteration / update_every '
+                             f'({self.transitions_per_iteration} / {self.update_every}) must be '
+                             f'a positive multiple of policy_freq {self.policy_freq}')
 
 
 class TrainState(NamedTuple):
@@ -90,19 +99,34 @@ def init(task: MujocoTask, config: MujocoTD3Config, key: jax.Array) -> TrainStat
     actor_key, critic_key, rng = jax.random.split(key, 3)
     learner = td3_core.init_learner(*_networks(task, config), *_optimizers(config), actor_key,
                                     critic_key, task.obs_dim, task.act_dim)
-    capacity = config.total_env_steps
+    capacity = min(config.buffer_size, config.total_env_steps)
     buffer = Transition(jnp.zeros((capacity, task.obs_dim)), jnp.zeros((capacity, task.act_dim)),
                         jnp.zeros(capacity), jnp.zeros((capacity, task.obs_dim)),
                         jnp.zeros(capacity, bool))
     return TrainState(learner, buffer, jnp.zeros((), jnp.int32), rng)
 
 
+def make_act(task: MujocoTask, config: MujocoTD3Config
+             ) -> Callable[[dict, jax.Array, jax.Array, bool], jax.Array]:
+    """act(actor params, obs [n, obs_dim], key, random) -> actions in [-1, 1]: the actor's with
+    exploration noise, or uniform random (`random`, static: the warmup)."""
+    actor, _ = _networks(task, config)
+
+    def act(params: dict, obs: jax.Array, key: jax.Array, random: bool) -> jax.Array:
+        if random:
+            return jax.random.uniform(key, (obs.shape[0], task.act_dim), minval=-1.0,
+                                      maxval=1.0)
+        return td3_core.perturb(key, actor.apply(params, obs), config.expl_noise,
+                                config.expl_noise_clip)
+
+    return act
+
+
 def make_update(task: MujocoTask, config: MujocoTD3Config
-                ) -> Callable[[TrainState, Transition, jax.Array, bool],
-                              tuple[TrainState, jax.Array, dict]]:
-    """update(state, step, obs, train) -> (state, actions, metrics): store one step of every env
-    (`step`, [n_envs]), run updates_per_step updates if `train` (static), and act on `obs`
-    [n_envs, obs_dim] with exploration noise (uniform random before training)."""
+                ) -> Callable[[TrainState, Transition, bool], tuple[TrainState, dict]]:
+    """update(state, steps, train) -> (state, metrics): store an iteration's transitions
+    (`steps`, [transitions_per_iteration]) in the ring, then, if `train` (static), run
+    updates_per_iteration updates on batches sampled from it."""
     actor, critic = _networks(task, config)
 
     def policy_loss(params: dict, critic_params: dict, batch: Transition) -> jax.Array:
@@ -110,15 +134,15 @@ def make_update(task: MujocoTask, config: MujocoTD3Config
         return -q1.mean()
 
     iteration = td3_core.make_iteration(config, actor, critic, *_optimizers(config), policy_loss)
-    capacity = config.total_env_steps
+    capacity = min(config.buffer_size, config.total_env_steps)
 
-    def update(state: TrainState, step: Transition, obs: jax.Array,
-               train: bool) -> tuple[TrainState, jax.Array, dict]:
-        index = (state.count + jnp.arange(config.n_envs)) % capacity
-        buffer = jax.tree.map(lambda buf, x: buf.at[index].set(x), state.buffer, step)
-        count = state.count + config.n_envs
+    def update(state: TrainState, steps: Transition,
+               train: bool) -> tuple[TrainState, dict]:
+        index = (state.count + jnp.arange(config.transitions_per_iteration)) % capacity
+        buffer = jax.tree.map(lambda buf, x: buf.at[index].set(x), state.buffer, steps)
+        count = state.count + config.transitions_per_iteration
         size = jnp.minimum(count, capacity)
-        rng, train_key, act_key = jax.random.split(state.rng, 3)
+        rng, key = jax.random.split(state.rng)
         learner, metrics = state.learner, {}
         if train:
             def sample(key: jax.Array) -> Transition:
@@ -130,16 +154,11 @@ def make_update(task: MujocoTask, config: MujocoTD3Config
                                  jax.random.split(key, 2 * config.policy_freq + 1))
 
             learner, (critic_loss, actor_loss, q) = jax.lax.scan(
-                body, learner, jax.random.split(train_key, config.updates_per_step
+                body, learner, jax.random.split(key, config.updates_per_iteration
                                                 // config.policy_freq))
             metrics = {'critic_loss': critic_loss.mean(), 'actor_loss': actor_loss.mean(),
                        'q': q.mean()}
-            action = td3_core.perturb(act_key, actor.apply(learner.actor, obs),
-                                      config.expl_noise, config.expl_noise_clip)
-        else:
-            action = jax.random.uniform(act_key, (config.n_envs, task.act_dim), minval=-1.0,
-                                        maxval=1.0)
-        return TrainState(learner, buffer, count, rng), action, metrics
+        return TrainState(learner, buffer, count, rng), metrics
 
     return update
 
@@ -177,45 +196,53 @@ def train_behaviour(task: MujocoTask, config: MujocoTD3Config, seed: int = 0,
     metrics: env_steps and wall_s at each finished episode, its return (with exploration
     noise), its steps and z. With `state_dir`, the run resumes from the state saved there
     (same task and config) and saves to it every `save_every` env steps and at the end.
-    `log` receives a summary dict about every 10 000 env steps. With `max_wall_s`, this call
+    `log` receives a summary dict every 10 iterations. With `max_wall_s`, this call
     stops after that many seconds (saving its state, to resume with another call).
     """
-    update = jax.jit(make_update(task, config), static_argnums=3, donate_argnums=0)
+    update = jax.jit(make_update(task, config), static_argnums=2, donate_argnums=0)
+    act = jax.jit(make_act(task, config), static_argnums=3)
     state, history, wall_offset = _resume(task, config, seed, state_dir)
     env = BatchedEnv(task, config.n_envs, seed=seed + int(state.count))
     deployments = _Deployments(task, config.n_envs, seed + int(state.count))
     obs = env.reset(deployments.z())
-    action = np.random.default_rng(seed + int(state.count)).uniform(
-        -1, 1, (config.n_envs, task.act_dim))
+    act_key = jax.random.fold_in(jax.random.key(seed), int(state.count))
     steps, returns = np.zeros(config.n_envs, int), np.zeros(config.n_envs)
     count, start = int(state.count), time.perf_counter() - wall_offset
     stop = None if max_wall_s is None else time.perf_counter() + max_wall_s
-    next_save, next_log = count + save_every, count + 10_000
+    next_save, next_log = count + save_every, count + 10 * config.transitions_per_iteration
     bar = tqdm(total=config.total_env_steps, initial=count, desc=f'TD3 {task.name}',
                unit='step', disable=not progress, smoothing=0.05)
+    metrics = {}
     while count < config.total_env_steps:
-        next_obs, reward, fell = env.step(np.asarray(action))
-        steps += 1
-        returns += reward
-        transitions = Transition(obs, np.asarray(action, np.float32), reward, next_obs, fell)
-        ended = np.flatnonzero(fell | (steps == task.horizon))
-        obs = next_obs
-        if len(ended):  # the transitions keep the true s'; the policy acts on the new s_0
-            for i in ended:
-                history.append({'env_steps': count, 'wall_s': time.perf_counter() - start,
-                                'return': float(returns[i]), 'steps': int(steps[i]),
-                                'z': float(env.z[i])})
-            deployments.next_episode(ended)
-            obs = env.reset(deployments.z(ended), ended)
-            steps[ended], returns[ended] = 0, 0.0
-        count += config.n_envs
-        state, action, metrics = update(state, transitions, obs,
-                                        count >= config.warmup_env_steps)
-        bar.update(config.n_envs)
-        if len(ended):
+        random = count < config.warmup_env_steps
+        collected = []
+        for _ in range(config.steps_per_iteration):
+            act_key, key = jax.random.split(act_key)
+            action = np.asarray(act(state.learner.actor, obs, key, random))
+            next_obs, reward, fell = env.step(action)
+            steps += 1
+            returns += reward
+            collected.append(Transition(obs, action, reward, next_obs, fell))
+            obs = next_obs
+            ended = np.flatnonzero(fell | (steps == task.horizon))
+            if len(ended):  # the transitions keep the true s'; the policy acts on the new s_0
+                for i in ended:
+                    history.append({'env_steps': count, 'wall_s': time.perf_counter() - start,
+                                    'return': float(returns[i]), 'steps': int(steps[i]),
+                                    'z': float(env.z[i])})
+                deployments.next_episode(ended)
+                obs = env.reset(deployments.z(ended), ended)
+                steps[ended], returns[ended] = 0, 0.0
+        count += config.transitions_per_iteration
+        batch = Transition(*(np.concatenate(x).astype(np.float32 if x[0].dtype != bool
+                                                     else bool)
+                             for x in zip(*collected, strict=True)))
+        state, metrics = update(state, batch, count >= config.warmup_env_steps)
+        bar.update(config.transitions_per_iteration)
+        if history:
             bar.set_postfix(ret=f'{np.mean([h["return"] for h in history[-20:]]):.0f}')
         if log is not None and count >= next_log:
-            next_log += 10_000
+            next_log += 10 * config.transitions_per_iteration
             log({'env_steps': count, 'wall_s': time.perf_counter() - start,
                  'return_last_20': float(np.mean([h['return'] for h in history[-20:]]))
                  if history else None, **{k: float(v) for k, v in metrics.items()}})

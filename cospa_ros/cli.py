@@ -428,8 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')
     behaviour.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
                            help="'tiny' trains for 20k steps (4k on a legged robot: a smoke "
-                                "test); 'fast' for a legged robot is 1.2M steps, about 45 min "
-                                "on 2 cores. Default: %(default)s")
+                                "test); a legged robot's 'fast' is the reference's 10M steps "
+                                "with 96 envs. Default: %(default)s")
     behaviour.add_argument('--seed', type=int, default=0)
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)

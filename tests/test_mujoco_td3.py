@@ -13,7 +13,7 @@ from cospa_core.tasks import TASKS
 
 TASK = dataclasses.replace(TASKS['ant_weight'], horizon=50, episodes_per_deployment=4)
 CONFIG = MujocoTD3Config(n_envs=8, total_env_steps=2_400, warmup_env_steps=800,
-                         hidden=(32, 32), batch_size=64)
+                         steps_per_iteration=4, update_every=8, hidden=(32, 32), batch_size=64)
 
 
 def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path):
