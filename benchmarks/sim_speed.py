@@ -38,7 +38,7 @@ def policy_in_loop_rate(task, n_envs: int, steps: int) -> float:
 
     from cospa_core.mujoco_batch import BatchedEnv
     from cospa_core.mujoco_td3 import MujocoTD3Config, init, policy_act_fn
-    config = MujocoTD3Config(n_envs=8, total_env_steps=8)
+    config = MujocoTD3Config(total_env_steps=8)
     actor = init(task, config, jax.random.key(0)).learner.actor
     act = policy_act_fn(task, config)
     env = BatchedEnv(task, n_envs, nthread=2)
