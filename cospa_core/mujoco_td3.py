@@ -44,7 +44,7 @@ RESUME_KIND = 'cospa-td3-mujoco-state'
 
 
 @dataclass(frozen=True)
-class MujocoTD3Config:
+class MujocoTD3Config(td3_core.OnlineCadence):
     """Hyperparameters; the defaults are the COSPA reference's behaviour TD3 for the Ants."""
 
     n_envs: int = 96
@@ -63,20 +63,6 @@ class MujocoTD3Config:
     expl_noise_clip: float = 0.1
     policy_noise: float = 0.1          # target smoothing
     noise_clip: float = 0.1
-
-    @property
-    def transitions_per_iteration(self) -> int:
-        return self.n_envs * self.steps_per_iteration
-
-    @property
-    def updates_per_iteration(self) -> int:
-        return self.transitions_per_iteration // self.update_every
-
-    def __post_init__(self) -> None:
-        if self.updates_per_iteration % self.policy_freq or self.updates_per_iteration == 0:
-            raise ValueError(f'n_envs x steps_per_iteration / update_every '
-                             f'({self.transitions_per_iteration} / {self.update_every}) must be '
-                             f'a positive multiple of policy_freq {self.policy_freq}')
 
 
 class TrainState(NamedTuple):

@@ -42,7 +42,7 @@ Learner = td3_core.Learner  # networks, targets and Adam states
 
 
 @dataclass(frozen=True)
-class TD3Config:
+class TD3Config(td3_core.OnlineCadence):
     """Hyperparameters; defaults are the reference YAML's point-mass values."""
 
     n_envs: int = 32
@@ -62,14 +62,6 @@ class TD3Config:
     noise_clip: float = 0.1
 
     @property
-    def transitions_per_iteration(self) -> int:
-        return self.n_envs * self.steps_per_iteration
-
-    @property
-    def updates_per_iteration(self) -> int:
-        return self.transitions_per_iteration // self.update_every
-
-    @property
     def warmup_iterations(self) -> int:
         """Iterations of random actions that cover warmup_env_steps (rounded up)."""
         return -(-self.warmup_env_steps // self.transitions_per_iteration)
@@ -82,11 +74,6 @@ class TD3Config:
     def train_iterations(self) -> int:
         """Calls of `update` after the warmup."""
         return self.total_iterations - self.warmup_iterations
-
-    def __post_init__(self) -> None:
-        if self.updates_per_iteration % self.policy_freq:
-            raise ValueError(f'n_envs * steps_per_iteration / update_every '
-                             f'({self.updates_per_iteration}) must be a multiple of policy_freq')
 
 
 class Transition(NamedTuple):

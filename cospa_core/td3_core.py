@@ -34,6 +34,31 @@ class Hyperparameters(Protocol):
     def noise_clip(self) -> float: ...
 
 
+class OnlineCadence:
+    """How an online TD3 alternates collection and updates: every env takes
+    steps_per_iteration steps, then one update per update_every of those transitions (a
+    multiple of policy_freq). A base of td3.TD3Config and mujoco_td3.MujocoTD3Config."""
+
+    n_envs: int
+    steps_per_iteration: int
+    update_every: int
+    policy_freq: int
+
+    @property
+    def transitions_per_iteration(self) -> int:
+        return self.n_envs * self.steps_per_iteration
+
+    @property
+    def updates_per_iteration(self) -> int:
+        return self.transitions_per_iteration // self.update_every
+
+    def __post_init__(self) -> None:
+        if self.updates_per_iteration % self.policy_freq or self.updates_per_iteration == 0:
+            raise ValueError(f'n_envs x steps_per_iteration / update_every '
+                             f'({self.transitions_per_iteration} / {self.update_every}) must be '
+                             f'a positive multiple of policy_freq {self.policy_freq}')
+
+
 class Transitions(Protocol):
     """A batch of (s, a, r, s', terminal): td3.Transition or td3bc.Buffer rows."""
 
