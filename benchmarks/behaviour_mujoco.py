@@ -45,7 +45,7 @@ def evaluate_per_z(task, config, actor, episodes: int, noise: float, seed: int) 
         obs, reward, done = env.step(action)
         returns += reward
         alive += ~done
-    velocity = (env.qpos[:, 0] - x0) / (alive * task.control_dt)
+    velocity = (env.qpos[:, 0] - x0) / (np.maximum(alive, 1) * task.control_dt)
     per_z = {}
     for value in support:
         rows = z == value
@@ -60,6 +60,14 @@ def evaluate_per_z(task, config, actor, episodes: int, noise: float, seed: int) 
         out['min_velocity_fraction'] = min(e['velocity_fraction'] for e in per_z.values())
         out['no_fall_fraction'] = float((alive == task.horizon).mean())
     return out
+
+
+def learning_curve(metrics: dict[str, np.ndarray], points: int = 100) -> list[dict]:
+    """The training return against wall time: the mean of `points` equal runs of episodes."""
+    chunks = np.array_split(np.arange(len(metrics['return'])), points)
+    return [{'wall_s': float(metrics['wall_s'][c[-1]]),
+             'env_steps': int(metrics['env_steps'][c[-1]]),
+             'return': float(metrics['return'][c].mean())} for c in chunks if len(c)]
 
 
 def main() -> None:
@@ -106,10 +114,8 @@ def main() -> None:
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results.setdefault('behaviour', {})[task.name] = {
         **deterministic, 'with_noise': noisy, 'env_steps': int(metrics['env_steps'][-1]),
-        'wall_s': float(wall[-1]), 'config': {k: v for k, v in vars(config).items()},
-        'curve': [{'wall_s': float(w), 'env_steps': int(s), 'return': float(r)}
-                  for w, s, r in zip(wall[::10], metrics['env_steps'][::10], returns[::10],
-                                     strict=True)],
+        'wall_s': float(wall[-1]), 'config': dataclasses.asdict(config),
+        'curve': learning_curve(metrics),
         'command': 'benchmarks/behaviour_mujoco.py ' + ' '.join(
             f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items() if k != 'out')}
     args.out.parent.mkdir(parents=True, exist_ok=True)

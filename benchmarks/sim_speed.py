@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -73,15 +71,9 @@ policy.wait(timeout=30)
 
 
 def node_realtime_factor(task, checkpoint: Path, steps: int, work: Path) -> float:
-    from helpers import GRAPH_PRELUDE
-    work.mkdir(parents=True, exist_ok=True)
-    script = work / 'node.py'
-    script.write_text(GRAPH_PRELUDE + textwrap.dedent(NODE_SCRIPT))
-    env = {**os.environ, 'ROS_DOMAIN_ID': '77', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-           'PYTHONUNBUFFERED': '1'}
-    subprocess.run(['unshare', '-n', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"',
-                    sys.executable, str(script), str(work), str(checkpoint), task.name,
-                    str(steps // 2)], check=True, env=env, cwd=ROOT, timeout=900)
+    from helpers import run_graph  # its own network namespace, as the tests run graphs
+    run_graph(NODE_SCRIPT, work, domain=77, timeout=900,
+              args=[str(checkpoint), task.name, str(steps // 2)])
     arrivals = json.loads((work / 'arrivals.json').read_text())
     return (len(arrivals) - 1) * task.control_dt / (arrivals[-1] - arrivals[0])
 

@@ -20,6 +20,7 @@ episode on resume.
 """
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -262,7 +263,6 @@ def _save(path: Path, task: MujocoTask, config: MujocoTD3Config, seed: int, stat
         'kind': RESUME_KIND, 'task': task.name, 'config': asdict(config), 'seed': seed,
         'history': history, 'wall_s': wall_s})
     if path.exists():
-        import shutil
         shutil.rmtree(path)
     tmp.rename(path)
 

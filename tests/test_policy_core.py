@@ -312,3 +312,20 @@ def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
                                  np.stack(sent))
         np.testing.assert_allclose(np.stack(policy.seen[k * task.horizon:(k + 1) * task.horizon]),
                                    whole[:task.horizon], rtol=1e-6, atol=1e-6)
+
+
+def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
+    """Whichever comes first: a JointState takes the nearest /odom within the tolerance, or
+    waits for it; a newer waiting state replaces an older one."""
+    from cospa_ros.policy_core import OdometryPairing
+    pairing = OdometryPairing(tolerance_ns=2 * MS)
+    for t in (0, 50, 100):
+        assert pairing.on_odometry(t * MS, np.full(13, t)) is None
+    assert pairing.on_joint_state(51 * MS, 'state 51')[0] == 50     # the nearest
+    assert pairing.on_joint_state(150 * MS, 'state 150') is None     # its /odom comes later
+    assert pairing.on_odometry(149 * MS, np.full(13, 149.0))[0] == 'state 150'
+    assert pairing.on_joint_state(200 * MS, 'state 200') is None
+    assert pairing.on_joint_state(250 * MS, 'state 250') is None     # replaces state 200
+    assert pairing.on_odometry(200 * MS, np.full(13, 200.0)) is None
+    state, odometry = pairing.on_odometry(250 * MS, np.full(13, 250.0))
+    assert state == 'state 250' and odometry[0] == 250

@@ -21,6 +21,7 @@ from cospa_core.tasks import task_from_dict, task_to_dict
 from cospa_ros.bag_format.cdr import (
     TYPESTORE,
     bulk_decode,
+    bulk_records,
     float64_layout,
     joint_state_layout,
     multiarray_layout,
@@ -210,14 +211,10 @@ def _decode_states(bag: Path, times: np.ndarray, raws: list[bytes], bulk: bool):
 
 def _decode_odometry(raws: list[bytes], bulk: bool) -> tuple[np.ndarray, np.ndarray]:
     """(stamps int64 ns, values [n, 13] in observations.odometry_values' order)."""
-    if bulk:
-        try:
-            records = bulk_decode(raws, odometry_layout(raws[0]))
-        except ValueError:
-            records = None
-        if records is not None:
-            stamps = records['sec'].astype(np.int64) * 10**9 + records['nanosec']
-            return stamps, np.concatenate([records['pose'], records['twist']], -1)
+    records = bulk_records(raws, odometry_layout) if bulk else None
+    if records is not None:
+        stamps = records['sec'].astype(np.int64) * 10**9 + records['nanosec']
+        return stamps, np.concatenate([records['pose'], records['twist']], -1)
     msgs = [TYPESTORE.deserialize_cdr(r, ODOMETRY_TYPE) for r in raws]
     stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs])
     return stamps, np.stack([odometry_values(m) for m in msgs])
@@ -225,25 +222,17 @@ def _decode_odometry(raws: list[bytes], bulk: bool) -> tuple[np.ndarray, np.ndar
 
 def _decode_commands(raws: list[bytes], bulk: bool) -> list[np.ndarray] | np.ndarray:
     """Command data [n, J], or a list of arrays when the lengths differ."""
-    if bulk:
-        try:
-            records = bulk_decode(raws, multiarray_layout(raws[0]))
-        except ValueError:
-            records = None
-        if records is not None and 'data' in records.dtype.names:
-            return records['data']
+    records = bulk_records(raws, multiarray_layout) if bulk else None
+    if records is not None and 'data' in records.dtype.names:
+        return records['data']
     data = [TYPESTORE.deserialize_cdr(r, COMMANDS_TYPE).data for r in raws]
     return np.stack(data) if len({len(x) for x in data}) == 1 else data
 
 
 def _decode_rewards(raws: list[bytes], bulk: bool) -> np.ndarray:
-    if bulk:
-        try:
-            records = bulk_decode(raws, float64_layout(raws[0]))
-        except ValueError:
-            records = None
-        if records is not None:
-            return records['data']
+    records = bulk_records(raws, float64_layout) if bulk else None
+    if records is not None:
+        return records['data']
     return np.array([TYPESTORE.deserialize_cdr(r, REWARD_TYPE).data for r in raws], np.float64)
 
 

@@ -8,7 +8,7 @@ rosbags' per-message (de)serialization. CDR, not storage, is the bottleneck of b
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -143,6 +143,17 @@ def bulk_decode(raws: Sequence[bytes], layout: Layout) -> np.ndarray | None:
     if not (rows[:, fixed] == rows[0, fixed]).all():
         return None
     return np.frombuffer(joined, layout.dtype)
+
+
+def bulk_records(raws: Sequence[bytes], layout_of: Callable[[bytes], Layout]
+                 ) -> np.ndarray | None:
+    """`bulk_decode` with the layout of the first message; None when that is not a message of
+    this layout, or another message breaks it (the caller then decodes one by one)."""
+    try:
+        layout = layout_of(raws[0])
+    except ValueError:
+        return None
+    return bulk_decode(raws, layout)
 
 
 def bulk_encode(template: bytes, layout: Layout, **values: np.ndarray) -> list[bytes]:

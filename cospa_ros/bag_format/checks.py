@@ -203,8 +203,9 @@ def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
             problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
                                        f'episode {start.episode} of {steps} steps has {got}; '
                                        f'expected {steps + 1} states and {steps} commands '
-                                       f'({want})', 'publish H+1 states (s_0..s_H), H '
-                                       'commands and H rewards between the episode events'))
+                                       f'({want})', 'publish H+1 messages of each state topic '
+                                       '(s_0..s_H), and H commands (and rewards) between the '
+                                       'episode events'))
             continue
         episodes.append(Episode(
             start.episode, t_start, t_end, steps,
