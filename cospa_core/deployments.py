@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cospa_core.point_mass import PointMassTask
+from cospa_core.task_interface import RobotState, Task
 
 # act_fn(obs [obs_dim], episode_input [k], key) -> action [act_dim]
 ActFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -40,6 +41,41 @@ class Deployments(NamedTuple):
 
     def to_numpy(self) -> Deployments:
         return Deployments(*(np.asarray(x) for x in self))
+
+
+def transition_arrays(task: Task, *batch: int) -> dict[str, np.ndarray]:
+    """Zeroed training arrays [*batch, H, ...] of the task (Deployments' fields but hidden)."""
+    shape = (*batch, task.horizon)
+    return {'obs': np.zeros((*shape, task.obs_dim), np.float32),
+            'action': np.zeros((*shape, task.act_dim), np.float32),
+            'reward': np.zeros(shape, np.float32),
+            'next_obs': np.zeros((*shape, task.obs_dim), np.float32),
+            'mask': np.zeros(shape, bool), 'terminal': np.zeros(shape, bool)}
+
+
+def episode_transitions(states: RobotState, commands: np.ndarray, rewards: np.ndarray | None,
+                        task: Task) -> dict[str, np.ndarray]:
+    """One episode's messages as training arrays [H, ...], through the task's own functions.
+
+    states s_0..s_T [T+1, .] and commands c_0..c_{T-1} [T, J] as a robot published them (a
+    bag, or a simulator in process); rewards [T] where recorded, else the task's reward of the
+    messages. Steps after a fall are masked and the transition into it is terminal. The
+    messages are taken in float32, as the bag reader stores them, so that both agree exactly.
+    """
+    states = RobotState(*(np.asarray(x, np.float32) for x in states))
+    commands = np.asarray(commands, np.float32)
+    out = transition_arrays(task)
+    steps = len(commands)
+    obs = task.observation(states, commands)
+    reward = rewards if rewards is not None else task.reward(states, commands)
+    fell = np.flatnonzero(task.terminated(RobotState(*(x[1:] for x in states))))
+    k = steps if not len(fell) else int(fell[0]) + 1
+    out['obs'][:k], out['next_obs'][:k] = obs[:k], obs[1:k + 1]
+    out['action'][:k] = task.action(commands[:k])
+    out['reward'][:k] = reward[:k]
+    out['mask'][:k] = True
+    out['terminal'][k - 1] = bool(len(fell))
+    return out
 
 
 def join(parts: Sequence[Deployments]) -> Deployments:

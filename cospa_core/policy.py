@@ -93,6 +93,16 @@ def actor_forward(layers: list[tuple[np.ndarray, np.ndarray]], state: np.ndarray
     return np.tanh(x @ kernel + bias)
 
 
+@jax.jit
+def _batch_forward(layers: list[tuple[jax.Array, jax.Array]], state: jax.Array) -> jax.Array:
+    """`actor_forward` in JAX, for a batch of states."""
+    x = state
+    for kernel, bias in layers[:-1]:
+        x = jax.nn.relu(x @ kernel + bias)
+    kernel, bias = layers[-1]
+    return jnp.tanh(x @ kernel + bias)
+
+
 class DeployedPolicy:
     """One seed of a trained policy, ready to drive: `act` per step, `encode`/`predict` per
     episode. Every call is jitted and compiled by `warm_up`, before the first state."""
@@ -111,6 +121,8 @@ class DeployedPolicy:
         # The per-step forward pass runs in NumPy: for these small MLPs it takes tens of
         # microseconds, where a jitted call's dispatch and return cost half a millisecond.
         self._layers = actor_layers(jax.tree.map(np.asarray, self.arrays['actor']))
+        self._jax_layers = [(jnp.asarray(k, jnp.float32), jnp.asarray(b, jnp.float32))
+                            for k, b in self._layers]
         norm = self.arrays.get('state_norm')
         self._state_mean = None if norm is None else np.asarray(norm['mean'], np.float64)
         self._state_std = None if norm is None else np.asarray(norm['std'], np.float64)
@@ -156,6 +168,19 @@ class DeployedPolicy:
         if self._state_mean is not None:
             state = (state - self._state_mean) / self._state_std
         action = actor_forward(self._layers, state)
+        if self.noise_std > 0:
+            action = action + self.noise_std * self._rng.standard_normal(action.shape)
+        action = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
+        return self.task.max_action * action
+
+    def act_batch(self, obs: np.ndarray, episode_inputs: np.ndarray) -> np.ndarray:
+        """`act` for many robots at once, [n, obs_dim] and [n, input_dim]: one jitted forward
+        pass (simulations stepped together; cospa_core.mujoco_rollout)."""
+        state = np.concatenate([np.asarray(obs, np.float32),
+                                np.asarray(episode_inputs, np.float32)], -1)
+        if self._state_mean is not None:
+            state = (state - self._state_mean) / self._state_std
+        action = np.asarray(_batch_forward(self._jax_layers, jnp.asarray(state, jnp.float32)))
         if self.noise_std > 0:
             action = action + self.noise_std * self._rng.standard_normal(action.shape)
         action = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)

@@ -28,6 +28,19 @@ class RobotState(NamedTuple):
     odometry: np.ndarray  # Odometry [..., 13]: pose (xyz, quaternion xyzw), twist in the base frame
 
 
+class RobotEpisodes(NamedTuple):
+    """K episodes as the robot published them, H steps each (a fallen robot lies still)."""
+
+    states: RobotState    # s_0..s_H: position, velocity [K, H+1, J], odometry [K, H+1, 13]
+    commands: np.ndarray  # float64 [K, H, J]: /commands, c_t sent with s_t
+    rewards: np.ndarray   # float32 [K, H]: r_t, published with s_{t+1}
+    hidden: np.ndarray    # float32 [K]: the z each episode ran under
+
+    def select(self, index: np.ndarray | slice) -> RobotEpisodes:
+        return RobotEpisodes(RobotState(*(x[index] for x in self.states)),
+                             self.commands[index], self.rewards[index], self.hidden[index])
+
+
 class Task(Protocol):
     """One DP-MDP as the rest of the project sees it."""
 

@@ -23,8 +23,11 @@ from cospa_ros.bag_format import (
     inspect_archive,
     validate_archive,
     write_deployments,
+    write_robot_deployments,
 )
 from cospa_ros.bag_format import cache as bag_cache
+
+LEGGED_ENVS = 40  # simulations stepped together when recording a legged task in process
 
 EPILOG = 'The bag format, its checks and salvage are described in docs/bag-format.md.'
 
@@ -35,8 +38,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     actions = bags.add_subparsers(dest='bags_command', required=True, metavar='ACTION')
     generate = actions.add_parser(
         'generate', help='simulate deployments and write them as bags',
-        description='Train the behaviour policy (blind to z) in simulation, record deployments '
-                    'with exploration noise and write one bag per deployment.')
+        description='Record deployments in simulation with a behaviour policy (blind to z) and '
+                    'its exploration noise, and write one bag per deployment. The point-mass '
+                    'tasks train their behaviour policy first; the legged tasks (MuJoCo, '
+                    'stepped in native code) record with one trained by `cospa behaviour`: '
+                    '`cospa behaviour --task ant_weight --out policies/ant` then `cospa bags '
+                    'generate --task ant_weight --behaviour policies/ant --out bags/ant`.')
     generate.add_argument('--task', default='goal2d', help='task name or YAML')
     generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
     generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
@@ -44,8 +51,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     generate.add_argument('--force', action='store_true', help='replace an existing --out')
     generate.add_argument('--without-z', action='store_true',
                           help='record no z, as a robot would')
+    generate.add_argument('--behaviour', type=Path, metavar='DIR',
+                          help='record with this behaviour policy (required for the legged '
+                               'tasks; the point-mass tasks train one when it is omitted)')
     generate.add_argument('--behaviour-out', type=Path,
-                          help='also save the behaviour policy here (for the policy node)')
+                          help='also save the trained behaviour policy here (point-mass tasks)')
     generate.add_argument('--seed', type=int, default=0)
     generate.add_argument('--quiet', action='store_true')
     generate.set_defaults(func=run_generate)
@@ -100,32 +110,83 @@ def _task(spec: str) -> Task:
 
 
 def run_generate(args: argparse.Namespace) -> int:
-    """Train a behaviour policy in simulation and record deployments as bags."""
+    """Record deployments in simulation as bags, with a given or a newly trained behaviour."""
     import shutil
 
-    import jax
-    import numpy as np
-
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import generate_deployments
-    from cospa_core.policy import save_behaviour_checkpoint
-    task = cli.simulated_task(args.task, '`cospa bags generate`')
+    try:
+        task = get_task(args.task)
+    except ValueError as error:
+        raise cli.UsageError(str(error)) from None
+    legged = getattr(task, 'robot', None) in ('ant', 'barkour')
+    if legged and args.behaviour is None:
+        raise cli.UsageError(f'{task.name} records with a trained behaviour policy: train one '
+                             f'with `cospa behaviour --task {task.name} --out DIR`, then pass '
+                             '--behaviour DIR')
+    if args.behaviour is not None and args.behaviour_out is not None:
+        raise cli.UsageError('--behaviour-out saves a behaviour policy trained here; with '
+                             '--behaviour none is trained')
+    if args.deployments < 1:
+        raise cli.UsageError(f'--deployments must be at least 1, got {args.deployments}')
     if args.out.exists():
         if not args.force:
             raise cli.UsageError(f'{args.out} exists; pass --force to replace it')
         shutil.rmtree(args.out)
+    paths = (_generate_legged(task, args) if legged else _generate_point_mass(
+        cli.simulated_task(args.task, '`cospa bags generate`'), args))
+    print(f'wrote {len(paths)} deployment bags to {args.out}/')
+    return 0
+
+
+def _generate_point_mass(task, args: argparse.Namespace) -> list[Path]:
+    import jax
+    import numpy as np
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import generate_deployments, record_deployments
+    from cospa_core.policy import load_policy, save_behaviour_checkpoint
     config = default_config(task, n_deployments=args.deployments,
                             random_phase=args.random_phase)
-    deployments, behaviour, _ = generate_deployments(task, config, jax.random.key(args.seed),
-                                                     progress=not args.quiet)
+    key = jax.random.key(args.seed)
+    if args.behaviour is None:
+        deployments, behaviour, _ = generate_deployments(task, config, key,
+                                                         progress=not args.quiet)
+    else:
+        behaviour = load_policy(args.behaviour, task).arrays['actor']
+        _, z_key, record_key = jax.random.split(key, 3)
+        deployments = record_deployments(task, config, behaviour, z_key, record_key)
     if args.without_z:
         deployments = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
     paths = write_deployments(deployments, task, args.out, progress=not args.quiet)
-    print(f'wrote {len(paths)} deployment bags to {args.out}/')
     if args.behaviour_out:
         save_behaviour_checkpoint(args.behaviour_out, task, config, behaviour)
         print(f'behaviour policy: {args.behaviour_out}/')
-    return 0
+    return paths
+
+
+def _generate_legged(task, args: argparse.Namespace) -> list[Path]:
+    """Deployments played by MuJoCo in process, a few at a time, each written once played."""
+    import jax
+    import numpy as np
+
+    from cospa_core.mujoco_rollout import play_waves
+    from cospa_core.policy import load_policy
+    from cospa_core.schedules import sample_hidden_parameters
+    policy = load_policy(args.behaviour, task, noise_seed=args.seed)
+    if policy.method != 'behaviour':
+        raise cli.UsageError(f'{args.behaviour} holds a {policy.method} policy; record with a '
+                             'behaviour policy (`cospa behaviour`)')
+    m = task.episodes_per_deployment
+    hidden = np.asarray(sample_hidden_parameters(jax.random.key(args.seed), task.schedule,
+                                                 args.deployments, m, args.random_phase))
+    per_wave = max(1, LEGGED_ENVS // m)
+    paths: list[Path] = []
+    for wave in play_waves(task, policy.act_batch, hidden.ravel(), n_envs=per_wave * m,
+                           seed=args.seed, progress=not args.quiet):
+        if args.without_z:
+            wave = wave._replace(hidden=np.full_like(wave.hidden, np.nan))
+        paths += write_robot_deployments(wave, task, args.out, first_id=len(paths),
+                                         progress=False)
+    return paths
 
 
 def run_validate(args: argparse.Namespace) -> int:

@@ -38,8 +38,9 @@ def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path):
     assert action.shape == (5, TASK.act_dim) and np.all(np.abs(action) <= 1)
 
 
-def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node(tmp_path):
-    """`cospa behaviour --task ant_weight` saves a behaviour checkpoint the policy node loads."""
+def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_generate(tmp_path):
+    """`cospa behaviour --task ant_weight` saves a behaviour checkpoint that the policy node
+    loads and that `cospa bags generate` records an archive with, in process."""
     import subprocess
     import sys
 
@@ -54,3 +55,17 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node(tmp_path):
     assert policy.method == 'behaviour' and policy.task.name == 'ant_weight'
     action = policy.act(np.zeros(policy.task.obs_dim, np.float32), policy.fallback_input())
     assert action.shape == (8,) and np.all(np.abs(action) <= 1)
+
+    from cospa_ros.bag_format import read_archive, validate_archive
+    archive = tmp_path / 'archive'
+    command = [sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate', '--task', 'ant_weight',
+               '--out', str(archive), '--deployments', '1', '--without-z', '--quiet']
+    refused = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert refused.returncode == 2 and '--behaviour DIR' in refused.stderr
+    assert 'Traceback' not in refused.stderr and not archive.exists()
+    result = subprocess.run(command + ['--behaviour', str(out)], capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert validate_archive(archive) == []
+    data = read_archive(archive, cache=False, progress=False)
+    assert data.deployments.shape == (1, 20, 1000) and np.isnan(data.deployments.hidden).all()

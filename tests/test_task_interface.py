@@ -96,5 +96,6 @@ def test_in_process_simulation_is_refused_with_what_to_do_instead(tmp_path):
     generate = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate',
                                '--task', 'ant_leg', '--out', str(tmp_path / 'bags')],
                               capture_output=True, text=True, timeout=120)
-    assert generate.returncode == 2 and 'simulator node and the logger' in generate.stderr
+    assert generate.returncode == 2 and 'cospa behaviour --task ant_leg' in generate.stderr
+    assert not (tmp_path / 'bags').exists()
     assert get_task('ant_weight') is TASKS['ant_weight']

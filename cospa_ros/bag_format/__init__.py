@@ -4,7 +4,7 @@ The format is documented in docs/bag-format.md. One module per concept, as rosba
 
 - `cdr`: CDR layouts, so that whole topics are read and written as numpy arrays;
 - `writer`: a deployment's bag (MCAP chunks with CRCs, metadata.yaml), and
-  `write_deployments` for generated arrays;
+  `write_deployments` / `write_robot_deployments` for deployments generated in process;
 - `storage`: the one place where a bag's bytes are read, and salvage of a cut-off bag;
 - `checks`: the problems a bag can have, and the episode windows;
 - `bag`: one bag decoded and checked, through the task's own functions of the messages;
@@ -21,8 +21,12 @@ from cospa_ros.bag_format.archive import (
 )
 from cospa_ros.bag_format.checks import BagError, BagProblem
 from cospa_ros.bag_format.inspection import format_inspection, inspect_archive
-from cospa_ros.bag_format.writer import DeploymentBagWriter, write_deployments
+from cospa_ros.bag_format.writer import (
+    DeploymentBagWriter,
+    write_deployments,
+    write_robot_deployments,
+)
 
 __all__ = ['ArchiveData', 'BagError', 'BagProblem', 'DeploymentBagWriter', 'find_bags',
            'format_inspection', 'inspect_archive', 'read_archive', 'task_difference',
-           'validate_archive', 'write_deployments']
+           'validate_archive', 'write_deployments', 'write_robot_deployments']

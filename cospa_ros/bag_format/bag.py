@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cospa_core.deployments import episode_transitions, transition_arrays
 from cospa_core.task_interface import RobotState, Task
 from cospa_core.tasks import task_from_dict, task_to_dict
 from cospa_ros.bag_format.cdr import (
@@ -405,31 +406,18 @@ def _decode_and_check(bag: Path, raw: RawBag, events: list, task: Task,
 
 def _episode_arrays(episodes: list[Episode], states: RobotState, commands: np.ndarray,
                     rewards: np.ndarray | None, task: Task) -> dict[str, np.ndarray]:
-    """[M, H, ...] arrays of the episodes, through the task's own functions of the messages:
-    observations, rewards where /reward is not recorded, and falls (steps after one are
-    masked; the transition into it is terminal)."""
-    m, h = len(episodes), task.horizon
-    out = {'obs': np.zeros((m, h, task.obs_dim), np.float32),
-           'action': np.zeros((m, h, task.act_dim), np.float32),
-           'reward': np.zeros((m, h), np.float32),
-           'next_obs': np.zeros((m, h, task.obs_dim), np.float32),
-           'mask': np.zeros((m, h), bool),
-           'terminal': np.zeros((m, h), bool),
-           'hidden': np.array([e.hidden for e in episodes], np.float32)}
-    for j, e in enumerate(episodes):
+    """[M, H, ...] arrays of the episodes (cospa_core.deployments.episode_transitions)."""
+    arrays = []
+    for e in episodes:
         s = RobotState(*(x[e.slices[JOINT_STATES_TOPIC]] for x in states[:2]),
                        states.odometry[e.slices[ODOMETRY_TOPIC]] if task.needs_odometry
                        else states.odometry[e.slices[JOINT_STATES_TOPIC]])
-        c = commands[e.slices[COMMANDS_TOPIC]]
-        obs = task.observation(s, c)
-        r = (rewards[e.slices[REWARD_TOPIC]] if rewards is not None else task.reward(s, c))
-        fell = np.flatnonzero(task.terminated(RobotState(*(x[1:] for x in s))))
-        k = e.steps if not len(fell) else int(fell[0]) + 1
-        out['obs'][j, :k], out['next_obs'][j, :k] = obs[:k], obs[1:k + 1]
-        out['action'][j, :k] = action_from_command(c[:k], task)
-        out['reward'][j, :k] = r[:k]
-        out['mask'][j, :k] = True
-        out['terminal'][j, k - 1] = bool(len(fell))
+        arrays.append(episode_transitions(
+            s, commands[e.slices[COMMANDS_TOPIC]],
+            None if rewards is None else rewards[e.slices[REWARD_TOPIC]], task))
+    out = ({key: np.stack([a[key] for a in arrays]) for key in arrays[0]} if arrays
+           else transition_arrays(task, 0))
+    out['hidden'] = np.array([e.hidden for e in episodes], np.float32)
     return out
 
 

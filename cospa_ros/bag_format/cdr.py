@@ -18,6 +18,7 @@ from rosbags.typesys.store import Typestore
 from cospa_ros.contract import (
     COMMANDS_TYPE,
     JOINT_STATE_TYPE,
+    ODOMETRY_TYPE,
 )
 
 TYPESTORE: Typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -170,13 +171,33 @@ def serialize(msg: object, msgtype: str) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(msg, msgtype))
 
 
-def joint_state_template(names: Sequence[str]) -> tuple[bytes, Layout]:
+def joint_state_template(names: Sequence[str], velocity: bool = False) -> tuple[bytes, Layout]:
+    """A JointState of `names` with positions, and velocities where `velocity`."""
     types = TYPESTORE.types
     msg = types[JOINT_STATE_TYPE](
         types['std_msgs/msg/Header'](types['builtin_interfaces/msg/Time'](0, 0), ''),
-        list(names), np.zeros(len(names)), np.zeros(0), np.zeros(0))
+        list(names), np.zeros(len(names)), np.zeros(len(names) if velocity else 0), np.zeros(0))
     raw = serialize(msg, JOINT_STATE_TYPE)
     return raw, joint_state_layout(raw)[2]
+
+
+def odometry_template() -> tuple[bytes, Layout]:
+    """An Odometry of the base in the odom frame, as the simulator node publishes it."""
+    types = TYPESTORE.types
+    header = types['std_msgs/msg/Header'](types['builtin_interfaces/msg/Time'](0, 0), 'odom')
+    vector = types['geometry_msgs/msg/Vector3']
+    msg = types[ODOMETRY_TYPE](
+        header, 'base_link',
+        types['geometry_msgs/msg/PoseWithCovariance'](
+            types['geometry_msgs/msg/Pose'](types['geometry_msgs/msg/Point'](0.0, 0.0, 0.0),
+                                            types['geometry_msgs/msg/Quaternion'](0.0, 0.0,
+                                                                                  0.0, 1.0)),
+            np.zeros(36)),
+        types['geometry_msgs/msg/TwistWithCovariance'](
+            types['geometry_msgs/msg/Twist'](vector(0.0, 0.0, 0.0), vector(0.0, 0.0, 0.0)),
+            np.zeros(36)))
+    raw = serialize(msg, ODOMETRY_TYPE)
+    return raw, odometry_layout(raw)
 
 
 def command_template(n: int) -> tuple[bytes, Layout]:

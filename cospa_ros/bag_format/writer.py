@@ -25,7 +25,7 @@ import zstandard
 from tqdm import tqdm
 
 from cospa_core.deployments import Deployments
-from cospa_core.task_interface import Task
+from cospa_core.task_interface import RobotEpisodes, RobotState, Task
 from cospa_core.tasks import task_to_dict
 from cospa_ros.bag_format.cdr import (
     TYPESTORE,
@@ -33,6 +33,7 @@ from cospa_ros.bag_format.cdr import (
     command_template,
     float64_layout,
     joint_state_template,
+    odometry_template,
     serialize,
 )
 from cospa_ros.contract import (
@@ -50,6 +51,7 @@ from cospa_ros.contract import (
     META_HIDDEN_RECORDED,
     META_JOINT_NAMES,
     META_TASK,
+    ODOMETRY_TOPIC,
     REWARD_TOPIC,
     REWARD_TYPE,
     EpisodeEvent,
@@ -286,50 +288,81 @@ def write_deployments(deployments: Deployments, task: Task, out_dir: Path,
                       progress: bool = True) -> list[Path]:
     """Write each deployment to its own bag, out_dir/deployment_{id:05d}; returns their paths.
 
-    Times are sim time from `start_ns` in steps of `dt`: an episode's states s_k at
-    T + k*dt, its commands a_k with s_k and its rewards r_k with s_{k+1}. The true z of each
-    episode is recorded when it is known (not NaN).
+    For a task whose observation is its joint positions (the point masses): the arrays
+    determine the messages. Times are sim time from `start_ns` in steps of `dt`. The true z
+    of each episode is recorded when it is known (not NaN).
     """
     d = Deployments(*(np.asarray(x) for x in deployments))
     _check_writable(d, task)
-    dt_ns = round(dt * 1e9)
-    if dt_ns <= 0:
-        raise ValueError(f'dt must be positive, got {dt}')
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    names, _, _ = joint_state_arrays(d.obs[:0, 0, 0], task)
-    templates = {JOINT_STATES_TOPIC: joint_state_template(names),
-                 COMMANDS_TOPIC: command_template(task.act_dim)}
-    reward_raw = serialize(TYPESTORE.types[REWARD_TYPE](0.0), REWARD_TYPE)
-    templates[REWARD_TOPIC] = reward_raw, float64_layout(reward_raw)
+    joint_state_arrays(d.obs[:0, 0, 0], task)  # refuses a task whose observations are not
     paths = []
     for i in tqdm(range(len(d.reward)), 'writing bags', unit='bag', disable=not progress):
-        path = out_dir / f'deployment_{first_id + i:05d}'
-        _write_deployment(path, first_id + i, d.select(i), task, templates, dt_ns, start_ns)
-        paths.append(path)
+        one = d.select(i)
+        steps = one.mask.sum(-1)
+        valid = one.mask.astype(bool)
+        position = np.concatenate([np.concatenate([one.obs[j, :max(s, 1)],
+                                                   one.next_obs[j, s - 1:s]])
+                                   for j, s in enumerate(steps)]).astype(np.float64)
+        empty = np.zeros((len(position), 0))
+        paths.append(_write_deployment(
+            out_dir, first_id + i, task, RobotState(position, empty, empty), steps,
+            command_from_action(one.action[valid], task), one.reward[valid], one.hidden,
+            dt, start_ns))
     return paths
 
 
-def _write_deployment(path: Path, deployment: int, d: Deployments, task: Task,
-                      templates: dict, dt_ns: int, start_ns: int) -> None:
-    steps = d.mask.sum(-1)
-    states = np.concatenate([np.concatenate([d.obs[j, :max(s, 1)], d.next_obs[j, s - 1:s]])
-                             for j, s in enumerate(steps)])
-    valid = d.mask.astype(bool)
+def write_robot_deployments(episodes: RobotEpisodes, task: Task, out_dir: Path,
+                            start_ns: int = 0, first_id: int = 0,
+                            progress: bool = True) -> list[Path]:
+    """Write episodes played in process (cospa_core.mujoco_rollout), M per deployment in
+    order, as the simulator node and the logger would record them: JointState with
+    velocities, /odom, /commands and /reward each control step, in sim time."""
+    m = task.episodes_per_deployment
+    if len(episodes.hidden) % m:
+        raise ValueError(f'{len(episodes.hidden)} episodes do not make deployments of {m}')
+    h = episodes.commands.shape[1]
+    paths = []
+    for i in tqdm(range(len(episodes.hidden) // m), 'writing bags', unit='bag',
+                  disable=not progress):
+        one = episodes.select(slice(i * m, (i + 1) * m))
+        paths.append(_write_deployment(
+            out_dir, first_id + i, task,
+            RobotState(*(x.reshape(m * (h + 1), -1) for x in one.states)), np.full(m, h),
+            one.commands.reshape(m * h, -1), one.rewards.reshape(-1), one.hidden,
+            task.control_dt, start_ns))
+    return paths
+
+
+def _write_deployment(out_dir: Path, deployment: int, task: Task, states: RobotState,
+                      steps: np.ndarray, commands: np.ndarray, rewards: np.ndarray,
+                      hidden: np.ndarray, dt: float, start_ns: int) -> Path:
+    """One deployment's bag: the states of its episodes one after another (steps + 1 each),
+    the commands and rewards of their steps; the state s_k of an episode at T + k dt, its
+    command with it, its reward with s_{k+1}."""
+    dt_ns = round(dt * 1e9)
+    if dt_ns <= 0:
+        raise ValueError(f'dt must be positive, got {dt}')
+    path = Path(out_dir) / f'deployment_{deployment:05d}'
+    path.parent.mkdir(parents=True, exist_ok=True)
     episode_start = start_ns + dt_ns * (1 + np.concatenate([[0], np.cumsum(steps + 1)[:-1]]))
     stamps = np.concatenate([t + dt_ns * np.arange(s + 1)
                              for t, s in zip(episode_start, steps, strict=True)])
-    _, position, _ = joint_state_arrays(states, task)
     sec, nanosec = np.divmod(stamps, 10**9)
-    state_msgs = bulk_encode(*templates[JOINT_STATES_TOPIC], sec=sec, nanosec=nanosec,
-                              position=position)
-    command_msgs = bulk_encode(*templates[COMMANDS_TOPIC],
-                                data=command_from_action(d.action[valid], task))
-    reward_msgs = bulk_encode(*templates[REWARD_TOPIC], data=d.reward[valid].astype(np.float64))
-    hidden = d.hidden.astype(np.float32)
+    joint_states = joint_state_template(task.joint_names, velocity=task.needs_velocity)
+    values = {'velocity': states.velocity} if task.needs_velocity else {}
+    state_msgs = bulk_encode(*joint_states, sec=sec, nanosec=nanosec,
+                             position=states.position, **values)
+    odometry_msgs = (bulk_encode(*odometry_template(), sec=sec, nanosec=nanosec,
+                                 pose=states.odometry[:, :7], twist=states.odometry[:, 7:])
+                     if task.needs_odometry else None)
+    command_msgs = bulk_encode(*command_template(task.act_dim), data=commands)
+    reward_raw = serialize(TYPESTORE.types[REWARD_TYPE](0.0), REWARD_TYPE)
+    reward_msgs = bulk_encode(reward_raw, float64_layout(reward_raw),
+                              data=np.asarray(rewards, np.float64))
+    hidden = np.asarray(hidden, np.float32)
     recorded = bool(np.isfinite(hidden).any())
 
-    with DeploymentBagWriter(path) as bag:
+    with DeploymentBagWriter(path, recorded_topics(odometry=task.needs_odometry)) as bag:
         bag.set_metadata(META_TASK, json.dumps(task_to_dict(task), sort_keys=True))
         bag.set_metadata(META_JOINT_NAMES, json.dumps(list(task.joint_names)))
         bag.set_metadata(META_DEPLOYMENT_ID, str(deployment))
@@ -346,6 +379,8 @@ def _write_deployment(path: Path, deployment: int, d: Deployments, task: Task,
                 t = t0 + k * dt_ns
                 if k:
                     bag.write(REWARD_TOPIC, t, reward_msgs[action + k - 1])
+                if odometry_msgs is not None:
+                    bag.write(ODOMETRY_TOPIC, t, odometry_msgs[state + k])
                 bag.write(JOINT_STATES_TOPIC, t, state_msgs[state + k])
                 if k < s:
                     bag.write(COMMANDS_TOPIC, t, command_msgs[action + k])
@@ -355,3 +390,4 @@ def _write_deployment(path: Path, deployment: int, d: Deployments, task: Task,
         end_ns = int(episode_start[-1] + (steps[-1] + 1) * dt_ns) if len(steps) else start_ns + 1
         bag.write(EPISODE_TOPIC, end_ns, event_message(EpisodeEvent(
             DEPLOYMENT_END, deployment, fields=(('episodes', len(steps)),))))
+    return path
