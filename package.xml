@@ -21,6 +21,7 @@
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
   <!-- jax, flax, optax, mujoco and rosbags have no rosdep keys: see requirements.txt. -->
 
   <test_depend>python3-pytest</test_depend>

@@ -19,6 +19,10 @@ Modes:
   `real_time_factor`, holding the last command (the safe command until one arrives), as a robot
   does.
 
+To watch a legged robot without a display, `-p gif:=runs/ant.gif` renders the first
+`gif_seconds` of sim time offscreen (cospa_core.mujoco_video) and writes the GIF when the node
+stops, at the end of the run or on Ctrl-C.
+
 The simulation is sim_nodes.lockstep.LockstepRun (ROS-free), compiled before the node spins.
 """
 from __future__ import annotations
@@ -116,6 +120,9 @@ class SimNode(Node):
         task = dataclasses.replace(task, episodes_per_deployment=episodes or
                                    task.episodes_per_deployment, horizon=horizon or task.horizon)
         self.task = task
+        self.video = self._video(param('gif', '', 'write a GIF of the run here (legged tasks; '
+                                       'empty: none)'),
+                                 param('gif_seconds', 10.0, 'seconds of sim time the GIF shows'))
         self.mode = param('mode', 'lockstep', 'lockstep (step on each command) or realtime '
                           '(step on the clock, holding the last command)')
         if self.mode not in MODES:
@@ -154,6 +161,23 @@ class SimNode(Node):
             f'{task.episodes_per_deployment} x {task.horizon} steps of {step_period:g} s; '
             f'waiting for {self.wait_for} state subscriber(s)'
             + (' and a commander' if self.mode == 'lockstep' else ''))
+
+    def _video(self, path: str, seconds: float):
+        """The GIF recorder, made before the simulator so that MuJoCo loads with its GL."""
+        if not path:
+            return None
+        if not hasattr(self.task, 'robot'):
+            raise ValueError(f'gif: task {self.task.name!r} is not a MuJoCo robot; a GIF is '
+                             'rendered for the legged tasks')
+        from cospa_core.mujoco_video import GifRecorder
+        return GifRecorder(path, self.task.robot, seconds=seconds)
+
+    def close_video(self) -> None:
+        """Write the GIF, if one is being recorded."""
+        if self.video is not None:
+            written = self.video.close()
+            self.get_logger().info(f'wrote {written}' if written else 'no frame for the GIF')
+            self.video = None
 
     def finished(self) -> bool:
         """True once the last deployment has ended and the node should exit."""
@@ -205,6 +229,9 @@ class SimNode(Node):
 
     def _step(self, command: np.ndarray) -> None:
         self.pubs.publish(self.run.command(command))
+        if self.video is not None and not self.video.full:
+            simulator = self.run.simulator
+            self.video.add(simulator.model, simulator.data, self.run.time_ns / 1e9)
         if self.run.done:
             if self.step_timer is not None:
                 self.step_timer.cancel()
@@ -222,7 +249,7 @@ def spin_until_done(node: SimNode) -> None:
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(SimNode, args, spin=spin_until_done)
+    run_node(SimNode, args, spin=spin_until_done, close=SimNode.close_video)
 
 
 if __name__ == '__main__':

@@ -79,6 +79,11 @@ class MujocoSimulator:
         """The model of the running episode's z."""
         return self._model
 
+    @property
+    def data(self):
+        """The running episode's MjData (for rendering; read it, do not step it)."""
+        return self._data
+
     def warm_up(self) -> None:
         for z in self.task.schedule.support():
             self.task.model(float(z))  # compile every payload now

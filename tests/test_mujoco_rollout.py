@@ -1,4 +1,4 @@
-"""Legged episodes played in process: written as bags, they read back as the rollout's own arrays."""
+"""Legged episodes played in process: written as bags, they read back as the rollout's arrays."""
 from __future__ import annotations
 
 import dataclasses

@@ -209,6 +209,48 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
 
 
 @needs_netns
+def offscreen_rendering() -> str | None:
+    """Why MuJoCo cannot render offscreen here (no EGL), or None when it can."""
+    probe = subprocess.run([sys.executable, '-c', textwrap.dedent('''
+        from cospa_core.mujoco_video import mujoco
+        model = mujoco.MjModel.from_xml_string('<mujoco><worldbody/></mujoco>')
+        mujoco.Renderer(model, 8, 8).render()
+    ''')], capture_output=True, text=True, timeout=120)
+    return None if probe.returncode == 0 else probe.stderr.strip().splitlines()[-1]
+
+
+def test_a_real_time_run_can_be_watched_as_a_gif(tmp_path: Path):
+    """`-p gif:=...` renders the Ant offscreen as it walks in real time and writes the GIF when
+    the run ends: frames at 20 per sim second, the camera following the torso."""
+    from PIL import Image, ImageSequence
+    reason = offscreen_rendering()
+    if reason:
+        pytest.skip(f'MuJoCo cannot render offscreen here: {reason}')
+    run_graph('''
+        rclpy.init()
+        sim = start('sim', 'sim_nodes.sim_node', 'task:=ant_weight', 'horizon:=30',
+                    'episodes:=1', 'mode:=realtime', 'real_time_factor:=4.0',
+                    'wait_for_subscribers:=0', f'gif:={OUT / "ant.gif"}')
+        commander = start('commander', 'sim_nodes.random_commander', 'max_action:=1.0')
+        sim.wait(timeout=120)
+        commander.send_signal(signal.SIGINT)
+        commander.wait(timeout=30)
+        (OUT / 'rc').write_text(str(sim.returncode))
+    ''', tmp_path, domain=64, timeout=180)
+    assert (tmp_path / 'rc').read_text() == '0', (tmp_path / 'sim.log').read_text()
+    gif = Image.open(tmp_path / 'ant.gif')
+    frames, durations = [], []
+    for frame in ImageSequence.Iterator(gif):
+        frames.append(np.asarray(frame.convert('RGB')))
+        durations.append(frame.info['duration'])
+    assert gif.size == (320, 240)
+    # 1.5 s of sim time (30 steps of 0.05 s) at 20 frames a second, played at sim speed (the
+    # encoder merges repeated frames, as after a fall, into longer ones).
+    assert sum(durations) == 1500 and len(frames) >= 2
+    assert frames[0].std() > 10                              # a scene, not a blank buffer
+    assert np.abs(frames[-1].astype(int) - frames[0]).mean() > 1  # the commands moved it
+
+
 def test_the_legged_robot_over_ros_in_lockstep_and_in_real_time(tmp_path: Path):
     """sim_node on the Ant: /odom beside each /joint_states (one stamp, velocity included); in
     lockstep driven by a commander, in real time on its own clock with no commander at all."""

@@ -23,9 +23,15 @@
     <!-- Brax: motors with control range [-1, 1] and gear 150. -->
     <motor ctrlrange="-1 1" gear="150"/>
   </default>
+  <!-- Visual only: a checkered floor, so that a video shows the robot's progress. -->
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.35 0.4 0.45" rgb2="0.25 0.3 0.35"
+             width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
+  </asset>
   <worldbody>
     <!-- Brax's floor plane (40 m): conaffinity 1, so that the feet (contype 1) touch it. -->
-    <geom name="floor" type="plane" size="40 40 40" conaffinity="1" rgba="0.8 0.8 0.8 1"/>
+    <geom name="floor" type="plane" size="40 40 40" conaffinity="1" material="grid"/>
     <!-- Brax: torso at z 0.75 (the tasks reset it to Brax's init_qpos z 0.55), a sphere of
          radius 0.25 on a free joint without armature or damping. -->
     <body name="torso" pos="0 0 0.75">

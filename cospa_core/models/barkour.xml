@@ -50,11 +50,17 @@
             group="0" friction="0.8 0.02 0.01" solimp="0.015 1 0.031" rgba="0.2 0.4 0.7 1"/>
     </default>
   </default>
+  <!-- Visual only: a checkered floor, so that a video shows the robot's progress. -->
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.35 0.4 0.45" rgb2="0.25 0.3 0.35"
+             width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
+  </asset>
   <worldbody>
     <!-- A floor with MuJoCo's default friction; contacts take the larger friction of the two
          geoms, so foot-floor contacts have (1, 0.02, 0.01). -->
     <geom name="floor" type="plane" size="20 20 0.1" contype="1" conaffinity="0" group="0"
-          rgba="0.8 0.8 0.8 1"/>
+          material="grid"/>
     <!-- [vB] home height: the torso at z 0.28 puts the feet on the floor at the home pose. -->
     <body name="torso" pos="0 0 0.28">
       <freejoint name="torso"/>
