@@ -25,41 +25,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def evaluate_per_z(task, config, actor, episodes: int, noise: float, seed: int) -> dict:
-    """Return, forward velocity and falls per z value, one BatchedEnv of all z x episodes."""
-    from cospa_core.mujoco_batch import BatchedEnv
-    from cospa_core.mujoco_tasks import BARKOUR_VELOCITY
-    from cospa_core.mujoco_td3 import policy_act_fn
-    act = policy_act_fn(task, config)
-    support = task.schedule.support()
-    z = np.repeat(support, episodes)
-    env = BatchedEnv(task, len(z), seed=seed)
-    obs = env.reset(z)
+def evaluate_per_z(task, policy, episodes: int, noise: float, seed: int) -> dict:
+    """Return, forward velocity and falls per z value of `policy` (observations [n, obs] ->
+    actions), with Gaussian `noise` added, over `episodes` full episodes per z."""
+    from cospa_core.mujoco_rollout import per_z_figures, play_episodes
     rng = np.random.default_rng(seed)
-    x0 = env.qpos[:, 0].copy()
-    returns, alive = np.zeros(len(z)), np.zeros(len(z))
-    for _ in range(task.horizon):
-        action = np.asarray(act(actor, obs))
-        if noise:
-            action = np.clip(action + noise * rng.standard_normal(action.shape), -1, 1)
-        obs, reward, done = env.step(action)
-        returns += reward
-        alive += ~done
-    velocity = (env.qpos[:, 0] - x0) / (np.maximum(alive, 1) * task.control_dt)
-    per_z = {}
-    for value in support:
-        rows = z == value
-        entry = {'return': float(returns[rows].mean()),
-                 'forward_velocity': float(velocity[rows].mean()),
-                 'fell': float((alive[rows] < task.horizon).mean())}
-        if task.robot == 'barkour':
-            entry['velocity_fraction'] = entry['forward_velocity'] / BARKOUR_VELOCITY
-        per_z[f'{value:g}'] = entry
-    out = {'mean_return': float(returns.mean()), 'per_z': per_z}
-    if task.robot == 'barkour':
-        out['min_velocity_fraction'] = min(e['velocity_fraction'] for e in per_z.values())
-        out['no_fall_fraction'] = float((alive == task.horizon).mean())
-    return out
+
+    def act(obs: np.ndarray, _inputs: np.ndarray) -> np.ndarray:
+        action = np.asarray(policy(obs))
+        return np.clip(action + noise * rng.standard_normal(action.shape), -1, 1)
+    z = np.repeat(task.schedule.support(), episodes)
+    return per_z_figures(task, play_episodes(task, act, z, n_envs=len(z), seed=seed))
 
 
 def learning_curve(metrics: dict[str, np.ndarray], points: int = 100) -> list[dict]:
@@ -85,7 +61,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from cospa_core.configs import default_config, mujoco_behaviour_config
-    from cospa_core.mujoco_td3 import train_behaviour
+    from cospa_core.mujoco_td3 import policy_act_fn, train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
@@ -95,9 +71,10 @@ def main() -> None:
     actor, metrics = train_behaviour(task, config, args.seed, state / 'td3', 500_000,
                                      progress=False, max_wall_s=args.hours * 3600,
                                      log=lambda summary: print(json.dumps(summary), flush=True))
-    deterministic = evaluate_per_z(task, config, actor, args.eval_episodes, 0.0, args.seed)
-    noisy = evaluate_per_z(task, config, actor, args.eval_episodes, config.expl_noise,
-                           args.seed + 1)
+    act = policy_act_fn(task, config)
+    policy = lambda obs: act(actor, obs)  # noqa: E731
+    deterministic = evaluate_per_z(task, policy, args.eval_episodes, 0.0, args.seed)
+    noisy = evaluate_per_z(task, policy, args.eval_episodes, config.expl_noise, args.seed + 1)
     save_behaviour_checkpoint(state / 'policy', task, default_config(task), actor,
                               config.expl_noise)
     wall = metrics['wall_s']

@@ -81,3 +81,34 @@ def to_deployments(episodes: RobotEpisodes, task: MujocoTask,
     fields = {key: np.stack([a[key] for a in arrays]).reshape(n, m, *arrays[0][key].shape)
               for key in arrays[0]}
     return Deployments(**fields, hidden=episodes.hidden.reshape(n, m))
+
+
+def per_z_figures(task: MujocoTask, episodes: RobotEpisodes) -> dict:
+    """Return, forward velocity (the torso's x progress per second alive) and falls, per z.
+
+    For Barkour also the velocity as a fraction of its command, the least of them, and the
+    fraction of episodes without a fall.
+    """
+    from cospa_core.mujoco_tasks import BARKOUR_VELOCITY
+    d = to_deployments(episodes, task, episodes_per_deployment=1)
+    mask = np.asarray(d.mask)[:, 0]
+    steps = mask.sum(-1)
+    returns = np.where(mask, np.asarray(d.reward)[:, 0], 0.0).sum(-1)
+    x = episodes.states.odometry[..., 0]
+    velocity = ((x[np.arange(len(steps)), steps] - x[:, 0])
+                / (np.maximum(steps, 1) * task.control_dt))
+    fell = np.asarray(d.terminal)[:, 0].any(-1)
+    per_z = {}
+    for value in np.unique(episodes.hidden):
+        rows = episodes.hidden == value
+        entry = {'return': float(returns[rows].mean()),
+                 'forward_velocity': float(velocity[rows].mean()),
+                 'fell': float(fell[rows].mean())}
+        if task.robot == 'barkour':
+            entry['velocity_fraction'] = entry['forward_velocity'] / BARKOUR_VELOCITY
+        per_z[f'{value:g}'] = entry
+    out = {'mean_return': float(returns.mean()), 'per_z': per_z}
+    if task.robot == 'barkour':
+        out['min_velocity_fraction'] = min(e['velocity_fraction'] for e in per_z.values())
+        out['no_fall_fraction'] = float(1.0 - fell.mean())
+    return out

@@ -283,9 +283,9 @@ MUJOCO_TASKS: dict[str, MujocoTask] = {
     'ant_leg': MujocoTask(
         'ant_leg', 'ant', 'leg_length', horizon=1000, episodes_per_deployment=20,
         schedule=Schedule('cycle', values=(0.75, 0.875, 1.0, 1.125, 1.25))),
-    # Measured: holding the home targets (the safe command), the robot sinks below the 0.18 m
-    # termination height within 2 s for z >= 1.75, and at z = 4 the knees saturate at 18 N m
-    # in each constant posture of a 5 x 5 grid of hip and knee actions: a policy must carry it.
+    # Measured (results/barkour_payload.json): holding the home targets (the safe command) with
+    # the model's Kp 140, the robot stands under every payload (torso 0.25-0.27 m, knees at
+    # most 13 N m of their 18); at the tutorial's Kp 35 it sank for z >= 2.5.
     'barkour_weight': MujocoTask(
         'barkour_weight', 'barkour', 'chassis_mass', horizon=1000, episodes_per_deployment=15,
         schedule=Schedule('cycle', values=(1.0, 1.75, 2.5, 3.25, 4.0))),

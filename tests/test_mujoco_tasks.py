@@ -105,8 +105,8 @@ def test_barkour_masses_and_ranges_are_vb():
     for j, name in enumerate(names, start=1):
         np.testing.assert_allclose(model.jnt_range[j], ranges[name.split('_')[0]])
     assert [model.joint(model.actuator_trnid[a, 0]).name for a in range(model.nu)] == names
-    np.testing.assert_allclose(model.actuator_gainprm[:, 0], 35.0)
-    np.testing.assert_allclose(model.actuator_biasprm[:, :3], [[0, -35.0, -0.5]] * 12)
+    np.testing.assert_allclose(model.actuator_gainprm[:, 0], 140.0)  # 4 x the tutorial's
+    np.testing.assert_allclose(model.actuator_biasprm[:, :3], [[0, -140.0, -0.5]] * 12)
     np.testing.assert_allclose(model.actuator_forcerange, [[-18.0, 18.0]] * 12)
     colliding = np.flatnonzero(model.geom_conaffinity | model.geom_contype)
     assert sorted(model.geom(g).name for g in colliding) == sorted(
@@ -213,3 +213,18 @@ def test_safe_commands():
     np.testing.assert_array_equal(ANT_WEIGHT.safe_command, np.zeros(8))
     np.testing.assert_allclose(BARKOUR.safe_command, BARKOUR_HOME)
     np.testing.assert_allclose(BARKOUR.action(BARKOUR.command(np.full(12, 0.2))), 0.2)
+
+
+def test_barkour_stands_at_home_under_every_payload():
+    """Why Kp is 140: holding the safe command for 2 s, the robot stays above its fall height
+    under every payload, within the motors' 18 N m."""
+    import mujoco
+    for z in BARKOUR.schedule.support():
+        model = BARKOUR.model(float(z))
+        data = mujoco.MjData(model)
+        data.qpos[:], data.qvel[:] = BARKOUR.initial_state(model, np.random.default_rng(0))
+        data.ctrl[:] = BARKOUR.safe_command
+        for _ in range(round(2.0 / model.opt.timestep)):
+            mujoco.mj_step(model, data)
+        assert data.qpos[2] > 0.24, z
+        assert np.abs(data.actuator_force).max() < 17.0, z

@@ -71,14 +71,16 @@ def test_commands_are_clipped_to_the_tasks_bounds():
 
 
 def test_a_fallen_robot_stays_down_until_the_episodes_end():
-    """Barkour at z = 4 holding its home pose sinks below 0.18 m (the task's documented fall):
-    the episode still has H steps, so a lockstep commander can count them, and the task's
-    `terminated` finds the fall in the recorded states."""
+    """Barkour at z = 4 commanded to its deepest crouch (every hip and knee action at +1) sinks
+    below 0.18 m (the task's documented fall): the episode still has H steps, so a lockstep
+    commander can count them, and the task's `terminated` finds the fall in the recorded
+    states."""
     base = TASKS['barkour_weight']
     task = dataclasses.replace(base, horizon=150, episodes_per_deployment=1,
                                schedule=dataclasses.replace(base.schedule, values=(4.0,)))
     run = LockstepRun(task, deployments=1)
-    [episode] = play(run, lambda t: task.safe_command)
+    crouch = task.command(np.tile([0.0, 1.0, 1.0], 4))
+    [episode] = play(run, lambda t: crouch)
     states = stacked(episode['states'])
     fallen = task.terminated(states)
     assert fallen.any() and not fallen[0]

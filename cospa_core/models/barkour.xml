@@ -27,8 +27,12 @@
     <!-- Visual geoms: no contact, no mass (each body has an explicit inertial). -->
     <geom contype="0" conaffinity="0" group="1" rgba="0.6 0.8 0.9 1"/>
     <!-- Position actuators, [vB]'s affine form: force = Kp (target - q) - Kd qdot, with
-         [tut]'s Kp 35 (vB: 50), [vB]'s Kd 0.5 and its +-18 N m torque limit. -->
-    <general biastype="affine" gainprm="35 0 0" biasprm="0 -35 -0.5" forcerange="-18 18"/>
+         [vB]'s Kd 0.5 and its +-18 N m torque limit. Kp 140, 4 x [tut]'s 35 (vB: 50): at 35
+         the robot cannot stand under Barkour-Weight's payloads z >= 2.5 with targets within
+         the task's home +- 0.3 rad (it sinks below the 0.18 m termination height), while at
+         140 it stands under every payload with at most 13 N m
+         (benchmarks/barkour_payload.py, results/barkour_payload.json). -->
+    <general biastype="affine" gainprm="140 0 0" biasprm="0 -140 -0.5" forcerange="-18 18"/>
     <!-- [vB] joint and control ranges (rad). -->
     <default class="abduction">
       <joint range="-1.0472 1.0472"/>
