@@ -47,14 +47,14 @@ FRONT, HIND, LEFT, RIGHT = [0, 2], [1, 3], [0, 1], [2, 3]
 class GaitParameters:
     """The gait's numbers, in policy action units (target = home + 0.3 action)."""
 
-    frequency: float = 4.305       # Hz of the trot
-    hip_amplitude: float = -0.101  # hip sine (its sign is the walking direction)
-    knee_amplitude: float = 0.716  # knee cosine
-    hip_offset: float = -0.726     # crouch: the hips' mean
-    knee_offset: float = -0.017    # the knees' mean
-    pitch_gain: float = -0.766     # hips, front against hind, per unit of gravity along x
-    load_gain: float = -1.286      # knees, per rad of their mean tracking error
-    yaw_gain: float = -1.541       # hips, left against right, per unit of observed yaw rate
+    frequency: float = 4.357       # Hz of the trot
+    hip_amplitude: float = -0.113  # hip sine (its sign is the walking direction)
+    knee_amplitude: float = 0.689  # knee cosine
+    hip_offset: float = -0.774     # crouch: the hips' mean
+    knee_offset: float = -0.075    # the knees' mean
+    pitch_gain: float = -0.669     # hips, front against hind, per unit of gravity along x
+    load_gain: float = -1.153      # knees, per rad of their mean tracking error
+    yaw_gain: float = -1.139       # hips, left against right, per unit of observed yaw rate
 
 
 def _frames(obs: np.ndarray, action_dim: int) -> tuple[np.ndarray, ...]:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from cospa_core import cpc, diagnostics, predictor, td3, td3bc
 from cospa_core.configs import PipelineConfig
 from cospa_core.deployments import Deployments, Normalizer, rollout, split, transition_features
+from cospa_core.mujoco_tasks import MujocoTask
 from cospa_core.point_mass import PointMassTask
 from cospa_core.probe import class_ids, linear_probe_accuracy
 from cospa_core.schedules import sample_hidden_parameters
@@ -71,6 +72,20 @@ def require_simulator(task: Task, what: str) -> None:
         raise ValueError(f'{what} plays the task in process, which the point-mass tasks '
                          f'support and {task.name!r} does not yet: record its deployments '
                          'through the simulator node and the logger, then `cospa train --bags`')
+
+
+def can_evaluate(task: Task) -> bool:
+    """True when trained policies can be scored on the task in process: the point masses in
+    JAX, the legged robots in MuJoCo (cospa_core.mujoco_evaluation)."""
+    return simulates(task) or isinstance(task, MujocoTask)
+
+
+def require_evaluator(task: Task, what: str) -> None:
+    """Raise ValueError, saying what to do instead, unless the task `can_evaluate`."""
+    if not can_evaluate(task):
+        raise ValueError(f'{what} replays held-out deployments in simulation, which task '
+                         f'{task.name!r} has none of: deploy the policy with the policy node '
+                         'and record its deployments with the logger')
 
 
 def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.Array,
@@ -436,10 +451,10 @@ def closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dic
     return np.asarray(played.reward.sum(-1).mean((1, 2)))
 
 
-def evaluate(task: PointMassTask, config: PipelineConfig, result: MethodResult,
+def evaluate(task: Task, config: PipelineConfig, result: MethodResult,
              held: Deployments, key: jax.Array, closed_loop: bool = True) -> MethodResult:
     """Score every seed on the held-out deployments in simulation (needs their z)."""
-    require_simulator(task, 'evaluation')
+    require_evaluator(task, 'evaluation')
     if not np.isfinite(held.hidden).all():
         raise ValueError('evaluation replays held-out deployments in simulation under their '
                          'z, which these deployments do not record; take z from the task\'s '
@@ -451,12 +466,20 @@ def evaluate(task: PointMassTask, config: PipelineConfig, result: MethodResult,
     input_key, eval_key, loop_key = jax.random.split(key, 3)
     config = with_task_action_units(task, config)
     inputs = episode_inputs(task, config, result, held, input_key)
+    loop = closed_loop and result.method == 'cospa'
+    if not simulates(task):  # a legged robot, in MuJoCo
+        from cospa_core import mujoco_evaluation
+        seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
+        open_loop = mujoco_evaluation.open_loop_returns(task, config, result.policy, held,
+                                                        inputs, seed)
+        closed = (mujoco_evaluation.closed_loop_returns(task, config, result.policy, held, seed)
+                  if loop else None)
+        return dataclasses.replace(result, open_loop=open_loop, closed_loop=closed)
     norms = Normalizer(**result.policy['state_norm'])
     open_loop = np.asarray(jax.jit(lambda a: evaluate_open_loop(
         task, config.td3bc, a, norms, held, inputs, n_context, eval_key))(result.policy['actor']))
-    loop = (closed_loop_returns(task, config, result.policy, held, loop_key)
-            if closed_loop and result.method == 'cospa' else None)
-    return dataclasses.replace(result, open_loop=open_loop, closed_loop=loop)
+    closed = closed_loop_returns(task, config, result.policy, held, loop_key) if loop else None
+    return dataclasses.replace(result, open_loop=open_loop, closed_loop=closed)
 
 
 # ----------------------------------------------------------------------------- fit
@@ -549,16 +572,16 @@ def evaluation_key(key: jax.Array, method: str) -> jax.Array:
     return jax.random.fold_in(key, 1000 + METHODS.index(method))
 
 
-def fit_and_evaluate(task: PointMassTask, deployments: Deployments | Sequence[Deployments],
+def fit_and_evaluate(task: Task, deployments: Deployments | Sequence[Deployments],
                      config: PipelineConfig,
                      methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'),
                      key: jax.Array | None = None, progress: bool = True
                      ) -> tuple[dict[str, MethodResult], Deployments]:
-    """`fit`, then, where the data records z and the task `simulates`, `evaluate` every method
+    """`fit`, then, where the data records z and the task `can_evaluate`, `evaluate` every method
     on the held-out deployments in simulation; (results, held out)."""
     key = jax.random.key(0) if key is None else key
     results, held = fit(task, deployments, config, methods, key, progress)
-    if not np.isfinite(held.hidden).all() or not simulates(task):
+    if not np.isfinite(held.hidden).all() or not can_evaluate(task):
         return results, held
     return {method: evaluate(task, config, result, held, evaluation_key(key, method))
             for method, result in results.items()}, held

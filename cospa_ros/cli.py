@@ -220,7 +220,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from cospa_core.checkpoint import load_checkpoint
     from cospa_core.deployments import join, split
-    from cospa_core.pipeline import MethodResult, evaluate, require_simulator
+    from cospa_core.pipeline import MethodResult, evaluate, require_evaluator
     from cospa_core.policy import POLICY_KIND, config_from_dict
     from cospa_core.schedules import sample_hidden_parameters
     from cospa_core.stats import summarize
@@ -234,7 +234,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise UsageError(f'{args.checkpoint} was trained for task {task.name!r}, not '
                          f'{args.task!r}')
     try:
-        require_simulator(task, '`cospa evaluate`')
+        require_evaluator(task, '`cospa evaluate`')
     except ValueError as error:
         raise UsageError(f'{args.checkpoint}: {error}') from None
     config = config_from_dict(meta['config'])

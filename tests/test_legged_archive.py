@@ -113,3 +113,26 @@ def test_the_policy_node_drives_the_ant_from_joint_states_and_odometry(ant_run, 
     assert deployed.mask.sum() == EPISODES * HORIZON or deployed.terminal.any()
     assert np.abs(deployed.action).max() <= 1.0 and np.isfinite(deployed.action).all()
     assert 'dropped a state' not in (tmp_path / 'policy.log').read_text()
+
+
+@needs_netns
+def test_the_field_policy_is_scored_in_mujoco_under_the_tasks_schedule(ant_run, tmp_path):
+    """The archive records no z, so `cospa evaluate --z schedule` replays its held-out
+    deployments under the task's schedule, in MuJoCo, open and closed loop; twice the same."""
+    _, run = ant_run
+    reports = []
+    for k in range(2):
+        out = tmp_path / f'evaluation_{k}.json'
+        result = subprocess.run(
+            [sys.executable, '-m', 'cospa_ros.cli', 'evaluate', str(run / 'checkpoints' / 'cospa'),
+             '--closed-loop', '--out', str(out)],
+            capture_output=True, text=True, timeout=600, cwd=REPO)
+        assert result.returncode == 0, result.stdout + result.stderr
+        reports.append(json.loads(out.read_text()))
+    report = reports[0]
+    assert report['task'] == 'ant_weight' and report['z'] == 'schedule'
+    # Per episode of H steps, the Ant earns its speed + 1 - 0.5 |a|^2 a step, until it falls.
+    for figure in (report['open_loop'], report['closed_loop']):
+        assert np.isfinite(figure['mean']) and abs(figure['mean']) < 5 * HORIZON
+    assert reports[1]['per_seed'] == report['per_seed']
+    assert reports[1]['closed_loop_per_seed'] == report['closed_loop_per_seed']

@@ -1,0 +1,84 @@
+"""Trained policies scored on a legged task in MuJoCo: held-out deployments, open and closed loop.
+
+The protocol is the point masses' (cospa_core.pipeline.evaluate): each held-out deployment is
+replayed under its recorded z from episode N_c on. Open loop, each episode's input comes from
+the behaviour policy's recorded episodes before it (COSPA's predicted code, the Oracle's z);
+closed loop, COSPA's code is predicted from the policy's own episodes, encoded as they end.
+The episodes play in native MuJoCo through cospa_core.mujoco_rollout, the one rollout of the
+legged tasks, all held-out deployments side by side.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cospa_core import predictor, td3bc
+from cospa_core.configs import PipelineConfig
+from cospa_core.deployments import Deployments, Normalizer
+from cospa_core.mujoco_rollout import BatchPolicy, play_episodes, to_deployments
+from cospa_core.mujoco_tasks import MujocoTask
+
+N_ENVS = 64  # simulations stepped together
+
+
+def seed_policy(task: MujocoTask, config: td3bc.TD3BCConfig, actor: dict,
+                norm: Normalizer) -> BatchPolicy:
+    """One seed's TD3+BC actor on (observation, episode input), in the task's units."""
+    @jax.jit
+    def act(obs: jax.Array, inputs: jax.Array) -> jax.Array:
+        state = norm(jnp.concatenate([obs, inputs], -1))
+        return task.max_action * td3bc.act(config, actor, state)
+    return lambda obs, inputs: np.asarray(act(jnp.asarray(obs, jnp.float32),
+                                              jnp.asarray(inputs, jnp.float32)))
+
+
+def _seed(tree: dict, s: int) -> dict:
+    return jax.tree.map(lambda x: jnp.asarray(x[s]), tree)
+
+
+def open_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
+                      held: Deployments, inputs: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Mean return per seed over held-out episodes N_c.. with `inputs` [S, N, M - N_c, k]."""
+    n_context = config.predictor.context
+    hidden = np.asarray(held.hidden)[:, n_context:].ravel()
+    returns = []
+    for s in range(inputs.shape[0]):
+        act = seed_policy(task, config.td3bc, _seed(policy['actor'], s),
+                          Normalizer(**_seed(policy['state_norm'], s)))
+        played = play_episodes(task, act, hidden, inputs[s].reshape(len(hidden), -1),
+                               n_envs=N_ENVS, seed=seed)
+        returns.append(_mean_return(to_deployments(played, task, episodes_per_deployment=1)))
+    return np.array(returns)
+
+
+def closed_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
+                        held: Deployments, seed: int = 0) -> np.ndarray:
+    """COSPA per seed on its own episodes: episode i's code is predicted from the policy's
+    episodes before it (the behaviour's first N_c episodes start each deployment)."""
+    from cospa_core.pipeline import episode_codes, padded_window
+    n_context = config.predictor.context
+    hidden = np.asarray(held.hidden)
+    context = Deployments(*(np.asarray(x)[:, :n_context] for x in held))
+    returns = []
+    for s in range(policy['state_norm']['mean'].shape[0]):
+        arrays = _seed(policy, s)
+        act = seed_policy(task, config.td3bc, arrays['actor'], Normalizer(**arrays['state_norm']))
+        encode = jax.jit(lambda d, a=arrays: episode_codes(config, a, d)[:, 0])
+        predict = jax.jit(lambda w, a=arrays: predictor.predict(config.predictor,
+                                                                a['predictor'], w))
+        codes = np.asarray(episode_codes(config, arrays, context))
+        total = []
+        for i in range(n_context, hidden.shape[1]):
+            code = np.asarray(predict(jnp.asarray(padded_window(codes, n_context))))
+            played = play_episodes(task, act, hidden[:, i], code, n_envs=N_ENVS,
+                                   seed=seed + i)
+            episodes = to_deployments(played, task, episodes_per_deployment=1)
+            total.append(_mean_return(episodes))
+            codes = np.concatenate([codes, np.asarray(encode(episodes))[:, None]], 1)
+        returns.append(float(np.mean(total)))
+    return np.array(returns)
+
+
+def _mean_return(d: Deployments) -> float:
+    return float(np.where(d.mask, d.reward, 0.0).sum(-1).mean())
