@@ -88,22 +88,31 @@ class BatchedEnv:
         Returns (observations [n_envs, obs], rewards [n_envs], terminated [n_envs]): terminated
         is True from the step whose state ends the episode on.
         """
-        running = np.flatnonzero(~self.done)
         command = self.task.command(np.asarray(action, np.float64))
         x_before = self.qpos[:, 0].copy()
-        self.ctrl[running] = command[running]
-        if running.size:
-            self.batch.step(running, nstep=self.task.frame_skip,
-                            stage=mujoco.mjtStage.mjSTAGE_POS)
+        stage = mujoco.mjtStage.mjSTAGE_POS
+        if self.done.any():
+            running = np.flatnonzero(~self.done)
+            self.ctrl[running] = command[running]
+            if running.size:
+                self.batch.step(running, nstep=self.task.frame_skip, stage=stage)
+        else:  # every env: no index list to pass
+            self.ctrl[:] = command
+            self.batch.step(nstep=self.task.frame_skip, stage=stage)
         reward = np.where(self.done, 0.0, self._reward(x_before, command)).astype(np.float32)
         self.done |= self._fallen()
-        now = self.state()
-        self.history = RobotState(*(np.concatenate([h[:, 1:], x[:, None]], 1)
-                                    for h, x in zip(self.history, now, strict=True)))
-        self.commands = np.concatenate([self.commands[:, 1:], command[:, None]], 1)
+        if self.task.history > 1:
+            now = self.state()
+            self.history = RobotState(*(np.concatenate([h[:, 1:], x[:, None]], 1)
+                                        for h, x in zip(self.history, now, strict=True)))
+            self.commands = np.concatenate([self.commands[:, 1:], command[:, None]], 1)
         return self._observation(), reward, self.done.copy()
 
     def _observation(self) -> np.ndarray:
+        if self.task.robot == 'ant':
+            # The task's observation of the current state, straight from MuJoCo's: Brax's qpos
+            # without x, y, z, then qvel (tests/test_mujoco_tasks.py checks it is the same).
+            return np.concatenate([self.qpos[:, 3:], self.qvel], 1).astype(np.float32)
         return self.task.observation(self.history, self.commands)[:, -1]
 
     def _reward(self, x_before: np.ndarray, command: np.ndarray) -> np.ndarray:

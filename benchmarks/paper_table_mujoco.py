@@ -1,0 +1,181 @@
+"""The paper's legged table: COSPA, Blind and Oracle on Ant-Weight, Ant-Leg and Barkour-Weight.
+
+    .venv/bin/python benchmarks/paper_table_mujoco.py [--tasks ant_weight,ant_leg,barkour_weight]
+        [--seeds 5,3,3] [--deployments 100] [--work runs/paper_table_mujoco]
+
+Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
+1. the behaviour policy, blind to z: the Ants' TD3 (cospa_core/mujoco_td3.py, the `fast`
+   budget, itself resumable) and Barkour's gait as a network (cospa_core/barkour_gait.py);
+2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
+   process (cospa_core/mujoco_rollout.py), z on the task's schedule;
+3. every method, one seed at a time: trained on the first 80% of the deployments (the `fast`
+   budget of configs.default_config) and scored on the rest in MuJoCo, from episode N_c on,
+   open loop and, for COSPA, closed loop; COSPA's linear probe of its codes against z.
+Prints the table beside the paper's figures and writes results/paper_table_mujoco.json in the
+shape of the low-dimensional table (its "scale" entry says what ran, beside the paper's).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+METHODS = ('cospa', 'blind', 'oracle')
+PAPER_SCALE = ('the paper: behaviour policies trained to convergence, 100 deployments of 20 x '
+               '1000 steps (Ant) per archive, CPC 300k and TD3+BC 2M updates, 5 seeds')
+
+
+def behaviour(task, work: Path, progress: bool) -> Path:
+    """Stage 1: the behaviour checkpoint of the task (trained once, then reused)."""
+    from cospa_core.configs import default_config, mujoco_behaviour_config
+    from cospa_core.policy import save_behaviour_checkpoint
+    path = work / 'behaviour'
+    if (path / 'checkpoint.json').exists():
+        return path
+    if task.robot == 'barkour':
+        from cospa_core.barkour_gait import EXPLORATION_NOISE, GaitParameters, distill
+        actor, _ = distill(task, GaitParameters(), progress=progress)
+        noise = EXPLORATION_NOISE
+    else:
+        from cospa_core.mujoco_td3 import train_behaviour
+        config = mujoco_behaviour_config('fast')
+        actor, _ = train_behaviour(task, config, 0, work / 'behaviour_training', 500_000,
+                                   progress=progress)
+        noise = config.expl_noise
+    save_behaviour_checkpoint(path, task, default_config(task), actor, noise)
+    return path
+
+
+def deployments(task, checkpoint: Path, n: int, work: Path, progress: bool):
+    """Stage 2: n deployments recorded with the behaviour policy and its noise."""
+    import jax
+
+    from cospa_core.deployments import Deployments
+    from cospa_core.mujoco_rollout import play_episodes, to_deployments
+    from cospa_core.policy import load_policy
+    from cospa_core.schedules import sample_hidden_parameters
+    path = work / f'deployments_{n}.npz'
+    if not path.exists():
+        policy = load_policy(checkpoint, task, noise_seed=1)
+        hidden = np.asarray(sample_hidden_parameters(
+            jax.random.key(1), task.schedule, n, task.episodes_per_deployment))
+        played = play_episodes(task, policy.act_batch, hidden.ravel(), n_envs=40, seed=1,
+                               progress=progress)
+        np.savez(path.with_suffix('.tmp.npz'), **to_deployments(played, task)._asdict())
+        path.with_suffix('.tmp.npz').rename(path)
+    with np.load(path) as data:
+        return Deployments(*(data[name] for name in Deployments._fields))
+
+
+def method_seed(task, data, method: str, seed: int, work: Path, progress: bool) -> dict:
+    """Stage 3: one seed of one method, trained and scored (kept as JSON)."""
+    import jax
+
+    from cospa_core.configs import default_config
+    from cospa_core.pipeline import fit_and_evaluate
+    path = work / f'{method}_seed{seed}.json'
+    if path.exists():
+        return json.loads(path.read_text())
+    config = default_config(task, 'fast', seeds=1)
+    start = time.perf_counter()
+    results, _ = fit_and_evaluate(task, data, config, (method,), jax.random.key(seed),
+                                  progress=progress)
+    result = results[method]
+    probe = result.diagnostics.get('probe_accuracy')
+    entry = {'return': float(result.open_loop[0]),
+             'closed_loop': None if result.closed_loop is None else float(result.closed_loop[0]),
+             'probe_accuracy': None if probe is None else probe['mean'],
+             'healthy': bool(result.health[0]['healthy']), 'seconds': time.perf_counter() - start}
+    path.write_text(json.dumps(entry))
+    return entry
+
+
+def summary(entries: list[dict]) -> dict:
+    from cospa_core.stats import summarize
+    row = {**summarize(np.array([e['return'] for e in entries])),
+           'seconds': float(sum(e['seconds'] for e in entries)),
+           'unhealthy_seeds': [s for s, e in enumerate(entries) if not e['healthy']]}
+    if entries[0]['closed_loop'] is not None:
+        row['closed_loop'] = summarize(np.array([e['closed_loop'] for e in entries]))
+    if entries[0]['probe_accuracy'] is not None:
+        row['probe_accuracy'] = summarize(np.array([e['probe_accuracy'] for e in entries]))
+    return row
+
+
+def table_lines(table: dict) -> list[str]:
+    from cospa_core.report import paper_results
+    paper = paper_results()
+    lines = ['| task | method | this run (mean ± 95% CI) | IQM | seeds | closed loop | probe | '
+             'paper | paper probe |', '|---|---|---|---|---|---|---|---|---|']
+    for task_name, methods in table['tasks'].items():
+        for method, row in methods.items():
+            ref = paper['final_reward'][task_name][method]
+            probe_ref = paper['linear_probe_accuracy'].get(task_name, {}).get(method)
+            closed = row.get('closed_loop')
+            probe = row.get('probe_accuracy')
+            lines.append(
+                f'| {task_name} | {method} | {row["mean"]:.2f} ± {row["ci95"]:.2f} | '
+                f'{row["iqm"]:.2f} | {row["seeds"]} | '
+                + (f'{closed["mean"]:.2f} ± {closed["ci95"]:.2f}' if closed else '') + ' | '
+                + (f'{probe["mean"]:.3f}' if probe else '') + f' | {ref[0]:g} ± {ref[1]:g} | '
+                + (f'{probe_ref[0]:.3f}' if probe_ref else '') + ' |')
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', default='ant_weight,ant_leg,barkour_weight')
+    parser.add_argument('--seeds', default='5,3,3', help='seeds per task, in --tasks order')
+    parser.add_argument('--deployments', type=int, default=100)
+    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco')
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_mujoco.json')
+    parser.add_argument('--quiet', action='store_true')
+    args = parser.parse_args()
+
+    from cospa_core.configs import default_config
+    from cospa_core.tasks import get_task
+    tasks = args.tasks.split(',')
+    seeds = [int(s) for s in args.seeds.split(',')]
+    if len(seeds) != len(tasks):
+        parser.error(f'--seeds gives {len(seeds)} counts for {len(tasks)} tasks')
+    table = json.loads(args.out.read_text()) if args.out.exists() else {}
+    table.setdefault('tasks', {})
+    table.setdefault('scale', {})
+    for task_name, n_seeds in zip(tasks, seeds, strict=True):
+        task = get_task(task_name)
+        work = args.work / task_name
+        work.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        checkpoint = behaviour(task, work, not args.quiet)
+        data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
+        print(f'{task_name}: {data.shape[0]} deployments, behaviour return '
+              f'{float(np.where(data.mask, data.reward, 0).sum(-1).mean()):.1f} per episode, '
+              f'{data.mask.mean():.0%} of steps before a fall', flush=True)
+        table['tasks'][task_name] = {}
+        for method in METHODS:
+            entries = [method_seed(task, data, method, s, work, not args.quiet)
+                       for s in range(n_seeds)]
+            table['tasks'][task_name][method] = summary(entries)
+            print('\n'.join(table_lines({'tasks': {task_name: {
+                method: table['tasks'][task_name][method]}}})[2:]), flush=True)
+        config = default_config(task, 'fast')
+        table['scale'][task_name] = {
+            'deployments': int(data.shape[0]), 'episodes': int(data.shape[1]),
+            'horizon': int(data.shape[2]), 'seeds': n_seeds,
+            'cpc_steps': config.cpc.train_steps, 'td3bc_steps': config.td3bc.train_steps,
+            'predictor_steps': config.predictor.train_steps,
+            'behaviour_return': float(np.where(data.mask, data.reward, 0).sum(-1).mean()),
+            'seconds_this_run': time.perf_counter() - start, 'paper': PAPER_SCALE}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(table, indent=1))
+    print('\n'.join(table_lines(table)))
+    print(f'wrote {args.out}')
+
+
+if __name__ == '__main__':
+    main()
