@@ -30,6 +30,8 @@ commands from the latest state. The watchdog runs on the steady clock.
 """
 from __future__ import annotations
 
+import gc
+import sys
 import time
 
 import numpy as np
@@ -120,6 +122,10 @@ class PolicyNode(LifecycleNode):
         except ConfigureError as error:
             self.get_logger().error(str(error))
             return TransitionCallbackReturn.FAILURE
+        # What exists now (the checkpoint, the compiled programs) stays out of the garbage
+        # collector's reach, so that its pauses stay short while the node commands.
+        gc.collect()
+        gc.freeze()
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -303,12 +309,19 @@ class PolicyNode(LifecycleNode):
         self.diagnostics_pub.publish(array)
 
 
+# While the context worker encodes an episode in Python, the executor's thread waits for the
+# GIL up to the switch interval (5 ms by default, 2.5 control periods at 500 Hz): a shorter one
+# bounds how long a command can wait behind it.
+GIL_SWITCH_INTERVAL_S = 0.0005
+
+
 def spin(node: PolicyNode) -> None:
     """With autostart, configure (exit 2 if refused) and activate; then spin."""
     if node.get_parameter('autostart').value:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise SystemExit(2)
         node.trigger_activate()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     executor.spin()
