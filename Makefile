@@ -4,7 +4,7 @@ VENV := .venv
 STAMP := $(VENV)/.installed
 PYTHON := $(VENV)/bin/python
 
-.PHONY: demo test lint venv clean bags
+.PHONY: demo test lint venv clean bags chromium
 
 venv: $(STAMP)
 
@@ -18,9 +18,14 @@ $(STAMP): requirements.txt setup.py
 demo: $(STAMP)
 	$(VENV)/bin/cospa demo
 
-test: $(STAMP)
+test: $(STAMP) chromium
 	$(VENV)/bin/ruff check .
 	$(PYTHON) -m pytest -q -n 2 --dist loadfile tests
+
+# The HTML report's test renders it in headless Chromium; where it cannot be installed, that
+# test skips and the rest runs.
+chromium:
+	@scripts/install_chromium.sh || true
 
 bags: $(STAMP)
 	$(VENV)/bin/cospa bags generate --task goal2d --out bags/goal2d --deployments 150 --force

@@ -137,6 +137,7 @@ def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: 
 
 def _fit_and_report(task, deployments, config, methods, args, out: Path,
                     archives: list[str]) -> dict:
+    from cospa_core.html_report import write_report
     from cospa_core.report import format_table, write_run
     start = time.perf_counter()
     results = _fit_in_parallel(task, deployments, config, methods, args.seed, not args.quiet,
@@ -146,9 +147,10 @@ def _fit_and_report(task, deployments, config, methods, args, out: Path,
     metrics = write_run(out, task, results, config, {
         'archives': archives, 'train_seconds': time.perf_counter() - start,
         'deployments': list(shape)})
+    write_report(out, out / 'report.html')
     print()
     print(format_table(metrics))
-    print(f'\nresults, plots and checkpoints: {out}/')
+    print(f'\nresults, plots and checkpoints: {out}/ (open {out}/report.html)')
     return metrics
 
 
@@ -345,6 +347,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """Write every run under RUNS_DIR into one self-contained HTML page."""
+    from cospa_core.html_report import write_report
+    try:
+        out = write_report(args.runs, args.out)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    print(f'wrote {out}')
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='cospa', formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
@@ -392,6 +405,19 @@ def build_parser() -> argparse.ArgumentParser:
                        help='read cut-off bags up to their last complete chunk')
     _add_training_options(train)
     train.set_defaults(func=cmd_train)
+
+    report = commands.add_parser(
+        'report', help='one HTML page of every run under a folder',
+        description='Gather every run at or under RUNS_DIR (a folder with a metrics.json, as '
+                    '`cospa train`, `demo` and `run` write) into one self-contained HTML page: '
+                    'per run, the returns beside the paper\'s figures, the training diagnostics '
+                    'that need no z, failed seeds, and its plots (learning curves, losses, the '
+                    'codes). The page makes no network request.',
+        epilog='example: cospa report runs/ -o report.html')
+    report.add_argument('runs', type=Path, metavar='RUNS_DIR')
+    report.add_argument('-o', '--out', type=Path, default=Path('report.html'),
+                        help='the page to write. Default: %(default)s')
+    report.set_defaults(func=cmd_report)
 
     run = commands.add_parser('run', help='generate data in-process and train (benchmarks)',
                               description='Train the behaviour policy, record deployments in '

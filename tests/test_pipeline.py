@@ -217,3 +217,48 @@ def test_behaviour_noise_has_its_own_seed(tmp_path):
     assert session() == session(seed=0) == session(noise_seed=0)
     assert session(noise_seed=1) != session(noise_seed=2)
     assert session(noise_seed=1) == session(noise_seed=1)
+
+
+def test_the_report_opens_in_a_browser_with_every_plot_and_method(tiny_run, tmp_path):
+    """`cospa report` of an evaluated run and of one without z: one page with no request, whose
+    plots all load in headless Chromium and whose tables name every method that ran."""
+    import re
+    import shutil
+    import subprocess
+    import sys
+    browser = shutil.which('chromium') or shutil.which('chromium-browser')
+    if browser is None:
+        pytest.skip('Chromium is not installed (Debian: apt-get install chromium, which '
+                    'make test does as root): the report is checked in a headless browser')
+    task, config, _, results, _ = tiny_run
+    write_run(tmp_path / 'runs' / 'simulated', task, results, config)
+    field = {name: dataclasses.replace(r, open_loop=None, closed_loop=None)
+             for name, r in results.items() if name != 'oracle'}
+    write_run(tmp_path / 'runs' / 'field', task, field, config)
+    page = tmp_path / 'report.html'
+    made = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'report', str(tmp_path / 'runs'),
+                           '-o', str(page)], capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    text = page.read_text()
+    assert not re.search(r'(src|href)="(?!data:)', text)   # nothing to fetch: self-contained
+    probe = ("<script>addEventListener('load', () => { const p = document.createElement('pre');"
+             " p.id = 'probe'; p.textContent = JSON.stringify([...document.images].map(i =>"
+             " [i.complete, i.naturalWidth, i.getBoundingClientRect().width])); "
+             "document.body.append(p); });</script>")
+    probed = tmp_path / 'probed.html'
+    probed.write_text(text.replace('</body>', probe + '</body>'))
+    dom = subprocess.run([browser, '--headless', '--no-sandbox', '--disable-gpu',
+                          '--virtual-time-budget=10000', '--dump-dom', probed.as_uri()],
+                         capture_output=True, text=True, timeout=120).stdout
+    images = json.loads(re.search(r'<pre id="probe">(.*?)</pre>', dom).group(1))
+    plots = len(list((tmp_path / 'runs').rglob('*.png')))
+    assert len(images) == plots >= 7
+    assert all(complete and width > 0 and shown > 0 for complete, width, shown in images)
+    sections = {re.search(r'<h2>goal1d: (\w+)</h2>', part).group(1): part
+                for part in dom.split('<section>')[1:]}
+    assert sorted(sections) == ['field', 'simulated']
+    for label in ('COSPA', 'Blind', 'Oracle'):
+        assert f'<td>{label}</td>' in sections['simulated'], label
+    assert 'return (mean ± 95% CI)' in sections['simulated']
+    assert 'return (mean ± 95% CI)' not in sections['field']       # no z: the diagnostics
+    assert '<td>COSPA</td>' in sections['field'] and '<td>Blind</td>' in sections['field']

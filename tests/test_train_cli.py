@@ -53,6 +53,7 @@ def test_an_archive_without_z_trains_cospa_and_blind(robot_run):
     for method, entry in metrics['methods'].items():
         assert kept[method] == (len(entry['failed_seeds']) < len(entry['health'])), method
     assert (out / 'td3bc_losses.png').read_bytes()[:4] == b'\x89PNG'
+    assert 'data:image/png;base64' in (out / 'report.html').read_text()   # the run's page
 
 
 def test_the_checkpoint_evaluates_with_the_schedules_z(robot_run, tmp_path):

@@ -1,0 +1,146 @@
+"""Runs as one self-contained HTML page: tables beside the paper's figures, and every plot.
+
+`cospa report RUNS_DIR -o report.html` gathers every run under RUNS_DIR (a folder with a
+metrics.json, as `cospa train`, `demo` and `run` write) and `cospa train` writes one page per
+run beside its metrics.json. The page makes no request: the plots are inlined as data URIs and
+the style sheet is in the page, so it opens from a mail attachment or an air-gapped robot.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+from cospa_core.report import LABELS, paper_results
+
+STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 70em; color: #222; }
+h1 { font-size: 1.6em; } h2 { margin-top: 2em; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; margin: 1em 0; }
+th, td { border: 1px solid #bbb; padding: 0.3em 0.7em; text-align: right; }
+th:first-child, td:first-child { text-align: left; }
+th { background: #eef; } .failed { color: #b00; } .note { color: #555; }
+figure { display: inline-block; margin: 0.5em; } img { max-width: 32em; }
+figcaption { text-align: center; color: #555; }
+"""
+
+CAPTIONS = {
+    'learning_curves.png': 'Held-out return during TD3+BC training',
+    'td3bc_losses.png': 'TD3+BC losses',
+    'latents.png': 'COSPA codes of held-out episodes',
+    'predicted_vs_inferred.png': 'Predicted against inferred codes',
+}
+
+
+def find_runs(path: Path) -> list[Path]:
+    """The run folders at or under `path` (each holds a metrics.json), in name order."""
+    path = Path(path)
+    if (path / 'metrics.json').is_file():
+        return [path]
+    return sorted(p.parent for p in path.rglob('metrics.json'))
+
+
+def _figure(png: Path) -> str:
+    data = base64.b64encode(png.read_bytes()).decode()
+    caption = html.escape(CAPTIONS.get(png.name, png.stem.replace('_', ' ')))
+    return (f'<figure><img src="data:image/png;base64,{data}" alt="{caption}">'
+            f'<figcaption>{caption}</figcaption></figure>')
+
+
+def _mean_ci(summary: dict[str, float] | None, digits: int = 2) -> str:
+    if not summary:
+        return '–'
+    return f'{summary["mean"]:.{digits}f} ± {summary["ci95"]:.{digits}f}'
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    head = ''.join(f'<th>{html.escape(h)}</th>' for h in header)
+    body = ''.join('<tr>' + ''.join(f'<td>{c}</td>' for c in row) + '</tr>' for row in rows)
+    return f'<table><tr>{head}</tr>{body}</table>'
+
+
+def _results_table(metrics: dict[str, Any]) -> str:
+    """Evaluated runs: returns beside the paper's; every run: what training tells without z."""
+    task = metrics['task']['name']
+    paper = paper_results()['final_reward'].get(task, {})
+    methods = metrics['methods']
+    parts = []
+    if any('open_loop' in entry for entry in methods.values()):
+        rows = []
+        for name, entry in methods.items():
+            ref = paper.get(name)
+            rows.append([LABELS.get(name, name), _mean_ci(entry.get('open_loop')),
+                         f'{entry["open_loop"]["iqm"]:.2f}' if 'open_loop' in entry else '–',
+                         str(len(entry['health'])), _mean_ci(entry.get('closed_loop')),
+                         _mean_ci(entry.get('probe_accuracy'), 3),
+                         f'{ref[0]:g} ± {ref[1]:g}' if ref else '–'])
+        parts.append(_table(['method', 'return (mean ± 95% CI)', 'IQM', 'seeds', 'closed loop',
+                             'probe of the code → z', 'paper'], rows))
+    rows = []
+    for name, entry in methods.items():
+        d = entry['diagnostics']
+        losses = d.get('td3bc_losses', {})
+        separation = d.get('code_separation')
+        silhouette = (sum(s['silhouette'] for s in separation) / len(separation)
+                      if separation else None)
+        healthy = len(entry['health']) - len(entry['failed_seeds'])
+        rows.append([LABELS.get(name, name), f'{healthy}/{len(entry["health"])}',
+                     *(f'{sum(v) / len(v):.4g}' if v else '–'
+                       for v in (losses.get('critic_loss'), losses.get('actor_loss'))),
+                     _mean_ci(d.get('cpc_accuracy_held_out'), 3),
+                     _mean_ci(d.get('predictor_mse_held_out'), 4),
+                     '–' if silhouette is None else f'{silhouette:.3f}'])
+    parts.append('<p class="note">Training diagnostics, which need no z (mean over seeds):</p>'
+                 + _table(['method', 'healthy seeds', 'critic loss', 'actor loss',
+                           'CPC accuracy (held out)', 'predictor MSE (held out)',
+                           'code silhouette'], rows))
+    for name, entry in methods.items():
+        for seed in entry['failed_seeds']:
+            reasons = html.escape('; '.join(entry['health'][seed]['reasons']))
+            parts.append(f'<p class="failed">{LABELS.get(name, name)} seed {seed} failed (no '
+                         f'checkpoint kept): {reasons}</p>')
+    return ''.join(parts)
+
+
+def _run_section(run: Path, base: Path) -> str:
+    metrics = json.loads((run / 'metrics.json').read_text())
+    task = metrics['task']['name']
+    name = html.escape(str(run.relative_to(base)) if run != base else run.name)
+    archives = metrics.get('archives') or []
+    source = (f'trained on {", ".join(html.escape(str(a)) for a in archives)}' if archives
+              else 'trained on deployments generated in process')
+    shape = metrics.get('deployments')
+    size = (f'{shape[0]} deployments of {shape[1]} episodes of {shape[2]} steps; '
+            if shape else '')
+    plots = ''.join(_figure(png) for png in sorted(run.glob('*.png')))
+    return (f'<section><h2>{html.escape(task)}: {name}</h2><p class="note">{size}{source}</p>'
+            f'{_results_table(metrics)}{plots}</section>')
+
+
+def render(runs: list[Path], base: Path) -> str:
+    """The page of `runs` (folders under `base`)."""
+    overview = [[html.escape(json.loads((r / 'metrics.json').read_text())['task']['name']),
+                 html.escape(str(r.relative_to(base)) if r != base else r.name),
+                 ', '.join(LABELS.get(m, m) for m in
+                           json.loads((r / 'metrics.json').read_text())['methods'])]
+                for r in runs]
+    return ('<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+            '<title>COSPA report</title>'
+            f'<style>{STYLE}</style></head><body><h1>COSPA report</h1>'
+            f'<p class="note">{len(runs)} run(s) under {html.escape(str(base))}.</p>'
+            + _table(['task', 'run', 'methods'], overview)
+            + ''.join(_run_section(r, base) for r in runs) + '</body></html>')
+
+
+def write_report(path: Path, out: Path) -> Path:
+    """Write the page of every run at or under `path` to `out`."""
+    runs = find_runs(path)
+    if not runs:
+        raise ValueError(f'{path}: no run here (a run is a folder with a metrics.json, as '
+                         '`cospa train --out DIR` writes)')
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render(runs, Path(path)))
+    return out
