@@ -5,7 +5,7 @@
 
 Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
 1. the behaviour policy, blind to z: the Ants' TD3 (cospa_core/mujoco_td3.py, the `fast`
-   budget, itself resumable) and Barkour's gait as a network (cospa_core/barkour_gait.py);
+   budget, itself resumable) and Barkour's gait as a network (cospa_core/mujoco_gait.py);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
    process (cospa_core/mujoco_rollout.py), z on the task's schedule;
 3. every method, one seed at a time: trained on the first 80% of the deployments (the `fast`
@@ -37,7 +37,7 @@ def behaviour(task, work: Path, progress: bool) -> Path:
     if (path / 'checkpoint.json').exists():
         return path
     if task.robot == 'barkour':
-        from cospa_core.barkour_gait import EXPLORATION_NOISE, GaitParameters, distill
+        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill
         actor, _ = distill(task, GaitParameters(), progress=progress)
         noise = EXPLORATION_NOISE
     else:

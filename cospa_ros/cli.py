@@ -305,12 +305,12 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     config = _config(args, task)
     if isinstance(task, MujocoTask) and task.robot == 'barkour':  # the gait, as the network
-        from cospa_core.barkour_gait import EXPLORATION_NOISE, GaitParameters, distill
+        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill
         size = {'tiny': {'rounds': 1, 'episodes': 5, 'steps': 200}}.get(args.budget, {})
         actor, losses = distill(task, GaitParameters(), seed=args.seed, progress=not args.quiet,
                                 **size)
         save_behaviour_checkpoint(args.out, task, config, actor, EXPLORATION_NOISE)
-        print(f'behaviour policy for {task.name} (the trotting gait of cospa_core/barkour_gait.py '
+        print(f'behaviour policy for {task.name} (the trotting gait of cospa_core/mujoco_gait.py '
               f'as a network, imitation error {losses[-1]:.2g}): {args.out}/')
         return 0
     if isinstance(task, MujocoTask):  # MuJoCo in the loop; resumable from its saved state
@@ -460,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
                     'robot trains with MuJoCo in the loop and saves its state in '
                     'OUT/training_state, so an interrupted run resumes where it stopped. '
                     'Barkour-Weight\'s behaviour is a trotting gait tuned on the task\'s reward '
-                    '(cospa_core/barkour_gait.py), fitted into the policy network in a few '
+                    '(cospa_core/mujoco_gait.py), fitted into the policy network in a few '
                     'minutes.')
     behaviour.add_argument('--task', default='goal2d', help='task name or YAML')
     behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')

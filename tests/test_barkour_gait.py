@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from cospa_core.barkour_gait import DIAGONAL, GaitParameters, gait_action
+from cospa_core.mujoco_gait import DIAGONAL, GaitParameters, gait_action
 from cospa_core.mujoco_rollout import per_z_figures, play_episodes
 from cospa_core.mujoco_tasks import BARKOUR_ACTION_SCALE, BARKOUR_FRAME_DIM, BARKOUR_HOME
 from cospa_core.tasks import TASKS
