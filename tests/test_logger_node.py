@@ -223,9 +223,12 @@ def test_sim_commander_logger_record_two_deployments(tmp_path: Path) -> None:
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags',
                        'use_sim_time:=true')
         commander = start('commander', 'sim_nodes.random_commander')
+        # The sim sees the logger's and the commander's /joint_states subscriptions; the
+        # logger's /commands subscription must also match the commander, which discovery on
+        # a loaded machine can take seconds to do: the sim waits start_delay for it.
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal2d', 'deployments:=2',
                     'episodes:={episodes}', 'horizon:={horizon}', 'wait_for_subscribers:=2',
-                    'first_deployment:=3')
+                    'first_deployment:=3', 'start_delay:=5.0')
         assert sim.wait(timeout=90) == 0, 'sim failed'
         wait_for(lambda: (OUT / 'bags/deployment_00004/metadata.yaml').exists(), 20, 'bag 4')
         for p in (logger, commander):
