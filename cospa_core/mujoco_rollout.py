@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from cospa_core.deployments import Deployments, episode_transitions
 from cospa_core.mujoco_batch import BatchedEnv
-from cospa_core.mujoco_tasks import MujocoTask
+from cospa_core.mujoco_tasks import BARKOUR_VELOCITY, MujocoTask
 from cospa_core.task_interface import RobotEpisodes, RobotState
 
 # policy(observations [n, obs_dim], episode inputs [n, k]) -> actions [n, act_dim]
@@ -89,7 +89,6 @@ def per_z_figures(task: MujocoTask, episodes: RobotEpisodes) -> dict:
     For Barkour also the velocity as a fraction of its command, the least of them, and the
     fraction of episodes without a fall.
     """
-    from cospa_core.mujoco_tasks import BARKOUR_VELOCITY
     d = to_deployments(episodes, task, episodes_per_deployment=1)
     mask = np.asarray(d.mask)[:, 0]
     steps = mask.sum(-1)

@@ -127,31 +127,45 @@ def run_generate(args: argparse.Namespace) -> int:
                              '--behaviour none is trained')
     if args.deployments < 1:
         raise cli.UsageError(f'--deployments must be at least 1, got {args.deployments}')
-    if args.out.exists():
+    behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
+                                                                       args.seed)
+    if not legged:
+        task = cli.simulated_task(args.task, '`cospa bags generate`')
+    if args.out.exists():  # only once every input is checked: a refusal loses no archive
         if not args.force:
             raise cli.UsageError(f'{args.out} exists; pass --force to replace it')
         shutil.rmtree(args.out)
-    paths = (_generate_legged(task, args) if legged else _generate_point_mass(
-        cli.simulated_task(args.task, '`cospa bags generate`'), args))
+    paths = (_generate_legged(task, behaviour, args) if legged
+             else _generate_point_mass(task, behaviour, args))
     print(f'wrote {len(paths)} deployment bags to {args.out}/')
     return 0
 
 
-def _generate_point_mass(task, args: argparse.Namespace) -> list[Path]:
+def _behaviour_policy(path: Path, task: Task, seed: int):
+    """The behaviour policy at `path`, checked against the task; its noise seeded by `seed`."""
+    from cospa_core.policy import load_policy
+    policy = load_policy(path, task, noise_seed=seed)
+    if policy.method != 'behaviour':
+        raise cli.UsageError(f'{path} holds a {policy.method} policy; record with a behaviour '
+                             'policy (`cospa behaviour`)')
+    return policy
+
+
+def _generate_point_mass(task, policy, args: argparse.Namespace) -> list[Path]:
     import jax
     import numpy as np
 
     from cospa_core.configs import default_config
     from cospa_core.pipeline import generate_deployments, record_deployments
-    from cospa_core.policy import load_policy, save_behaviour_checkpoint
+    from cospa_core.policy import save_behaviour_checkpoint
     config = default_config(task, n_deployments=args.deployments,
                             random_phase=args.random_phase)
     key = jax.random.key(args.seed)
-    if args.behaviour is None:
+    if policy is None:
         deployments, behaviour, _ = generate_deployments(task, config, key,
                                                          progress=not args.quiet)
     else:
-        behaviour = load_policy(args.behaviour, task).arrays['actor']
+        behaviour = policy.arrays['actor']
         _, z_key, record_key = jax.random.split(key, 3)
         deployments = record_deployments(task, config, behaviour, z_key, record_key)
     if args.without_z:
@@ -163,18 +177,13 @@ def _generate_point_mass(task, args: argparse.Namespace) -> list[Path]:
     return paths
 
 
-def _generate_legged(task, args: argparse.Namespace) -> list[Path]:
+def _generate_legged(task, policy, args: argparse.Namespace) -> list[Path]:
     """Deployments played by MuJoCo in process, a few at a time, each written once played."""
     import jax
     import numpy as np
 
     from cospa_core.mujoco_rollout import play_waves
-    from cospa_core.policy import load_policy
     from cospa_core.schedules import sample_hidden_parameters
-    policy = load_policy(args.behaviour, task, noise_seed=args.seed)
-    if policy.method != 'behaviour':
-        raise cli.UsageError(f'{args.behaviour} holds a {policy.method} policy; record with a '
-                             'behaviour policy (`cospa behaviour`)')
     m = task.episodes_per_deployment
     hidden = np.asarray(sample_hidden_parameters(jax.random.key(args.seed), task.schedule,
                                                  args.deployments, m, args.random_phase))

@@ -63,6 +63,14 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
     refused = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert refused.returncode == 2 and '--behaviour DIR' in refused.stderr
     assert 'Traceback' not in refused.stderr and not archive.exists()
+    kept = tmp_path / 'kept'
+    kept.mkdir()
+    (kept / 'deployment_00000').mkdir()
+    wrong = subprocess.run(command[:-6] + ['--out', str(kept), '--force', '--behaviour',
+                                           str(tmp_path / 'missing'), '--quiet'],
+                           capture_output=True, text=True, timeout=600)
+    assert wrong.returncode == 2 and 'not a cospa checkpoint' in wrong.stderr
+    assert (kept / 'deployment_00000').is_dir()   # refused before --force removes anything
     result = subprocess.run(command + ['--behaviour', str(out)], capture_output=True, text=True,
                             timeout=600)
     assert result.returncode == 0, result.stderr
