@@ -49,7 +49,8 @@ def worker(args: argparse.Namespace) -> None:
     Path(args.out).write_text(json.dumps(out))
 
 
-def run_task(task_name: str, seeds: int, seed: int, workdir: Path) -> dict:
+def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
+             groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS) -> dict:
     import jax
 
     from cospa_core.configs import default_config
@@ -66,7 +67,7 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path) -> dict:
     env = {**os.environ, 'XLA_FLAGS': '--xla_cpu_multi_thread_eigen=false '
            'intra_op_parallelism_threads=1', 'PYTHONPATH': str(ROOT)}
     procs = []
-    for core, methods in enumerate(WORKER_GROUPS):
+    for core, methods in enumerate(groups):
         out = workdir / f'{task_name}-{core}.json'
         cmd = ['taskset', '-c', str(core % os.cpu_count()), sys.executable, __file__,
                '--worker', '--task', task_name, '--data', str(data_path), '--methods',
@@ -106,10 +107,34 @@ def table_lines(table: dict) -> list[str]:
     return lines
 
 
-def write_table(table: dict, out: Path) -> None:
+def task_rows(run: dict) -> dict:
+    """Per method of one `run_task`: its summary row (mean, CI, IQM, closed loop, probe)."""
+    from cospa_core.stats import summarize
+    rows = {}
+    for method, entry in run['methods'].items():
+        s = summarize(np.array(entry['per_seed']))
+        row = {'mean': s['mean'], 'ci95': s['ci95'], 'seeds': s['seeds'], 'iqm': s['iqm'],
+               'seconds': entry['seconds'], 'failed_seeds': entry['failed_seeds']}
+        if entry['closed_loop'] is not None:
+            row['closed_loop'] = summarize(np.array(entry['closed_loop']))
+        if entry['probe_accuracy'] is not None:
+            row['probe_accuracy'] = entry['probe_accuracy']
+        rows[method] = row
+    return rows
+
+
+def timing_of(run: dict, groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS) -> dict:
+    return {'wall_seconds': run['wall_seconds'], 'data_seconds': run['data_seconds'],
+            'worker_seconds': dict(zip(['+'.join(g) for g in groups], run['worker_seconds'],
+                                       strict=True))}
+
+
+def write_table(table: dict, out: Path,
+                title: str = 'Low-dimensional tasks: this run beside the paper',
+                extra_lines: list[str] | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(table, indent=1))
-    md = ['# Low-dimensional tasks: this run beside the paper', '', *table_lines(table), '']
+    md = [f'# {title}', '', *table_lines(table), '', *(extra_lines or [])]
     for task_name, timing in table['timing'].items():
         md.append(f'- {task_name}: {timing["wall_seconds"]:.0f} s wall for behaviour policy, '
                   f'data and all methods and seeds; budgets {table["budgets"][task_name]}')
@@ -141,25 +166,11 @@ def main() -> None:
         print('\n'.join(table_lines(table)))
         return write_table(table, args.out)
 
-    from cospa_core.stats import summarize
     with tempfile.TemporaryDirectory() as tmp:
         for task_name in args.tasks.split(','):
             run = run_task(task_name, args.seeds, args.seed, Path(tmp))
-            table['tasks'][task_name] = {}
-            for method, entry in run['methods'].items():
-                s = summarize(np.array(entry['per_seed']))
-                row = {'mean': s['mean'], 'ci95': s['ci95'], 'seeds': s['seeds'],
-                       'iqm': s['iqm'], 'seconds': entry['seconds']}
-                if entry['closed_loop'] is not None:
-                    row['closed_loop'] = summarize(np.array(entry['closed_loop']))
-                if entry['probe_accuracy'] is not None:
-                    row['probe_accuracy'] = entry['probe_accuracy']
-                table['tasks'][task_name][method] = row
-            table['timing'][task_name] = {'wall_seconds': run['wall_seconds'],
-                                          'data_seconds': run['data_seconds'],
-                                          'worker_seconds': dict(zip(
-                                              ['+'.join(g) for g in WORKER_GROUPS],
-                                              run['worker_seconds'], strict=True))}
+            table['tasks'][task_name] = task_rows(run)
+            table['timing'][task_name] = timing_of(run)
             table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
             print('\n'.join(table_lines(table)), flush=True)
             print(f'{task_name}: {run["wall_seconds"]:.0f} s wall for the whole pipeline '

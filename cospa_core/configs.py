@@ -10,12 +10,15 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from cospa_core.borel import BORELConfig
+from cospa_core.contrabar import ContraBARConfig
 from cospa_core.cpc import CPCConfig
 from cospa_core.predictor import PredictorConfig
 from cospa_core.task_interface import Task
 from cospa_core.tasks import get_task
 from cospa_core.td3 import TD3Config
 from cospa_core.td3bc import TD3BCConfig
+from cospa_core.vrnn import VRNNConfig
 
 if TYPE_CHECKING:  # it loads MuJoCo
     from cospa_core.mujoco_td3 import MujocoTD3Config
@@ -31,6 +34,9 @@ class PipelineConfig:
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
     behaviour: TD3Config = field(default_factory=TD3Config)
+    vrnn: VRNNConfig = field(default_factory=VRNNConfig)
+    borel: BORELConfig = field(default_factory=BORELConfig)
+    contrabar: ContraBARConfig = field(default_factory=ContraBARConfig)
     n_deployments: int = 1000       # recorded when generating a dataset
     seeds: int = 5
     train_fraction: float = 0.8     # by deployment; the rest provide evaluation contexts
@@ -63,6 +69,14 @@ _TD3BC_PAPER.update(dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), d
 # The reference code's CPC step counts (its YAML's vae.train_steps).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000,
                     'ant_weight': 300_000, 'ant_leg': 300_000, 'barkour_weight': 300_000}
+
+# What the baselines' VAEs reconstruct: the reward where z moves the goal, the state change where
+# it changes the dynamics (wind, a payload, a leg's length).
+_DECODE = {'goal1d': 'reward', 'goal2d': 'reward', 'wind2d': 'next_obs', 'ant_weight': 'next_obs',
+           'ant_leg': 'next_obs', 'barkour_weight': 'next_obs'}
+# BOReL--'s inference truncation T (reference notes section 6): 50 steps on Ant-Weight, 10 on the
+# others. ContraBAR-- uses the same T.
+_INFERENCE_STEPS = {'ant_weight': 50}
 
 # CPU budgets: a larger learning rate and a subset of in-batch negatives (the paper's own
 # N^- negatives) cut CPC's cost ~10x; the 2D-Goal probe still reaches >= 0.99.
@@ -119,13 +133,20 @@ def default_config(task: Task | str, budget: str = 'fast',
         td3bc.update(train_steps=400, updates_per_call=100, hidden=(64, 64), batch_size=128)
         cpc_steps, predictor_steps, n_deployments = 200, 200, 60
     cpc = {} if budget == 'paper' else dict(_CPC_FAST)
+    decode, steps = _DECODE[task.dynamics], _INFERENCE_STEPS.get(task.dynamics, 10)
+    baselines = dict(train_steps=cpc_steps)
     if budget == 'tiny':
         cpc.update(batch=64, n_negatives=16)
+        baselines.update(hidden=32, batch=8)
+    vae = dict(baselines, decode=decode)
     config = PipelineConfig(
         cpc=CPCConfig(train_steps=cpc_steps, **cpc),
         predictor=PredictorConfig(train_steps=predictor_steps),
         td3bc=TD3BCConfig(**td3bc),
         behaviour=TD3Config(**({'total_env_steps': 20_000} if budget == 'tiny' else {})),
+        vrnn=VRNNConfig(**vae),
+        borel=BORELConfig(**vae, inference_steps=steps),
+        contrabar=ContraBARConfig(**baselines, inference_steps=steps),
         n_deployments=n_deployments,
         seeds=2 if budget == 'tiny' else 5,
     )

@@ -27,18 +27,28 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from cospa_core import cpc, diagnostics, predictor, td3, td3bc
+from cospa_core import baselines, cpc, diagnostics, predictor, td3, td3bc, vrnn
+from cospa_core.baselines import BASELINES, WITHIN_EPISODE
 from cospa_core.configs import PipelineConfig
-from cospa_core.deployments import Deployments, Normalizer, rollout, split, transition_features
+from cospa_core.deployments import (
+    Deployments,
+    Normalizer,
+    belief_rollout,
+    rollout,
+    split,
+    transition_features,
+)
 from cospa_core.mujoco_tasks import MujocoTask
 from cospa_core.point_mass import PointMassTask
 from cospa_core.probe import class_ids, linear_probe_accuracy
 from cospa_core.schedules import sample_hidden_parameters
+from cospa_core.seed_training import train_seeds
 from cospa_core.stats import summarize
 from cospa_core.task_interface import Task
 
-METHODS = ('cospa', 'blind', 'oracle', 'noisy_oracle')
+METHODS = ('cospa', 'blind', 'oracle', 'noisy_oracle', *BASELINES)
 NEEDS_Z = ('oracle', 'noisy_oracle')
+CLOSED_LOOP = ('cospa', *BASELINES)  # the methods whose input comes from their own episodes
 CPC_EVAL_BATCHES = 8  # held-out CPC accuracy: the mean over this many sampled batches
 
 
@@ -151,17 +161,6 @@ def predicted_codes(config: PipelineConfig, arrays: dict, codes: jax.Array) -> j
     return predictor.predict(config.predictor, arrays['predictor'], windows)
 
 
-def train_seeds(make_update: Callable, state: Any, data: tuple, data_axes: tuple, n_calls: int,
-                desc: str, progress: bool) -> tuple[Any, list[dict]]:
-    """Run a learner's `make_update` for all seeds at once: one vmapped program, compiled once."""
-    update = jax.jit(jax.vmap(make_update, in_axes=(0, *data_axes)), donate_argnums=0)
-    history = []
-    for _ in tqdm(range(n_calls), desc=desc, disable=not progress):
-        state, metrics = update(state, *data)
-        history.append(metrics)
-    return state, jax.device_get(history)
-
-
 def _held_out_cpc_accuracy(config: PipelineConfig, params: dict, features: jax.Array,
                            mask: jax.Array, key: jax.Array) -> jax.Array:
     """One seed's CPC accuracy on batches drawn from held-out deployments."""
@@ -246,29 +245,36 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
 # ----------------------------------------------------------------------------- offline RL
 
 def _states(obs: np.ndarray, augmentation: np.ndarray) -> np.ndarray:
-    """concat(s, per-episode augmentation tiled over the episode's steps)."""
-    tiled = np.broadcast_to(augmentation[..., None, :], (*obs.shape[:-1], augmentation.shape[-1]))
+    """concat(s, augmentation): per step [N, M, H, k], or per episode [N, M, k], tiled over its
+    steps."""
+    if augmentation.ndim < obs.ndim:
+        augmentation = augmentation[..., None, :]
+    tiled = np.broadcast_to(augmentation, (*obs.shape[:-1], augmentation.shape[-1]))
     return np.concatenate([obs, tiled], -1)
 
 
-def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray
+def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray,
+                  next_augmentation: np.ndarray | None = None
                   ) -> tuple[td3bc.Buffer, Normalizer, bool]:
     """TD3+BC buffers of standardised states and actions in [-1, 1], and the state normalisers.
 
-    With the same augmentation for every seed (Blind, Oracle) one buffer [T, ...] is shared
-    by all seeds; otherwise each seed has its own, [S, T, ...]. Normalisers are per seed.
+    `augmentation` [S, N, M, k] per episode or [S, N, M, H, k] per step; `next_augmentation`
+    that of s' where it differs (a belief that moved within the episode). With the same
+    augmentation for every seed (Blind, Oracle) one buffer [T, ...] is shared by all seeds;
+    otherwise each seed has its own, [S, T, ...]. Normalisers are per seed.
     """
     seeds = augmentation.shape[0]
-    shared = bool(np.array_equal(augmentation, np.broadcast_to(augmentation[:1],
-                                                               augmentation.shape)))
+    shared = next_augmentation is None and bool(np.array_equal(
+        augmentation, np.broadcast_to(augmentation[:1], augmentation.shape)))
     per_buffer = augmentation[:1] if shared else augmentation
+    per_next = per_buffer if next_augmentation is None else next_augmentation
     valid = np.asarray(train.mask).reshape(-1)
 
-    def flat_states(x: np.ndarray) -> np.ndarray:
-        states = np.stack([_states(x, a) for a in per_buffer])
+    def flat_states(x: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        states = np.stack([_states(x, a) for a in inputs])
         return states.reshape(states.shape[0], -1, states.shape[-1])[:, valid]
 
-    obs, next_obs = flat_states(train.obs), flat_states(train.next_obs)
+    obs, next_obs = flat_states(train.obs, per_buffer), flat_states(train.next_obs, per_next)
     mean, std = obs.mean(1), obs.std(1) + 1e-6
 
     def flat(x: np.ndarray) -> np.ndarray:
@@ -352,12 +358,18 @@ def episode_inputs(task: Task, config: PipelineConfig, result: MethodResult,
                    held: Deployments, key: jax.Array) -> np.ndarray:
     """Each seed's input for every held-out episode i >= N_c: [S, N, M - N_c, k].
 
-    COSPA: the code predicted from the (behaviour policy's) episodes before i; Oracle: the
-    episode's z; Blind: nothing.
+    COSPA: the code predicted from the (behaviour policy's) episodes before i; VRNN: its prior's
+    forecast from them; Oracle: the episode's z; Blind: nothing. BOReL-- and ContraBAR-- have
+    none: their input is a belief over the episode being played (`belief_open_loop`).
     """
     n_context = config.predictor.context
     seeds = result.policy['state_norm']['mean'].shape[0]
     hidden = np.asarray(held.hidden)[:, n_context:]
+    if result.method in WITHIN_EPISODE:
+        raise ValueError(f'{result.method} has no per-episode input: its belief moves within '
+                         'the episode it plays')
+    if result.method == 'vrnn':
+        return baselines.forecast_inputs(config, result.policy, held)
     if result.method == 'cospa':
         def one(arrays: dict) -> jax.Array:
             return predicted_codes(config, arrays, episode_codes(config, arrays, held))
@@ -384,6 +396,38 @@ def evaluate_open_loop(task: PointMassTask, config: td3bc.TD3BCConfig, actors: d
         return played.reward.sum(-1).mean()
 
     return jax.vmap(one_seed)(actors, norms, jnp.asarray(inputs))
+
+
+def belief_open_loop(task: PointMassTask, config: PipelineConfig, method: str, actors: dict,
+                     norms: Normalizer, policy: dict, held: Deployments, key: jax.Array
+                     ) -> jax.Array:
+    """`evaluate_open_loop` for BOReL-- and ContraBAR--: each seed's policy on its own belief
+    over the episode it plays. Mean return per seed over every held-out episode i >= N_c: [S]."""
+    hidden = jnp.asarray(held.hidden[:, config.predictor.context:])
+    steps = baselines.learner_config(config, method).inference_steps
+    learned = {k: policy[k] for k in (method, 'feature_norm')}
+
+    def one_seed(actor: dict, norm: Normalizer, learned: dict) -> jax.Array:
+        played = belief_rollout(task, make_policy(task, config.td3bc, actor, norm),
+                                baselines.belief_function(method, config, learned), key,
+                                hidden, steps)
+        return played.reward.sum(-1).mean()
+
+    return jax.vmap(one_seed)(actors, norms, learned)
+
+
+def open_loop_scorer(task: PointMassTask, config: PipelineConfig, result: MethodResult,
+                     held: Deployments, input_key: jax.Array, key: jax.Array
+                     ) -> Callable[[dict], jax.Array]:
+    """score(actors) -> [S]: the method's open-loop return on the held-out deployments, jitted;
+    the inputs that need no actor are computed once."""
+    norms = Normalizer(**result.policy['state_norm'])
+    if result.method in WITHIN_EPISODE:
+        return jax.jit(lambda actors: belief_open_loop(task, config, result.method, actors,
+                                                       norms, result.policy, held, key))
+    inputs = episode_inputs(task, config, result, held, input_key)
+    return jax.jit(lambda actors: evaluate_open_loop(task, config.td3bc, actors, norms, held,
+                                                     inputs, config.predictor.context, key))
 
 
 def padded_window(codes: np.ndarray, n_context: int) -> np.ndarray:
@@ -451,6 +495,36 @@ def closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dic
     return np.asarray(played.reward.sum(-1).mean((1, 2)))
 
 
+def vrnn_closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dict,
+                             held: Deployments, key: jax.Array) -> np.ndarray:
+    """VRNN on its own episodes: `closed_loop_returns`, with the prior's forecast from the last
+    N_c episodes the policy played (the first N_c are the behaviour policy's). [S]."""
+    n_context = config.predictor.context
+    norms = Normalizer(**policy['state_norm'])
+
+    def episode(actor: dict, norm: Normalizer, learned: dict, window: Deployments,
+                hidden: jax.Array, key: jax.Array) -> Deployments:
+        features = Normalizer(**learned['feature_norm'])(transition_features(window))
+        forecast = vrnn.predict_next(config.vrnn, learned['vrnn'], features, window.mask)
+        return rollout(task, make_policy(task, config.td3bc, actor, norm), key,
+                       hidden[:, None], forecast[:, None])
+
+    step = jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None, None)))
+    learned = {k: policy[k] for k in ('vrnn', 'feature_norm')}
+    seeds = norms.mean.shape[0]
+    window = Deployments(*(np.repeat(np.asarray(x)[None, :, :n_context], seeds, 0)
+                           for x in held))
+    hidden, returns = np.asarray(held.hidden), []
+    for i in range(n_context, hidden.shape[1]):
+        played = jax.tree.map(np.asarray, step(policy['actor'], norms, learned, window,
+                                               jnp.asarray(hidden[:, i]),
+                                               jax.random.fold_in(key, i)))
+        returns.append(played.reward.sum(-1)[:, :, 0])
+        window = Deployments(*(np.concatenate([w[:, :, 1:], p], 2)
+                               for w, p in zip(window, played, strict=True)))
+    return np.stack(returns, -1).mean((1, 2))
+
+
 def evaluate(task: Task, config: PipelineConfig, result: MethodResult,
              held: Deployments, key: jax.Array, closed_loop: bool = True) -> MethodResult:
     """Score every seed on the held-out deployments in simulation (needs their z)."""
@@ -465,20 +539,29 @@ def evaluate(task: Task, config: PipelineConfig, result: MethodResult,
                          f'a context of {n_context}')
     input_key, eval_key, loop_key = jax.random.split(key, 3)
     config = with_task_action_units(task, config)
-    inputs = episode_inputs(task, config, result, held, input_key)
-    loop = closed_loop and result.method == 'cospa'
+    loop = closed_loop and result.method in CLOSED_LOOP
     if not simulates(task):  # a legged robot, in MuJoCo
         from cospa_core import mujoco_evaluation
+        if result.method in WITHIN_EPISODE:
+            raise ValueError(f'{result.method} is evaluated on the point-mass tasks only (its '
+                             'belief moves within the episode); in MuJoCo it trains, and its '
+                             'diagnostics are in metrics.json')
+        inputs = episode_inputs(task, config, result, held, input_key)
         seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
         open_loop = mujoco_evaluation.open_loop_returns(task, config, result.policy, held,
                                                         inputs, seed)
         closed = (mujoco_evaluation.closed_loop_returns(task, config, result.policy, held, seed)
-                  if loop else None)
+                  if loop and result.method == 'cospa' else None)
         return dataclasses.replace(result, open_loop=open_loop, closed_loop=closed)
-    norms = Normalizer(**result.policy['state_norm'])
-    open_loop = np.asarray(jax.jit(lambda a: evaluate_open_loop(
-        task, config.td3bc, a, norms, held, inputs, n_context, eval_key))(result.policy['actor']))
-    closed = closed_loop_returns(task, config, result.policy, held, loop_key) if loop else None
+    score = open_loop_scorer(task, config, result, held, input_key, eval_key)
+    open_loop = np.asarray(score(result.policy['actor']))
+    closed = None
+    if loop and result.method == 'cospa':
+        closed = closed_loop_returns(task, config, result.policy, held, loop_key)
+    elif loop and result.method == 'vrnn':
+        closed = vrnn_closed_loop_returns(task, config, result.policy, held, loop_key)
+    elif loop:  # a belief within the episode: its own episodes are all it ever sees
+        closed = open_loop.copy()
     return dataclasses.replace(result, open_loop=open_loop, closed_loop=closed)
 
 
@@ -525,7 +608,6 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     key = jax.random.key(0) if key is None else key
     config = with_task_action_units(task, config)
     train, held = split(deployments, config.train_fraction)
-    n_context = config.predictor.context
     if curves is None:
         curves = records_z(held) and simulates(task)
     results = {}
@@ -533,10 +615,13 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         start = time.perf_counter()
         method_key, rl_key, eval_key, _ = jax.random.split(jax.random.fold_in(
             key, METHODS.index(method)), 4)
-        report, extras, arrays = {}, {}, {}
+        report, extras, arrays, next_augmentation = {}, {}, {}, None
         if method == 'cospa':
             augmentation, arrays, report, extras = fit_cospa(task, train, held, config,
                                                              method_key, progress)
+        elif method in BASELINES:
+            augmentation, next_augmentation, arrays, report, extras = baselines.fit(
+                task, method, train, held, config, method_key, progress)
         elif method == 'blind':
             augmentation = np.zeros((config.seeds, *train.hidden.shape, 0), np.float32)
         elif method == 'oracle':
@@ -546,15 +631,12 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
             augmentation = hidden_feature(task, noisy_hidden(
                 task, train.hidden, config.noisy_oracle_p, config.seeds, train_key))
             extras['noisy_oracle_p'] = config.noisy_oracle_p
-        buffer, norms, shared = build_buffers(task, train, augmentation)
+        buffer, norms, shared = build_buffers(task, train, augmentation, next_augmentation)
         partial = MethodResult(method, {**arrays, 'state_norm': norms._asdict()}, {}, [],
                                np.zeros(0, int), np.zeros((0, config.seeds)))
         evaluate_curve = None
         if curves:
-            inputs = episode_inputs(task, config, partial, held, eval_key)
-            evaluate_curve = jax.jit(lambda actors, norms=norms, inputs=inputs, k=eval_key:
-                                     evaluate_open_loop(task, config.td3bc, actors, norms, held,
-                                                        inputs, n_context, k))
+            evaluate_curve = open_loop_scorer(task, config, partial, held, eval_key, eval_key)
         state, steps, curve, losses = train_policies(config, buffer, shared, evaluate_curve,
                                                      rl_key, method, progress)
         report['td3bc_losses'] = {name: value[-1].tolist() for name, value in losses.items()}

@@ -9,6 +9,7 @@ episode and predict the next code once per episode). The policy node is thin glu
 from __future__ import annotations
 
 import dataclasses
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -19,14 +20,10 @@ import numpy as np
 from cospa_core import pipeline, predictor
 from cospa_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from cospa_core.configs import PipelineConfig
-from cospa_core.cpc import CPCConfig
 from cospa_core.deployments import Deployments
 from cospa_core.diagnostics import nearest_distances
-from cospa_core.predictor import PredictorConfig
 from cospa_core.task_interface import Task
 from cospa_core.tasks import task_from_dict, task_to_dict
-from cospa_core.td3 import TD3Config
-from cospa_core.td3bc import TD3BCConfig
 
 POLICY_KIND = 'cospa_policy'
 BEHAVIOUR_KIND = 'behaviour_policy'
@@ -39,11 +36,12 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: tuple(v) if isinstance(v, list) else v
                       for k, v in values.items() if k in fields})
-    nested = {'cpc': CPCConfig, 'predictor': PredictorConfig, 'td3bc': TD3BCConfig,
-              'behaviour': TD3Config}
+    nested = {name: cls for name, cls in typing.get_type_hints(PipelineConfig).items()
+              if dataclasses.is_dataclass(cls)}
     top = {k: v for k, v in spec.items() if k not in nested}
-    return PipelineConfig(**{name: build(cls, spec[name]) for name, cls in nested.items()},
-                          **top)
+    # A checkpoint written before the baselines existed has no section for them: defaults.
+    return PipelineConfig(**{name: build(cls, spec.get(name, {}))
+                             for name, cls in nested.items()}, **top)
 
 
 def save_policy_checkpoint(path: Path, task: Task, config: PipelineConfig,
@@ -231,6 +229,10 @@ def load_policy(path: Path | str, task: Task | None = None, seed: int = 0,
     if meta.get('kind') not in (POLICY_KIND, BEHAVIOUR_KIND):
         raise CheckpointError(f'{path}: a {meta.get("kind")!r} checkpoint, not a policy; pass '
                               'a directory under <run>/checkpoints/ or a behaviour policy')
+    if meta.get('method') not in MODES:
+        raise CheckpointError(f'{path}: a {meta.get("method")!r} policy, a baseline for '
+                              f'comparison in simulation (cospa evaluate); a robot is driven '
+                              f'by one of {", ".join(MODES)}')
     try:
         stored = task_from_dict(meta['task_spec'], source=str(path))
         if meta['obs_dim'] != stored.obs_dim or meta['joint_names'] != list(stored.joint_names):

@@ -19,7 +19,8 @@ from cospa_core.tasks import task_to_dict
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 
-LABELS = {'cospa': 'COSPA', 'blind': 'Blind', 'oracle': 'Oracle', 'noisy_oracle': 'Noisy Oracle'}
+LABELS = {'cospa': 'COSPA', 'blind': 'Blind', 'oracle': 'Oracle', 'noisy_oracle': 'Noisy Oracle',
+          'vrnn': 'VRNN', 'borel': 'BOReL--', 'contrabar': 'ContraBAR--'}
 
 
 def paper_results() -> dict[str, Any]:
@@ -107,11 +108,11 @@ def format_table(metrics: dict[str, Any]) -> str:
         ref_text = f'{ref[0]:.2f} ± {ref[1]:.2f}' if ref else '-'
         lines.append(f'| {LABELS.get(name, name)} | {s["mean"]:.2f} ± {s["ci95"]:.2f} | '
                      f'{s["iqm"]:.2f} | {s["seeds"]} | {closed_text} | {ref_text} |')
-    cospa = metrics['methods'].get('cospa', {})
-    if 'probe_accuracy' in cospa:
-        p = cospa['probe_accuracy']
-        lines += ['', f'Linear probe of the CPC code -> true z (disjoint deployments): '
-                      f'{p["mean"]:.3f} ± {p["ci95"]:.3f}']
+    probes = {name: entry['probe_accuracy'] for name, entry in metrics['methods'].items()
+              if 'probe_accuracy' in entry}
+    if probes:
+        lines += ['', 'Linear probe of each latent -> true z (disjoint deployments): ' + ', '.join(
+            f'{LABELS.get(n, n)} {p["mean"]:.3f} ± {p["ci95"]:.3f}' for n, p in probes.items())]
     return '\n'.join(lines + [''] + _failed_lines(metrics)).rstrip()
 
 

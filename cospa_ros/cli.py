@@ -36,8 +36,10 @@ class UsageError(Exception):
 def _add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--methods',
                         help='comma-separated: cospa, blind (no z), oracle (true z), '
-                             'noisy_oracle (true z, P(z~=z) = --noisy-p). Default: cospa, '
-                             'blind and, where the data records z, oracle')
+                             'noisy_oracle (true z, P(z~=z) = --noisy-p), and the paper\'s '
+                             'baselines vrnn, borel (BOReL--) and contrabar (ContraBAR--), '
+                             'which need no z. Default: cospa, blind and, where the data '
+                             'records z, oracle')
     parser.add_argument('--seeds', type=int, help='training seeds per method (default: 5; '
                         'demo: 2). All seeds train in one vmapped program')
     parser.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',

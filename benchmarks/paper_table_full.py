@@ -1,0 +1,66 @@
+"""The paper's full table: COSPA, Blind and Oracle beside VRNN, BOReL-- and ContraBAR--.
+
+    .venv/bin/python benchmarks/paper_table_full.py [--seeds 5] [--tasks goal2d,goal1d,wind2d]
+
+As benchmarks/paper_table_lowdim.py: per task one dataset (behaviour policy + recording) is
+shared by every method and seed, and the methods train in two worker processes, one per core,
+each with all its seeds in one vmapped program. Each task is written as soon as it is done
+and a task already in --out is kept, so a run that stops resumes at the next task. Also prints
+the linear probe of every method's latent against z beside the paper's. Writes
+results/paper_table_full.json and .md.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from paper_table_lowdim import ROOT, run_task, table_lines, task_rows, timing_of, write_table
+
+# Balanced by measured cost: TD3+BC dominates, and the belief baselines' evaluation replays
+# their encoder at every step.
+GROUPS = (('cospa', 'vrnn', 'borel'), ('blind', 'oracle', 'contrabar'))
+
+
+def probe_lines(table: dict) -> list[str]:
+    """The probe of each method's latent -> z (disjoint deployments), beside the paper's."""
+    from cospa_core.report import paper_results
+    paper = paper_results()['linear_probe_accuracy']
+    lines = ['| task | method | probe (mean ± 95% CI) | paper |', '|---|---|---|---|']
+    for task_name, methods in table['tasks'].items():
+        for method, row in methods.items():
+            if 'probe_accuracy' in row:
+                p, ref = row['probe_accuracy'], paper.get(task_name, {}).get(method)
+                lines.append(f'| {task_name} | {method} | {p["mean"]:.3f} ± {p["ci95"]:.3f} | '
+                             + (f'{ref[0]:.3f} ± {ref[1]:.3f} |' if ref else '- |'))
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--tasks', default='goal2d,goal1d,wind2d')
+    parser.add_argument('--seeds', type=int, default=5)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_full.json')
+    args = parser.parse_args()
+    table = (json.loads(args.out.read_text()) if args.out.exists()
+             else {'tasks': {}, 'timing': {}, 'budgets': {}})
+    with tempfile.TemporaryDirectory() as tmp:
+        for task_name in args.tasks.split(','):
+            if task_name in table['tasks']:
+                print(f'{task_name}: in {args.out} already, kept')
+                continue
+            run = run_task(task_name, args.seeds, args.seed, Path(tmp), GROUPS)
+            table['tasks'][task_name] = task_rows(run)
+            table['timing'][task_name] = timing_of(run, GROUPS)
+            table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
+            print('\n'.join(table_lines(table)), '', '\n'.join(probe_lines(table)), sep='\n',
+                  flush=True)
+            write_table(table, args.out, 'Every method: this run beside the paper',
+                        ['## Linear probe of each latent -> z', '', *probe_lines(table), ''])
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,111 @@
+"""The baselines as methods of the pipeline: trained, scored and checkpointed as COSPA is.
+
+What a belief policy sees while it plays must be what it was trained on; a baseline's run
+must give figures for every seed, keep its checkpoint, and be scored again from it alike.
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import small_task
+
+from cospa_core import baselines, borel, contrabar
+from cospa_core.checkpoint import CheckpointError, load_checkpoint
+from cospa_core.configs import default_config
+from cospa_core.deployments import Normalizer, belief_rollout, transition_features
+from cospa_core.pipeline import (
+    MethodResult,
+    evaluate,
+    evaluation_key,
+    fit_and_evaluate,
+    generate_deployments,
+)
+from cospa_core.policy import config_from_dict, load_policy
+from cospa_core.report import write_run
+from cospa_core.tasks import TASKS
+
+BELIEF_CONFIGS = {
+    'borel': borel.BORELConfig(hidden=16, gru_size=8, decode_steps=4, inference_steps=4),
+    'contrabar': contrabar.ContraBARConfig(hidden=16, lookahead=3, inference_steps=4),
+}
+
+
+@pytest.mark.parametrize('method', sorted(BELIEF_CONFIGS))
+def test_a_belief_policy_plays_on_the_belief_it_is_trained_on(method):
+    task = small_task(TASKS['goal2d'], horizon=9, episodes=2)
+    cfg = BELIEF_CONFIGS[method]
+    config = dataclasses.replace(default_config(task, 'tiny'), **{method: cfg})
+    feature_dim = 2 * task.obs_dim + task.act_dim + 1
+    keys = jax.random.split(jax.random.key(3), 5)
+    init, _ = baselines._init_and_update(method, cfg, feature_dim, task.obs_dim)
+    params = init(keys[0]).params
+    norm = Normalizer(jax.random.normal(keys[1], (feature_dim,)),
+                      1.0 + jax.random.uniform(keys[2], (feature_dim,)))
+    policy = {method: params, 'feature_norm': norm._asdict()}
+    weights = 3.0 * jax.random.normal(keys[3], (cfg.latent_dim + task.obs_dim, task.act_dim))
+
+    def act(obs, belief, key):     # an action that shows the belief it was given
+        return task.max_action * jnp.tanh(jnp.concatenate([belief, obs]) @ weights)
+
+    hidden = jnp.asarray(np.random.default_rng(0).uniform(0, 6, (4, 2)), jnp.float32)
+    played = belief_rollout(task, act, baselines.belief_function(method, config, policy),
+                            keys[4], hidden, cfg.inference_steps)
+    beliefs = baselines.beliefs_after_steps(method, cfg, params,
+                                            norm(transition_features(played)), played.mask)
+    at, after = baselines.per_step_inputs(np.asarray(beliefs), task.horizon)
+    expected = jax.vmap(jax.vmap(jax.vmap(act, in_axes=(0, 0, None)), in_axes=(0, 0, None)),
+                        in_axes=(0, 0, None))(played.obs, jnp.asarray(at), None)
+    np.testing.assert_allclose(played.action, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(after[:, :, :-1], at[:, :, 1:])      # s' sees the next belief
+    frozen = at[:, :, cfg.inference_steps:]
+    np.testing.assert_array_equal(frozen, np.broadcast_to(frozen[:, :, :1], frozen.shape))
+    assert not np.allclose(at[:, :, 0], at[:, :, cfg.inference_steps])  # it moved before T
+
+
+@pytest.fixture(scope='module')
+def baseline_run(tmp_path_factory):
+    task = TASKS['goal1d']
+    config = default_config(task, 'tiny', n_deployments=40)
+    config = dataclasses.replace(   # half the tiny budget: this checks the plumbing
+        config, td3bc=dataclasses.replace(config.td3bc, train_steps=200),
+        **{m: dataclasses.replace(getattr(config, m), train_steps=100)
+           for m in baselines.BASELINES})
+    deployments, _, _ = generate_deployments(task, config, jax.random.key(0), progress=False)
+    key = jax.random.key(5)
+    results, held = fit_and_evaluate(task, deployments, config, baselines.BASELINES, key,
+                                     progress=False)
+    out = tmp_path_factory.mktemp('baselines')
+    write_run(out, task, results, config, {})
+    return task, config, key, results, held, out
+
+
+def test_every_baseline_is_scored_open_and_closed_loop_with_z_free_diagnostics(baseline_run):
+    _, config, _, results, _, _ = baseline_run
+    for method in baselines.BASELINES:
+        result = results[method]
+        assert result.open_loop.shape == (config.seeds,) and np.isfinite(result.open_loop).all()
+        assert np.isfinite(result.closed_loop).all()
+        if method in baselines.WITHIN_EPISODE:      # no context: its own episodes are all
+            np.testing.assert_array_equal(result.closed_loop, result.open_loop)
+        assert 0.0 <= result.diagnostics['probe_accuracy']['mean'] <= 1.0
+        assert len(result.diagnostics['code_separation']) == config.seeds
+        assert result.curve_returns.shape[1] == config.seeds
+
+
+def test_a_baseline_checkpoint_scores_alike_and_is_refused_by_the_policy_node(baseline_run):
+    task, config, key, results, held, out = baseline_run
+    for method in baselines.BASELINES:
+        kept = results[method].healthy_seeds
+        if not kept:
+            continue
+        trees, meta = load_checkpoint(out / 'checkpoints' / method)
+        assert meta['method'] == method
+        reloaded = MethodResult(method, trees, {}, [], np.zeros(0, int), np.zeros((0, 0)))
+        scored = evaluate(task, config_from_dict(meta['config']), reloaded, held,
+                          evaluation_key(key, method))
+        np.testing.assert_allclose(scored.open_loop, results[method].open_loop[kept],
+                                   rtol=1e-5)
+        with pytest.raises(CheckpointError, match='baseline'):
+            load_policy(out / 'checkpoints' / method)
