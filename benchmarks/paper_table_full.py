@@ -37,6 +37,29 @@ def probe_lines(table: dict) -> list[str]:
     return lines
 
 
+def aggregate(table: dict, figure: Path) -> tuple[dict, list[str]]:
+    """rliable's IQM over tasks and seeds, each task's returns normalised by its Blind (0) and
+    Oracle (1) means, and the performance profiles drawn to `figure`."""
+    import numpy as np
+
+    from cospa_core.report import LABELS, plot_performance_profiles
+    from cospa_core.stats import bootstrap_iqm, normalised_scores, performance_profile
+    tasks = table['tasks']
+    low = {t: rows['blind']['mean'] for t, rows in tasks.items()}
+    high = {t: rows['oracle']['mean'] for t, rows in tasks.items()}
+    methods = {m for rows in tasks.values() for m in rows}
+    scores = {m: normalised_scores({t: rows[m]['per_seed'] for t, rows in tasks.items()
+                                    if m in rows}, low, high) for m in sorted(methods)}
+    result = {m: bootstrap_iqm(s) for m, s in scores.items()}
+    thresholds = np.linspace(-0.5, 1.5, 81)
+    plot_performance_profiles({m: performance_profile(s, thresholds) for m, s in scores.items()},
+                              thresholds, figure)
+    lines = ['| method | IQM of normalised return [95% CI] | runs |', '|---|---|---|']
+    lines += [f'| {LABELS.get(m, m)} | {r["iqm"]:.2f} [{r["ci_low"]:.2f}, {r["ci_high"]:.2f}] '
+              f'| {r["runs"]} |' for m, r in result.items()]
+    return result, lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -56,10 +79,13 @@ def main() -> None:
             table['tasks'][task_name] = task_rows(run)
             table['timing'][task_name] = timing_of(run, GROUPS)
             table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
-            print('\n'.join(table_lines(table)), '', '\n'.join(probe_lines(table)), sep='\n',
-                  flush=True)
+            table['aggregate'], aggregate_lines = aggregate(
+                table, args.out.with_name(args.out.stem + '_profiles.png'))
+            print('\n'.join(table_lines(table)), '', *probe_lines(table), '', *aggregate_lines,
+                  sep='\n', flush=True)
             write_table(table, args.out, 'Every method: this run beside the paper',
-                        ['## Linear probe of each latent -> z', '', *probe_lines(table), ''])
+                        ['## Linear probe of each latent -> z', '', *probe_lines(table), '',
+                         '## Aggregate (Blind 0, Oracle 1 per task)', '', *aggregate_lines, ''])
 
 
 if __name__ == '__main__':

@@ -114,7 +114,8 @@ def task_rows(run: dict) -> dict:
     for method, entry in run['methods'].items():
         s = summarize(np.array(entry['per_seed']))
         row = {'mean': s['mean'], 'ci95': s['ci95'], 'seeds': s['seeds'], 'iqm': s['iqm'],
-               'seconds': entry['seconds'], 'failed_seeds': entry['failed_seeds']}
+               'per_seed': entry['per_seed'], 'seconds': entry['seconds'],
+               'failed_seeds': entry['failed_seeds']}
         if entry['closed_loop'] is not None:
             row['closed_loop'] = summarize(np.array(entry['closed_loop']))
         if entry['probe_accuracy'] is not None:

@@ -9,11 +9,17 @@ from __future__ import annotations
 
 import base64
 import html
+import io
 import json
 from pathlib import Path
 from typing import Any
 
-from cospa_core.report import LABELS, paper_results
+import numpy as np
+
+from cospa_core.report import LABELS, paper_results, plot_performance_profiles
+from cospa_core.stats import bootstrap_iqm, normalised_scores, performance_profile
+
+PROFILE_THRESHOLDS = np.linspace(-0.5, 1.5, 81)
 
 STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 70em; color: #222; }
@@ -29,7 +35,7 @@ figcaption { text-align: center; color: #555; }
 CAPTIONS = {
     'learning_curves.png': 'Held-out return during TD3+BC training',
     'td3bc_losses.png': 'TD3+BC losses',
-    'latents.png': 'COSPA codes of held-out episodes',
+    'latents.png': 'Each method\'s latents of held-out episodes (PCA and t-SNE)',
     'predicted_vs_inferred.png': 'Predicted against inferred codes',
 }
 
@@ -42,11 +48,15 @@ def find_runs(path: Path) -> list[Path]:
     return sorted(p.parent for p in path.rglob('metrics.json'))
 
 
-def _figure(png: Path) -> str:
-    data = base64.b64encode(png.read_bytes()).decode()
-    caption = html.escape(CAPTIONS.get(png.name, png.stem.replace('_', ' ')))
+def _png_figure(png: bytes, caption: str) -> str:
+    data = base64.b64encode(png).decode()
+    caption = html.escape(caption)
     return (f'<figure><img src="data:image/png;base64,{data}" alt="{caption}">'
             f'<figcaption>{caption}</figcaption></figure>')
+
+
+def _figure(png: Path) -> str:
+    return _png_figure(png.read_bytes(), CAPTIONS.get(png.name, png.stem.replace('_', ' ')))
 
 
 def _mean_ci(summary: dict[str, float] | None, digits: int = 2) -> str:
@@ -119,6 +129,42 @@ def _run_section(run: Path, base: Path) -> str:
             f'{_results_table(metrics)}{plots}</section>')
 
 
+def _aggregate_section(runs: dict[str, dict[str, Any]]) -> str:
+    """rliable's aggregate over every run that scored Blind and the Oracle: each seed's return
+    normalised by the run's Blind (0) and Oracle (1) means, then the IQM with a stratified
+    bootstrap CI and the performance profiles. Empty without such a run."""
+    scores: dict[str, dict[str, np.ndarray]] = {}
+    for name, metrics in runs.items():
+        methods = metrics['methods']
+        if not all('per_seed' in methods.get(m, {}) for m in ('blind', 'oracle')):
+            continue
+        low = float(np.mean(methods['blind']['per_seed']))
+        high = float(np.mean(methods['oracle']['per_seed']))
+        if high <= low:
+            continue
+        for method, entry in methods.items():
+            if 'per_seed' in entry:
+                scores.setdefault(method, {}).update(normalised_scores(
+                    {name: entry['per_seed']}, {name: low}, {name: high}))
+    if not scores:
+        return ''
+    rows = []
+    for method, by_run in scores.items():
+        agg = bootstrap_iqm(by_run)
+        rows.append([LABELS.get(method, method),
+                     f'{agg["iqm"]:.2f} [{agg["ci_low"]:.2f}, {agg["ci_high"]:.2f}]',
+                     str(len(by_run)), str(agg['runs'])])
+    buffer = io.BytesIO()
+    plot_performance_profiles({m: performance_profile(s, PROFILE_THRESHOLDS)
+                               for m, s in scores.items()}, PROFILE_THRESHOLDS, buffer)
+    return ('<section><h2>Aggregate over runs</h2><p class="note">Each seed\'s return '
+            'normalised per run (Blind\'s mean 0, the Oracle\'s 1); the interquartile mean '
+            'with a 95% stratified bootstrap CI, as rliable reports it.</p>'
+            + _table(['method', 'IQM [95% CI]', 'runs', 'seeds in all'], rows)
+            + _png_figure(buffer.getvalue(), 'Performance profiles over every run and seed')
+            + '</section>')
+
+
 def render(runs: list[Path], base: Path) -> str:
     """The page of `runs` (folders under `base`)."""
     overview = [[html.escape(json.loads((r / 'metrics.json').read_text())['task']['name']),
@@ -131,6 +177,8 @@ def render(runs: list[Path], base: Path) -> str:
             f'<style>{STYLE}</style></head><body><h1>COSPA report</h1>'
             f'<p class="note">{len(runs)} run(s) under {html.escape(str(base))}.</p>'
             + _table(['task', 'run', 'methods'], overview)
+            + _aggregate_section({str(r.relative_to(base)) if r != base else r.name:
+                                  json.loads((r / 'metrics.json').read_text()) for r in runs})
             + ''.join(_run_section(r, base) for r in runs) + '</body></html>')
 
 

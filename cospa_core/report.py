@@ -4,12 +4,13 @@ from __future__ import annotations
 import json
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import matplotlib
 import numpy as np
 
 from cospa_core.configs import PipelineConfig
+from cospa_core.embedding import TSNE_POINTS, pca_2d, tsne_2d
 from cospa_core.pipeline import MethodResult
 from cospa_core.policy import save_policy_checkpoint
 from cospa_core.stats import summarize
@@ -146,21 +147,44 @@ def _plot_losses(results: dict[str, MethodResult], path: Path, title: str) -> No
     plt.close(fig)
 
 
-def _plot_latents(extras: dict[str, Any], path: Path) -> None:
-    latents = extras['held_latents'].reshape(-1, extras['held_latents'].shape[-1])
-    hidden = extras['held_full_hidden'].reshape(-1)
-    centred = latents - latents.mean(0)
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    xy = centred @ vt[:2].T if vt.shape[0] > 1 else np.c_[centred[:, 0], np.zeros(len(centred))]
-    fig, ax = plt.subplots(figsize=(5, 4))
-    if np.isfinite(hidden).all():
-        points = ax.scatter(xy[:, 0], xy[:, 1], c=hidden, s=4, cmap='viridis')
-        fig.colorbar(points, label='true z')
-    else:  # a field archive: no z to colour by
-        ax.scatter(xy[:, 0], xy[:, 1], s=4)
-    ax.set(title='CPC episode codes (PCA), held-out deployments', xlabel='PC 1', ylabel='PC 2')
+def _plot_latents(results: dict[str, MethodResult], path: Path, seed: int = 0) -> None:
+    """Each method's held-out episode latents, PCA above and t-SNE below (TSNE_POINTS random
+    episodes, as in the paper), coloured by the true z where it is known."""
+    shown = {name: r.extras for name, r in results.items() if 'held_latents' in r.extras}
+    fig, axes = plt.subplots(2, len(shown), figsize=(4 * len(shown), 7), squeeze=False)
+    rng = np.random.default_rng(seed)
+    for column, (name, extras) in enumerate(shown.items()):
+        latents = extras['held_latents'].reshape(-1, extras['held_latents'].shape[-1])
+        hidden = np.asarray(extras['held_full_hidden']).reshape(-1)
+        some = rng.choice(len(latents), min(TSNE_POINTS, len(latents)), replace=False)
+        views = ((pca_2d(latents), hidden, 'PCA'),
+                 (tsne_2d(latents[some], seed=seed), hidden[some], 't-SNE'))
+        for row, (xy, z, view) in enumerate(views):
+            ax = axes[row, column]
+            if np.isfinite(z).all():
+                points = ax.scatter(xy[:, 0], xy[:, 1], c=z, s=4, cmap='viridis')
+                if column == len(shown) - 1:
+                    fig.colorbar(points, ax=ax, label='true z')
+            else:  # a field archive: no z to colour by
+                ax.scatter(xy[:, 0], xy[:, 1], s=4)
+            ax.set(title=f'{LABELS.get(name, name)}: {view}', xticks=[], yticks=[])
+    fig.suptitle('Episode latents of held-out deployments')
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_performance_profiles(profiles: dict[str, np.ndarray], thresholds: np.ndarray,
+                              out: Path | BinaryIO) -> None:
+    """rliable's performance profiles: per method, the fraction of runs above each score."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, fraction in profiles.items():
+        ax.plot(thresholds, fraction, label=LABELS.get(name, name))
+    ax.set(xlabel='normalised score tau (Blind 0, Oracle 1)', ylabel='fraction of runs > tau',
+           ylim=(0, 1.02), title='Performance profiles')
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, format='png')
     plt.close(fig)
 
 
@@ -194,10 +218,10 @@ def write_run(out_dir: Path, task: Task, results: dict[str, MethodResult],
     if any(r.curve_steps.size for r in results.values()):
         _plot_curves(results, out_dir / 'learning_curves.png', f'TD3+BC on {task.name}')
     _plot_losses(results, out_dir / 'td3bc_losses.png', f'TD3+BC losses on {task.name}')
+    if any('held_latents' in r.extras for r in results.values()):
+        _plot_latents(results, out_dir / 'latents.png')
     if 'cospa' in results:
-        extras = results['cospa'].extras
-        _plot_latents(extras, out_dir / 'latents.png')
-        _plot_prediction(extras, out_dir / 'predicted_vs_inferred.png')
+        _plot_prediction(results['cospa'].extras, out_dir / 'predicted_vs_inferred.png')
     for name, result in results.items():
         kept = result.healthy_seeds
         if kept:

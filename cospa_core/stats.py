@@ -1,4 +1,6 @@
-"""Statistics across seeds: mean with a 95% confidence interval, and the interquartile mean."""
+"""Statistics across seeds: mean with a 95% confidence interval, the interquartile mean, and
+rliable's aggregates across tasks (Agarwal et al. 2021): the IQM of normalised scores with a
+stratified bootstrap CI, and performance profiles."""
 from __future__ import annotations
 
 import math
@@ -34,3 +36,29 @@ def summarize(per_seed: np.ndarray) -> dict[str, float]:
     per_seed = np.asarray(per_seed, np.float64)
     return {'mean': float(per_seed.mean()), 'ci95': ci95(per_seed), 'iqm': iqm(per_seed),
             'seeds': int(per_seed.size)}
+
+
+def normalised_scores(per_seed: dict[str, np.ndarray], low: dict[str, float],
+                      high: dict[str, float]) -> dict[str, np.ndarray]:
+    """Per task, (score - low) / (high - low): e.g. Blind's mean at 0 and the Oracle's at 1."""
+    return {task: (np.asarray(x, np.float64) - low[task]) / (high[task] - low[task])
+            for task, x in per_seed.items()}
+
+
+def bootstrap_iqm(scores: dict[str, np.ndarray], reps: int = 2000,
+                  seed: int = 0) -> dict[str, float]:
+    """The IQM of every (task, seed) score with a 95% stratified bootstrap CI: seeds are
+    resampled with replacement within each task, as rliable does."""
+    rng = np.random.default_rng(seed)
+    runs = [np.asarray(x, np.float64).ravel() for x in scores.values()]
+    draws = [iqm(np.concatenate([x[rng.integers(0, len(x), len(x))] for x in runs]))
+             for _ in range(reps)]
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return {'iqm': iqm(np.concatenate(runs)), 'ci_low': float(low), 'ci_high': float(high),
+            'runs': int(sum(len(x) for x in runs))}
+
+
+def performance_profile(scores: dict[str, np.ndarray], thresholds: np.ndarray) -> np.ndarray:
+    """The fraction of (task, seed) runs whose score exceeds each threshold tau."""
+    runs = np.concatenate([np.asarray(x, np.float64).ravel() for x in scores.values()])
+    return (runs[None] > np.asarray(thresholds, np.float64)[:, None]).mean(1)

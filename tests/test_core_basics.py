@@ -149,3 +149,17 @@ def test_cospa_core_imports_no_rclpy_and_mujoco_only_for_its_robots():
     point_mass = [m for m in modules if not m.startswith('cospa_core.mujoco')]
     assert imported(point_mass) == ['[]'], 'update the imports column of docs/architecture.md'
     assert imported(modules) == ["['mujoco']"]
+
+
+def test_rliable_aggregates_resample_seeds_within_each_task():
+    from cospa_core.stats import bootstrap_iqm, normalised_scores, performance_profile
+    scores = normalised_scores({'a': [0.0, 10.0, 20.0], 'b': [-1.0, -1.0, 3.0]},
+                               low={'a': 0.0, 'b': -1.0}, high={'a': 20.0, 'b': 3.0})
+    np.testing.assert_allclose(scores['a'], [0.0, 0.5, 1.0])
+    np.testing.assert_allclose(scores['b'], [0.0, 0.0, 1.0])
+    agg = bootstrap_iqm(scores, reps=500)
+    assert agg['runs'] == 6 and agg['iqm'] == pytest.approx(np.mean([0.0, 0.0, 0.5, 1.0]))
+    assert 0.0 <= agg['ci_low'] <= agg['iqm'] <= agg['ci_high'] <= 1.0
+    assert bootstrap_iqm({'a': [0.3, 0.3], 'b': [0.3]})['ci_low'] == pytest.approx(0.3)
+    np.testing.assert_allclose(performance_profile(scores, [-0.1, 0.0, 0.5, 1.0]),
+                               [1.0, 3 / 6, 2 / 6, 0.0])

@@ -252,10 +252,13 @@ def test_the_report_opens_in_a_browser_with_every_plot_and_method(tiny_run, tmp_
                          capture_output=True, text=True, timeout=120).stdout
     images = json.loads(re.search(r'<pre id="probe">(.*?)</pre>', dom).group(1))
     plots = len(list((tmp_path / 'runs').rglob('*.png')))
-    assert len(images) == plots >= 7
+    assert len(images) == plots + 1 >= 8             # and the aggregate's performance profiles
     assert all(complete and width > 0 and shown > 0 for complete, width, shown in images)
-    sections = {re.search(r'<h2>goal1d: (\w+)</h2>', part).group(1): part
-                for part in dom.split('<section>')[1:]}
+    aggregate, *runs = dom.split('<section>')[1:]
+    assert '<h2>Aggregate over runs</h2>' in aggregate   # the simulated run scored them all
+    for label in ('COSPA', 'Blind', 'Oracle'):
+        assert f'<td>{label}</td>' in aggregate, label
+    sections = {re.search(r'<h2>goal1d: (\w+)</h2>', part).group(1): part for part in runs}
     assert sorted(sections) == ['field', 'simulated']
     for label in ('COSPA', 'Blind', 'Oracle'):
         assert f'<td>{label}</td>' in sections['simulated'], label
