@@ -132,6 +132,9 @@ def main() -> None:
     parser.add_argument('--tasks', default='ant_weight,ant_leg,barkour_weight')
     parser.add_argument('--seeds', default='5,3,3', help='seeds per task, in --tasks order')
     parser.add_argument('--deployments', type=int, default=100)
+    parser.add_argument('--methods', default=','.join(METHODS),
+                        help='also vrnn, borel, contrabar: the baselines (added to a task\'s row '
+                             'of --out, its other methods kept)')
     parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_mujoco.json')
     parser.add_argument('--quiet', action='store_true')
@@ -156,8 +159,8 @@ def main() -> None:
         print(f'{task_name}: {data.shape[0]} deployments, behaviour return '
               f'{float(np.where(data.mask, data.reward, 0).sum(-1).mean()):.1f} per episode, '
               f'{data.mask.mean():.0%} of steps before a fall', flush=True)
-        table['tasks'][task_name] = {}
-        for method in METHODS:
+        table['tasks'].setdefault(task_name, {})
+        for method in args.methods.split(','):
             entries = [method_seed(task, data, method, s, work, not args.quiet)
                        for s in range(n_seeds)]
             table['tasks'][task_name][method] = summary(entries)

@@ -52,6 +52,25 @@ def open_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
     return np.array(returns)
 
 
+def belief_open_loop_returns(task: MujocoTask, config: PipelineConfig, method: str,
+                             policy: dict, held: Deployments, seed: int = 0) -> np.ndarray:
+    """Mean return per seed over held-out episodes N_c.. of BOReL-- or ContraBAR--, each step's
+    input the belief over the episode being played (cospa_core.baselines)."""
+    from cospa_core import baselines
+    hidden = np.asarray(held.hidden)[:, config.predictor.context:].ravel()
+    steps = baselines.learner_config(config, method).inference_steps
+    returns = []
+    for s in range(policy['state_norm']['mean'].shape[0]):
+        arrays = _seed(policy, s)
+        act = seed_policy(task, config.td3bc, arrays['actor'], Normalizer(**arrays['state_norm']))
+        belief = jax.jit(jax.vmap(baselines.belief_function(method, config, arrays)))
+        played = play_episodes(task, act, hidden, n_envs=N_ENVS, seed=seed,
+                               belief=lambda p, v, b=belief: np.asarray(b(p, v)),
+                               inference_steps=steps)
+        returns.append(_mean_return(to_deployments(played, task, episodes_per_deployment=1)))
+    return np.array(returns)
+
+
 def closed_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
                         held: Deployments, seed: int = 0) -> np.ndarray:
     """COSPA per seed on its own episodes: episode i's code is predicted from the policy's

@@ -20,15 +20,20 @@ from cospa_core.task_interface import RobotEpisodes, RobotState
 
 # policy(observations [n, obs_dim], episode inputs [n, k]) -> actions [n, act_dim]
 BatchPolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# belief(first transitions [n, T, F] as deployments.transition_features, valid [n, T]) -> [n, k]
+BatchBelief = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def play_waves(task: MujocoTask, policy: BatchPolicy, hidden: np.ndarray,
                episode_inputs: np.ndarray | None = None, n_envs: int = 40, seed: int = 0,
-               progress: bool = False) -> Iterator[RobotEpisodes]:
+               progress: bool = False, belief: BatchBelief | None = None,
+               inference_steps: int = 0) -> Iterator[RobotEpisodes]:
     """Play one episode per z in `hidden` [K], `n_envs` at a time, yielding each wave in order.
 
     Episode k sees `episode_inputs[k]` (default: none). Episodes are independent resets, so a
     closed loop, whose inputs depend on earlier episodes, plays one episode index at a time.
+    With `belief`, step t instead sees the belief of the episode's first min(t, T) transitions,
+    T = `inference_steps` (as deployments.belief_rollout; steps after a fall are not valid).
     """
     hidden = np.asarray(hidden, np.float64).ravel()
     k_total = len(hidden)
@@ -44,10 +49,19 @@ def play_waves(task: MujocoTask, policy: BatchPolicy, hidden: np.ndarray,
         obs = env.reset(hidden[slots])
         states = [env.state()]
         commands, rewards = [], []
-        for _ in range(h):
-            action = np.asarray(policy(obs, episode_inputs[slots]), np.float64)
+        prefix = np.zeros((n, inference_steps, 2 * task.obs_dim + task.act_dim + 1), np.float32)
+        valid = np.zeros((n, inference_steps), bool)
+        alive = np.ones(n, bool)
+        for t in range(h):
+            inputs = episode_inputs[slots] if belief is None else belief(prefix, valid)
+            action = np.asarray(policy(obs, inputs), np.float64)
             commands.append(task.command(action))
-            obs, reward, _ = env.step(action)
+            next_obs, reward, done = env.step(action)
+            if t < inference_steps:
+                prefix[:, t] = np.concatenate([obs, task.action(commands[-1]), reward[:, None],
+                                               next_obs], 1)
+                valid[:, t] = alive
+            obs, alive = next_obs, ~done
             rewards.append(reward)
             states.append(env.state())
             bar.update(len(ids))
@@ -61,9 +75,11 @@ def play_waves(task: MujocoTask, policy: BatchPolicy, hidden: np.ndarray,
 
 def play_episodes(task: MujocoTask, policy: BatchPolicy, hidden: np.ndarray,
                   episode_inputs: np.ndarray | None = None, n_envs: int = 40, seed: int = 0,
-                  progress: bool = False) -> RobotEpisodes:
+                  progress: bool = False, belief: BatchBelief | None = None,
+                  inference_steps: int = 0) -> RobotEpisodes:
     """Every episode of `play_waves`, in one RobotEpisodes of shape [K, ...]."""
-    waves = list(play_waves(task, policy, hidden, episode_inputs, n_envs, seed, progress))
+    waves = list(play_waves(task, policy, hidden, episode_inputs, n_envs, seed, progress,
+                            belief, inference_steps))
     return RobotEpisodes(RobotState(*(np.concatenate([w.states[i] for w in waves])
                                       for i in range(3))),
                          *(np.concatenate([w[i] for w in waves]) for i in range(1, 4)))

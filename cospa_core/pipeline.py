@@ -542,12 +542,13 @@ def evaluate(task: Task, config: PipelineConfig, result: MethodResult,
     loop = closed_loop and result.method in CLOSED_LOOP
     if not simulates(task):  # a legged robot, in MuJoCo
         from cospa_core import mujoco_evaluation
-        if result.method in WITHIN_EPISODE:
-            raise ValueError(f'{result.method} is evaluated on the point-mass tasks only (its '
-                             'belief moves within the episode); in MuJoCo it trains, and its '
-                             'diagnostics are in metrics.json')
-        inputs = episode_inputs(task, config, result, held, input_key)
         seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
+        if result.method in WITHIN_EPISODE:
+            open_loop = mujoco_evaluation.belief_open_loop_returns(
+                task, config, result.method, result.policy, held, seed)
+            return dataclasses.replace(result, open_loop=open_loop,
+                                       closed_loop=open_loop.copy() if loop else None)
+        inputs = episode_inputs(task, config, result, held, input_key)
         open_loop = mujoco_evaluation.open_loop_returns(task, config, result.policy, held,
                                                         inputs, seed)
         closed = (mujoco_evaluation.closed_loop_returns(task, config, result.policy, held, seed)

@@ -48,3 +48,40 @@ def test_episode_inputs_reach_the_policy_and_a_short_last_wave_is_kept():
     assert sorted({float(x) for s in seen for x in s}) == list(range(7))
     starts = np.concatenate([w.states.position[:, 0] for w in waves])
     assert len(np.unique(starts, axis=0)) == 7   # each episode its own reset noise
+
+
+def test_a_legged_belief_policy_plays_on_the_belief_it_is_trained_on():
+    """BOReL--/ContraBAR-- in MuJoCo: what the belief saw at each step is what training
+    computes from the recorded episode, falls included (a fall ends what the belief takes)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cospa_core import baselines, borel
+    from cospa_core.configs import default_config
+    from cospa_core.deployments import Normalizer, transition_features
+    task = dataclasses.replace(TASKS['ant_weight'], horizon=30, episodes_per_deployment=1)
+    cfg = borel.BORELConfig(hidden=16, gru_size=8, decode_steps=4, inference_steps=20)
+    config = dataclasses.replace(default_config(task, 'tiny'), borel=cfg)
+    feature_dim = 2 * task.obs_dim + task.act_dim + 1
+    init, _ = baselines._init_and_update('borel', cfg, feature_dim, task.obs_dim)
+    params = init(jax.random.key(0)).params
+    rng = np.random.default_rng(1)
+    norm = Normalizer(jnp.asarray(rng.normal(size=feature_dim), jnp.float32),
+                      jnp.asarray(1 + rng.uniform(size=feature_dim), jnp.float32))
+    belief = jax.jit(jax.vmap(baselines.belief_function(
+        'borel', config, {'borel': params, 'feature_norm': norm._asdict()})))
+    weights = 5.0 * rng.normal(size=(cfg.latent_dim + task.obs_dim, task.act_dim))
+
+    def act(obs, inputs):     # an action that shows the belief it was given
+        return np.tanh(np.concatenate([inputs, obs], -1) @ weights)
+
+    hidden = np.resize(task.schedule.support(), 6)
+    played = to_deployments(play_episodes(task, act, hidden, n_envs=3, belief=lambda p, v: (
+        np.asarray(belief(jnp.asarray(p), jnp.asarray(v)))), inference_steps=20), task)
+    assert played.terminal.any()                    # a random-ish policy falls: the mask ends
+    beliefs = baselines.beliefs_after_steps('borel', cfg, params,
+                                            norm(transition_features(played)), played.mask)
+    at, _ = baselines.per_step_inputs(np.asarray(beliefs), task.horizon)
+    expected = act(np.asarray(played.obs), at)
+    mask = np.asarray(played.mask)
+    np.testing.assert_allclose(np.asarray(played.action)[mask], expected[mask], atol=1e-4)
