@@ -56,7 +56,10 @@ _NO_SMOOTHING = dict(policy_noise=0.0, noise_clip=0.0)
 _TD3BC_PAPER = {
     'goal1d': dict(layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
                    **_NO_SMOOTHING),
-    'goal2d': dict(layer_norm=False, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000,
+    # The reference's 2D-Goal YAML has no layer norm. Without it, 1 in 5 seeds parked the point
+    # mass at a wall, its actor saturated on every state, below the behaviour policy (Blind
+    # -99, Oracle -96 against the behaviour's -86, docs/results.md); with it, none did.
+    'goal2d': dict(layer_norm=True, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000,
                    **_NO_SMOOTHING),
     'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
                    policy_freq=1, **_NO_SMOOTHING),  # the reference YAML's policy_freq
