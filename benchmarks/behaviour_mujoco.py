@@ -16,6 +16,7 @@ for the policy node.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import json
 from pathlib import Path
@@ -57,6 +58,9 @@ def main() -> None:
     parser.add_argument('--eval-episodes', type=int, default=2)
     parser.add_argument('--state', type=Path, default=None,
                         help='resumable training state (default: runs/behaviour/TASK)')
+    parser.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
+                        help='override a MujocoTD3Config field (a Python literal), e.g. '
+                             'update_every=1')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
@@ -65,7 +69,9 @@ def main() -> None:
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
-    config = dataclasses.replace(mujoco_behaviour_config('fast'), total_env_steps=args.steps)
+    overrides = {k: ast.literal_eval(v) for k, v in (s.split('=', 1) for s in args.set)}
+    config = dataclasses.replace(mujoco_behaviour_config('fast'), total_env_steps=args.steps,
+                                 **overrides)
     state = args.state or ROOT / 'runs' / 'behaviour' / task.name
     state.mkdir(parents=True, exist_ok=True)
     actor, metrics = train_behaviour(task, config, args.seed, state / 'td3', 500_000,
