@@ -14,16 +14,16 @@ from helpers import small_task
 from cospa_core import baselines, borel, contrabar
 from cospa_core.checkpoint import CheckpointError, load_checkpoint
 from cospa_core.configs import default_config
-from cospa_core.deployments import Normalizer, belief_rollout, transition_features
+from cospa_core.deployments import Normalizer, belief_rollout, rollout, transition_features
 from cospa_core.pipeline import (
     MethodResult,
     evaluate,
     evaluation_key,
     fit_and_evaluate,
-    generate_deployments,
 )
 from cospa_core.policy import config_from_dict, load_policy
 from cospa_core.report import write_run
+from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.tasks import TASKS
 
 BELIEF_CONFIGS = {
@@ -67,12 +67,19 @@ def test_a_belief_policy_plays_on_the_belief_it_is_trained_on(method):
 @pytest.fixture(scope='module')
 def baseline_run(tmp_path_factory):
     task = TASKS['goal1d']
-    config = default_config(task, 'tiny', n_deployments=40)
+    config = default_config(task, 'tiny')
     config = dataclasses.replace(   # half the tiny budget: this checks the plumbing
         config, td3bc=dataclasses.replace(config.td3bc, train_steps=200),
         **{m: dataclasses.replace(getattr(config, m), train_steps=100)
            for m in baselines.BASELINES})
-    deployments, _, _ = generate_deployments(task, config, jax.random.key(0), progress=False)
+    hidden = sample_hidden_parameters(jax.random.key(0), task.schedule, 40,
+                                      task.episodes_per_deployment)
+
+    def explore(obs, episode_input, key):   # a random behaviour policy: no TD3 to train
+        return jax.random.uniform(key, obs.shape, minval=-task.max_action,
+                                  maxval=task.max_action)
+
+    deployments = rollout(task, explore, jax.random.key(1), hidden)
     key = jax.random.key(5)
     results, held = fit_and_evaluate(task, deployments, config, baselines.BASELINES, key,
                                      progress=False)
