@@ -14,6 +14,7 @@ the state, in training and in evaluation. The baselines come in two kinds (paper
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -38,7 +39,9 @@ def learner_config(config: PipelineConfig, method: str) -> Any:
     return getattr(config, method)
 
 
-def _init_and_update(method: str, cfg: Any, feature_dim: int, obs_dim: int):
+def init_and_update(method: str, cfg: Any, feature_dim: int,
+                    obs_dim: int) -> tuple[Callable[[jax.Array], Any], Callable]:
+    """(init(key) -> state, update(state, features, mask)) of `method`'s learner."""
     module = LEARNERS[method]
     if method == 'contrabar':
         return (lambda key: module.init(cfg, key, feature_dim)), module.make_update(cfg)
@@ -76,7 +79,7 @@ def fit(task: Task, method: str, train: Deployments, held: Deployments, config: 
     feature_norm = Normalizer.fit(transition_features(train), train.mask)
     features_train = feature_norm(transition_features(train))
     features_held = feature_norm(transition_features(held))
-    init, make_update = _init_and_update(method, cfg, features_train.shape[-1], task.obs_dim)
+    init, make_update = init_and_update(method, cfg, features_train.shape[-1], task.obs_dim)
     state = jax.vmap(init)(jax.random.split(key, config.seeds))
     state, history = train_seeds(make_update, state, (features_train, jnp.asarray(train.mask)),
                                  (None, None), cfg.train_steps // cfg.updates_per_call,
