@@ -114,17 +114,32 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+# A method's training cost relative to TD3+BC alone: COSPA adds CPC and the predictor, each
+# baseline its representation learner.
+TRAINING_COST = {'cospa': 3, 'vrnn': 2, 'borel': 2, 'contrabar': 2}
+
+
+def worker_groups(methods: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """The methods in two groups of about equal TRAINING_COST, COSPA's group first."""
+    groups: tuple[list[str], list[str]] = ([], [])
+    costs = [0, 0]
+    for method in sorted(methods, key=lambda m: (m != 'cospa', -TRAINING_COST.get(m, 1))):
+        lighter = int(costs[1] < costs[0])
+        groups[lighter].append(method)
+        costs[lighter] += TRAINING_COST.get(method, 1)
+    return [tuple(g) for g in groups if g]
+
+
 def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: int,
                      progress: bool, workers: int) -> dict:
-    """COSPA in one process, the baselines in another: one per core on a 2-core machine.
+    """The methods in two processes, one per core on a 2-core machine (`worker_groups`).
 
     Every method's random keys derive from its name, so the results are those of one process.
-    Progress bars come from the COSPA process only, the longest.
+    Progress bars come from the first process only, COSPA's where it trains.
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
-    cospa = tuple(m for m in methods if m == 'cospa')
-    groups = [g for g in (cospa, tuple(m for m in methods if m != 'cospa')) if g]
+    groups = worker_groups(methods)
     if workers < 2 or len(groups) < 2:
         return _fit_group(task, deployments, config, methods, seed, progress)
     print(f'training {", ".join(groups[1])} in a second process beside {", ".join(groups[0])}',

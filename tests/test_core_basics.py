@@ -163,3 +163,13 @@ def test_rliable_aggregates_resample_seeds_within_each_task():
     assert bootstrap_iqm({'a': [0.3, 0.3], 'b': [0.3]})['ci_low'] == pytest.approx(0.3)
     np.testing.assert_allclose(performance_profile(scores, [-0.1, 0.0, 0.5, 1.0]),
                                [1.0, 3 / 6, 2 / 6, 0.0])
+
+
+def test_the_trainer_splits_methods_between_its_two_workers_by_cost():
+    from cospa_ros.cli import worker_groups
+    assert worker_groups(('cospa', 'blind', 'oracle')) == [('cospa',), ('blind', 'oracle')]
+    assert worker_groups(('blind', 'cospa', 'vrnn', 'borel', 'contrabar', 'oracle')) == [
+        ('cospa', 'contrabar', 'oracle'), ('vrnn', 'borel', 'blind')]   # costs 6 and 5
+    assert worker_groups(('blind',)) == [('blind',)]
+    assert sorted(sum(worker_groups(('oracle', 'blind', 'borel')), ())) == [
+        'blind', 'borel', 'oracle']
