@@ -117,17 +117,13 @@ def fit(task: Task, method: str, train: Deployments, held: Deployments, config: 
 
 def forecast_inputs(config: PipelineConfig, policy: dict, held: Deployments) -> np.ndarray:
     """VRNN's input for every held-out episode i >= N_c: its prior's forecast after episodes
-    i-N_c .. i-1 of the same deployment, [S, N, M - N_c, d]."""
-    cfg, n_context = config.vrnn, config.predictor.context
-    n, m = held.shape[:2]
+    0 .. i-1 of the same deployment (the filter runs from the first episode, as in training),
+    [S, N, M - N_c, d]."""
+    cfg, n_context, m = config.vrnn, config.predictor.context, held.shape[1]
 
     def one(params: dict, norm: dict) -> jax.Array:
         features = Normalizer(**norm)(transition_features(held))
-        index = jnp.arange(n_context, m)[:, None] + jnp.arange(-n_context, 0)[None]
-        windows, masks = features[:, index], jnp.asarray(held.mask)[:, index]
-        forecast = vrnn.predict_next(cfg, params, windows.reshape(-1, *windows.shape[2:]),
-                                     masks.reshape(-1, *masks.shape[2:]))
-        return forecast.reshape(n, m - n_context, -1)
+        return vrnn.forecasts(cfg, params, features, jnp.asarray(held.mask))[:, n_context - 1:m - 1]
 
     return np.asarray(jax.vmap(one)(policy['vrnn'], policy['feature_norm']))
 

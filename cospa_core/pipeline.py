@@ -497,31 +497,33 @@ def closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dic
 
 def vrnn_closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dict,
                              held: Deployments, key: jax.Array) -> np.ndarray:
-    """VRNN on its own episodes: `closed_loop_returns`, with the prior's forecast from the last
-    N_c episodes the policy played (the first N_c are the behaviour policy's). [S]."""
-    n_context = config.predictor.context
+    """VRNN on its own episodes: `closed_loop_returns`, with the prior's forecast after every
+    episode before (the first N_c are the behaviour policy's, the rest the policy's own). [S]."""
+    n_context, m = config.predictor.context, held.shape[1]
     norms = Normalizer(**policy['state_norm'])
 
-    def episode(actor: dict, norm: Normalizer, learned: dict, window: Deployments,
+    def episode(actor: dict, norm: Normalizer, learned: dict, played: Deployments,
                 hidden: jax.Array, key: jax.Array) -> Deployments:
-        features = Normalizer(**learned['feature_norm'])(transition_features(window))
-        forecast = vrnn.predict_next(config.vrnn, learned['vrnn'], features, window.mask)
+        features = Normalizer(**learned['feature_norm'])(transition_features(played))
+        forecast = vrnn.forecasts(config.vrnn, learned['vrnn'], features, played.mask)[:, -1]
         return rollout(task, make_policy(task, config.td3bc, actor, norm), key,
                        hidden[:, None], forecast[:, None])
 
     step = jax.jit(jax.vmap(episode, in_axes=(0, 0, 0, 0, None, None)))
     learned = {k: policy[k] for k in ('vrnn', 'feature_norm')}
     seeds = norms.mean.shape[0]
-    window = Deployments(*(np.repeat(np.asarray(x)[None, :, :n_context], seeds, 0)
-                           for x in held))
+    # Every seed's deployments so far, all M episodes long (one compile): episodes not yet
+    # played are masked out, and the filter carries its state over them.
+    history = Deployments(*(np.repeat(np.asarray(x)[None], seeds, 0) for x in held))
+    history = history._replace(mask=history.mask & (np.arange(m) < n_context)[:, None])
     hidden, returns = np.asarray(held.hidden), []
-    for i in range(n_context, hidden.shape[1]):
-        played = jax.tree.map(np.asarray, step(policy['actor'], norms, learned, window,
+    for i in range(n_context, m):
+        played = jax.tree.map(np.asarray, step(policy['actor'], norms, learned, history,
                                                jnp.asarray(hidden[:, i]),
                                                jax.random.fold_in(key, i)))
         returns.append(played.reward.sum(-1)[:, :, 0])
-        window = Deployments(*(np.concatenate([w[:, :, 1:], p], 2)
-                               for w, p in zip(window, played, strict=True)))
+        history = Deployments(*(np.concatenate([h[:, :, :i], p, h[:, :, i + 1:]], 2)
+                                for h, p in zip(history, played, strict=True)))
     return np.stack(returns, -1).mean((1, 2))
 
 

@@ -11,8 +11,10 @@ transitions and decoding others keeps the encoder from learning the reward or tr
 function itself (paper, appendix C). Loss per episode: squared error + beta KL(q || p).
 
 An episode's latent is the posterior mean with x_i pooled over all its valid steps and the
-filter run on the posterior means; `predict_next` is the prior's mean after the episodes given,
-the method's own forecast of the next latent (LILAC's rolled-forward prior).
+filter run on the posterior means; `forecasts` gives the prior's mean after each episode, the
+method's own forecast of the next latent (LILAC's rolled-forward prior). Training filters whole
+deployments from their first episode, so a forecast is only what was trained when it is made
+the same way: after every episode before it, not after a window of the last few.
 
 Departures: the paper's VRNN encodes one transition; this encoder pools E = 8 (E = 1 is in the
 grid), so that the latent of a whole episode, pooled over all its steps, is close to what it was
@@ -245,7 +247,10 @@ def encode_episodes(config: VRNNConfig, params: dict, features: jax.Array, mask:
 
 
 @functools.partial(jax.jit, static_argnames=('config', 'chunk'))
-def predict_next(config: VRNNConfig, params: dict, features: jax.Array, mask: jax.Array,
-                 chunk: int = 64) -> jax.Array:
-    """The learned prior's mean for the episode after the K given [N, K, H, F]: [N, d]."""
-    return _run_filter(config, params, features, mask, chunk)[1][:, -1]
+def forecasts(config: VRNNConfig, params: dict, features: jax.Array, mask: jax.Array,
+              chunk: int = 64) -> jax.Array:
+    """The learned prior's mean after each episode [N, M, d]: [:, i] forecasts episode i + 1
+    from episodes 0 .. i, the filter run from each deployment's first episode, as in training.
+    An episode with no valid step keeps the carry, so with the episodes not yet played masked
+    out, [:, -1] is the forecast after those played."""
+    return _run_filter(config, params, features, mask, chunk)[1]

@@ -102,8 +102,14 @@ def test_encode_gives_a_finite_latent_per_episode_and_ignores_padding(trained, d
                                module.encode_episodes(config, params, features, short),
                                rtol=1e-5, atol=1e-6)
     if method == 'vrnn':                                       # its learned prior's forecast
-        forecast = vrnn.predict_next(config, params, features[:, :-1], mask[:, :-1])
-        assert forecast.shape == (N, config.latent_dim) and np.isfinite(forecast).all()
+        forecast = vrnn.forecasts(config, params, features, mask)
+        assert forecast.shape == (N, M, config.latent_dim) and np.isfinite(forecast).all()
+        # Episodes not yet played, masked out, leave the forecast after those played.
+        played = mask & (np.arange(M) < M - 2)[:, None]
+        np.testing.assert_allclose(
+            vrnn.forecasts(config, params, features, played)[:, -1],
+            vrnn.forecasts(config, params, features[:, :M - 2], mask[:, :M - 2])[:, -1],
+            rtol=1e-5, atol=1e-6)
 
 
 def test_linear_probe_separates_the_two_z_values(trained, data):
