@@ -21,6 +21,11 @@ Per rate, over `--seconds` of whole episodes:
   or prediction raises it.
 Targets (issue 7): p99 <= 2 ms at 50 Hz; 0 dropped at 500 Hz; longest gap <= 2 periods.
 
+It also runs the node's controller (cospa_ros.policy_core.PolicyController) in this process
+on the same state stream at 500 Hz, with no ROS: "controller" in the results is what the
+node's own work (observation, forward pass, context hand-off) costs per state, the rest of
+the latency is rclpy and DDS on both sides.
+
 Without --checkpoint it first trains a tiny COSPA checkpoint on random-command goal1d
 deployments (latency does not depend on how good the policy is). Results go to
 results/policy_latency.json as {"<task>": {"hz50": {...}, "hz500": {...}}}.
@@ -65,6 +70,41 @@ def train_checkpoint(out: Path) -> Path:
     d = d._replace(hidden=np.full_like(d.hidden, np.nan))
     results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
     return save_policy_checkpoint(out, task, config, results['cospa'], [0])
+
+
+def controller_cost(checkpoint: Path, rate: float, seconds: float) -> dict:
+    """The controller's time per state, in this process, with its context worker running."""
+    import logging
+
+    import numpy as np
+
+    from cospa_core.policy import load_policy
+    from cospa_ros.policy_core import PolicyController
+
+    policy = load_policy(checkpoint)
+    policy.warm_up()
+    task, h = policy.task, policy.task.horizon
+    controller = PolicyController(policy, logging.getLogger('latency'), state_timeout=30.0)
+    controller.activate(time.monotonic_ns())
+    names, rng, cost = list(task.joint_names), np.random.default_rng(0), []
+    t_next = time.perf_counter()
+    for _ in range(max(1, round(seconds * rate / (h + 1)))):
+        x = rng.uniform(-2, 2, task.obs_dim)
+        for k in range(h + 1):
+            while time.perf_counter() < t_next:
+                pass
+            t_next += 1 / rate
+            start = time.perf_counter()
+            if k:
+                controller.on_reward(-1.0)
+            controller.on_state(names, x.tolist(), None, time.monotonic_ns())
+            controller.take_reports()
+            cost.append(time.perf_counter() - start)
+            x = np.clip(x + rng.uniform(-0.1, 0.1, task.obs_dim), -2, 2)
+    controller.close()
+    cost_ms = np.array(cost) * 1e3
+    return {'p50_ms': float(np.percentile(cost_ms, 50)),
+            'p99_ms': float(np.percentile(cost_ms, 99)), 'max_ms': float(cost_ms.max())}
 
 
 def client(task_name: str, rates: list[float], seconds: float) -> None:
@@ -213,6 +253,8 @@ def main() -> None:
     shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
                                                      'longest_gap_periods')}
              for k, f in figures.items()}
+    shown['controller'] = controller_cost(checkpoint, 500.0, min(args.seconds, 20.0))
+    print(f'controller alone: {json.dumps(shown["controller"])}')
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results[task] = shown
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -322,6 +322,8 @@ def spin(node: PolicyNode) -> None:
             raise SystemExit(2)
         node.trigger_activate()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    # Not rclpy.experimental.EventsExecutor: in the Jazzy 7.1.6 wheel it holds the GIL while
+    # it waits, so the context worker never runs and SIGTERM goes unhandled.
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     executor.spin()
