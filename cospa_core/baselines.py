@@ -43,10 +43,8 @@ def init_and_update(method: str, cfg: Any, feature_dim: int,
                     obs_dim: int) -> tuple[Callable[[jax.Array], Any], Callable]:
     """(init(key) -> state, update(state, features, mask)) of `method`'s learner."""
     module = LEARNERS[method]
-    if method == 'contrabar':
-        return (lambda key: module.init(cfg, key, feature_dim)), module.make_update(cfg)
-    return ((lambda key: module.init(cfg, key, feature_dim, obs_dim)),
-            module.make_update(cfg, obs_dim))
+    update = module.make_update(cfg) if method == 'contrabar' else module.make_update(cfg, obs_dim)
+    return (lambda key: module.init(cfg, key, feature_dim, obs_dim)), update
 
 
 def beliefs_after_steps(method: str, cfg: Any, params: dict, features: jax.Array,

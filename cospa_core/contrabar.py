@@ -1,9 +1,11 @@
 """ContraBAR-- (Choshen & Tamar 2023 without hard negatives): a CPC belief within one episode.
 
-g_enc (an MLP, the paper's MLPEnc) encodes every transition concat(s, a, r, s') into e_t; a GRU
-of d units over e_0 .. e_t is the belief b_t. From b_t, one classifier f_k per lookahead
-k = 1 .. K must pick e_{t+k} of the same episode among the e_{t+k} of the other episodes in the
-batch (InfoNCE, softmax cross-entropy; cpc.score_pairs and cpc.contrastive_loss). Only the
+g_enc (an MLP, the paper's MLPEnc) encodes every transition's (a, r, s') into e_t, ContraBAR's
+step input (a_{t-1}, r_t, s_t): the target e_{t+k} then repeats nothing b_t has seen (with s in
+it, e_{t+1} would hold the s_{t+1} that e_t ends in, and f_1 could copy it). A GRU of d units
+over e_0 .. e_t is the belief b_t. From b_t, one classifier f_k per lookahead k = 1 .. K must
+pick e_{t+k} of the same episode among the e_{t+k} of the other episodes in the batch, all at
+the same t (InfoNCE, softmax cross-entropy; cpc.score_pairs and cpc.contrastive_loss). Only the
 first T steps are encoded: an episode's belief is b_{T-1}, frozen after T steps (paper,
 appendix C), and it is what the policy sees.
 
@@ -12,8 +14,8 @@ What makes it "--": negatives are other episodes' transitions drawn uniformly (C
 paper notes the consequence: e_{t+k} can be told apart by where the state is, a transition
 model, without a belief over z. Other departures: no action-GRU over the actions between t and
 t+k (the paper uses it only where the transition function changes, and it is left out of the
-reduced grid), all in-batch episodes are negatives instead of 15, and one t per episode per
-update.
+reduced grid), all in-batch episodes are negatives instead of 15 (an episode drawn twice is
+not its own negative), and one t per update.
 
 Reduced grid, drawn from the paper's table (units {64, 128, 256}, encoder {SplitEnc, MLPEnc},
 encoder layers {1, 2}, d {2, 4, 8}): MLPEnc only (the paper found it better on the 2D tasks),
@@ -37,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cospa_core.borel import Recurrent, sample_steps
+from cospa_core.borel import Recurrent
 from cospa_core.cpc import MLP, contrastive_loss, score_pairs
 
 
@@ -79,11 +81,12 @@ class ContraBARState(NamedTuple):
 
 
 class Batch(NamedTuple):
-    """Episodes' first T + K steps, and the step t each predicts from."""
+    """Episodes' first T + K steps, and the step t every row predicts from."""
 
     features: jax.Array  # [B, T + K, F], zero where invalid
     valid: jax.Array     # bool [B, T + K]
-    t: jax.Array         # int [B]: a valid step below T (0 where there is none)
+    t: jax.Array         # int []: a step below T
+    episode: jax.Array   # int [B]: which episode each row is
 
 
 def _networks(config: ContraBARConfig) -> tuple[TransitionEncoder, Recurrent, MLP]:
@@ -91,14 +94,21 @@ def _networks(config: ContraBARConfig) -> tuple[TransitionEncoder, Recurrent, ML
             Recurrent(config.latent_dim), MLP(config.hidden, 1))
 
 
-@functools.partial(jax.jit, static_argnames=('config', 'feature_dim'))
-def init(config: ContraBARConfig, key: jax.Array, feature_dim: int) -> ContraBARState:
+def step_inputs(params: dict, features: jax.Array) -> jax.Array:
+    """(a, r, s') of each transition concat(s, a, r, s'): its last columns, as many as g_enc
+    takes."""
+    return features[..., -params['encoder']['Dense_0']['kernel'].shape[0]:]
+
+
+@functools.partial(jax.jit, static_argnames=('config', 'feature_dim', 'obs_dim'))
+def init(config: ContraBARConfig, key: jax.Array, feature_dim: int,
+         obs_dim: int) -> ContraBARState:
     """Fresh parameters and optimiser state; vmap over keys for several seeds."""
     encoder, belief, classifier = _networks(config)
     key, k_enc, k_bel, k_cls = jax.random.split(key, 4)
     d, t = config.latent_dim, config.inference_steps
     params = {
-        'encoder': encoder.init(k_enc, jnp.zeros((1, feature_dim)))['params'],
+        'encoder': encoder.init(k_enc, jnp.zeros((1, feature_dim - obs_dim)))['params'],
         'belief': belief.init(k_bel, jnp.zeros((1, t, d)), jnp.ones((1, t), bool))['params'],
         'classifiers': jax.vmap(lambda k: classifier.init(k, jnp.zeros((1, 2 * d)))['params'])(
             jax.random.split(k_cls, config.lookahead)),
@@ -108,7 +118,7 @@ def init(config: ContraBARConfig, key: jax.Array, feature_dim: int) -> ContraBAR
 
 def sample_batch(config: ContraBARConfig, key: jax.Array, features: jax.Array,
                  mask: jax.Array) -> Batch:
-    """B episodes drawn uniformly from all N x M, each with a valid step t < T."""
+    """B episodes drawn uniformly from all N x M, and one step t < T for all of them."""
     n, m, h, f = features.shape
     steps = config.inference_steps + config.lookahead
     if h < steps:
@@ -118,28 +128,30 @@ def sample_batch(config: ContraBARConfig, key: jax.Array, features: jax.Array,
     episode = jax.random.randint(k_episode, (config.batch,), 0, n * m)
     x = features.reshape(n * m, h, f)[episode, :steps]
     valid = mask.reshape(n * m, h)[episode, :steps]
-    t, _ = sample_steps(k_step, valid[:, :config.inference_steps], 1)
-    return Batch(jnp.where(valid[..., None], x, 0.0), valid, t[:, 0])
+    t = jax.random.randint(k_step, (), 0, config.inference_steps)
+    return Batch(jnp.where(valid[..., None], x, 0.0), valid, t, episode)
 
 
 def loss_fn(params: dict, config: ContraBARConfig, batch: Batch) -> tuple[jax.Array, dict]:
     """InfoNCE of b_t against e_{t+k} of every episode in the batch, averaged over k."""
     encoder, belief, _ = _networks(config)
-    e = encoder.apply({'params': params['encoder']}, batch.features)         # [B, T + K, d]
+    e = encoder.apply({'params': params['encoder']},
+                      step_inputs(params, batch.features))                   # [B, T + K, d]
     t_max = config.inference_steps
     b = belief.apply({'params': params['belief']}, e[:, :t_max], batch.valid[:, :t_max])
-    rows = jnp.arange(batch.t.shape[0])
-    c = b[rows, batch.t]                                                     # [B, d]
-    target = batch.t[:, None] + jnp.arange(1, config.lookahead + 1)          # [B, K]
-    x = jnp.moveaxis(e[rows[:, None], target], 1, 0)                         # [K, B, d]
-    target_valid = jnp.moveaxis(batch.valid[rows[:, None], target], 1, 0)   # [K, B]
+    rows = jnp.arange(batch.episode.shape[0])
+    c = b[:, batch.t]                                                        # [B, d]
+    target = batch.t + jnp.arange(1, config.lookahead + 1)                   # [K]
+    x = jnp.moveaxis(e[:, target], 1, 0)                                     # [K, B, d]
+    target_valid = batch.valid[:, target].T                                  # [K, B]
     logits = jax.vmap(score_pairs, in_axes=(0, None, 0, None))(params['classifiers'], c, x,
                                                                 None)         # [K, B, B]
-    row_valid = batch.valid[rows, batch.t] & target_valid
+    row_valid = batch.valid[:, batch.t] & target_valid
+    # A row's positive, and no other copy of its own episode, among the candidates.
+    distinct = (batch.episode[:, None] != batch.episode[None, :]) | jnp.eye(len(rows), dtype=bool)
 
     def one_k(logits_k: jax.Array, valid_k: jax.Array, row_valid_k: jax.Array):
-        candidates = jnp.broadcast_to(valid_k, logits_k.shape)
-        return contrastive_loss(logits_k, candidates, rows, row_valid_k)
+        return contrastive_loss(logits_k, valid_k[None, :] & distinct, rows, row_valid_k)
 
     losses, metrics = jax.vmap(one_k)(logits, target_valid, row_valid)
     loss = losses.mean()
@@ -177,7 +189,8 @@ def encode_episodes(config: ContraBARConfig, params: dict, features: jax.Array,
 
     def encode(args: tuple[jax.Array, jax.Array]) -> jax.Array:
         x, valid = args[0][..., :t, :], args[1][..., :t]
-        e = encoder.apply({'params': params['encoder']}, jnp.where(valid[..., None], x, 0.0))
+        e = encoder.apply({'params': params['encoder']},
+                          step_inputs(params, jnp.where(valid[..., None], x, 0.0)))
         return belief.apply({'params': params['belief']}, e, valid)[..., -1, :]
 
     return jax.lax.map(encode, (features, mask), batch_size=chunk)

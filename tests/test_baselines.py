@@ -51,9 +51,8 @@ def toy_deployments():
 def learner(method: str):
     """(init(key), update) of a method on the toy's features (obs_dim 1)."""
     config, module = CONFIGS[method], MODULES[method]
-    if method == 'contrabar':
-        return (lambda key, f: module.init(config, key, f)), module.make_update(config)
-    return (lambda key, f: module.init(config, key, f, 1)), module.make_update(config, 1)
+    update = module.make_update(config) if method == 'contrabar' else module.make_update(config, 1)
+    return (lambda key, f: module.init(config, key, f, 1)), update
 
 
 @pytest.fixture(scope='module')
@@ -122,3 +121,18 @@ def test_linear_probe_separates_the_two_z_values(trained, data):
     accuracy = linear_probe_accuracy(codes[:TRAIN].reshape(-1, d), labels[:TRAIN].ravel(),
                                      codes[TRAIN:].reshape(-1, d), labels[TRAIN:].ravel())
     assert accuracy > 0.6, (method, accuracy)                  # chance: 0.5
+
+
+def test_contrabar_encodes_a_transition_without_the_state_it_starts_from(data):
+    """ContraBAR's step input is (a, r, s'): its targets repeat nothing the belief has seen."""
+    features, mask, _ = data
+    config = CONFIGS['contrabar']
+    params = contrabar.init(config, jax.random.key(0), features.shape[-1], 1).params
+    belief = np.asarray(contrabar.encode_episodes(config, params, features, mask))
+    moved_s = np.asarray(features).copy()
+    moved_s[..., 0] += 5.0                                    # s (obs_dim 1)
+    np.testing.assert_array_equal(
+        contrabar.encode_episodes(config, params, moved_s, mask), belief)
+    moved_next = np.asarray(features).copy()
+    moved_next[..., -1] += 5.0                                # s'
+    assert not np.allclose(contrabar.encode_episodes(config, params, moved_next, mask), belief)
