@@ -54,8 +54,11 @@ class PipelineConfig:
 # the original TD3+BC values for the rest.
 _NO_SMOOTHING = dict(policy_noise=0.0, noise_clip=0.0)
 _TD3BC_PAPER = {
+    # pre_tanh_l2 is not the paper's: without it 2 in 5 Blind seeds saturated their actor early
+    # and parked the point mass at a wall (-76.9 against the behaviour's -51.3); with 0.01 none
+    # did, and the Oracle moved from -14.2 to -14.7 (docs/results.md).
     'goal1d': dict(layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
-                   **_NO_SMOOTHING),
+                   pre_tanh_l2=0.01, **_NO_SMOOTHING),
     # The reference's 2D-Goal YAML has no layer norm. Without it, 1 in 5 seeds parked the point
     # mass at a wall, its actor saturated on every state, below the behaviour policy (Blind
     # -99, Oracle -96 against the behaviour's -86, docs/results.md); with it, none did.

@@ -23,11 +23,13 @@ class Actor(nn.Module):
     act_dim: int
 
     @nn.compact
-    def __call__(self, obs: jax.Array) -> jax.Array:
+    def __call__(self, obs: jax.Array, pre_tanh: bool = False) -> jax.Array:
+        """The action; with `pre_tanh`, the output layer's value before the tanh."""
         x = obs
         for width in self.hidden:
             x = nn.relu(nn.Dense(width, kernel_init=HIDDEN_INIT)(x))
-        return jnp.tanh(nn.Dense(self.act_dim, kernel_init=HEAD_INIT, name='out')(x))
+        x = nn.Dense(self.act_dim, kernel_init=HEAD_INIT, name='out')(x)
+        return x if pre_tanh else jnp.tanh(x)
 
 
 def actor_act_dim(actor_params) -> int:

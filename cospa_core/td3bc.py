@@ -4,7 +4,8 @@ Pure functions over a NamedTuple state, so a caller can jax.vmap `init` and the 
 seeds (the buffer shared, in_axes None, or one per seed, in_axes 0). Batches are sampled on the
 device. Each scan body is one td3_core iteration (policy_freq critic updates, then one actor
 update and one Polyak target update, unrolled statically) with TD3+BC's actor loss,
--lambda Q(s, pi(s)) + (pi(s) - a)^2, lambda = alpha / mean |Q|.
+-lambda Q(s, pi(s)) + (pi(s) - a)^2, lambda = alpha / mean |Q|, plus optionally (pre_tanh_l2) an
+L2 penalty on the actor's output before its tanh.
 
 The critic takes the action in the task's units, as the reference code's does: for a bound of
 0.1 that enters its first layer 10x below the standardised state, a prior that Q varies
@@ -52,6 +53,9 @@ class TD3BCConfig:
     max_action: float = 1.0     # the task's action bound: the critic's action input and the BC
     #                             penalty are in the task's units, as the paper's alpha assumes
     critic_action_scale: float | None = None  # None: max_action; 1.0: the ablation in [-1, 1]
+    pre_tanh_l2: float = 0.0    # weight of the actor's squared pre-tanh output in its loss: it
+    #                             keeps the tanh out of saturation, where no gradient (BC's
+    #                             included) can bring a parked actor back
     train_steps: int = 100_000  # critic updates
     updates_per_call: int = 500
 
@@ -104,11 +108,12 @@ def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3
         actor, critic = _networks(config, buffer.action.shape[-1])
 
         def policy_loss(params: dict, critic_params: dict, batch: Buffer) -> jax.Array:
-            pi = actor.apply(params, batch.obs)
+            pre_tanh = actor.apply(params, batch.obs, pre_tanh=True)
+            pi = jnp.tanh(pre_tanh)
             q = critic.apply(critic_params, batch.obs, pi)[0]
             lmbda = config.alpha / jax.lax.stop_gradient(jnp.abs(q).mean())
             bc = config.max_action ** 2 * ((pi - batch.action) ** 2).mean()
-            return -lmbda * q.mean() + bc
+            return -lmbda * q.mean() + bc + config.pre_tanh_l2 * (pre_tanh ** 2).mean()
 
         def sample(key: jax.Array) -> Buffer:
             index = jax.random.randint(key, (config.batch_size,), 0, buffer.reward.shape[0])

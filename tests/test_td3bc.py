@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cospa_core import td3bc
+from cospa_core.networks import Actor
 
 CONFIG = td3bc.TD3BCConfig(hidden=(32, 32), batch_size=128, actor_lr=1e-3, critic_lr=1e-3,
                            train_steps=2000, updates_per_call=500)
@@ -68,3 +69,19 @@ def test_td3bc_vmaps_over_seeds():
     for actor in actors:
         assert policy_return(actor, buffer) > behaviour + 0.3
     assert np.all(np.abs(np.asarray(first)) <= 1.0)
+
+
+def test_pre_tanh_l2_keeps_an_actor_pushed_to_the_bound_out_of_saturation():
+    """r = a: the critic pushes every action to +1 forever. Without the penalty the actor's
+    pre-tanh output keeps growing, where tanh has no gradient left to bring it back."""
+    obs = jax.random.normal(jax.random.key(6), (N, 1))
+    action = uniform(jax.random.key(7), obs)
+    buffer = td3bc.Buffer(obs, action, action[:, 0], obs, jnp.ones(N, bool))
+    largest = {}
+    for weight in (0.0, 0.01):
+        config = td3bc.TD3BCConfig(**{**CONFIG.__dict__, 'pre_tanh_l2': weight})
+        state, _ = td3bc.train(config, jax.random.key(8), buffer, 1, 1, progress=False)
+        pre_tanh = Actor(config.hidden, 1).apply(state.actor, obs, pre_tanh=True)
+        largest[weight] = float(jnp.abs(pre_tanh).max())
+        assert float(td3bc.act(config, state.actor, obs).mean()) > 0.9   # it still goes to +1
+    assert largest[0.0] > 6.0 and largest[0.01] < 4.0, largest
