@@ -206,6 +206,7 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
         print(json.dumps({f'hz{rate:g}': figures}), file=sys.stderr, flush=True)
     print(json.dumps(results), flush=True)
     executor.shutdown(timeout_sec=1.0)
+    spinner.join(timeout=5.0)  # a thread still in rclpy at exit aborts the process
     node.destroy_node()
     rclpy.try_shutdown()
 
