@@ -60,6 +60,9 @@ class TD3BCConfig:
     updates_per_call: int = 500
 
     def __post_init__(self) -> None:
+        if self.pre_tanh_l2 < 0:
+            raise ValueError(f'pre_tanh_l2 ({self.pre_tanh_l2}) must be >= 0: a negative weight '
+                             'rewards the saturation it is there to prevent')
         if self.updates_per_call % self.policy_freq:
             raise ValueError(f'updates_per_call ({self.updates_per_call}) must be a multiple of '
                              f'policy_freq ({self.policy_freq})')

@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from cospa_core import td3bc
 from cospa_core.networks import Actor
@@ -85,3 +86,8 @@ def test_pre_tanh_l2_keeps_an_actor_pushed_to_the_bound_out_of_saturation():
         largest[weight] = float(jnp.abs(pre_tanh).max())
         assert float(td3bc.act(config, state.actor, obs).mean()) > 0.9   # it still goes to +1
     assert largest[0.0] > 6.0 and largest[0.01] < 4.0, largest
+
+
+def test_a_negative_pre_tanh_l2_is_refused():
+    with pytest.raises(ValueError, match='pre_tanh_l2'):
+        td3bc.TD3BCConfig(pre_tanh_l2=-0.01)
