@@ -199,6 +199,10 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
                    'dropped': len(commanded) - len(stamps)}
         if rate >= 500:
             figures['longest_gap_periods'] = float(1 + np.diff(latency).max() / period_ms)
+            # Where in the episode (state 0 .. H) the 8 largest gaps ended: after the last
+            # state is where the context worker encodes.
+            slots = np.array([commanded[i][1] for i in range(n)]) % (h + 1)
+            figures['largest_gaps_at_state'] = slots[np.argsort(np.diff(latency))[-8:] + 1].tolist()
         figures.update(states=episodes * (h + 1), commands=len(stamps),
                        achieved_hz=float(1e9 * (episodes * (h + 1) - 1) /
                                          (commanded[-1][0] - commanded[0][0])))
@@ -252,7 +256,8 @@ def main() -> None:
         raise SystemExit(f'client failed ({out.returncode}); policy log: {work / "policy.log"}')
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
-                                                     'longest_gap_periods')}
+                                                     'longest_gap_periods',
+                                                     'largest_gaps_at_state')}
              for k, f in figures.items()}
     shown['controller'] = controller_cost(checkpoint, 500.0, min(args.seconds, 20.0))
     print(f'controller alone: {json.dumps(shown["controller"])}')
