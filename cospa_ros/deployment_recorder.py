@@ -18,7 +18,11 @@ heartbeat, seconds later. So the recorder also follows each topic's DDS publicat
 numbers: while a number is missing, no message published after its predecessor is released,
 until it arrives or `gap_timeout_ns` passes (then it is counted as lost and logged). A topic
 with two publishers at once defeats the numbering (each restarts); the recorder then treats
-every restart as a new stream and relies on the window.
+every restart as a new stream and relies on the window. Nor do the numbers show a hole that
+nothing has followed yet: a lost `episode_end` (with the `episode_start` sent beside it) shows
+only at the writer's next heartbeat, while the states go on. So, since an episode holds exactly
+H+1 states, a state past s_H of the open episode waits for the episode's next event, up to
+`gap_timeout_ns`.
 
 Bag time. Each message is written at the time it is given (the node gives its receive time),
 raised where needed to 1 ns after the previous message, so that bag time follows publication
@@ -39,6 +43,7 @@ from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import (
     DEPLOYMENT_END,
     DEPLOYMENT_START,
+    EPISODE_END,
     EPISODE_START,
     EPISODE_TOPIC,
     EPISODE_TYPE,
@@ -46,6 +51,7 @@ from cospa_ros.contract import (
     META_HIDDEN_RECORDED,
     META_JOINT_NAMES,
     META_TASK,
+    STATE_TOPICS,
     TOPIC_TYPES,
     EpisodeEvent,
     recorded_topics,
@@ -69,6 +75,14 @@ def _floating_base(start: EpisodeEvent) -> bool:
         return True
 
 
+def _horizon(start: EpisodeEvent) -> int | None:
+    """H of the deployment's task; None when its task cannot be read (nothing is then held)."""
+    try:
+        return task_from_dict(start.get('task')).horizon
+    except (ValueError, TypeError):
+        return None
+
+
 def bag_path(output_dir: Path | str, deployment: int) -> Path:
     """Where the bag of a deployment goes."""
     return Path(output_dir) / f'deployment_{deployment:05d}'
@@ -83,6 +97,11 @@ class _Deployment:
     bag: DeploymentBagWriter | None = None
     refused: bool = False
     hidden_recorded: bool = False
+    horizon: int | None = None
+    episode_open: bool = False      # between an episode_start and its episode_end
+    episode_states: dict[str, int] = field(default_factory=dict)  # per state topic, this episode
+    held_since_ns: int | None = None  # a state past s_H waits for the episode's end from then
+    held_out: bool = False          # ... and waited gap_timeout_ns in vain
 
 
 class _SequenceGaps:
@@ -174,7 +193,8 @@ class DeploymentRecorder:
         bound = self._gap_bound(now_ns)
         n = 0
         while self._queue and self._queue[0][2] + self.window_ns <= now_ns and (
-                bound is None or self._queue[0][0] <= bound):
+                bound is None or self._queue[0][0] <= bound) and not self._past_horizon(
+                    self._queue[0][3], self._queue[0][4], now_ns):
             _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
             self._process(topic, time_ns, data)
             n += 1
@@ -197,6 +217,26 @@ class DeploymentRecorder:
             if gaps.bound_ns is not None:
                 bounds.append(gaps.bound_ns)
         return min(bounds, default=None)
+
+    def _past_horizon(self, topic: str, time_ns: int, now_ns: int) -> bool:
+        """Whether a state must wait: the open episode has its H+1 states already. It waits
+        for the episode's next event up to `gap_timeout_ns`, then goes through with a warning."""
+        current = self._current
+        if (current is None or current.horizon is None or not current.episode_open
+                or current.held_out or topic not in STATE_TOPICS
+                or current.episode_states.get(topic, 0) <= current.horizon):
+            return False
+        if current.held_since_ns is None:
+            current.held_since_ns = now_ns
+        if now_ns - current.held_since_ns <= self.gap_timeout_ns:
+            return True
+        current.held_out = True
+        where = current.bag.path if current.bag is not None else self.output_dir
+        self._log.warning(f'{where}: {topic} at bag time {time_ns * 1e-9:.3f} s is past s_H '
+                          f'(H = {current.horizon}) of the open episode, and no episode_end '
+                          f'came within {self.gap_timeout_ns / 1e9:g} s; recorded as it came '
+                          '(the bag reader will name the episode)')
+        return False
 
     def record(self, topic: str, time_ns: int, data: bytes) -> None:
         """Process one message now, bypassing the reorder queue."""
@@ -229,7 +269,7 @@ class DeploymentRecorder:
             event = None
         if event is not None and event.event == DEPLOYMENT_START:
             self._finish(f'deployment {event.deployment} started')
-            self._current = _Deployment(event)
+            self._current = _Deployment(event, horizon=_horizon(event))
             self._warned_outside = False
         current = self._current
         if current is None:
@@ -238,6 +278,10 @@ class DeploymentRecorder:
         if event is not None and event.deployment != current.start.deployment:
             self._log.warning(f'{event.event} of deployment {event.deployment} during '
                               f'deployment {current.start.deployment}; recorded in its bag')
+        if event is not None and event.event in (EPISODE_START, EPISODE_END):
+            current.episode_open = event.event == EPISODE_START
+            current.episode_states.clear()
+            current.held_since_ns, current.held_out = None, False
         if event is not None and event.event == EPISODE_START and event.get('hidden') is not None:
             current.hidden_recorded = True
         if current.bag is not None:
@@ -257,6 +301,8 @@ class DeploymentRecorder:
         if current is None or current.bag is None:
             self._outside(topic)
             return
+        if current.episode_open and topic in STATE_TOPICS:
+            current.episode_states[topic] = current.episode_states.get(topic, 0) + 1
         self._write(topic, time_ns, data)
 
     def _write(self, topic: str, time_ns: int, data: bytes) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import json
 import logging
 import os
@@ -11,6 +12,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import (
     REPO,
@@ -23,6 +25,7 @@ from helpers import (
 )
 from rosbags.highlevel import AnyReader
 
+from cospa_core.tasks import get_task, task_to_dict
 from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -133,6 +136,68 @@ def test_recorder_holds_back_what_a_resent_message_must_precede(tmp_path: Path) 
             if topic == EPISODE_TOPIC][-2:] == [EPISODE_END, DEPLOYMENT_END]
     times = [t for _, t, _ in messages]
     assert times == sorted(times)
+
+
+def _joint_state(position: float) -> bytes:
+    types = TYPESTORE.types
+    msg = types['sensor_msgs/msg/JointState'](
+        types['std_msgs/msg/Header'](types['builtin_interfaces/msg/Time'](0, 0), ''), ['x'],
+        np.array([position], np.float64), np.zeros(0), np.zeros(0))
+    return bytes(TYPESTORE.serialize_cdr(msg, 'sensor_msgs/msg/JointState'))
+
+
+def test_recorder_holds_states_past_the_horizon_until_the_episode_ends(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A lost episode_end (sent with the next episode_start) shows no sequence hole until the
+    writer's next heartbeat, seconds later, while the states go on: a state past s_H waits for
+    the episode's end, so each window still holds exactly its H+1 states; gap_timeout bounds
+    the wait."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    task = task_to_dict(dataclasses.replace(get_task('goal1d'), horizon=2))
+    late = 2000 * MS
+    published = [  # (topic, data, arrival); source times and sequence numbers in this order
+        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 0, task=task, joint_names=['x']), 0),
+        (EPISODE_TOPIC, event_bytes(EPISODE_START, 0, 0), 0),
+        *[(JOINT_STATES_TOPIC, _joint_state(x), 0) for x in (0, 1, 2)],
+        (EPISODE_TOPIC, event_bytes(EPISODE_END, 0, 0, steps=2), late),
+        (EPISODE_TOPIC, event_bytes(EPISODE_START, 0, 1), late),
+        *[(JOINT_STATES_TOPIC, _joint_state(x), 0) for x in (3, 4, 5)],
+        (EPISODE_TOPIC, event_bytes(EPISODE_END, 0, 1, steps=2), late),
+        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 0, episodes=2), late),
+    ]
+
+    def deliver(arriving: int) -> None:
+        numbers = dict.fromkeys((EPISODE_TOPIC, JOINT_STATES_TOPIC), 0)
+        for source, (topic, data, arrival) in enumerate(published, start=10):
+            numbers[topic] += 1
+            if arrival == arriving:
+                rec.push(topic, data, source, source, arrival, numbers[topic])
+
+    deliver(0)
+    assert rec.release(now_ns=500 * MS) == 5  # the start events and s_0 .. s_H of episode 0
+    assert rec.release(now_ns=1900 * MS) == 0  # episode 1's s_0 waits for episode 0's end
+    deliver(late)
+    assert rec.release(now_ns=late + 100 * MS) == 7 and not rec.active
+    bag = _read(bag_path(tmp_path, 0))
+    assert [topic for topic, _, _ in bag] == [topic for topic, _, _ in published]
+    assert [m.position[0] for topic, _, m in bag if topic == JOINT_STATES_TOPIC] \
+        == [0, 1, 2, 3, 4, 5]
+
+    # An end that never comes: the wait ends after gap_timeout, with a warning naming the bag.
+    for source, data in enumerate((event_bytes(DEPLOYMENT_START, 1, task=task, joint_names=['x']),
+                                   event_bytes(EPISODE_START, 1, 0)), start=100):
+        rec.push(EPISODE_TOPIC, data, source, source, 3000 * MS)
+    for source in range(102, 107):
+        rec.push(JOINT_STATES_TOPIC, _joint_state(source), source, source, 3000 * MS)
+    with caplog.at_level(logging.WARNING):
+        assert rec.release(now_ns=3100 * MS) == 5
+        assert rec.release(now_ns=5100 * MS) == 0
+        assert rec.release(now_ns=5101 * MS) == 2
+    assert f'{bag_path(tmp_path, 1)}: /joint_states at bag time' in caplog.text
+    assert 'past s_H (H = 2)' in caplog.text
+    rec.close()
+    assert sum(topic == JOINT_STATES_TOPIC for topic, _, _ in _read(bag_path(tmp_path, 1))) == 5
 
 
 def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path: Path) -> None:
@@ -410,8 +475,6 @@ assert publisher.wait(timeout=20) == 0, 'publisher rc'
 def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     """SIGKILL the logger after >= 2 chunks reached the disk: no metadata.yaml, and --salvage
     gives back exactly the complete episodes of the complete chunks, bit for bit."""
-    import numpy as np
-
     from cospa_ros.bag_format import read_archive, validate_archive
     from cospa_ros.bag_format.checks import BagError
     from cospa_ros.bag_format.storage import read_storage
