@@ -39,12 +39,19 @@ def learner_config(config: PipelineConfig, method: str) -> Any:
     return getattr(config, method)
 
 
-def init_and_update(method: str, cfg: Any, feature_dim: int,
-                    obs_dim: int) -> tuple[Callable[[jax.Array], Any], Callable]:
-    """(init(key) -> state, update(state, features, mask)) of `method`'s learner."""
-    module = LEARNERS[method]
-    update = module.make_update(cfg) if method == 'contrabar' else module.make_update(cfg, obs_dim)
-    return (lambda key: module.init(cfg, key, feature_dim, obs_dim)), update
+def init_fn(method: str, cfg: Any, feature_dim: int, obs_dim: int) -> Callable[[jax.Array], Any]:
+    """init(key) -> a fresh state of `method`'s learner."""
+    return lambda key: LEARNERS[method].init(cfg, key, feature_dim, obs_dim)
+
+
+def update_fn(method: str, cfg: Any, features: jax.Array, mask: jax.Array,
+              obs_dim: int) -> Callable:
+    """update(state, features, mask) of `method`'s learner, the VAEs' decoder target scaled by
+    its spread in these training features."""
+    if method == 'contrabar':
+        return contrabar.make_update(cfg)
+    scale = borel.target_scale(features, mask, obs_dim, cfg.decode)
+    return LEARNERS[method].make_update(cfg, obs_dim, scale)
 
 
 def beliefs_after_steps(method: str, cfg: Any, params: dict, features: jax.Array,
@@ -77,9 +84,11 @@ def fit(task: Task, method: str, train: Deployments, held: Deployments, config: 
     feature_norm = Normalizer.fit(transition_features(train), train.mask)
     features_train = feature_norm(transition_features(train))
     features_held = feature_norm(transition_features(held))
-    init, make_update = init_and_update(method, cfg, features_train.shape[-1], task.obs_dim)
+    mask_train = jnp.asarray(train.mask)
+    init = init_fn(method, cfg, features_train.shape[-1], task.obs_dim)
+    update = update_fn(method, cfg, features_train, mask_train, task.obs_dim)
     state = jax.vmap(init)(jax.random.split(key, config.seeds))
-    state, history = train_seeds(make_update, state, (features_train, jnp.asarray(train.mask)),
+    state, history = train_seeds(update, state, (features_train, mask_train),
                                  (None, None), cfg.train_steps // cfg.updates_per_call,
                                  method, progress)
     params = state.params

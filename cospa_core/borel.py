@@ -21,7 +21,10 @@ Chosen: units 128 and 2 decoder layers (the cheaper ends, for a CPU), d 4 (COSPA
 Not yet searched on the tasks: on tests/test_baselines.py's toy (600 updates, tiny networks)
 beta 1e-4 and 1e-5 gave a linear probe of z of about 0.67, and 1e-2, outside the paper's grid,
 0.92 (the KL to the previous belief keeps mu smooth in z). T = 10, the paper's shortest
-truncation; D = 16; Adam 1e-3, VariBAD's VAE learning rate.
+truncation; D = 16; Adam 1e-3, VariBAD's VAE learning rate. The decoder's target is divided
+by its per-dimension standard deviation over the training steps (`target_scale`): s' - s of
+standardised states is far below 1 where the control step is short (the Ant's 0.05 s), and an
+unscaled target would weigh the reconstruction next to nothing against the KL.
 
 Inputs are standardised transition features [N, M, H, F] (deployments.transition_features +
 Normalizer) and the step mask [N, M, H]; masked steps never enter, so padding may hold anything.
@@ -64,12 +67,26 @@ class BORELConfig:
 
 
 def decoder_io(features: jax.Array, obs_dim: int, decode: str) -> tuple[jax.Array, jax.Array]:
-    """(decoder input (s, a), target r or s' - s) of transition features concat(s, a, r, s')."""
+    """(decoder input (s, a), target r or s' - s) of transition features concat(s, a, r, s'),
+    before `target_scale`."""
     split = features.shape[-1] - obs_dim - 1   # obs_dim + act_dim
     state_action = features[..., :split]
     if decode == 'reward':
         return state_action, features[..., split:split + 1]
     return state_action, features[..., -obs_dim:] - features[..., :obs_dim]
+
+
+@functools.partial(jax.jit, static_argnames=('obs_dim', 'decode'))
+def target_scale(features: jax.Array, mask: jax.Array, obs_dim: int, decode: str) -> jax.Array:
+    """The decoder target's standard deviation per dimension over the valid steps (1 where it
+    is constant): the decoder reconstructs target / target_scale."""
+    _, target = decoder_io(features, obs_dim, decode)
+    weight = mask[..., None].astype(target.dtype)
+    count = jnp.maximum(weight.sum(range(weight.ndim - 1)), 1.0)
+    mean = (target * weight).sum(range(weight.ndim - 1)) / count
+    var = (((target - mean) * weight) ** 2).sum(range(weight.ndim - 1)) / count
+    std = jnp.sqrt(var)
+    return jnp.where(std > 1e-6, std, 1.0)
 
 
 def sample_steps(key: jax.Array, mask: jax.Array, count: int) -> tuple[jax.Array, jax.Array]:
@@ -195,10 +212,11 @@ def sample_batch(config: BORELConfig, key: jax.Array, features: jax.Array,
                  jnp.where(decoded_valid[..., None], decoded, 0.0), decoded_valid)
 
 
-def loss_fn(params: dict, config: BORELConfig, batch: Batch, key: jax.Array,
-            obs_dim: int) -> tuple[jax.Array, dict]:
+def loss_fn(params: dict, config: BORELConfig, batch: Batch, key: jax.Array, obs_dim: int,
+            scale: jax.Array) -> tuple[jax.Array, dict]:
     """The negative ELBO of a batch, averaged over its T + 1 posteriors and valid episodes."""
     inputs, target = decoder_io(batch.decoded, obs_dim, config.decode)
+    target = target / scale
     encoder, decoder = _networks(config, target.shape[-1])
     mu, logvar = encoder.apply(params['encoder'], batch.encoded, batch.encoded_valid)
     z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(key, mu.shape)        # [B, T + 1, d]
@@ -219,17 +237,18 @@ def loss_fn(params: dict, config: BORELConfig, batch: Batch, key: jax.Array,
                   'kl': (kl.mean(-1) * rows).sum()}
 
 
-def make_update(config: BORELConfig, obs_dim: int) -> Callable[
+def make_update(config: BORELConfig, obs_dim: int, scale: jax.Array) -> Callable[
         [BORELState, jax.Array, jax.Array], tuple[BORELState, dict]]:
     """update(state, features, mask): updates_per_call Adam steps (lax.scan), batches sampled
-    on the device. Metrics are per update, [updates_per_call]."""
+    on the device; `scale` is the training data's `target_scale`. Metrics are per update,
+    [updates_per_call]."""
     optimizer = optax.adam(config.lr)
 
     def one_update(state: BORELState, features: jax.Array, mask: jax.Array):
         key, batch_key, noise_key = jax.random.split(state.key, 3)
         batch = sample_batch(config, batch_key, features, mask)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, config, batch, noise_key,
-                                                         obs_dim)
+                                                         obs_dim, scale)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         return BORELState(optax.apply_updates(state.params, updates), opt_state, key), metrics
 

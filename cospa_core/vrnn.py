@@ -8,7 +8,8 @@ h_i = LSTM(h_{i-1}, concat(x_i, phi_z(z_i))) (Chung et al. 2015). The decoder re
 reward (or, where the transition function changes, s' - s) of D *other* transitions of episode i
 from their (s, a) and phi_z(z_i), which enters its second layer (borel.Decoder): encoding some
 transitions and decoding others keeps the encoder from learning the reward or transition
-function itself (paper, appendix C). Loss per episode: squared error + beta KL(q || p).
+function itself (paper, appendix C). Loss per episode: squared error + beta KL(q || p), the
+target divided by its spread in the training data (borel.target_scale).
 
 An episode's latent is the posterior mean with x_i pooled over all its valid steps and the
 filter run on the posterior means; `forecasts` gives the prior's mean after each episode, the
@@ -181,10 +182,11 @@ def sample_batch(config: VRNNConfig, key: jax.Array, features: jax.Array,
     return Batch(x[:, :, :e], step_valid[:, :, :e], x[:, :, e:], step_valid[:, :, e:])
 
 
-def loss_fn(params: dict, config: VRNNConfig, batch: Batch, key: jax.Array,
-            obs_dim: int) -> tuple[jax.Array, dict]:
+def loss_fn(params: dict, config: VRNNConfig, batch: Batch, key: jax.Array, obs_dim: int,
+            scale: jax.Array) -> tuple[jax.Array, dict]:
     """The negative ELBO per episode, averaged over the episodes with transitions to decode."""
     inputs, target = decoder_io(batch.decoded, obs_dim, config.decode)
+    target = target / scale
     filter_, decoder = _networks(config, target.shape[-1])
     noise = jax.random.normal(key, batch.encoded.shape[:2] + (config.latent_dim,))
     mu, logvar, prior_mu, prior_logvar, phi_z, _ = filter_.apply(
@@ -201,17 +203,18 @@ def loss_fn(params: dict, config: VRNNConfig, batch: Batch, key: jax.Array,
                   'kl': (kl * episodes).sum()}
 
 
-def make_update(config: VRNNConfig, obs_dim: int) -> Callable[
+def make_update(config: VRNNConfig, obs_dim: int, scale: jax.Array) -> Callable[
         [VRNNState, jax.Array, jax.Array], tuple[VRNNState, dict]]:
     """update(state, features, mask): updates_per_call Adam steps (lax.scan), batches sampled
-    on the device. Metrics are per update, [updates_per_call]."""
+    on the device; `scale` is the training data's borel.target_scale. Metrics are per update,
+    [updates_per_call]."""
     optimizer = optax.adam(config.lr)
 
     def one_update(state: VRNNState, features: jax.Array, mask: jax.Array):
         key, batch_key, noise_key = jax.random.split(state.key, 3)
         batch = sample_batch(config, batch_key, features, mask)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, config, batch, noise_key,
-                                                         obs_dim)
+                                                         obs_dim, scale)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         return VRNNState(optax.apply_updates(state.params, updates), opt_state, key), metrics
 

@@ -39,7 +39,7 @@ def test_a_belief_policy_plays_on_the_belief_it_is_trained_on(method):
     config = dataclasses.replace(default_config(task, 'tiny'), **{method: cfg})
     feature_dim = 2 * task.obs_dim + task.act_dim + 1
     keys = jax.random.split(jax.random.key(3), 5)
-    init, _ = baselines.init_and_update(method, cfg, feature_dim, task.obs_dim)
+    init = baselines.init_fn(method, cfg, feature_dim, task.obs_dim)
     params = init(keys[0]).params
     norm = Normalizer(jax.random.normal(keys[1], (feature_dim,)),
                       1.0 + jax.random.uniform(keys[2], (feature_dim,)))

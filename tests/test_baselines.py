@@ -7,6 +7,7 @@ two seeds in one vmapped program for a few hundred updates with tiny networks.
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -51,7 +52,8 @@ def toy_deployments():
 def learner(method: str):
     """(init(key), update) of a method on the toy's features (obs_dim 1)."""
     config, module = CONFIGS[method], MODULES[method]
-    update = module.make_update(config) if method == 'contrabar' else module.make_update(config, 1)
+    update = (module.make_update(config) if method == 'contrabar'
+              else module.make_update(config, 1, jnp.ones(1)))
     return (lambda key, f: module.init(config, key, f, 1)), update
 
 
@@ -136,3 +138,24 @@ def test_contrabar_encodes_a_transition_without_the_state_it_starts_from(data):
     moved_next = np.asarray(features).copy()
     moved_next[..., -1] += 5.0                                # s'
     assert not np.allclose(contrabar.encode_episodes(config, params, moved_next, mask), belief)
+
+
+def test_the_vae_target_is_scaled_by_its_spread_over_the_valid_steps():
+    """s' - s of standardised states is ~0.01 at the Ant's 0.05 s step: unscaled, the decoder's
+    error would weigh next to nothing against the KL. Masked steps (padding) never count."""
+    rng = np.random.default_rng(0)
+    obs, act = 2, 1
+    s = rng.normal(size=(4, 3, 50, obs))
+    delta = np.stack([0.01 * rng.normal(size=s.shape[:-1]), np.full(s.shape[:-1], 0.5)], -1)
+    reward = 3.0 * rng.normal(size=(*s.shape[:-1], 1))
+    features = np.concatenate([s, rng.normal(size=(*s.shape[:-1], act)), reward, s + delta], -1)
+    mask = np.ones(s.shape[:-1], bool)
+    mask[:, :, 40:] = False
+    features[~mask] = 1e6
+    scale = np.asarray(borel.target_scale(jnp.asarray(features, jnp.float32), jnp.asarray(mask),
+                                          obs, 'next_obs'))
+    valid = delta[mask]
+    np.testing.assert_allclose(scale, [valid[:, 0].std(), 1.0], rtol=1e-3)  # constant: 1
+    reward_scale = borel.target_scale(jnp.asarray(features, jnp.float32), jnp.asarray(mask), obs,
+                                      'reward')
+    np.testing.assert_allclose(reward_scale, [reward[mask].std()], rtol=1e-3)

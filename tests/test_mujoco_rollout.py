@@ -63,7 +63,7 @@ def test_a_legged_belief_policy_plays_on_the_belief_it_is_trained_on():
     cfg = borel.BORELConfig(hidden=16, gru_size=8, decode_steps=4, inference_steps=20)
     config = dataclasses.replace(default_config(task, 'tiny'), borel=cfg)
     feature_dim = 2 * task.obs_dim + task.act_dim + 1
-    init, _ = baselines.init_and_update('borel', cfg, feature_dim, task.obs_dim)
+    init = baselines.init_fn('borel', cfg, feature_dim, task.obs_dim)
     params = init(jax.random.key(0)).params
     rng = np.random.default_rng(1)
     norm = Normalizer(jnp.asarray(rng.normal(size=feature_dim), jnp.float32),
