@@ -22,9 +22,10 @@ Not yet searched on the tasks: on tests/test_baselines.py's toy (600 updates, ti
 beta 1e-4 and 1e-5 gave a linear probe of z of about 0.67, and 1e-2, outside the paper's grid,
 0.92 (the KL to the previous belief keeps mu smooth in z). T = 10, the paper's shortest
 truncation; D = 16; Adam 1e-3, VariBAD's VAE learning rate. The decoder's target is divided
-by its per-dimension standard deviation over the training steps (`target_scale`): s' - s of
-standardised states is far below 1 where the control step is short (the Ant's 0.05 s), and an
-unscaled target would weigh the reconstruction next to nothing against the KL.
+by its per-dimension standard deviation over the training steps (`target_scale`), so that every
+dimension weighs alike: in Ant-Weight's data the spread of s' - s (standardised states) runs
+from 0.18 (the orientation) to 1.3 (the velocities), and unscaled the velocities would drown
+the orientation, where a heavier torso shows first.
 
 Inputs are standardised transition features [N, M, H, F] (deployments.transition_features +
 Normalizer) and the step mask [N, M, H]; masked steps never enter, so padding may hold anything.

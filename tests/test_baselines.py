@@ -141,8 +141,8 @@ def test_contrabar_encodes_a_transition_without_the_state_it_starts_from(data):
 
 
 def test_the_vae_target_is_scaled_by_its_spread_over_the_valid_steps():
-    """s' - s of standardised states is ~0.01 at the Ant's 0.05 s step: unscaled, the decoder's
-    error would weigh next to nothing against the KL. Masked steps (padding) never count."""
+    """Each dimension of the decoder's target is divided by its spread, so that none drowns
+    the others (the Ant's s' - s spreads 0.18 to 1.3); masked steps (padding) never count."""
     rng = np.random.default_rng(0)
     obs, act = 2, 1
     s = rng.normal(size=(4, 3, 50, obs))
