@@ -25,7 +25,7 @@ truncation; D = 16; Adam 1e-3, VariBAD's VAE learning rate. The decoder's target
 by its per-dimension standard deviation over the training steps (`target_scale`), so that every
 dimension weighs alike: in Ant-Weight's data the spread of s' - s (standardised states) runs
 from 0.18 (the orientation) to 1.3 (the velocities), and unscaled the velocities would drown
-the orientation, where a heavier torso shows first.
+the orientation.
 
 Inputs are standardised transition features [N, M, H, F] (deployments.transition_features +
 Normalizer) and the step mask [N, M, H]; masked steps never enter, so padding may hold anything.
