@@ -7,7 +7,8 @@
    observations, rewards and falls in NumPy) with a jitted 256 x 256 actor acting on every
    control step, divided by the raw throughput of the same models on 2 threads (the better of
    mujoco.rollout and mujoco.batch, open loop, nothing else), measured round robin in one run,
-   best of --repeats.
+   best of --repeats. BatchedEnv with fixed random actions (no actor) runs in the same round
+   robin, which splits the gap into the env's own NumPy work and the actor's call.
 2. node_realtime_factor: sim_node in lockstep driven by policy_node (the checkpoint's policy,
    e.g. the behaviour policy of benchmarks/behaviour_mujoco.py) over ROS in a network
    namespace of its own: simulated seconds per wall second, from the first to the last state.
@@ -92,13 +93,13 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
-    from mujoco_step_rate import run_batch, run_rollout
+    from mujoco_step_rate import run_batch, run_env, run_rollout
 
     from cospa_core.tasks import get_task
     task = get_task(args.task)
-    best = {'rollout': 0.0, 'batch': 0.0, 'policy_in_loop': 0.0}
+    best = {'rollout': 0.0, 'batch': 0.0, 'env': 0.0, 'policy_in_loop': 0.0}
     for _ in range(args.repeats):  # round robin: each path sees the same load
-        for name, run in (('rollout', run_rollout), ('batch', run_batch)):
+        for name, run in (('rollout', run_rollout), ('batch', run_batch), ('env', run_env)):
             seconds, taken = run(task, args.envs, args.steps, 2)
             best[name] = max(best[name], taken / seconds)
         best['policy_in_loop'] = max(best['policy_in_loop'],
@@ -106,7 +107,8 @@ def main() -> None:
     raw = max(best['rollout'], best['batch'])
     fraction = best['policy_in_loop'] / raw
     print(f'{task.name}, {args.envs} envs, 2 threads: raw {raw:.0f} env steps/s (rollout '
-          f'{best["rollout"]:.0f}, batch {best["batch"]:.0f}); with the policy in the loop '
+          f'{best["rollout"]:.0f}, batch {best["batch"]:.0f}); BatchedEnv without the actor '
+          f'{best["env"]:.0f} = {best["env"] / raw:.0%} of raw; with the policy in the loop '
           f'{best["policy_in_loop"]:.0f} = {fraction:.0%} of raw')
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results['batched_fraction_of_raw'] = fraction
