@@ -192,10 +192,12 @@ class DeploymentRecorder:
         """Process the queued messages that are safe to write now; returns how many."""
         bound = self._gap_bound(now_ns)
         n = 0
-        while self._queue and self._queue[0][2] + self.window_ns <= now_ns and (
-                bound is None or self._queue[0][0] <= bound) and not self._past_horizon(
-                    self._queue[0][3], self._queue[0][4], now_ns):
-            _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
+        while self._queue:
+            source_ns, _, arrival_ns, topic, time_ns, data = self._queue[0]
+            if (arrival_ns + self.window_ns > now_ns or (bound is not None and source_ns > bound)
+                    or self._past_horizon(topic, time_ns, now_ns)):
+                break
+            heapq.heappop(self._queue)
             self._process(topic, time_ns, data)
             n += 1
         if self._current is not None and self._current.bag is not None:
