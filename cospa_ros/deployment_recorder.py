@@ -37,6 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from rosbags.serde.errors import SerdeError
+
+from cospa_core.task_interface import Task
 from cospa_core.tasks import task_from_dict
 from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.bag_format.writer import DeploymentBagWriter
@@ -66,19 +69,12 @@ class Log(Protocol):
     def error(self, message: str) -> object: ...
 
 
-def _floating_base(start: EpisodeEvent) -> bool:
-    """Whether the deployment's task has a floating base (its bags record /odom); True when its
-    task cannot be read, so that nothing the robot sends is left out."""
+def _task(start: EpisodeEvent) -> Task | None:
+    """The deployment's task, read once from its start event; None when it cannot be read (its
+    bags then record /odom too, so that nothing the robot sends is left out, and no state is
+    held back at the horizon)."""
     try:
-        return task_from_dict(start.get('task')).needs_odometry
-    except (ValueError, TypeError):
-        return True
-
-
-def _horizon(start: EpisodeEvent) -> int | None:
-    """H of the deployment's task; None when its task cannot be read (nothing is then held)."""
-    try:
-        return task_from_dict(start.get('task')).horizon
+        return task_from_dict(start.get('task'))
     except (ValueError, TypeError):
         return None
 
@@ -97,7 +93,7 @@ class _Deployment:
     bag: DeploymentBagWriter | None = None
     refused: bool = False
     hidden_recorded: bool = False
-    horizon: int | None = None
+    task: Task | None = None
     episode_open: bool = False      # between an episode_start and its episode_end
     episode_states: dict[str, int] = field(default_factory=dict)  # per state topic, this episode
     held_since_ns: int | None = None  # a state past s_H waits for the episode's end from then
@@ -224,9 +220,9 @@ class DeploymentRecorder:
         """Whether a state must wait: the open episode has its H+1 states already. It waits
         for the episode's next event up to `gap_timeout_ns`, then goes through with a warning."""
         current = self._current
-        if (current is None or current.horizon is None or not current.episode_open
+        if (current is None or current.task is None or not current.episode_open
                 or current.held_out or topic not in STATE_TOPICS
-                or current.episode_states.get(topic, 0) <= current.horizon):
+                or current.episode_states.get(topic, 0) <= current.task.horizon):
             return False
         if current.held_since_ns is None:
             current.held_since_ns = now_ns
@@ -235,7 +231,7 @@ class DeploymentRecorder:
         current.held_out = True
         where = current.bag.path if current.bag is not None else self.output_dir
         self._log.warning(f'{where}: {topic} at bag time {time_ns * 1e-9:.3f} s is past s_H '
-                          f'(H = {current.horizon}) of the open episode, and no episode_end '
+                          f'(H = {current.task.horizon}) of the open episode, and no episode_end '
                           f'came within {self.gap_timeout_ns / 1e9:g} s; recorded as it came '
                           '(the bag reader will name the episode)')
         return False
@@ -266,12 +262,13 @@ class DeploymentRecorder:
             return
         try:
             event = EpisodeEvent.from_json(TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data)
-        except (ValueError, AssertionError) as error:  # rosbags raises AssertionError on bad CDR
-            self._log.warning(f'{EPISODE_TOPIC}: {error}; recorded as is')
+        except (ValueError, AssertionError, SerdeError) as error:  # rosbags' errors on bad CDR
+            self._log.warning(f'{EPISODE_TOPIC} at bag time {time_ns * 1e-9:.3f} s: not an '
+                              f'episode event ({error}); recorded as is')
             event = None
         if event is not None and event.event == DEPLOYMENT_START:
             self._finish(f'deployment {event.deployment} started')
-            self._current = _Deployment(event, horizon=_horizon(event))
+            self._current = _Deployment(event, task=_task(event))
             self._warned_outside = False
         current = self._current
         if current is None:
@@ -326,7 +323,8 @@ class DeploymentRecorder:
         path = bag_path(self.output_dir, start.deployment)
         try:
             self.output_dir.mkdir(parents=True, exist_ok=True)
-            current.bag = DeploymentBagWriter(path, recorded_topics(_floating_base(start)),
+            odometry = current.task is None or current.task.needs_odometry
+            current.bag = DeploymentBagWriter(path, recorded_topics(odometry),
                                               compress=self.compress)
         except FileExistsError as error:
             current.refused = True

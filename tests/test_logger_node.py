@@ -200,6 +200,26 @@ def test_recorder_holds_states_past_the_horizon_until_the_episode_ends(
     assert sum(topic == JOINT_STATES_TOPIC for topic, _, _ in _read(bag_path(tmp_path, 1))) == 5
 
 
+def test_recorder_keeps_a_corrupt_episode_event_and_goes_on(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A String whose CDR length field is garbage (a flipped bit on the wire) is not an event:
+    a warning with its bag time, the bytes kept in the bag, and the deployment goes on."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False)
+    corrupt = b'\x00\x01\x00\x00garbage!'
+    with caplog.at_level(logging.WARNING):
+        rec.record(EPISODE_TOPIC, 1_000_000_000, event_bytes(
+            DEPLOYMENT_START, 0, task={'name': 'goal1d'}, joint_names=['x']))
+        rec.record(REWARD_TOPIC, 2_000_000_000, _reward(1.0))
+        rec.record(EPISODE_TOPIC, 3_000_000_000, corrupt)
+        rec.record(REWARD_TOPIC, 4_000_000_000, _reward(2.0))
+    rec.close()
+    assert '/cospa/episode at bag time 3.000 s: not an episode event' in caplog.text
+    with AnyReader([bag_path(tmp_path, 0)], default_typestore=TYPESTORE) as reader:
+        raw = [(c.topic, data) for c, _, data in reader.messages()]
+    assert (EPISODE_TOPIC, corrupt) in raw
+    assert [t for t, _ in raw].count(REWARD_TOPIC) == 2
+
+
 def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path: Path) -> None:
     bag_path(tmp_path, 1).mkdir()
     rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False)
