@@ -126,9 +126,13 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
     state_pub = node.create_publisher(JointState, '/joint_states', DATA_QOS)
     reward_pub = node.create_publisher(Float64, '/reward', DATA_QOS)
     event_pub = node.create_publisher(String, '/cospa/episode', EPISODE_QOS)
-    received: list[int] = []
-    node.create_subscription(Float64MultiArray, '/commands',
-                             lambda _: received.append(time.monotonic_ns()), DATA_QOS)
+    # Per command: the callback's monotonic time, and rmw's source (the node's publish) and
+    # reception (the client's DDS reader) timestamps, on the system clock.
+    received: list[tuple[int, int, int]] = []
+    node.create_subscription(
+        Float64MultiArray, '/commands',
+        lambda _, info: received.append((time.monotonic_ns(), info['source_timestamp'],
+                                         info['received_timestamp'])), DATA_QOS)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + MATCH_TIMEOUT_S
@@ -162,10 +166,10 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
                 if k:
                     reward_pub.publish(Float64(data=-float(np.abs(x[0] - z))))
                 msg = JointState(name=names, position=x.tolist())
-                t = time.monotonic_ns()
+                t, t_system = time.monotonic_ns(), time.time_ns()
                 state_pub.publish(msg)
                 if k < h:
-                    commanded.append((t, slot))
+                    commanded.append((t, slot, t_system))
                 x = np.clip(x + rng.uniform(-0.1, 0.1, task.obs_dim), -2, 2)
                 slot += 1
                 t_next += period_ns
@@ -174,7 +178,7 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
             episode += 1
         return commanded
 
-    def settle(expected: int) -> list[int]:
+    def settle(expected: int) -> list[tuple[int, int, int]]:
         """The command stamps of a phase, once `expected` arrived or 2 s passed."""
         deadline = time.monotonic() + 2.0
         while len(received) < expected and time.monotonic() < deadline:
@@ -191,12 +195,22 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
         commanded = play(rate, episodes)
         stamps = settle(len(commanded))
         n = min(len(stamps), len(commanded))
-        latency = np.array([stamps[i] - commanded[i][0] for i in range(n)]) / 1e6
+        latency = np.array([stamps[i][0] - commanded[i][0] for i in range(n)]) / 1e6
+        # The same latency in three hops: state -> the node's command publication, the
+        # command's DDS delivery, the client's executor handing it to the callback.
+        node_ms = np.array([stamps[i][1] - commanded[i][2] for i in range(n)]) / 1e6
+        delivery_ms = np.array([stamps[i][2] - stamps[i][1] for i in range(n)]) / 1e6
         period_ms = 1e3 / rate
         figures = {'p50_ms': float(np.percentile(latency, 50)),
                    'p99_ms': float(np.percentile(latency, 99)),
                    'max_ms': float(latency.max()),
-                   'dropped': len(commanded) - len(stamps)}
+                   'dropped': len(commanded) - len(stamps),
+                   'hops_ms': {name: {'p50': float(np.percentile(v, 50)),
+                                      'p99': float(np.percentile(v, 99))}
+                               for name, v in (('to_command_publication', node_ms),
+                                               ('command_delivery', delivery_ms),
+                                               ('client_dispatch',
+                                                latency - node_ms - delivery_ms))}}
         if rate >= 500:
             figures['longest_gap_periods'] = float(1 + np.diff(latency).max() / period_ms)
             # Where in the episode (state 0 .. H) the 8 largest gaps ended: after the last
@@ -257,7 +271,7 @@ def main() -> None:
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
                                                      'longest_gap_periods',
-                                                     'largest_gaps_at_state')}
+                                                     'largest_gaps_at_state', 'hops_ms')}
              for k, f in figures.items()}
     shown['controller'] = controller_cost(checkpoint, 500.0, min(args.seconds, 20.0))
     print(f'controller alone: {json.dumps(shown["controller"])}')
