@@ -1,11 +1,12 @@
-"""The legged robots' behaviour policies: TD3 with MuJoCo in the loop on this CPU, per z.
+"""The legged robots' behaviour policies: TD3 or SAC with MuJoCo in the loop on this CPU, per z.
 
-    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--steps 10000000]
-        [--hours 1.0] [--state runs/behaviour/ant_weight]
+    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--algorithm td3]
+        [--steps 10000000] [--hours 1.0] [--state runs/behaviour/ant_weight]
 
-Trains the blind behaviour TD3 (cospa_core/mujoco_td3.py, the `fast` budget of
-configs.mujoco_behaviour_config) until --steps env steps or --hours of wall time, saving its
-state every 500k steps to --state so that a rerun resumes. Then plays
+Trains the blind behaviour learner (cospa_core/mujoco_behaviour.py with mujoco_td3.py or
+mujoco_sac.py, the `fast` budget of configs.mujoco_behaviour_config) until --steps env steps or
+--hours of wall time, saving its state every 500k steps to --state/ALGORITHM so that a rerun
+resumes. Then plays
 the deterministic policy and the noisy one (the recording policy) for one full episode per z
 value and --eval-episodes seeds, and reports the return and the forward velocity per z (and,
 for Barkour, the velocity as a fraction of the command and the falls). Prints the learning
@@ -51,6 +52,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--task', default='ant_weight')
+    parser.add_argument('--algorithm', default='td3', choices=('td3', 'sac'))
     parser.add_argument('--steps', type=int, default=10_000_000)
     parser.add_argument('--hours', type=float, default=1.0,
                         help='wall-time budget of the training (default: %(default)s)')
@@ -59,22 +61,22 @@ def main() -> None:
     parser.add_argument('--state', type=Path, default=None,
                         help='resumable training state (default: runs/behaviour/TASK)')
     parser.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
-                        help='override a MujocoTD3Config field (a Python literal), e.g. '
+                        help='override a field of the algorithm\'s config (a Python literal), e.g. '
                              'update_every=1')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
     from cospa_core.configs import default_config, mujoco_behaviour_config
-    from cospa_core.mujoco_td3 import policy_act_fn, train_behaviour
+    from cospa_core.mujoco_behaviour import policy_act_fn, train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
     overrides = {k: ast.literal_eval(v) for k, v in (s.split('=', 1) for s in args.set)}
-    config = dataclasses.replace(mujoco_behaviour_config('fast'), total_env_steps=args.steps,
-                                 **overrides)
+    config = dataclasses.replace(mujoco_behaviour_config('fast', args.algorithm),
+                                 total_env_steps=args.steps, **overrides)
     state = args.state or ROOT / 'runs' / 'behaviour' / task.name
     state.mkdir(parents=True, exist_ok=True)
-    actor, metrics = train_behaviour(task, config, args.seed, state / 'td3', 500_000,
+    actor, metrics = train_behaviour(task, config, args.seed, state / args.algorithm, 500_000,
                                      progress=False, max_wall_s=args.hours * 3600,
                                      log=lambda summary: print(json.dumps(summary), flush=True))
     act = policy_act_fn(task, config)

@@ -4,7 +4,7 @@
         [--seeds 5,3,3] [--deployments 100] [--work runs/paper_table_mujoco]
 
 Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
-1. the behaviour policy, blind to z: the Ants' TD3 (cospa_core/mujoco_td3.py, the `fast`
+1. the behaviour policy, blind to z: the Ants' TD3 (cospa_core/mujoco_behaviour.py, the `fast`
    budget, itself resumable) and Barkour's gait as a network (cospa_core/mujoco_gait.py);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
    process (cospa_core/mujoco_rollout.py), z on the task's schedule;
@@ -41,7 +41,7 @@ def behaviour(task, work: Path, progress: bool) -> Path:
         actor, _ = distill(task, GaitParameters(), progress=progress)
         noise = EXPLORATION_NOISE
     else:
-        from cospa_core.mujoco_td3 import train_behaviour
+        from cospa_core.mujoco_behaviour import train_behaviour
         config = mujoco_behaviour_config('fast')
         actor, _ = train_behaviour(task, config, 0, work / 'behaviour_training', 500_000,
                                    progress=progress)

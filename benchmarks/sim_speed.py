@@ -36,7 +36,8 @@ def policy_in_loop_rate(task, n_envs: int, steps: int) -> float:
     import jax
 
     from cospa_core.mujoco_batch import BatchedEnv
-    from cospa_core.mujoco_td3 import MujocoTD3Config, init, policy_act_fn
+    from cospa_core.mujoco_behaviour import init, policy_act_fn
+    from cospa_core.mujoco_td3 import MujocoTD3Config
     config = MujocoTD3Config(total_env_steps=8)
     actor = init(task, config, jax.random.key(0)).learner.actor
     act = policy_act_fn(task, config)

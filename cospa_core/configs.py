@@ -21,7 +21,7 @@ from cospa_core.td3bc import TD3BCConfig
 from cospa_core.vrnn import VRNNConfig
 
 if TYPE_CHECKING:  # it loads MuJoCo
-    from cospa_core.mujoco_td3 import MujocoTD3Config
+    from cospa_core.mujoco_behaviour import BehaviourConfig
 
 BUDGETS = ('fast', 'paper', 'tiny')
 
@@ -101,20 +101,29 @@ _FAST = {
 }
 
 
-# The legged robots' behaviour TD3 (cospa_core/mujoco_td3.py): the reference's 10M env steps
-# with 96 envs and 0.005 updates per step fit an hour on 2 cores (results/sim.json); `tiny` is
-# a smoke test.
-_MUJOCO_BEHAVIOUR = {'tiny': dict(n_envs=8, total_env_steps=4_000, warmup_env_steps=800,
-                                  steps_per_iteration=4, update_every=8, hidden=(64, 64)),
-                     'fast': {}, 'paper': {}}
+# The legged robots' behaviour learner (cospa_core/mujoco_behaviour.py). TD3: the reference's
+# 10M env steps with 96 envs and 0.005 updates per step fit an hour on 2 cores
+# (results/sim.json). SAC: its own cadence, an update per transition. `tiny` is a smoke test.
+_MUJOCO_BEHAVIOUR = {
+    'td3': {'tiny': dict(n_envs=8, total_env_steps=4_000, warmup_env_steps=800,
+                         steps_per_iteration=4, update_every=8, hidden=(64, 64)),
+            'fast': {}, 'paper': {}},
+    'sac': {'tiny': dict(total_env_steps=4_000, warmup_env_steps=800, update_every=8,
+                         hidden=(64, 64)),
+            'fast': {}, 'paper': {}}}
+BEHAVIOUR_ALGORITHMS = tuple(_MUJOCO_BEHAVIOUR)
 
 
-def mujoco_behaviour_config(budget: str = 'fast') -> MujocoTD3Config:
-    """The behaviour TD3 of a legged robot at a budget."""
+def mujoco_behaviour_config(budget: str = 'fast', algorithm: str = 'td3') -> BehaviourConfig:
+    """The behaviour learner of a legged robot (`td3` or `sac`) at a budget."""
+    from cospa_core.mujoco_sac import MujocoSACConfig
     from cospa_core.mujoco_td3 import MujocoTD3Config
     if budget not in BUDGETS:
         raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
-    return MujocoTD3Config(**_MUJOCO_BEHAVIOUR[budget])
+    if algorithm not in _MUJOCO_BEHAVIOUR:
+        raise ValueError(f'algorithm {algorithm!r} is not one of {BEHAVIOUR_ALGORITHMS}')
+    kind = MujocoSACConfig if algorithm == 'sac' else MujocoTD3Config
+    return kind(**_MUJOCO_BEHAVIOUR[algorithm][budget])
 
 
 def default_config(task: Task | str, budget: str = 'fast',

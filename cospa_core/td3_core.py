@@ -35,9 +35,10 @@ class Hyperparameters(Protocol):
 
 
 class OnlineCadence:
-    """How an online TD3 alternates collection and updates: every env takes
+    """How an online learner alternates collection and updates: every env takes
     steps_per_iteration steps, then one update per update_every of those transitions (a
-    multiple of policy_freq). A base of td3.TD3Config and mujoco_td3.MujocoTD3Config."""
+    multiple of policy_freq). A base of td3.TD3Config, mujoco_td3.MujocoTD3Config and
+    mujoco_sac.MujocoSACConfig."""
 
     n_envs: int
     steps_per_iteration: int

@@ -311,7 +311,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
-    from cospa_core import mujoco_td3, td3
+    from cospa_core import mujoco_behaviour, td3
     from cospa_core.configs import mujoco_behaviour_config
     from cospa_core.mujoco_tasks import MujocoTask
     from cospa_core.policy import save_behaviour_checkpoint
@@ -332,7 +332,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
         return 0
     if isinstance(task, MujocoTask):  # MuJoCo in the loop; resumable from its saved state
         behaviour = mujoco_behaviour_config(args.budget)
-        actor, metrics = mujoco_td3.train_behaviour(
+        actor, metrics = mujoco_behaviour.train_behaviour(
             task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
         final = float(np.mean(metrics['return'][-20:]))
         save_behaviour_checkpoint(args.out, task, config, actor, behaviour.expl_noise)

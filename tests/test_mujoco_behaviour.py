@@ -1,4 +1,5 @@
-"""The legged robots' behaviour TD3: it learns from MuJoCo in the loop, and it resumes."""
+"""The legged robots' behaviour learners (TD3, SAC): they learn from MuJoCo in the loop, and
+they resume."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,34 +9,72 @@ import numpy as np
 import pytest
 
 from cospa_core.checkpoint import CheckpointError
-from cospa_core.mujoco_td3 import MujocoTD3Config, policy_act_fn, train_behaviour
+from cospa_core.mujoco_behaviour import policy_act_fn, train_behaviour
+from cospa_core.mujoco_sac import MujocoSACConfig
+from cospa_core.mujoco_td3 import MujocoTD3Config
 from cospa_core.tasks import TASKS
 
 TASK = dataclasses.replace(TASKS['ant_weight'], horizon=50, episodes_per_deployment=4)
-CONFIG = MujocoTD3Config(n_envs=8, total_env_steps=2_400, warmup_env_steps=800,
-                         steps_per_iteration=4, update_every=8, hidden=(32, 32), batch_size=64)
+CADENCE = dict(n_envs=8, total_env_steps=2_400, warmup_env_steps=800, steps_per_iteration=4,
+               update_every=8, hidden=(32, 32), batch_size=64)
 
 
-def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path):
-    actor, metrics = train_behaviour(TASK, CONFIG, seed=3, state_dir=tmp_path / 'state',
+@pytest.mark.parametrize('config', [MujocoTD3Config(**CADENCE), MujocoSACConfig(**CADENCE)],
+                         ids=['td3', 'sac'])
+def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path, config):
+    actor, metrics = train_behaviour(TASK, config, seed=3, state_dir=tmp_path / 'state',
                                      save_every=800, progress=False)
     assert np.all(np.diff(metrics['env_steps']) >= 0) and len(metrics['return']) >= 8 * 2
     assert set(metrics['z'].tolist()) <= set(TASK.schedule.support().tolist())
     assert np.all((metrics['steps'] >= 1) & (metrics['steps'] <= TASK.horizon))
-    again, resumed = train_behaviour(TASK, CONFIG, seed=3, state_dir=tmp_path / 'state',
+    again, resumed = train_behaviour(TASK, config, seed=3, state_dir=tmp_path / 'state',
                                      progress=False)
     for a, b in zip(jax.tree.leaves(actor), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(a, b)                    # nothing left to train
     np.testing.assert_array_equal(resumed['return'], metrics['return'])
-    longer, extended = train_behaviour(TASK, dataclasses.replace(CONFIG, total_env_steps=3_200),
+    longer, extended = train_behaviour(TASK, dataclasses.replace(config, total_env_steps=3_200),
                                        seed=3, state_dir=tmp_path / 'state', progress=False)
     assert extended['env_steps'][-1] > metrics['env_steps'][-1]          # it went on
     np.testing.assert_array_equal(extended['return'][:len(metrics['return'])], metrics['return'])
     with pytest.raises(CheckpointError, match='another run'):
-        train_behaviour(TASK, CONFIG, seed=4, state_dir=tmp_path / 'state', progress=False)
-    obs = np.zeros((5, TASK.obs_dim), np.float32)
-    action = np.asarray(policy_act_fn(TASK, CONFIG)(actor, obs))
+        train_behaviour(TASK, config, seed=4, state_dir=tmp_path / 'state', progress=False)
+    other = MujocoTD3Config(**CADENCE) if isinstance(config, MujocoSACConfig) else \
+        MujocoSACConfig(**CADENCE)
+    with pytest.raises(CheckpointError, match='another run'):   # the other algorithm's state
+        train_behaviour(TASK, other, seed=3, state_dir=tmp_path / 'state', progress=False)
+    obs = np.random.default_rng(0).normal(size=(5, TASK.obs_dim)).astype(np.float32)
+    action = np.asarray(policy_act_fn(TASK, config)(actor, obs))
     assert action.shape == (5, TASK.act_dim) and np.all(np.abs(action) <= 1)
+    # the policy node's NumPy forward pass gives the same deterministic action
+    from cospa_core.policy import actor_forward, actor_layers
+    np.testing.assert_allclose(actor_forward(actor_layers(actor), obs.astype(np.float64)),
+                               action, atol=1e-5)
+
+
+def test_sac_log_prob_is_the_density_of_the_squashed_gaussian():
+    """log pi(a|s) of a = tanh(u), u ~ N(mean, std^2): it integrates to 1 over (-1, 1) and
+    matches the density of u less log |da/du|, also where tanh saturates."""
+    import jax.numpy as jnp
+
+    from cospa_core.mujoco_sac import GaussianActor, sample_action
+    actor = GaussianActor((8,), 1)
+    params = actor.init(jax.random.key(0), jnp.zeros((1, 3)))
+    obs = jnp.ones((20_000, 3))
+    action, log_pi = sample_action(actor, params, obs, jax.random.key(1))
+    mean, log_std = (np.asarray(x)[0, 0] for x in actor.apply(params, obs[:1]))
+    u = np.arctanh(np.clip(np.asarray(action[:, 0], np.float64), -1 + 1e-12, 1 - 1e-12))
+    expected = (-0.5 * ((u - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+                - np.log1p(-np.tanh(u) ** 2))
+    finite = np.abs(u) < 3  # beyond, float32 a no longer pins u down
+    np.testing.assert_allclose(np.asarray(log_pi)[finite], expected[finite], rtol=1e-4,
+                               atol=1e-4)
+    grid = np.linspace(-1 + 1e-6, 1 - 1e-6, 200_001)
+    u_grid = np.arctanh(grid)
+    density = np.exp(-0.5 * ((u_grid - mean) / np.exp(log_std)) ** 2 - log_std
+                     - 0.5 * np.log(2 * np.pi)) / (1 - grid ** 2)
+    assert abs(np.trapezoid(density, grid) - 1) < 1e-3
+    far = sample_action(actor, params, 1e4 * obs[:4], jax.random.key(2))[1]
+    assert np.all(np.isfinite(np.asarray(far)))              # saturated tanh: still finite
 
 
 def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_generate(tmp_path):
