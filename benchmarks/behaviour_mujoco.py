@@ -12,7 +12,10 @@ value and --eval-episodes seeds, and reports the return and the forward velocity
 for Barkour, the velocity as a fraction of the command and the falls). Prints the learning
 curve (return against wall time and env steps) and writes results/sim.json's "behaviour"
 entry for the task (other entries are kept), plus a behaviour checkpoint in --state/policy
-for the policy node.
+for the policy node. A run of an algorithm other than the default
+(configs.DEFAULT_BEHAVIOUR_ALGORITHM, whose policy records the archives) is an experiment
+beside it: its entry goes to "behaviour_other_algorithms"/TASK/ALGORITHM and its checkpoint
+to --state/policy_ALGORITHM, so it replaces neither.
 """
 from __future__ import annotations
 
@@ -52,7 +55,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--task', default='ant_weight')
-    parser.add_argument('--algorithm', default='td3', choices=('td3', 'sac'))
+    parser.add_argument('--algorithm', default='td3', choices=('td3', 'sac'),
+                        help='the behaviour learner (default: %(default)s)')
     parser.add_argument('--steps', type=int, default=10_000_000)
     parser.add_argument('--hours', type=float, default=1.0,
                         help='wall-time budget of the training (default: %(default)s)')
@@ -66,7 +70,11 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
-    from cospa_core.configs import default_config, mujoco_behaviour_config
+    from cospa_core.configs import (
+        DEFAULT_BEHAVIOUR_ALGORITHM,
+        default_config,
+        mujoco_behaviour_config,
+    )
     from cospa_core.mujoco_behaviour import policy_act_fn, train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
@@ -83,8 +91,9 @@ def main() -> None:
     policy = lambda obs: act(actor, obs)  # noqa: E731
     deterministic = evaluate_per_z(task, policy, args.eval_episodes, 0.0, args.seed)
     noisy = evaluate_per_z(task, policy, args.eval_episodes, config.expl_noise, args.seed + 1)
-    save_behaviour_checkpoint(state / 'policy', task, default_config(task), actor,
-                              config.expl_noise)
+    default = args.algorithm == DEFAULT_BEHAVIOUR_ALGORITHM
+    save_behaviour_checkpoint(state / ('policy' if default else f'policy_{args.algorithm}'),
+                              task, default_config(task), actor, config.expl_noise)
     wall = metrics['wall_s']
     returns = metrics['return']
     print(f'{task.name}: {len(returns)} training episodes, {int(metrics["env_steps"][-1])} env '
@@ -97,8 +106,11 @@ def main() -> None:
         f'{z}: {e["return"]:.0f} ({e["forward_velocity"]:.2f} m/s, fell {e["fell"]:.0%})'
         for z, e in deterministic['per_z'].items()))
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
-    results.setdefault('behaviour', {})[task.name] = {
-        **deterministic, 'with_noise': noisy, 'env_steps': int(metrics['env_steps'][-1]),
+    entries = (results.setdefault('behaviour', {}) if default else
+               results.setdefault('behaviour_other_algorithms', {}).setdefault(task.name, {}))
+    entries[task.name if default else args.algorithm] = {
+        **deterministic, 'with_noise': noisy, 'algorithm': args.algorithm,
+        'env_steps': int(metrics['env_steps'][-1]),
         'wall_s': float(wall[-1]), 'config': dataclasses.asdict(config),
         'curve': learning_curve(metrics),
         'command': 'benchmarks/behaviour_mujoco.py ' + ' '.join(

@@ -112,9 +112,11 @@ _MUJOCO_BEHAVIOUR = {
                          hidden=(64, 64)),
             'fast': {}, 'paper': {}}}
 BEHAVIOUR_ALGORITHMS = tuple(_MUJOCO_BEHAVIOUR)
+DEFAULT_BEHAVIOUR_ALGORITHM = 'td3'  # the one whose policy records the legged robots' archives
 
 
-def mujoco_behaviour_config(budget: str = 'fast', algorithm: str = 'td3') -> BehaviourConfig:
+def mujoco_behaviour_config(budget: str = 'fast',
+                            algorithm: str = DEFAULT_BEHAVIOUR_ALGORITHM) -> BehaviourConfig:
     """The behaviour learner of a legged robot (`td3` or `sac`) at a budget."""
     from cospa_core.mujoco_sac import MujocoSACConfig
     from cospa_core.mujoco_td3 import MujocoTD3Config
@@ -122,7 +124,7 @@ def mujoco_behaviour_config(budget: str = 'fast', algorithm: str = 'td3') -> Beh
         raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
     if algorithm not in _MUJOCO_BEHAVIOUR:
         raise ValueError(f'algorithm {algorithm!r} is not one of {BEHAVIOUR_ALGORITHMS}')
-    kind = MujocoSACConfig if algorithm == 'sac' else MujocoTD3Config
+    kind = {'td3': MujocoTD3Config, 'sac': MujocoSACConfig}[algorithm]
     return kind(**_MUJOCO_BEHAVIOUR[algorithm][budget])
 
 

@@ -38,6 +38,8 @@ from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.td3 import Transition
 
 BehaviourConfig = mujoco_td3.MujocoTD3Config | mujoco_sac.MujocoSACConfig
+LEARNERS: dict[type, ModuleType] = {mujoco_td3.MujocoTD3Config: mujoco_td3,
+                                    mujoco_sac.MujocoSACConfig: mujoco_sac}
 
 
 class TrainState(NamedTuple):
@@ -49,7 +51,11 @@ class TrainState(NamedTuple):
 
 def algorithm(config: BehaviourConfig) -> ModuleType:
     """The module that implements the config's learner: mujoco_td3 or mujoco_sac."""
-    return mujoco_sac if isinstance(config, mujoco_sac.MujocoSACConfig) else mujoco_td3
+    try:
+        return LEARNERS[type(config)]
+    except KeyError:
+        raise TypeError(f'{type(config).__name__} is not a behaviour learner\'s config; '
+                        f'use one of {", ".join(c.__name__ for c in LEARNERS)}') from None
 
 
 def _capacity(config: BehaviourConfig) -> int:
@@ -93,6 +99,21 @@ def make_update(task: MujocoTask, config: BehaviourConfig
     return update
 
 
+def make_explore(task: MujocoTask, config: BehaviourConfig
+                 ) -> Callable[[dict, jax.Array, jax.Array, bool], jax.Array]:
+    """explore(actor params, obs [n, obs_dim], key, random) -> actions in [-1, 1]: the
+    learner's exploring actions, or uniform random ones (`random`, static: the warmup)."""
+    act = algorithm(config).make_act(task, config)
+
+    def explore(params: dict, obs: jax.Array, key: jax.Array, random: bool) -> jax.Array:
+        if random:
+            return jax.random.uniform(key, (obs.shape[0], task.act_dim), minval=-1.0,
+                                      maxval=1.0)
+        return act(params, obs, key)
+
+    return explore
+
+
 def policy_act_fn(task: MujocoTask, config: BehaviourConfig
                   ) -> Callable[[dict, np.ndarray], jax.Array]:
     """act(actor params, observations [n, obs_dim]) -> the deterministic actions in [-1, 1]
@@ -104,8 +125,8 @@ def policy_act_fn(task: MujocoTask, config: BehaviourConfig
 class _Deployments:
     """Each env's place in its deployment: z per episode from the schedule, from phase 0."""
 
-    def __init__(self, task: MujocoTask, n_envs: int, seed: int) -> None:
-        self.task, self.key = task, jax.random.key(seed)
+    def __init__(self, task: MujocoTask, n_envs: int, key: jax.Array) -> None:
+        self.task, self.key = task, key
         self.hidden = self._draw(n_envs)
         self.episode = np.zeros(n_envs, int)
 
@@ -140,12 +161,14 @@ def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
     """
     learner_module = algorithm(config)
     update = jax.jit(make_update(task, config), static_argnums=2, donate_argnums=0)
-    act = jax.jit(learner_module.make_act(task, config), static_argnums=3)
+    act = jax.jit(make_explore(task, config), static_argnums=3)
     state, history, wall_offset = _resume(task, config, seed, state_dir)
+    _, act_root, schedule_root = _streams(seed)
     env = BatchedEnv(task, config.n_envs, seed=seed + int(state.count))
-    deployments = _Deployments(task, config.n_envs, seed + int(state.count))
+    deployments = _Deployments(task, config.n_envs,
+                               jax.random.fold_in(schedule_root, int(state.count)))
     obs = env.reset(deployments.z())
-    act_key = jax.random.fold_in(jax.random.key(seed), int(state.count))
+    act_key = jax.random.fold_in(act_root, int(state.count))
     steps, returns = np.zeros(config.n_envs, int), np.zeros(config.n_envs)
     count, start = int(state.count), time.perf_counter() - wall_offset
     stop = None if max_wall_s is None else time.perf_counter() + max_wall_s
@@ -197,7 +220,13 @@ def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
     bar.close()
     metrics = {name: np.array([h[name] for h in history]) for name in
                ('env_steps', 'wall_s', 'return', 'steps', 'z')}
-    return learner_module.actor_params(jax.device_get(state.learner)), metrics
+    return jax.device_get(learner_module.actor_params(state.learner)), metrics
+
+
+def _streams(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A run's independent keys: the networks' init (and the update's rng), the actions'
+    and the schedule's; the last two fold in the step count, so a resumed run draws anew."""
+    return tuple(jax.random.split(jax.random.key(seed), 3))
 
 
 def _kind(config: BehaviourConfig) -> str:
@@ -223,7 +252,7 @@ def _resume(task: MujocoTask, config: BehaviourConfig, seed: int,
             path: Path | None) -> tuple[TrainState, list[dict], float]:
     """The saved state at `path` if it is this run's, else a fresh one; (state, history,
     wall seconds so far)."""
-    fresh = init(task, config, jax.random.key(seed))
+    fresh = init(task, config, _streams(seed)[0])
     if path is None or not path.exists():
         return fresh, [], 0.0
     try:

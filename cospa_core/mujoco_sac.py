@@ -3,9 +3,9 @@
 One of the two learners of mujoco_behaviour's loop (the other is mujoco_td3.py). TD3's Ant
 learns to stand and stays there once its exploration noise no longer moves it off that
 optimum (docs/results.md); SAC's entropy term, held at a target of -act_dim nats by the learned
-temperature alpha, keeps it exploring. The cadence is the one SAC's authors and CleanRL use on
-Gym's Ant: an update per transition, 10k random steps first, Adam at 3e-4 (actor) and 1e-3
-(critics, temperature).
+temperature alpha, keeps it exploring. As in SAC's paper, an update per transition (there from
+one env; here 8 envs take 4 steps each, then 32 updates), after 10k random steps; Adam at 3e-4
+for the actor and 1e-3 for the critics and the temperature, as CleanRL's.
 
 The actor is a tanh-squashed Gaussian. Its mean is a networks.Actor (the same Dense layers,
 the head named `out`), so the deterministic policy the loop returns, tanh(mean), is what the
@@ -34,7 +34,7 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 @dataclass(frozen=True)
 class MujocoSACConfig(td3_core.OnlineCadence):
-    """Hyperparameters: SAC's on Gym's Ant (8 envs x 4 steps, then 32 updates)."""
+    """Hyperparameters: an update per transition, from 8 envs x 4 steps at a time."""
 
     n_envs: int = 8
     total_env_steps: int = 1_000_000   # transitions, summed over envs
@@ -51,6 +51,12 @@ class MujocoSACConfig(td3_core.OnlineCadence):
     batch_size: int = 256
     policy_freq: int = 1               # an actor and temperature step per critic step
     expl_noise: float = 0.1            # the recording noise, added to tanh(mean) as for TD3
+
+    def __post_init__(self) -> None:
+        if self.policy_freq != 1:
+            raise ValueError(f'policy_freq {self.policy_freq}: SAC here steps its actor and '
+                             'temperature with every critic step (policy_freq 1)')
+        super().__post_init__()
 
 
 class GaussianActor(nn.Module):
@@ -116,15 +122,11 @@ def init_learner(task: MujocoTask, config: MujocoSACConfig, key: jax.Array) -> L
 
 
 def make_act(task: MujocoTask, config: MujocoSACConfig
-             ) -> Callable[[dict, jax.Array, jax.Array, bool], jax.Array]:
-    """act(actor params, obs [n, obs_dim], key, random) -> actions in [-1, 1]: a sample of the
-    policy, or uniform random (`random`, static: the warmup)."""
+             ) -> Callable[[dict, jax.Array, jax.Array], jax.Array]:
+    """act(actor params, obs [n, obs_dim], key) -> a sample of the policy, in [-1, 1]."""
     actor, _ = _networks(task, config)
 
-    def act(params: dict, obs: jax.Array, key: jax.Array, random: bool) -> jax.Array:
-        if random:
-            return jax.random.uniform(key, (obs.shape[0], task.act_dim), minval=-1.0,
-                                      maxval=1.0)
+    def act(params: dict, obs: jax.Array, key: jax.Array) -> jax.Array:
         return sample_action(actor, params, obs, key)[0]
 
     return act
@@ -139,7 +141,7 @@ def make_learn(task: MujocoTask, config: MujocoSACConfig) -> Callable[
     target_entropy = -float(task.act_dim)
 
     def update(learner: Learner, batch: Transition,
-               key: jax.Array) -> tuple[Learner, tuple[jax.Array, ...]]:
+               key: jax.Array) -> tuple[Learner, dict[str, jax.Array]]:
         next_key, actor_key = jax.random.split(key)
         alpha = jnp.exp(learner.log_alpha)
         next_action, next_log_pi = sample_action(actor, learner.actor, batch.next_obs, next_key)
@@ -175,7 +177,8 @@ def make_learn(task: MujocoTask, config: MujocoSACConfig) -> Callable[
                                                    config.tau),
                           optax.apply_updates(learner.log_alpha, updates),
                           actor_opt, critic_opt, alpha_opt)
-        return learner, (critic_loss, actor_loss, q, alpha, entropy)
+        return learner, {'critic_loss': critic_loss, 'actor_loss': actor_loss, 'q': q,
+                         'alpha': alpha, 'entropy': entropy}
 
     def learn(learner: Learner, sample: Callable[[jax.Array], Transition],
               key: jax.Array) -> tuple[Learner, dict]:
@@ -185,8 +188,7 @@ def make_learn(task: MujocoTask, config: MujocoSACConfig) -> Callable[
 
         learner, metrics = jax.lax.scan(step, learner,
                                         jax.random.split(key, config.updates_per_iteration))
-        return learner, dict(zip(('critic_loss', 'actor_loss', 'q', 'alpha', 'entropy'),
-                                 (m.mean() for m in metrics), strict=True))
+        return learner, jax.tree.map(jnp.mean, metrics)
 
     return learn
 

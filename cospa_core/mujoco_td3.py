@@ -61,15 +61,12 @@ def init_learner(task: MujocoTask, config: MujocoTD3Config, key: jax.Array) -> t
 
 
 def make_act(task: MujocoTask, config: MujocoTD3Config
-             ) -> Callable[[dict, jax.Array, jax.Array, bool], jax.Array]:
-    """act(actor params, obs [n, obs_dim], key, random) -> actions in [-1, 1]: the actor's with
-    exploration noise, or uniform random (`random`, static: the warmup)."""
+             ) -> Callable[[dict, jax.Array, jax.Array], jax.Array]:
+    """act(actor params, obs [n, obs_dim], key) -> the actor's actions in [-1, 1] with
+    exploration noise."""
     actor, _ = _networks(task, config)
 
-    def act(params: dict, obs: jax.Array, key: jax.Array, random: bool) -> jax.Array:
-        if random:
-            return jax.random.uniform(key, (obs.shape[0], task.act_dim), minval=-1.0,
-                                      maxval=1.0)
+    def act(params: dict, obs: jax.Array, key: jax.Array) -> jax.Array:
         return td3_core.perturb(key, actor.apply(params, obs), config.expl_noise,
                                 config.expl_noise_clip)
 

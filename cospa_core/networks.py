@@ -1,4 +1,5 @@
-"""The actor and twin critic shared by the online behaviour TD3 and offline TD3+BC.
+"""The actor and twin critic shared by the online behaviour TD3 and offline TD3+BC (and the
+twin critic by SAC, whose Gaussian actor's mean is this actor).
 
 Actions live in a normalised box [-1, 1]^act_dim; callers scale by the task's max_action.
 Hidden layers use orthogonal init with gain sqrt(2) (ReLU); both Q heads use the same init

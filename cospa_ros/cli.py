@@ -331,7 +331,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
               f'as a network, imitation error {losses[-1]:.2g}): {args.out}/')
         return 0
     if isinstance(task, MujocoTask):  # MuJoCo in the loop; resumable from its saved state
-        behaviour = mujoco_behaviour_config(args.budget)
+        behaviour = mujoco_behaviour_config(args.budget, args.algorithm)
         actor, metrics = mujoco_behaviour.train_behaviour(
             task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
         final = float(np.mean(metrics['return'][-20:]))
@@ -472,8 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     behaviour = commands.add_parser(
         'behaviour', help='train a behaviour policy to record datasets with',
-        description='Train TD3 online in simulation, blind to z (the policy node\'s behaviour '
-                    'mode plays it with its exploration noise to record deployments). A legged '
+        description='Train TD3 (or, for an Ant, SAC) online in simulation, blind to z (the '
+                    'policy node\'s behaviour mode plays it with its exploration noise to '
+                    'record deployments). A legged '
                     'robot trains with MuJoCo in the loop and saves its state in '
                     'OUT/training_state, so an interrupted run resumes where it stopped. '
                     'Barkour-Weight\'s behaviour is a trotting gait tuned on the task\'s reward '
@@ -485,6 +486,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="'tiny' trains for 20k steps (4k on a legged robot: a smoke "
                                 "test); a legged robot's 'fast' is the reference's 10M steps "
                                 "with 96 envs. Default: %(default)s")
+    behaviour.add_argument('--algorithm', choices=('td3', 'sac'), default='td3',
+                           help='an Ant\'s learner: TD3, or SAC (its entropy term keeps it '
+                                'exploring; cospa_core/mujoco_sac.py). Default: %(default)s')
     behaviour.add_argument('--seed', type=int, default=0)
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)

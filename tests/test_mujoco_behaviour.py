@@ -116,3 +116,15 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
     assert validate_archive(archive) == []
     data = read_archive(archive, cache=False, progress=False)
     assert data.deployments.shape == (1, 20, 1000) and np.isnan(data.deployments.hidden).all()
+
+
+def test_the_cli_offers_the_behaviour_learners_that_configs_defines():
+    """`cospa behaviour --algorithm` lists its choices literally (the parser imports no JAX):
+    they must be configs' learners, with the same default."""
+    from cospa_core.configs import BEHAVIOUR_ALGORITHMS, DEFAULT_BEHAVIOUR_ALGORITHM
+    from cospa_ros.cli import build_parser
+    parser = build_parser()
+    behaviour = next(a for a in parser._subparsers._group_actions[0].choices['behaviour']._actions
+                     if a.dest == 'algorithm')
+    assert tuple(behaviour.choices) == BEHAVIOUR_ALGORITHMS
+    assert behaviour.default == DEFAULT_BEHAVIOUR_ALGORITHM
