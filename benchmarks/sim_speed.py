@@ -5,10 +5,13 @@
 
 1. batched_fraction_of_raw: env steps per second of BatchedEnv (mujoco.batch on 2 threads,
    observations, rewards and falls in NumPy) with a jitted 256 x 256 actor acting on every
-   control step, divided by the raw throughput of the same models on 2 threads (the better of
-   mujoco.rollout and mujoco.batch, open loop, nothing else), measured round robin in one run,
-   best of --repeats. BatchedEnv with fixed random actions (no actor) runs in the same round
-   robin, which splits the gap into the env's own NumPy work and the actor's call.
+   control step, divided by the raw throughput of mujoco.batch on 2 threads replaying the same
+   work: the same models, initial states and commands, stepping the envs that were running
+   (nothing else in the loop). Measured round robin in one run, best of --repeats. The
+   physics must be the same on both sides: the untrained actor's commands cost MuJoCo 20-30%
+   more per step than random ones (docs/results.md), so open-loop random commands, which
+   `rollout` and `batch` (benchmarks/mujoco_step_rate.py) and BatchedEnv without an actor
+   (`env`) also run in the round robin, are a reference, not the denominator.
 2. node_realtime_factor: sim_node in lockstep driven by policy_node (the checkpoint's policy,
    e.g. the behaviour policy of benchmarks/behaviour_mujoco.py) over ROS in a network
    namespace of its own: simulated seconds per wall second, from the first to the last state.
@@ -23,6 +26,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,8 +35,20 @@ sys.path.insert(0, str(ROOT / 'benchmarks'))
 sys.path.insert(0, str(ROOT / 'tests'))
 
 
-def policy_in_loop_rate(task, n_envs: int, steps: int) -> float:
-    """Env steps per second of BatchedEnv with a jitted actor on every control step."""
+class Workload(NamedTuple):
+    """What a policy-in-the-loop run made MuJoCo do, to replay without the loop."""
+
+    models: list            # MjModel per env
+    qpos: np.ndarray        # [n, nq] initial states
+    qvel: np.ndarray        # [n, nv]
+    commands: np.ndarray    # [steps, n, nu] as applied
+    running: np.ndarray     # [steps, n] bool: the envs stepped
+    final_qpos: np.ndarray  # [n, nq], which the replay must reach
+
+
+def policy_in_loop_rate(task, n_envs: int, steps: int) -> tuple[float, Workload]:
+    """Env steps per second of BatchedEnv with a jitted actor on every control step, and the
+    work it did."""
     import jax
 
     from cospa_core.mujoco_batch import BatchedEnv
@@ -44,12 +60,45 @@ def policy_in_loop_rate(task, n_envs: int, steps: int) -> float:
     env = BatchedEnv(task, n_envs, nthread=2)
     support = task.schedule.support()
     obs = env.reset(support[np.arange(n_envs) % len(support)])
+    qpos, qvel = env.qpos.copy(), env.qvel.copy()
     jax.block_until_ready(act(actor, obs))
+    commands, running = [], []
     taken, start = 0, time.perf_counter()
     for _ in range(steps):
-        taken += int((~env.done).sum())
+        running.append(~env.done)
+        taken += int(running[-1].sum())
         obs, _, _ = env.step(np.asarray(act(actor, obs)))
-    return taken / (time.perf_counter() - start)
+        commands.append(env.ctrl.copy())
+    rate = taken / (time.perf_counter() - start)
+    return rate, Workload(list(env.models), qpos, qvel, np.stack(commands), np.stack(running),
+                          env.qpos.copy())
+
+
+def replay_rate(task, work: Workload, nthread: int) -> float:
+    """Env steps per second of mujoco.batch alone on a recorded workload (checked: it ends in
+    the recorded run's states, so the physics was the same)."""
+    import mujoco
+    from mujoco import batch as mj_batch
+    n = len(work.models)
+    sims = mj_batch.Batch(work.models[0], n, nthread)
+    sims.set_models(work.models)
+    sims.reset(keyframe=np.zeros(n, np.int32))
+    sims.bind('qpos')[:], sims.bind('qvel')[:] = work.qpos, work.qvel
+    sims.forward(np.arange(n), stage=mujoco.mjtStage.mjSTAGE_POS)
+    ctrl = sims.bind('ctrl')
+    stage = mujoco.mjtStage.mjSTAGE_POS
+    start = time.perf_counter()
+    for commands, running in zip(work.commands, work.running, strict=True):
+        if running.all():
+            ctrl[:] = commands
+            sims.step(nstep=task.frame_skip, stage=stage)
+        elif running.any():
+            ids = np.flatnonzero(running)
+            ctrl[ids] = commands[ids]
+            sims.step(ids, nstep=task.frame_skip, stage=stage)
+    rate = int(work.running.sum()) / (time.perf_counter() - start)
+    np.testing.assert_allclose(sims.bind('qpos'), work.final_qpos, atol=1e-9)
+    return rate
 
 
 NODE_SCRIPT = '''
@@ -98,19 +147,21 @@ def main() -> None:
 
     from cospa_core.tasks import get_task
     task = get_task(args.task)
-    best = {'rollout': 0.0, 'batch': 0.0, 'env': 0.0, 'policy_in_loop': 0.0}
+    best = {'rollout': 0.0, 'batch': 0.0, 'env': 0.0, 'policy_in_loop': 0.0,
+            'raw_same_work': 0.0}
     for _ in range(args.repeats):  # round robin: each path sees the same load
         for name, run in (('rollout', run_rollout), ('batch', run_batch), ('env', run_env)):
             seconds, taken = run(task, args.envs, args.steps, 2)
             best[name] = max(best[name], taken / seconds)
-        best['policy_in_loop'] = max(best['policy_in_loop'],
-                                     policy_in_loop_rate(task, args.envs, args.steps))
-    raw = max(best['rollout'], best['batch'])
+        rate, work = policy_in_loop_rate(task, args.envs, args.steps)
+        best['policy_in_loop'] = max(best['policy_in_loop'], rate)
+        best['raw_same_work'] = max(best['raw_same_work'], replay_rate(task, work, 2))
+    raw = best['raw_same_work']
     fraction = best['policy_in_loop'] / raw
-    print(f'{task.name}, {args.envs} envs, 2 threads: raw {raw:.0f} env steps/s (rollout '
-          f'{best["rollout"]:.0f}, batch {best["batch"]:.0f}); BatchedEnv without the actor '
-          f'{best["env"]:.0f} = {best["env"] / raw:.0%} of raw; with the policy in the loop '
-          f'{best["policy_in_loop"]:.0f} = {fraction:.0%} of raw')
+    print(f'{task.name}, {args.envs} envs, 2 threads: raw mujoco.batch on the policy run\'s work '
+          f'{raw:.0f} env steps/s; with the policy in the loop {best["policy_in_loop"]:.0f} = '
+          f'{fraction:.0%} of it. Open loop, random commands: rollout {best["rollout"]:.0f}, '
+          f'batch {best["batch"]:.0f}, BatchedEnv without the actor {best["env"]:.0f}')
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results['batched_fraction_of_raw'] = fraction
     results['batched_env_steps_per_s'] = {k: round(v) for k, v in best.items()}
