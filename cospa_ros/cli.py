@@ -438,7 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = commands.add_parser('run', help='generate data in-process and train (benchmarks)',
                               description='Train the behaviour policy, record deployments in '
-                                          'memory (no bags) and train every method on them.')
+                                          'memory (no bags) and train the methods on them '
+                                          '(--methods; default COSPA, Blind and Oracle).')
     run.add_argument('--task', default='goal2d',
                      help='goal1d, goal2d, wind2d or a task YAML. Default: %(default)s')
     run.add_argument('--deployments', type=int,
