@@ -13,7 +13,8 @@ Per task, in one run:
 3. COSPA retrains on both archives together (round 2, as `cospa train --bags A --bags B`) and
    is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`.
 
-The retained gain is (cospa_closed_retrained - blind) / (cospa_open - blind). Writes
+The retained gain is (cospa_closed_retrained - blind) / (cospa_open - blind); it is null
+(undefined) where COSPA's open loop is not above Blind, since there is no gain to keep. Writes
 results/closed_loop.json: {"tasks": {task: {method: {"mean", "ci95", "seeds", ...}}}}.
 """
 from __future__ import annotations
@@ -26,6 +27,16 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def retained_gains(methods: dict) -> dict[str, float | None]:
+    """(closed loop - Blind) / (open loop - Blind), before and after retraining; None where
+    COSPA's open loop is not above Blind."""
+    blind = methods['blind']['mean']
+    open_gain = methods['cospa_open']['mean'] - blind
+    return {name: (methods[key]['mean'] - blind) / open_gain if open_gain > 0 else None
+            for name, key in (('closed', 'cospa_closed'),
+                              ('closed_retrained', 'cospa_closed_retrained'))}
 
 
 def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
@@ -75,13 +86,8 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
                'cospa_closed_retrained': entry(retrained.closed_loop, retrained),
                'cospa_open_retrained': entry(retrained.open_loop, retrained),
                'blind': entry(round1['blind'].open_loop, round1['blind'])}
-    open_gain = methods['cospa_open']['mean'] - methods['blind']['mean']
     return {**methods, 'behaviour': {'mean': behaviour_return},
-            'retained_gain': {
-                'closed': (methods['cospa_closed']['mean'] - methods['blind']['mean'])
-                / open_gain,
-                'closed_retrained': (methods['cospa_closed_retrained']['mean']
-                                     - methods['blind']['mean']) / open_gain},
+            'retained_gain': retained_gains(methods),
             'deployed_seed': deployed, 'policy_deployments': n_policy,
             'behaviour_deployments': int(deployments.shape[0]),
             'policy_recorded_return': float(np.asarray(episode_returns(recorded)).mean()),
@@ -108,12 +114,12 @@ def main() -> None:
             f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items() if k != 'out'))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
-        gains = task['retained_gain']
+        gains = ', '.join(f'{k} ' + ('undefined (COSPA open <= Blind)' if g is None else
+                                     f'{g:.2f}') for k, g in task['retained_gain'].items())
         print(f'{name}: ' + ', '.join(f'{m} {task[m]["mean"]:.2f} ± {task[m]["ci95"]:.2f}'
                                       for m in ('cospa_open', 'cospa_closed',
                                                 'cospa_closed_retrained', 'blind'))
-              + f'; behaviour {task["behaviour"]["mean"]:.2f}; retained gain closed '
-              f'{gains["closed"]:.2f}, retrained {gains["closed_retrained"]:.2f} '
+              + f'; behaviour {task["behaviour"]["mean"]:.2f}; retained gain {gains} '
               f'({task["seconds"]:.0f} s)', flush=True)
 
 
