@@ -55,8 +55,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--task', default='ant_weight')
-    parser.add_argument('--algorithm', default='td3', choices=('td3', 'sac'),
-                        help='the behaviour learner (default: %(default)s)')
+    parser.add_argument('--algorithm', default=None, choices=('td3', 'sac'),
+                        help='the behaviour learner (default: configs\' default, SAC)')
     parser.add_argument('--steps', type=int, default=10_000_000)
     parser.add_argument('--hours', type=float, default=1.0,
                         help='wall-time budget of the training (default: %(default)s)')
@@ -80,6 +80,7 @@ def main() -> None:
     from cospa_core.tasks import get_task
     task = get_task(args.task)
     overrides = {k: ast.literal_eval(v) for k, v in (s.split('=', 1) for s in args.set)}
+    args.algorithm = args.algorithm or DEFAULT_BEHAVIOUR_ALGORITHM
     config = dataclasses.replace(mujoco_behaviour_config('fast', args.algorithm),
                                  total_env_steps=args.steps, **overrides)
     state = args.state or ROOT / 'runs' / 'behaviour' / task.name

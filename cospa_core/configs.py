@@ -112,7 +112,9 @@ _MUJOCO_BEHAVIOUR = {
                          hidden=(64, 64)),
             'fast': {}, 'paper': {}}}
 BEHAVIOUR_ALGORITHMS = tuple(_MUJOCO_BEHAVIOUR)
-DEFAULT_BEHAVIOUR_ALGORITHM = 'td3'  # the one whose policy records the legged robots' archives
+# The one whose policy records the Ants' archives: SAC's walks (2104 at 482k steps), TD3's
+# stood or fell (850; docs/results.md).
+DEFAULT_BEHAVIOUR_ALGORITHM = 'sac'
 
 
 def mujoco_behaviour_config(budget: str = 'fast',

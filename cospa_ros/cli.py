@@ -485,11 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
     behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')
     behaviour.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
                            help="'tiny' trains for 20k steps (4k on a legged robot: a smoke "
-                                "test); a legged robot's 'fast' is the reference's 10M steps "
-                                "with 96 envs. Default: %(default)s")
-    behaviour.add_argument('--algorithm', choices=('td3', 'sac'), default='td3',
-                           help='an Ant\'s learner: TD3, or SAC (its entropy term keeps it '
-                                'exploring; cospa_core/mujoco_sac.py). Default: %(default)s')
+                                "test); an Ant's 'fast' is SAC's 1M steps from 8 envs (TD3's: "
+                                "the reference's 10M with 96). Default: %(default)s")
+    behaviour.add_argument('--algorithm', choices=('td3', 'sac'), default='sac',
+                           help='an Ant\'s learner: SAC (its entropy term keeps it exploring; '
+                                'cospa_core/mujoco_sac.py), or TD3. Default: %(default)s')
     behaviour.add_argument('--seed', type=int, default=0)
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)
