@@ -120,14 +120,12 @@ DEFAULT_BEHAVIOUR_ALGORITHM = 'sac'
 def mujoco_behaviour_config(budget: str = 'fast',
                             algorithm: str = DEFAULT_BEHAVIOUR_ALGORITHM) -> BehaviourConfig:
     """The behaviour learner of a legged robot (`td3` or `sac`) at a budget."""
-    from cospa_core.mujoco_sac import MujocoSACConfig
-    from cospa_core.mujoco_td3 import MujocoTD3Config
+    from cospa_core.mujoco_behaviour import CONFIGS
     if budget not in BUDGETS:
         raise ValueError(f'budget {budget!r} is not one of {BUDGETS}')
     if algorithm not in _MUJOCO_BEHAVIOUR:
         raise ValueError(f'algorithm {algorithm!r} is not one of {BEHAVIOUR_ALGORITHMS}')
-    kind = {'td3': MujocoTD3Config, 'sac': MujocoSACConfig}[algorithm]
-    return kind(**_MUJOCO_BEHAVIOUR[algorithm][budget])
+    return CONFIGS[algorithm](**_MUJOCO_BEHAVIOUR[algorithm][budget])
 
 
 def default_config(task: Task | str, budget: str = 'fast',

@@ -38,8 +38,10 @@ from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.td3 import Transition
 
 BehaviourConfig = mujoco_td3.MujocoTD3Config | mujoco_sac.MujocoSACConfig
-LEARNERS: dict[type, ModuleType] = {mujoco_td3.MujocoTD3Config: mujoco_td3,
-                                    mujoco_sac.MujocoSACConfig: mujoco_sac}
+# The learners by name (configs' `algorithm`), and by their config's type.
+CONFIGS: dict[str, type] = {'td3': mujoco_td3.MujocoTD3Config,
+                            'sac': mujoco_sac.MujocoSACConfig}
+LEARNERS: dict[type, ModuleType] = {CONFIGS['td3']: mujoco_td3, CONFIGS['sac']: mujoco_sac}
 
 
 class TrainState(NamedTuple):
