@@ -312,7 +312,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     import numpy as np
 
     from cospa_core import mujoco_behaviour, td3
-    from cospa_core.configs import mujoco_behaviour_config
+    from cospa_core.configs import DEFAULT_BEHAVIOUR_ALGORITHM, mujoco_behaviour_config
     from cospa_core.mujoco_tasks import MujocoTask
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
@@ -321,6 +321,11 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     config = _config(args, task)
+    is_ant = isinstance(task, MujocoTask) and task.robot != 'barkour'
+    if args.algorithm is not None and not is_ant:
+        own = 'the gait of cospa_core/mujoco_gait.py' if isinstance(task, MujocoTask) else 'TD3'
+        raise UsageError(f"--algorithm chooses an Ant's learner; {task.name} trains with {own}: "
+                         'drop --algorithm')
     if isinstance(task, MujocoTask) and task.robot == 'barkour':  # the gait, as the network
         from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill
         size = {'tiny': {'rounds': 1, 'episodes': 5, 'steps': 200}}.get(args.budget, {})
@@ -330,8 +335,9 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
         print(f'behaviour policy for {task.name} (the trotting gait of cospa_core/mujoco_gait.py '
               f'as a network, imitation error {losses[-1]:.2g}): {args.out}/')
         return 0
-    if isinstance(task, MujocoTask):  # MuJoCo in the loop; resumable from its saved state
-        behaviour = mujoco_behaviour_config(args.budget, args.algorithm)
+    if is_ant:  # MuJoCo in the loop; resumable from its saved state
+        behaviour = mujoco_behaviour_config(args.budget,
+                                            args.algorithm or DEFAULT_BEHAVIOUR_ALGORITHM)
         actor, metrics = mujoco_behaviour.train_behaviour(
             task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
         final = float(np.mean(metrics['return'][-20:]))
@@ -487,9 +493,10 @@ def build_parser() -> argparse.ArgumentParser:
                            help="'tiny' trains for 20k steps (4k on a legged robot: a smoke "
                                 "test); an Ant's 'fast' is SAC's 500k steps from 8 envs (TD3's: "
                                 "the reference's 10M with 96). Default: %(default)s")
-    behaviour.add_argument('--algorithm', choices=('td3', 'sac'), default='sac',
-                           help='an Ant\'s learner: SAC (its entropy term keeps it exploring; '
-                                'cospa_core/mujoco_sac.py), or TD3. Default: %(default)s')
+    behaviour.add_argument('--algorithm', choices=('td3', 'sac'),
+                           help='an Ant\'s learner (no other task takes it): SAC (its entropy '
+                                'term keeps it exploring; cospa_core/mujoco_sac.py), or TD3. '
+                                'Default: sac')
     behaviour.add_argument('--seed', type=int, default=0)
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)

@@ -3,6 +3,8 @@ they resume."""
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -80,9 +82,6 @@ def test_sac_log_prob_is_the_density_of_the_squashed_gaussian():
 def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_generate(tmp_path):
     """`cospa behaviour --task ant_weight` saves a behaviour checkpoint that the policy node
     loads and that `cospa bags generate` records an archive with, in process."""
-    import subprocess
-    import sys
-
     from cospa_core.policy import load_policy
     out = tmp_path / 'behaviour'
     result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task',
@@ -119,12 +118,23 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
 
 
 def test_the_cli_offers_the_behaviour_learners_that_configs_defines():
-    """`cospa behaviour --algorithm` lists its choices literally (the parser imports no JAX):
-    they must be configs' learners, with the same default."""
+    """`cospa behaviour --algorithm` lists its choices and its default literally (the parser
+    imports no JAX): they must be configs'."""
     from cospa_core.configs import BEHAVIOUR_ALGORITHMS, DEFAULT_BEHAVIOUR_ALGORITHM
     from cospa_ros.cli import build_parser
     parser = build_parser()
     behaviour = next(a for a in parser._subparsers._group_actions[0].choices['behaviour']._actions
                      if a.dest == 'algorithm')
     assert tuple(behaviour.choices) == BEHAVIOUR_ALGORITHMS
-    assert behaviour.default == DEFAULT_BEHAVIOUR_ALGORITHM
+    assert behaviour.help.endswith(f'Default: {DEFAULT_BEHAVIOUR_ALGORITHM}')
+
+
+@pytest.mark.parametrize('task', ['goal1d', 'barkour_weight'])
+def test_the_cli_refuses_a_learner_for_a_task_that_trains_its_own(task, tmp_path):
+    """--algorithm is an Ant's choice: given for another task it must be refused, not ignored."""
+    result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task', task,
+                             '--algorithm', 'td3', '--out', str(tmp_path / 'out')],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "--algorithm chooses an Ant's learner" in result.stderr
+    assert 'Traceback' not in result.stderr and not (tmp_path / 'out').exists()
