@@ -4,8 +4,9 @@
         [--seeds 5,3,3] [--deployments 100] [--work runs/paper_table_mujoco]
 
 Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
-1. the behaviour policy, blind to z: the Ants' TD3 (cospa_core/mujoco_behaviour.py, the `fast`
-   budget, itself resumable) and Barkour's gait as a network (cospa_core/mujoco_gait.py);
+1. the behaviour policy, blind to z: the Ants' default learner (SAC; cospa_core/mujoco_behaviour.py,
+   the `fast` budget, itself resumable) and Barkour's gait as a network (cospa_core/mujoco_gait.py),
+   or the checkpoint given by --behaviour TASK=DIR (e.g. benchmarks/behaviour_mujoco.py's);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
    process (cospa_core/mujoco_rollout.py), z on the task's schedule;
 3. every method, one seed at a time: trained on the first 80% of the deployments (the `fast`
@@ -17,7 +18,9 @@ shape of the low-dimensional table (its "scale" entry says what ran, beside the 
 from __future__ import annotations
 
 import argparse
+import filecmp
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -29,11 +32,19 @@ PAPER_SCALE = ('the paper: behaviour policies trained to convergence, 100 deploy
                '1000 steps (Ant) per archive, CPC 300k and TD3+BC 2M updates, 5 seeds')
 
 
-def behaviour(task, work: Path, progress: bool) -> Path:
-    """Stage 1: the behaviour checkpoint of the task (trained once, then reused)."""
+def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
+    """Stage 1: the behaviour checkpoint of the task (trained once, or copied from `given`,
+    then reused; the archive of stage 2 is only valid for the policy that recorded it)."""
     from cospa_core.configs import default_config, mujoco_behaviour_config
-    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.policy import load_policy, save_behaviour_checkpoint
     path = work / 'behaviour'
+    if given is not None:
+        load_policy(given, task)  # a checkpoint of this task, or a clear error
+        if not path.exists():
+            shutil.copytree(given, path)
+        elif not filecmp.cmpfiles(given, path, ['checkpoint.json'], shallow=False)[1]:
+            raise SystemExit(f'{work} was recorded with another behaviour policy than {given}: '
+                             'give a new --work')
     if (path / 'checkpoint.json').exists():
         return path
     if task.robot == 'barkour':
@@ -135,6 +146,9 @@ def main() -> None:
     parser.add_argument('--methods', default=','.join(METHODS),
                         help='also vrnn, borel, contrabar: the baselines (added to a task\'s row '
                              'of --out, its other methods kept)')
+    parser.add_argument('--behaviour', action='append', default=[], metavar='TASK=DIR',
+                        help='record TASK\'s archive with this behaviour checkpoint (e.g. '
+                             'runs/behaviour/ant_weight/policy) instead of training one')
     parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_mujoco.json')
     parser.add_argument('--quiet', action='store_true')
@@ -146,6 +160,9 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(',')]
     if len(seeds) != len(tasks):
         parser.error(f'--seeds gives {len(seeds)} counts for {len(tasks)} tasks')
+    given = {name: Path(d) for name, d in (b.split('=', 1) for b in args.behaviour)}
+    if set(given) - set(tasks):
+        parser.error(f'--behaviour names {sorted(set(given) - set(tasks))}, not in --tasks')
     table = json.loads(args.out.read_text()) if args.out.exists() else {}
     table.setdefault('tasks', {})
     table.setdefault('scale', {})
@@ -154,7 +171,7 @@ def main() -> None:
         work = args.work / task_name
         work.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
-        checkpoint = behaviour(task, work, not args.quiet)
+        checkpoint = behaviour(task, work, given.get(task_name), not args.quiet)
         data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
         print(f'{task_name}: {data.shape[0]} deployments, behaviour return '
               f'{float(np.where(data.mask, data.reward, 0).sum(-1).mean()):.1f} per episode, '
