@@ -190,6 +190,7 @@ def main() -> None:
             'cpc_steps': config.cpc.train_steps, 'td3bc_steps': config.td3bc.train_steps,
             'predictor_steps': config.predictor.train_steps,
             'behaviour_return': float(np.where(data.mask, data.reward, 0).sum(-1).mean()),
+            'behaviour_checkpoint': str(given.get(task_name, 'trained in stage 1')),
             'seconds_this_run': time.perf_counter() - start, 'paper': PAPER_SCALE}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(table, indent=1))
