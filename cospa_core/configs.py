@@ -112,7 +112,7 @@ _MUJOCO_BEHAVIOUR = {
                          hidden=(64, 64)),
             'fast': {}, 'paper': {}}}
 BEHAVIOUR_ALGORITHMS = tuple(_MUJOCO_BEHAVIOUR)
-# The one whose policy records the Ants' archives: SAC's walks (2104 at 482k steps), TD3's
+# The one whose policy records the Ants' archives: SAC's walks (2489 in an hour), TD3's
 # stood or fell (850; docs/results.md).
 DEFAULT_BEHAVIOUR_ALGORITHM = 'sac'
 

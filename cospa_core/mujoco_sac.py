@@ -37,7 +37,7 @@ class MujocoSACConfig(td3_core.OnlineCadence):
     """Hyperparameters: an update per transition, from 8 envs x 4 steps at a time."""
 
     n_envs: int = 8
-    total_env_steps: int = 500_000     # transitions, summed over envs: the Ant walked by 482k
+    total_env_steps: int = 750_000     # transitions, summed over envs: an hour on 2 cores (2489)
     warmup_env_steps: int = 10_000     # uniform random actions, no updates
     steps_per_iteration: int = 4       # control steps of every env between update phases
     update_every: int = 1              # transitions per gradient update

@@ -491,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')
     behaviour.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
                            help="'tiny' trains for 20k steps (4k on a legged robot: a smoke "
-                                "test); an Ant's 'fast' is SAC's 500k steps from 8 envs (TD3's: "
+                                "test); an Ant's 'fast' is SAC's 750k steps from 8 envs (TD3's: "
                                 "the reference's 10M with 96). Default: %(default)s")
     behaviour.add_argument('--algorithm', choices=('td3', 'sac'),
                            help='an Ant\'s learner (no other task takes it): SAC (its entropy '
