@@ -9,7 +9,9 @@ dedicated thread (r_k published just before s_{k+1}, as the simulator does), the
 `episode_end`. So every episode boundary makes the node encode the episode and predict the
 next code on its worker thread while it keeps commanding. The client's executor thread
 stamps each command as it arrives; the k-th command answers the k-th commanded state (the
-contract topics are reliable and ordered).
+contract topics are reliable and ordered). The client freezes its heap and turns its garbage
+collector off while a rate plays, so that its own collections (20-50 ms over JAX's modules)
+do not count as the node's latency.
 
 Per rate, over `--seconds` of whole episodes:
 * latency: command receipt - state publication (the client's monotonic clock): p50, p99, max;
@@ -33,6 +35,7 @@ results/policy_latency.json as {"<task>": {"hz50": {...}, "hz500": {...}}}.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -189,11 +192,18 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
         return stamps
 
     settle(len(play(50.0, WARM_UP_EPISODES)))  # discovery, the first encodings, predictions
+    # The instrument must not stall what it measures: a full collection over this process's
+    # heap (JAX's modules and the stamps kept) takes 20-50 ms. So what exists now is frozen,
+    # and the collector is off while a rate plays (its garbage is bounded by the phase).
+    gc.collect()
+    gc.freeze()
     results = {}
     for rate in rates:
         episodes = max(1, round(seconds * rate / (h + 1)))
+        gc.disable()
         commanded = play(rate, episodes)
         stamps = settle(len(commanded))
+        gc.enable()
         n = min(len(stamps), len(commanded))
         latency = np.array([stamps[i][0] - commanded[i][0] for i in range(n)]) / 1e6
         # The same latency in three hops: state -> the node's command publication, the
@@ -211,6 +221,11 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
                                                ('command_delivery', delivery_ms),
                                                ('client_dispatch',
                                                 latency - node_ms - delivery_ms))}}
+        worst = int(latency.argmax())  # which hop the slowest command lost its time in
+        figures['worst_hops_ms'] = {'to_command_publication': float(node_ms[worst]),
+                                    'command_delivery': float(delivery_ms[worst]),
+                                    'client_dispatch': float(latency[worst] - node_ms[worst]
+                                                             - delivery_ms[worst])}
         if rate >= 500:
             figures['longest_gap_periods'] = float(1 + np.diff(latency).max() / period_ms)
             # Where in the episode (state 0 .. H) the 8 largest gaps ended: after the last
@@ -271,7 +286,8 @@ def main() -> None:
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
                                                      'longest_gap_periods',
-                                                     'largest_gaps_at_state', 'hops_ms')}
+                                                     'largest_gaps_at_state', 'hops_ms',
+                                                     'worst_hops_ms')}
              for k, f in figures.items()}
     shown['controller'] = controller_cost(checkpoint, 500.0, min(args.seconds, 20.0))
     print(f'controller alone: {json.dumps(shown["controller"])}')
