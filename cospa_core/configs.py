@@ -95,9 +95,11 @@ _FAST = {
     'goal2d': dict(td3bc_steps=10_000, cpc_steps=1_500, predictor_steps=1_000, n_deployments=1000),
     'wind2d': dict(td3bc_steps=10_000, cpc_steps=2_000, predictor_steps=1_000,
                    n_deployments=10_000),
-    # The reference's Ant archive keeps 100 deployments of 20 x 1000 steps (2M transitions).
+    # The reference's Ant archive keeps 100 deployments of 20 x 1000 steps (2M transitions). On
+    # the SAC archive (behaviour 2092), Blind scored 1390 after 20k TD3+BC updates and 2242
+    # after 80k (docs/results.md).
     **dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), dict(
-        td3bc_steps=20_000, cpc_steps=3_000, predictor_steps=1_000, n_deployments=100)),
+        td3bc_steps=80_000, cpc_steps=3_000, predictor_steps=1_000, n_deployments=100)),
 }
 
 
