@@ -42,7 +42,7 @@ def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
         load_policy(given, task)  # a checkpoint of this task, or a clear error
         if not path.exists():
             shutil.copytree(given, path)
-        elif not filecmp.cmpfiles(given, path, ['checkpoint.json'], shallow=False)[1]:
+        elif not filecmp.cmp(given / 'checkpoint.json', path / 'checkpoint.json', shallow=False):
             raise SystemExit(f'{work} was recorded with another behaviour policy than {given}: '
                              'give a new --work')
     if (path / 'checkpoint.json').exists():
