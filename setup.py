@@ -7,8 +7,9 @@ from setuptools import find_packages, setup
 PACKAGE = 'cospa_ros'
 
 
-def shipped_archive(root: str = 'bags') -> list[tuple[str, list[str]]]:
-    """The shipped archive's files, for share/cospa_ros/bags: `cospa demo` finds it there."""
+def shipped_tree(root: str) -> list[tuple[str, list[str]]]:
+    """A shipped folder's files, for share/cospa_ros/<root>: cospa_ros/shipped.py finds them
+    there (`bags`: the archive `cospa demo` trains on; `policies`: behaviour policies)."""
     return [(os.path.join('share', PACKAGE, directory), [os.path.join(directory, f)
                                                          for f in files])
             for directory, _, files in sorted(os.walk(root)) if files]
@@ -25,7 +26,8 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
-        *shipped_archive(),
+        *shipped_tree('bags'),
+        *shipped_tree('policies'),
     ],
     install_requires=['setuptools'],
     zip_safe=True,

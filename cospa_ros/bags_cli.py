@@ -26,6 +26,7 @@ from cospa_ros.bag_format import (
     write_robot_deployments,
 )
 from cospa_ros.bag_format import cache as bag_cache
+from cospa_ros.shipped import behaviour_policy
 
 LEGGED_ENVS = 40  # simulations stepped together when recording a legged task in process
 
@@ -41,9 +42,10 @@ def register(commands: argparse._SubParsersAction) -> None:
         description='Record deployments in simulation with a behaviour policy (blind to z) and '
                     'its exploration noise, and write one bag per deployment. The point-mass '
                     'tasks train their behaviour policy first; the legged tasks (MuJoCo, '
-                    'stepped in native code) record with one trained by `cospa behaviour`: '
-                    '`cospa behaviour --task ant_weight --out policies/ant` then `cospa bags '
-                    'generate --task ant_weight --behaviour policies/ant --out bags/ant`.')
+                    'stepped in native code) record with one trained by `cospa behaviour` '
+                    '(`cospa behaviour --task ant_leg --out my_policies/ant_leg`, then `cospa '
+                    'bags generate --task ant_leg --behaviour my_policies/ant_leg --out '
+                    'ant_leg_bags`); ant_weight records with the shipped one by default.')
     generate.add_argument('--task', default='goal2d', help='task name or YAML')
     generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
     generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
@@ -52,8 +54,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     generate.add_argument('--without-z', action='store_true',
                           help='record no z, as a robot would')
     generate.add_argument('--behaviour', type=Path, metavar='DIR',
-                          help='record with this behaviour policy (required for the legged '
-                               'tasks; the point-mass tasks train one when it is omitted)')
+                          help='record with this behaviour policy. Omitted, the point-mass '
+                               'tasks train one, ant_weight records with the shipped '
+                               'policies/ant_weight (SAC, 2489), and the other legged tasks '
+                               'need one')
     generate.add_argument('--behaviour-out', type=Path,
                           help='also save the trained behaviour policy here (point-mass tasks)')
     generate.add_argument('--seed', type=int, default=0)
@@ -119,9 +123,12 @@ def run_generate(args: argparse.Namespace) -> int:
         raise cli.UsageError(str(error)) from None
     legged = getattr(task, 'robot', None) in ('ant', 'barkour')
     if legged and args.behaviour is None:
-        raise cli.UsageError(f'{task.name} records with a trained behaviour policy: train one '
-                             f'with `cospa behaviour --task {task.name} --out DIR`, then pass '
-                             '--behaviour DIR')
+        args.behaviour = behaviour_policy(task.name)
+        if args.behaviour is None:
+            raise cli.UsageError(f'{task.name} records with a trained behaviour policy: train '
+                                 f'one with `cospa behaviour --task {task.name} --out DIR`, then '
+                                 'pass --behaviour DIR')
+        print(f'recording with the shipped behaviour policy {args.behaviour}', flush=True)
     if args.behaviour is not None and args.behaviour_out is not None:
         raise cli.UsageError('--behaviour-out saves a behaviour policy trained here; with '
                              '--behaviour none is trained')

@@ -11,7 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-SHIPPED_ARCHIVE = Path('bags') / 'goal2d'
+from cospa_ros.shipped import ARCHIVE, candidates, shipped
+
 # The demo's budget: 2 seeds and 6k TD3+BC updates (the paper: 10k) keep it near 5 minutes.
 DEMO_SEEDS, DEMO_TD3BC_STEPS = 2, 6_000
 
@@ -203,24 +204,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def shipped_archive() -> Path:
-    """The archive `cospa demo` trains on: beside the sources, or in a colcon/pip install."""
-    candidates = [Path(__file__).resolve().parent.parent / SHIPPED_ARCHIVE]
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-        try:
-            candidates.append(Path(get_package_share_directory('cospa_ros')) / SHIPPED_ARCHIVE)
-        except PackageNotFoundError:
-            pass
-    except ImportError:  # a pip install without the ROS wheels
-        pass
-    candidates.append(Path(sys.prefix) / 'share' / 'cospa_ros' / SHIPPED_ARCHIVE)
-    return next((c for c in candidates if c.is_dir()), candidates[0])
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train on the shipped archive and print the table."""
-    args.bags = [args.bags or shipped_archive()]
+    args.bags = [args.bags or shipped(ARCHIVE) or candidates(ARCHIVE)[0]]
     if not args.bags[0].exists():
         raise UsageError(f'{args.bags[0]}: the shipped archive is missing; regenerate it with '
                          '`make bags`')

@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-PACKAGE = 'cospa_ros'
+from cospa_ros.shipped import PACKAGE, candidates, shipped
+
 BRINGUPS = {'record': 'the behaviour policy records a dataset',
             'deploy': 'a trained COSPA policy drives while its deployments are recorded'}
 # (node name, executable, module): the node names key the YAML files.
@@ -34,21 +35,12 @@ STOP_TIMEOUT = 30.0  # seconds a node may take to close after SIGINT (the logger
 
 
 def config_file(bringup: str) -> Path:
-    """config/<bringup>.yaml: installed (colcon's share/cospa_ros, or pip's <prefix>/share),
-    else next to the source tree."""
+    """config/<bringup>.yaml, shipped with the package."""
     name = Path('config') / f'{bringup}.yaml'
-    candidates = []
-    try:  # no ament index (AMENT_PREFIX_PATH unset), or not a colcon install: look further
-        from ament_index_python.packages import get_package_share_directory
-        candidates.append(Path(get_package_share_directory(PACKAGE)) / name)
-    except (ImportError, LookupError, OSError):
-        pass
-    candidates += [Path(sys.prefix) / 'share' / PACKAGE / name,
-                   Path(__file__).resolve().parent.parent / name]
-    for path in candidates:
-        if path.is_file():
-            return path
-    raise FileNotFoundError(f'{name} not found in {", ".join(map(str, candidates))}')
+    path = shipped(name)
+    if path is None:
+        raise FileNotFoundError(f'{name} not found in {", ".join(map(str, candidates(name)))}')
+    return path
 
 
 def launch_description(bringup: str) -> Any:

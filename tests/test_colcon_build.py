@@ -70,7 +70,7 @@ def test_install_layout(install: Path) -> None:
 def test_cospa_demo_finds_the_shipped_archive_in_the_install(install: Path,
                                                              tmp_path: Path) -> None:
     """From a colcon install, away from the sources, the demo trains on share/cospa_ros/bags."""
-    code = 'from cospa_ros.cli import shipped_archive; print(shipped_archive())'
+    code = 'from cospa_ros.shipped import ARCHIVE, shipped; print(shipped(ARCHIVE))'
     result = subprocess.run([sys.executable, '-c', code], env=_env(install), cwd=tmp_path,
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr

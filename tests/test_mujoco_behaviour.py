@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -98,7 +99,8 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
     archive = tmp_path / 'archive'
     command = [sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate', '--task', 'ant_weight',
                '--out', str(archive), '--deployments', '1', '--without-z', '--quiet']
-    refused = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    unshipped = [c.replace('ant_weight', 'ant_leg') for c in command]  # no policy ships for it
+    refused = subprocess.run(unshipped, capture_output=True, text=True, timeout=600)
     assert refused.returncode == 2 and '--behaviour DIR' in refused.stderr
     assert 'Traceback' not in refused.stderr and not archive.exists()
     kept = tmp_path / 'kept'
@@ -115,6 +117,32 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
     assert validate_archive(archive) == []
     data = read_archive(archive, cache=False, progress=False)
     assert data.deployments.shape == (1, 20, 1000) and np.isnan(data.deployments.hidden).all()
+
+
+def test_the_shipped_ant_policy_walks_and_records_ant_weight_by_default(tmp_path):
+    """policies/ant_weight (the SAC hour of docs/results.md) is what `cospa bags generate --task
+    ant_weight` records with when no --behaviour is given: it must load for the task and walk."""
+    from cospa_core.mujoco_rollout import per_z_figures, play_episodes
+    from cospa_core.policy import load_policy
+    from cospa_ros.bag_format import validate_archive
+    from cospa_ros.shipped import behaviour_policy
+    task = TASKS['ant_weight']
+    path = behaviour_policy('ant_weight')
+    assert path == Path(__file__).resolve().parent.parent / 'policies' / 'ant_weight'
+    policy = load_policy(path, task)
+    assert policy.method == 'behaviour' and policy.noise_std == 0.1
+    policy.noise_std = 0.0  # its mean action, as docs/results.md measured it
+    figures = per_z_figures(task, play_episodes(task, policy.act_batch, np.array([1.0, 1.5]),
+                                                n_envs=2, seed=0))
+    for z, entry in figures['per_z'].items():
+        assert entry['forward_velocity'] > 1.5, (z, entry)  # it measured 2.5-2.8 m/s here
+    archive = tmp_path / 'archive'
+    result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate', '--task',
+                             'ant_weight', '--out', str(archive), '--deployments', '1'],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert f'recording with the shipped behaviour policy {path}' in result.stdout
+    assert validate_archive(archive) == []
 
 
 def test_the_cli_offers_the_behaviour_learners_that_configs_defines():
