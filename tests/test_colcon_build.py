@@ -65,6 +65,7 @@ def test_install_layout(install: Path) -> None:
     assert (install / 'share/ament_index/resource_index/packages' / PACKAGE).is_file()
     assert (install / 'share' / PACKAGE / 'package.xml').is_file()
     assert (install / 'share' / PACKAGE / 'config' / 'custom_task.yaml').is_file()
+    assert (install / 'share' / PACKAGE / 'policies' / 'ant_weight' / 'arrays.npz').is_file()
 
 
 def test_cospa_demo_finds_the_shipped_archive_in_the_install(install: Path,
