@@ -16,11 +16,13 @@ do not count as the node's latency.
 Per rate, over `--seconds` of whole episodes:
 * latency: command receipt - state publication (the client's monotonic clock): p50, p99, max;
 * dropped: commanded states (H per episode) that got no command by 2 s after the last state;
-* longest_gap_periods (500 Hz): the longest gap in the command stream, in control periods,
-  with the state stream's own spacing taken out: 1 + max over consecutive commands of the
-  growth of latency, divided by the period. It is 1 for a stream that keeps pace with the
-  states and counts s_H's slot (no command due) as no gap; a command held back by encoding
-  or prediction raises it.
+* longest_gap_periods (500 Hz): the longest gap in the node's command stream as it published
+  it (rmw's source timestamps), in control periods, with the state stream's own spacing taken
+  out: 1 + max over consecutive commands of the growth of the state -> publication latency,
+  divided by the period. longest_gap_periods_received is the same on the client's receipt
+  times, which adds the delivery and the client's own stalls. Either is 1 for a stream that
+  keeps pace with the states and counts s_H's slot (no command due) as no gap; a command held
+  back by encoding or prediction raises it.
 Targets (issue 7): p99 <= 2 ms at 50 Hz; 0 dropped at 500 Hz; longest gap <= 2 periods.
 
 It also runs the node's controller (cospa_ros.policy_core.PolicyController) in this process
@@ -227,11 +229,15 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
                                     'client_dispatch': float(latency[worst] - node_ms[worst]
                                                              - delivery_ms[worst])}
         if rate >= 500:
-            figures['longest_gap_periods'] = float(1 + np.diff(latency).max() / period_ms)
+            # The node's command stream, as it published it; and as this client received it,
+            # which adds the delivery and this process's own stalls.
+            figures['longest_gap_periods'] = float(1 + np.diff(node_ms).max() / period_ms)
+            figures['longest_gap_periods_received'] = float(1 + np.diff(latency).max()
+                                                            / period_ms)
             # Where in the episode (state 0 .. H) the 8 largest gaps ended: after the last
             # state is where the context worker encodes.
             slots = np.array([commanded[i][1] for i in range(n)]) % (h + 1)
-            figures['largest_gaps_at_state'] = slots[np.argsort(np.diff(latency))[-8:] + 1].tolist()
+            figures['largest_gaps_at_state'] = slots[np.argsort(np.diff(node_ms))[-8:] + 1].tolist()
         figures.update(states=episodes * (h + 1), commands=len(stamps),
                        achieved_hz=float(1e9 * (episodes * (h + 1) - 1) /
                                          (commanded[-1][0] - commanded[0][0])))
@@ -286,6 +292,7 @@ def main() -> None:
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
                                                      'longest_gap_periods',
+                                                     'longest_gap_periods_received',
                                                      'largest_gaps_at_state', 'hops_ms',
                                                      'worst_hops_ms')}
              for k, f in figures.items()}
