@@ -36,10 +36,9 @@ def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
     """Stage 1: the behaviour checkpoint of the task (trained once, or copied from `given`,
     then reused; the archive of stage 2 is only valid for the policy that recorded it)."""
     from cospa_core.configs import default_config, mujoco_behaviour_config
-    from cospa_core.policy import load_policy, save_behaviour_checkpoint
+    from cospa_core.policy import save_behaviour_checkpoint
     path = work / 'behaviour'
-    if given is not None:
-        load_policy(given, task)  # a checkpoint of this task, or a clear error
+    if given is not None:  # main checked it is a behaviour checkpoint of the task
         if not path.exists():
             shutil.copytree(given, path)
         elif not filecmp.cmp(given / 'checkpoint.json', path / 'checkpoint.json', shallow=False):
@@ -163,6 +162,14 @@ def main() -> None:
     given = {name: Path(d) for name, d in (b.split('=', 1) for b in args.behaviour)}
     if set(given) - set(tasks):
         parser.error(f'--behaviour names {sorted(set(given) - set(tasks))}, not in --tasks')
+    from cospa_core.checkpoint import CheckpointError
+    from cospa_core.policy import load_policy
+    for name, path in given.items():
+        try:
+            if load_policy(path, get_task(name)).method != 'behaviour':
+                parser.error(f'--behaviour {name}={path}: not a behaviour policy')
+        except CheckpointError as error:
+            parser.error(f'--behaviour {name}={path}: {error}')
     table = json.loads(args.out.read_text()) if args.out.exists() else {}
     table.setdefault('tasks', {})
     table.setdefault('scale', {})
