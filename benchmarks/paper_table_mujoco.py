@@ -6,12 +6,14 @@
 Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
 1. the behaviour policy, blind to z: the Ants' default learner (SAC; cospa_core/mujoco_behaviour.py,
    the `fast` budget, itself resumable) and Barkour's gait as a network (cospa_core/mujoco_gait.py),
-   or the checkpoint given by --behaviour TASK=DIR (e.g. benchmarks/behaviour_mujoco.py's);
+   or the checkpoint given by --behaviour TASK=DIR (e.g. the shipped policies/ant_weight);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
    process (cospa_core/mujoco_rollout.py), z on the task's schedule;
 3. every method, one seed at a time: trained on the first 80% of the deployments (the `fast`
    budget of configs.default_config) and scored on the rest in MuJoCo, from episode N_c on,
    open loop and, for COSPA, closed loop; COSPA's linear probe of its codes against z.
+   Each seed's figures are also kept in --out (`per_seed`), so a fresh machine that records the
+   same archive (the same behaviour return) at the same budgets resumes after them.
 Prints the table beside the paper's figures and writes results/paper_table_mujoco.json in the
 shape of the low-dimensional table (its "scale" entry says what ran, beside the paper's).
 """
@@ -81,13 +83,17 @@ def deployments(task, checkpoint: Path, n: int, work: Path, progress: bool):
         return Deployments(*(data[name] for name in Deployments._fields))
 
 
-def method_seed(task, data, method: str, seed: int, work: Path, progress: bool) -> dict:
-    """Stage 3: one seed of one method, trained and scored (kept as JSON)."""
+def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dict],
+                progress: bool) -> dict:
+    """Stage 3: one seed of one method, trained and scored (kept as JSON in --work; `stored`
+    holds the seeds --out already has from a run at the same scale, e.g. on another machine)."""
     import jax
 
     from cospa_core.configs import default_config
     from cospa_core.pipeline import fit_and_evaluate
     path = work / f'{method}_seed{seed}.json'
+    if not path.exists() and seed < len(stored):
+        path.write_text(json.dumps(stored[seed]))
     if path.exists():
         return json.loads(path.read_text())
     config = default_config(task, 'fast', seeds=1)
@@ -108,7 +114,8 @@ def summary(entries: list[dict]) -> dict:
     from cospa_core.stats import summarize
     row = {**summarize(np.array([e['return'] for e in entries])),
            'seconds': float(sum(e['seconds'] for e in entries)),
-           'unhealthy_seeds': [s for s, e in enumerate(entries) if not e['healthy']]}
+           'unhealthy_seeds': [s for s, e in enumerate(entries) if not e['healthy']],
+           'per_seed': entries}
     if entries[0]['closed_loop'] is not None:
         row['closed_loop'] = summarize(np.array([e['closed_loop'] for e in entries]))
     if entries[0]['probe_accuracy'] is not None:
@@ -183,22 +190,27 @@ def main() -> None:
         print(f'{task_name}: {data.shape[0]} deployments, behaviour return '
               f'{float(np.where(data.mask, data.reward, 0).sum(-1).mean()):.1f} per episode, '
               f'{data.mask.mean():.0%} of steps before a fall', flush=True)
-        table['tasks'].setdefault(task_name, {})
-        for method in args.methods.split(','):
-            entries = [method_seed(task, data, method, s, work, not args.quiet)
-                       for s in range(n_seeds)]
-            table['tasks'][task_name][method] = summary(entries)
-            print('\n'.join(table_lines({'tasks': {task_name: {
-                method: table['tasks'][task_name][method]}}})[2:]), flush=True)
         config = default_config(task, 'fast')
-        table['scale'][task_name] = {
+        scale = {
             'deployments': int(data.shape[0]), 'episodes': int(data.shape[1]),
             'horizon': int(data.shape[2]), 'seeds': n_seeds,
             'cpc_steps': config.cpc.train_steps, 'td3bc_steps': config.td3bc.train_steps,
             'predictor_steps': config.predictor.train_steps,
             'behaviour_return': float(np.where(data.mask, data.reward, 0).sum(-1).mean()),
             'behaviour_checkpoint': str(given.get(task_name, 'trained in stage 1')),
-            'seconds_this_run': time.perf_counter() - start, 'paper': PAPER_SCALE}
+            'paper': PAPER_SCALE}
+        # The same archive and budgets: --out's seeds count as done (--work is per machine).
+        same_run = all(table['scale'].get(task_name, {}).get(key) == value
+                       for key, value in scale.items() if key != 'seeds')
+        rows = table['tasks'].setdefault(task_name, {})
+        for method in args.methods.split(','):
+            stored = rows.get(method, {}).get('per_seed', []) if same_run else []
+            entries = [method_seed(task, data, method, s, work, stored, not args.quiet)
+                       for s in range(n_seeds)]
+            rows[method] = summary(entries)
+            print('\n'.join(table_lines({'tasks': {task_name: {method: rows[method]}}})[2:]),
+                  flush=True)
+        table['scale'][task_name] = {**scale, 'seconds_this_run': time.perf_counter() - start}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(table, indent=1))
     print('\n'.join(table_lines(table)))

@@ -61,16 +61,43 @@ def save_policy_checkpoint(path: Path, task: Task, config: PipelineConfig,
 
 
 def save_behaviour_checkpoint(path: Path, task: Task, config: PipelineConfig,
-                              actor: dict, expl_noise: float | None = None) -> Path:
-    """The behaviour policy (TD3, blind to z) that records datasets, with its noise
-    (`expl_noise`, default the point-mass TD3's)."""
+                              actor: dict, expl_noise: float | None = None,
+                              trained_on: str | None = None) -> Path:
+    """The behaviour policy (blind to z) that records datasets, with its noise (`expl_noise`,
+    default the point-mass TD3's); `trained_on` names the task it learned on, if not `task`."""
     # One seed, stacked like a policy checkpoint's seeds (DeployedPolicy takes arrays[seed]).
     return save_checkpoint(path, {'actor': jax.tree.map(lambda x: np.asarray(x)[None], actor)}, {
         'kind': BEHAVIOUR_KIND, 'method': 'behaviour', 'task': task.name,
         'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
         'obs_dim': task.obs_dim, 'act_dim': task.act_dim, 'input_dim': 0, 'seeds': [0],
-        'config': config.to_dict(),
+        'config': config.to_dict(), 'trained_on': trained_on or task.name,
         'expl_noise': config.behaviour.expl_noise if expl_noise is None else expl_noise})
+
+
+def retarget_behaviour_checkpoint(source: Path | str, task: Task, path: Path,
+                                  config: PipelineConfig) -> Path:
+    """The behaviour policy at `source`, trained on another drift of the same robot, saved for
+    `task`. Blind to z, it records any drift of its robot without retraining; only the robot
+    (joints, observation, command range) must match."""
+    trees, meta = load_checkpoint(source)
+    if meta.get('kind') != BEHAVIOUR_KIND:
+        raise CheckpointError(f'{source}: a {meta.get("kind")!r} checkpoint, not a behaviour '
+                              'policy (`cospa behaviour` writes those)')
+    try:
+        stored = task_from_dict(meta['task_spec'], source=str(source))
+        noise = float(meta['expl_noise'])
+        actor = jax.tree.map(lambda x: np.asarray(x)[0], trees['actor'])
+    except (KeyError, TypeError, ValueError, IndexError) as error:
+        raise CheckpointError(f'{source}: incomplete behaviour checkpoint ({error})') from None
+    robot = (list(stored.joint_names), stored.obs_dim, stored.act_dim, stored.max_action)
+    if robot != (list(task.joint_names), task.obs_dim, task.act_dim, task.max_action):
+        raise CheckpointError(
+            f'{source}: a behaviour policy of {stored.name} (joints {robot[0]}, observations of '
+            f'{robot[1]}, commands of {robot[2]} up to {robot[3]:g}), another robot than '
+            f'{task.name}\'s (joints {list(task.joint_names)}, {task.obs_dim}, {task.act_dim} up '
+            f'to {task.max_action:g})')
+    return save_behaviour_checkpoint(path, task, config, actor, noise,
+                                     trained_on=meta.get('trained_on', stored.name))
 
 
 def actor_layers(actor: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:

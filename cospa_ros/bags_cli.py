@@ -42,10 +42,11 @@ def register(commands: argparse._SubParsersAction) -> None:
         description='Record deployments in simulation with a behaviour policy (blind to z) and '
                     'its exploration noise, and write one bag per deployment. The point-mass '
                     'tasks train their behaviour policy first; the legged tasks (MuJoCo, '
-                    'stepped in native code) record with one trained by `cospa behaviour` '
-                    '(`cospa behaviour --task ant_leg --out my_policies/ant_leg`, then `cospa '
-                    'bags generate --task ant_leg --behaviour my_policies/ant_leg --out '
-                    'ant_leg_bags`); ant_weight records with the shipped one by default.')
+                    'stepped in native code) record with the behaviour policy shipped for '
+                    'their task (policies/), or with one trained by `cospa behaviour` (`cospa '
+                    'behaviour --task my_ant.yaml --out my_policies/my_ant`, then `cospa bags '
+                    'generate --task my_ant.yaml --behaviour my_policies/my_ant --out '
+                    'my_ant_bags`).')
     generate.add_argument('--task', default='goal2d', help='task name or YAML')
     generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
     generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
@@ -55,9 +56,10 @@ def register(commands: argparse._SubParsersAction) -> None:
                           help='record no z, as a robot would')
     generate.add_argument('--behaviour', type=Path, metavar='DIR',
                           help='record with this behaviour policy. Omitted, the point-mass '
-                               'tasks train one, ant_weight records with the shipped '
-                               'policies/ant_weight (SAC, 2489), and the other legged tasks '
-                               'need one')
+                               'tasks train one and the legged tasks record with the one shipped '
+                               'for them: policies/ant_weight (SAC, 2489 averaged over z), '
+                               'the same actor as policies/ant_leg, and '
+                               'policies/barkour_weight (the trotting gait as a network)')
     generate.add_argument('--behaviour-out', type=Path,
                           help='also save the trained behaviour policy here (point-mass tasks)')
     generate.add_argument('--seed', type=int, default=0)
@@ -125,9 +127,15 @@ def run_generate(args: argparse.Namespace) -> int:
     if legged and args.behaviour is None:
         args.behaviour = behaviour_policy(task.name)
         if args.behaviour is None:
+            from cospa_core.tasks import TASKS
+            same_robot = [str(path) for name, other in TASKS.items()
+                          if getattr(other, 'robot', None) == task.robot
+                          and (path := behaviour_policy(name)) is not None]
+            reuse = (f' (or reuse the shipped policy of its robot, blind to z: add --from '
+                     f'{same_robot[0]})' if same_robot else '')
             raise cli.UsageError(f'{task.name} records with a trained behaviour policy: train '
-                                 f'one with `cospa behaviour --task {task.name} --out DIR`, then '
-                                 'pass --behaviour DIR')
+                                 f'one with `cospa behaviour --task {args.task} --out DIR`'
+                                 f'{reuse}, then pass --behaviour DIR')
         print(f'recording with the shipped behaviour policy {args.behaviour}', flush=True)
     if args.behaviour is not None and args.behaviour_out is not None:
         raise cli.UsageError('--behaviour-out saves a behaviour policy trained here; with '

@@ -307,6 +307,8 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     config = _config(args, task)
+    if args.source is not None:
+        return _reuse_behaviour(args, task, config)
     is_ant = isinstance(task, MujocoTask) and task.robot != 'barkour'
     if args.algorithm is not None and not is_ant:
         own = 'the gait of cospa_core/mujoco_gait.py' if isinstance(task, MujocoTask) else 'TD3'
@@ -336,6 +338,37 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
         save_behaviour_checkpoint(args.out, task, config, actor)
     print(f'behaviour policy for {task.name} (final training return {final:.1f} with noise): '
           f'{args.out}/')
+    return 0
+
+
+def _reuse_behaviour(args: argparse.Namespace, task, config) -> int:
+    """`cospa behaviour --from DIR`: a behaviour policy of another drift of the same robot,
+    saved for `task` and, on a legged robot, played once per z with its recording noise."""
+    import numpy as np
+
+    from cospa_core.checkpoint import CheckpointError
+    from cospa_core.mujoco_tasks import MujocoTask
+    from cospa_core.policy import load_policy, retarget_behaviour_checkpoint
+    if args.algorithm is not None:
+        raise UsageError('--from reuses a trained policy and --algorithm chooses a learner: '
+                         'give one or the other')
+    try:
+        retarget_behaviour_checkpoint(args.source, task, args.out, config)
+    except CheckpointError as error:
+        raise UsageError(str(error)) from None
+    print(f'behaviour policy for {task.name}, trained on '
+          f'{load_policy(args.out).meta["trained_on"]}: {args.out}/')
+    if isinstance(task, MujocoTask):
+        from cospa_core.mujoco_rollout import per_z_figures, play_episodes
+        policy = load_policy(args.out, task, noise_seed=args.seed)
+        z = np.asarray(task.schedule.support())
+        figures = per_z_figures(task, play_episodes(
+            task, policy.act_batch, z, n_envs=len(z), seed=args.seed, progress=not args.quiet))
+        print(f'one episode per z, with its recording noise: mean return '
+              f'{figures["mean_return"]:.0f}; '
+              + ', '.join(f'z={value}: {entry["return"]:.0f}'
+                          + (' (fell)' if entry['fell'] else '')
+                          for value, entry in figures['per_z'].items()))
     return 0
 
 
@@ -483,6 +516,11 @@ def build_parser() -> argparse.ArgumentParser:
                            help='an Ant\'s learner (no other task takes it): SAC (its entropy '
                                 'term keeps it exploring; cospa_core/mujoco_sac.py), or TD3. '
                                 'Default: sac')
+    behaviour.add_argument('--from', dest='source', type=Path, metavar='DIR',
+                           help='reuse this behaviour policy of another drift of the same robot '
+                                'instead of training one (blind to z, it records any of them; '
+                                'e.g. --task ant_leg --from policies/ant_weight): saved for '
+                                '--task, then played once per z')
     behaviour.add_argument('--seed', type=int, default=0)
     behaviour.add_argument('--quiet', action='store_true')
     behaviour.set_defaults(func=cmd_behaviour)

@@ -99,9 +99,13 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
     archive = tmp_path / 'archive'
     command = [sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate', '--task', 'ant_weight',
                '--out', str(archive), '--deployments', '1', '--without-z', '--quiet']
-    unshipped = [c.replace('ant_weight', 'ant_leg') for c in command]  # no policy ships for it
+    own_ant = tmp_path / 'my_ant.yaml'   # a user's own schedule: no policy ships for it
+    own_ant.write_text('base: ant_weight\nname: my_ant\n'
+                       'schedule: {shape: cycle, values: [1.0, 2.0]}\n')
+    unshipped = [str(own_ant) if c == 'ant_weight' else c for c in command]
     refused = subprocess.run(unshipped, capture_output=True, text=True, timeout=600)
     assert refused.returncode == 2 and '--behaviour DIR' in refused.stderr
+    assert '--from' in refused.stderr                  # it says how to reuse a shipped one
     assert 'Traceback' not in refused.stderr and not archive.exists()
     kept = tmp_path / 'kept'
     kept.mkdir()
@@ -126,6 +130,8 @@ def test_the_shipped_ant_policy_walks_and_records_ant_weight_by_default(tmp_path
     from cospa_core.policy import load_policy
     from cospa_ros.bag_format import validate_archive
     from cospa_ros.shipped import behaviour_policy
+    for name in ('ant_weight', 'ant_leg', 'barkour_weight'):   # every legged task has one
+        assert load_policy(behaviour_policy(name), TASKS[name]).method == 'behaviour', name
     task = TASKS['ant_weight']
     path = behaviour_policy('ant_weight')
     assert path == Path(__file__).resolve().parent.parent / 'policies' / 'ant_weight'
@@ -143,6 +149,36 @@ def test_the_shipped_ant_policy_walks_and_records_ant_weight_by_default(tmp_path
     assert result.returncode == 0, result.stderr
     assert f'recording with the shipped behaviour policy {path}' in result.stdout
     assert validate_archive(archive) == []
+
+
+def test_ant_leg_records_with_the_ant_weight_policy_saved_for_its_task(tmp_path):
+    """policies/ant_leg is policies/ant_weight's actor, saved for Ant-Leg by `cospa behaviour
+    --from` (blind to z, one policy records either drift): the command must rebuild it exactly,
+    and refuse a policy of another robot or a checkpoint that is no behaviour policy."""
+    from cospa_core.checkpoint import load_checkpoint
+    from cospa_core.policy import load_policy
+    from cospa_ros.shipped import behaviour_policy
+    out = tmp_path / 'ant_leg'
+    command = [sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task', 'ant_leg',
+               '--from', str(behaviour_policy('ant_weight')), '--out', str(out), '--quiet']
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert 'trained on ant_weight' in result.stdout and 'z=1.25:' in result.stdout
+    rebuilt, shipped = (load_checkpoint(path) for path in (out, behaviour_policy('ant_leg')))
+    assert rebuilt[1]['task_spec'] == shipped[1]['task_spec'] == load_policy(
+        out, TASKS['ant_leg']).meta['task_spec']
+    assert shipped[1]['trained_on'] == 'ant_weight'
+    source = load_checkpoint(behaviour_policy('ant_weight'))[0]
+    for trees in (rebuilt[0], shipped[0]):
+        jax.tree.map(np.testing.assert_array_equal, trees, source)
+    for task, source, message in (('goal2d', behaviour_policy('ant_weight'), 'another robot'),
+                                  ('ant_leg', tmp_path / 'missing', 'not a cospa checkpoint')):
+        refused_out = tmp_path / f'refused_{task}'
+        refused = subprocess.run(command[:5] + [task, '--from', str(source), '--out',
+                                                str(refused_out)],
+                                 capture_output=True, text=True, timeout=600)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+        assert 'Traceback' not in refused.stderr and not refused_out.exists()
 
 
 def test_the_cli_offers_the_behaviour_learners_that_configs_defines():
