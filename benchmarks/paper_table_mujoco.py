@@ -9,11 +9,12 @@ Per task, in stages, each kept in --work so that a rerun resumes where the last 
    or the checkpoint given by --behaviour TASK=DIR (e.g. the shipped policies/ant_weight);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
    process (cospa_core/mujoco_rollout.py), z on the task's schedule;
-3. every method, one seed at a time: trained on the first 80% of the deployments (the `fast`
+3. every method, seed by seed: trained on the first 80% of the deployments (the `fast`
    budget of configs.default_config) and scored on the rest in MuJoCo, from episode N_c on,
    open loop and, for COSPA, closed loop; COSPA's linear probe of its codes against z.
-   Each seed's figures are also kept in --out (`per_seed`), so a fresh machine that records the
-   same archive (the same behaviour return) at the same budgets resumes after them.
+   --out is rewritten after each seed and keeps each seed's figures (`per_seed`), so a fresh
+   machine that records the same archive (the same behaviour return) at the same budgets
+   resumes after them.
 Prints the table beside the paper's figures and writes results/paper_table_mujoco.json in the
 shape of the low-dimensional table (its "scale" entry says what ran, beside the paper's).
 """
@@ -203,16 +204,20 @@ def main() -> None:
         same_run = all(table['scale'].get(task_name, {}).get(key) == value
                        for key, value in scale.items() if key != 'seeds')
         rows = table['tasks'].setdefault(task_name, {})
-        for method in args.methods.split(','):
-            stored = rows.get(method, {}).get('per_seed', []) if same_run else []
-            entries = [method_seed(task, data, method, s, work, stored, not args.quiet)
-                       for s in range(n_seeds)]
-            rows[method] = summary(entries)
-            print('\n'.join(table_lines({'tasks': {task_name: {method: rows[method]}}})[2:]),
-                  flush=True)
-        table['scale'][task_name] = {**scale, 'seconds_this_run': time.perf_counter() - start}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(table, indent=1))
+        methods = args.methods.split(',')
+        stored = {m: rows.get(m, {}).get('per_seed', []) if same_run else [] for m in methods}
+        entries: dict[str, list[dict]] = {m: [] for m in methods}
+        for seed in range(n_seeds):  # seed by seed: a run stopped early leaves whole seeds
+            for method in methods:
+                entries[method].append(method_seed(task, data, method, seed, work,
+                                                   stored[method], not args.quiet))
+                rows[method] = summary(entries[method])
+            table['scale'][task_name] = {**scale, 'seeds': seed + 1,
+                                         'seconds_this_run': time.perf_counter() - start}
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(table, indent=1))
+            print('\n'.join(table_lines({'tasks': {task_name: {
+                m: rows[m] for m in methods}}})[2:]), flush=True)
     print('\n'.join(table_lines(table)))
     print(f'wrote {args.out}')
 
