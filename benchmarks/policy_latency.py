@@ -250,6 +250,69 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
     rclpy.try_shutdown()
 
 
+def echo(task_name: str) -> None:
+    """The floor: a bare rclpy node on the policy node's topics and QoS that answers each
+    commanded state with its positions, so that what rclpy and DDS cost on this machine is
+    measured beside what the policy node costs."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+
+    from cospa_core.tasks import get_task
+    from cospa_ros.contract import (
+        COMMANDS_TOPIC,
+        EPISODE_START,
+        EPISODE_TOPIC,
+        JOINT_STATES_TOPIC,
+        EpisodeEvent,
+    )
+    from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
+    h = get_task(task_name).horizon
+    rclpy.init()
+    node = rclpy.create_node('latency_echo')
+    commands = node.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
+    step = [h]  # states since the episode started: s_H gets no command, as in lockstep
+
+    def on_event(msg: String) -> None:
+        if EpisodeEvent.from_json(msg.data).event == EPISODE_START:
+            step[0] = 0
+
+    def on_state(msg: JointState) -> None:
+        if step[0] < h:
+            commands.publish(Float64MultiArray(data=list(msg.position)))
+        step[0] += 1
+    node.create_subscription(String, EPISODE_TOPIC, on_event, EPISODE_QOS)
+    node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, DATA_QOS)
+    try:
+        rclpy.spin(node, SingleThreadedExecutor())
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def measure(responder: list[str], task: str, seconds: float, log: Path) -> tuple[dict, int]:
+    """Start `responder` (the policy node, or the echo), play the client against it, stop it
+    with SIGINT: the client's figures per rate, and the responder's exit code."""
+    process = subprocess.Popen(responder, stdout=open(log, 'w'), stderr=subprocess.STDOUT)
+    try:
+        out = subprocess.run([sys.executable, __file__, '--role', 'client', '--task', task,
+                              '--seconds', str(seconds)], capture_output=True, text=True,
+                             timeout=seconds * 4 + 300)
+    finally:
+        process.send_signal(signal.SIGINT)
+        rc = process.wait(timeout=30)
+    sys.stderr.write(out.stderr)
+    if out.returncode != 0:
+        raise SystemExit(f'client failed ({out.returncode}); responder log: {log}')
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    return {k: {m: v for m, v in f.items() if m in (
+        'p50_ms', 'p99_ms', 'max_ms', 'dropped', 'longest_gap_periods',
+        'longest_gap_periods_received', 'largest_gaps_at_state', 'hops_ms', 'worst_hops_ms')}
+        for k, f in figures.items()}, rc
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--checkpoint', type=Path, help='COSPA checkpoint (default: train a '
@@ -257,12 +320,15 @@ def main() -> None:
     parser.add_argument('--seconds', type=float, default=60.0, help='per rate')
     parser.add_argument('--out', type=Path, default=REPO / 'results' / 'policy_latency.json')
     parser.add_argument('--domain', type=int, default=62, help='ROS_DOMAIN_ID of the run')
-    parser.add_argument('--role', choices=('main', 'client'), default='main',
+    parser.add_argument('--role', choices=('main', 'client', 'echo'), default='main',
                         help=argparse.SUPPRESS)
     parser.add_argument('--task', default='goal1d', help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role == 'client':
         client(args.task, [50.0, 500.0], args.seconds)
+        return
+    if args.role == 'echo':
+        echo(args.task)
         return
     if os.environ.get('COSPA_LATENCY_NETNS') != '1':  # re-run this script in its own netns
         env = {**os.environ, 'COSPA_LATENCY_NETNS': '1', 'ROS_DOMAIN_ID': str(args.domain),
@@ -275,34 +341,28 @@ def main() -> None:
     checkpoint = args.checkpoint or train_checkpoint(work / 'cospa')
     from cospa_core.policy import load_policy
     task = load_policy(checkpoint).task.name
-    policy = subprocess.Popen(
+    shown, policy_rc = measure(
         [sys.executable, '-m', 'cospa_ros.policy_node', '--ros-args', '-p',
-         f'checkpoint:={checkpoint}', '-p', 'state_timeout:=30.0'],
-        stdout=open(work / 'policy.log', 'w'), stderr=subprocess.STDOUT)
-    try:
-        out = subprocess.run([sys.executable, __file__, '--role', 'client', '--task', task,
-                              '--seconds', str(args.seconds)], capture_output=True, text=True,
-                             timeout=args.seconds * 4 + 300)
-    finally:
-        policy.send_signal(signal.SIGINT)
-        policy_rc = policy.wait(timeout=30)
-    sys.stderr.write(out.stderr)
-    if out.returncode != 0:
-        raise SystemExit(f'client failed ({out.returncode}); policy log: {work / "policy.log"}')
-    figures = json.loads(out.stdout.strip().splitlines()[-1])
-    shown = {k: {m: v for m, v in f.items() if m in ('p50_ms', 'p99_ms', 'max_ms', 'dropped',
-                                                     'longest_gap_periods',
-                                                     'longest_gap_periods_received',
-                                                     'largest_gaps_at_state', 'hops_ms',
-                                                     'worst_hops_ms')}
-             for k, f in figures.items()}
+         f'checkpoint:={checkpoint}', '-p', 'state_timeout:=30.0'], task, args.seconds,
+        work / 'policy.log')
+    shown['floor'], _ = measure([sys.executable, __file__, '--role', 'echo', '--task', task],
+                                task, args.seconds, work / 'echo.log')
+    shown['over_floor'] = {
+        'hz50_p99': shown['hz50']['p99_ms'] / shown['floor']['hz50']['p99_ms'],
+        'hz500_p99': shown['hz500']['p99_ms'] / shown['floor']['hz500']['p99_ms'],
+        'hz500_longest_gap': (shown['hz500']['longest_gap_periods']
+                              / shown['floor']['hz500']['longest_gap_periods'])}
+    print('the floor (a bare echo node): ' + json.dumps(
+        {rate: {k: f[k] for k in ('p50_ms', 'p99_ms', 'max_ms', 'dropped')}
+         for rate, f in shown['floor'].items()}))
+    print(f'policy node over the floor: {json.dumps(shown["over_floor"])}')
     shown['controller'] = controller_cost(checkpoint, 500.0, min(args.seconds, 20.0))
     print(f'controller alone: {json.dumps(shown["controller"])}')
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results[task] = shown
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + '\n')
-    print(json.dumps(figures, indent=1))
+    print(json.dumps({k: shown[k] for k in ('hz50', 'hz500')}, indent=1))
     print(f'policy node exit {policy_rc}; wrote {args.out}')
 
 
