@@ -1,6 +1,6 @@
-"""The legged robots' behaviour policies: TD3 or SAC with MuJoCo in the loop on this CPU, per z.
+"""The Ants' behaviour policies: SAC or TD3 with MuJoCo in the loop on this CPU, per z.
 
-    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--algorithm td3]
+    .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--algorithm sac|td3]
         [--steps 10000000] [--hours 1.0] [--state runs/behaviour/ant_weight]
 
 Trains the blind behaviour learner (cospa_core/mujoco_behaviour.py with mujoco_td3.py or
@@ -8,8 +8,8 @@ mujoco_sac.py, the `fast` budget of configs.mujoco_behaviour_config) until --ste
 --hours of wall time, saving its state every 500k steps to --state/ALGORITHM so that a rerun
 resumes. Then plays
 the deterministic policy and the noisy one (the recording policy) for one full episode per z
-value and --eval-episodes seeds, and reports the return and the forward velocity per z (and,
-for Barkour, the velocity as a fraction of the command and the falls). Prints the learning
+value and --eval-episodes seeds, and reports the return, the forward velocity and the falls
+per z. (Barkour's behaviour is its gait, distilled: benchmarks/barkour_gait.py.) Prints the learning
 curve (return against wall time and env steps) and writes results/sim.json's "behaviour"
 entry for the task (other entries are kept), plus a behaviour checkpoint in --state/policy
 for the policy node. A run of an algorithm other than the default
@@ -79,6 +79,9 @@ def main() -> None:
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
+    if getattr(task, 'robot', None) != 'ant':
+        parser.error(f'{task.name}: this script trains an Ant\'s learner; Barkour\'s behaviour '
+                     'is its gait (benchmarks/barkour_gait.py), a point mass\'s `cospa behaviour`')
     overrides = {k: ast.literal_eval(v) for k, v in (s.split('=', 1) for s in args.set)}
     args.algorithm = args.algorithm or DEFAULT_BEHAVIOUR_ALGORITHM
     config = dataclasses.replace(mujoco_behaviour_config('fast', args.algorithm),

@@ -10,7 +10,7 @@ only the env steps it took (an env that fell stops). Each figure is the best of 
 since the machine is shared; the load average is recorded beside them. Prints a table and
 writes results/mujoco_step_rate.json. Short: seconds per configuration.
 
-    nice .venv/bin/python benchmarks/mujoco_step_rate.py [--envs 64] [--steps 100]
+    nice .venv/bin/python benchmarks/mujoco_step_rate.py [--envs 64] [--steps 40]
 """
 from __future__ import annotations
 

@@ -2,19 +2,20 @@
 
     .venv/bin/python benchmarks/paper_table_mujoco.py [--tasks ant_weight,ant_leg,barkour_weight]
         [--seeds 5,3,3] [--deployments 100] [--work runs/paper_table_mujoco]
+        [--behaviour TASK=DIR]
 
 Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
-1. the behaviour policy, blind to z: the Ants' default learner (SAC; cospa_core/mujoco_behaviour.py,
-   the `fast` budget, itself resumable) and Barkour's gait as a network (cospa_core/mujoco_gait.py),
-   or the checkpoint given by --behaviour TASK=DIR (e.g. the shipped policies/ant_weight);
+1. the behaviour policy, blind to z: the one shipped for the task (policies/TASK: the Ants'
+   SAC policy, Barkour's gait as a network), or the checkpoint given by --behaviour TASK=DIR;
+   for a task with neither, trained here (SAC's `fast` budget, resumable; or the gait);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
    process (cospa_core/mujoco_rollout.py), z on the task's schedule;
 3. every method, seed by seed: trained on the first 80% of the deployments (the `fast`
    budget of configs.default_config) and scored on the rest in MuJoCo, from episode N_c on,
    open loop and, for COSPA, closed loop; COSPA's linear probe of its codes against z.
    --out is rewritten after each seed and keeps each seed's figures (`per_seed`), so a fresh
-   machine that records the same archive (the same behaviour return) at the same budgets
-   resumes after them.
+   machine that records the same archive (the same behaviour return per episode) at the same
+   budgets resumes after the seeds --out holds.
 Prints the table beside the paper's figures and writes results/paper_table_mujoco.json in the
 shape of the low-dimensional table (its "scale" entry says what ran, beside the paper's).
 """
@@ -148,14 +149,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--tasks', default='ant_weight,ant_leg,barkour_weight')
-    parser.add_argument('--seeds', default='5,3,3', help='seeds per task, in --tasks order')
+    parser.add_argument('--seeds', default='5,3,3',
+                        help='seeds per task, in --tasks order, or one count for every task')
     parser.add_argument('--deployments', type=int, default=100)
     parser.add_argument('--methods', default=','.join(METHODS),
                         help='also vrnn, borel, contrabar: the baselines (added to a task\'s row '
                              'of --out, its other methods kept)')
     parser.add_argument('--behaviour', action='append', default=[], metavar='TASK=DIR',
-                        help='record TASK\'s archive with this behaviour checkpoint (e.g. '
-                             'runs/behaviour/ant_weight/policy) instead of training one')
+                        help='record TASK\'s archive with this behaviour checkpoint instead '
+                             'of the one shipped for it in policies/TASK (e.g. one of '
+                             'benchmarks/behaviour_mujoco.py\'s runs)')
     parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_mujoco.json')
     parser.add_argument('--quiet', action='store_true')
@@ -165,11 +168,17 @@ def main() -> None:
     from cospa_core.tasks import get_task
     tasks = args.tasks.split(',')
     seeds = [int(s) for s in args.seeds.split(',')]
+    if len(seeds) == 1:
+        seeds *= len(tasks)
     if len(seeds) != len(tasks):
         parser.error(f'--seeds gives {len(seeds)} counts for {len(tasks)} tasks')
     given = {name: Path(d) for name, d in (b.split('=', 1) for b in args.behaviour)}
     if set(given) - set(tasks):
         parser.error(f'--behaviour names {sorted(set(given) - set(tasks))}, not in --tasks')
+    from cospa_ros.shipped import behaviour_policy
+    for name in tasks:
+        if name not in given and (shipped := behaviour_policy(name)) is not None:
+            given[name] = shipped.relative_to(ROOT) if shipped.is_relative_to(ROOT) else shipped
     from cospa_core.checkpoint import CheckpointError
     from cospa_core.policy import load_policy
     for name, path in given.items():
@@ -200,9 +209,11 @@ def main() -> None:
             'behaviour_return': float(np.where(data.mask, data.reward, 0).sum(-1).mean()),
             'behaviour_checkpoint': str(given.get(task_name, 'trained in stage 1')),
             'paper': PAPER_SCALE}
-        # The same archive and budgets: --out's seeds count as done (--work is per machine).
+        # The same archive (its behaviour return) and budgets: --out's seeds count as done
+        # (--work is per machine).
         same_run = all(table['scale'].get(task_name, {}).get(key) == value
-                       for key, value in scale.items() if key != 'seeds')
+                       for key, value in scale.items()
+                       if key not in ('seeds', 'behaviour_checkpoint', 'paper'))
         rows = table['tasks'].setdefault(task_name, {})
         methods = args.methods.split(',')
         stored = {m: rows.get(m, {}).get('per_seed', []) if same_run else [] for m in methods}

@@ -25,14 +25,20 @@ Per rate, over `--seconds` of whole episodes:
   back by encoding or prediction raises it.
 Targets (issue 7): p99 <= 2 ms at 50 Hz; 0 dropped at 500 Hz; longest gap <= 2 periods.
 
+Then the same client plays against the floor: a bare rclpy node on the same topics and QoS
+that answers each commanded state with its positions (`--role echo`). "floor" holds its
+figures, and "over_floor" the node's p99 and longest gap as ratios of the floor's, measured in
+the same run: what rclpy and DDS cost on this machine, apart from what the node adds.
+
 It also runs the node's controller (cospa_ros.policy_core.PolicyController) in this process
 on the same state stream at 500 Hz, with no ROS: "controller" in the results is what the
-node's own work (observation, forward pass, context hand-off) costs per state, the rest of
-the latency is rclpy and DDS on both sides.
+node's own work (observation, forward pass, context hand-off) costs per state.
 
 Without --checkpoint it first trains a tiny COSPA checkpoint on random-command goal1d
 deployments (latency does not depend on how good the policy is). Results go to
-results/policy_latency.json as {"<task>": {"hz50": {...}, "hz500": {...}}}.
+results/policy_latency.json as {"<task>": {"hz50": {...}, "hz500": {...}, "floor": {"hz50",
+"hz500"}, "over_floor": {...}, "controller": {...}}, "conditions": "..."}; "conditions" says
+when it ran and the load average at the start.
 """
 from __future__ import annotations
 
@@ -337,6 +343,8 @@ def main() -> None:
         raise SystemExit(subprocess.call(['unshare', '-n', 'sh', '-c',
                                           'ip link set lo up && exec "$0" "$@"',
                                           sys.executable, *sys.argv], env=env))
+    conditions = (f'{" ".join(sys.argv)}, {time.strftime("%Y-%m-%d %H:%M")}, load average '
+                  f'{os.getloadavg()[0]:.2f} at the start')
     work = Path(tempfile.mkdtemp(prefix='policy_latency_'))
     checkpoint = args.checkpoint or train_checkpoint(work / 'cospa')
     from cospa_core.policy import load_policy
@@ -360,6 +368,7 @@ def main() -> None:
     print(f'controller alone: {json.dumps(shown["controller"])}')
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results[task] = shown
+    results['conditions'] = conditions
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + '\n')
     print(json.dumps({k: shown[k] for k in ('hz50', 'hz500')}, indent=1))

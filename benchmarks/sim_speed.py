@@ -1,19 +1,19 @@
 """How fast the legged robots simulate: batched with the policy in the loop, and over ROS.
 
     .venv/bin/python benchmarks/sim_speed.py [--task ant_weight] [--envs 64]
-        [--checkpoint runs/behaviour/ant_weight/policy] [--node-steps 2000]
+        [--checkpoint policies/ant_weight] [--node-steps 2000]
 
 1. batched_fraction_of_raw: env steps per second of BatchedEnv (mujoco.batch on 2 threads,
    observations, rewards and falls in NumPy) with a jitted 256 x 256 actor acting on every
    control step, divided by the raw throughput of mujoco.batch on 2 threads replaying the same
    work: the same models, initial states and commands, stepping the envs that were running
    (nothing else in the loop). Measured round robin in one run, best of --repeats. The
-   physics must be the same on both sides: the untrained actor's commands cost MuJoCo 20-30%
+   physics must be the same on both sides: the untrained actor's commands cost MuJoCo 20-35%
    more per step than random ones (docs/results.md), so open-loop random commands, which
    `rollout` and `batch` (benchmarks/mujoco_step_rate.py) and BatchedEnv without an actor
    (`env`) also run in the round robin, are a reference, not the denominator.
 2. node_realtime_factor: sim_node in lockstep driven by policy_node (the checkpoint's policy,
-   e.g. the behaviour policy of benchmarks/behaviour_mujoco.py) over ROS in a network
+   by default the behaviour policy shipped for the task in policies/) over ROS in a network
    namespace of its own: simulated seconds per wall second, from the first to the last state.
 
 Writes both into results/sim.json (other entries are kept) and prints them.
@@ -137,8 +137,8 @@ def main() -> None:
     parser.add_argument('--steps', type=int, default=100, help='control steps per batched run')
     parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--checkpoint', type=Path, default=None,
-                        help='policy checkpoint for the node run (default: '
-                             'runs/behaviour/TASK/policy; none there: the node run is skipped)')
+                        help='policy checkpoint for the node run (default: the behaviour '
+                             'policy shipped for the task, policies/TASK)')
     parser.add_argument('--node-steps', type=int, default=2000)
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
@@ -146,6 +146,7 @@ def main() -> None:
     from mujoco_step_rate import run_batch, run_env, run_rollout
 
     from cospa_core.tasks import get_task
+    from cospa_ros.shipped import behaviour_policy
     task = get_task(args.task)
     best = {'rollout': 0.0, 'batch': 0.0, 'env': 0.0, 'policy_in_loop': 0.0,
             'raw_same_work': 0.0}
@@ -165,16 +166,13 @@ def main() -> None:
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results['batched_fraction_of_raw'] = fraction
     results['batched_env_steps_per_s'] = {k: round(v) for k, v in best.items()}
-    checkpoint = args.checkpoint or ROOT / 'runs' / 'behaviour' / task.name / 'policy'
-    if checkpoint.exists():
-        factor = node_realtime_factor(task, checkpoint, args.node_steps,
-                                      ROOT / 'runs' / 'sim_speed')
-        results.setdefault('node_realtime_factor', {})[task.name] = factor
-        print(f'sim_node in lockstep driven by policy_node: {factor:.1f}x real time '
-              f'(control step {task.control_dt:g} s)')
-    else:
-        print(f'{checkpoint}: no checkpoint, the node run is skipped '
-              '(benchmarks/behaviour_mujoco.py writes one)')
+    checkpoint = args.checkpoint or behaviour_policy(task.name)
+    if checkpoint is None:
+        raise SystemExit(f'no behaviour policy ships for {task.name}: pass --checkpoint DIR')
+    factor = node_realtime_factor(task, checkpoint, args.node_steps, ROOT / 'runs' / 'sim_speed')
+    results.setdefault('node_realtime_factor', {})[task.name] = factor
+    print(f'sim_node in lockstep driven by policy_node: {factor:.1f}x real time '
+          f'(control step {task.control_dt:g} s)')
     results['load_average'] = os.getloadavg()[0]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))

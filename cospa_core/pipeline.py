@@ -80,8 +80,9 @@ def require_simulator(task: Task, what: str) -> None:
     """Raise ValueError, saying what to do instead, unless the task `simulates`."""
     if not simulates(task):
         raise ValueError(f'{what} plays the task in process, which the point-mass tasks '
-                         f'support and {task.name!r} does not yet: record its deployments '
-                         'through the simulator node and the logger, then `cospa train --bags`')
+                         f'support and {task.name!r} does not yet: record its deployments with '
+                         '`cospa bags generate --task TASK --out DIR` (or over ROS, with the '
+                         'simulator node and the logger), then `cospa train --bags DIR`')
 
 
 def can_evaluate(task: Task) -> bool:

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from cospa_core.task_interface import Task
-from cospa_core.tasks import get_task
+from cospa_core.tasks import get_task, task_to_dict
 from cospa_ros import cli
 from cospa_ros.bag_format import (
     BagError,
@@ -26,7 +26,7 @@ from cospa_ros.bag_format import (
     write_robot_deployments,
 )
 from cospa_ros.bag_format import cache as bag_cache
-from cospa_ros.shipped import behaviour_policy
+from cospa_ros.shipped import behaviour_policy, resolve
 
 LEGGED_ENVS = 40  # simulations stepped together when recording a legged task in process
 
@@ -58,8 +58,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                           help='record with this behaviour policy. Omitted, the point-mass '
                                'tasks train one and the legged tasks record with the one shipped '
                                'for them: policies/ant_weight (SAC, 2489 averaged over z), '
-                               'the same actor as policies/ant_leg, and '
-                               'policies/barkour_weight (the trotting gait as a network)')
+                               'policies/ant_leg (the same actor) and policies/barkour_weight '
+                               '(the trotting gait as a network)')
     generate.add_argument('--behaviour-out', type=Path,
                           help='also save the trained behaviour policy here (point-mass tasks)')
     generate.add_argument('--seed', type=int, default=0)
@@ -76,7 +76,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                           help='an archive (a directory of deployment bags) or one bag')
     validate.add_argument('--task', metavar='T',
                           help='the task the archive must match: a built-in name (goal1d, '
-                          'goal2d, wind2d) or a task YAML; default: the task recorded in the bags')
+                          'goal2d, wind2d, ant_weight, ant_leg, barkour_weight) or a task YAML; '
+                          'default: the task recorded in the bags')
     validate.add_argument('--salvage', action='store_true',
                           help='read cut-off bags (no metadata.yaml, or an mcap cut mid-write) '
                           'up to their last complete chunk, keeping complete episodes')
@@ -90,6 +91,19 @@ def register(commands: argparse._SubParsersAction) -> None:
     inspect.add_argument('--salvage', action='store_true', help='as for validate')
     inspect.add_argument('--json', action='store_true', help='print the summary as JSON')
     inspect.set_defaults(func=run_inspect)
+
+
+    task = actions.add_parser(
+        'task', help="print a task's JSON, as a bag's cospa.task metadata holds it",
+        description='Print the task as the JSON that a bag names it by (its cospa.task custom '
+        'metadata), for recording with `ros2 bag record --custom-data cospa.task=...` '
+        '(docs/bag-format.md). The robot must be one cospa knows: a built-in task or a YAML '
+        'variant of one (its own schedule, horizon, episodes); a robot with other joints or '
+        'observations is a Task of its own in code (cospa_core/task_interface.py).',
+        epilog=EPILOG)
+    task.add_argument('task', metavar='TASK', help='a built-in name (goal1d, goal2d, wind2d, '
+                      'ant_weight, ant_leg, barkour_weight) or a task YAML')
+    task.set_defaults(func=run_task)
 
 
 def register_cache(commands: argparse._SubParsersAction) -> None:
@@ -159,7 +173,7 @@ def run_generate(args: argparse.Namespace) -> int:
 def _behaviour_policy(path: Path, task: Task, seed: int):
     """The behaviour policy at `path`, checked against the task; its noise seeded by `seed`."""
     from cospa_core.policy import load_policy
-    policy = load_policy(path, task, noise_seed=seed)
+    policy = load_policy(resolve(path), task, noise_seed=seed)
     if policy.method != 'behaviour':
         raise cli.UsageError(f'{path} holds a {policy.method} policy; record with a behaviour '
                              'policy (`cospa behaviour`)')
@@ -226,6 +240,11 @@ def run_inspect(args: argparse.Namespace) -> int:
     info = inspect_archive(args.dir, salvage=args.salvage)
     print(json.dumps(info, indent=2) if args.json else format_inspection(info))
     return 2 if info['problems'] else 0
+
+
+def run_task(args: argparse.Namespace) -> int:
+    print(json.dumps(task_to_dict(_task(args.task)), sort_keys=True))
+    return 0
 
 
 def run_cache_clear(args: argparse.Namespace) -> int:

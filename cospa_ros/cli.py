@@ -352,8 +352,9 @@ def _reuse_behaviour(args: argparse.Namespace, task, config) -> int:
     if args.algorithm is not None:
         raise UsageError('--from reuses a trained policy and --algorithm chooses a learner: '
                          'give one or the other')
+    from cospa_ros.shipped import resolve
     try:
-        retarget_behaviour_checkpoint(args.source, task, args.out, config)
+        retarget_behaviour_checkpoint(resolve(args.source), task, args.out, config)
     except CheckpointError as error:
         raise UsageError(str(error)) from None
     print(f'behaviour policy for {task.name}, trained on '

@@ -27,6 +27,14 @@ def shipped(relative: Path) -> Path | None:
     return next((path for path in candidates(relative) if path.exists()), None)
 
 
+def resolve(path: Path) -> Path:
+    """`path` as given or, where it does not exist and names a shipped file (`policies/ant_weight`),
+    the shipped copy: so the documented paths work from any directory after an install."""
+    if path.exists() or path.is_absolute():
+        return path
+    return shipped(path) or path
+
+
 def behaviour_policy(task_name: str) -> Path | None:
     """The shipped behaviour checkpoint that records `task_name`'s archives, if there is one."""
     path = shipped(POLICIES / task_name)

@@ -160,8 +160,9 @@ def test_ant_leg_records_with_the_ant_weight_policy_saved_for_its_task(tmp_path)
     from cospa_ros.shipped import behaviour_policy
     out = tmp_path / 'ant_leg'
     command = [sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task', 'ant_leg',
-               '--from', str(behaviour_policy('ant_weight')), '--out', str(out), '--quiet']
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+               '--from', 'policies/ant_weight', '--out', str(out), '--quiet']
+    # Run elsewhere than the repository: the documented path names the shipped copy.
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'trained on ant_weight' in result.stdout and 'z=1.25:' in result.stdout
     rebuilt, shipped = (load_checkpoint(path) for path in (out, behaviour_policy('ant_leg')))

@@ -22,6 +22,22 @@ from cospa_ros.observations import (
 )
 
 
+def test_cospa_bags_task_prints_the_json_a_bag_names_its_task_by():
+    """`cospa bags task` is what a user passes to `ros2 bag record --custom-data cospa.task=`:
+    the bag reader must rebuild the same task from it, a YAML variant included."""
+    import json
+    from pathlib import Path
+    custom = Path(__file__).resolve().parent.parent / 'config' / 'custom_task.yaml'
+    for spec in ('ant_weight', str(custom)):
+        result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task', spec],
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+        assert task_from_dict(json.loads(result.stdout)) == get_task(spec)
+    refused = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task', 'nope'],
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and 'unknown task' in refused.stderr
+
+
 @pytest.mark.parametrize('name', sorted(TASKS))
 def test_every_task_round_trips_through_its_dictionary(name):
     task = TASKS[name]
@@ -92,10 +108,6 @@ def test_in_process_simulation_is_refused_with_what_to_do_instead(tmp_path):
                             timeout=120)
     assert result.returncode == 2 and 'Traceback' not in result.stderr
     assert "cospa: error: `cospa run` plays the task in process" in result.stderr
+    assert 'cospa bags generate --task TASK' in result.stderr   # what records it instead
     assert not (tmp_path / 'run').exists()
-    generate = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate',
-                               '--task', 'ant_leg', '--out', str(tmp_path / 'bags')],
-                              capture_output=True, text=True, timeout=120)
-    assert generate.returncode == 2 and 'cospa behaviour --task ant_leg' in generate.stderr
-    assert not (tmp_path / 'bags').exists()
     assert get_task('ant_weight') is TASKS['ant_weight']
