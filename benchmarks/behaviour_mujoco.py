@@ -75,7 +75,7 @@ def main() -> None:
         default_config,
         mujoco_behaviour_config,
     )
-    from cospa_core.mujoco_behaviour import policy_act_fn, train_behaviour
+    from cospa_core.mujoco_behaviour import learner, policy_act_fn, train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
@@ -97,7 +97,10 @@ def main() -> None:
     noisy = evaluate_per_z(task, policy, args.eval_episodes, config.expl_noise, args.seed + 1)
     default = args.algorithm == DEFAULT_BEHAVIOUR_ALGORITHM
     save_behaviour_checkpoint(state / ('policy' if default else f'policy_{args.algorithm}'),
-                              task, default_config(task), actor, config.expl_noise)
+                              task, default_config(task), actor, config.expl_noise,
+                              learner={**learner(config),
+                                       'env_steps': int(metrics['env_steps'][-1]),
+                                       'wall_s': float(metrics['wall_s'][-1])})
     wall = metrics['wall_s']
     returns = metrics['return']
     print(f'{task.name}: {len(returns)} training episodes, {int(metrics["env_steps"][-1])} env '

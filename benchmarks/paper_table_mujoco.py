@@ -51,16 +51,16 @@ def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
     if (path / 'checkpoint.json').exists():
         return path
     if task.robot == 'barkour':
-        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill
+        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill, gait_learner
         actor, _ = distill(task, GaitParameters(), progress=progress)
-        noise = EXPLORATION_NOISE
+        noise, learned = EXPLORATION_NOISE, gait_learner(GaitParameters())
     else:
-        from cospa_core.mujoco_behaviour import train_behaviour
+        from cospa_core.mujoco_behaviour import learner, train_behaviour
         config = mujoco_behaviour_config('fast')
         actor, _ = train_behaviour(task, config, 0, work / 'behaviour_training', 500_000,
                                    progress=progress)
-        noise = config.expl_noise
-    save_behaviour_checkpoint(path, task, default_config(task), actor, noise)
+        noise, learned = config.expl_noise, learner(config)
+    save_behaviour_checkpoint(path, task, default_config(task), actor, noise, learner=learned)
     return path
 
 

@@ -60,6 +60,11 @@ def algorithm(config: BehaviourConfig) -> ModuleType:
                         f'use one of {", ".join(c.__name__ for c in LEARNERS)}') from None
 
 
+def learner(config: BehaviourConfig) -> dict:
+    """What a behaviour checkpoint trained by this learner records of it."""
+    return {'algorithm': algorithm(config).NAME.lower(), 'config': asdict(config)}
+
+
 def _capacity(config: BehaviourConfig) -> int:
     return min(config.buffer_size, config.total_env_steps)
 

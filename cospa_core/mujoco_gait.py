@@ -21,7 +21,7 @@ itself visits (DAgger), so that the policy node and the recorder run it as any o
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +55,12 @@ class GaitParameters:
     pitch_gain: float = -0.669     # hips, front against hind, per unit of gravity along x
     load_gain: float = -1.153      # knees, per rad of their mean tracking error
     yaw_gain: float = -1.139       # hips, left against right, per unit of observed yaw rate
+
+
+def gait_learner(params: GaitParameters) -> dict:
+    """What a behaviour checkpoint of the distilled gait records of its learner."""
+    return {'algorithm': 'gait distilled by DAgger (cospa_core/mujoco_gait.py)',
+            'gait': asdict(params)}
 
 
 def _frames(obs: np.ndarray, action_dim: int) -> tuple[np.ndarray, ...]:

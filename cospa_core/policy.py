@@ -62,23 +62,26 @@ def save_policy_checkpoint(path: Path, task: Task, config: PipelineConfig,
 
 def save_behaviour_checkpoint(path: Path, task: Task, config: PipelineConfig,
                               actor: dict, expl_noise: float | None = None,
-                              trained_on: str | None = None) -> Path:
+                              learner: dict[str, Any] | None = None) -> Path:
     """The behaviour policy (blind to z) that records datasets, with its noise (`expl_noise`,
-    default the point-mass TD3's); `trained_on` names the task it learned on, if not `task`."""
+    default the point-mass TD3's). `learner` says what trained it (its algorithm and settings,
+    and its `task` where that is not `task`); default: the point-mass TD3 of `config`."""
+    learner = learner or {'algorithm': 'td3', 'config': dataclasses.asdict(config.behaviour)}
     # One seed, stacked like a policy checkpoint's seeds (DeployedPolicy takes arrays[seed]).
     return save_checkpoint(path, {'actor': jax.tree.map(lambda x: np.asarray(x)[None], actor)}, {
         'kind': BEHAVIOUR_KIND, 'method': 'behaviour', 'task': task.name,
         'task_spec': task_to_dict(task), 'joint_names': list(task.joint_names),
         'obs_dim': task.obs_dim, 'act_dim': task.act_dim, 'input_dim': 0, 'seeds': [0],
-        'config': config.to_dict(), 'trained_on': trained_on or task.name,
+        'config': config.to_dict(), 'learner': {'task': task.name, **learner},
         'expl_noise': config.behaviour.expl_noise if expl_noise is None else expl_noise})
 
 
 def retarget_behaviour_checkpoint(source: Path | str, task: Task, path: Path,
                                   config: PipelineConfig) -> Path:
     """The behaviour policy at `source`, trained on another drift of the same robot, saved for
-    `task`. Blind to z, it records any drift of its robot without retraining; only the robot
-    (joints, observation, command range) must match."""
+    `task`, its `learner` kept (which names the task it trained on). Blind to z, it records
+    any drift of its robot without retraining; only the robot (joints, observation, command
+    range) must match."""
     trees, meta = load_checkpoint(source)
     if meta.get('kind') != BEHAVIOUR_KIND:
         raise CheckpointError(f'{source}: a {meta.get("kind")!r} checkpoint, not a behaviour '
@@ -97,7 +100,7 @@ def retarget_behaviour_checkpoint(source: Path | str, task: Task, path: Path,
             f'{task.name}\'s (joints {list(task.joint_names)}, {task.obs_dim}, {task.act_dim} up '
             f'to {task.max_action:g})')
     return save_behaviour_checkpoint(path, task, config, actor, noise,
-                                     trained_on=meta.get('trained_on', stored.name))
+                                     learner=meta.get('learner', {'task': stored.name}))
 
 
 def actor_layers(actor: dict[str, Any]) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -315,11 +315,17 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
         raise UsageError(f"--algorithm chooses an Ant's learner; {task.name} trains with {own}: "
                          'drop --algorithm')
     if isinstance(task, MujocoTask) and task.robot == 'barkour':  # the gait, as the network
-        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill
+        from cospa_core.mujoco_gait import (
+            EXPLORATION_NOISE,
+            GaitParameters,
+            distill,
+            gait_learner,
+        )
         size = {'tiny': {'rounds': 1, 'episodes': 5, 'steps': 200}}.get(args.budget, {})
         actor, losses = distill(task, GaitParameters(), seed=args.seed, progress=not args.quiet,
                                 **size)
-        save_behaviour_checkpoint(args.out, task, config, actor, EXPLORATION_NOISE)
+        save_behaviour_checkpoint(args.out, task, config, actor, EXPLORATION_NOISE,
+                                  learner=gait_learner(GaitParameters()))
         print(f'behaviour policy for {task.name} (the trotting gait of cospa_core/mujoco_gait.py '
               f'as a network, imitation error {losses[-1]:.2g}): {args.out}/')
         return 0
@@ -329,7 +335,8 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
         actor, metrics = mujoco_behaviour.train_behaviour(
             task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
         final = float(np.mean(metrics['return'][-20:]))
-        save_behaviour_checkpoint(args.out, task, config, actor, behaviour.expl_noise)
+        save_behaviour_checkpoint(args.out, task, config, actor, behaviour.expl_noise,
+                                  learner=mujoco_behaviour.learner(behaviour))
     else:
         task = simulated_task(args.task, '`cospa behaviour`')
         actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
@@ -358,7 +365,7 @@ def _reuse_behaviour(args: argparse.Namespace, task, config) -> int:
     except CheckpointError as error:
         raise UsageError(str(error)) from None
     print(f'behaviour policy for {task.name}, trained on '
-          f'{load_policy(args.out).meta["trained_on"]}: {args.out}/')
+          f'{load_policy(args.out).meta["learner"]["task"]}: {args.out}/')
     if isinstance(task, MujocoTask):
         from cospa_core.mujoco_rollout import per_z_figures, play_episodes
         policy = load_policy(args.out, task, noise_seed=args.seed)

@@ -168,7 +168,8 @@ def test_ant_leg_records_with_the_ant_weight_policy_saved_for_its_task(tmp_path)
     rebuilt, shipped = (load_checkpoint(path) for path in (out, behaviour_policy('ant_leg')))
     assert rebuilt[1]['task_spec'] == shipped[1]['task_spec'] == load_policy(
         out, TASKS['ant_leg']).meta['task_spec']
-    assert shipped[1]['trained_on'] == 'ant_weight'
+    assert shipped[1]['learner']['task'] == 'ant_weight' == rebuilt[1]['learner']['task']
+    assert shipped[1]['learner']['algorithm'] == 'sac'
     source = load_checkpoint(behaviour_policy('ant_weight'))[0]
     for trees in (rebuilt[0], shipped[0]):
         jax.tree.map(np.testing.assert_array_equal, trees, source)
