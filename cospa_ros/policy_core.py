@@ -53,7 +53,7 @@ import numpy as np
 from cospa_core.policy import DeployedPolicy
 from cospa_core.task_interface import RobotState
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
-from cospa_ros.observations import command_from_action, robot_state
+from cospa_ros.observations import action_from_command, command_from_action, robot_state
 
 ORACLE_MODES = ('oracle', 'noisy_oracle')
 
@@ -158,9 +158,12 @@ class _ContextWorker:
                 self.results.put(error)
 
     def _encode(self, number: int, episode: _Episode, steps: int) -> EpisodeReport:
+        """The episode as a bag of it trains on (the actions the commands carried out), its
+        code, and the code predicted for the next episode."""
         obs = np.asarray(episode.obs, np.float32)
-        code = self.policy.encode(obs[:steps], np.asarray(episode.commands[:steps]),
-                                  np.asarray(episode.rewards[:steps]), obs[1:steps + 1])
+        actions = action_from_command(np.asarray(episode.commands[:steps]), self.policy.task)
+        code = self.policy.encode(obs[:steps], actions, np.asarray(episode.rewards[:steps]),
+                                  obs[1:steps + 1])
         self.codes.append(code)
         distance = self.policy.drift_distance(code)
         return EpisodeReport(number, steps, float(np.sum(episode.rewards[:steps])), code,

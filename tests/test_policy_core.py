@@ -314,6 +314,41 @@ def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
                                    whole[:task.horizon], rtol=1e-6, atol=1e-6)
 
 
+def test_the_worker_encodes_what_the_bag_reader_gives_training():
+    """The live episode the context worker encodes is the one a bag of it trains on: the
+    policy's actions (task.action of the commands sent), not the commands themselves, which
+    differ on Barkour (position targets about its home pose)."""
+    from sim_nodes.lockstep import LockstepRun, Reward, State
+
+    task = dataclasses.replace(get_task('barkour_weight'), horizon=4, episodes_per_deployment=2)
+    policy = Recording(task)
+    policy.method, policy.uses_context = 'cospa', True
+    c = controller(policy)
+    run = LockstepRun(task, deployments=1)
+    outputs, sent, rewards = run.begin(), [], []
+    while True:
+        command = None
+        for output in outputs:
+            if isinstance(output, Reward):
+                c.on_reward(output.value)
+                rewards.append(output.value)
+            elif isinstance(output, State) and command is None:
+                s = output.state
+                command = c.on_state(task.joint_names, s.position, s.velocity, 0, s.odometry)
+        if run.done:
+            break
+        sent.append(command)
+        outputs = run.command(command)
+    wait_reports(c, 2)
+    assert len(policy.encoded) == 2
+    for k, (obs, action, reward, next_obs) in enumerate(policy.encoded):
+        commands = np.stack(sent[k * task.horizon:(k + 1) * task.horizon])
+        np.testing.assert_allclose(action, task.action(commands), rtol=1e-6, atol=1e-6)
+        assert not np.allclose(action, commands)       # Barkour's commands are not actions
+        np.testing.assert_allclose(reward, rewards[k * task.horizon:(k + 1) * task.horizon])
+        np.testing.assert_array_equal(next_obs[:-1], obs[1:])
+
+
 def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
     """Whichever comes first: a JointState takes the nearest /odom within the tolerance, or
     waits for it; a newer waiting state replaces an older one."""
