@@ -6,6 +6,7 @@ sides built from the same profile cannot end up incompatible.
 """
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -15,6 +16,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 from std_msgs.msg import String
 
@@ -53,15 +55,27 @@ def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], obje
 
 def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
              spin: Callable[[N], object] = rclpy.spin,
-             close: Callable[[N], object] | None = None) -> None:
+             close: Callable[[N], object] | None = None,
+             publish_at_close: bool = False) -> None:
     """Init rclpy, build and spin a node, and tear it all down however the spin ends.
 
     Ctrl-C (KeyboardInterrupt) and a shutdown from outside, e.g. SIGTERM
     (ExternalShutdownException), are a normal stop: the process exits 0 without a traceback.
     `close` runs before the node is destroyed (the logger closes its bag there); a node whose
     construction was interrupted has nothing to close.
+
+    rclpy's own signal handlers shut the context down before `close` runs, so nothing can be
+    published there. With `publish_at_close`, SIGINT and SIGTERM instead raise
+    KeyboardInterrupt in this thread, the context still up: `close` can publish (the policy
+    node's safe command). Then `spin` must return to Python often (spin_once with a timeout),
+    or a signal waits for the next callback.
     """
-    rclpy.init(args=args)
+    if publish_at_close:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
+    else:
+        rclpy.init(args=args)
     node = None
     try:
         node = make_node()

@@ -12,7 +12,8 @@ watchdog, drift alarm):
 * activate: command (in lockstep, a state already waiting is answered at once);
 * deactivate: publish the safe command once, then publish no commands (the robot holds);
   states are still counted, so that lockstep stays in step;
-* cleanup / shutdown: stop the context worker and remove the topics.
+* cleanup / shutdown: stop the context worker and remove the topics;
+* SIGINT or SIGTERM while commanding: the safe command once, as a deactivate, then exit 0.
 
 With `autostart` (default true) the node configures and activates itself, so a plain
 `ros2 run` drives at once; otherwise drive it through its `change_state` service.
@@ -35,10 +36,12 @@ import sys
 import time
 
 import numpy as np
+import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
@@ -64,6 +67,8 @@ from cospa_ros.policy_core import OdometryPairing, PolicyController, context_cod
 
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
+SIGNAL_POLL_S = 0.1        # the longest a signal waits for the executor to return to Python
+EXIT_ACK_TIMEOUT_S = 1.0   # at exit, the longest the safe command waits for its delivery
 LEVELS = {'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus.WARN,
           'no context yet': DiagnosticStatus.WARN}
 
@@ -224,11 +229,15 @@ class PolicyNode(LifecycleNode):
         self.controller.close()
         self.controller = None
 
-    def stop_worker(self) -> None:
-        """At exit: let the context worker finish. (After SIGINT or SIGTERM the context is
-        already shut down, so no safe command can go out: the robot's own timeout holds.)"""
-        if self.controller is not None:
-            self.controller.close()
+    def close_at_exit(self) -> None:
+        """At exit (SIGINT, SIGTERM): a commanding node sends the safe command once and waits
+        for its delivery, as a deactivate would; then the context worker finishes."""
+        if self.controller is None:
+            return
+        if self.controller.active:
+            self._publish(self.controller.deactivate())
+            self.command_pub.wait_for_all_acked(Duration(seconds=EXIT_ACK_TIMEOUT_S))
+        self.controller.close()
 
     # -- callbacks -------------------------------------------------------------------------
 
@@ -316,7 +325,8 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 def spin(node: PolicyNode) -> None:
-    """With autostart, configure (exit 2 if refused) and activate; then spin."""
+    """With autostart, configure (exit 2 if refused) and activate; then spin, returning to
+    Python at least every SIGNAL_POLL_S so that a signal stops it with the context up."""
     if node.get_parameter('autostart').value:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise SystemExit(2)
@@ -326,12 +336,13 @@ def spin(node: PolicyNode) -> None:
     # it waits, so the context worker never runs and SIGTERM goes unhandled.
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    executor.spin()
+    while rclpy.ok():
+        executor.spin_once(timeout_sec=SIGNAL_POLL_S)
 
 
 def main(args: list[str] | None = None) -> None:
     use_compilation_cache()  # the encoder and predictor compile once per machine, not per start
-    run_node(PolicyNode, args, spin=spin, close=PolicyNode.stop_worker)
+    run_node(PolicyNode, args, spin=spin, close=PolicyNode.close_at_exit, publish_at_close=True)
 
 
 if __name__ == '__main__':

@@ -4,8 +4,8 @@ In process: the drift alarm (out-of-support z fires it, in-support z does not) a
 primed from an archive. In real graphs on loopback, each in its own netns: lockstep against
 the simulator (s_H unanswered, context, monitoring, the stale safe command, SIGINT); a
 robot-like client at a control rate (lifecycle transitions through the change_state service,
-bad states dropped, the watchdog within 2 control periods, SIGTERM); refused checkpoints (one
-error line, exit 2, no traceback).
+bad states dropped, the watchdog within 2 control periods, SIGTERM and its safe command);
+refused checkpoints (one error line, exit 2, no traceback).
 """
 from __future__ import annotations
 
@@ -258,8 +258,11 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         n = len(commands)
         spin_for(ex, 2.0)
         result['reactivated_commands'] = len(commands) - n
+        n = len(commands)
         policy.send_signal(signal.SIGTERM)
         result['rc'] = policy.wait(timeout=30)
+        spin_for(ex, 1.0)
+        result['at_exit'] = [c for _, c in commands[n:]]
         (OUT / 'result.json').write_text(json.dumps(result))
     ''', tmp_path, checkpoint, domain=42, timeout=240)
 
@@ -289,6 +292,9 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     assert all(c != [0.0] and t <= r['deactivated_at'] + 1 / rate for t, c in in_flight)
     assert r['cleanup'] and r['after_cleanup'] == 'unconfigured'
     assert r['reconfigure'] and r['reactivated_commands'] >= rate
+    # SIGTERM while commanding: the safe command goes out last, before a clean exit.
+    *in_flight, last = r['at_exit']
+    assert last == [0.0] and all(c != [0.0] for c in in_flight)
     assert r['rc'] == 0 and 'Traceback' not in log
 
 
