@@ -84,7 +84,7 @@ def main() -> None:
     import jax
 
     from cospa_core.configs import default_config
-    from cospa_core.mujoco_gait import GaitParameters, distill, gait_action, gait_learner
+    from cospa_core.mujoco_gait import GaitParameters, distill, gait_action, gait_metadata
     from cospa_core.networks import Actor
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import TASKS
@@ -111,7 +111,7 @@ def main() -> None:
                       f'{z}: {e["return"]:.1f} ({e["forward_velocity"]:.2f} m/s, fell '
                       f'{e["fell"]:.0%})' for z, e in f['per_z'].items()), flush=True)
     save_behaviour_checkpoint(ROOT / 'runs' / 'behaviour' / task.name / 'policy', task,
-                              default_config(task), actor, NOISE, learner=gait_learner(params))
+                              default_config(task), actor, NOISE, learner=gait_metadata(params))
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results.setdefault('behaviour', {})[task.name] = {
         **figures['network', 0.0], 'with_noise': figures['network', NOISE],

@@ -75,7 +75,7 @@ def main() -> None:
         default_config,
         mujoco_behaviour_config,
     )
-    from cospa_core.mujoco_behaviour import learner, policy_act_fn, train_behaviour
+    from cospa_core.mujoco_behaviour import learner_metadata, policy_act_fn, train_behaviour
     from cospa_core.policy import save_behaviour_checkpoint
     from cospa_core.tasks import get_task
     task = get_task(args.task)
@@ -98,7 +98,7 @@ def main() -> None:
     default = args.algorithm == DEFAULT_BEHAVIOUR_ALGORITHM
     save_behaviour_checkpoint(state / ('policy' if default else f'policy_{args.algorithm}'),
                               task, default_config(task), actor, config.expl_noise,
-                              learner={**learner(config),
+                              learner={**learner_metadata(config),
                                        'env_steps': int(metrics['env_steps'][-1]),
                                        'wall_s': float(metrics['wall_s'][-1])})
     wall = metrics['wall_s']

@@ -51,15 +51,15 @@ def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
     if (path / 'checkpoint.json').exists():
         return path
     if task.robot == 'barkour':
-        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill, gait_learner
+        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill, gait_metadata
         actor, _ = distill(task, GaitParameters(), progress=progress)
-        noise, learned = EXPLORATION_NOISE, gait_learner(GaitParameters())
+        noise, learned = EXPLORATION_NOISE, gait_metadata(GaitParameters())
     else:
-        from cospa_core.mujoco_behaviour import learner, train_behaviour
+        from cospa_core.mujoco_behaviour import learner_metadata, train_behaviour
         config = mujoco_behaviour_config('fast')
         actor, _ = train_behaviour(task, config, 0, work / 'behaviour_training', 500_000,
                                    progress=progress)
-        noise, learned = config.expl_noise, learner(config)
+        noise, learned = config.expl_noise, learner_metadata(config)
     save_behaviour_checkpoint(path, task, default_config(task), actor, noise, learner=learned)
     return path
 

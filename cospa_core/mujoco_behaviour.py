@@ -60,7 +60,7 @@ def algorithm(config: BehaviourConfig) -> ModuleType:
                         f'use one of {", ".join(c.__name__ for c in LEARNERS)}') from None
 
 
-def learner(config: BehaviourConfig) -> dict:
+def learner_metadata(config: BehaviourConfig) -> dict:
     """What a behaviour checkpoint trained by this learner records of it."""
     return {'algorithm': algorithm(config).NAME.lower(), 'config': asdict(config)}
 

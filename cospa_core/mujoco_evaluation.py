@@ -15,7 +15,7 @@ import numpy as np
 
 from cospa_core import predictor, td3bc
 from cospa_core.configs import PipelineConfig
-from cospa_core.deployments import Deployments, Normalizer
+from cospa_core.deployments import Deployments, Normalizer, episode_returns
 from cospa_core.mujoco_rollout import BatchPolicy, play_episodes, to_deployments
 from cospa_core.mujoco_tasks import MujocoTask
 
@@ -100,4 +100,4 @@ def closed_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
 
 
 def _mean_return(d: Deployments) -> float:
-    return float(np.where(d.mask, d.reward, 0.0).sum(-1).mean())
+    return float(np.mean(episode_returns(d)))

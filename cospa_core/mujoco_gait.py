@@ -57,7 +57,7 @@ class GaitParameters:
     yaw_gain: float = -1.139       # hips, left against right, per unit of observed yaw rate
 
 
-def gait_learner(params: GaitParameters) -> dict:
+def gait_metadata(params: GaitParameters) -> dict:
     """What a behaviour checkpoint of the distilled gait records of its learner."""
     return {'algorithm': 'gait distilled by DAgger (cospa_core/mujoco_gait.py)',
             'gait': asdict(params)}

@@ -12,7 +12,6 @@ from pathlib import Path
 import mujoco
 
 MODELS = Path(__file__).parent / 'models'
-HIDDEN = ('torso_mass', 'leg_length', 'chassis_mass')
 
 
 def spec(robot: str) -> mujoco.MjSpec:
@@ -60,7 +59,7 @@ def compiled(robot: str, hidden: str, z: float) -> mujoco.MjModel:
     Cached: every simulation of one z shares one MjModel, which must then not be edited.
     """
     if hidden not in EDITS:
-        raise ValueError(f'unknown hidden parameter {hidden!r}; choose one of {HIDDEN}')
+        raise ValueError(f'unknown hidden parameter {hidden!r}; choose one of {tuple(EDITS)}')
     model_spec = spec(robot)
     EDITS[hidden](model_spec, float(z))
     return model_spec.compile()

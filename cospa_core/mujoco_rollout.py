@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 from tqdm import tqdm
 
-from cospa_core.deployments import Deployments, episode_transitions
+from cospa_core.deployments import Deployments, episode_returns, episode_transitions
 from cospa_core.mujoco_batch import BatchedEnv
 from cospa_core.mujoco_tasks import BARKOUR_VELOCITY, MujocoTask
 from cospa_core.task_interface import RobotEpisodes, RobotState
@@ -108,7 +108,7 @@ def per_z_figures(task: MujocoTask, episodes: RobotEpisodes) -> dict:
     d = to_deployments(episodes, task, episodes_per_deployment=1)
     mask = np.asarray(d.mask)[:, 0]
     steps = mask.sum(-1)
-    returns = np.where(mask, np.asarray(d.reward)[:, 0], 0.0).sum(-1)
+    returns = np.asarray(episode_returns(d))[:, 0]
     x = episodes.states.odometry[..., 0]
     velocity = ((x[np.arange(len(steps)), steps] - x[:, 0])
                 / (np.maximum(steps, 1) * task.control_dt))

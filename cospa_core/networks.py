@@ -33,7 +33,7 @@ class Actor(nn.Module):
         return x if pre_tanh else jnp.tanh(x)
 
 
-def actor_act_dim(actor_params) -> int:
+def actor_act_dim(actor_params: dict) -> int:
     """The action dimension an Actor's parameters were built for."""
     return actor_params['params']['out']['bias'].shape[-1]
 

@@ -63,7 +63,7 @@ class MethodResult:
     curve_steps: np.ndarray                 # [evals] TD3+BC updates at each evaluation
     curve_returns: np.ndarray               # [evals, seeds]; empty without z
     open_loop: np.ndarray | None = None     # [seeds] mean return per seed
-    closed_loop: np.ndarray | None = None   # [seeds], COSPA only
+    closed_loop: np.ndarray | None = None   # [seeds]: the methods with a context (evaluate)
     extras: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -331,7 +331,7 @@ def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
     return state, np.array(steps, int), curve, losses
 
 
-def _policy_health(task: Task, config: PipelineConfig, state: td3bc.TD3BCState,
+def _policy_health(config: PipelineConfig, state: td3bc.TD3BCState,
                    buffer: td3bc.Buffer, shared: bool, max_rows: int = 20_000
                    ) -> list[dict[str, Any]]:
     """diagnostics.seed_health of every seed on (up to max_rows of) its training buffer."""
@@ -648,7 +648,7 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         report['seconds'] = time.perf_counter() - start
         results[method] = dataclasses.replace(
             partial, policy=jax.tree.map(np.asarray, {**partial.policy, 'actor': state.actor}),
-            diagnostics=report, health=_policy_health(task, config, state, buffer, shared),
+            diagnostics=report, health=_policy_health(config, state, buffer, shared),
             curve_steps=steps, curve_returns=curve, extras=extras)
     return results, held
 

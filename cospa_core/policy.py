@@ -141,7 +141,6 @@ class DeployedPolicy:
         self.method: str = meta['method']
         self.task = task_from_dict(meta['task_spec'], source='checkpoint')
         self.config = pipeline.with_task_action_units(self.task, config_from_dict(meta['config']))
-        self.seed = seed
         self.arrays = jax.tree.map(lambda x: jnp.asarray(x[seed]), arrays)
         self.input_dim: int = meta['input_dim']
         self.noise_std = float(meta.get('expl_noise', 0.0))

@@ -94,7 +94,8 @@ class EpisodeStep(nn.Module):
 
     @nn.compact
     def __call__(self, carry: tuple[jax.Array, jax.Array],
-                 inputs: tuple[jax.Array, jax.Array, jax.Array]):
+                 inputs: tuple[jax.Array, jax.Array, jax.Array]
+                 ) -> tuple[tuple[jax.Array, jax.Array], tuple[jax.Array, ...]]:
         pooled, valid, noise = inputs                     # [B, hidden], [B], [B, d]
         prior = Gaussian(self.hidden, 1, self.latent_dim, name='prior')
         prior_mu, prior_logvar = prior(carry[1])
@@ -117,7 +118,8 @@ class Filter(nn.Module):
     lstm_size: int
 
     @nn.compact
-    def __call__(self, x: jax.Array, valid: jax.Array, noise: jax.Array):
+    def __call__(self, x: jax.Array, valid: jax.Array, noise: jax.Array
+                 ) -> tuple[jax.Array, ...]:
         phi_x = nn.relu(nn.Dense(self.hidden, name='phi_x')(x))
         weight = valid[..., None].astype(phi_x.dtype)
         pooled = (phi_x * weight).sum(-2) / jnp.maximum(weight.sum(-2), 1.0)   # [B, M, hidden]

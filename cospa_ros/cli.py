@@ -10,8 +10,12 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cospa_ros.shipped import ARCHIVE, candidates, shipped
+
+if TYPE_CHECKING:  # the parser imports no JAX: the learning code loads per command
+    from cospa_core.task_interface import Task
 
 # The demo's budget: 2 seeds and 6k TD3+BC updates (the paper: 10k) keep it near 5 minutes.
 DEMO_SEEDS, DEMO_TD3BC_STEPS = 2, 6_000
@@ -280,7 +284,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def simulated_task(spec: str, what: str):
+def simulated_task(spec: str, what: str) -> Task:
     """The task named `spec`, which `what` must be able to simulate in process."""
     from cospa_core.pipeline import require_simulator
     from cospa_core.tasks import get_task
@@ -319,13 +323,13 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
             EXPLORATION_NOISE,
             GaitParameters,
             distill,
-            gait_learner,
+            gait_metadata,
         )
         size = {'tiny': {'rounds': 1, 'episodes': 5, 'steps': 200}}.get(args.budget, {})
         actor, losses = distill(task, GaitParameters(), seed=args.seed, progress=not args.quiet,
                                 **size)
         save_behaviour_checkpoint(args.out, task, config, actor, EXPLORATION_NOISE,
-                                  learner=gait_learner(GaitParameters()))
+                                  learner=gait_metadata(GaitParameters()))
         print(f'behaviour policy for {task.name} (the trotting gait of cospa_core/mujoco_gait.py '
               f'as a network, imitation error {losses[-1]:.2g}): {args.out}/')
         return 0
@@ -336,7 +340,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
             task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
         final = float(np.mean(metrics['return'][-20:]))
         save_behaviour_checkpoint(args.out, task, config, actor, behaviour.expl_noise,
-                                  learner=mujoco_behaviour.learner(behaviour))
+                                  learner=mujoco_behaviour.learner_metadata(behaviour))
     else:
         task = simulated_task(args.task, '`cospa behaviour`')
         actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
@@ -487,7 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
         'evaluate', help='score a checkpoint in simulation',
         description='Play a trained method\'s seeds in simulation on held-out deployments: the '
                     'context of each episode is the episodes before it in its deployment '
-                    '(open loop), or the policy\'s own episodes (--closed-loop, COSPA).')
+                    '(open loop), or the policy\'s own episodes (--closed-loop: COSPA and the '
+                    'baselines with a context).')
     evaluate.add_argument('checkpoint', type=Path, help='a <run>/checkpoints/<method> directory')
     evaluate.add_argument('--task', help='the task it must have been trained for (a check)')
     evaluate.add_argument('--bags', type=Path, action='append',

@@ -9,7 +9,7 @@ published states, the ones an archive without /reward is trained with.
 """
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import jax
 import numpy as np
@@ -17,6 +17,9 @@ import numpy as np
 from cospa_core.mujoco_tasks import MujocoTask, robot_state_of
 from cospa_core.point_mass import PointMassTask
 from cospa_core.task_interface import RobotState, Task
+
+if TYPE_CHECKING:
+    import mujoco
 
 
 class Simulator(Protocol):
@@ -75,12 +78,12 @@ class MujocoSimulator:
         self._previous = task.safe_command
 
     @property
-    def model(self):
+    def model(self) -> mujoco.MjModel:
         """The model of the running episode's z."""
         return self._model
 
     @property
-    def data(self):
+    def data(self) -> mujoco.MjData:
         """The running episode's MjData (for rendering; read it, do not step it)."""
         return self._data
 
