@@ -37,11 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from rosbags.serde.errors import SerdeError
-
 from cospa_core.task_interface import Task
 from cospa_core.tasks import task_from_dict
-from cospa_ros.bag_format.cdr import TYPESTORE
+from cospa_ros.bag_format.cdr import event_from_cdr
 from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import (
     DEPLOYMENT_END,
@@ -49,7 +47,6 @@ from cospa_ros.contract import (
     EPISODE_END,
     EPISODE_START,
     EPISODE_TOPIC,
-    EPISODE_TYPE,
     META_DEPLOYMENT_ID,
     META_HIDDEN_RECORDED,
     META_JOINT_NAMES,
@@ -261,8 +258,8 @@ class DeploymentRecorder:
             self._data(topic, time_ns, data)
             return
         try:
-            event = EpisodeEvent.from_json(TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data)
-        except (ValueError, AssertionError, SerdeError) as error:  # rosbags' errors on bad CDR
+            event = event_from_cdr(data)
+        except ValueError as error:
             self._log.warning(f'{EPISODE_TOPIC} at bag time {time_ns * 1e-9:.3f} s: not an '
                               f'episode event ({error}); recorded as is')
             event = None

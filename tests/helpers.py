@@ -25,7 +25,8 @@ from cospa_core.point_mass import PointMassTask
 from cospa_core.task_interface import Task
 from cospa_core.tasks import task_to_dict
 from cospa_ros.bag_format import write_deployments
-from cospa_ros.bag_format.writer import DeploymentBagWriter, event_message
+from cospa_ros.bag_format.cdr import event_message
+from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import EpisodeEvent
 
 REPO = Path(__file__).resolve().parents[1]

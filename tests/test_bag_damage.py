@@ -23,8 +23,8 @@ from cospa_ros.bag_format import (
     read_archive,
     validate_archive,
 )
-from cospa_ros.bag_format.cdr import TYPESTORE
-from cospa_ros.bag_format.writer import DeploymentBagWriter, event_message
+from cospa_ros.bag_format.cdr import TYPESTORE, event_message
+from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,

@@ -17,8 +17,7 @@ from helpers import REPO, bag_metadata, needs_netns, run_graph, run_in_netns
 
 from cospa_core.tasks import TASKS
 from cospa_ros.bag_format import read_archive
-from cospa_ros.bag_format.cdr import TYPESTORE
-from cospa_ros.bag_format.writer import event_message
+from cospa_ros.bag_format.cdr import TYPESTORE, event_message
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     COMMANDS_TYPE,

@@ -23,6 +23,7 @@ from cospa_ros.bag_format.cdr import (
     TYPESTORE,
     bulk_decode,
     bulk_records,
+    event_from_cdr,
     float64_layout,
     joint_state_layout,
     multiarray_layout,
@@ -43,7 +44,6 @@ from cospa_ros.contract import (
     COMMANDS_TYPE,
     DEPLOYMENT_START,
     EPISODE_TOPIC,
-    EPISODE_TYPE,
     FORMAT_VERSION,
     JOINT_STATE_TYPE,
     JOINT_STATES_TOPIC,
@@ -94,9 +94,8 @@ def _decode_events(bag: Path, raw: RawBag) -> tuple[list[tuple[int, EpisodeEvent
     for t, data in zip(raw.times[EPISODE_TOPIC].tolist(), raw.raws[EPISODE_TOPIC],
                        strict=True):
         try:
-            text = TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data
-            events.append((t, EpisodeEvent.from_json(text)))
-        except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad CDR
+            events.append((t, event_from_cdr(data)))
+        except ValueError as error:
             problems.append(BagProblem(bag, EPISODE_TOPIC, t, f'bad episode event: {error}',
                                        'send the events of cospa_ros.contract as JSON'))
     return events, problems

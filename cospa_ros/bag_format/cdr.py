@@ -17,8 +17,10 @@ from rosbags.typesys.store import Typestore
 
 from cospa_ros.contract import (
     COMMANDS_TYPE,
+    EPISODE_TYPE,
     JOINT_STATE_TYPE,
     ODOMETRY_TYPE,
+    EpisodeEvent,
 )
 
 TYPESTORE: Typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -169,6 +171,20 @@ def bulk_encode(template: bytes, layout: Layout, **values: np.ndarray) -> list[b
 
 def serialize(msg: object, msgtype: str) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(msg, msgtype))
+
+
+def event_message(event: EpisodeEvent) -> bytes:
+    """The CDR bytes of an episode event (a std_msgs/String of its JSON)."""
+    return serialize(TYPESTORE.types[EPISODE_TYPE](event.to_json()), EPISODE_TYPE)
+
+
+def event_from_cdr(data: bytes) -> EpisodeEvent:
+    """The episode event in `event_message`'s bytes; ValueError for bytes that hold none."""
+    try:
+        text = TYPESTORE.deserialize_cdr(data, EPISODE_TYPE).data
+    except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad CDR
+        raise ValueError(f'not a std_msgs/String ({error})') from None
+    return EpisodeEvent.from_json(text)
 
 
 def joint_state_template(names: Sequence[str], velocity: bool = False) -> tuple[bytes, Layout]:

@@ -31,6 +31,7 @@ from cospa_ros.bag_format.cdr import (
     TYPESTORE,
     bulk_encode,
     command_template,
+    event_message,
     float64_layout,
     joint_state_template,
     odometry_template,
@@ -43,7 +44,6 @@ from cospa_ros.contract import (
     EPISODE_END,
     EPISODE_START,
     EPISODE_TOPIC,
-    EPISODE_TYPE,
     FORMAT_VERSION,
     JOINT_STATES_TOPIC,
     META_DEPLOYMENT_ID,
@@ -78,12 +78,6 @@ def _string(text: str) -> bytes:
 
 def _record(op: int, body: bytes) -> bytes:
     return _RECORD.pack(op, len(body)) + body
-
-
-def event_message(event: EpisodeEvent) -> bytes:
-    """The CDR bytes of an episode event (a std_msgs/String of its JSON)."""
-    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.types[EPISODE_TYPE](event.to_json()),
-                                         EPISODE_TYPE))
 
 
 class DeploymentBagWriter:
