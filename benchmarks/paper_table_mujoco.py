@@ -197,8 +197,9 @@ def main() -> None:
         start = time.perf_counter()
         checkpoint = behaviour(task, work, given.get(task_name), not args.quiet)
         data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
+        behaviour_return = float(np.where(data.mask, data.reward, 0).sum(-1).mean())
         print(f'{task_name}: {data.shape[0]} deployments, behaviour return '
-              f'{float(np.where(data.mask, data.reward, 0).sum(-1).mean()):.1f} per episode, '
+              f'{behaviour_return:.1f} per episode, '
               f'{data.mask.mean():.0%} of steps before a fall', flush=True)
         config = default_config(task, 'fast')
         scale = {
@@ -206,7 +207,7 @@ def main() -> None:
             'horizon': int(data.shape[2]), 'seeds': n_seeds,
             'cpc_steps': config.cpc.train_steps, 'td3bc_steps': config.td3bc.train_steps,
             'predictor_steps': config.predictor.train_steps,
-            'behaviour_return': float(np.where(data.mask, data.reward, 0).sum(-1).mean()),
+            'behaviour_return': behaviour_return,
             'behaviour_checkpoint': str(given.get(task_name, 'trained in stage 1')),
             'paper': PAPER_SCALE}
         # The same archive (its behaviour return) and budgets: --out's seeds count as done

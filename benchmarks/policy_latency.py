@@ -261,41 +261,32 @@ def echo(task_name: str) -> None:
     commanded state with its positions, so that what rclpy and DDS cost on this machine is
     measured beside what the policy node costs."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, String
+    from std_msgs.msg import Float64MultiArray
 
     from cospa_core.tasks import get_task
-    from cospa_ros.contract import (
-        COMMANDS_TOPIC,
-        EPISODE_START,
-        EPISODE_TOPIC,
-        JOINT_STATES_TOPIC,
-        EpisodeEvent,
-    )
-    from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
+    from cospa_ros.contract import COMMANDS_TOPIC, EPISODE_START, JOINT_STATES_TOPIC
+    from cospa_ros.node_runtime import DATA_QOS, run_node, subscribe_episode_events
     h = get_task(task_name).horizon
-    rclpy.init()
-    node = rclpy.create_node('latency_echo')
-    commands = node.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
-    step = [h]  # states since the episode started: s_H gets no command, as in lockstep
 
-    def on_event(msg: String) -> None:
-        if EpisodeEvent.from_json(msg.data).event == EPISODE_START:
-            step[0] = 0
+    def make_node() -> rclpy.node.Node:
+        node = rclpy.create_node('latency_echo')
+        commands = node.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
+        step = [h]  # states since the episode started: s_H gets no command, as in lockstep
 
-    def on_state(msg: JointState) -> None:
-        if step[0] < h:
-            commands.publish(Float64MultiArray(data=list(msg.position)))
-        step[0] += 1
-    node.create_subscription(String, EPISODE_TOPIC, on_event, EPISODE_QOS)
-    node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, DATA_QOS)
-    try:
-        rclpy.spin(node, SingleThreadedExecutor())
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    node.destroy_node()
-    rclpy.try_shutdown()
+        def on_event(event) -> None:
+            if event.event == EPISODE_START:
+                step[0] = 0
+
+        def on_state(msg: JointState) -> None:
+            if step[0] < h:
+                commands.publish(Float64MultiArray(data=list(msg.position)))
+            step[0] += 1
+        subscribe_episode_events(node, on_event)
+        node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, DATA_QOS)
+        return node
+    run_node(make_node, spin=lambda node: rclpy.spin(node, SingleThreadedExecutor()))
 
 
 def measure(responder: list[str], task: str, seconds: float, log: Path) -> tuple[dict, int]:

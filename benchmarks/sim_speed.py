@@ -139,7 +139,8 @@ def main() -> None:
     parser.add_argument('--checkpoint', type=Path, default=None,
                         help='policy checkpoint for the node run (default: the behaviour '
                              'policy shipped for the task, policies/TASK)')
-    parser.add_argument('--node-steps', type=int, default=2000)
+    parser.add_argument('--node-steps', type=int, default=2000,
+                        help='control steps of the node run (0: the batched part only)')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
@@ -148,6 +149,12 @@ def main() -> None:
     from cospa_core.tasks import get_task
     from cospa_ros.shipped import behaviour_policy
     task = get_task(args.task)
+    checkpoint = args.checkpoint or behaviour_policy(task.name)  # checked before measuring
+    if args.node_steps and checkpoint is None:
+        parser.error(f'no behaviour policy ships for {task.name}: pass --checkpoint DIR, or '
+                     '--node-steps 0 for the batched part only')
+    if args.node_steps and not (checkpoint / 'checkpoint.json').is_file():
+        parser.error(f'--checkpoint {checkpoint}: no checkpoint.json there')
     best = {'rollout': 0.0, 'batch': 0.0, 'env': 0.0, 'policy_in_loop': 0.0,
             'raw_same_work': 0.0}
     for _ in range(args.repeats):  # round robin: each path sees the same load
@@ -166,13 +173,12 @@ def main() -> None:
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     results['batched_fraction_of_raw'] = fraction
     results['batched_env_steps_per_s'] = {k: round(v) for k, v in best.items()}
-    checkpoint = args.checkpoint or behaviour_policy(task.name)
-    if checkpoint is None:
-        raise SystemExit(f'no behaviour policy ships for {task.name}: pass --checkpoint DIR')
-    factor = node_realtime_factor(task, checkpoint, args.node_steps, ROOT / 'runs' / 'sim_speed')
-    results.setdefault('node_realtime_factor', {})[task.name] = factor
-    print(f'sim_node in lockstep driven by policy_node: {factor:.1f}x real time '
-          f'(control step {task.control_dt:g} s)')
+    if args.node_steps:
+        factor = node_realtime_factor(task, checkpoint, args.node_steps,
+                                      ROOT / 'runs' / 'sim_speed')
+        results.setdefault('node_realtime_factor', {})[task.name] = factor
+        print(f'sim_node in lockstep driven by policy_node: {factor:.1f}x real time '
+              f'(control step {task.control_dt:g} s)')
     results['load_average'] = os.getloadavg()[0]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))

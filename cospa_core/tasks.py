@@ -28,7 +28,11 @@ def get_task(name_or_path: str) -> Task:
     if not path.is_file():
         raise ValueError(f'unknown task {name_or_path!r}: use one of {sorted(TASKS)} '
                          'or the path of a task YAML file')
-    return task_from_dict(yaml.safe_load(path.read_text()), source=str(path))
+    try:
+        spec = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ValueError(f'{path}: not a task YAML ({error})') from None
+    return task_from_dict(spec, source=str(path))
 
 
 def task_from_dict(spec: dict, source: str = '<dict>') -> Task:
@@ -47,7 +51,12 @@ def task_from_dict(spec: dict, source: str = '<dict>') -> Task:
         fields = dataclasses.asdict(base) if base else {}
         fields.pop('schedule', None)
         fields.update(spec)
-        return kind(schedule=schedule, **fields)
+        task = kind(schedule=schedule, **fields)
+        if task.horizon < 1 or task.episodes_per_deployment < 1 or not task.max_action > 0:
+            raise ValueError(f'horizon {task.horizon} and episodes_per_deployment '
+                             f'{task.episodes_per_deployment} must be at least 1, max_action '
+                             f'{task.max_action} above 0')
+        return task
     except (TypeError, ValueError, AttributeError) as error:
         raise ValueError(f'{source}: invalid task definition: {error}') from None
 

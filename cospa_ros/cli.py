@@ -368,11 +368,11 @@ def _reuse_behaviour(args: argparse.Namespace, task, config) -> int:
         retarget_behaviour_checkpoint(resolve(args.source), task, args.out, config)
     except CheckpointError as error:
         raise UsageError(str(error)) from None
-    print(f'behaviour policy for {task.name}, trained on '
-          f'{load_policy(args.out).meta["learner"]["task"]}: {args.out}/')
+    policy = load_policy(args.out, task, noise_seed=args.seed)
+    print(f'behaviour policy for {task.name}, trained on {policy.meta["learner"]["task"]}: '
+          f'{args.out}/')
     if isinstance(task, MujocoTask):
         from cospa_core.mujoco_rollout import per_z_figures, play_episodes
-        policy = load_policy(args.out, task, noise_seed=args.seed)
         z = np.asarray(task.schedule.support())
         figures = per_z_figures(task, play_episodes(
             task, policy.act_batch, z, n_envs=len(z), seed=args.seed, progress=not args.quiet))

@@ -22,7 +22,7 @@ from cospa_ros.observations import (
 )
 
 
-def test_cospa_bags_task_prints_the_json_a_bag_names_its_task_by():
+def test_cospa_bags_task_prints_the_json_a_bag_names_its_task_by(tmp_path):
     """`cospa bags task` is what a user passes to `ros2 bag record --custom-data cospa.task=`:
     the bag reader must rebuild the same task from it, a YAML variant included."""
     import json
@@ -36,6 +36,14 @@ def test_cospa_bags_task_prints_the_json_a_bag_names_its_task_by():
     refused = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task', 'nope'],
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and 'unknown task' in refused.stderr
+    for text, message in (('base: ant_weight\nschedule: [1, 2\n', 'not a task YAML'),
+                          ('base: ant_weight\nhorizon: -3\n', 'must be at least 1')):
+        bad = tmp_path / 'bad.yaml'
+        bad.write_text(text)
+        refused = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task',
+                                  str(bad)], capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+        assert str(bad) in refused.stderr and 'Traceback' not in refused.stderr
 
 
 @pytest.mark.parametrize('name', sorted(TASKS))
