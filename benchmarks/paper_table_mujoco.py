@@ -39,8 +39,8 @@ PAPER_SCALE = ('the paper: behaviour policies trained to convergence, 100 deploy
 def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
     """Stage 1: the behaviour checkpoint of the task (trained once, or copied from `given`,
     then reused; the archive of stage 2 is only valid for the policy that recorded it)."""
-    from cospa_core.configs import default_config, mujoco_behaviour_config
-    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.behaviour import save_trained_behaviour, train_task_behaviour
+    from cospa_core.configs import default_config
     path = work / 'behaviour'
     if given is not None:  # main checked it is a behaviour checkpoint of the task
         if not path.exists():
@@ -50,17 +50,9 @@ def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
                              'give a new --work')
     if (path / 'checkpoint.json').exists():
         return path
-    if task.robot == 'barkour':
-        from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill, gait_metadata
-        actor, _ = distill(task, GaitParameters(), progress=progress)
-        noise, learned = EXPLORATION_NOISE, gait_metadata(GaitParameters())
-    else:
-        from cospa_core.mujoco_behaviour import learner_metadata, train_behaviour
-        config = mujoco_behaviour_config('fast')
-        actor, _ = train_behaviour(task, config, 0, work / 'behaviour_training', 500_000,
-                                   progress=progress)
-        noise, learned = config.expl_noise, learner_metadata(config)
-    save_behaviour_checkpoint(path, task, default_config(task), actor, noise, learner=learned)
+    trained = train_task_behaviour(task, default_config(task), 'fast',
+                                   state_dir=work / 'behaviour_training', progress=progress)
+    save_trained_behaviour(path, task, default_config(task), trained)
     return path
 
 

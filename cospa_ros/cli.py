@@ -298,13 +298,7 @@ def simulated_task(spec: str, what: str) -> Task:
 
 def cmd_behaviour(args: argparse.Namespace) -> int:
     """Train a behaviour policy in simulation and save it for the policy node."""
-    import jax
-    import numpy as np
-
-    from cospa_core import mujoco_behaviour, td3
-    from cospa_core.configs import DEFAULT_BEHAVIOUR_ALGORITHM, mujoco_behaviour_config
-    from cospa_core.mujoco_tasks import MujocoTask
-    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.behaviour import save_trained_behaviour, train_task_behaviour
     from cospa_core.tasks import get_task
     try:
         task = get_task(args.task)
@@ -313,42 +307,13 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     config = _config(args, task)
     if args.source is not None:
         return _reuse_behaviour(args, task, config)
-    is_ant = isinstance(task, MujocoTask) and task.robot != 'barkour'
-    if args.algorithm is not None and not is_ant:
-        own = 'the gait of cospa_core/mujoco_gait.py' if isinstance(task, MujocoTask) else 'TD3'
-        raise UsageError(f"--algorithm chooses an Ant's learner; {task.name} trains with {own}: "
-                         'drop --algorithm')
-    if isinstance(task, MujocoTask) and task.robot == 'barkour':  # the gait, as the network
-        from cospa_core.mujoco_gait import (
-            EXPLORATION_NOISE,
-            GaitParameters,
-            distill,
-            gait_metadata,
-        )
-        size = {'tiny': {'rounds': 1, 'episodes': 5, 'steps': 200}}.get(args.budget, {})
-        actor, losses = distill(task, GaitParameters(), seed=args.seed, progress=not args.quiet,
-                                **size)
-        save_behaviour_checkpoint(args.out, task, config, actor, EXPLORATION_NOISE,
-                                  learner=gait_metadata(GaitParameters()))
-        print(f'behaviour policy for {task.name} (the trotting gait of cospa_core/mujoco_gait.py '
-              f'as a network, imitation error {losses[-1]:.2g}): {args.out}/')
-        return 0
-    if is_ant:  # MuJoCo in the loop; resumable from its saved state
-        behaviour = mujoco_behaviour_config(args.budget,
-                                            args.algorithm or DEFAULT_BEHAVIOUR_ALGORITHM)
-        actor, metrics = mujoco_behaviour.train_behaviour(
-            task, behaviour, args.seed, args.out / 'training_state', progress=not args.quiet)
-        final = float(np.mean(metrics['return'][-20:]))
-        save_behaviour_checkpoint(args.out, task, config, actor, behaviour.expl_noise,
-                                  learner=mujoco_behaviour.learner_metadata(behaviour))
-    else:
-        task = simulated_task(args.task, '`cospa behaviour`')
-        actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(args.seed),
-                                             progress=not args.quiet)
-        final = float(metrics['episode_return'][-1])
-        save_behaviour_checkpoint(args.out, task, config, actor)
-    print(f'behaviour policy for {task.name} (final training return {final:.1f} with noise): '
-          f'{args.out}/')
+    try:
+        trained = train_task_behaviour(task, config, args.budget, args.algorithm, args.seed,
+                                       args.out / 'training_state', progress=not args.quiet)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    save_trained_behaviour(args.out, task, config, trained)
+    print(f'behaviour policy for {task.name} ({trained.summary}): {args.out}/')
     return 0
 
 
