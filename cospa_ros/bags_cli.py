@@ -16,7 +16,7 @@ from pathlib import Path
 
 from cospa_core.task_interface import Task
 from cospa_core.tasks import get_task, task_to_dict
-from cospa_ros import cli
+from cospa_ros import cli, user_cache
 from cospa_ros.bag_format import (
     BagError,
     format_inspection,
@@ -111,10 +111,10 @@ def register_cache(commands: argparse._SubParsersAction) -> None:
     cache = commands.add_parser(
         'cache', help='the caches of decoded archives and compiled programs',
         description='read_archive keeps each decoded archive under $XDG_CACHE_HOME/cospa_ros '
-        f'(now {bag_cache.cache_dir()}), at most $COSPA_CACHE_MAX_BYTES (default '
+        f'(now {user_cache.cache_dir()}), at most $COSPA_CACHE_MAX_BYTES (default '
         f'{bag_cache.DEFAULT_MAX_BYTES // 2**30} GiB), least recently used first out. '
         'Compiled training programs are kept in its xla/ folder (or in '
-        f'${bag_cache.COMPILATION_CACHE_ENV}), so a rerun skips compiling.',
+        f'${user_cache.COMPILATION_CACHE_ENV}), so a rerun skips compiling.',
         epilog=EPILOG)
     actions = cache.add_subparsers(dest='cache_command', required=True, metavar='ACTION')
     actions.add_parser('clear', help='remove every cached decode and compiled program'
@@ -249,8 +249,8 @@ def run_task(args: argparse.Namespace) -> int:
 
 def run_cache_clear(args: argparse.Namespace) -> int:
     removed, freed = bag_cache.clear()
-    print(f'{bag_cache.cache_dir()}: removed {removed} cached archive(s) and the compiled '
-          f'programs in {bag_cache.compilation_cache_dir()}, {freed / 1e6:.1f} MB')
+    print(f'{user_cache.cache_dir()}: removed {removed} cached archive(s) and the compiled '
+          f'programs in {user_cache.compilation_cache_dir()}, {freed / 1e6:.1f} MB')
     return 0
 
 

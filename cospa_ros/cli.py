@@ -513,10 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from cospa_core.checkpoint import CheckpointError
-    from cospa_ros.bag_format import cache as bag_cache
     from cospa_ros.bag_format.checks import BagError
+    from cospa_ros.user_cache import use_compilation_cache
     args = build_parser().parse_args(argv)
-    bag_cache.use_compilation_cache()
+    use_compilation_cache()
     try:
         return args.func(args)
     except (UsageError, BagError, CheckpointError) as error:

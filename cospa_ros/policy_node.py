@@ -50,7 +50,6 @@ from std_msgs.msg import Float64, Float64MultiArray
 from cospa_core.checkpoint import CheckpointError
 from cospa_core.policy import MODES, load_policy
 from cospa_core.tasks import get_task
-from cospa_ros.bag_format.cache import use_compilation_cache
 from cospa_ros.bag_format.checks import BagError
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -64,6 +63,7 @@ from cospa_ros.contract import (
 from cospa_ros.node_runtime import DATA_QOS, run_node, subscribe_episode_events
 from cospa_ros.observations import odometry_values
 from cospa_ros.policy_core import OdometryPairing, PolicyController, context_codes_from_archive
+from cospa_ros.user_cache import use_compilation_cache
 
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried

@@ -18,7 +18,6 @@ from helpers import (
 from cospa_core.tasks import TASKS
 from cospa_ros import bags_cli, cli
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
-from cospa_ros.bag_format.cache import cache_dir
 from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -29,6 +28,7 @@ from cospa_ros.contract import (
     META_TASK,
     REWARD_TOPIC,
 )
+from cospa_ros.user_cache import cache_dir
 
 TASK = small_task(TASKS['goal2d'])
 BAG = 'deployment_00001'

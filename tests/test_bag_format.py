@@ -15,6 +15,7 @@ from helpers import make_archive, make_deployments, masked_equal, read_bag, rewr
 from cospa_core.deployments import Deployments
 from cospa_core.point_mass import POINT_MASS_TASKS
 from cospa_core.tasks import TASKS, task_from_dict
+from cospa_ros import user_cache
 from cospa_ros.bag_format import cache as bag_cache
 from cospa_ros.bag_format import (
     format_inspection,
@@ -23,7 +24,6 @@ from cospa_ros.bag_format import (
     write_deployments,
 )
 from cospa_ros.bag_format.archive import CACHE_VERSION
-from cospa_ros.bag_format.cache import cache_dir
 from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.bag_format.storage import read_storage
 from cospa_ros.contract import (
@@ -47,6 +47,7 @@ from cospa_ros.observations import (
     joint_state_arrays,
     robot_state,
 )
+from cospa_ros.user_cache import cache_dir
 
 pytestmark = pytest.mark.usefixtures('private_cache')
 
@@ -252,7 +253,6 @@ def test_inspect_summarises(tmp_path):
 
 
 def test_cache_is_bounded_and_clears(tmp_path, monkeypatch, capsys):
-    from cospa_ros.bag_format import cache as bag_cache
 
     task = small_task(TASKS['goal1d'])
     for name in ('a', 'b'):
@@ -292,8 +292,8 @@ def test_an_unwritable_cache_folder_turns_the_compilation_cache_off(tmp_path, mo
     """A cache under a file: one line that says so, and no cache folder handed to JAX."""
     (tmp_path / 'file').write_text('')
     monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path / 'file' / 'cache'))
-    monkeypatch.delenv(bag_cache.COMPILATION_CACHE_ENV, raising=False)
-    bag_cache.use_compilation_cache()
-    assert bag_cache.COMPILATION_CACHE_ENV not in os.environ
+    monkeypatch.delenv(user_cache.COMPILATION_CACHE_ENV, raising=False)
+    user_cache.use_compilation_cache()
+    assert user_cache.COMPILATION_CACHE_ENV not in os.environ
     err = capsys.readouterr().err
     assert 'compiled programs are not cached' in err and str(tmp_path / 'file') in err

@@ -1,15 +1,11 @@
-"""The cache of decoded archives: `$XDG_CACHE_HOME/cospa_ros` (default ~/.cache/cospa_ros).
+"""The cache of decoded archives, in cospa's cache folder (cospa_ros/user_cache.py).
 
 Decoding an archive costs seconds per hundred bags, and training reads the same archive many
 times, so `read_archive` keeps each decode as `<key>.npz` (the arrays) plus `<key>.json` (what
 was read, skipped and salvaged). The key is a sha256 over the content of every bag file, so a
 changed bag misses. The cache holds at most `COSPA_CACHE_MAX_BYTES` (default 2 GiB): after each
-write the least recently used entries go first. `cospa cache clear` empties it.
-
-The same folder's `xla/` holds XLA's persistent compilation cache (`use_compilation_cache`):
-on a CPU, compiling the vmapped training programs is most of a short run, and users retrain
-the same shapes on new archives again and again. JAX keys each entry by the program, its
-shapes and the machine, so a changed configuration simply misses.
+write the least recently used entries go first. `cospa cache clear` empties it, and the
+compiled programs kept beside it.
 """
 from __future__ import annotations
 
@@ -17,42 +13,15 @@ import hashlib
 import json
 import os
 import shutil
-import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from cospa_ros.user_cache import cache_dir, compilation_cache_dir
+
 DEFAULT_MAX_BYTES = 2 * 2**30
-COMPILATION_CACHE_ENV = 'JAX_COMPILATION_CACHE_DIR'
-
-
-def cache_dir() -> Path:
-    """Where the entries live; XDG_CACHE_HOME moves it (tests give each test its own)."""
-    base = os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache'
-    return Path(base) / 'cospa_ros'
-
-
-def compilation_cache_dir() -> Path:
-    return cache_dir() / 'xla'
-
-
-def use_compilation_cache() -> None:
-    """Let JAX keep compiled programs in `compilation_cache_dir()`, unless
-    JAX_COMPILATION_CACHE_DIR names another folder (worker processes inherit the choice)."""
-    directory = Path(os.environ.setdefault(COMPILATION_CACHE_ENV, str(compilation_cache_dir())))
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        del os.environ[COMPILATION_CACHE_ENV]
-        print(f'cospa: compiled programs are not cached ({directory}: {error.strerror}); '
-              f'set {COMPILATION_CACHE_ENV} or XDG_CACHE_HOME to a writable folder',
-              file=sys.stderr)
-        return
-    jax = sys.modules.get('jax')
-    if jax is not None and not jax.config.jax_compilation_cache_dir:
-        jax.config.update('jax_compilation_cache_dir', os.environ[COMPILATION_CACHE_ENV])
 
 
 def max_bytes() -> int:
