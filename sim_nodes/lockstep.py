@@ -51,6 +51,17 @@ class State:
 Output = EpisodeEvent | SimTime | Reward | State
 
 
+def command_problem(task: Task, command: np.ndarray) -> str | None:
+    """Why `command` cannot drive the task's robot, or None. The values need not lie in the
+    action bounds: the simulator clips them, as a robot's drivers do."""
+    joints = task.joint_names
+    if command.shape != (len(joints),):
+        return f'command of length {command.size}; expected {len(joints)} ({", ".join(joints)})'
+    if not np.isfinite(command).all():
+        return f'command {command.tolist()} holds NaN or infinite values'
+    return None
+
+
 class LockstepRun:
     """Deployments of episodes of steps, one command at a time.
 

@@ -56,7 +56,7 @@ from cospa_ros.contract import (
 )
 from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
 from cospa_ros.observations import fill_odometry
-from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State
+from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, command_problem
 
 ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 MODES = ('lockstep', 'realtime')
@@ -209,15 +209,8 @@ class SimNode(Node):
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         command = np.asarray(msg.data, np.float64)
-        joints = self.task.joint_names
-        if command.shape != (len(joints),):
-            self.get_logger().warning(
-                f'command of length {command.size}; expected {len(joints)} '
-                f'({", ".join(joints)}): ignored', throttle_duration_sec=1.0)
-            return
-        if not np.isfinite(command).all():
-            self.get_logger().warning(f'command {command.tolist()} holds NaN or infinite '
-                                      'values: ignored', throttle_duration_sec=1.0)
+        if (problem := command_problem(self.task, command)) is not None:
+            self.get_logger().warning(f'{problem}: ignored', throttle_duration_sec=1.0)
             return
         if self.mode == 'realtime':
             self.last_command = command

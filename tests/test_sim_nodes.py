@@ -32,7 +32,7 @@ from cospa_ros.contract import (
     EpisodeEvent,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder
-from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State
+from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State, command_problem
 
 TASK = dataclasses.replace(TASKS['goal2d'], horizon=3, episodes_per_deployment=4)
 
@@ -100,6 +100,23 @@ def test_hidden_in_events_decides_whether_a_recorded_bag_holds_z(tmp_path: Path,
         assert np.array_equal(hidden, run.hidden)
     else:
         assert hidden.shape == run.hidden.shape and np.isnan(hidden).all()  # as from a robot
+
+
+def test_a_command_of_the_wrong_length_or_not_finite_is_refused_and_one_out_of_bounds_clipped():
+    joints = ', '.join(TASK.joint_names)
+    assert command_problem(TASK, np.zeros(3)) == f'command of length 3; expected 2 ({joints})'
+    assert command_problem(TASK, np.zeros((1, 2))) is not None
+    for bad in (np.nan, np.inf, -np.inf):
+        assert 'NaN or infinite' in command_problem(TASK, np.array([0.0, bad]))
+    far = np.array([100.0, -100.0])
+    assert command_problem(TASK, far) is None
+    runs = [LockstepRun(TASK, deployments=1) for _ in range(2)]
+    for run in runs:
+        run.begin()
+    stepped = [run.command(command) for run, command in
+               zip(runs, (far, np.clip(far, -TASK.max_action, TASK.max_action)), strict=True)]
+    states = [[o.state.position for o in outputs if isinstance(o, State)] for outputs in stepped]
+    assert np.array_equal(states[0], states[1])  # the simulator clips, as a robot's drivers do
 
 
 @pytest.mark.parametrize('module', ['cospa_ros.deployment_recorder', 'sim_nodes.lockstep'])
