@@ -7,12 +7,15 @@ sides built from the same profile cannot end up incompatible.
 from __future__ import annotations
 
 import signal
+import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -30,13 +33,15 @@ N = TypeVar('N', bound=Node)
 V = TypeVar('V', bool, int, float, str)
 
 
-def declare_read_only(node: Node, name: str, default: V, description: str) -> V:
-    """Declare a parameter that the node reads once, at start, and return its value.
-
-    Read-only, so that `ros2 param set` is refused instead of silently ignored.
-    """
+def declare_read_only(node: Node, name: str, default: V, description: str,
+                      value_range: tuple[float, float] | None = None) -> V:
+    """Declare a parameter that the node reads once, at start (or, in a lifecycle node, at
+    configure), and return its value. Read-only, so that `ros2 param set` is refused instead
+    of silently ignored; a float's `value_range` (inclusive) is refused beyond, by rclpy."""
+    ranges = ({} if value_range is None else {'floating_point_range': [FloatingPointRange(
+        from_value=value_range[0], to_value=value_range[1])]})
     return node.declare_parameter(name, default, ParameterDescriptor(
-        description=description, read_only=True)).value
+        description=description, read_only=True, **ranges)).value
 
 
 def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], object]
@@ -62,7 +67,9 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     Ctrl-C (KeyboardInterrupt) and a shutdown from outside, e.g. SIGTERM
     (ExternalShutdownException), are a normal stop: the process exits 0 without a traceback.
     `close` runs before the node is destroyed (the logger closes its bag there); a node whose
-    construction was interrupted has nothing to close.
+    construction was interrupted has nothing to close. A parameter the node refuses while it
+    is built (of the wrong type, out of its range, or a ValueError of its value, such as an
+    unknown task) is one error line and exit code 2, not a traceback.
 
     rclpy's own signal handlers shut the context down before `close` runs, so nothing can be
     published there. With `publish_at_close`, SIGINT and SIGTERM instead raise
@@ -78,7 +85,12 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
         rclpy.init(args=args)
     node = None
     try:
-        node = make_node()
+        try:
+            node = make_node()
+        except (ParameterException, ValueError) as error:
+            program = Path(sys.argv[0]).stem or 'cospa_ros'  # policy_node, under ros2 run too
+            rclpy.logging.get_logger(program).error(f'refused parameters: {error}')
+            raise SystemExit(2) from None
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -31,6 +31,7 @@ commands from the latest state. The watchdog runs on the steady clock.
 """
 from __future__ import annotations
 
+import functools
 import gc
 import sys
 import time
@@ -39,7 +40,6 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
@@ -60,7 +60,7 @@ from cospa_ros.contract import (
     PREDICTED_CODE_TOPIC,
     REWARD_TOPIC,
 )
-from cospa_ros.node_runtime import DATA_QOS, run_node, subscribe_episode_events
+from cospa_ros.node_runtime import DATA_QOS, declare_read_only, run_node, subscribe_episode_events
 from cospa_ros.observations import odometry_values
 from cospa_ros.policy_core import OdometryPairing, PolicyController, context_codes_from_archive
 from cospa_ros.user_cache import use_compilation_cache
@@ -87,12 +87,7 @@ class PolicyNode(LifecycleNode):
     def __init__(self) -> None:
         super().__init__('policy_node')
 
-        def param(name: str, default: object, description: str, **range_: float) -> None:
-            ranges = ({'floating_point_range': [FloatingPointRange(**range_)]}
-                      if range_ else {})
-            self.declare_parameter(name, default, ParameterDescriptor(
-                description=description, read_only=True, **ranges))
-
+        param = functools.partial(declare_read_only, self)
         param('checkpoint', '', 'policy checkpoint directory (<run>/checkpoints/<method>)')
         param('mode', '', f'one of {", ".join(MODES)}; it must be the checkpoint\'s method '
               '(empty: the checkpoint\'s)')
@@ -103,15 +98,15 @@ class PolicyNode(LifecycleNode):
               'seed parameter); give each recording session its own, or it replays the same noise')
         param('control_rate', 0.0, 'commands per second from the latest state; 0: one per '
               'state, lockstep (the last state of each episode gets none)',
-              from_value=0.0, to_value=10_000.0)
+              value_range=(0.0, 10_000.0))
         param('state_timeout', 0.5, 'seconds without a valid state before the safe command '
               '(in lockstep it must exceed the simulator\'s longest step)',
-              from_value=0.001, to_value=3600.0)
+              value_range=(0.001, 3600.0))
         param('code_wait', 0.0, 'lockstep: seconds the first state of an episode may wait for '
               'the code of the episode before, as in a reset between episodes (0: never wait)',
-              from_value=0.0, to_value=10.0)
+              value_range=(0.0, 10.0))
         param('odom_tolerance', 0.01, 'floating base: seconds between the stamps of a JointState '
-              'and of the /odom it is paired with', from_value=0.0, to_value=1.0)
+              'and of the /odom it is paired with', value_range=(0.0, 1.0))
         param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
         param('autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None

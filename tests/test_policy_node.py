@@ -327,3 +327,21 @@ def test_refused_checkpoint_is_one_error_line_and_exit_2(checkpoint: Path, tmp_p
     expected = {'corrupt': 'arrays.npz', 'other_task': "['x', 'y']", 'other_mode': "'behaviour'",
                 'missing': 'nowhere'}[case]
     assert expected in errors[0], errors[0]
+
+
+@pytest.mark.parametrize(('module', 'parameter', 'named'), [
+    ('cospa_ros.policy_node', 'state_timeout:=0.0', 'state_timeout out of range'),
+    ('cospa_ros.policy_node', 'seed:=abc', "parameter 'seed'"),
+    ('sim_nodes.sim_node', 'task:=nope', "unknown task 'nope'"),
+    ('cospa_ros.logger_node', 'compress:=maybe', "parameter 'compress'")])
+def test_a_refused_parameter_is_one_error_line_and_exit_2(module: str, parameter: str,
+                                                          named: str) -> None:
+    """Of the wrong type, out of its range, or a value the node cannot use: no traceback."""
+    domain = 70 + ['state_timeout', 'seed', 'task', 'compress'].index(parameter.split(':')[0])
+    result = run_in_netns([sys.executable, '-m', module, '--ros-args', '-p', parameter],
+                          domain, timeout=120, cwd=REPO)
+    output = result.stdout + result.stderr
+    assert result.returncode == 2, output
+    assert 'Traceback' not in output
+    errors = [line for line in output.splitlines() if 'ERROR' in line]
+    assert len(errors) == 1 and 'refused parameters' in errors[0] and named in errors[0], output
