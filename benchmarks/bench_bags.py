@@ -23,7 +23,7 @@ import numpy as np
 from rosbags.rosbag2 import Reader
 
 from cospa_core.deployments import Deployments
-from cospa_core.pipeline import simulates
+from cospa_core.pipeline import has_jax_dynamics
 from cospa_core.tasks import TASKS
 from cospa_ros.bag_format import read_archive, write_deployments, write_robot_deployments
 
@@ -41,7 +41,7 @@ def synthetic(task, n: int, seed: int = 0) -> Deployments:
 
 def write_archive(task, n: int, out: Path, seed: int = 0) -> Deployments:
     """Write n deployments of the task to `out`; returns what reading them must give."""
-    if simulates(task):
+    if has_jax_dynamics(task):
         d = synthetic(task, n, seed)
         write_deployments(d, task, out, progress=False)
         return d
@@ -76,7 +76,7 @@ def main() -> None:
         archive = Path(tmp) / 'archive'
         start = time.perf_counter()
         d = write_archive(task, args.deployments, archive)
-        if simulates(task):  # writing arrays alone; a legged archive's time includes MuJoCo
+        if has_jax_dynamics(task):  # writing arrays alone; a legged archive's time includes MuJoCo
             archives = iter(range(10**6))
             write_s = best_of(args.repeats, lambda: write_deployments(
                 d, task, Path(tmp) / f'w{next(archives)}', progress=False))
@@ -98,7 +98,7 @@ def main() -> None:
         'episodes_per_deployment': task.episodes_per_deployment, 'horizon': task.horizon,
         'n_messages': n_msgs, 'archive_bytes': size, 'repeats_best_of': args.repeats,
         'read_fast_s': fast_s, 'read_loop_s': loop_s, 'write_s': write_s,
-        'write_includes_simulation': not simulates(task),
+        'write_includes_simulation': not has_jax_dynamics(task),
         'read_fast_msgs_per_s': n_msgs / fast_s, 'read_loop_msgs_per_s': n_msgs / loop_s,
         'read_speedup': loop_s / fast_s, 'write_msgs_per_s': n_msgs / write_s,
         'command': f'benchmarks/bench_bags.py --task {task.name} --deployments '
@@ -119,7 +119,7 @@ def main() -> None:
     print(f'{"operation":<40}{"seconds":>10}{"msgs/s":>12}')
     for label, seconds in (('read: bulk numpy decode (read_archive)', fast_s),
                            ('read: per-message deserialize_cdr loop', loop_s),
-                           ('write' + (' (with MuJoCo)' if not simulates(task) else ''),
+                           ('write' + (' (with MuJoCo)' if not has_jax_dynamics(task) else ''),
                             write_s)):
         print(f'{label:<40}{seconds:>10.3f}{n_msgs / seconds:>12.0f}')
     print(f'read speedup {loop_s / fast_s:.1f}x -> {args.out}')

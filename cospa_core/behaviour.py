@@ -64,8 +64,8 @@ def train_task_behaviour(task: Task, config: PipelineConfig, budget: str = 'fast
         return TrainedBehaviour(actor, behaviour.expl_noise, learner_metadata(behaviour),
                                 f'final training return {final:.1f} with noise')
     from cospa_core import td3
-    from cospa_core.pipeline import require_simulator
-    require_simulator(task, '`cospa behaviour`')
+    from cospa_core.pipeline import require_jax_dynamics
+    require_jax_dynamics(task, '`cospa behaviour`')
     actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(seed),
                                          progress=progress)
     return TrainedBehaviour(actor, config.behaviour.expl_noise, None,

@@ -71,16 +71,17 @@ class MethodResult:
         return [s for s, h in enumerate(self.health) if h['healthy']]
 
 
-def simulates(task: Task) -> bool:
-    """True when the pipeline can play the task in process (the point masses' JAX dynamics)."""
+def has_jax_dynamics(task: Task) -> bool:
+    """True when the pipeline can train a behaviour policy and record deployments of the task
+    inside one JAX program (the point masses); a legged robot's archive is recorded first."""
     return isinstance(task, PointMassTask)
 
 
-def require_simulator(task: Task, what: str) -> None:
-    """Raise ValueError, saying what to do instead, unless the task `simulates`."""
-    if not simulates(task):
-        raise ValueError(f'{what} plays the task in process, which the point-mass tasks '
-                         f'support and {task.name!r} does not yet: record its deployments with '
+def require_jax_dynamics(task: Task, what: str) -> None:
+    """Raise ValueError, saying what to do instead, unless the task `has_jax_dynamics`."""
+    if not has_jax_dynamics(task):
+        raise ValueError(f'{what} plays the task in JAX, as the point-mass tasks are; '
+                         f'{task.name!r} is not: record its deployments with '
                          '`cospa bags generate --task TASK --out DIR` (or over ROS, with the '
                          'simulator node and the logger), then `cospa train --bags DIR`')
 
@@ -88,7 +89,7 @@ def require_simulator(task: Task, what: str) -> None:
 def can_evaluate(task: Task) -> bool:
     """True when trained policies can be scored on the task in process: the point masses in
     JAX, the legged robots in MuJoCo (cospa_core.mujoco_evaluation)."""
-    return simulates(task) or isinstance(task, MujocoTask)
+    return has_jax_dynamics(task) or isinstance(task, MujocoTask)
 
 
 def require_evaluator(task: Task, what: str) -> None:
@@ -102,7 +103,7 @@ def require_evaluator(task: Task, what: str) -> None:
 def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.Array,
                          progress: bool = True) -> tuple[Deployments, dict, dict]:
     """Train the behaviour policy (blind to z) and record `config.n_deployments` with noise."""
-    require_simulator(task, 'generating deployments')
+    require_jax_dynamics(task, 'generating deployments')
     train_key, z_key, record_key = jax.random.split(key, 3)
     params, metrics = td3.train_behaviour(task, config.behaviour, train_key, progress=progress)
     deployments = record_deployments(task, config, params, z_key, record_key)
@@ -543,7 +544,7 @@ def evaluate(task: Task, config: PipelineConfig, result: MethodResult,
     input_key, eval_key, loop_key = jax.random.split(key, 3)
     config = with_task_action_units(task, config)
     loop = closed_loop and result.method in CLOSED_LOOP
-    if not simulates(task):  # a legged robot, in MuJoCo
+    if not has_jax_dynamics(task):  # a legged robot, in MuJoCo
         from cospa_core import mujoco_evaluation
         seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
         if result.method in WITHIN_EPISODE:
@@ -613,7 +614,7 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     config = with_task_action_units(task, config)
     train, held = split(deployments, config.train_fraction)
     if curves is None:
-        curves = records_z(held) and simulates(task)
+        curves = records_z(held) and has_jax_dynamics(task)
     results = {}
     for method in methods:
         start = time.perf_counter()

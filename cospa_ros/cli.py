@@ -286,11 +286,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def simulated_task(spec: str, what: str) -> Task:
     """The task named `spec`, which `what` must be able to simulate in process."""
-    from cospa_core.pipeline import require_simulator
+    from cospa_core.pipeline import require_jax_dynamics
     from cospa_core.tasks import get_task
     try:
         task = get_task(spec)
-        require_simulator(task, what)
+        require_jax_dynamics(task, what)
     except ValueError as error:
         raise UsageError(str(error)) from None
     return task

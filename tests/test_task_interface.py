@@ -10,7 +10,7 @@ from helpers import make_deployments, small_task
 
 from cospa_core.configs import default_config
 from cospa_core.mujoco_tasks import MujocoTask
-from cospa_core.pipeline import require_simulator, simulates
+from cospa_core.pipeline import has_jax_dynamics, require_jax_dynamics
 from cospa_core.point_mass import PointMassTask
 from cospa_core.tasks import TASKS, get_task, task_from_dict, task_to_dict
 from cospa_ros.bag_format import write_deployments
@@ -108,14 +108,14 @@ def test_only_tasks_whose_observation_is_the_position_write_from_arrays(tmp_path
 
 
 def test_in_process_simulation_is_refused_with_what_to_do_instead(tmp_path):
-    assert simulates(TASKS['goal1d']) and not simulates(TASKS['ant_weight'])
+    assert has_jax_dynamics(TASKS['goal1d']) and not has_jax_dynamics(TASKS['ant_weight'])
     with pytest.raises(ValueError, match='simulator node and the logger'):
-        require_simulator(TASKS['ant_leg'], 'evaluation')
+        require_jax_dynamics(TASKS['ant_leg'], 'evaluation')
     result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'run', '--task', 'ant_weight',
                              '--out', str(tmp_path / 'run')], capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 2 and 'Traceback' not in result.stderr
-    assert "cospa: error: `cospa run` plays the task in process" in result.stderr
+    assert "cospa: error: `cospa run` plays the task in JAX" in result.stderr
     assert 'cospa bags generate --task TASK' in result.stderr   # what records it instead
     assert not (tmp_path / 'run').exists()
     assert get_task('ant_weight') is TASKS['ant_weight']
