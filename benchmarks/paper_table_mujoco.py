@@ -13,7 +13,7 @@ Per task, in stages, each kept in --work so that a rerun resumes where the last 
 3. every method, seed by seed: trained on the first 80% of the deployments (the `fast`
    budget of configs.default_config) and scored on the rest in MuJoCo, from episode N_c on,
    open loop and, for COSPA, closed loop; COSPA's linear probe of its codes against z.
-   --out is rewritten after each seed and keeps each seed's figures (`per_seed`), so a fresh
+   --out is rewritten after each seed and keeps each seed's figures (`seed_runs`), so a fresh
    machine that records the same archive (the same behaviour return per episode) at the same
    budgets resumes after the seeds --out holds.
 Prints the table beside the paper's figures and writes results/paper_table_mujoco.json in the
@@ -105,11 +105,14 @@ def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dic
 
 
 def summary(entries: list[dict]) -> dict:
+    """A method's row, in the low-dimensional tables' shape (per_seed: the returns;
+    failed_seeds: those training flagged), plus `seed_runs`: each seed's record, to resume."""
     from cospa_core.stats import summarize
-    row = {**summarize(np.array([e['return'] for e in entries])),
+    returns = [e['return'] for e in entries]
+    row = {**summarize(np.array(returns)), 'per_seed': returns,
            'seconds': float(sum(e['seconds'] for e in entries)),
-           'unhealthy_seeds': [s for s, e in enumerate(entries) if not e['healthy']],
-           'per_seed': entries}
+           'failed_seeds': [s for s, e in enumerate(entries) if not e['healthy']],
+           'seed_runs': entries}
     if entries[0]['closed_loop'] is not None:
         row['closed_loop'] = summarize(np.array([e['closed_loop'] for e in entries]))
     if entries[0]['probe_accuracy'] is not None:
@@ -209,7 +212,7 @@ def main() -> None:
                        if key not in ('seeds', 'behaviour_checkpoint', 'paper'))
         rows = table['tasks'].setdefault(task_name, {})
         methods = args.methods.split(',')
-        stored = {m: rows.get(m, {}).get('per_seed', []) if same_run else [] for m in methods}
+        stored = {m: rows.get(m, {}).get('seed_runs', []) if same_run else [] for m in methods}
         entries: dict[str, list[dict]] = {m: [] for m in methods}
         for seed in range(n_seeds):  # seed by seed: a run stopped early leaves whole seeds
             for method in methods:
