@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -79,6 +80,21 @@ def _task(start: EpisodeEvent) -> Task | None:
 def bag_path(output_dir: Path | str, deployment: int) -> Path:
     """Where the bag of a deployment goes."""
     return Path(output_dir) / f'deployment_{deployment:05d}'
+
+
+def prepare_output_dir(output_dir: Path | str) -> Path:
+    """Create the folder bags go to, before any deployment; ValueError, saying what is wrong,
+    where it is a file or cannot be written, so that a logger refuses at start, not later."""
+    path = Path(output_dir)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ValueError(f'output_dir {path}: a file is in the way; give a folder') from None
+    except OSError as error:
+        raise ValueError(f'output_dir {path}: cannot be created ({error.strerror})') from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f'output_dir {path}: not writable; give a folder you can write')
+    return path
 
 
 @dataclass
@@ -159,6 +175,7 @@ class DeploymentRecorder:
         self.written = dict.fromkeys(TOPIC_TYPES, 0)
         self.unrecorded = dict.fromkeys(TOPIC_TYPES, 0)  # received outside any deployment's bag
         self.bags: list[Path] = []
+        self.refused: list[int] = []  # deployments whose bag could not be opened
         self._log = log
         self._current: _Deployment | None = None
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
@@ -239,7 +256,8 @@ class DeploymentRecorder:
         self._process(topic, time_ns, data)
 
     def close(self) -> None:
-        """Process everything queued, close the open bag and log the per-topic counts."""
+        """Process everything queued, close the open bag and log the per-topic counts (and,
+        as an error, the deployments whose bag was refused)."""
         while self._queue:
             _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
             self._process(topic, time_ns, data)
@@ -248,6 +266,9 @@ class DeploymentRecorder:
                        f'received {self.received}, written {self.written}, '
                        f'not recorded (outside a deployment) {self.unrecorded}, '
                        f'lost before reception (sequence gaps) {self.lost}')
+        if self.refused:
+            self._log.error(f'deployment(s) {self.refused} not recorded: their bags could not '
+                            f'be written in {self.output_dir} (see above)')
 
     # -- processing in publication order ---------------------------------------------------
 
@@ -323,8 +344,9 @@ class DeploymentRecorder:
             odometry = current.task is None or current.task.needs_odometry
             current.bag = DeploymentBagWriter(path, recorded_topics(odometry),
                                               compress=self.compress)
-        except FileExistsError as error:
+        except OSError as error:  # a bag already there, a file in the way, no permission
             current.refused = True
+            self.refused.append(start.deployment)
             self._log.error(f'{error}: deployment {start.deployment} is not recorded')
             for _ in current.pending:
                 self._outside(EPISODE_TOPIC)

@@ -34,7 +34,7 @@ from cospa_ros.contract import (
     ODOMETRY_TOPIC,
     REWARD_TOPIC,
 )
-from cospa_ros.deployment_recorder import DeploymentRecorder
+from cospa_ros.deployment_recorder import DeploymentRecorder, prepare_output_dir
 from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
 
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
@@ -59,7 +59,8 @@ class LoggerNode(Node):
         gap_timeout = declare_read_only(
             self, 'gap_timeout', 5.0, 'seconds to wait for a missing sequence number (a DDS '
             'resend) before counting it as lost; longer than the publishers\' heartbeat period')
-        self.recorder = DeploymentRecorder(output_dir, self.get_logger(), compress,
+        self.recorder = DeploymentRecorder(prepare_output_dir(output_dir), self.get_logger(),
+                                           compress,
                                            round(window * 1e9), round(gap_timeout * 1e9))
         self.topics: dict[str, str] = {}
         # The subscriptions live on a node that no executor spins: the timer below takes their
@@ -108,8 +109,14 @@ class LoggerNode(Node):
         super().destroy_node()
 
 
+def close(node: LoggerNode) -> int:
+    """Close the bag; exit code 1 if a deployment could not be recorded, so a launch fails."""
+    node.recorder.close()
+    return 1 if node.recorder.refused else 0
+
+
 def main(args: list[str] | None = None) -> None:
-    run_node(LoggerNode, args, close=lambda node: node.recorder.close())
+    run_node(LoggerNode, args, close=close)
 
 
 if __name__ == '__main__':

@@ -60,16 +60,18 @@ def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], obje
 
 def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
              spin: Callable[[N], object] = rclpy.spin,
-             close: Callable[[N], object] | None = None,
+             close: Callable[[N], int | None] | None = None,
              publish_at_close: bool = False) -> None:
     """Init rclpy, build and spin a node, and tear it all down however the spin ends.
 
     Ctrl-C (KeyboardInterrupt) and a shutdown from outside, e.g. SIGTERM
     (ExternalShutdownException), are a normal stop: the process exits 0 without a traceback.
     `close` runs before the node is destroyed (the logger closes its bag there); a node whose
-    construction was interrupted has nothing to close. A parameter the node refuses while it
-    is built (of the wrong type, out of its range, or a ValueError of its value, such as an
-    unknown task) is one error line and exit code 2, not a traceback.
+    construction was interrupted has nothing to close. A non-zero int from `close` is the
+    process's exit code (the logger's, when a deployment could not be recorded). ROS
+    arguments rclpy cannot parse, or a parameter the node refuses while it is built (of the
+    wrong type, out of its range, or a ValueError of its value, such as an unknown task), are
+    one error line and exit code 2, not a traceback.
 
     rclpy's own signal handlers shut the context down before `close` runs, so nothing can be
     published there. With `publish_at_close`, SIGINT and SIGTERM instead raise
@@ -77,18 +79,22 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     node's safe command). Then `spin` must return to Python often (spin_once with a timeout),
     or a signal waits for the next callback.
     """
-    if publish_at_close:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, signal.default_int_handler)
-    else:
-        rclpy.init(args=args)
-    node = None
+    program = Path(sys.argv[0]).stem or 'cospa_ros'  # policy_node, under ros2 run too
+    try:
+        if publish_at_close:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGTERM, signal.default_int_handler)
+        else:
+            rclpy.init(args=args)
+    except RCLError as error:  # --ros-args rclpy cannot parse: a missing params file, `-p x:=`
+        print(f'{program}: error: refused ROS arguments: {error}', file=sys.stderr)
+        raise SystemExit(2) from None
+    node, status = None, 0
     try:
         try:
             node = make_node()
         except (ParameterException, ValueError) as error:
-            program = Path(sys.argv[0]).stem or 'cospa_ros'  # policy_node, under ros2 run too
             rclpy.logging.get_logger(program).error(f'refused parameters: {error}')
             raise SystemExit(2) from None
         spin(node)
@@ -102,6 +108,8 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     finally:
         if node is not None:
             if close is not None:
-                close(node)
+                status = close(node) or 0
             node.destroy_node()
         rclpy.try_shutdown()
+    if status:
+        raise SystemExit(status)

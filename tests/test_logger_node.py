@@ -44,7 +44,7 @@ from cospa_ros.contract import (
     STEP_TOPICS,
     EpisodeEvent,
 )
-from cospa_ros.deployment_recorder import DeploymentRecorder, bag_path
+from cospa_ros.deployment_recorder import DeploymentRecorder, bag_path, prepare_output_dir
 
 MS = 1_000_000
 
@@ -237,6 +237,21 @@ def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path:
     assert rec.unrecorded == {JOINT_STATES_TOPIC: 0, COMMANDS_TOPIC: 0, REWARD_TOPIC: 1,
                               EPISODE_TOPIC: 4, ODOMETRY_TOPIC: 0}
     assert sum(rec.written.values()) == 0
+    assert rec.refused == [1]  # what makes the logger exit 1 (logger_node.close)
+
+
+def test_the_output_folder_is_made_or_refused_before_any_deployment(tmp_path: Path) -> None:
+    assert prepare_output_dir(tmp_path / 'new' / 'bags').is_dir()
+    (tmp_path / 'file').write_text('')
+    for wrong in (tmp_path / 'file', tmp_path / 'file' / 'bags'):
+        with pytest.raises(ValueError, match=f'output_dir {wrong}: a file is in the way'):
+            prepare_output_dir(wrong)
+    locked = tmp_path / 'locked'
+    locked.mkdir(mode=0o500)
+    if os.access(locked, os.W_OK):  # root writes anywhere
+        return
+    with pytest.raises(ValueError, match='not writable'):
+        prepare_output_dir(locked)
 
 
 # -- graphs in a network namespace --------------------------------------------------------------
