@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from cospa_core.task_interface import Task
-from cospa_core.tasks import get_task, task_to_dict
+from cospa_core.tasks import task_to_dict
 from cospa_ros import cli, user_cache
 from cospa_ros.bag_format import (
     BagError,
@@ -122,21 +122,22 @@ def register_cache(commands: argparse._SubParsersAction) -> None:
         func=run_cache_clear)
 
 
-def _task(spec: str) -> Task:
-    try:
-        return get_task(spec)
-    except ValueError as error:
-        raise cli.UsageError(str(error)) from None
+def _is_archive(path: Path) -> bool:
+    """Every entry a deployment's bag folder, as `bags generate` and the logger write them."""
+    return all(entry.is_dir() and entry.name.startswith('deployment_')
+               for entry in path.iterdir())
 
 
 def run_generate(args: argparse.Namespace) -> int:
     """Record deployments in simulation as bags, with a given or a newly trained behaviour."""
     import shutil
 
-    try:
-        task = get_task(args.task)
-    except ValueError as error:
-        raise cli.UsageError(str(error)) from None
+    task = cli.task_named(args.task)
+    cli.check_writable(args.out, '--out', folder=True)
+    if args.out.exists() and args.force and not _is_archive(args.out):
+        raise cli.UsageError(f'--out {args.out} is not a bag archive (it holds other files than '
+                             'deployment bags): --force replaces an archive only; give a new '
+                             'folder')
     legged = getattr(task, 'robot', None) in ('ant', 'barkour')
     if legged and args.behaviour is None:
         args.behaviour = behaviour_policy(task.name)
@@ -159,7 +160,7 @@ def run_generate(args: argparse.Namespace) -> int:
     behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
                                                                        args.seed)
     if not legged:
-        task = cli.simulated_task(args.task, '`cospa bags generate`')
+        task = cli.simulatedcli.task_named(args.task, '`cospa bags generate`')
     if args.out.exists():  # only once every input is checked: a refusal loses no archive
         if not args.force:
             raise cli.UsageError(f'{args.out} exists; pass --force to replace it')
@@ -228,7 +229,7 @@ def _generate_legged(task, policy, args: argparse.Namespace) -> list[Path]:
 
 
 def run_validate(args: argparse.Namespace) -> int:
-    problems = validate_archive(args.dir, _task(args.task) if args.task else None,
+    problems = validate_archive(args.dir, cli.task_named(args.task) if args.task else None,
                                 salvage=args.salvage)
     if problems:
         raise BagError(problems)
@@ -243,7 +244,7 @@ def run_inspect(args: argparse.Namespace) -> int:
 
 
 def run_task(args: argparse.Namespace) -> int:
-    print(json.dumps(task_to_dict(_task(args.task)), sort_keys=True))
+    print(json.dumps(task_to_dict(cli.task_named(args.task)), sort_keys=True))
     return 0
 
 

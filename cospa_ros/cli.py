@@ -196,6 +196,10 @@ def _read_archives(paths: list[Path], args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     """Train from one or more bag archives."""
     from cospa_core.pipeline import records_z
+    if args.out is not None:
+        new_run_dir(args.out)
+    if isinstance(args.task, str):
+        args.task = task_named(args.task)
     task, parts = _read_archives(args.bags, args)
     config = _config(args, task)
     out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
@@ -216,7 +220,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
                          '`make bags`')
     args.seeds = args.seeds or DEMO_SEEDS
     args.td3bc_steps = args.td3bc_steps or DEMO_TD3BC_STEPS
-    args.out = args.out or Path('runs') / 'demo'
+    if args.out is None:  # the demo's own folder: each demo replaces the last one's run
+        args.out = Path('runs') / 'demo'
+        if (args.out / 'metrics.json').is_file():
+            import shutil
+            shutil.rmtree(args.out)
     return cmd_train(args)
 
 
@@ -233,13 +241,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from cospa_core.policy import POLICY_KIND, config_from_dict
     from cospa_core.schedules import sample_hidden_parameters
     from cospa_core.stats import summarize
-    from cospa_core.tasks import get_task, task_from_dict
+    from cospa_core.tasks import task_from_dict
     trees, meta = load_checkpoint(args.checkpoint)
     if meta.get('kind') != POLICY_KIND:
         raise UsageError(f'{args.checkpoint}: a {meta.get("kind")!r} checkpoint; evaluate takes '
                          'a trained method, <run>/checkpoints/<method>')
     task = task_from_dict(meta['task_spec'], source=str(args.checkpoint))
-    if args.task and get_task(args.task) != task:
+    if args.out:
+        check_writable(args.out, '--out', folder=False)
+    if args.task and task_named(args.task) != task:
         raise UsageError(f'{args.checkpoint} was trained for task {task.name!r}, not '
                          f'{args.task!r}')
     try:
@@ -284,12 +294,46 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_writable(path: Path, option: str, folder: bool) -> None:
+    """UsageError now, before any work, where `path` cannot be written as a folder (or, with
+    `folder` false, as a file): what is in the way, or what is not writable."""
+    kind, other = ('a folder', 'a file') if folder else ('a file', 'a folder')
+    if path.exists():
+        if path.is_dir() != folder:
+            raise UsageError(f'{option} {path}: {other} is in the way; give the path of {kind}')
+        target = path
+    else:
+        target = next(p for p in path.absolute().parents if p.exists())
+        if not target.is_dir():
+            raise UsageError(f'{option} {path}: {target} is a file, so {kind} cannot go there')
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise UsageError(f'{option} {path}: {target} is not writable')
+
+
+def new_run_dir(path: Path, option: str = '--out') -> Path:
+    """A run's folder, checked before training: a run already there is not overwritten (its
+    checkpoints would mix with the new ones)."""
+    check_writable(path, option, folder=True)
+    if path.is_dir() and any(path.iterdir()):
+        raise UsageError(f'{option} {path} holds files already (a run?); give a new folder, or '
+                         'delete it first')
+    return path
+
+
+def task_named(spec: str) -> Task:
+    """The task `spec` names (a built-in name or a YAML path), or a UsageError saying why not."""
+    from cospa_core.tasks import get_task
+    try:
+        return get_task(spec)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
 def simulated_task(spec: str, what: str) -> Task:
     """The task named `spec`, which `what` must be able to simulate in process."""
     from cospa_core.pipeline import require_jax_dynamics
-    from cospa_core.tasks import get_task
+    task = task_named(spec)
     try:
-        task = get_task(spec)
         require_jax_dynamics(task, what)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -299,12 +343,12 @@ def simulated_task(spec: str, what: str) -> Task:
 def cmd_behaviour(args: argparse.Namespace) -> int:
     """Train a behaviour policy in simulation and save it for the policy node."""
     from cospa_core.behaviour import save_trained_behaviour, train_task_behaviour
-    from cospa_core.tasks import get_task
-    try:
-        task = get_task(args.task)
-    except ValueError as error:
-        raise UsageError(str(error)) from None
+    task = task_named(args.task)
     config = _config(args, task)
+    check_writable(args.out, '--out', folder=True)
+    if (args.out / 'checkpoint.json').exists():
+        raise UsageError(f'--out {args.out} holds a checkpoint already; give a new folder, or '
+                         'delete it first')
     if args.source is not None:
         return _reuse_behaviour(args, task, config)
     try:
@@ -355,6 +399,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from cospa_core.pipeline import generate_deployments
     task = simulated_task(args.task, '`cospa run`')
+    if args.out is not None:
+        new_run_dir(args.out)
     overrides = {'random_phase': args.random_phase}
     if args.deployments:
         overrides['n_deployments'] = args.deployments
@@ -369,6 +415,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     """Write every run under RUNS_DIR into one self-contained HTML page."""
     from cospa_core.html_report import write_report
+    check_writable(args.out, '-o', folder=False)
     try:
         out = write_report(args.runs, args.out)
     except ValueError as error:

@@ -125,3 +125,35 @@ def test_killing_the_trainer_ends_its_worker_processes(robot_archive, tmp_path):
     while any(Path(f'/proc/{p}').exists() for p in workers) and time.monotonic() < deadline:
         time.sleep(0.5)
     assert not [p for p in workers if Path(f'/proc/{p}').exists()]
+
+
+def test_outputs_are_checked_before_any_work_and_nothing_is_overwritten(tmp_path, capsys):
+    """A file in the way, a run or a checkpoint already there, a folder that is not an archive:
+    each is refused (exit 2) before training or recording starts, and nothing is lost."""
+    from cospa_ros import cli
+    a_file, run, notes = tmp_path / 'file', tmp_path / 'run', tmp_path / 'notes'
+    a_file.write_text('mine')
+    run.mkdir()
+    (run / 'metrics.json').write_text('{}')
+    notes.mkdir()
+    (notes / 'notes.txt').write_text('mine')
+    checkpoint = tmp_path / 'policy'
+    checkpoint.mkdir()
+    (checkpoint / 'checkpoint.json').write_text('{}')
+    refusals = {
+        ('train', '--bags', 'bags/goal2d', '--out', a_file): 'a file is in the way',
+        ('train', '--bags', 'bags/goal2d', '--out', a_file / 'run'): 'is a file, so a folder',
+        ('train', '--bags', 'bags/goal2d', '--out', run): 'holds files already',
+        ('train', '--bags', 'bags/goal2d', '--task', 'nosuch'): "unknown task 'nosuch'",
+        ('behaviour', '--task', 'goal1d', '--out', checkpoint): 'holds a checkpoint already',
+        ('bags', 'generate', '--task', 'goal1d', '--out', notes, '--force'):
+            'is not a bag archive',
+        ('report', tmp_path, '-o', notes): 'a folder is in the way'}
+    for argv, message in refusals.items():
+        assert cli.main([str(a) for a in argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and 'Traceback' not in err, (argv, err)
+    assert a_file.read_text() == 'mine' and (notes / 'notes.txt').read_text() == 'mine'
+    assert (run / 'metrics.json').read_text() == '{}' and list(run.iterdir()) == [
+        run / 'metrics.json']
+    assert (checkpoint / 'checkpoint.json').read_text() == '{}'
