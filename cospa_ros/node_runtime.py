@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TypeVar
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -31,15 +31,21 @@ EPISODE_QOS = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELI
 
 N = TypeVar('N', bound=Node)
 V = TypeVar('V', bool, int, float, str)
+MAX_INT = 2**31 - 1  # the upper end of an integer range that has none
 
 
 def declare_read_only(node: Node, name: str, default: V, description: str,
                       value_range: tuple[float, float] | None = None) -> V:
     """Declare a parameter that the node reads once, at start (or, in a lifecycle node, at
     configure), and return its value. Read-only, so that `ros2 param set` is refused instead
-    of silently ignored; a float's `value_range` (inclusive) is refused beyond, by rclpy."""
-    ranges = ({} if value_range is None else {'floating_point_range': [FloatingPointRange(
-        from_value=value_range[0], to_value=value_range[1])]})
+    of silently ignored; a number's `value_range` (inclusive) is refused beyond, by rclpy."""
+    ranges = {}
+    if value_range is not None and isinstance(default, int):
+        ranges['integer_range'] = [IntegerRange(from_value=int(value_range[0]),
+                                                to_value=int(value_range[1]), step=1)]
+    elif value_range is not None:
+        ranges['floating_point_range'] = [FloatingPointRange(
+            from_value=float(value_range[0]), to_value=float(value_range[1]))]
     return node.declare_parameter(name, default, ParameterDescriptor(
         description=description, read_only=True, **ranges)).value
 

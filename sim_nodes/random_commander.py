@@ -23,7 +23,13 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, declare_read_only, run_node, subscribe_episode_events
+from cospa_ros.node_runtime import (
+    DATA_QOS,
+    MAX_INT,
+    declare_read_only,
+    run_node,
+    subscribe_episode_events,
+)
 
 
 class RandomCommander(Node):
@@ -32,11 +38,14 @@ class RandomCommander(Node):
     def __init__(self) -> None:
         super().__init__('random_commander')
         self.max_action = declare_read_only(
-            self, 'max_action', 0.1, 'commands are uniform in [-max_action, max_action]')
+            self, 'max_action', 0.1, 'commands are uniform in [-max_action, max_action]',
+            value_range=(0.0, 1e6))
         self.rng = np.random.default_rng(
-            declare_read_only(self, 'seed', 0, 'seed of the command stream'))
+            declare_read_only(self, 'seed', 0, 'seed of the command stream',
+                              value_range=(0, MAX_INT)))
         self.horizon = declare_read_only(
-            self, 'horizon', 0, 'steps per episode (0: from the deployment_start events)')
+            self, 'horizon', 0, 'steps per episode (0: from the deployment_start events)',
+            value_range=(0, MAX_INT))
         self.horizon_from_events = not self.horizon
         self.states = 0
         self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)

@@ -54,7 +54,7 @@ from cospa_ros.contract import (
     REWARD_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
+from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, MAX_INT, declare_read_only, run_node
 from cospa_ros.observations import fill_odometry
 from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, command_problem
 
@@ -115,26 +115,30 @@ class SimNode(Node):
         param = functools.partial(declare_read_only, self)
         task = get_task(param('task', 'goal2d', 'goal1d, goal2d, wind2d, ant_weight, ant_leg, '
                               'barkour_weight, or a task YAML path'))
-        episodes = param('episodes', 0, 'episodes per deployment (0: the task\'s M)')
-        horizon = param('horizon', 0, 'steps per episode (0: the task\'s H)')
+        episodes = param('episodes', 0, 'episodes per deployment (0: the task\'s M)',
+                         value_range=(0, MAX_INT))
+        horizon = param('horizon', 0, 'steps per episode (0: the task\'s H)',
+                        value_range=(0, MAX_INT))
         task = dataclasses.replace(task, episodes_per_deployment=episodes or
                                    task.episodes_per_deployment, horizon=horizon or task.horizon)
         self.task = task
         self.video = self._video(param('gif', '', 'write a GIF of the run here (legged tasks; '
                                        'empty: none)'),
-                                 param('gif_seconds', 10.0, 'seconds of sim time the GIF shows'))
+                                 param('gif_seconds', 10.0, 'seconds of sim time the GIF shows',
+                                       value_range=(0.0, 3600.0)))
         self.mode = param('mode', 'lockstep', 'lockstep (step on each command) or realtime '
                           '(step on the clock, holding the last command)')
         if self.mode not in MODES:
             raise ValueError(f'mode {self.mode!r} is not one of {MODES}')
         control_step = getattr(task, 'control_dt', POINT_MASS_STEP)
         step_period = param('step_period', 0.0, 'sim time per step, seconds (0: the task\'s '
-                            f'control step, here {control_step:g})') or control_step
+                            f'control step, here {control_step:g})',
+                            value_range=(0.0, 3600.0)) or control_step
         self.real_time_factor = param('real_time_factor', 1.0, 'realtime mode: sim seconds per '
-                                      'wall second')
+                                      'wall second', value_range=(1e-3, 1e6))
         self.run = LockstepRun(
-            task, param('deployments', 1, 'deployments to run'),
-            param('first_deployment', 0, 'id of the first deployment'),
+            task, param('deployments', 1, 'deployments to run', value_range=(1, MAX_INT)),
+            param('first_deployment', 0, 'id of the first deployment', value_range=(0, 99_999)),
             param('seed', 0, 'seed of the schedule phase and the initial states'),
             param('random_phase', False, 'draw the schedule phase per deployment'),
             round(step_period * 1e9),

@@ -329,17 +329,21 @@ def test_refused_checkpoint_is_one_error_line_and_exit_2(checkpoint: Path, tmp_p
     assert expected in errors[0], errors[0]
 
 
-@pytest.mark.parametrize(('module', 'parameter', 'named'), [
+REFUSED_PARAMETERS = [
     ('cospa_ros.policy_node', 'state_timeout:=0.0', 'state_timeout out of range'),
     ('cospa_ros.policy_node', 'seed:=abc', "parameter 'seed'"),
     ('sim_nodes.sim_node', 'task:=nope', "unknown task 'nope'"),
+    ('sim_nodes.sim_node', 'deployments:=0', 'deployments out of range'),
+    ('sim_nodes.random_commander', 'horizon:=-1', 'horizon out of range'),
     ('cospa_ros.logger_node', 'compress:=maybe', "parameter 'compress'"),
-    ('cospa_ros.logger_node', 'output_dir:=/proc/bags', 'output_dir /proc/bags: cannot be')])
+    ('cospa_ros.logger_node', 'output_dir:=/proc/bags', 'output_dir /proc/bags: cannot be')]
+
+
+@pytest.mark.parametrize(('module', 'parameter', 'named'), REFUSED_PARAMETERS)
 def test_a_refused_parameter_is_one_error_line_and_exit_2(module: str, parameter: str,
                                                           named: str) -> None:
     """Of the wrong type, out of its range, or a value the node cannot use: no traceback."""
-    domain = 70 + ['state_timeout', 'seed', 'task', 'compress', 'output_dir'].index(
-        parameter.split(':')[0])
+    domain = 70 + REFUSED_PARAMETERS.index((module, parameter, named))
     result = run_in_netns([sys.executable, '-m', module, '--ros-args', '-p', parameter],
                           domain, timeout=120, cwd=REPO)
     output = result.stdout + result.stderr
