@@ -61,6 +61,7 @@ from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, comm
 ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 MODES = ('lockstep', 'realtime')
 POINT_MASS_STEP = 0.02  # s of sim time per point-mass step (the paper's tasks have none)
+COMMAND_WAIT_WARNING_S = 5.0  # lockstep: a state unanswered this long is warned of
 
 
 def _stamp(time_ns: int) -> Time:
@@ -159,6 +160,8 @@ class SimNode(Node):
         self.run.warm_up()
         self.matched_at = None
         self.step_timer = None
+        self.awaited_since = None  # steady time the state now awaiting its command went out
+        self.create_timer(1.0, self._check_commander, clock=self.steady)
         self.start_timer = self.create_timer(0.1, self._try_start, clock=self.steady)
         self.get_logger().info(
             f'task {task.name}, {self.mode}: {len(self.run.hidden)} deployment(s) of '
@@ -203,9 +206,26 @@ class SimNode(Node):
         if (now - self.matched_at).nanoseconds >= self.start_delay * 1e9:
             self.start_timer.cancel()
             self.pubs.publish(self.run.begin())
+            self.awaited_since = self.steady.now()
             if self.mode == 'realtime':
                 period = self.run.step_ns / 1e9 / self.real_time_factor
                 self.step_timer = self.create_timer(period, self._on_tick, clock=self.steady)
+
+    def _check_commander(self) -> None:
+        """Lockstep: say so when a state has waited long for its command, instead of a silent
+        hang (no commander, or one that skips states: it must answer all but each episode's
+        last, s_H)."""
+        if self.mode != 'lockstep' or not self.run.waiting or self.awaited_since is None:
+            return
+        waited = (self.steady.now() - self.awaited_since).nanoseconds / 1e9
+        if waited >= COMMAND_WAIT_WARNING_S:
+            self.get_logger().warning(
+                f'no command for {waited:.0f} s for the state at sim time '
+                f'{self.run.time_ns / 1e9:.3f} s (deployment '
+                f'{self.run.first_deployment + self.run.deployment}, episode '
+                f'{self.run.episode}, step {self.run.t}): is a commander running on '
+                f'{COMMANDS_TOPIC}, answering every state but each episode\'s last?',
+                throttle_duration_sec=COMMAND_WAIT_WARNING_S)
 
     def _on_tick(self) -> None:
         if self.run.waiting:
@@ -226,6 +246,7 @@ class SimNode(Node):
 
     def _step(self, command: np.ndarray) -> None:
         self.pubs.publish(self.run.command(command))
+        self.awaited_since = self.steady.now()
         if self.video is not None and not self.video.full:
             simulator = self.run.simulator
             self.video.add(simulator.model, simulator.data, self.run.time_ns / 1e9)

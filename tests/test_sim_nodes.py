@@ -119,6 +119,23 @@ def test_a_command_of_the_wrong_length_or_not_finite_is_refused_and_one_out_of_b
     assert np.array_equal(states[0], states[1])  # the simulator clips, as a robot's drivers do
 
 
+@needs_netns
+def test_a_lockstep_simulator_left_without_its_command_says_so(tmp_path: Path):
+    """A commander that skips states (its horizon is not the task's) would hang the run in
+    silence: the simulator warns, naming where it waits."""
+    run_graph('''
+    sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'start_delay:=0.5')
+    commander = start('commander', 'sim_nodes.random_commander', 'horizon:=5')
+    deadline = time.monotonic() + 60
+    while not log_has('sim', 'no command for') and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for p in (commander, sim):
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=20)
+    assert log_has('sim', 'for the state at sim time 0.120 s (deployment 0, episode 0, step 5)')
+    ''', tmp_path, domain=65, timeout=120)
+
+
 @pytest.mark.parametrize('module', ['cospa_ros.deployment_recorder', 'sim_nodes.lockstep'])
 def test_node_cores_import_no_rclpy(module: str):
     """The cores that the nodes glue to the graph run, and are tested, without ROS."""
