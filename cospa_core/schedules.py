@@ -8,6 +8,7 @@ phase per deployment instead.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from numbers import Integral, Real
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +36,14 @@ class Schedule:
     def __post_init__(self) -> None:
         if self.shape not in SHAPES:
             raise ValueError(f'schedule shape {self.shape!r} is not one of {SHAPES}')
+        if isinstance(self.period, bool) or not isinstance(self.period, Integral) or (
+                self.period < 1):
+            raise ValueError(f'schedule period must be a positive integer, got {self.period!r}')
+        numbers = {'low': self.low, 'high': self.high, 'sigma': self.sigma}
+        numbers.update({f'values[{i}]': v for i, v in enumerate(self.values)})
+        for name, value in numbers.items():
+            if isinstance(value, bool) or not isinstance(value, Real) or not np.isfinite(value):
+                raise ValueError(f'schedule {name} must be a finite number, got {value!r}')
         if self.shape == 'triangle' and self.period % 4:
             raise ValueError(
                 f'a triangle schedule needs a period divisible by 4, not {self.period}')

@@ -8,6 +8,7 @@ unchanged.
 from __future__ import annotations
 
 import dataclasses
+from numbers import Integral, Real
 from pathlib import Path
 
 import yaml
@@ -42,23 +43,50 @@ def task_from_dict(spec: dict, source: str = '<dict>') -> Task:
     a mapping with a `robot` is a MuJoCo task.
     """
     try:
-        spec = dict(spec)
-        base = TASKS.get(spec.pop('base', None) or spec.get('dynamics', ''), None)
-        kind = MujocoTask if 'robot' in spec or isinstance(base, MujocoTask) else PointMassTask
-        schedule_spec = spec.pop('schedule', None)
-        schedule = (Schedule(**{**schedule_spec, 'values': tuple(schedule_spec.get('values', ()))})
-                    if schedule_spec else base.schedule)
-        fields = dataclasses.asdict(base) if base else {}
-        fields.pop('schedule', None)
-        fields.update(spec)
-        task = kind(schedule=schedule, **fields)
-        if task.horizon < 1 or task.episodes_per_deployment < 1 or not task.max_action > 0:
-            raise ValueError(f'horizon {task.horizon} and episodes_per_deployment '
-                             f'{task.episodes_per_deployment} must be at least 1, max_action '
-                             f'{task.max_action} above 0')
-        return task
+        return _task_from_mapping(spec)
     except (TypeError, ValueError, AttributeError) as error:
         raise ValueError(f'{source}: invalid task definition: {error}') from None
+
+
+def _task_from_mapping(spec: object) -> Task:
+    if not isinstance(spec, dict):
+        raise ValueError(f'a task is a mapping of its fields (base, schedule, horizon, ...), '
+                         f'not {type(spec).__name__}')
+    spec = dict(spec)
+    base_name = spec.pop('base', None) or spec.get('dynamics')
+    if base_name is not None and base_name not in TASKS:
+        raise ValueError(f'base {base_name!r} is not a built-in task: use one of {sorted(TASKS)}')
+    base = TASKS.get(base_name)
+    kind = MujocoTask if 'robot' in spec or isinstance(base, MujocoTask) else PointMassTask
+    if base is None and kind is PointMassTask:
+        raise ValueError(f'no base task: give `base:` (one of {sorted(TASKS)}), or the '
+                         '`dynamics` of a point mass or the `robot` of a MuJoCo task')
+    known = {f.name for f in dataclasses.fields(kind)}
+    if unknown := sorted(set(spec) - known):
+        raise ValueError(f'unknown field(s) {unknown}; a {kind.__name__} has {sorted(known)}')
+    schedule_spec = spec.pop('schedule', None)
+    if schedule_spec is not None and not isinstance(schedule_spec, dict):
+        raise ValueError(f'schedule must be a mapping (shape, low, high, period, sigma, '
+                         f'values), not {schedule_spec!r}')
+    schedule = (Schedule(**{**schedule_spec, 'values': tuple(schedule_spec.get('values', ()))})
+                if schedule_spec else base.schedule)
+    fields = dataclasses.asdict(base) if base else {}
+    fields.pop('schedule', None)
+    fields.update(spec)
+    for name in ('horizon', 'episodes_per_deployment'):
+        value = fields.get(name)
+        if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+            raise ValueError(f'{name} must be an integer of at least 1, got {value!r}')
+    max_action = fields.get('max_action')
+    if isinstance(max_action, bool) or not isinstance(max_action, Real) or not (
+            0 < max_action < float('inf')):
+        raise ValueError(f'max_action must be a number above 0, got {max_action!r}')
+    if not isinstance(fields.get('name'), str):
+        raise ValueError(f'name must be a string, got {fields.get("name")!r}')
+    if kind is MujocoTask and not (schedule.support() > 0).all():
+        raise ValueError(f'every z scales a body of the robot ({fields.get("hidden")}), so it '
+                         f'must be above 0; the schedule gives {schedule.support().tolist()}')
+    return kind(schedule=schedule, **fields)
 
 
 def task_to_dict(task: Task) -> dict:

@@ -160,7 +160,7 @@ def run_generate(args: argparse.Namespace) -> int:
     behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
                                                                        args.seed)
     if not legged:
-        task = cli.simulatedcli.task_named(args.task, '`cospa bags generate`')
+        task = cli.simulated_task(args.task, '`cospa bags generate`')
     if args.out.exists():  # only once every input is checked: a refusal loses no archive
         if not args.force:
             raise cli.UsageError(f'{args.out} exists; pass --force to replace it')

@@ -37,13 +37,36 @@ def test_cospa_bags_task_prints_the_json_a_bag_names_its_task_by(tmp_path):
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and 'unknown task' in refused.stderr
     for text, message in (('base: ant_weight\nschedule: [1, 2\n', 'not a task YAML'),
-                          ('base: ant_weight\nhorizon: -3\n', 'must be at least 1')):
+                          ('base: ant_weight\nhorizon: -3\n', 'must be an integer of at least 1')):
         bad = tmp_path / 'bad.yaml'
         bad.write_text(text)
         refused = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task',
                                   str(bad)], capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and message in refused.stderr, refused.stderr
         assert str(bad) in refused.stderr and 'Traceback' not in refused.stderr
+
+
+@pytest.mark.parametrize(('text', 'message'), [
+    ('', 'a task is a mapping of its fields'),
+    ('- 1\n- 2\n', 'not list'),
+    ('base: nosuch\n', "base 'nosuch' is not a built-in task"),
+    ('horizon: 50\n', 'no base task'),
+    ('base: goal1d\nfoo: 1\n', "unknown field(s) ['foo']"),
+    ('base: goal1d\nhorizon: 50.5\n', 'horizon must be an integer of at least 1, got 50.5'),
+    ('base: goal1d\nhorizon: abc\n', "got 'abc'"),
+    ('base: goal1d\nname: [1, 2]\n', 'name must be a string'),
+    ('base: goal1d\nmax_action: .nan\n', 'max_action must be a number above 0'),
+    ('base: goal1d\nschedule: cycle\n', 'schedule must be a mapping'),
+    ('base: goal1d\nschedule: {shape: sawtooth, period: 0}\n', 'period must be a positive'),
+    ('base: goal1d\nschedule: {shape: cycle, values: [a, b]}\n',
+     "schedule values[0] must be a finite number, got 'a'"),
+    ('base: ant_weight\nschedule: {shape: cycle, values: [-5, 0]}\n', 'must be above 0')])
+def test_a_task_yaml_is_refused_naming_its_file_and_field(tmp_path, text, message):
+    path = tmp_path / 'mine.yaml'
+    path.write_text(text)
+    with pytest.raises(ValueError) as refused:
+        get_task(str(path))
+    assert str(path) in str(refused.value) and message in str(refused.value), refused.value
 
 
 @pytest.mark.parametrize('name', sorted(TASKS))
