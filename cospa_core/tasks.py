@@ -32,8 +32,15 @@ def get_task(name_or_path: str) -> Task:
     try:
         spec = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:
-        raise ValueError(f'{path}: not a task YAML ({error})') from None
+        raise ValueError(f'{path}: not a task YAML ({yaml_error_line(error)})') from None
     return task_from_dict(spec, source=str(path))
+
+
+def yaml_error_line(error: yaml.YAMLError) -> str:
+    """A YAML parse error in one line: where, and what (PyYAML's own text spans several)."""
+    mark = getattr(error, 'problem_mark', None)
+    where = f'line {mark.line + 1}, column {mark.column + 1}: ' if mark is not None else ''
+    return where + str(getattr(error, 'problem', None) or error)
 
 
 def task_from_dict(spec: dict, source: str = '<dict>') -> Task:

@@ -38,6 +38,28 @@ class UsageError(Exception):
     """A user error: printed as one clear message, exit code 2, no traceback."""
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1 (a count of seeds, steps or deployments)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be at least 1, got {value}')
+    return value
+
+
+def probability(text: str) -> float:
+    """An argparse type: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f'must lie in [0, 1], got {value}')
+    return value
+
+
 def _add_training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--methods',
                         help='comma-separated: cospa, blind (no z), oracle (true z), '
@@ -45,20 +67,22 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
                              'baselines vrnn, borel (BOReL--) and contrabar (ContraBAR--), '
                              'which need no z. Default: cospa, blind and, where the data '
                              'records z, oracle')
-    parser.add_argument('--seeds', type=int, help='training seeds per method (default: 5; '
+    parser.add_argument('--seeds', type=positive_int, help='training seeds per method (default: 5; '
                         'demo: 2). All seeds train in one vmapped program')
     parser.add_argument('--budget', choices=('fast', 'paper', 'tiny'), default='fast',
                         help="training budgets: 'fast' runs in minutes on a CPU, 'paper' uses the "
                              "paper's step counts (hours per seed on a CPU), 'tiny' is a smoke "
                              'test. Default: %(default)s')
-    parser.add_argument('--td3bc-steps', type=int, help='override the TD3+BC update count')
-    parser.add_argument('--cpc-steps', type=int, help='override the CPC update count')
-    parser.add_argument('--noisy-p', type=float, default=0.84,
+    parser.add_argument('--td3bc-steps', type=positive_int,
+                        help='override the TD3+BC update count (rounded up to whole calls)')
+    parser.add_argument('--cpc-steps', type=positive_int,
+                        help='override the CPC update count (rounded up to whole calls)')
+    parser.add_argument('--noisy-p', type=probability, default=0.84,
                         help='P(z~ = z) of the noisy Oracle. Default: %(default)s')
     parser.add_argument('--out', type=Path, help='results folder (default: runs/<task>-<time>)')
     parser.add_argument('--seed', type=int, default=0, help='master random seed')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
-    parser.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1),
+    parser.add_argument('--workers', type=positive_int, default=min(2, os.cpu_count() or 1),
                         help='processes to train in: 2 trains COSPA beside the baselines (the '
                              'same results, about half the time on 2 cores). Default: %(default)s')
 
@@ -68,15 +92,13 @@ def _config(args: argparse.Namespace, task, **overrides: object):
     config = default_config(task, getattr(args, 'budget', 'fast'),
                             noisy_oracle_p=getattr(args, 'noisy_p', 0.84), **overrides)
     if getattr(args, 'seeds', None) is not None:
-        if args.seeds < 1:
-            raise UsageError('--seeds must be at least 1')
         config = dataclasses.replace(config, seeds=args.seeds)
-    if getattr(args, 'td3bc_steps', None):
-        steps = max(1, args.td3bc_steps // config.td3bc.updates_per_call)
+    if getattr(args, 'td3bc_steps', None) is not None:
+        steps = -(-args.td3bc_steps // config.td3bc.updates_per_call)
         config = dataclasses.replace(config, td3bc=dataclasses.replace(
             config.td3bc, train_steps=steps * config.td3bc.updates_per_call))
-    if getattr(args, 'cpc_steps', None):
-        steps = max(1, args.cpc_steps // config.cpc.updates_per_call)
+    if getattr(args, 'cpc_steps', None) is not None:
+        steps = -(-args.cpc_steps // config.cpc.updates_per_call)
         config = dataclasses.replace(config, cpc=dataclasses.replace(
             config.cpc, train_steps=steps * config.cpc.updates_per_call))
     return config
@@ -402,7 +424,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.out is not None:
         new_run_dir(args.out)
     overrides = {'random_phase': args.random_phase}
-    if args.deployments:
+    if args.deployments is not None:
+        if args.deployments < 2:
+            raise UsageError('--deployments must be at least 2: a part trains, the rest is held '
+                             'out to score')
         overrides['n_deployments'] = args.deployments
     config = _config(args, task, **overrides)
     deployments, _, _ = generate_deployments(task, config, jax.random.key(args.seed + 1000),
@@ -491,8 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
                                           '(--methods; default COSPA, Blind and Oracle).')
     run.add_argument('--task', default='goal2d',
                      help='goal1d, goal2d, wind2d or a task YAML. Default: %(default)s')
-    run.add_argument('--deployments', type=int,
-                     help='deployments to record. Default: the budget\'s (fast: 10000 for '
+    run.add_argument('--deployments', type=positive_int,
+                     help='deployments to record, at least 2 (some are held out). Default: the '
+                          'budget\'s (fast: 10000 for '
                           'goal1d and wind2d, 1000 for goal2d, as the paper trained on)')
     run.add_argument('--random-phase', action='store_true',
                      help='start each deployment at a random phase of the schedule')

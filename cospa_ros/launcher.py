@@ -130,11 +130,31 @@ def _parse_params(items: list[str]) -> dict[str, list[str]]:
     return params
 
 
+def check_config(path: Path) -> None:
+    """ValueError, naming the file, unless it is a YAML of each node's `ros__parameters`, as
+    rclpy reads it (it would fail in every node at once, with a traceback each)."""
+    import yaml
+
+    from cospa_core.tasks import yaml_error_line
+    if not path.is_file():
+        raise ValueError(f'--config {path}: no such file')
+    try:
+        nodes = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ValueError(f'--config {path}: not YAML ({yaml_error_line(error)})') from None
+    if not isinstance(nodes, dict) or not all(
+            isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)
+            for v in nodes.values()):
+        raise ValueError(f'--config {path}: a parameters file maps each node name to '
+                         '{ros__parameters: {name: value}} (see config/record.yaml)')
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     """Start a bring-up and wait for it to finish."""
     try:
         params = _parse_params(args.param)
         config = args.config or config_file(args.bringup)
+        check_config(config)
     except (ValueError, FileNotFoundError) as error:
         print(f'cospa launch: error: {error}', file=sys.stderr)
         return 2
@@ -142,7 +162,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         params.setdefault('policy_node', []).append(f'checkpoint:={args.checkpoint}')
     if args.output_dir:
         params.setdefault('logger_node', []).append(f'output_dir:={args.output_dir}')
-    if args.deployments:
+    if args.deployments is not None:
         params.setdefault('sim_node', []).append(f'deployments:={args.deployments}')
     print(f'cospa launch {args.bringup}: parameters from {config}', flush=True)
     return run(node_commands(args.bringup, params, config))
@@ -163,7 +183,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument('bringup', choices=sorted(BRINGUPS))
     parser.add_argument('--checkpoint', help='policy checkpoint (overrides the YAML)')
     parser.add_argument('--output-dir', help='archive the logger writes (overrides the YAML)')
-    parser.add_argument('--deployments', type=int, help='deployments the simulator runs')
+    from cospa_ros.cli import positive_int
+    parser.add_argument('--deployments', type=positive_int,
+                        help='deployments the simulator runs')
     parser.add_argument('--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
                         help='any other parameter of one node, e.g. sim_node:seed:=3 '
                              '(repeatable)')

@@ -157,3 +157,25 @@ def test_outputs_are_checked_before_any_work_and_nothing_is_overwritten(tmp_path
     assert (run / 'metrics.json').read_text() == '{}' and list(run.iterdir()) == [
         run / 'metrics.json']
     assert (checkpoint / 'checkpoint.json').read_text() == '{}'
+
+
+def test_counts_probabilities_and_launch_files_are_checked_before_anything_runs(tmp_path, capsys):
+    from cospa_ros import cli
+    for argv, message in (
+            (['train', '--bags', 'bags/goal2d', '--td3bc-steps', '0'], 'must be at least 1'),
+            (['train', '--bags', 'bags/goal2d', '--seeds', '-2'], 'must be at least 1'),
+            (['train', '--bags', 'bags/goal2d', '--workers', '0'], 'must be at least 1'),
+            (['train', '--bags', 'bags/goal2d', '--noisy-p', '2'], 'must lie in [0, 1]'),
+            (['launch', 'record', '--deployments', '0'], 'must be at least 1')):
+        with pytest.raises(SystemExit) as refused:
+            cli.main(argv)
+        assert refused.value.code == 2 and message in capsys.readouterr().err, argv
+    assert cli.main(['run', '--deployments', '1']) == 2
+    assert 'at least 2' in capsys.readouterr().err
+    (tmp_path / 'broken.yaml').write_text('sim_node: [1\n')
+    (tmp_path / 'flat.yaml').write_text('sim_node: 3\n')
+    for config, message in (('missing.yaml', 'no such file'), ('broken.yaml', 'not YAML (line 2'),
+                            ('flat.yaml', 'maps each node name')):
+        assert cli.main(['launch', 'record', '--config', str(tmp_path / config)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
