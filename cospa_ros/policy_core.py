@@ -114,7 +114,8 @@ class _Episode:
 def context_codes_from_archive(policy: DeployedPolicy, path: Path | str) -> np.ndarray:
     """The codes [k, d] of an archive's last N_c complete episodes (k <= N_c), oldest first.
 
-    The archive must be of the policy's robot (joint names and sizes); its schedule and
+    The archive must be of the policy's robot (joint names) and drift (the task's dynamics:
+    a wind archive encoded by a goal encoder would give codes of nothing); its schedule and
     episode counts may differ. Raises cospa_ros.bag_format.checks.BagError or ValueError.
     """
     from cospa_ros.bag_format import read_archive  # rosbags only when a context is primed
@@ -123,6 +124,9 @@ def context_codes_from_archive(policy: DeployedPolicy, path: Path | str) -> np.n
     if list(data.task.joint_names) != list(policy.task.joint_names):
         raise ValueError(f'{path}: recorded joints {list(data.task.joint_names)}, the policy '
                          f'drives {list(policy.task.joint_names)}')
+    if data.task.dynamics != policy.task.dynamics:
+        raise ValueError(f'{path}: an archive of {data.task.dynamics} dynamics ({data.task.name}); '
+                         f'the policy was trained on {policy.task.dynamics} ({policy.task.name})')
     d = data.deployments
     mask = np.asarray(d.mask).reshape(-1, d.mask.shape[-1])
     flat = [np.asarray(x).reshape(-1, *np.shape(x)[2:]) for x in (d.obs, d.action, d.reward,

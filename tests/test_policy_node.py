@@ -125,6 +125,20 @@ def test_context_primed_from_an_archive(checkpoint: Path, tmp_path: Path,
     c.close()
 
 
+def test_a_context_archive_of_other_dynamics_is_refused(tmp_path: Path) -> None:
+    """Same joints (x, y), another drift: a goal encoder would code wind episodes as nothing."""
+    from types import SimpleNamespace
+
+    from helpers import make_deployments, small_task
+
+    from cospa_core.tasks import TASKS
+    from cospa_ros.bag_format import write_deployments
+    goal2d = small_task(TASKS['goal2d'])
+    write_deployments(make_deployments(goal2d, 2), goal2d, tmp_path / 'goal', progress=False)
+    with pytest.raises(ValueError, match='an archive of goal2d dynamics .* trained on wind2d'):
+        context_codes_from_archive(SimpleNamespace(task=TASKS['wind2d']), tmp_path / 'goal')
+
+
 # -- graphs in a network namespace ---------------------------------------------------------------
 
 @needs_netns
