@@ -114,8 +114,22 @@ def _results_table(metrics: dict[str, Any]) -> str:
     return ''.join(parts)
 
 
-def _run_section(run: Path, base: Path) -> str:
-    metrics = json.loads((run / 'metrics.json').read_text())
+def read_metrics(run: Path) -> dict:
+    """A run's metrics.json; ValueError naming the file where it is not one `cospa` wrote."""
+    path = run / 'metrics.json'
+    try:
+        metrics = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f'{path}: not readable as JSON ({error})') from None
+    if not (isinstance(metrics, dict) and isinstance(metrics.get('task'), dict)
+            and isinstance(metrics['task'].get('name'), str)
+            and isinstance(metrics.get('methods'), dict)):
+        raise ValueError(f'{path}: not the metrics of a run (`cospa train` writes a task and '
+                         'methods there)')
+    return metrics
+
+
+def _run_section(run: Path, metrics: dict, base: Path) -> str:
     task = metrics['task']['name']
     name = html.escape(str(run.relative_to(base)) if run != base else run.name)
     archives = metrics.get('archives') or []
@@ -165,21 +179,21 @@ def _aggregate_section(runs: dict[str, dict[str, Any]]) -> str:
             + '</section>')
 
 
-def render(runs: list[Path], base: Path) -> str:
-    """The page of `runs` (folders under `base`)."""
-    overview = [[html.escape(json.loads((r / 'metrics.json').read_text())['task']['name']),
+def render(runs: dict[Path, dict], base: Path) -> str:
+    """The page of `runs` (folders under `base`, with their metrics)."""
+    overview = [[html.escape(metrics['task']['name']),
                  html.escape(str(r.relative_to(base)) if r != base else r.name),
-                 ', '.join(LABELS.get(m, m) for m in
-                           json.loads((r / 'metrics.json').read_text())['methods'])]
-                for r in runs]
+                 ', '.join(LABELS.get(m, m) for m in metrics['methods'])]
+                for r, metrics in runs.items()]
     return ('<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
             '<title>COSPA report</title>'
             f'<style>{STYLE}</style></head><body><h1>COSPA report</h1>'
             f'<p class="note">{len(runs)} run(s) under {html.escape(str(base))}.</p>'
             + _table(['task', 'run', 'methods'], overview)
-            + _aggregate_section({str(r.relative_to(base)) if r != base else r.name:
-                                  json.loads((r / 'metrics.json').read_text()) for r in runs})
-            + ''.join(_run_section(r, base) for r in runs) + '</body></html>')
+            + _aggregate_section({str(r.relative_to(base)) if r != base else r.name: metrics
+                                  for r, metrics in runs.items()})
+            + ''.join(_run_section(r, metrics, base) for r, metrics in runs.items())
+            + '</body></html>')
 
 
 def write_report(path: Path, out: Path) -> Path:
@@ -188,7 +202,8 @@ def write_report(path: Path, out: Path) -> Path:
     if not runs:
         raise ValueError(f'{path}: no run here (a run is a folder with a metrics.json, as '
                          '`cospa train --out DIR` writes)')
+    metrics = {run: read_metrics(run) for run in runs}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render(runs, Path(path)))
+    out.write_text(render(metrics, Path(path)))
     return out

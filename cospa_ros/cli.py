@@ -236,6 +236,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Train on the shipped archive and print the table."""
+    if args.bags is not None and not args.bags.exists():
+        raise UsageError(f'--bags {args.bags}: no such archive')
     args.bags = [args.bags or shipped(ARCHIVE) or candidates(ARCHIVE)[0]]
     if not args.bags[0].exists():
         raise UsageError(f'{args.bags[0]}: the shipped archive is missing; regenerate it with '

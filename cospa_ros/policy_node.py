@@ -159,6 +159,9 @@ class PolicyNode(LifecycleNode):
         if not value['checkpoint']:
             raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
                                  '<run>/checkpoints/, or a behaviour policy)')
+        if value['mode'] and value['mode'] not in MODES:
+            raise ConfigureError(f'mode {value["mode"]!r} is not one of {", ".join(MODES)} '
+                                 '(or empty: the checkpoint\'s)')
         try:
             task = get_task(value['task']) if value['task'] else None
             policy = load_policy(value['checkpoint'], task=task, seed=value['seed'],

@@ -148,7 +148,9 @@ def test_outputs_are_checked_before_any_work_and_nothing_is_overwritten(tmp_path
         ('behaviour', '--task', 'goal1d', '--out', checkpoint): 'holds a checkpoint already',
         ('bags', 'generate', '--task', 'goal1d', '--out', notes, '--force'):
             'is not a bag archive',
-        ('report', tmp_path, '-o', notes): 'a folder is in the way'}
+        ('report', tmp_path, '-o', notes): 'a folder is in the way',
+        ('report', run, '-o', tmp_path / 'r.html'): 'metrics.json: not the metrics of a run',
+        ('demo', '--bags', tmp_path / 'nowhere'): 'nowhere: no such archive'}
     for argv, message in refusals.items():
         assert cli.main([str(a) for a in argv]) == 2, argv
         err = capsys.readouterr().err
