@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import rclpy
@@ -176,6 +178,13 @@ class SimNode(Node):
         if not hasattr(self.task, 'robot'):
             raise ValueError(f'gif: task {self.task.name!r} is not a MuJoCo robot; a GIF is '
                              'rendered for the legged tasks')
+        folder = Path(path).parent
+        try:  # at start: a GIF that cannot be written would be lost after the whole run
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ValueError(f'gif {path}: {folder} cannot be created ({error.strerror})') from None
+        if Path(path).is_dir() or not os.access(folder, os.W_OK):
+            raise ValueError(f'gif {path}: not a file that can be written')
         from cospa_core.mujoco_video import GifRecorder
         return GifRecorder(path, self.task.robot, seconds=seconds)
 

@@ -348,6 +348,7 @@ REFUSED_PARAMETERS = [
     ('cospa_ros.policy_node', 'seed:=abc', "parameter 'seed'"),
     ('sim_nodes.sim_node', 'task:=nope', "unknown task 'nope'"),
     ('sim_nodes.sim_node', 'deployments:=0', 'deployments out of range'),
+    ('sim_nodes.sim_node', 'task:=ant_weight gif:=/proc/none/run.gif', '/proc/none cannot be'),
     ('sim_nodes.random_commander', 'horizon:=-1', 'horizon out of range'),
     ('cospa_ros.logger_node', 'compress:=maybe', "parameter 'compress'"),
     ('cospa_ros.logger_node', 'output_dir:=/proc/bags', 'output_dir /proc/bags: cannot be')]
@@ -358,8 +359,10 @@ def test_a_refused_parameter_is_one_error_line_and_exit_2(module: str, parameter
                                                           named: str) -> None:
     """Of the wrong type, out of its range, or a value the node cannot use: no traceback."""
     domain = 70 + REFUSED_PARAMETERS.index((module, parameter, named))
-    result = run_in_netns([sys.executable, '-m', module, '--ros-args', '-p', parameter],
-                          domain, timeout=120, cwd=REPO)
+    argv = [sys.executable, '-m', module, '--ros-args']
+    for setting in parameter.split():
+        argv += ['-p', setting]
+    result = run_in_netns(argv, domain, timeout=120, cwd=REPO)
     output = result.stdout + result.stderr
     assert result.returncode == 2, output
     assert 'Traceback' not in output
