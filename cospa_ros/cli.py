@@ -312,6 +312,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         report['closed_loop_per_seed'] = scored.closed_loop.tolist()
         print(f'closed loop {report["closed_loop"]["mean"]:.2f} ± '
               f'{report["closed_loop"]["ci95"]:.2f}')
+    elif args.closed_loop:
+        print(f'no closed loop: a {meta.get("method")} policy keeps no context of episodes, so '
+              'its closed loop is its open loop')
     if args.out:
         args.out.write_text(json.dumps(report, indent=1))
         print(f'wrote {args.out}')
