@@ -51,7 +51,8 @@ def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
     if (path / 'checkpoint.json').exists():
         return path
     trained = train_task_behaviour(task, default_config(task), 'fast',
-                                   state_dir=work / 'behaviour_training', progress=progress)
+                                   state_dir=work / 'behaviour_training', save_every=500_000,
+                                   progress=progress)
     save_trained_behaviour(path, task, default_config(task), trained)
     return path
 

@@ -38,17 +38,27 @@ def learner_of(task: Task) -> str:
     return 'td3'
 
 
-def train_task_behaviour(task: Task, config: PipelineConfig, budget: str = 'fast',
-                         algorithm: str | None = None, seed: int = 0,
-                         state_dir: Path | None = None, progress: bool = True
-                         ) -> TrainedBehaviour:
-    """Train the task's behaviour policy. `algorithm` (td3 or sac) chooses an Ant's learner
-    only; ValueError elsewhere. `state_dir` keeps an Ant's training state, to resume."""
+def check_behaviour_learner(task: Task, algorithm: str | None) -> None:
+    """ValueError, before any training, where the task has no learner here or `algorithm`
+    (td3 or sac, an Ant's learner) does not apply to it."""
     learner = learner_of(task)
     if algorithm is not None and learner != 'mujoco':
         own = 'the gait of cospa_core/mujoco_gait.py' if learner == 'gait' else 'TD3'
         raise ValueError(f"--algorithm chooses an Ant's learner; {task.name} trains with {own}: "
                          'drop --algorithm')
+    if learner == 'td3':
+        from cospa_core.pipeline import require_jax_dynamics
+        require_jax_dynamics(task, '`cospa behaviour`')
+
+
+def train_task_behaviour(task: Task, config: PipelineConfig, budget: str = 'fast',
+                         algorithm: str | None = None, seed: int = 0,
+                         state_dir: Path | None = None, save_every: int = 50_000,
+                         progress: bool = True) -> TrainedBehaviour:
+    """Train the task's behaviour policy (`check_behaviour_learner` first). `state_dir` keeps
+    an Ant's training state every `save_every` env steps, to resume."""
+    check_behaviour_learner(task, algorithm)
+    learner = learner_of(task)
     if learner == 'gait':
         from cospa_core.mujoco_gait import EXPLORATION_NOISE, GaitParameters, distill, gait_metadata
         actor, losses = distill(task, GaitParameters(), seed=seed, progress=progress,
@@ -59,13 +69,12 @@ def train_task_behaviour(task: Task, config: PipelineConfig, budget: str = 'fast
     if learner == 'mujoco':
         from cospa_core.mujoco_behaviour import learner_metadata, train_behaviour
         behaviour = mujoco_behaviour_config(budget, algorithm or DEFAULT_BEHAVIOUR_ALGORITHM)
-        actor, metrics = train_behaviour(task, behaviour, seed, state_dir, progress=progress)
+        actor, metrics = train_behaviour(task, behaviour, seed, state_dir, save_every,
+                                         progress=progress)
         final = float(np.mean(metrics['return'][-20:]))
         return TrainedBehaviour(actor, behaviour.expl_noise, learner_metadata(behaviour),
                                 f'final training return {final:.1f} with noise')
     from cospa_core import td3
-    from cospa_core.pipeline import require_jax_dynamics
-    require_jax_dynamics(task, '`cospa behaviour`')
     actor, metrics = td3.train_behaviour(task, config.behaviour, jax.random.key(seed),
                                          progress=progress)
     return TrainedBehaviour(actor, config.behaviour.expl_noise, None,

@@ -75,11 +75,21 @@ def _task_from_mapping(spec: object) -> Task:
     if schedule_spec is not None and not isinstance(schedule_spec, dict):
         raise ValueError(f'schedule must be a mapping (shape, low, high, period, sigma, '
                          f'values), not {schedule_spec!r}')
+    if not schedule_spec and base is None:
+        raise ValueError(f'no schedule: give `schedule:`, or a `base:` task (one of '
+                         f'{sorted(TASKS)}) to take it from')
     schedule = (Schedule(**{**schedule_spec, 'values': tuple(schedule_spec.get('values', ()))})
                 if schedule_spec else base.schedule)
     fields = dataclasses.asdict(base) if base else {}
     fields.pop('schedule', None)
+    if foreign := sorted(set(fields) - known):
+        raise ValueError(f'base {base_name!r} is not a {kind.__name__} (its field(s) '
+                         f'{foreign}): a legged task\'s base is a legged task')
     fields.update(spec)
+    required = {f.name for f in dataclasses.fields(kind)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    if missing := sorted(required - set(fields) - {'schedule'}):
+        raise ValueError(f'missing field(s) {missing}: give them, or a `base:` task')
     for name in ('horizon', 'episodes_per_deployment'):
         value = fields.get(name)
         if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
@@ -87,7 +97,7 @@ def _task_from_mapping(spec: object) -> Task:
     max_action = fields.get('max_action')
     if isinstance(max_action, bool) or not isinstance(max_action, Real) or not (
             0 < max_action < float('inf')):
-        raise ValueError(f'max_action must be a number above 0, got {max_action!r}')
+        raise ValueError(f'max_action must be a finite number above 0, got {max_action!r}')
     if not isinstance(fields.get('name'), str):
         raise ValueError(f'name must be a string, got {fields.get("name")!r}')
     if kind is MujocoTask and not (schedule.support() > 0).all():

@@ -49,7 +49,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                     'my_ant_bags`).')
     generate.add_argument('--task', default='goal2d', help='task name or YAML')
     generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
-    generate.add_argument('--deployments', type=int, default=200, help='default: %(default)s')
+    generate.add_argument('--deployments', type=cli.positive_int, default=200,
+                          help='default: %(default)s')
     generate.add_argument('--random-phase', action='store_true')
     generate.add_argument('--force', action='store_true', help='replace an existing --out')
     generate.add_argument('--without-z', action='store_true',
@@ -123,9 +124,10 @@ def register_cache(commands: argparse._SubParsersAction) -> None:
 
 
 def _is_archive(path: Path) -> bool:
-    """Every entry a deployment's bag folder, as `bags generate` and the logger write them."""
+    """Every entry a deployment's bag folder, as `bags generate` and the logger write them
+    (hidden files, as the archive reader does, aside)."""
     return all(entry.is_dir() and entry.name.startswith('deployment_')
-               for entry in path.iterdir())
+               for entry in path.iterdir() if not entry.name.startswith('.'))
 
 
 def run_generate(args: argparse.Namespace) -> int:
@@ -155,12 +157,14 @@ def run_generate(args: argparse.Namespace) -> int:
     if args.behaviour is not None and args.behaviour_out is not None:
         raise cli.UsageError('--behaviour-out saves a behaviour policy trained here; with '
                              '--behaviour none is trained')
-    if args.deployments < 1:
-        raise cli.UsageError(f'--deployments must be at least 1, got {args.deployments}')
     behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
                                                                        args.seed)
     if not legged:
-        task = cli.simulated_task(args.task, '`cospa bags generate`')
+        from cospa_core.pipeline import require_jax_dynamics
+        try:
+            require_jax_dynamics(task, '`cospa bags generate`')
+        except ValueError as error:
+            raise cli.UsageError(str(error)) from None
     if args.out.exists():  # only once every input is checked: a refusal loses no archive
         if not args.force:
             raise cli.UsageError(f'{args.out} exists; pass --force to replace it')

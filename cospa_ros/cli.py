@@ -218,16 +218,20 @@ def _read_archives(paths: list[Path], args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     """Train from one or more bag archives."""
     from cospa_core.pipeline import records_z
+    replace = getattr(args, 'replace_out', False)  # the demo's runs/demo, once all is checked
     if args.out is not None:
-        new_run_dir(args.out)
+        check_writable(args.out, '--out', folder=True) if replace else new_run_dir(args.out)
     if isinstance(args.task, str):
         args.task = task_named(args.task)
     task, parts = _read_archives(args.bags, args)
     config = _config(args, task)
+    methods = _methods(args.methods, records_z(parts))
     out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
+    if replace and out.exists():
+        import shutil
+        shutil.rmtree(out)
     try:
-        _fit_and_report(task, parts if len(parts) > 1 else parts[0], config,
-                        _methods(args.methods, records_z(parts)), args, out,
+        _fit_and_report(task, parts if len(parts) > 1 else parts[0], config, methods, args, out,
                         [str(p.resolve()) for p in args.bags])
     except ValueError as error:  # data that cannot be trained as asked, e.g. too few deployments
         raise UsageError(str(error)) from None
@@ -245,10 +249,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     args.seeds = args.seeds or DEMO_SEEDS
     args.td3bc_steps = args.td3bc_steps or DEMO_TD3BC_STEPS
     if args.out is None:  # the demo's own folder: each demo replaces the last one's run
-        args.out = Path('runs') / 'demo'
-        if (args.out / 'metrics.json').is_file():
-            import shutil
-            shutil.rmtree(args.out)
+        args.out, args.replace_out = Path('runs') / 'demo', True
     return cmd_train(args)
 
 
@@ -313,8 +314,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(f'closed loop {report["closed_loop"]["mean"]:.2f} ± '
               f'{report["closed_loop"]["ci95"]:.2f}')
     elif args.closed_loop:
-        print(f'no closed loop: a {meta.get("method")} policy keeps no context of episodes, so '
-              'its closed loop is its open loop')
+        from cospa_core.pipeline import CLOSED_LOOP
+        print(f'no closed loop: a {meta["method"]} policy ' + (
+            'keeps no context of episodes, so its closed loop is its open loop'
+            if meta['method'] not in CLOSED_LOOP else f'has no closed loop in {task.name}\'s '
+            'simulator (only the point masses replay one for it)'))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1))
         print(f'wrote {args.out}')
@@ -323,18 +327,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def check_writable(path: Path, option: str, folder: bool) -> None:
     """UsageError now, before any work, where `path` cannot be written as a folder (or, with
-    `folder` false, as a file): what is in the way, or what is not writable."""
-    kind, other = ('a folder', 'a file') if folder else ('a file', 'a folder')
-    if path.exists():
-        if path.is_dir() != folder:
-            raise UsageError(f'{option} {path}: {other} is in the way; give the path of {kind}')
-        target = path
-    else:
-        target = next(p for p in path.absolute().parents if p.exists())
-        if not target.is_dir():
-            raise UsageError(f'{option} {path}: {target} is a file, so {kind} cannot go there')
-    if not os.access(target, os.W_OK | os.X_OK):
-        raise UsageError(f'{option} {path}: {target} is not writable')
+    `folder` false, as a file)."""
+    from cospa_ros.paths import write_problem
+    if (problem := write_problem(path, folder)) is not None:
+        raise UsageError(f'{option} {path}: {problem}')
 
 
 def new_run_dir(path: Path, option: str = '--out') -> Path:
@@ -369,7 +365,11 @@ def simulated_task(spec: str, what: str) -> Task:
 
 def cmd_behaviour(args: argparse.Namespace) -> int:
     """Train a behaviour policy in simulation and save it for the policy node."""
-    from cospa_core.behaviour import save_trained_behaviour, train_task_behaviour
+    from cospa_core.behaviour import (
+        check_behaviour_learner,
+        save_trained_behaviour,
+        train_task_behaviour,
+    )
     task = task_named(args.task)
     config = _config(args, task)
     check_writable(args.out, '--out', folder=True)
@@ -379,10 +379,11 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     if args.source is not None:
         return _reuse_behaviour(args, task, config)
     try:
-        trained = train_task_behaviour(task, config, args.budget, args.algorithm, args.seed,
-                                       args.out / 'training_state', progress=not args.quiet)
+        check_behaviour_learner(task, args.algorithm)
     except ValueError as error:
         raise UsageError(str(error)) from None
+    trained = train_task_behaviour(task, config, args.budget, args.algorithm, args.seed,
+                                   args.out / 'training_state', progress=not args.quiet)
     save_trained_behaviour(args.out, task, config, trained)
     print(f'behaviour policy for {task.name} ({trained.summary}): {args.out}/')
     return 0

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import heapq
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -57,6 +56,7 @@ from cospa_ros.contract import (
     EpisodeEvent,
     recorded_topics,
 )
+from cospa_ros.paths import make_folder
 
 
 class Log(Protocol):
@@ -85,16 +85,7 @@ def bag_path(output_dir: Path | str, deployment: int) -> Path:
 def prepare_output_dir(output_dir: Path | str) -> Path:
     """Create the folder bags go to, before any deployment; ValueError, saying what is wrong,
     where it is a file or cannot be written, so that a logger refuses at start, not later."""
-    path = Path(output_dir)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise ValueError(f'output_dir {path}: a file is in the way; give a folder') from None
-    except OSError as error:
-        raise ValueError(f'output_dir {path}: cannot be created ({error.strerror})') from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f'output_dir {path}: not writable; give a folder you can write')
-    return path
+    return make_folder(Path(output_dir), 'output_dir')
 
 
 @dataclass

@@ -137,14 +137,18 @@ def check_config(path: Path) -> None:
 
     from cospa_core.tasks import yaml_error_line
     if not path.is_file():
-        raise ValueError(f'--config {path}: no such file')
+        raise ValueError(f'--config {path}: ' + ('a folder, not a parameters file'
+                                                 if path.is_dir() else 'no such file'))
     try:
         nodes = yaml.safe_load(path.read_text())
     except yaml.YAMLError as error:
         raise ValueError(f'--config {path}: not YAML ({yaml_error_line(error)})') from None
-    if not isinstance(nodes, dict) or not all(
-            isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)
-            for v in nodes.values()):
+    def parameters(entry: object) -> bool:  # {ros__parameters: ...}, or under namespaces
+        return isinstance(entry, dict) and bool(entry) and (
+            isinstance(entry.get('ros__parameters'), dict)
+            or all(parameters(v) for v in entry.values()))
+
+    if not parameters(nodes):
         raise ValueError(f'--config {path}: a parameters file maps each node name to '
                          '{ros__parameters: {name: value}} (see config/record.yaml)')
 

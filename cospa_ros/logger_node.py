@@ -35,7 +35,13 @@ from cospa_ros.contract import (
     REWARD_TOPIC,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder, prepare_output_dir
-from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, declare_read_only, run_node
+from cospa_ros.node_runtime import (
+    DATA_QOS,
+    EPISODE_QOS,
+    ParameterError,
+    declare_read_only,
+    run_node,
+)
 
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
 TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
@@ -59,8 +65,11 @@ class LoggerNode(Node):
         gap_timeout = declare_read_only(
             self, 'gap_timeout', 5.0, 'seconds to wait for a missing sequence number (a DDS '
             'resend) before counting it as lost; longer than the publishers\' heartbeat period')
-        self.recorder = DeploymentRecorder(prepare_output_dir(output_dir), self.get_logger(),
-                                           compress,
+        try:
+            output = prepare_output_dir(output_dir)
+        except ValueError as error:
+            raise ParameterError(str(error)) from None
+        self.recorder = DeploymentRecorder(output, self.get_logger(), compress,
                                            round(window * 1e9), round(gap_timeout * 1e9))
         self.topics: dict[str, str] = {}
         # The subscriptions live on a node that no executor spins: the timer below takes their

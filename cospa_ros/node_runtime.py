@@ -34,6 +34,11 @@ V = TypeVar('V', bool, int, float, str)
 MAX_INT = 2**31 - 1  # the upper end of an integer range that has none
 
 
+class ParameterError(ValueError):
+    """A parameter value a node cannot use (an unknown task, an unwritable folder): `run_node`
+    reports it as one line and exit code 2, where another error keeps its traceback."""
+
+
 def declare_read_only(node: Node, name: str, default: V, description: str,
                       value_range: tuple[float, float] | None = None) -> V:
     """Declare a parameter that the node reads once, at start (or, in a lifecycle node, at
@@ -76,8 +81,8 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     construction was interrupted has nothing to close. A non-zero int from `close` is the
     process's exit code (the logger's, when a deployment could not be recorded). ROS
     arguments rclpy cannot parse, or a parameter the node refuses while it is built (of the
-    wrong type, out of its range, or a ValueError of its value, such as an unknown task), are
-    one error line and exit code 2, not a traceback.
+    wrong type, out of its range, or a ParameterError, such as an unknown task), are one error
+    line and exit code 2, not a traceback.
 
     rclpy's own signal handlers shut the context down before `close` runs, so nothing can be
     published there. With `publish_at_close`, SIGINT and SIGTERM instead raise
@@ -100,7 +105,7 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     try:
         try:
             node = make_node()
-        except (ParameterException, ValueError) as error:
+        except (ParameterException, ParameterError) as error:
             rclpy.logging.get_logger(program).error(f'refused parameters: {error}')
             raise SystemExit(2) from None
         spin(node)

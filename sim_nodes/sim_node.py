@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -56,13 +55,22 @@ from cospa_ros.contract import (
     REWARD_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS, MAX_INT, declare_read_only, run_node
+from cospa_ros.node_runtime import (
+    DATA_QOS,
+    EPISODE_QOS,
+    MAX_INT,
+    ParameterError,
+    declare_read_only,
+    run_node,
+)
 from cospa_ros.observations import fill_odometry
+from cospa_ros.paths import make_folder, write_problem
 from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, command_problem
 
 ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 MODES = ('lockstep', 'realtime')
 POINT_MASS_STEP = 0.02  # s of sim time per point-mass step (the paper's tasks have none)
+MAX_DEPLOYMENT_ID = 99_999  # deployment_NNNNN: five digits keep the bags in order
 COMMAND_WAIT_WARNING_S = 5.0  # lockstep: a state unanswered this long is warned of
 
 
@@ -116,8 +124,11 @@ class SimNode(Node):
     def __init__(self) -> None:
         super().__init__('sim_node')
         param = functools.partial(declare_read_only, self)
-        task = get_task(param('task', 'goal2d', 'goal1d, goal2d, wind2d, ant_weight, ant_leg, '
-                              'barkour_weight, or a task YAML path'))
+        try:
+            task = get_task(param('task', 'goal2d', 'goal1d, goal2d, wind2d, ant_weight, '
+                                  'ant_leg, barkour_weight, or a task YAML path'))
+        except ValueError as error:
+            raise ParameterError(f'task: {error}') from None
         episodes = param('episodes', 0, 'episodes per deployment (0: the task\'s M)',
                          value_range=(0, MAX_INT))
         horizon = param('horizon', 0, 'steps per episode (0: the task\'s H)',
@@ -132,16 +143,21 @@ class SimNode(Node):
         self.mode = param('mode', 'lockstep', 'lockstep (step on each command) or realtime '
                           '(step on the clock, holding the last command)')
         if self.mode not in MODES:
-            raise ValueError(f'mode {self.mode!r} is not one of {MODES}')
+            raise ParameterError(f'mode {self.mode!r} is not one of {MODES}')
         control_step = getattr(task, 'control_dt', POINT_MASS_STEP)
         step_period = param('step_period', 0.0, 'sim time per step, seconds (0: the task\'s '
                             f'control step, here {control_step:g})',
                             value_range=(0.0, 3600.0)) or control_step
         self.real_time_factor = param('real_time_factor', 1.0, 'realtime mode: sim seconds per '
                                       'wall second', value_range=(1e-3, 1e6))
+        deployments = param('deployments', 1, 'deployments to run', value_range=(1, MAX_INT))
+        first = param('first_deployment', 0, 'id of the first deployment',
+                      value_range=(0, MAX_DEPLOYMENT_ID))
+        if first + deployments - 1 > MAX_DEPLOYMENT_ID:
+            raise ParameterError(f'first_deployment {first} and deployments {deployments}: the '
+                                 f'ids would pass {MAX_DEPLOYMENT_ID}, the most a bag name holds')
         self.run = LockstepRun(
-            task, param('deployments', 1, 'deployments to run', value_range=(1, MAX_INT)),
-            param('first_deployment', 0, 'id of the first deployment', value_range=(0, 99_999)),
+            task, deployments, first,
             param('seed', 0, 'seed of the schedule phase and the initial states'),
             param('random_phase', False, 'draw the schedule phase per deployment'),
             round(step_period * 1e9),
@@ -176,15 +192,15 @@ class SimNode(Node):
         if not path:
             return None
         if not hasattr(self.task, 'robot'):
-            raise ValueError(f'gif: task {self.task.name!r} is not a MuJoCo robot; a GIF is '
+            raise ParameterError(f'gif: task {self.task.name!r} is not a MuJoCo robot; a GIF is '
                              'rendered for the legged tasks')
-        folder = Path(path).parent
-        try:  # at start: a GIF that cannot be written would be lost after the whole run
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise ValueError(f'gif {path}: {folder} cannot be created ({error.strerror})') from None
-        if Path(path).is_dir() or not os.access(folder, os.W_OK):
-            raise ValueError(f'gif {path}: not a file that can be written')
+        # At start: a GIF that cannot be written would be lost after the whole run.
+        if (problem := write_problem(Path(path), folder=False)) is not None:
+            raise ParameterError(f'gif {path}: {problem}')
+        try:
+            make_folder(Path(path).parent, f'gif {path}: its folder')
+        except ValueError as error:
+            raise ParameterError(str(error)) from None
         from cospa_core.mujoco_video import GifRecorder
         return GifRecorder(path, self.task.robot, seconds=seconds)
 

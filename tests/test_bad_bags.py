@@ -326,7 +326,7 @@ def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch
     import cospa_core.pipeline
     import cospa_core.policy
     saved = []
-    monkeypatch.setattr(cli, 'simulated_task', lambda name, what: TASK)
+    monkeypatch.setattr(cli, 'task_named', lambda name: TASK)
     monkeypatch.setattr(cospa_core.pipeline, 'generate_deployments',
                         lambda task, config, key, progress: (good[1], 'actor', None))
     monkeypatch.setattr(cospa_core.policy, 'save_behaviour_checkpoint',

@@ -243,8 +243,9 @@ def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path:
 def test_the_output_folder_is_made_or_refused_before_any_deployment(tmp_path: Path) -> None:
     assert prepare_output_dir(tmp_path / 'new' / 'bags').is_dir()
     (tmp_path / 'file').write_text('')
-    for wrong in (tmp_path / 'file', tmp_path / 'file' / 'bags'):
-        with pytest.raises(ValueError, match=f'output_dir {wrong}: a file is in the way'):
+    for wrong, problem in ((tmp_path / 'file', 'a file is in the way'),
+                           (tmp_path / 'file' / 'bags', 'is a file, so a folder cannot go')):
+        with pytest.raises(ValueError, match=f'output_dir {wrong}: .*{problem}'):
             prepare_output_dir(wrong)
     locked = tmp_path / 'locked'
     locked.mkdir(mode=0o500)

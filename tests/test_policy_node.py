@@ -348,7 +348,8 @@ REFUSED_PARAMETERS = [
     ('cospa_ros.policy_node', 'seed:=abc', "parameter 'seed'"),
     ('sim_nodes.sim_node', 'task:=nope', "unknown task 'nope'"),
     ('sim_nodes.sim_node', 'deployments:=0', 'deployments out of range'),
-    ('sim_nodes.sim_node', 'task:=ant_weight gif:=/proc/none/run.gif', '/proc/none cannot be'),
+    ('sim_nodes.sim_node', 'first_deployment:=99999 deployments:=2', 'the ids would pass 99999'),
+    ('sim_nodes.sim_node', 'task:=ant_weight gif:=/proc/none/run.gif', '/proc/none: cannot be'),
     ('sim_nodes.random_commander', 'horizon:=-1', 'horizon out of range'),
     ('cospa_ros.logger_node', 'compress:=maybe', "parameter 'compress'"),
     ('cospa_ros.logger_node', 'output_dir:=/proc/bags', 'output_dir /proc/bags: cannot be')]
