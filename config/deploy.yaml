@@ -15,6 +15,7 @@ policy_node:
     checkpoint: runs/latest/checkpoints/cospa
     mode: cospa
     state_timeout: 2.0
+    command_subscribers: 2       # the simulator and the logger, before the first command
 logger_node:
   ros__parameters:
     output_dir: bags/deployed

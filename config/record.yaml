@@ -15,6 +15,7 @@ policy_node:
     checkpoint: runs/behaviour
     mode: behaviour              # refuses any other checkpoint
     state_timeout: 2.0           # must exceed the simulator's longest step (lockstep)
+    command_subscribers: 2       # the simulator and the logger, before the first command
 logger_node:
   ros__parameters:
     output_dir: bags/recorded

@@ -108,9 +108,13 @@ class PolicyNode(LifecycleNode):
         param('odom_tolerance', 0.01, 'floating base: seconds between the stamps of a JointState '
               'and of the /odom it is paired with', value_range=(0.0, 1.0))
         param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
+        param('command_subscribers', 1, 'subscriptions /commands must have matched before the '
+              'first command goes out: the robot or simulator, and 2 with a logger, whose bag '
+              'would miss the commands sent before it matched', value_range=(1, 1000))
         param('autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None
         self._unsent: list[Float64MultiArray] = []
+        self._awaited_subscribers = 1  # /commands matches the first command waits for
         self._last_conditions: list[str] | None = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
 
@@ -155,7 +159,7 @@ class PolicyNode(LifecycleNode):
     def _configure(self) -> None:
         value = {p: self.get_parameter(p).value for p in (
             'checkpoint', 'mode', 'task', 'seed', 'noise_seed', 'control_rate', 'state_timeout',
-            'context_bag', 'code_wait', 'odom_tolerance')}
+            'context_bag', 'code_wait', 'odom_tolerance', 'command_subscribers')}
         if not value['checkpoint']:
             raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
                                  '<run>/checkpoints/, or a behaviour policy)')
@@ -187,6 +191,7 @@ class PolicyNode(LifecycleNode):
 
         self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
                                                            DATA_QOS)
+        self._awaited_subscribers = value['command_subscribers']  # until the first command
         self.code_pub = self.create_publisher(Float64MultiArray, PREDICTED_CODE_TOPIC, 10)
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
@@ -272,18 +277,28 @@ class PolicyNode(LifecycleNode):
     # -- outputs ---------------------------------------------------------------------------
 
     def _publish(self, command: np.ndarray | None) -> None:
-        """Publish a command, or hold it until /commands has a subscriber: a command sent
-        before the match is lost, and a lockstep simulator would wait for it forever."""
+        """Publish a command, or hold it until /commands has a subscriber (at first,
+        `command_subscribers`): a command sent before the match is lost, and a lockstep
+        simulator would wait for it forever."""
         if command is None:
             return
         self._unsent.append(Float64MultiArray(data=command.tolist()))
         self._flush()
 
     def _flush(self) -> None:
-        if self._unsent and self.command_pub.get_subscription_count() > 0:
-            for msg in self._unsent:
-                self.command_pub.publish(msg)
-            self._unsent.clear()
+        if not self._unsent:
+            return
+        matched = self.command_pub.get_subscription_count()
+        if matched < max(1, self._awaited_subscribers):
+            self.get_logger().warning(
+                f'holding commands: {COMMANDS_TOPIC} has {matched} of the '
+                f'{self._awaited_subscribers} subscription(s) command_subscribers asks for',
+                throttle_duration_sec=5.0, skip_first=True)
+            return
+        self._awaited_subscribers = 1  # then any subscriber will do: a logger may stop
+        for msg in self._unsent:
+            self.command_pub.publish(msg)
+        self._unsent.clear()
 
     def _report(self) -> None:
         for report in self.controller.take_reports():
