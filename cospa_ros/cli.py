@@ -218,16 +218,17 @@ def _read_archives(paths: list[Path], args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     """Train from one or more bag archives."""
     from cospa_core.pipeline import records_z
-    replace = getattr(args, 'replace_out', False)  # the demo's runs/demo, once all is checked
-    if args.out is not None:
-        check_writable(args.out, '--out', folder=True) if replace else new_run_dir(args.out)
+    # The demo's own runs/demo: a previous demo's run there is replaced, once all is checked.
+    replace = getattr(args, 'replace_out', False) and (args.out / 'metrics.json').is_file()
+    if args.out is not None and not replace:
+        new_run_dir(args.out)
     if isinstance(args.task, str):
         args.task = task_named(args.task)
     task, parts = _read_archives(args.bags, args)
     config = _config(args, task)
     methods = _methods(args.methods, records_z(parts))
     out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
-    if replace and out.exists():
+    if replace:
         import shutil
         shutil.rmtree(out)
     try:

@@ -114,7 +114,7 @@ class PolicyNode(LifecycleNode):
         param('autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None
         self._unsent: list[Float64MultiArray] = []
-        self._awaited_subscribers = 1  # /commands matches the first command waits for
+        self._awaited_subscribers = 1  # matches of /commands the next command waits for
         self._last_conditions: list[str] | None = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
 
@@ -289,7 +289,7 @@ class PolicyNode(LifecycleNode):
         if not self._unsent:
             return
         matched = self.command_pub.get_subscription_count()
-        if matched < max(1, self._awaited_subscribers):
+        if matched < self._awaited_subscribers:
             self.get_logger().warning(
                 f'holding commands: {COMMANDS_TOPIC} has {matched} of the '
                 f'{self._awaited_subscribers} subscription(s) command_subscribers asks for',
