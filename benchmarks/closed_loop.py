@@ -11,7 +11,10 @@ Per task, in one run:
    schedule, its first episodes from the predictor's fallback (as the policy node does), and
    its own deployments are recorded;
 3. COSPA retrains on both archives together (round 2, as `cospa train --bags A --bags B`) and
-   is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`.
+   is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`;
+4. beside it, CPC and the predictor retrain on both archives but TD3+BC on the behaviour
+   archive alone (`pipeline.fit(..., policy_from=(0,))`): `cospa_closed_reencoded`. The
+   encoder learns the policy's own episodes; the policy still imitates the behaviour policy.
 
 The retained gain is (cospa_closed_retrained - blind) / (cospa_open - blind); it is null
 (undefined) where COSPA's open loop is not above Blind, since there is no gain to keep. Writes
@@ -36,7 +39,9 @@ def retained_gains(methods: dict) -> dict[str, float | None]:
     open_gain = methods['cospa_open']['mean'] - blind
     return {name: (methods[key]['mean'] - blind) / open_gain if open_gain > 0 else None
             for name, key in (('closed', 'cospa_closed'),
-                              ('closed_retrained', 'cospa_closed_retrained'))}
+                              ('closed_retrained', 'cospa_closed_retrained'),
+                              ('closed_reencoded', 'cospa_closed_reencoded'))
+            if key in methods}
 
 
 def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
@@ -76,6 +81,10 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
     round2, _ = fit(task, [deployments, recorded], config, ('cospa',),
                     jax.random.fold_in(key, 4), progress=False, curves=False)
     retrained = evaluate(task, config, round2['cospa'], held, jax.random.fold_in(key, 5))
+    reencoded_fit, _ = fit(task, [deployments, recorded], config, ('cospa',),
+                           jax.random.fold_in(key, 4), progress=False, curves=False,
+                           policy_from=(0,))
+    reencoded = evaluate(task, config, reencoded_fit['cospa'], held, jax.random.fold_in(key, 5))
 
     def entry(values: np.ndarray, result) -> dict:
         return {**summarize(values), 'per_seed': np.asarray(values).tolist(),
@@ -85,6 +94,8 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
                'cospa_closed': entry(cospa.closed_loop, cospa),
                'cospa_closed_retrained': entry(retrained.closed_loop, retrained),
                'cospa_open_retrained': entry(retrained.open_loop, retrained),
+               'cospa_closed_reencoded': entry(reencoded.closed_loop, reencoded),
+               'cospa_open_reencoded': entry(reencoded.open_loop, reencoded),
                'blind': entry(round1['blind'].open_loop, round1['blind'])}
     return {**methods, 'behaviour': {'mean': behaviour_return},
             'retained_gain': retained_gains(methods),
@@ -118,7 +129,8 @@ def main() -> None:
                                      f'{g:.2f}') for k, g in task['retained_gain'].items())
         print(f'{name}: ' + ', '.join(f'{m} {task[m]["mean"]:.2f} ± {task[m]["ci95"]:.2f}'
                                       for m in ('cospa_open', 'cospa_closed',
-                                                'cospa_closed_retrained', 'blind'))
+                                                'cospa_closed_retrained',
+                                                'cospa_closed_reencoded', 'blind'))
               + f'; behaviour {task["behaviour"]["mean"]:.2f}; retained gain {gains} '
               f'({task["seconds"]:.0f} s)', flush=True)
 

@@ -105,6 +105,15 @@ def split(deployments: Deployments | Sequence[Deployments],
     return deployments.select(slice(0, n_first)), deployments.select(slice(n_first, None))
 
 
+def training_sources(deployments: Deployments | Sequence[Deployments],
+                     fraction: float) -> np.ndarray:
+    """For each training deployment of `split(deployments, fraction)`, the index of the dataset
+    it came from (all 0 for a single dataset)."""
+    parts = [deployments] if isinstance(deployments, Deployments) else list(deployments)
+    return np.concatenate([np.full(split(part, fraction)[0].shape[0], i)
+                           for i, part in enumerate(parts)])
+
+
 def transition_features(d: Deployments) -> jax.Array:
     """concat(s, a, r, s') per step: [..., 2*obs_dim + act_dim + 1]. The CPC encoder's input."""
     return jnp.concatenate([d.obs, d.action, d.reward[..., None], d.next_obs], -1)

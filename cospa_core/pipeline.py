@@ -36,6 +36,7 @@ from cospa_core.deployments import (
     belief_rollout,
     rollout,
     split,
+    training_sources,
     transition_features,
 )
 from cospa_core.mujoco_tasks import MujocoTask
@@ -600,19 +601,25 @@ def check_methods(methods: tuple[str, ...],
 def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         config: PipelineConfig,
         methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'), key: jax.Array | None = None,
-        progress: bool = True, curves: bool | None = None
+        progress: bool = True, curves: bool | None = None,
+        policy_from: Sequence[int] | None = None
         ) -> tuple[dict[str, MethodResult], Deployments]:
     """Train each method for `config.seeds` seeds on the same data; (results, held out).
 
     Several datasets (a behaviour archive and the policy's own deployments) train together,
-    each split by `config.train_fraction`. `curves` (default: when every held-out episode
-    records z) evaluates the policies in simulation during training, for learning curves; it
-    never changes what is trained.
+    each split by `config.train_fraction`. `policy_from` (default: all) names the datasets
+    whose deployments also train TD3+BC; the others train only the representation (CPC and
+    the predictor, the baselines' beliefs), so that the policy imitates the behaviour policy
+    while the encoder learns the policy's own episodes. `curves` (default: when every held-out
+    episode records z) evaluates the policies in simulation during training, for learning
+    curves; it never changes what is trained.
     """
     check_methods(methods, deployments)
     key = jax.random.key(0) if key is None else key
     config = with_task_action_units(task, config)
     train, held = split(deployments, config.train_fraction)
+    rows = (slice(None) if policy_from is None else
+            np.isin(training_sources(deployments, config.train_fraction), policy_from))
     if curves is None:
         curves = records_z(held) and has_jax_dynamics(task)
     results = {}
@@ -636,7 +643,9 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
             augmentation = hidden_feature(task, noisy_hidden(
                 task, train.hidden, config.noisy_oracle_p, config.seeds, train_key))
             extras['noisy_oracle_p'] = config.noisy_oracle_p
-        buffer, norms, shared = build_buffers(task, train, augmentation, next_augmentation)
+        buffer, norms, shared = build_buffers(
+            task, train.select(rows), augmentation[:, rows],
+            None if next_augmentation is None else next_augmentation[:, rows])
         partial = MethodResult(method, {**arrays, 'state_norm': norms._asdict()}, {}, [],
                                np.zeros(0, int), np.zeros((0, config.seeds)))
         evaluate_curve = None

@@ -129,6 +129,30 @@ def test_several_archives_are_held_out_alike(tiny_data):
     assert np.array_equal(held.obs[5:], second.obs[30:])
 
 
+def test_policy_from_trains_td3bc_on_the_named_archives_and_the_encoder_on_all(tiny_data):
+    """Retraining with the policy's own deployments for the encoder only: TD3+BC sees the
+    behaviour archive alone (Blind's actor as if trained on it alone), CPC sees both."""
+    task, config, deployments = tiny_data
+    config = dataclasses.replace(config, seeds=1)
+    behaviour, own = deployments.select(slice(0, 30)), deployments.select(slice(30, 60))
+    key = jax.random.key(3)
+
+    def leaves(archives, method, policy_from=None, part=None):
+        results, _ = fit(task, archives, config, (method,), key, progress=False, curves=False,
+                         policy_from=policy_from)
+        policy = results[method].policy
+        return jax.tree.leaves(policy if part is None else policy[part])
+
+    def same(a, b):
+        return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+    alone = leaves(behaviour, 'blind')
+    assert same(leaves([behaviour, own], 'blind', policy_from=(0,)), alone)
+    both_cpc = leaves([behaviour, own], 'cospa', part='cpc')
+    assert same(leaves([behaviour, own], 'cospa', policy_from=(0,), part='cpc'), both_cpc)
+    assert not same(leaves(behaviour, 'cospa', part='cpc'), both_cpc)
+
+
 def test_seed_health_flags_a_parked_policy_and_passes_a_responsive_one():
     rng = np.random.default_rng(0)
     data = np.clip(rng.normal(0, 0.5, (1000, 2)), -1, 1)
