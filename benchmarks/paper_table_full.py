@@ -5,7 +5,9 @@
 As benchmarks/paper_table_lowdim.py: per task one dataset (behaviour policy + recording) is
 shared by every method and seed, and the methods train in two worker processes, one per core,
 each with all its seeds in one vmapped program. Each task is written as soon as it is done
-and a task already in --out is kept, so a run that stops resumes at the next task. Also prints
+and a task already in --out is kept, so a run that stops resumes at the next task; a run with
+every task kept rewrites the .md and the aggregate from --out (after paper_table_mujoco.py
+--out results/paper_table_full.json has added Ant-Weight, say). Also prints
 the linear probe of every method's latent against z beside the paper's. Writes
 results/paper_table_full.json and .md.
 """
@@ -39,24 +41,23 @@ def probe_lines(table: dict) -> list[str]:
 
 def aggregate(table: dict, figure: Path) -> tuple[dict, list[str]]:
     """rliable's IQM over tasks and seeds, each task's returns normalised by its Blind (0) and
-    Oracle (1) means, and the performance profiles drawn to `figure`."""
-    import numpy as np
-
+    Oracle (1) means (a task whose Oracle is not above Blind is left out, as the report does),
+    and the performance profiles drawn to `figure`."""
+    from cospa_core.html_report import PROFILE_THRESHOLDS
     from cospa_core.report import LABELS, plot_performance_profiles
-    from cospa_core.stats import bootstrap_iqm, normalised_scores, performance_profile
-    tasks = table['tasks']
-    low = {t: rows['blind']['mean'] for t, rows in tasks.items()}
-    high = {t: rows['oracle']['mean'] for t, rows in tasks.items()}
-    methods = {m for rows in tasks.values() for m in rows}
-    scores = {m: normalised_scores({t: rows[m]['per_seed'] for t, rows in tasks.items()
-                                    if m in rows}, low, high) for m in sorted(methods)}
-    result = {m: bootstrap_iqm(s) for m, s in scores.items()}
-    thresholds = np.linspace(-0.5, 1.5, 81)
-    plot_performance_profiles({m: performance_profile(s, thresholds) for m, s in scores.items()},
-                              thresholds, figure)
+    from cospa_core.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
+    scores, left_out = blind_oracle_scores({
+        task: {method: row['per_seed'] for method, row in rows.items()}
+        for task, rows in table['tasks'].items()})
+    result = {m: bootstrap_iqm(scores[m]) for m in sorted(scores)}
+    plot_performance_profiles({m: performance_profile(s, PROFILE_THRESHOLDS)
+                               for m, s in scores.items()}, PROFILE_THRESHOLDS, figure)
     lines = ['| method | IQM of normalised return [95% CI] | runs |', '|---|---|---|']
     lines += [f'| {LABELS.get(m, m)} | {r["iqm"]:.2f} [{r["ci_low"]:.2f}, {r["ci_high"]:.2f}] '
               f'| {r["runs"]} |' for m, r in result.items()]
+    if left_out:
+        lines += ['', 'Left out, the Oracle not above Blind (knowing z bought nothing at this '
+                  'budget): ' + ', '.join(left_out) + '.']
     return result, lines
 
 
@@ -70,6 +71,17 @@ def main() -> None:
     args = parser.parse_args()
     table = (json.loads(args.out.read_text()) if args.out.exists()
              else {'tasks': {}, 'timing': {}, 'budgets': {}})
+
+    def publish() -> None:
+        table['aggregate'], aggregate_lines = aggregate(
+            table, args.out.with_name(args.out.stem + '_profiles.png'))
+        print('\n'.join(table_lines(table)), '', *probe_lines(table), '', *aggregate_lines,
+              sep='\n', flush=True)
+        write_table(table, args.out, 'Every method: this run beside the paper',
+                    ['## Linear probe of each latent -> z', '', *probe_lines(table), '',
+                     '## Aggregate (Blind 0, Oracle 1 per task)', '', *aggregate_lines, ''])
+
+    ran = False
     with tempfile.TemporaryDirectory() as tmp:
         for task_name in args.tasks.split(','):
             if task_name in table['tasks']:
@@ -79,13 +91,10 @@ def main() -> None:
             table['tasks'][task_name] = task_rows(run)
             table['timing'][task_name] = timing_of(run, GROUPS)
             table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
-            table['aggregate'], aggregate_lines = aggregate(
-                table, args.out.with_name(args.out.stem + '_profiles.png'))
-            print('\n'.join(table_lines(table)), '', *probe_lines(table), '', *aggregate_lines,
-                  sep='\n', flush=True)
-            write_table(table, args.out, 'Every method: this run beside the paper',
-                        ['## Linear probe of each latent -> z', '', *probe_lines(table), '',
-                         '## Aggregate (Blind 0, Oracle 1 per task)', '', *aggregate_lines, ''])
+            publish()
+            ran = True
+    if not ran:
+        publish()
 
 
 if __name__ == '__main__':

@@ -100,7 +100,8 @@ def table_lines(table: dict) -> list[str]:
             ref = paper[task_name][method]
             closed = row.get('closed_loop')
             closed_text = f'{closed["mean"]:.2f} ± {closed["ci95"]:.2f}' if closed else '='
-            target = f'>= {PAPER_TARGETS[task_name]}' if method == 'cospa' else ''
+            target = (f'>= {PAPER_TARGETS[task_name]}'
+                      if method == 'cospa' and task_name in PAPER_TARGETS else '')
             lines.append(f'| {task_name} | {method} | {row["mean"]:.2f} ± {row["ci95"]:.2f} | '
                          f'{row["iqm"]:.2f} | {row["seeds"]} | {closed_text} | '
                          f'{ref[0]:.2f} ± {ref[1]:.2f} | {target} |')
@@ -139,6 +140,11 @@ def write_table(table: dict, out: Path,
     for task_name, timing in table['timing'].items():
         md.append(f'- {task_name}: {timing["wall_seconds"]:.0f} s wall for behaviour policy, '
                   f'data and all methods and seeds; budgets {table["budgets"][task_name]}')
+    for task_name, scale in table.get('scale', {}).items():  # a legged task's paper_table_mujoco
+        md.append(f'- {task_name} (benchmarks/paper_table_mujoco.py): {scale["deployments"]} '
+                  f'deployments of {scale["episodes"]} x {scale["horizon"]} steps, behaviour '
+                  f'return {scale["behaviour_return"]:.1f}, CPC {scale["cpc_steps"]} and TD3+BC '
+                  f'{scale["td3bc_steps"]} updates; {scale["paper"]}')
     out.with_suffix('.md').write_text('\n'.join(md) + '\n')
     print(f'wrote {out} and {out.with_suffix(".md")}')
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from cospa_core.report import LABELS, paper_results, plot_performance_profiles
-from cospa_core.stats import bootstrap_iqm, normalised_scores, performance_profile
+from cospa_core.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
 
 PROFILE_THRESHOLDS = np.linspace(-0.5, 1.5, 81)
 
@@ -147,19 +147,9 @@ def _aggregate_section(runs: dict[str, dict[str, Any]]) -> str:
     """rliable's aggregate over every run that scored Blind and the Oracle: each seed's return
     normalised by the run's Blind (0) and Oracle (1) means, then the IQM with a stratified
     bootstrap CI and the performance profiles. Empty without such a run."""
-    scores: dict[str, dict[str, np.ndarray]] = {}
-    for name, metrics in runs.items():
-        methods = metrics['methods']
-        if not all('per_seed' in methods.get(m, {}) for m in ('blind', 'oracle')):
-            continue
-        low = float(np.mean(methods['blind']['per_seed']))
-        high = float(np.mean(methods['oracle']['per_seed']))
-        if high <= low:
-            continue
-        for method, entry in methods.items():
-            if 'per_seed' in entry:
-                scores.setdefault(method, {}).update(normalised_scores(
-                    {name: entry['per_seed']}, {name: low}, {name: high}))
+    scores, _ = blind_oracle_scores({
+        name: {method: entry['per_seed'] for method, entry in metrics['methods'].items()
+               if 'per_seed' in entry} for name, metrics in runs.items()})
     if not scores:
         return ''
     rows = []

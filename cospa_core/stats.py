@@ -38,11 +38,26 @@ def summarize(per_seed: np.ndarray) -> dict[str, float]:
             'seeds': int(per_seed.size)}
 
 
-def normalised_scores(per_seed: dict[str, np.ndarray], low: dict[str, float],
-                      high: dict[str, float]) -> dict[str, np.ndarray]:
-    """Per task, (score - low) / (high - low): e.g. Blind's mean at 0 and the Oracle's at 1."""
-    return {task: (np.asarray(x, np.float64) - low[task]) / (high[task] - low[task])
-            for task, x in per_seed.items()}
+def blind_oracle_scores(runs: dict[str, dict[str, list[float]]]
+                        ) -> tuple[dict[str, dict[str, np.ndarray]], list[str]]:
+    """Each run's per-seed returns {run: {method: per_seed}} normalised by that run's Blind
+    (0) and Oracle (1) means, as {method: {run: scores}}; and the runs left out, named: those
+    without both, or where the Oracle is not above Blind (knowing z bought nothing there, so
+    the scale is undefined)."""
+    scores: dict[str, dict[str, np.ndarray]] = {}
+    left_out = []
+    for run, methods in runs.items():
+        if not {'blind', 'oracle'} <= set(methods):
+            left_out.append(run)
+            continue
+        low, high = float(np.mean(methods['blind'])), float(np.mean(methods['oracle']))
+        if high <= low:
+            left_out.append(run)
+            continue
+        for method, per_seed in methods.items():
+            scores.setdefault(method, {})[run] = (np.asarray(per_seed, np.float64) - low) / (
+                high - low)
+    return scores, left_out
 
 
 def bootstrap_iqm(scores: dict[str, np.ndarray], reps: int = 2000,

@@ -152,11 +152,18 @@ def test_cospa_core_imports_no_rclpy_and_mujoco_only_for_its_robots():
 
 
 def test_rliable_aggregates_resample_seeds_within_each_task():
-    from cospa_core.stats import bootstrap_iqm, normalised_scores, performance_profile
-    scores = normalised_scores({'a': [0.0, 10.0, 20.0], 'b': [-1.0, -1.0, 3.0]},
-                               low={'a': 0.0, 'b': -1.0}, high={'a': 20.0, 'b': 3.0})
+    from cospa_core.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
+    by_method, left_out = blind_oracle_scores({
+        'a': {'cospa': [0.0, 10.0, 20.0], 'blind': [0.0, 0.0], 'oracle': [20.0, 20.0]},
+        'b': {'cospa': [-1.0, -1.0, 3.0], 'blind': [-1.0], 'oracle': [3.0]},
+        'z_buys_nothing': {'cospa': [5.0], 'blind': [4.0], 'oracle': [3.0]},
+        'no_oracle': {'cospa': [5.0], 'blind': [4.0]}})
+    assert left_out == ['z_buys_nothing', 'no_oracle']
+    scores = by_method['cospa']
+    assert sorted(scores) == ['a', 'b']
     np.testing.assert_allclose(scores['a'], [0.0, 0.5, 1.0])
     np.testing.assert_allclose(scores['b'], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(by_method['oracle']['a'], [1.0, 1.0])
     agg = bootstrap_iqm(scores, reps=500)
     assert agg['runs'] == 6 and agg['iqm'] == pytest.approx(np.mean([0.0, 0.0, 0.5, 1.0]))
     assert 0.0 <= agg['ci_low'] <= agg['iqm'] <= agg['ci_high'] <= 1.0
