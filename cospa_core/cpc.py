@@ -4,9 +4,12 @@ g_enc encodes every transition concat(s, a, r, s'); an episode's code z~_i is th
 its transition encodings. The GRU g_ar summarises the codes of the N_cpc context episodes
 i-N_cpc+1 .. i into c_i, and the classifier f(c_i, z~) must pick the same deployment's episode
 i+k among the episodes i+k of the other deployments in the batch (InfoNCE, softmax
-cross-entropy). The episode codes, not c_i, are the inferred hidden parameter. Unlike the
-reference code, g_ar really has gru_size units (not d) and the loss is softmax InfoNCE over all
-in-batch negatives (its sigmoid loss and 10 shared negatives remain options).
+cross-entropy). Where several archives train together (a behaviour policy's and the deployed
+policy's own), the negatives come from the row's own archive only: otherwise which policy
+played an episode would tell the positive apart, and the code would learn the policy beside z.
+The episode codes, not c_i, are the inferred hidden parameter. Unlike the reference code,
+g_ar really has gru_size units (not d) and the loss is softmax InfoNCE over all in-batch
+negatives (its sigmoid loss and 10 shared negatives remain options).
 
 Inputs are standardised transition features [N, M, H, F] and a step mask [N, M, H]
 (deployments.transition_features + Normalizer). Steps outside the mask never enter the
@@ -96,6 +99,7 @@ class Batch(NamedTuple):
     features: jax.Array    # [B, N_cpc + 1, S, F]: sampled valid steps, zero where none
     valid: jax.Array       # bool [B, N_cpc + 1]: the episode has a valid step
     deployment: jax.Array  # int [B]
+    archive: jax.Array     # int [B]: the archive of the row's deployment
     candidates: jax.Array  # int [B, C]: the rows whose positive is a candidate of row b
     labels: jax.Array      # int [B]: the column of row b's own positive in candidates
 
@@ -119,9 +123,10 @@ def init(config: CPCConfig, key: jax.Array, feature_dim: int) -> CPCState:
 
 
 def sample_batch(config: CPCConfig, key: jax.Array, features: jax.Array,
-                 mask: jax.Array) -> Batch:
+                 mask: jax.Array, archive: jax.Array | None = None) -> Batch:
     """Rows of (deployment, i ~ U{N_cpc-1 .. M-1-k}) (0-based), with S valid steps drawn with
-    replacement from each of the row's episodes i-N_cpc+1 .. i and i+k."""
+    replacement from each of the row's episodes i-N_cpc+1 .. i and i+k. `archive` [N] is the
+    archive of each deployment (default: one archive)."""
     n, m, h = mask.shape
     if m < config.context + config.offset:
         raise ValueError(f'{m} episodes per deployment cannot hold {config.context} context '
@@ -146,7 +151,8 @@ def sample_batch(config: CPCConfig, key: jax.Array, features: jax.Array,
         offsets = 1 + jax.random.permutation(k_neg, b - 1)[:config.n_negatives]
         candidates = (rows[:, None] + jnp.concatenate([jnp.zeros(1, int), offsets])) % b
         labels = jnp.zeros(b, int)
-    return Batch(x, valid, deployment, candidates, labels)
+    archive = jnp.zeros(n, int) if archive is None else archive
+    return Batch(x, valid, deployment, archive[deployment], candidates, labels)
 
 
 def score_pairs(classifier_params: dict, c: jax.Array, x: jax.Array,
@@ -200,7 +206,8 @@ def contrastive_loss(logits: jax.Array, valid: jax.Array, labels: jax.Array,
 
 
 def loss_fn(params: dict, config: CPCConfig, batch: Batch) -> tuple[jax.Array, dict]:
-    """The CPC loss of one batch; negatives from the same deployment as the row are dropped."""
+    """The CPC loss of one batch; negatives from the row's own deployment, or from another
+    archive than the row's, are dropped."""
     encoder, context, _ = _networks(config)
     codes = encoder.apply({'params': params['encoder']}, batch.features).mean(-2)  # [B, E, d]
     c = context.apply({'params': params['context']}, codes[:, :-1])
@@ -208,26 +215,28 @@ def loss_fn(params: dict, config: CPCConfig, batch: Batch) -> tuple[jax.Array, d
                          None if config.n_negatives is None else batch.candidates)
     same_deployment = batch.deployment[batch.candidates] == batch.deployment[:, None]
     own = jnp.arange(batch.candidates.shape[1]) == batch.labels[:, None]
-    candidate_valid = batch.valid[batch.candidates, -1] & (own | ~same_deployment)
+    same_archive = batch.archive[batch.candidates] == batch.archive[:, None]
+    candidate_valid = batch.valid[batch.candidates, -1] & (own | (~same_deployment & same_archive))
     return contrastive_loss(logits, candidate_valid, batch.labels, batch.valid.all(-1),
                             config.loss)
 
 
-def make_update(config: CPCConfig) -> Callable[[CPCState, jax.Array, jax.Array],
-                                               tuple[CPCState, dict]]:
-    """update(state, features, mask): updates_per_call Adam steps (lax.scan), batches sampled
-    on the device. Metrics are per update, [updates_per_call]."""
+def make_update(config: CPCConfig) -> Callable[..., tuple[CPCState, dict]]:
+    """update(state, features, mask, archive=None): updates_per_call Adam steps (lax.scan),
+    batches sampled on the device. Metrics are per update, [updates_per_call]."""
     optimizer = optax.adam(config.lr)
 
-    def one_update(state: CPCState, features: jax.Array, mask: jax.Array):
+    def one_update(state: CPCState, features: jax.Array, mask: jax.Array,
+                   archive: jax.Array | None):
         key, batch_key = jax.random.split(state.key)
-        batch = sample_batch(config, batch_key, features, mask)
+        batch = sample_batch(config, batch_key, features, mask, archive)
         grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, config, batch)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         return CPCState(optax.apply_updates(state.params, updates), opt_state, key), metrics
 
-    def update(state: CPCState, features: jax.Array, mask: jax.Array):
-        return jax.lax.scan(lambda s, _: one_update(s, features, mask), state,
+    def update(state: CPCState, features: jax.Array, mask: jax.Array,
+               archive: jax.Array | None = None):
+        return jax.lax.scan(lambda s, _: one_update(s, features, mask, archive), state,
                             length=config.updates_per_call)
 
     return update

@@ -105,13 +105,14 @@ def split(deployments: Deployments | Sequence[Deployments],
     return deployments.select(slice(0, n_first)), deployments.select(slice(n_first, None))
 
 
-def training_sources(deployments: Deployments | Sequence[Deployments],
-                     fraction: float) -> np.ndarray:
-    """For each training deployment of `split(deployments, fraction)`, the index of the dataset
-    it came from (all 0 for a single dataset)."""
+def split_sources(deployments: Deployments | Sequence[Deployments],
+                  fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each deployment of `split(deployments, fraction)`'s (training, held out), the index
+    of the dataset it came from (all 0 for a single dataset)."""
     parts = [deployments] if isinstance(deployments, Deployments) else list(deployments)
-    return np.concatenate([np.full(split(part, fraction)[0].shape[0], i)
-                           for i, part in enumerate(parts)])
+    pairs = [split(part, fraction) for part in parts]
+    return tuple(np.concatenate([np.full(pair[j].shape[0], i) for i, pair in enumerate(pairs)])
+                 for j in (0, 1))
 
 
 def transition_features(d: Deployments) -> jax.Array:

@@ -36,7 +36,7 @@ from cospa_core.deployments import (
     belief_rollout,
     rollout,
     split,
-    training_sources,
+    split_sources,
     transition_features,
 )
 from cospa_core.mujoco_tasks import MujocoTask
@@ -165,21 +165,27 @@ def predicted_codes(config: PipelineConfig, arrays: dict, codes: jax.Array) -> j
 
 
 def _held_out_cpc_accuracy(config: PipelineConfig, params: dict, features: jax.Array,
-                           mask: jax.Array, key: jax.Array) -> jax.Array:
+                           mask: jax.Array, archive: jax.Array, key: jax.Array) -> jax.Array:
     """One seed's CPC accuracy on batches drawn from held-out deployments."""
     def one(k: jax.Array) -> jax.Array:
-        batch = cpc.sample_batch(config.cpc, k, features, mask)
+        batch = cpc.sample_batch(config.cpc, k, features, mask, archive)
         return cpc.loss_fn(params, config.cpc, batch)[1]['accuracy']
     return jax.vmap(one)(jax.random.split(key, CPC_EVAL_BATCHES)).mean()
 
 
 def fit_cospa(task: Task, train: Deployments, held: Deployments,
-              config: PipelineConfig, key: jax.Array, progress: bool
+              config: PipelineConfig, key: jax.Array, progress: bool,
+              archives: tuple[np.ndarray, np.ndarray] | None = None
               ) -> tuple[np.ndarray, dict[str, Any], dict[str, Any], dict[str, Any]]:
     """CPC and the predictor for all seeds at once, on the training deployments.
 
-    Returns (training codes [S, N, M, d], arrays with a seed axis, diagnostics, plot extras).
+    `archives`: the archive of each (training, held-out) deployment, for CPC's negatives
+    (default: one archive). Returns (training codes [S, N, M, d], arrays with a seed axis,
+    diagnostics, plot extras).
     """
+    if archives is None:
+        archives = (np.zeros(train.shape[0], int), np.zeros(held.shape[0], int))
+    archive_train, archive_held = (jnp.asarray(a) for a in archives)
     feature_norm = Normalizer.fit(transition_features(train), train.mask)
     features_train = feature_norm(transition_features(train))
     features_held = feature_norm(transition_features(held))
@@ -188,7 +194,8 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
 
     cpc_state = jax.vmap(lambda k: cpc.init(config.cpc, k, features_train.shape[-1]))(cpc_keys)
     cpc_state, cpc_history = train_seeds(
-        cpc.make_update(config.cpc), cpc_state, (features_train, train.mask), (None, None),
+        cpc.make_update(config.cpc), cpc_state, (features_train, train.mask, archive_train),
+        (None, None, None),
         config.cpc.train_steps // config.cpc.updates_per_call, 'CPC', progress)
 
     def encode(params: dict, features: jax.Array, mask: jax.Array) -> jax.Array:
@@ -210,8 +217,8 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     prediction = jax.vmap(lambda p, c: predictor.predict(
         config.predictor, p, context_windows(c, n_context)))(pred_state.params, codes_held)
     target = codes_held[:, :, n_context:]
-    held_accuracy = jax.vmap(_held_out_cpc_accuracy, in_axes=(None, 0, None, None, 0))(
-        config, cpc_state.params, features_held, jnp.asarray(held.mask),
+    held_accuracy = jax.vmap(_held_out_cpc_accuracy, in_axes=(None, 0, None, None, None, 0))(
+        config, cpc_state.params, features_held, jnp.asarray(held.mask), archive_held,
         jax.random.split(key, seeds))
 
     references = [diagnostics.drift_reference(np.asarray(codes_train[s]),
@@ -618,8 +625,8 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     key = jax.random.key(0) if key is None else key
     config = with_task_action_units(task, config)
     train, held = split(deployments, config.train_fraction)
-    rows = (slice(None) if policy_from is None else
-            np.isin(training_sources(deployments, config.train_fraction), policy_from))
+    archives = split_sources(deployments, config.train_fraction)
+    rows = slice(None) if policy_from is None else np.isin(archives[0], policy_from)
     if curves is None:
         curves = records_z(held) and has_jax_dynamics(task)
     results = {}
@@ -630,7 +637,7 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         report, extras, arrays, next_augmentation = {}, {}, {}, None
         if method == 'cospa':
             augmentation, arrays, report, extras = fit_cospa(task, train, held, config,
-                                                             method_key, progress)
+                                                             method_key, progress, archives)
         elif method in BASELINES:
             augmentation, next_augmentation, arrays, report, extras = baselines.fit(
                 task, method, train, held, config, method_key, progress)

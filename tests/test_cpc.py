@@ -65,13 +65,16 @@ def test_cheap_pair_scoring_equals_concat_scoring(n_negatives):
     np.testing.assert_allclose(cheap, naive, rtol=1e-5, atol=1e-5)
 
 
-def test_masks_exclude_invalid_steps_episodes_and_same_deployment_negatives():
+@pytest.mark.parametrize('archive', [None, (0, 0, 1, 1, 1)])
+def test_masks_exclude_invalid_steps_episodes_and_same_deployment_negatives(archive):
+    """Negatives come from other deployments of the row's own archive (one by default)."""
     n, m, h = 5, 6, 8  # few deployments: rows often share one, which must not be a negative
     k_f, k_mask, k_batch = jax.random.split(jax.random.key(0), 3)
     mask = jax.random.bernoulli(k_mask, 0.5, (n, m, h)).at[:2, 4].set(False)  # empty episodes
     features = jnp.where(mask[..., None], jax.random.normal(k_f, (n, m, h, 3)), jnp.nan)
     config = TINY
-    batch = jax.jit(cpc.sample_batch, static_argnums=0)(config, k_batch, features, mask)
+    batch = jax.jit(cpc.sample_batch, static_argnums=0)(
+        config, k_batch, features, mask, None if archive is None else jnp.array(archive))
     assert np.isfinite(batch.features).all()  # only valid steps were drawn; empty episodes zeroed
     assert not batch.valid.all() and batch.valid.any()
     params = cpc.init(config, jax.random.key(1), 3).params
@@ -85,11 +88,13 @@ def test_masks_exclude_invalid_steps_episodes_and_same_deployment_negatives():
                             -1)
     logits = np.asarray(cpc.MLP(config.hidden, 1).apply({'params': params['classifier']}, pairs))
     valid, deployment = np.asarray(batch.valid), np.asarray(batch.deployment)
+    of = np.zeros(n, int) if archive is None else np.array(archive)
     losses = []
     for row in range(b):
         if valid[row].all():
             kept = [j for j in range(b) if j == row or (
-                valid[j, -1] and deployment[j] != deployment[row])]
+                valid[j, -1] and deployment[j] != deployment[row]
+                and of[deployment[j]] == of[deployment[row]])]
             row_logits = logits[row, kept, 0]
             losses.append(np.log(np.exp(row_logits).sum()) - logits[row, row, 0])
     assert losses and float(loss) == pytest.approx(float(np.mean(losses)), rel=1e-5)
