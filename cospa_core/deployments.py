@@ -105,10 +105,10 @@ def split(deployments: Deployments | Sequence[Deployments],
     return deployments.select(slice(0, n_first)), deployments.select(slice(n_first, None))
 
 
-def split_sources(deployments: Deployments | Sequence[Deployments],
+def split_archive_ids(deployments: Deployments | Sequence[Deployments],
                   fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """For each deployment of `split(deployments, fraction)`'s (training, held out), the index
-    of the dataset it came from (all 0 for a single dataset)."""
+    of the archive (dataset) it came from: all 0 for a single one."""
     parts = [deployments] if isinstance(deployments, Deployments) else list(deployments)
     pairs = [split(part, fraction) for part in parts]
     return tuple(np.concatenate([np.full(pair[j].shape[0], i) for i, pair in enumerate(pairs)])

@@ -36,7 +36,7 @@ from cospa_core.deployments import (
     belief_rollout,
     rollout,
     split,
-    split_sources,
+    split_archive_ids,
     transition_features,
 )
 from cospa_core.mujoco_tasks import MujocoTask
@@ -625,7 +625,7 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     key = jax.random.key(0) if key is None else key
     config = with_task_action_units(task, config)
     train, held = split(deployments, config.train_fraction)
-    archives = split_sources(deployments, config.train_fraction)
+    archives = split_archive_ids(deployments, config.train_fraction)
     rows = slice(None) if policy_from is None else np.isin(archives[0], policy_from)
     if curves is None:
         curves = records_z(held) and has_jax_dynamics(task)
