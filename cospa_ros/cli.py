@@ -496,8 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument('--bags', type=Path, required=True, action='append',
                        help='archive directory; repeat to train on several archives of one task '
                             '(each is split into training and held-out deployments alike, and '
-                            'CPC draws its negatives within each, so that the policy that '
-                            'recorded an archive does not enter the code)')
+                            'CPC draws its negatives within each, so that telling the '
+                            'recording policies apart cannot help it)')
     train.add_argument('--task', help='expected task (name or YAML); default: from the bags')
     train.add_argument('--skip-bad', action='store_true',
                        help='skip deployments that fail validation and list them')
