@@ -98,11 +98,17 @@ def split(deployments: Deployments | Sequence[Deployments],
     if not isinstance(deployments, Deployments):
         pairs = [split(part, fraction) for part in deployments]
         return join([p[0] for p in pairs]), join([p[1] for p in pairs])
-    n_first = int(round(deployments.shape[0] * fraction))
-    if not 0 < n_first < deployments.shape[0]:
-        raise ValueError(f'cannot split {deployments.shape[0]} deployments at {fraction}: '
-                         f'training and evaluation each need at least one')
+    n_first = _training_count(deployments.shape[0], fraction)
     return deployments.select(slice(0, n_first)), deployments.select(slice(n_first, None))
+
+
+def _training_count(n: int, fraction: float) -> int:
+    """How many of n deployments `split` trains on."""
+    n_first = int(round(n * fraction))
+    if not 0 < n_first < n:
+        raise ValueError(f'cannot split {n} deployments at {fraction}: '
+                         f'training and evaluation each need at least one')
+    return n_first
 
 
 def split_archive_ids(deployments: Deployments | Sequence[Deployments],
@@ -110,9 +116,9 @@ def split_archive_ids(deployments: Deployments | Sequence[Deployments],
     """For each deployment of `split(deployments, fraction)`'s (training, held out), the index
     of the archive (dataset) it came from: all 0 for a single one."""
     parts = [deployments] if isinstance(deployments, Deployments) else list(deployments)
-    pairs = [split(part, fraction) for part in parts]
-    return tuple(np.concatenate([np.full(pair[j].shape[0], i) for i, pair in enumerate(pairs)])
-                 for j in (0, 1))
+    sizes = [(n := part.shape[0], _training_count(n, fraction)) for part in parts]
+    return (np.concatenate([np.full(first, i) for i, (_, first) in enumerate(sizes)]),
+            np.concatenate([np.full(n - first, i) for i, (n, first) in enumerate(sizes)]))
 
 
 def transition_features(d: Deployments) -> jax.Array:
