@@ -1,7 +1,7 @@
 """The closed loop as a robot sees it: does COSPA keep its gain when fed its own episodes?
 
     .venv/bin/python benchmarks/closed_loop.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
-        [--budget fast] [--policy-deployments 0.5]
+        [--budget fast] [--policy-deployments 0.5] [--set policy_code=predicted]
 
 Per task, in one run:
 1. the behaviour policy records the dataset (as `cospa bags generate`); COSPA and Blind train
@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from robustness import overridden
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,7 +46,7 @@ def retained_gains(methods: dict) -> dict[str, float | None]:
 
 
 def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
-             seed: int) -> dict:
+             seed: int, settings: list[str]) -> dict:
     import jax
 
     from cospa_core.configs import default_config
@@ -61,7 +62,7 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
     from cospa_core.stats import summarize
     from cospa_core.tasks import get_task
     task = get_task(task_name)
-    config = default_config(task, budget, seeds=seeds)
+    config = overridden(default_config(task, budget, seeds=seeds), settings)
     key = jax.random.key(seed)
     start = time.perf_counter()
     deployments, _, _ = generate_deployments(task, config, jax.random.fold_in(key, 0),
@@ -115,14 +116,19 @@ def main() -> None:
                         help='deployments the policy records, as a fraction of the '
                              "behaviour archive's. Default: %(default)s")
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help='override a setting, as in robustness.py')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'closed_loop.json')
     args = parser.parse_args()
     results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for name in args.tasks.split(','):
-        task = run_task(name, args.seeds, args.budget, args.policy_deployments, args.seed)
+        task = run_task(name, args.seeds, args.budget, args.policy_deployments, args.seed,
+                        args.set)
+        task['settings'] = args.set
         results['tasks'][name] = task
         results['command'] = ('benchmarks/closed_loop.py ' + ' '.join(
-            f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items() if k != 'out'))
+            [f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items()
+             if k not in ('out', 'set')] + [f'--set {s}' for s in args.set]))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
         gains = ', '.join(f'{k} ' + ('undefined (COSPA open <= Blind)' if g is None else

@@ -1,7 +1,8 @@
 """Does any seed fail? Every method and seed against the behaviour policy that recorded the data.
 
     .venv/bin/python benchmarks/robustness.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
-        [--phases fixed,random] [--budget fast] [--set td3bc.layer_norm=True]
+        [--phases fixed,random] [--budget fast] [--methods cospa,blind,oracle]
+        [--set td3bc.layer_norm=True] [--set policy_code=predicted]
 
 On a robot's archive no return can be measured, so a seed that ends below the behaviour policy
 that recorded the data must be caught by training's own diagnostics. Per task and schedule
@@ -26,17 +27,25 @@ MARGIN = 0.10  # a seed may end at most this fraction of |behaviour return| belo
 
 
 def overridden(config, settings: list[str]):
-    """`config` with `section.field=value` settings applied (values as Python literals)."""
+    """`config` with `section.field=value` or `field=value` settings applied (values as Python
+    literals, or else strings)."""
     for setting in settings:
-        path, value = setting.split('=', 1)
+        path, text = setting.split('=', 1)
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        if '.' not in path:
+            config = dataclasses.replace(config, **{path: value})
+            continue
         section, name = path.split('.')
-        part = dataclasses.replace(getattr(config, section), **{name: ast.literal_eval(value)})
+        part = dataclasses.replace(getattr(config, section), **{name: value})
         config = dataclasses.replace(config, **{section: part})
     return config
 
 
 def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
-        settings: list[str]) -> dict:
+        settings: list[str], methods: tuple[str, ...] = ('cospa', 'blind', 'oracle')) -> dict:
     import jax
 
     from cospa_core.configs import default_config
@@ -52,7 +61,7 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
                                              progress=False)
     behaviour = float(np.asarray(episode_returns(deployments)).mean())
     threshold = behaviour - MARGIN * abs(behaviour)
-    results, _ = fit_and_evaluate(task, deployments, config, ('cospa', 'blind', 'oracle'),
+    results, _ = fit_and_evaluate(task, deployments, config, methods,
                                   jax.random.fold_in(key, 1), progress=False)
     methods = {}
     for name, result in results.items():
@@ -76,14 +85,17 @@ def main() -> None:
     parser.add_argument('--seeds', type=int, default=5)
     parser.add_argument('--budget', default='fast', choices=('fast', 'paper', 'tiny'))
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
-                        help='override a setting, e.g. td3bc.layer_norm=True')
+    parser.add_argument('--methods', default='cospa,blind,oracle')
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help='override a setting, e.g. td3bc.layer_norm=True or '
+                             'policy_code=predicted')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'robustness.json')
     args = parser.parse_args()
     results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for task in args.tasks.split(','):
         for phase in args.phases.split(','):
-            entry = run(task, phase == 'random', args.seeds, args.budget, args.seed, args.set)
+            entry = run(task, phase == 'random', args.seeds, args.budget, args.seed, args.set,
+                        tuple(args.methods.split(',')))
             entry['settings'] = args.set
             results['tasks'].setdefault(task, {})[phase] = entry
             results['margin'] = MARGIN

@@ -24,6 +24,7 @@ if TYPE_CHECKING:  # it loads MuJoCo
     from cospa_core.mujoco_behaviour import BehaviourConfig
 
 BUDGETS = ('fast', 'paper', 'tiny')
+POLICY_CODES = ('inferred', 'predicted')
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,14 @@ class PipelineConfig:
     noisy_oracle_p: float = 0.84    # P(z~ = z) of the noisy Oracle
     eval_every: int = 2             # TD3+BC calls between evaluations (learning curves)
     random_phase: bool = False      # paper: every deployment starts at phase 0
+    # The code TD3+BC's training states carry: 'inferred', episode i's own code (the paper's),
+    # or 'predicted', the predictor's forecast from the episodes before i, which is what the
+    # policy is given when it is deployed.
+    policy_code: str = 'inferred'
+
+    def __post_init__(self) -> None:
+        if self.policy_code not in POLICY_CODES:
+            raise ValueError(f'policy_code {self.policy_code!r} is not one of {POLICY_CODES}')
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

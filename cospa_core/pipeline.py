@@ -158,6 +158,15 @@ def episode_codes(config: PipelineConfig, arrays: dict, deployments: Deployments
     return Normalizer(**arrays['latent_norm'])(latents)
 
 
+def deployment_windows(codes: jax.Array, n_context: int) -> jax.Array:
+    """[N, M, d] -> [N, M, N_c, d]: for every episode i, `padded_window` of the codes before it
+    (the zero code for the first episode)."""
+    m = codes.shape[1]
+    index = jnp.clip(jnp.arange(m)[:, None] + jnp.arange(-n_context, 0)[None], 0, None)
+    first = (jnp.arange(m) == 0)[None, :, None, None]
+    return jnp.where(first, 0.0, codes[:, index])
+
+
 def predicted_codes(config: PipelineConfig, arrays: dict, codes: jax.Array) -> jax.Array:
     """One seed's predicted code of each episode i >= N_c from the codes before it."""
     windows = context_windows(codes, config.predictor.context)
@@ -180,8 +189,8 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     """CPC and the predictor for all seeds at once, on the training deployments.
 
     `archives`: the archive of each (training, held-out) deployment, for CPC's negatives
-    (default: one archive). Returns (training codes [S, N, M, d], arrays with a seed axis,
-    diagnostics, plot extras).
+    (default: one archive). Returns (the training episodes' codes for TD3+BC [S, N, M, d], as
+    `config.policy_code` says; arrays with a seed axis; diagnostics; plot extras).
     """
     if archives is None:
         archives = (np.zeros(train.shape[0], int), np.zeros(held.shape[0], int))
@@ -231,6 +240,10 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
               'drift': {'codes': np.stack([r[0] for r in references]),
                         'threshold': np.array([r[1] for r in references], np.float32)}}
     arrays = jax.tree.map(np.asarray, arrays)
+    policy_codes = codes_train
+    if config.policy_code == 'predicted':
+        policy_codes = jax.vmap(lambda p, c: predictor.predict(
+            config.predictor, p, deployment_windows(c, n_context)))(pred_state.params, codes_train)
     report = {
         'cpc_accuracy_train': summarize(np.asarray(cpc_history[-1]['accuracy']).mean(-1)),
         'cpc_accuracy_held_out': summarize(np.asarray(held_accuracy)),
@@ -249,7 +262,7 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
             class_ids(held.hidden.reshape(-1), support)) for s in range(seeds)]))
     extras = {'inferred': np.asarray(target[0]), 'predicted': np.asarray(prediction[0]),
               'held_full_hidden': held.hidden, 'held_latents': np.asarray(latents_held[0])}
-    return np.asarray(codes_train), arrays, report, extras
+    return np.asarray(policy_codes), arrays, report, extras
 
 
 # ----------------------------------------------------------------------------- offline RL

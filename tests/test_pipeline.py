@@ -13,14 +13,18 @@ from cospa_core.diagnostics import code_separation, drift_reference, seed_health
 from cospa_core.pipeline import (
     MethodResult,
     context_windows,
+    deployment_windows,
+    episode_codes,
     evaluate,
     evaluation_key,
     fit,
     fit_and_evaluate,
     generate_deployments,
     make_policy,
+    padded_window,
 )
 from cospa_core.policy import load_policy
+from cospa_core.predictor import predict
 from cospa_core.report import write_run
 from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.tasks import TASKS
@@ -118,6 +122,39 @@ def test_oracle_requires_recorded_z(tiny_data):
     unknown = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
     with pytest.raises(ValueError, match='true hidden parameter'):
         fit(task, unknown, dataclasses.replace(config, seeds=1), ('oracle',), progress=False)
+
+
+def test_deployment_windows_are_the_policy_nodes_padded_windows():
+    codes = np.random.default_rng(0).normal(size=(2, 6, 2)).astype(np.float32)
+    windows = np.asarray(deployment_windows(codes, 3))
+    assert windows.shape == (2, 6, 3, 2)
+    for i in range(6):
+        assert np.array_equal(windows[:, i], padded_window(codes[:, :i], 3)), i
+
+
+def test_predicted_policy_code_trains_td3bc_on_the_predictors_forecast(tiny_data):
+    """With policy_code='predicted' the encoder and predictor train as before, and TD3+BC's
+    code inputs are the predictor's forecasts from the episodes before each one."""
+    task, config, deployments = tiny_data
+    config = dataclasses.replace(config, seeds=1)
+    key = jax.random.key(4)
+    inferred = fit(task, deployments, config, ('cospa',), key, progress=False,
+                   curves=False)[0]['cospa'].policy
+    predicted = fit(task, deployments, dataclasses.replace(config, policy_code='predicted'),
+                    ('cospa',), key, progress=False, curves=False)[0]['cospa'].policy
+    for part in ('cpc', 'predictor'):
+        assert all(np.array_equal(a, b) for a, b in zip(
+            jax.tree.leaves(inferred[part]), jax.tree.leaves(predicted[part]), strict=True))
+    arrays = jax.tree.map(lambda x: np.asarray(x)[0], predicted)
+    train, _ = split(deployments, config.train_fraction)
+    codes = episode_codes(config, arrays, train)
+    forecast = np.asarray(predict(config.predictor, arrays['predictor'],
+                                  deployment_windows(codes, config.predictor.context)))
+    d = config.cpc.latent_dim
+    code_mean = np.asarray(predicted['state_norm']['mean'])[0, -d:]
+    np.testing.assert_allclose(code_mean, forecast.mean((0, 1)), atol=1e-4)
+    assert not np.allclose(code_mean, np.asarray(inferred['state_norm']['mean'])[0, -d:],
+                           atol=1e-3)
 
 
 def test_several_archives_are_held_out_alike(tiny_data):
