@@ -1,7 +1,8 @@
 """The closed loop as a robot sees it: does COSPA keep its gain when fed its own episodes?
 
     .venv/bin/python benchmarks/closed_loop.py [--seeds 5] [--tasks goal1d,goal2d,wind2d]
-        [--budget fast] [--policy-deployments 0.5] [--set policy_code=predicted]
+        [--budget fast] [--policy-deployments 0.5] [--rounds 1] [--no-reencoded]
+        [--set policy_code=predicted]
 
 Per task, in one run:
 1. the behaviour policy records the dataset (as `cospa bags generate`); COSPA and Blind train
@@ -11,7 +12,9 @@ Per task, in one run:
    schedule, its first episodes from the predictor's fallback (as the policy node does), and
    its own deployments are recorded;
 3. COSPA retrains on both archives together (round 2, as `cospa train --bags A --bags B`) and
-   is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`;
+   is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`.
+   With `--rounds R` steps 2 and 3 repeat R times, each deploying the latest policy and
+   retraining on every archive so far; `cospa_closed_retrained` is the last round's;
 4. beside it, CPC and the predictor retrain on both archives but TD3+BC on the behaviour
    archive alone (`pipeline.fit(..., policy_from=(0,))`): `cospa_closed_reencoded`. The
    encoder learns the policy's own episodes; the policy still imitates the behaviour policy.
@@ -46,7 +49,8 @@ def retained_gains(methods: dict) -> dict[str, float | None]:
 
 
 def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
-             seed: int, settings: list[str]) -> dict:
+             seed: int, settings: list[str], retrain_rounds: int = 1,
+             with_reencoded: bool = True) -> dict:
     import jax
 
     from cospa_core.configs import default_config
@@ -71,21 +75,36 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
     round1, held = fit_and_evaluate(task, deployments, config, ('cospa', 'blind'),
                                     jax.random.fold_in(key, 1), progress=False)
     cospa = round1['cospa']
-    deployed = cospa.healthy_seeds[0] if cospa.healthy_seeds else 0
     n_policy = max(10, int(policy_fraction * deployments.shape[0]))
-    hidden = np.asarray(sample_hidden_parameters(jax.random.fold_in(key, 2), task.schedule,
-                                                 n_policy, task.episodes_per_deployment,
-                                                 config.random_phase))
-    one_seed = jax.tree.map(lambda x: np.asarray(x)[deployed:deployed + 1], cospa.policy)
-    recorded = play_closed_loop(task, config, one_seed, hidden, jax.random.fold_in(key, 3))
-    recorded = type(recorded)(*(np.asarray(x)[0] for x in recorded))
-    round2, _ = fit(task, [deployments, recorded], config, ('cospa',),
-                    jax.random.fold_in(key, 4), progress=False, curves=False)
-    retrained = evaluate(task, config, round2['cospa'], held, jax.random.fold_in(key, 5))
-    reencoded_fit, _ = fit(task, [deployments, recorded], config, ('cospa',),
-                           jax.random.fold_in(key, 4), progress=False, curves=False,
-                           policy_from=(0,))
-    reencoded = evaluate(task, config, reencoded_fit['cospa'], held, jax.random.fold_in(key, 5))
+    archives, policy, rounds = [deployments], cospa, []
+    for r in range(retrain_rounds):
+        # Round 1 keeps the keys of the runs recorded before --rounds existed.
+        round_key = key if r == 0 else jax.random.fold_in(key, 100 + r)
+        deployed = policy.healthy_seeds[0] if policy.healthy_seeds else 0
+        hidden = np.asarray(sample_hidden_parameters(
+            jax.random.fold_in(round_key, 2), task.schedule, n_policy,
+            task.episodes_per_deployment, config.random_phase))
+        one_seed = jax.tree.map(lambda x, s=slice(deployed, deployed + 1): np.asarray(x)[s],
+                                policy.policy)
+        recorded = play_closed_loop(task, config, one_seed, hidden,
+                                    jax.random.fold_in(round_key, 3))
+        archives.append(type(recorded)(*(np.asarray(x)[0] for x in recorded)))
+        fitted, _ = fit(task, archives, config, ('cospa',), jax.random.fold_in(round_key, 4),
+                        progress=False, curves=False)
+        policy = evaluate(task, config, fitted['cospa'], held, jax.random.fold_in(round_key, 5))
+        rounds.append({'deployed_seed': deployed,
+                       'policy_recorded_return': float(np.asarray(
+                           episode_returns(archives[-1])).mean()),
+                       'closed_loop': float(policy.closed_loop.mean()),
+                       'open_loop': float(policy.open_loop.mean())})
+    retrained = policy
+    reencoded = None
+    if with_reencoded:
+        reencoded_fit, _ = fit(task, archives[:2], config, ('cospa',),
+                               jax.random.fold_in(key, 4), progress=False, curves=False,
+                               policy_from=(0,))
+        reencoded = evaluate(task, config, reencoded_fit['cospa'], held,
+                             jax.random.fold_in(key, 5))
 
     def entry(values: np.ndarray, result) -> dict:
         return {**summarize(values), 'per_seed': np.asarray(values).tolist(),
@@ -95,14 +114,15 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
                'cospa_closed': entry(cospa.closed_loop, cospa),
                'cospa_closed_retrained': entry(retrained.closed_loop, retrained),
                'cospa_open_retrained': entry(retrained.open_loop, retrained),
-               'cospa_closed_reencoded': entry(reencoded.closed_loop, reencoded),
-               'cospa_open_reencoded': entry(reencoded.open_loop, reencoded),
                'blind': entry(round1['blind'].open_loop, round1['blind'])}
+    if reencoded is not None:
+        methods['cospa_closed_reencoded'] = entry(reencoded.closed_loop, reencoded)
+        methods['cospa_open_reencoded'] = entry(reencoded.open_loop, reencoded)
     return {**methods, 'behaviour': {'mean': behaviour_return},
-            'retained_gain': retained_gains(methods),
-            'deployed_seed': deployed, 'policy_deployments': n_policy,
+            'retained_gain': retained_gains(methods), 'rounds': rounds,
+            'deployed_seed': rounds[0]['deployed_seed'], 'policy_deployments': n_policy,
             'behaviour_deployments': int(deployments.shape[0]),
-            'policy_recorded_return': float(np.asarray(episode_returns(recorded)).mean()),
+            'policy_recorded_return': rounds[0]['policy_recorded_return'],
             'seconds': time.perf_counter() - start}
 
 
@@ -116,6 +136,12 @@ def main() -> None:
                         help='deployments the policy records, as a fraction of the '
                              "behaviour archive's. Default: %(default)s")
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--rounds', type=int, default=1,
+                        help='retraining rounds: each deploys the latest policy, records its '
+                             'deployments and retrains on every archive so far; '
+                             'cospa_closed_retrained is the last. Default: %(default)s')
+    parser.add_argument('--reencoded', action=argparse.BooleanOptionalAction, default=True,
+                        help='also train the re-encoded variant (step 4). Default: on')
     parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
                         help='override a setting, as in robustness.py')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'closed_loop.json')
@@ -123,12 +149,13 @@ def main() -> None:
     results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for name in args.tasks.split(','):
         task = run_task(name, args.seeds, args.budget, args.policy_deployments, args.seed,
-                        args.set)
+                        args.set, args.rounds, args.reencoded)
         task['settings'] = args.set
         results['tasks'][name] = task
         results['command'] = ('benchmarks/closed_loop.py ' + ' '.join(
             [f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items()
-             if k not in ('out', 'set')] + [f'--set {s}' for s in args.set]))
+             if k not in ('out', 'set', 'reencoded')]
+            + ([] if args.reencoded else ['--no-reencoded']) + [f'--set {s}' for s in args.set]))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
         gains = ', '.join(f'{k} ' + ('undefined (COSPA open <= Blind)' if g is None else
@@ -136,7 +163,7 @@ def main() -> None:
         print(f'{name}: ' + ', '.join(f'{m} {task[m]["mean"]:.2f} ± {task[m]["ci95"]:.2f}'
                                       for m in ('cospa_open', 'cospa_closed',
                                                 'cospa_closed_retrained',
-                                                'cospa_closed_reencoded', 'blind'))
+                                                'cospa_closed_reencoded', 'blind') if m in task)
               + f'; behaviour {task["behaviour"]["mean"]:.2f}; retained gain {gains} '
               f'({task["seconds"]:.0f} s)', flush=True)
 
