@@ -308,8 +308,10 @@ def test_the_legged_robot_over_ros_in_lockstep_and_in_real_time(tmp_path: Path):
         report = {}
         for mode in ('lockstep', 'realtime'):
             got.update(odom=[], joint=[])
+            # In lockstep the commander and this monitor both subscribe to the states.
             sim = start(f'sim_{mode}', 'sim_nodes.sim_node', 'task:=ant_weight', 'horizon:=10',
-                        'episodes:=2', f'mode:={mode}', 'real_time_factor:=2.0')
+                        'episodes:=2', f'mode:={mode}', 'real_time_factor:=2.0',
+                        f'wait_for_subscribers:={2 if mode == "lockstep" else 1}')
             commander = (start('commander', 'sim_nodes.random_commander', 'max_action:=1.0')
                          if mode == 'lockstep' else None)
             spin_until(ex, lambda: sim.poll() is not None, 120, f'the {mode} simulator')
