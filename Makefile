@@ -20,7 +20,7 @@ demo: $(STAMP)
 
 test: $(STAMP) chromium
 	$(VENV)/bin/ruff check .
-	$(PYTHON) -m pytest -q -n 2 --dist loadfile tests
+	$(PYTHON) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
 # The HTML report's test renders it in headless Chromium; where it cannot be installed, that
 # test skips and the rest runs.
