@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from robustness import overridden
+from robustness import check_settings, overridden
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -146,6 +146,7 @@ def main() -> None:
                         help='override a setting, as in robustness.py')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'closed_loop.json')
     args = parser.parse_args()
+    check_settings(parser, args.set)
     results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for name in args.tasks.split(','):
         task = run_task(name, args.seeds, args.budget, args.policy_deployments, args.seed,

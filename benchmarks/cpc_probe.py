@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from paper_table_mujoco import ROOT, deployments
-from robustness import overridden
+from robustness import check_settings, overridden
 
 
 def main() -> None:
@@ -34,6 +34,7 @@ def main() -> None:
     parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'cpc_probe.json')
     args = parser.parse_args()
+    check_settings(parser, args.set)
     import jax
 
     from cospa_core.configs import default_config

@@ -28,24 +28,34 @@ MARGIN = 0.10  # a seed may end at most this fraction of |behaviour return| belo
 
 def overridden(config, settings: list[str]):
     """`config` with `section.field=value` or `field=value` settings applied (values as Python
-    literals, or else strings)."""
+    literals, or else strings). A setting that names no field, or a value the configuration
+    refuses, is a ValueError that says which."""
     for setting in settings:
-        path, text = setting.split('=', 1)
+        path, sep, text = setting.partition('=')
+        if not sep:
+            raise ValueError(f'--set {setting!r}: expected [SECTION.]FIELD=VALUE')
         try:
             value = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             value = text
-        if '.' not in path:
-            config = dataclasses.replace(config, **{path: value})
-            continue
-        section, name = path.split('.')
-        part = dataclasses.replace(getattr(config, section), **{name: value})
-        config = dataclasses.replace(config, **{section: part})
+        *section, name = path.split('.')
+        if len(section) > 1:
+            raise ValueError(f'--set {setting!r}: expected [SECTION.]FIELD=VALUE')
+        target = getattr(config, section[0], None) if section else config
+        if not dataclasses.is_dataclass(target) or name not in {
+                f.name for f in dataclasses.fields(target)}:
+            raise ValueError(f'--set {setting!r}: {path!r} is not a setting of PipelineConfig')
+        try:
+            part = dataclasses.replace(target, **{name: value})
+        except (TypeError, ValueError) as error:
+            raise ValueError(f'--set {setting!r}: {error}') from None
+        config = part if not section else dataclasses.replace(config, **{section[0]: part})
     return config
 
 
 def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
-        settings: list[str], methods: tuple[str, ...] = ('cospa', 'blind', 'oracle')) -> dict:
+        settings: list[str], method_names: tuple[str, ...] = ('cospa', 'blind', 'oracle')
+        ) -> dict:
     import jax
 
     from cospa_core.configs import default_config
@@ -61,7 +71,7 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
                                              progress=False)
     behaviour = float(np.asarray(episode_returns(deployments)).mean())
     threshold = behaviour - MARGIN * abs(behaviour)
-    results, _ = fit_and_evaluate(task, deployments, config, methods,
+    results, _ = fit_and_evaluate(task, deployments, config, method_names,
                                   jax.random.fold_in(key, 1), progress=False)
     methods = {}
     for name, result in results.items():
@@ -75,6 +85,15 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
             'ok': not any(m['flagged_seeds'] or m['below_behaviour_seeds']
                           for m in methods.values()),
             'seconds': time.perf_counter() - start}
+
+
+def check_settings(parser: argparse.ArgumentParser, settings: list[str]) -> None:
+    """Exit with the parser's one-line usage error where a --set is not a valid setting."""
+    from cospa_core.configs import default_config
+    try:
+        overridden(default_config('goal1d'), settings)
+    except ValueError as error:
+        parser.error(str(error))
 
 
 def main() -> None:
@@ -91,6 +110,7 @@ def main() -> None:
                              'policy_code=predicted')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'robustness.json')
     args = parser.parse_args()
+    check_settings(parser, args.set)
     results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for task in args.tasks.split(','):
         for phase in args.phases.split(','):

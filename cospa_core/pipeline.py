@@ -146,9 +146,7 @@ def noisy_hidden(task: Task, hidden: np.ndarray, p: float, seeds: int,
 
 def context_windows(latents: jax.Array, n_context: int) -> jax.Array:
     """[N, M, d] -> [N, M - N_c, N_c, d]: for each episode i >= N_c, the codes of i-N_c..i-1."""
-    m = latents.shape[1]
-    index = jnp.arange(n_context, m)[:, None] + jnp.arange(-n_context, 0)[None]
-    return latents[:, index]
+    return deployment_windows(latents, n_context)[:, n_context:]
 
 
 def episode_codes(config: PipelineConfig, arrays: dict, deployments: Deployments) -> jax.Array:

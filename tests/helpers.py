@@ -37,10 +37,16 @@ Message = tuple[str, int, bytes]  # topic, receive time, CDR bytes
 # -- ROS graphs in a network namespace -----------------------------------------------------------
 
 def _can_unshare() -> bool:
-    return subprocess.run(['unshare', '-n', 'true'], capture_output=True).returncode == 0
+    """Whether run_in_netns's own command works here: a namespace, and loopback brought up."""
+    try:
+        return subprocess.run(['unshare', '-n', 'ip', 'link', 'set', 'lo', 'up'],
+                              capture_output=True).returncode == 0
+    except FileNotFoundError:
+        return False
 
 
-needs_netns = pytest.mark.skipif(not _can_unshare(), reason='needs `unshare -n` (root)')
+needs_netns = pytest.mark.skipif(not _can_unshare(), reason='needs `unshare -n` (root) and `ip` '
+                                 '(Debian: apt-get install util-linux iproute2)')
 
 
 def run_in_netns(argv: Sequence[str], domain: int, timeout: float,
