@@ -5,7 +5,8 @@
 As benchmarks/paper_table_lowdim.py: per task one dataset (behaviour policy + recording) is
 shared by every method and seed, and the methods train in two worker processes, one per core,
 each with all its seeds in one vmapped program. Each task is written as soon as it is done
-and a task already in --out is kept, so a run that stops resumes at the next task; a run with
+and a task already in --out is kept. Within a task, each finished method is kept in --workdir,
+so a run that stops resumes at the methods it had not finished; a run with
 every task kept rewrites the .md and the aggregate from --out (after paper_table_mujoco.py
 --out results/paper_table_full.json has added Ant-Weight, say). Also prints
 the linear probe of every method's latent against z beside the paper's. Writes
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
+import shutil
 from pathlib import Path
 
 from paper_table_lowdim import ROOT, run_task, table_lines, task_rows, timing_of, write_table
@@ -67,8 +68,17 @@ def main() -> None:
     parser.add_argument('--tasks', default='goal2d,goal1d,wind2d')
     parser.add_argument('--seeds', type=int, default=5)
     parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_full.json')
+    parser.add_argument('--out', type=Path, help='default: results/paper_table_full.json, or '
+                        'runs/paper_table_full_tiny.json for --budget tiny')
+    parser.add_argument('--budget', choices=('fast', 'tiny'), default='fast',
+                        help='fast: the table\'s budgets; tiny: a smoke run of the script in '
+                             'minutes, whose numbers mean nothing (default: %(default)s)')
+    parser.add_argument('--workdir', type=Path, default=ROOT / 'runs' / 'paper_table_full',
+                        help='where each task\'s dataset and finished methods are kept until '
+                             'the task is in --out (default: %(default)s)')
     args = parser.parse_args()
+    args.out = args.out or ROOT / ('results/paper_table_full.json' if args.budget == 'fast'
+                                   else 'runs/paper_table_full_tiny.json')
     table = (json.loads(args.out.read_text()) if args.out.exists()
              else {'tasks': {}, 'timing': {}, 'budgets': {}})
 
@@ -82,17 +92,17 @@ def main() -> None:
                      '## Aggregate (Blind 0, Oracle 1 per task)', '', *aggregate_lines, ''])
 
     ran = False
-    with tempfile.TemporaryDirectory() as tmp:
-        for task_name in args.tasks.split(','):
-            if task_name in table['tasks']:
-                print(f'{task_name}: in {args.out} already, kept')
-                continue
-            run = run_task(task_name, args.seeds, args.seed, Path(tmp), GROUPS)
-            table['tasks'][task_name] = task_rows(run)
-            table['timing'][task_name] = timing_of(run, GROUPS)
-            table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
-            publish()
-            ran = True
+    for task_name in args.tasks.split(','):
+        if task_name in table['tasks']:
+            print(f'{task_name}: in {args.out} already, kept')
+            continue
+        run = run_task(task_name, args.seeds, args.seed, args.workdir, GROUPS, args.budget)
+        table['tasks'][task_name] = task_rows(run)
+        table['timing'][task_name] = timing_of(run, GROUPS)
+        table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
+        publish()
+        shutil.rmtree(run['run_dir'])
+        ran = True
     if not ran:
         publish()
 

@@ -26,7 +26,9 @@ WORKER_GROUPS = (('cospa',), ('blind', 'oracle'))
 
 
 def worker(args: argparse.Namespace) -> None:
-    """Train `args.methods` on a saved dataset; write their per-seed scores as JSON."""
+    """Train `args.methods` on a saved dataset, one at a time; write each method's per-seed
+    scores as `<method>.json` in `args.out` as soon as it is done, so that a stopped run
+    resumes at the next method (each method's key is its own, so the order changes nothing)."""
     import jax
 
     from cospa_core.configs import default_config
@@ -34,53 +36,70 @@ def worker(args: argparse.Namespace) -> None:
     from cospa_core.pipeline import fit_and_evaluate
     from cospa_core.tasks import get_task
     task = get_task(args.task)
-    config = default_config(task, 'fast', seeds=args.seeds)
+    config = default_config(task, args.budget, seeds=args.seeds)
     with np.load(args.data) as data:
         deployments = Deployments(*(data[name] for name in Deployments._fields))
-    start = time.perf_counter()
-    results, _ = fit_and_evaluate(task, deployments, config, tuple(args.methods.split(',')),
-                                  jax.random.key(args.seed), progress=False)
-    out = {name: {'per_seed': r.open_loop.tolist(),
-                  'closed_loop': None if r.closed_loop is None else r.closed_loop.tolist(),
-                  'probe_accuracy': r.diagnostics.get('probe_accuracy'),
-                  'failed_seeds': [s for s, h in enumerate(r.health) if not h['healthy']],
-                  'seconds': r.diagnostics['seconds']} for name, r in results.items()}
-    out['_seconds'] = time.perf_counter() - start
-    Path(args.out).write_text(json.dumps(out))
+    for method in args.methods.split(','):
+        start = time.perf_counter()
+        results, _ = fit_and_evaluate(task, deployments, config, (method,),
+                                      jax.random.key(args.seed), progress=False)
+        r = results[method]
+        entry = {'per_seed': r.open_loop.tolist(),
+                 'closed_loop': None if r.closed_loop is None else r.closed_loop.tolist(),
+                 'probe_accuracy': r.diagnostics.get('probe_accuracy'),
+                 'failed_seeds': [s for s, h in enumerate(r.health) if not h['healthy']],
+                 'seconds': r.diagnostics['seconds'],
+                 'worker_seconds': time.perf_counter() - start}
+        done = Path(args.out) / f'{method}.json'
+        done.with_suffix('.part').write_text(json.dumps(entry))
+        done.with_suffix('.part').rename(done)  # a killed worker leaves no half-written result
 
 
 def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
-             groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS) -> dict:
+             groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS, budget: str = 'fast') -> dict:
+    """Every method of `groups` on one task's shared dataset, a worker process per group.
+
+    `workdir` keeps the dataset and each finished method under `<task>-<budget>-<seeds>seeds-
+    <seed>/`;
+    what is there already is reused, so a stopped run loses only the methods in progress.
+    """
     import jax
 
     from cospa_core.configs import default_config
     from cospa_core.pipeline import generate_deployments
     from cospa_core.tasks import get_task
     task = get_task(task_name)
-    config = default_config(task, 'fast', seeds=seeds)
+    config = default_config(task, budget, seeds=seeds)
     start = time.perf_counter()
-    deployments, _, _ = generate_deployments(task, config, jax.random.key(seed + 1000),
-                                             progress=False)
-    data_path = workdir / f'{task_name}.npz'
-    np.savez(data_path, **deployments._asdict())
+    run_dir = workdir / f'{task_name}-{budget}-{seeds}seeds-{seed}'
+    run_dir.mkdir(parents=True, exist_ok=True)
+    data_path = run_dir / 'deployments.npz'
+    if not data_path.exists():
+        deployments, _, _ = generate_deployments(task, config, jax.random.key(seed + 1000),
+                                                 progress=False)
+        np.savez(run_dir / 'deployments.part.npz', **deployments._asdict())
+        (run_dir / 'deployments.part.npz').rename(data_path)
     data_seconds = time.perf_counter() - start
     env = {**os.environ, 'XLA_FLAGS': '--xla_cpu_multi_thread_eigen=false '
            'intra_op_parallelism_threads=1', 'PYTHONPATH': str(ROOT)}
+    reused = [m for g in groups for m in g if (run_dir / f'{m}.json').exists()]
     procs = []
     for core, methods in enumerate(groups):
-        out = workdir / f'{task_name}-{core}.json'
-        cmd = ['taskset', '-c', str(core % os.cpu_count()), sys.executable, __file__,
-               '--worker', '--task', task_name, '--data', str(data_path), '--methods',
-               ','.join(methods), '--seeds', str(seeds), '--seed', str(seed), '--out', str(out)]
-        procs.append((subprocess.Popen(cmd, env=env), out))
-    merged, worker_seconds = {}, []
-    for proc, out in procs:
+        todo = [m for m in methods if m not in reused]
+        if todo:
+            cmd = ['taskset', '-c', str(core % os.cpu_count()), sys.executable, __file__,
+                   '--worker', '--task', task_name, '--data', str(data_path), '--methods',
+                   ','.join(todo), '--seeds', str(seeds), '--seed', str(seed),
+                   '--budget', budget, '--out', str(run_dir)]
+            procs.append(subprocess.Popen(cmd, env=env))
+    for proc in procs:
         if proc.wait() != 0:
-            raise SystemExit(f'worker for {task_name} failed with exit code {proc.returncode}')
-        part = json.loads(out.read_text())
-        worker_seconds.append(part.pop('_seconds'))
-        merged.update(part)
-    return {'methods': merged, 'data_seconds': data_seconds, 'worker_seconds': worker_seconds,
+            raise SystemExit(f'a worker for {task_name} failed with exit code '
+                             f'{proc.returncode}; the methods done so far are kept in '
+                             f'{run_dir}, and rerunning resumes from them')
+    merged = {m: json.loads((run_dir / f'{m}.json').read_text()) for g in groups for m in g}
+    return {'methods': merged, 'data_seconds': data_seconds, 'run_dir': run_dir, 'reused': reused,
+            'worker_seconds': [sum(merged[m].pop('worker_seconds') for m in g) for g in groups],
             'wall_seconds': time.perf_counter() - start,
             'n_deployments': config.n_deployments,
             'budgets': {'td3bc_steps': config.td3bc.train_steps,
@@ -126,9 +145,12 @@ def task_rows(run: dict) -> dict:
 
 
 def timing_of(run: dict, groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS) -> dict:
-    return {'wall_seconds': run['wall_seconds'], 'data_seconds': run['data_seconds'],
-            'worker_seconds': dict(zip(['+'.join(g) for g in groups], run['worker_seconds'],
-                                       strict=True))}
+    """Wall and per-worker seconds; a resumed run's wall leaves out the earlier runs', so it
+    also names the methods that it reused."""
+    timing = {'wall_seconds': run['wall_seconds'], 'data_seconds': run['data_seconds'],
+              'worker_seconds': dict(zip(['+'.join(g) for g in groups], run['worker_seconds'],
+                                         strict=True))}
+    return {**timing, 'resumed_from_earlier_runs': run['reused']} if run['reused'] else timing
 
 
 def write_table(table: dict, out: Path,
@@ -157,6 +179,7 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_lowdim.json')
     parser.add_argument('--merge', nargs='+', type=Path, metavar='JSON',
                         help='combine the tables of earlier runs (e.g. one task each) into --out')
+    parser.add_argument('--budget', default='fast', help=argparse.SUPPRESS)
     parser.add_argument('--worker', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--task', help=argparse.SUPPRESS)
     parser.add_argument('--data', help=argparse.SUPPRESS)

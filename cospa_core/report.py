@@ -182,7 +182,8 @@ def plot_performance_profiles(profiles: dict[str, np.ndarray], thresholds: np.nd
         ax.plot(thresholds, fraction, label=LABELS.get(name, name))
     ax.set(xlabel='normalised score tau (Blind 0, Oracle 1)', ylabel='fraction of runs > tau',
            ylim=(0, 1.02), title='Performance profiles')
-    ax.legend()
+    if profiles:  # none where every task was left out
+        ax.legend()
     fig.tight_layout()
     fig.savefig(out, dpi=120, format='png')
     plt.close(fig)

@@ -132,16 +132,13 @@ def test_deployment_windows_are_the_policy_nodes_padded_windows():
         assert np.array_equal(windows[:, i], padded_window(codes[:, :i], 3)), i
 
 
-def test_predicted_policy_code_trains_td3bc_on_the_predictors_forecast(tiny_data):
+def test_predicted_policy_code_trains_td3bc_on_the_predictors_forecast(tiny_run):
     """With policy_code='predicted' the encoder and predictor train as before, and TD3+BC's
     code inputs are the predictor's forecasts from the episodes before each one."""
-    task, config, deployments = tiny_data
-    config = dataclasses.replace(config, seeds=1)
-    key = jax.random.key(4)
-    inferred = fit(task, deployments, config, ('cospa',), key, progress=False,
-                   curves=False)[0]['cospa'].policy
+    task, config, deployments, results, _ = tiny_run
+    inferred = results['cospa'].policy
     predicted = fit(task, deployments, dataclasses.replace(config, policy_code='predicted'),
-                    ('cospa',), key, progress=False, curves=False)[0]['cospa'].policy
+                    ('cospa',), TINY_RUN_KEY, progress=False, curves=False)[0]['cospa'].policy
     for part in ('cpc', 'predictor'):
         assert all(np.array_equal(a, b) for a, b in zip(
             jax.tree.leaves(inferred[part]), jax.tree.leaves(predicted[part]), strict=True))
