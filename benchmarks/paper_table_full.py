@@ -5,8 +5,9 @@
 As benchmarks/paper_table_lowdim.py: per task one dataset (behaviour policy + recording) is
 shared by every method and seed, and the methods train in two worker processes, one per core,
 each with all its seeds in one vmapped program. Each task is written as soon as it is done
-and a task already in --out is kept. Within a task, each finished method is kept in --workdir,
-so a run that stops resumes at the methods it had not finished; a run with
+and a task already in --out is kept. Within a task, each finished method is kept in --workdir
+(results/paper_table_full_unfinished/, committed), so a run that stops, even in a later session
+on a fresh clone, resumes at the methods it had not finished; a run with
 every task kept rewrites the .md and the aggregate from --out (after paper_table_mujoco.py
 --out results/paper_table_full.json has added Ant-Weight, say). Also prints
 the linear probe of every method's latent against z beside the paper's. Writes
@@ -73,12 +74,15 @@ def main() -> None:
     parser.add_argument('--budget', choices=('fast', 'tiny'), default='fast',
                         help='fast: the table\'s budgets; tiny: a smoke run of the script in '
                              'minutes, whose numbers mean nothing (default: %(default)s)')
-    parser.add_argument('--workdir', type=Path, default=ROOT / 'runs' / 'paper_table_full',
-                        help='where each task\'s dataset and finished methods are kept until '
-                             'the task is in --out (default: %(default)s)')
+    parser.add_argument('--workdir', type=Path, help='where each finished method is kept '
+                        'until its task is in --out (default: --out\'s name + _unfinished/, '
+                        'in git, so that a later session resumes)')
+    parser.add_argument('--cache', type=Path, default=ROOT / 'runs' / 'paper_table_full',
+                        help='where each task\'s dataset is kept (default: %(default)s)')
     args = parser.parse_args()
     args.out = args.out or ROOT / ('results/paper_table_full.json' if args.budget == 'fast'
                                    else 'runs/paper_table_full_tiny.json')
+    args.workdir = args.workdir or args.out.with_name(args.out.stem + '_unfinished')
     table = (json.loads(args.out.read_text()) if args.out.exists()
              else {'tasks': {}, 'timing': {}, 'budgets': {}})
 
@@ -96,12 +100,16 @@ def main() -> None:
         if task_name in table['tasks']:
             print(f'{task_name}: in {args.out} already, kept')
             continue
-        run = run_task(task_name, args.seeds, args.seed, args.workdir, GROUPS, args.budget)
+        run = run_task(task_name, args.seeds, args.seed, args.workdir, GROUPS, args.budget,
+                       args.cache)
         table['tasks'][task_name] = task_rows(run)
         table['timing'][task_name] = timing_of(run, GROUPS)
         table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
         publish()
         shutil.rmtree(run['run_dir'])
+        (args.cache / f'{run["run_dir"].name}.npz').unlink()
+        if not any(args.workdir.iterdir()):
+            args.workdir.rmdir()
         ran = True
     if not ran:
         publish()

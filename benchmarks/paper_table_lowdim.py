@@ -10,6 +10,7 @@ measured in this run. Writes results/paper_table_lowdim.json and results/paper_t
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -56,12 +57,14 @@ def worker(args: argparse.Namespace) -> None:
 
 
 def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
-             groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS, budget: str = 'fast') -> dict:
+             groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS, budget: str = 'fast',
+             cache: Path | None = None) -> dict:
     """Every method of `groups` on one task's shared dataset, a worker process per group.
 
-    `workdir` keeps the dataset and each finished method under `<task>-<budget>-<seeds>seeds-
-    <seed>/`;
-    what is there already is reused, so a stopped run loses only the methods in progress.
+    Each finished method is kept in `workdir/<task>-<budget>-<seeds>seeds-<seed>/` beside the
+    dataset's SHA-256, and the dataset in `cache` (default: that folder). A rerun reuses the
+    methods there, so a stopped run loses only the methods in progress, even where the
+    dataset has to be regenerated; methods of a dataset that came out different are rerun.
     """
     import jax
 
@@ -73,12 +76,24 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
     start = time.perf_counter()
     run_dir = workdir / f'{task_name}-{budget}-{seeds}seeds-{seed}'
     run_dir.mkdir(parents=True, exist_ok=True)
-    data_path = run_dir / 'deployments.npz'
+    cache = run_dir if cache is None else cache
+    cache.mkdir(parents=True, exist_ok=True)
+    data_path = cache / f'{run_dir.name}.npz'
     if not data_path.exists():
         deployments, _, _ = generate_deployments(task, config, jax.random.key(seed + 1000),
                                                  progress=False)
-        np.savez(run_dir / 'deployments.part.npz', **deployments._asdict())
-        (run_dir / 'deployments.part.npz').rename(data_path)
+        np.savez(data_path.with_suffix('.part.npz'), **deployments._asdict())
+        data_path.with_suffix('.part.npz').rename(data_path)
+    with np.load(data_path) as data:
+        digest = hashlib.sha256(b''.join(data[k].tobytes() for k in sorted(data))).hexdigest()
+    recorded = run_dir / 'dataset.sha256'
+    if recorded.exists() and recorded.read_text().strip() != digest:
+        stale = sorted(p.stem for p in run_dir.glob('*.json'))
+        print(f'{task_name}: the dataset regenerated differs from the one {stale} trained on '
+              f'(another machine?); rerunning them', flush=True)
+        for method in stale:
+            (run_dir / f'{method}.json').unlink()
+    recorded.write_text(digest + '\n')
     data_seconds = time.perf_counter() - start
     env = {**os.environ, 'XLA_FLAGS': '--xla_cpu_multi_thread_eigen=false '
            'intra_op_parallelism_threads=1', 'PYTHONPATH': str(ROOT)}
