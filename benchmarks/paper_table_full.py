@@ -80,11 +80,17 @@ def main() -> None:
     parser.add_argument('--cache', type=Path, default=ROOT / 'runs' / 'paper_table_full',
                         help='where each task\'s dataset is kept (default: %(default)s)')
     args = parser.parse_args()
+    from cospa_core.point_mass import POINT_MASS_TASKS
     args.out = args.out or ROOT / ('results/paper_table_full.json' if args.budget == 'fast'
                                    else 'runs/paper_table_full_tiny.json')
     args.workdir = args.workdir or args.out.with_name(args.out.stem + '_unfinished')
     table = (json.loads(args.out.read_text()) if args.out.exists()
              else {'tasks': {}, 'timing': {}, 'budgets': {}})
+    for task_name in args.tasks.split(','):
+        if task_name not in table['tasks'] and task_name not in POINT_MASS_TASKS:
+            parser.error(f'--tasks {task_name!r}: this script trains the point-mass tasks '
+                         f'{sorted(POINT_MASS_TASKS)}; a legged task comes from '
+                         'paper_table_mujoco.py --out ' + str(args.out))
 
     def publish() -> None:
         table['aggregate'], aggregate_lines = aggregate(
@@ -107,7 +113,7 @@ def main() -> None:
         table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
         publish()
         shutil.rmtree(run['run_dir'])
-        (args.cache / f'{run["run_dir"].name}.npz').unlink()
+        run['data_path'].unlink()
         if not any(args.workdir.iterdir()):
             args.workdir.rmdir()
         ran = True

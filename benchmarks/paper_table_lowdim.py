@@ -112,8 +112,9 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
             raise SystemExit(f'a worker for {task_name} failed with exit code '
                              f'{proc.returncode}; the methods done so far are kept in '
                              f'{run_dir}, and rerunning resumes from them')
-    merged = {m: json.loads((run_dir / f'{m}.json').read_text()) for g in groups for m in g}
-    return {'methods': merged, 'data_seconds': data_seconds, 'run_dir': run_dir, 'reused': reused,
+    merged = {m: finished_method(run_dir / f'{m}.json') for g in groups for m in g}
+    return {'methods': merged, 'data_seconds': data_seconds, 'run_dir': run_dir,
+            'data_path': data_path, 'reused': reused,
             'worker_seconds': [sum(merged[m].pop('worker_seconds') for m in g) for g in groups],
             'wall_seconds': time.perf_counter() - start,
             'n_deployments': config.n_deployments,
@@ -121,6 +122,16 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
                         'cpc_steps': config.cpc.train_steps,
                         'predictor_steps': config.predictor.train_steps,
                         'behaviour_env_steps': config.behaviour.total_env_steps}}
+
+
+def finished_method(path: Path) -> dict:
+    """A worker's result for one method; a damaged one (edited by hand, a merge conflict) is an
+    error that names the file and how to recover."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise SystemExit(f'{path}: not a finished method\'s result ({error}); delete it and '
+                         f'rerun to train that method again') from None
 
 
 def table_lines(table: dict) -> list[str]:
