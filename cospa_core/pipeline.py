@@ -224,7 +224,8 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     prediction = jax.vmap(lambda p, c: predictor.predict(
         config.predictor, p, context_windows(c, n_context)))(pred_state.params, codes_held)
     target = codes_held[:, :, n_context:]
-    held_accuracy = jax.vmap(_held_out_cpc_accuracy, in_axes=(None, 0, None, None, None, 0))(
+    held_accuracy = jax.jit(jax.vmap(_held_out_cpc_accuracy,
+                                     in_axes=(None, 0, None, None, None, 0)), static_argnums=0)(
         config, cpc_state.params, features_held, jnp.asarray(held.mask), archive_held,
         jax.random.split(key, seeds))
 
@@ -333,7 +334,7 @@ def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
     `eval_every` calls. Returns (state, curve steps, curve [evals, S], losses [calls, S])."""
     cfg = config.td3bc
     obs_dim, act_dim = buffer.obs.shape[-1], buffer.action.shape[-1]
-    state = jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim))(
+    state = jax.jit(jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim)))(
         jax.random.split(key, config.seeds))
     update = jax.jit(jax.vmap(td3bc.make_update(cfg), in_axes=(0, None if shared else 0)),
                      donate_argnums=0)
@@ -363,8 +364,8 @@ def _policy_health(config: PipelineConfig, state: td3bc.TD3BCState,
         pi = td3bc.act(config.td3bc, actor, obs)
         return pi, td3bc.q_value(config.td3bc, critic, obs, pi)
 
-    pi, q = jax.vmap(one, in_axes=(0, 0, None if shared else 0))(state.actor, state.critic,
-                                                                 sample.obs)
+    pi, q = jax.jit(jax.vmap(one, in_axes=(0, 0, None if shared else 0)))(
+        state.actor, state.critic, sample.obs)
     data_actions = np.broadcast_to(np.asarray(sample.action), pi.shape)
     reward = np.asarray(buffer.reward)
     return [diagnostics.seed_health(np.asarray(pi[s]), data_actions[s], np.asarray(q[s]),
