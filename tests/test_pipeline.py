@@ -167,7 +167,13 @@ def test_policy_from_trains_td3bc_on_the_named_archives_and_the_encoder_on_all(t
     """Retraining with the policy's own deployments for the encoder only: TD3+BC sees the
     behaviour archive alone (Blind's actor as if trained on it alone), CPC sees both."""
     task, config, deployments = tiny_data
-    config = dataclasses.replace(config, seeds=1)
+    # one seed, and one call of TD3+BC and of the predictor: what is compared is which data
+    # each part saw, which any number of updates shows
+    config = dataclasses.replace(
+        config, seeds=1,
+        td3bc=dataclasses.replace(config.td3bc, train_steps=config.td3bc.updates_per_call),
+        predictor=dataclasses.replace(config.predictor,
+                                      train_steps=config.predictor.updates_per_call))
     behaviour, own = deployments.select(slice(0, 30)), deployments.select(slice(30, 60))
     key = jax.random.key(3)
 
