@@ -180,6 +180,12 @@ def _held_out_cpc_accuracy(config: PipelineConfig, params: dict, features: jax.A
     return jax.vmap(one)(jax.random.split(key, CPC_EVAL_BATCHES)).mean()
 
 
+# Every seed's, as one program (compiled once per configuration and shape, not op by op).
+_held_out_cpc_accuracy_seeds = jax.jit(jax.vmap(_held_out_cpc_accuracy,
+                                                in_axes=(None, 0, None, None, None, 0)),
+                                       static_argnums=0)
+
+
 def fit_cospa(task: Task, train: Deployments, held: Deployments,
               config: PipelineConfig, key: jax.Array, progress: bool,
               archives: tuple[np.ndarray, np.ndarray] | None = None
@@ -224,8 +230,7 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     prediction = jax.vmap(lambda p, c: predictor.predict(
         config.predictor, p, context_windows(c, n_context)))(pred_state.params, codes_held)
     target = codes_held[:, :, n_context:]
-    held_accuracy = jax.jit(jax.vmap(_held_out_cpc_accuracy,
-                                     in_axes=(None, 0, None, None, None, 0)), static_argnums=0)(
+    held_accuracy = _held_out_cpc_accuracy_seeds(
         config, cpc_state.params, features_held, jnp.asarray(held.mask), archive_held,
         jax.random.split(key, seeds))
 
