@@ -82,10 +82,12 @@ def target_scale(features: jax.Array, mask: jax.Array, obs_dim: int, decode: str
     """The decoder target's standard deviation per dimension over the valid steps (1 where it
     is constant): the decoder reconstructs target / target_scale."""
     _, target = decoder_io(features, obs_dim, decode)
-    weight = mask[..., None].astype(target.dtype)
-    count = jnp.maximum(weight.sum(range(weight.ndim - 1)), 1.0)
-    mean = (target * weight).sum(range(weight.ndim - 1)) / count
-    var = (((target - mean) * weight) ** 2).sum(range(weight.ndim - 1)) / count
+    valid = mask[..., None].astype(bool)
+    axes = tuple(range(target.ndim - 1))
+    count = jnp.maximum(valid.sum(axes), 1.0)
+    target = jnp.where(valid, target, 0.0)  # padding may hold anything, NaN included
+    mean = target.sum(axes) / count
+    var = jnp.where(valid, (target - mean) ** 2, 0.0).sum(axes) / count
     std = jnp.sqrt(var)
     return jnp.where(std > 1e-6, std, 1.0)
 

@@ -137,8 +137,10 @@ class Normalizer(NamedTuple):
         x = x.reshape(-1, x.shape[-1])
         w = (jnp.ones(x.shape[0]) if mask is None else mask.reshape(-1)).astype(x.dtype)
         count = jnp.maximum(w.sum(), 1.0)
-        mean = (x * w[:, None]).sum(0) / count
-        var = (((x - mean) ** 2) * w[:, None]).sum(0) / count
+        valid = w[:, None] > 0
+        x = jnp.where(valid, x, 0.0)  # padding may hold anything, NaN included
+        mean = x.sum(0) / count
+        var = jnp.where(valid, (x - mean) ** 2, 0.0).sum(0) / count
         return Normalizer(mean, jnp.sqrt(var) + eps)
 
     def __call__(self, x: jax.Array) -> jax.Array:

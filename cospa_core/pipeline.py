@@ -204,10 +204,12 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     features_held = feature_norm(transition_features(held))
     seeds = config.seeds
     cpc_keys, pred_keys = jax.random.split(key, (2, seeds))
+    held_out_keys = jax.random.split(jax.random.fold_in(key, 1), seeds)  # not CPC's own draws
+    mask_train = jnp.asarray(train.mask)
 
     cpc_state = jax.vmap(lambda k: cpc.init(config.cpc, k, features_train.shape[-1]))(cpc_keys)
     cpc_state, cpc_history = train_seeds(
-        cpc.make_update(config.cpc), cpc_state, (features_train, train.mask, archive_train),
+        cpc.make_update(config.cpc), cpc_state, (features_train, mask_train, archive_train),
         (None, None, None),
         config.cpc.train_steps // config.cpc.updates_per_call, 'CPC', progress)
 
@@ -215,7 +217,7 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
         return cpc.encode_episodes(config.cpc, params, features, mask)
 
     encode_seeds = jax.vmap(encode, in_axes=(0, None, None))
-    latents_train = encode_seeds(cpc_state.params, features_train, train.mask)  # [S, N, M, d]
+    latents_train = encode_seeds(cpc_state.params, features_train, mask_train)  # [S, N, M, d]
     latents_held = encode_seeds(cpc_state.params, features_held, held.mask)
     latent_norm = jax.vmap(Normalizer.fit)(latents_train)
     codes_train = jax.vmap(lambda n, x: n(x))(latent_norm, latents_train)
@@ -232,7 +234,7 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     target = codes_held[:, :, n_context:]
     held_accuracy = _held_out_cpc_accuracy_seeds(
         config, cpc_state.params, features_held, jnp.asarray(held.mask), archive_held,
-        jax.random.split(key, seeds))
+        held_out_keys)
 
     references = [diagnostics.drift_reference(np.asarray(codes_train[s]),
                                               np.asarray(codes_held[s]), seed=s)
@@ -663,9 +665,9 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         elif method == 'oracle':
             augmentation = np.repeat(hidden_feature(task, train.hidden)[None], config.seeds, 0)
         else:
-            train_key, eval_key = jax.random.split(method_key)
+            noise_key, _ = jax.random.split(method_key)
             augmentation = hidden_feature(task, noisy_hidden(
-                task, train.hidden, config.noisy_oracle_p, config.seeds, train_key))
+                task, train.hidden, config.noisy_oracle_p, config.seeds, noise_key))
             extras['noisy_oracle_p'] = config.noisy_oracle_p
         buffer, norms, shared = build_buffers(
             task, train.select(rows), augmentation[:, rows],
@@ -674,7 +676,8 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
                                np.zeros(0, int), np.zeros((0, config.seeds)))
         evaluate_curve = None
         if curves:
-            evaluate_curve = open_loop_scorer(task, config, partial, held, eval_key, eval_key)
+            evaluate_curve = open_loop_scorer(task, config, partial, held,
+                                              *jax.random.split(eval_key))
         state, steps, curve, losses = train_policies(config, buffer, shared, evaluate_curve,
                                                      rl_key, method, progress)
         report['td3bc_losses'] = {name: value[-1].tolist() for name, value in losses.items()}

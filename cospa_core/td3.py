@@ -38,8 +38,6 @@ from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
 from cospa_core.point_mass import PointMassTask
 from cospa_core.schedules import sample_hidden_parameters
 
-Learner = td3_core.Learner  # networks, targets and Adam states
-
 
 @dataclass(frozen=True)
 class TD3Config(td3_core.OnlineCadence):

@@ -81,10 +81,10 @@ class Buffer(NamedTuple):
     terminal: jax.Array  # bool [T]: no bootstrap from next_obs
 
 
-# td3_core.Learner's fields (networks, targets, Adam states), then the critic updates done and
-# the key: flat, so that callers read state.actor and state.critic.
+# td3_core.Learner's fields (networks, targets, Adam states), then the key: flat, so that
+# callers read state.actor and state.critic.
 TD3BCState = NamedTuple('TD3BCState', [*td3_core.Learner.__annotations__.items(),
-                                       ('step', jax.Array), ('rng', jax.Array)])
+                                       ('rng', jax.Array)])
 
 
 def _networks(config: TD3BCConfig, act_dim: int) -> tuple[Actor, DoubleCritic]:
@@ -101,7 +101,7 @@ def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3
     actor_key, critic_key, rng = jax.random.split(key, 3)
     learner = td3_core.init_learner(*_networks(config, act_dim), *_optimizers(config), actor_key,
                                     critic_key, obs_dim, act_dim)
-    return TD3BCState(*learner, jnp.zeros((), jnp.int32), rng)
+    return TD3BCState(*learner, rng)
 
 
 def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3BCState, dict]]:
@@ -125,8 +125,8 @@ def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3
         iteration = td3_core.make_iteration(config, actor, critic, *_optimizers(config),
                                             policy_loss)
         rng, *keys = jax.random.split(state.rng, 2 * config.policy_freq + 2)
-        learner, metrics = iteration(td3_core.Learner(*state[:6]), sample, keys)
-        return TD3BCState(*learner, state.step + config.policy_freq, rng), metrics
+        learner, metrics = iteration(td3_core.Learner(*state[:-1]), sample, keys)
+        return TD3BCState(*learner, rng), metrics
 
     def update(state: TD3BCState, buffer: Buffer) -> tuple[TD3BCState, dict]:
         n_bodies = config.updates_per_call // config.policy_freq

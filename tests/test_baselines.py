@@ -151,7 +151,7 @@ def test_the_vae_target_is_scaled_by_its_spread_over_the_valid_steps():
     features = np.concatenate([s, rng.normal(size=(*s.shape[:-1], act)), reward, s + delta], -1)
     mask = np.ones(s.shape[:-1], bool)
     mask[:, :, 40:] = False
-    features[~mask] = 1e6
+    features[~mask] = np.nan
     scale = np.asarray(borel.target_scale(jnp.asarray(features, jnp.float32), jnp.asarray(mask),
                                           obs, 'next_obs'))
     valid = delta[mask]
@@ -159,3 +159,13 @@ def test_the_vae_target_is_scaled_by_its_spread_over_the_valid_steps():
     reward_scale = borel.target_scale(jnp.asarray(features, jnp.float32), jnp.asarray(mask), obs,
                                       'reward')
     np.testing.assert_allclose(reward_scale, [reward[mask].std()], rtol=1e-3)
+
+
+def test_normalizer_fits_on_valid_steps_whatever_the_padding_holds():
+    rng = np.random.default_rng(1)
+    x = rng.normal(3.0, 2.0, size=(5, 40, 3)).astype(np.float32)
+    mask = np.arange(40) < 30
+    mask = np.broadcast_to(mask, (5, 40))
+    norm = Normalizer.fit(jnp.asarray(np.where(mask[..., None], x, np.nan)), jnp.asarray(mask))
+    np.testing.assert_allclose(norm.mean, x[mask].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.std, x[mask].std(0), rtol=1e-4)
