@@ -69,6 +69,8 @@ EPISODE_START = 'episode_start'        # {deployment, episode, hidden?}  (hidden
 EPISODE_END = 'episode_end'            # {deployment, episode, steps}
 DEPLOYMENT_END = 'deployment_end'      # {deployment, episodes}
 EVENTS = (DEPLOYMENT_START, EPISODE_START, EPISODE_END, DEPLOYMENT_END)
+FIELD_TYPES = {'task': dict, 'joint_names': list, 'steps': int, 'episodes': int}
+FIELD_NAMES = {dict: 'object', list: 'array', int: 'integer'}
 
 
 @dataclass(frozen=True)
@@ -88,15 +90,24 @@ class EpisodeEvent:
 
     @staticmethod
     def from_json(text: str) -> EpisodeEvent:
-        """Parse an event; raises ValueError with the reason when it is not one."""
+        """Parse an event; raises ValueError with the reason when it is not one, so that a
+        foreign publisher's message is refused here and never reaches a node's callbacks."""
         try:
             body = json.loads(text)
-            event, deployment = body.pop('event'), int(body.pop('deployment'))
+            if not isinstance(body, dict):
+                raise TypeError('not a JSON object')
+            event, deployment = body.pop('event'), body.pop('deployment')
+            episode = body.pop('episode', -1)
         except (ValueError, KeyError, TypeError, AttributeError) as error:
             raise ValueError(f'not a cospa episode event ({error}): {text[:80]!r}') from None
         if event not in EVENTS:
             raise ValueError(f'unknown episode event {event!r}; expected one of {EVENTS}')
-        episode = int(body.pop('episode', -1))
+        for name, value in (('deployment', deployment), ('episode', episode),
+                            *((n, body[n]) for n in FIELD_TYPES if n in body)):
+            kind = FIELD_TYPES.get(name, int)
+            if not isinstance(value, kind) or isinstance(value, bool):
+                raise ValueError(f'{event}: {name} must be a JSON {FIELD_NAMES[kind]}, not '
+                                 f'{value!r:.40}')
         return EpisodeEvent(event, deployment, episode, tuple(sorted(body.items())))
 
     def get(self, name: str, default: object = None) -> object:

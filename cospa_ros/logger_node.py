@@ -17,15 +17,13 @@ time under `use_sim_time`).
 """
 from __future__ import annotations
 
+import importlib
 import time
 
-from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.subscription import Subscription
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, String
 
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -33,6 +31,7 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     ODOMETRY_TOPIC,
     REWARD_TOPIC,
+    TOPIC_TYPES,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder, prepare_output_dir
 from cospa_ros.node_runtime import (
@@ -47,15 +46,20 @@ from cospa_ros.node_runtime import (
 TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
                     'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC,
                     'odom_topic': ODOMETRY_TOPIC}
-_MSG_CLASSES = {JOINT_STATES_TOPIC: JointState, COMMANDS_TOPIC: Float64MultiArray,
-                REWARD_TOPIC: Float64, EPISODE_TOPIC: String, ODOMETRY_TOPIC: Odometry}
+
+
+def message_class(type_name: str) -> type:
+    """The rclpy message class of a ROS type name ('sensor_msgs/msg/JointState')."""
+    package, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{package}.{kind}'), name)
 
 
 class LoggerNode(Node):
-    """Thin glue: raw subscriptions feed a DeploymentRecorder; it publishes nothing."""
+    """Thin glue: raw subscriptions feed a DeploymentRecorder; it publishes only its log
+    (/rosout: a refused bag or a lost message shows in rqt_console)."""
 
     def __init__(self) -> None:
-        super().__init__('logger_node', enable_rosout=False)  # it publishes nothing
+        super().__init__('logger_node')
         output_dir = declare_read_only(self, 'output_dir', 'recorded_bags',
                                        'directory that receives one bag per deployment')
         compress = declare_read_only(self, 'compress', True, 'zstd chunk compression of the bags')
@@ -75,15 +79,19 @@ class LoggerNode(Node):
         # The subscriptions live on a node that no executor spins: the timer below takes their
         # messages in batches, so a message costs no executor wake-up (the executor's wait-set
         # rebuild per message was 80% of the logger's CPU at 2 kHz).
-        self._readers = Node(f'{self.get_name()}_readers', context=self.context,
-                             enable_rosout=False, start_parameter_services=False)
+        # Its own name, beside a launch file's `-r __node:=...`, which renames every node of
+        # the process (local arguments win); the global topic remappings still apply.
+        readers = f'{self.get_name()}_readers'
+        self._readers = Node(readers, context=self.context, enable_rosout=False,
+                             start_parameter_services=False,
+                             cli_args=['--ros-args', '-r', f'__node:={readers}'])
         self._recorded_subscriptions: list[tuple[str, Subscription]] = []
         self._matched: dict[str, int] = {}
         for param, topic in TOPIC_PARAMETERS.items():
             name = declare_read_only(self, param, topic, f'topic recorded as {topic} in the bag')
             self.topics[topic] = name
             self._recorded_subscriptions.append((topic, self._readers.create_subscription(
-                _MSG_CLASSES[topic], name, lambda *_: None,
+                message_class(TOPIC_TYPES[topic]), name, lambda *_: None,
                 EPISODE_QOS if topic == EPISODE_TOPIC else DATA_QOS, raw=True)))
         self.create_timer(0.05, self._release, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'recording {self.topics} to {output_dir}')
@@ -91,7 +99,16 @@ class LoggerNode(Node):
     def _release(self) -> None:
         # Take everything waiting in the reader queues: then every message that arrived before
         # `now` is queued, and one released at arrival + window can only be overtaken by one
-        # delayed longer than the window. Bag time is the DDS reception time on the node clock.
+        # delayed longer than the window.
+        now = self.take_queued()
+        for _, sub in self._recorded_subscriptions:
+            self._log_matches(sub)
+        self.recorder.release(now)
+
+    def take_queued(self) -> int:
+        """Hand everything in the reader queues to the recorder; the time it was done (ns).
+        Bag time is the DDS reception time on the node clock. It works after rclpy's shutdown
+        too, so that closing records the messages that came after the last release."""
         now = time.time_ns()
         offset = self.get_clock().now().nanoseconds - now
         for topic, sub in self._recorded_subscriptions:
@@ -102,10 +119,9 @@ class LoggerNode(Node):
                         self.recorder.push(topic, data, info['received_timestamp'] + offset,
                                            info['source_timestamp'], info['received_timestamp'],
                                            info.get('publication_sequence_number') or None)
-                self._log_matches(sub)
             except InvalidHandle:  # destroyed during shutdown
                 continue
-        self.recorder.release(now)
+        return now
 
     def _log_matches(self, sub: Subscription) -> None:
         count = sub.get_publisher_count()
@@ -119,7 +135,9 @@ class LoggerNode(Node):
 
 
 def close(node: LoggerNode) -> int:
-    """Close the bag; exit code 1 if a deployment could not be recorded, so a launch fails."""
+    """Close the bag, with what arrived since the last release; exit code 1 if a deployment
+    could not be recorded, so a launch fails."""
+    node.take_queued()
     node.recorder.close()
     return 1 if node.recorder.refused else 0
 

@@ -63,7 +63,7 @@ def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], obje
         try:
             event = EpisodeEvent.from_json(msg.data)
         except ValueError as error:
-            node.get_logger().warning(str(error))
+            node.get_logger().warning(f'{EPISODE_TOPIC}: dropped a message: {error}')
             return
         on_event(event)
     return node.create_subscription(String, EPISODE_TOPIC, parse, EPISODE_QOS)

@@ -44,18 +44,24 @@ import queue
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from cospa_core.deployments import episode_transitions
+from cospa_core.pipeline import NEEDS_Z
 from cospa_core.policy import DeployedPolicy
 from cospa_core.task_interface import RobotState
-from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
-from cospa_ros.observations import action_from_command, command_from_action, robot_state
-
-ORACLE_MODES = ('oracle', 'noisy_oracle')
+from cospa_ros.contract import (
+    DEPLOYMENT_START,
+    EPISODE_END,
+    EPISODE_START,
+    JOINT_STATES_TOPIC,
+    EpisodeEvent,
+)
+from cospa_ros.observations import command_from_action, robot_state
 
 
 class Log(Protocol):
@@ -106,9 +112,14 @@ class Status:
 
 @dataclass
 class _Episode:
-    obs: list[np.ndarray]
-    commands: list[np.ndarray]
-    rewards: list[float]
+    states: list[RobotState] = field(default_factory=list)  # one per observation
+    obs: list[np.ndarray] = field(default_factory=list)
+    commands: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+
+    def add(self, state: RobotState, obs: np.ndarray) -> None:
+        self.states.append(state)
+        self.obs.append(obs)
 
 
 def context_codes_from_archive(policy: DeployedPolicy, path: Path | str) -> np.ndarray:
@@ -162,15 +173,21 @@ class _ContextWorker:
                 self.results.put(error)
 
     def _encode(self, number: int, episode: _Episode, steps: int) -> EpisodeReport:
-        """The episode as a bag of it trains on (the actions the commands carried out), its
-        code, and the code predicted for the next episode."""
-        obs = np.asarray(episode.obs, np.float32)
-        actions = action_from_command(np.asarray(episode.commands[:steps]), self.policy.task)
-        code = self.policy.encode(obs[:steps], actions, np.asarray(episode.rewards[:steps]),
-                                  obs[1:steps + 1])
+        """The episode's transitions as the trainer reads them from a bag of it (the same
+        function: the actions the commands carried out, no step after a fall), its code, and
+        the code predicted for the next episode."""
+        task = self.policy.task
+        steps = min(steps, task.horizon)
+        states = RobotState(*(np.stack(x) for x in zip(*episode.states[:steps + 1],
+                                                         strict=True)))
+        t = episode_transitions(states, np.asarray(episode.commands[:steps]),
+                                np.asarray(episode.rewards[:steps], np.float32), task)
+        valid = t['mask']
+        code = self.policy.encode(t['obs'][valid], t['action'][valid], t['reward'][valid],
+                                  t['next_obs'][valid])
         self.codes.append(code)
         distance = self.policy.drift_distance(code)
-        return EpisodeReport(number, steps, float(np.sum(episode.rewards[:steps])), code,
+        return EpisodeReport(number, steps, float(t['reward'][valid].sum()), code,
                              distance, distance > self.policy.drift_threshold,
                              self.policy.predict(np.asarray(self.codes[-self.policy.n_context:])))
 
@@ -239,6 +256,7 @@ class PolicyController:
         self._episode: _Episode | None = None  # control-rate mode: the current episode
         self._pending: np.ndarray | None = None  # lockstep: a state that awaits its command
         self._latest: np.ndarray | None = None
+        self._latest_state: RobotState | None = None
         # This episode's latest states and the commands after them: what an observation of
         # `task.history` states needs (Barkour stacks three).
         self._states: list[RobotState] = []
@@ -262,38 +280,41 @@ class PolicyController:
             if isinstance(horizon, int) and horizon > 0:
                 self.horizon = horizon
         elif event.event == EPISODE_START:
-            if self.policy.method in ORACLE_MODES:
+            if self.policy.method in NEEDS_Z:
                 self._oracle_input(event)
             if not self.lockstep:
                 self._finish_timed_episode()
-                self._episode = _Episode([], [], [])
+                self._episode = _Episode()
                 self._states, self._commands = [], []
         elif event.event == EPISODE_END and not self.lockstep:
             if self._episode is not None and self._latest_fresh:
-                self._episode.obs.append(self._latest)
+                self._episode.add(self._latest_state, self._latest)
             self._finish_timed_episode()
 
     def on_state(self, names: Sequence[str], position: Sequence[float],
                  velocity: Sequence[float] | None, now_ns: int,
-                 odometry: Sequence[float] | None = None) -> np.ndarray | None:
-        """Take a JointState (with its Odometry, for a floating base); in lockstep, the command
-        to publish for it (None: none due)."""
+                 odometry: Sequence[float] | None = None, stamp_ns: int = 0
+                 ) -> np.ndarray | None:
+        """Take a JointState (with its Odometry, for a floating base; `stamp_ns`, its header
+        stamp, names it in a warning); in lockstep, the command to publish for it (None:
+        none due)."""
         new_episode = self.lockstep and (not self._open or
                                          len(self._open[-1].obs) >= self.horizon + 1)
-        obs = self._observation(names, position, velocity, odometry, new_episode)
+        obs = self._observation(names, position, velocity, odometry, new_episode, stamp_ns)
         if obs is None:
             return None
         self._adopt_results()
         if self._stale_sent:
             self.log.info('state stream is back')
         self._last_state_ns, self._stale_sent, self._latest = now_ns, False, obs
+        self._latest_state = self._states[-1]
         if not self.lockstep:
             self._latest_fresh = True
             return None
         if new_episode:
-            self._open.append(_Episode([], [], []))
+            self._open.append(_Episode())
         episode = self._open[-1]
-        episode.obs.append(obs)
+        episode.add(self._latest_state, obs)
         if len(episode.obs) == 1:
             self._await_code()
         if len(episode.obs) == self.horizon + 1:   # s_H: the episode is over, no command due
@@ -323,7 +344,7 @@ class PolicyController:
         self._commands = [*self._commands, command][-self.task.history:]
         self._latest_fresh = False
         if self._episode is not None:
-            self._episode.obs.append(self._latest)
+            self._episode.add(self._latest_state, self._latest)
             self._episode.commands.append(command)
         return command
 
@@ -389,7 +410,7 @@ class PolicyController:
 
     def _observation(self, names: Sequence[str], position: Sequence[float],
                      velocity: Sequence[float] | None, odometry: Sequence[float] | None,
-                     new_episode: bool) -> np.ndarray | None:
+                     new_episode: bool, stamp_ns: int) -> np.ndarray | None:
         """The observation of this state and the episode's states before it; None (counted,
         logged) for a state that is not one of the task's, or not finite."""
         try:
@@ -405,7 +426,8 @@ class PolicyController:
             reason = (f'state {np.concatenate(state).tolist()} holds NaN or infinite values')
         self.dropped_states += 1
         if self.dropped_states & (self.dropped_states - 1) == 0:  # 1st, 2nd, 4th, 8th, ...
-            self.log.warning(f'dropped a state ({self.dropped_states} so far): {reason}')
+            self.log.warning(f'dropped a state on {JOINT_STATES_TOPIC} stamped '
+                             f'{stamp_ns * 1e-9:.3f} s ({self.dropped_states} so far): {reason}')
         return None
 
     def _window_observation(self) -> np.ndarray:

@@ -35,6 +35,8 @@ import functools
 import gc
 import sys
 import time
+import traceback
+from collections.abc import Callable
 
 import numpy as np
 import rclpy
@@ -81,6 +83,20 @@ class ConfigureError(Exception):
     """A checkpoint, mode or context the node refuses: one line for the log."""
 
 
+def _logged_transition(callback: Callable[..., TransitionCallbackReturn]
+                       ) -> Callable[..., TransitionCallbackReturn]:
+    """rclpy turns an exception in a transition callback into ERROR without a word: log it,
+    with its traceback, first (on_error then stops commanding)."""
+    @functools.wraps(callback)
+    def logged(node: PolicyNode, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return callback(node, state)
+        except Exception:  # noqa: BLE001 - any error, reported once and here
+            node.get_logger().error(f'{callback.__name__} failed:\n{traceback.format_exc()}')
+            return TransitionCallbackReturn.ERROR
+    return logged
+
+
 class PolicyNode(LifecycleNode):
     """Callbacks over a PolicyController; the parameters are read once, at configure."""
 
@@ -120,6 +136,7 @@ class PolicyNode(LifecycleNode):
 
     # -- transitions -----------------------------------------------------------------------
 
+    @_logged_transition
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             self._configure()
@@ -132,6 +149,7 @@ class PolicyNode(LifecycleNode):
         gc.freeze()
         return TransitionCallbackReturn.SUCCESS
 
+    @_logged_transition
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         result = super().on_activate(state)  # enables the command publisher
         self._publish(self.controller.activate(time.monotonic_ns()))
@@ -140,19 +158,29 @@ class PolicyNode(LifecycleNode):
         self._diagnose()
         return result
 
+    @_logged_transition
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._publish(self.controller.deactivate())
+        self._unsent.clear()  # not sent by now: never replayed after the next activate
         self.get_logger().info('inactive: published the safe command; holding')
         self._diagnose()
         return super().on_deactivate(state)
 
+    @_logged_transition
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._teardown()
         return TransitionCallbackReturn.SUCCESS
 
+    @_logged_transition
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        if self.controller is not None and self.controller.active:
-            self._publish(self.controller.deactivate())
+        self._send_safe_command()
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """A transition raised: stop commanding and release everything (back to
+        unconfigured), where rclpy's default would leave the command publisher enabled."""
+        self._send_safe_command()
         self._teardown()
         return TransitionCallbackReturn.SUCCESS
 
@@ -220,6 +248,7 @@ class PolicyNode(LifecycleNode):
             f'{value["seed"]}, {what}{context_text}')
 
     def _teardown(self) -> None:
+        self._unsent.clear()
         if self.controller is None:
             return
         for timer in self._policy_timers:
@@ -231,16 +260,26 @@ class PolicyNode(LifecycleNode):
             self.destroy_publisher(publisher)
         self.controller.close()
         self.controller = None
+        gc.unfreeze()  # the released checkpoint is collectable again
 
     def close_at_exit(self) -> None:
         """At exit (SIGINT, SIGTERM): a commanding node sends the safe command once and waits
         for its delivery, as a deactivate would; then the context worker finishes."""
         if self.controller is None:
             return
-        if self.controller.active:
-            self._publish(self.controller.deactivate())
-            self.command_pub.wait_for_all_acked(Duration(seconds=EXIT_ACK_TIMEOUT_S))
+        self._send_safe_command()
         self.controller.close()
+
+    def _send_safe_command(self) -> None:
+        """An active node's last command, waited for until delivered (or EXIT_ACK_TIMEOUT_S)."""
+        if self.controller is None or not self.controller.active:
+            return
+        self._publish(self.controller.deactivate())
+        if self._unsent or not self.command_pub.wait_for_all_acked(
+                Duration(seconds=EXIT_ACK_TIMEOUT_S)):
+            self.get_logger().warning(f'the safe command may not have reached {COMMANDS_TOPIC}: '
+                                      f'no subscriber acknowledged it within '
+                                      f'{EXIT_ACK_TIMEOUT_S:g} s')
 
     # -- callbacks -------------------------------------------------------------------------
 
@@ -259,7 +298,7 @@ class PolicyNode(LifecycleNode):
 
     def _take_state(self, msg: JointState, odometry: np.ndarray | None) -> None:
         self._publish(self.controller.on_state(msg.name, msg.position, msg.velocity,
-                                               time.monotonic_ns(), odometry))
+                                               time.monotonic_ns(), odometry, _stamp_ns(msg)))
         self._report()
 
     def _on_reward(self, msg: Float64) -> None:
@@ -282,7 +321,10 @@ class PolicyNode(LifecycleNode):
         simulator would wait for it forever."""
         if command is None:
             return
-        self._unsent.append(Float64MultiArray(data=command.tolist()))
+        msg = Float64MultiArray(data=command.tolist())
+        # In lockstep each command answers one state, in order; at a control rate only the
+        # latest one holds, and a backlog would reach the robot as a burst of stale commands.
+        self._unsent = [*self._unsent, msg] if self.controller.lockstep else [msg]
         self._flush()
 
     def _flush(self) -> None:
@@ -343,7 +385,8 @@ def spin(node: PolicyNode) -> None:
     if node.get_parameter('autostart').value:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise SystemExit(2)
-        node.trigger_activate()
+        if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+            raise SystemExit(2)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # Not rclpy.experimental.EventsExecutor: in the Jazzy 7.1.6 wheel it holds the GIL while
     # it waits, so the context worker never runs and SIGTERM goes unhandled.

@@ -58,7 +58,8 @@ class RandomCommander(Node):
 
     def _on_event(self, event: EpisodeEvent) -> None:
         if event.event == DEPLOYMENT_START and self.horizon_from_events:
-            self.horizon = int(event.get('task', {}).get('horizon', 0))
+            horizon = (event.get('task') or {}).get('horizon')
+            self.horizon = horizon if isinstance(horizon, int) and horizon > 0 else 0
 
     def _on_state(self, msg: JointState) -> None:
         self.states += 1

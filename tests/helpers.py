@@ -96,6 +96,13 @@ def start(name, module, *params):
 def log_has(name, text):
     return text in (OUT / f'{name}.log').read_text()
 
+def wait_for(predicate, timeout, what):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise SystemExit(f'timed out waiting for {what}')
+        time.sleep(0.05)
+
 def spin_until(executor, predicate, timeout, what):
     deadline = time.monotonic() + timeout
     while not predicate():

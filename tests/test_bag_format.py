@@ -28,6 +28,7 @@ from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.bag_format.storage import read_storage
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
+    EPISODE_END,
     EPISODE_TOPIC,
     EPISODE_TYPE,
     FORMAT_VERSION,
@@ -297,3 +298,26 @@ def test_an_unwritable_cache_folder_turns_the_compilation_cache_off(tmp_path, mo
     assert user_cache.COMPILATION_CACHE_ENV not in os.environ
     err = capsys.readouterr().err
     assert 'compiled programs are not cached' in err and str(tmp_path / 'file') in err
+
+
+@pytest.mark.parametrize('text', [
+    '[1, 2]', '"episode_start"', 'null', '{"event": "episode_start"}',
+    '{"event": "episode_start", "deployment": 0, "episode": null}',
+    '{"event": "episode_start", "deployment": "0", "episode": 1}',
+    '{"event": "episode_start", "deployment": true, "episode": 1}',
+    '{"event": "episode_end", "deployment": 0, "episode": 1.5, "steps": 3}',
+    '{"event": "episode_end", "deployment": 0, "episode": 1, "steps": "3"}',
+    '{"event": "deployment_start", "deployment": 0, "task": "goal1d"}',
+    '{"event": "deployment_start", "deployment": 0, "joint_names": "x"}',
+    '{"event": "deployment_end", "deployment": 0, "episodes": [10]}',
+    '{"event": "launch", "deployment": 0}'])
+def test_a_foreign_message_on_the_episode_topic_is_refused_with_its_reason(text):
+    """Every node parses the episode topic with from_json and drops what it refuses, so a
+    ValueError here is what keeps an outside publisher from stopping them."""
+    with pytest.raises(ValueError, match=r'episode event|must be a JSON'):
+        EpisodeEvent.from_json(text)
+
+
+def test_an_episode_event_survives_its_json():
+    event = EpisodeEvent(EPISODE_END, 3, 7, (('steps', 50),))
+    assert EpisodeEvent.from_json(event.to_json()) == event

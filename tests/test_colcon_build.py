@@ -111,7 +111,8 @@ def _imported_top_level(*dirs: str) -> set[str]:
 def test_package_xml_declares_every_ros_package_the_code_imports() -> None:
     root = ET.parse(REPO / 'package.xml').getroot()
     declared = {e.text for e in root if e.tag in ('depend', 'exec_depend')}
-    imported = _imported_top_level('cospa_core', 'cospa_ros', 'sim_nodes') & _ament_packages()
+    imported = (_imported_top_level('cospa_core', 'cospa_ros', 'sim_nodes', 'launch')
+                & _ament_packages())
     assert 'rclpy' in imported and imported <= declared, imported - declared
 
 

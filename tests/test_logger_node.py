@@ -9,7 +9,6 @@ import os
 import re
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from helpers import (
     mcap_chunks,
     needs_netns,
     run_bags_cli,
-    run_in_netns,
+    run_graph,
 )
 from rosbags.highlevel import AnyReader
 
@@ -257,41 +256,6 @@ def test_the_output_folder_is_made_or_refused_before_any_deployment(tmp_path: Pa
 
 # -- graphs in a network namespace --------------------------------------------------------------
 
-PRELUDE = '''
-import os, signal, subprocess, sys, time
-from pathlib import Path
-OUT = Path(sys.argv[1])
-
-def start(name, module, *params):
-    args = [sys.executable, '-m', module, '--ros-args']
-    for p in params:
-        args += ['-p', p]
-    log = open(OUT / f'{name}.log', 'w')
-    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
-
-def wait_for(predicate, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise SystemExit(f'timed out waiting for {what}')
-        time.sleep(0.05)
-
-def log_has(name, text):
-    return text in (OUT / f'{name}.log').read_text()
-'''
-
-
-def run_graph(script: str, out: Path, domain: int, timeout: float) -> None:
-    """Run `script` (after PRELUDE) in its own netns with loopback up; its processes too."""
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / 'scenario.py'
-    path.write_text(PRELUDE + textwrap.dedent(script))
-    result = run_in_netns([sys.executable, str(path), str(out)], domain, timeout,
-                          env={**os.environ, 'PYTHONUNBUFFERED': '1'}, cwd=REPO)
-    logs = '\n'.join(f'--- {p.name}\n{p.read_text()[-3000:]}' for p in sorted(out.glob('*.log')))
-    assert result.returncode == 0, f'{result.stdout}\n{result.stderr}\n{logs}'
-
-
 def _logger_summary(log: Path) -> tuple[dict, dict, dict]:
     found = re.search(r'received (\{.*?\}), written (\{.*?\}), not recorded \(outside a '
                       r'deployment\) (\{.*?\})', log.read_text())
@@ -382,6 +346,61 @@ def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> N
     _, written, _ = _logger_summary(tmp_path / 'logger.log')
     # All it received in the deployment is in the bag (a point mass's bag has no /odom).
     assert in_bag == {topic: n for topic, n in written.items() if topic != ODOMETRY_TOPIC}
+
+
+@needs_netns
+def test_a_stop_right_after_the_last_message_still_records_it(tmp_path: Path) -> None:
+    """A simulator exits once its last messages are acknowledged, and the launcher then stops
+    the logger at once: what waits in the logger's reader queues still goes into the bag.
+    Renamed as a launch file does (`__node:=`), its nodes keep names of their own."""
+    task = json.dumps(task_to_dict(dataclasses.replace(get_task('goal1d'), horizon=5,
+                                                       episodes_per_deployment=1)))
+    run_graph(f'''
+        from rclpy.duration import Duration
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64, Float64MultiArray, String
+        from cospa_ros.contract import EpisodeEvent
+        from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
+        logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags',
+                       '__node:=field_logger')
+        rclpy.init()
+        robot = rclpy.create_node('robot')
+        ex = SingleThreadedExecutor()
+        ex.add_node(robot)
+        pubs = {{'events': robot.create_publisher(String, '{EPISODE_TOPIC}', EPISODE_QOS),
+                'states': robot.create_publisher(JointState, '{JOINT_STATES_TOPIC}', DATA_QOS),
+                'commands': robot.create_publisher(Float64MultiArray, '{COMMANDS_TOPIC}',
+                                                   DATA_QOS),
+                'reward': robot.create_publisher(Float64, '{REWARD_TOPIC}', DATA_QOS)}}
+        spin_until(ex, lambda: all(p.get_subscription_count() for p in pubs.values()), 60,
+                   'the logger')
+        spin_until(ex, lambda: len(robot.get_node_names()) >= 3, 30, 'the node names')
+        names = sorted(robot.get_node_names())
+        assert names == ['field_logger', 'field_logger_readers', 'robot'], names
+
+        def event(name, **fields):
+            episode = fields.pop('episode', -1)
+            pubs['events'].publish(String(data=EpisodeEvent(
+                name, 0, episode, tuple(sorted(fields.items()))).to_json()))
+        event('{DEPLOYMENT_START}', task={task}, joint_names=['x'])
+        event('{EPISODE_START}', episode=0)
+        for k in range(6):
+            pubs['states'].publish(JointState(name=['x'], position=[0.1 * k]))
+            if k < 5:
+                pubs['commands'].publish(Float64MultiArray(data=[0.05]))
+                pubs['reward'].publish(Float64(data=-1.0))
+        event('{EPISODE_END}', episode=0, steps=5)
+        event('{DEPLOYMENT_END}', episodes=1)
+        for pub in pubs.values():
+            assert pub.wait_for_all_acked(Duration(seconds=10))
+        logger.send_signal(signal.SIGINT)
+        assert logger.wait(timeout=20) == 0, 'logger rc'
+    ''', tmp_path, domain=34, timeout=120)
+
+    with AnyReader([bag_path(tmp_path / 'bags', 0)], default_typestore=TYPESTORE) as reader:
+        in_bag = {c.topic: c.msgcount for c in reader.connections}
+    assert in_bag == {EPISODE_TOPIC: 4, JOINT_STATES_TOPIC: 6, COMMANDS_TOPIC: 5,
+                      REWARD_TOPIC: 5}, in_bag
 
 
 @needs_netns

@@ -199,8 +199,9 @@ def test_oracle_takes_z_from_episode_start() -> None:
 def test_bad_states_are_dropped_and_counted(names, position, caplog) -> None:
     c = controller()
     with caplog.at_level(logging.WARNING):
-        assert c.on_state(names, position, [], 0) is None
-    assert c.dropped_states == 1 and 'dropped a state' in caplog.text
+        assert c.on_state(names, position, [], 0, stamp_ns=12_500_000_000) is None
+    assert c.dropped_states == 1
+    assert 'dropped a state on /joint_states stamped 12.500 s' in caplog.text
     # The episode count is not disturbed: the next three valid states are commanded.
     assert all(cmd is not None for cmd in play_episode(c, [0.0, 0.0, 0.0])[:3])
     c.close()
@@ -347,6 +348,38 @@ def test_the_worker_encodes_what_the_bag_reader_gives_training():
         assert not np.allclose(action, commands)       # Barkour's commands are not actions
         np.testing.assert_allclose(reward, rewards[k * task.horizon:(k + 1) * task.horizon])
         np.testing.assert_array_equal(next_obs[:-1], obs[1:])
+
+
+def test_the_worker_leaves_out_the_steps_after_a_fall_as_training_does():
+    """A legged robot that falls lies there until the horizon; the bag reader masks those
+    steps, and the live episode the context worker encodes leaves them out alike."""
+    from sim_nodes.lockstep import LockstepRun, Reward, State
+
+    task = dataclasses.replace(get_task('ant_weight'), horizon=6, episodes_per_deployment=1)
+    policy = Recording(task)
+    policy.method, policy.uses_context = 'cospa', True
+    c = controller(policy)
+    run = LockstepRun(task, deployments=1)
+    outputs, states = run.begin(), 0
+    while True:
+        command = None
+        for output in outputs:
+            if isinstance(output, Reward):
+                c.on_reward(output.value)
+            elif isinstance(output, State) and command is None:
+                s = output.state
+                odometry = np.array(s.odometry, float)
+                if states >= 3:
+                    odometry[2] = 0.05                 # the torso on the ground from s_3 on
+                states += 1
+                command = c.on_state(task.joint_names, s.position, s.velocity, 0, odometry)
+        if run.done:
+            break
+        outputs = run.command(command)
+    wait_reports(c, 1)
+    (obs, action, reward, next_obs), = policy.encoded
+    assert len(obs) == len(action) == len(reward) == 3   # s_0..s_2, the last into the fall
+    np.testing.assert_array_equal(next_obs[:-1], obs[1:])
 
 
 def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():

@@ -210,9 +210,12 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         rclpy.init()
         mon = rclpy.create_node('robot')
         commands, sent = [], {{'last': None}}
-        mon.create_subscription(Float64MultiArray, '/commands',
-                                lambda m: commands.append((time.monotonic(), list(m.data))),
-                                DATA_QOS)
+
+        def subscribe_commands(into):
+            return mon.create_subscription(
+                Float64MultiArray, '/commands',
+                lambda m: into.append((time.monotonic(), list(m.data))), DATA_QOS)
+        driver = subscribe_commands(commands)
         state_pub = mon.create_publisher(JointState, '/joint_states', DATA_QOS)
         mode = {{'publish': True, 'bad': []}}
 
@@ -261,6 +264,14 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         spin_for(ex, 1.0)
         n = len(commands)
         result['resumed'] = [c for _, c in commands[-5:]]
+        # The robot's driver restarts: the commands computed meanwhile are not replayed.
+        mon.destroy_subscription(driver)
+        spin_for(ex, 1.5)
+        k = len(commands)
+        driver = subscribe_commands(commands)
+        spin_until(ex, lambda: len(commands) > k, 30, 'the restarted driver')
+        spin_for(ex, 1.0)
+        result['after_restart'] = [t - commands[k][0] for t, _ in commands[k:]]
         result['deactivate'] = transition(Transition.TRANSITION_DEACTIVATE, 'deactivate')
         result['deactivated_at'] = time.monotonic()
         spin_for(ex, 1.5)
@@ -298,6 +309,10 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     assert safe[0][0] - (r['stop'] + timeout) <= 2 / rate, safe[0][0] - r['stop']
     assert len(safe) >= 0.5 * rate * (1.0 - timeout)
     assert all(c != [0.0] for c in r['resumed'])           # commanding again
+    # After the driver's restart, the latest command at once, then one a period: no burst of
+    # the ~30 computed while no one listened.
+    assert sum(t < 0.5 / rate for t in r['after_restart']) <= 2, r['after_restart'][:10]
+    assert len(r['after_restart']) >= 0.5 * rate
     # Deactivated: the safe command once, then silence. Policy commands sent while the request
     # was in flight may still arrive, but none after the safe command or after the reply.
     assert r['deactivate']
