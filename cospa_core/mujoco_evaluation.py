@@ -9,6 +9,8 @@ legged tasks, all held-out deployments side by side.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,15 +24,33 @@ from cospa_core.mujoco_tasks import MujocoTask
 N_ENVS = 64  # simulations stepped together
 
 
+# The networks are arguments, not constants of a closure: every seed runs one compiled program.
+
+@functools.partial(jax.jit, static_argnames=('config', 'max_action'))
+def _act(config: td3bc.TD3BCConfig, max_action: float, actor: dict, norm: Normalizer,
+         obs: jax.Array, inputs: jax.Array) -> jax.Array:
+    return max_action * td3bc.act(config, actor, norm(jnp.concatenate([obs, inputs], -1)))
+
+
+@functools.partial(jax.jit, static_argnames=('method', 'config'))
+def _beliefs(method: str, config: PipelineConfig, arrays: dict, prefix: jax.Array,
+             valid: jax.Array) -> jax.Array:
+    from cospa_core import baselines
+    return jax.vmap(baselines.belief_function(method, config, arrays))(prefix, valid)
+
+
+@functools.partial(jax.jit, static_argnames='config')
+def _episode_codes(config: PipelineConfig, arrays: dict, episodes: Deployments) -> jax.Array:
+    from cospa_core.pipeline import episode_codes
+    return episode_codes(config, arrays, episodes)[:, 0]
+
+
 def seed_policy(task: MujocoTask, config: td3bc.TD3BCConfig, actor: dict,
                 norm: Normalizer) -> BatchPolicy:
     """One seed's TD3+BC actor on (observation, episode input), in the task's units."""
-    @jax.jit
-    def act(obs: jax.Array, inputs: jax.Array) -> jax.Array:
-        state = norm(jnp.concatenate([obs, inputs], -1))
-        return task.max_action * td3bc.act(config, actor, state)
-    return lambda obs, inputs: np.asarray(act(jnp.asarray(obs, jnp.float32),
-                                              jnp.asarray(inputs, jnp.float32)))
+    return lambda obs, inputs: np.asarray(_act(config, task.max_action, actor, norm,
+                                               jnp.asarray(obs, jnp.float32),
+                                               jnp.asarray(inputs, jnp.float32)))
 
 
 def _seed(tree: dict, s: int) -> dict:
@@ -63,10 +83,9 @@ def belief_open_loop_returns(task: MujocoTask, config: PipelineConfig, method: s
     for s in range(policy['state_norm']['mean'].shape[0]):
         arrays = _seed(policy, s)
         act = seed_policy(task, config.td3bc, arrays['actor'], Normalizer(**arrays['state_norm']))
-        belief = jax.jit(jax.vmap(baselines.belief_function(method, config, arrays)))
-        played = play_episodes(task, act, hidden, n_envs=N_ENVS, seed=seed,
-                               belief=lambda p, v, b=belief: np.asarray(b(p, v)),
-                               inference_steps=steps)
+        played = play_episodes(
+            task, act, hidden, n_envs=N_ENVS, seed=seed, inference_steps=steps,
+            belief=lambda p, v, a=arrays: np.asarray(_beliefs(method, config, a, p, v)))
         returns.append(_mean_return(to_deployments(played, task, episodes_per_deployment=1)))
     return np.array(returns)
 
@@ -83,18 +102,17 @@ def closed_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
     for s in range(policy['state_norm']['mean'].shape[0]):
         arrays = _seed(policy, s)
         act = seed_policy(task, config.td3bc, arrays['actor'], Normalizer(**arrays['state_norm']))
-        encode = jax.jit(lambda d, a=arrays: episode_codes(config, a, d)[:, 0])
-        predict = jax.jit(lambda w, a=arrays: predictor.predict(config.predictor,
-                                                                a['predictor'], w))
         codes = np.asarray(episode_codes(config, arrays, context))
         total = []
         for i in range(n_context, hidden.shape[1]):
-            code = np.asarray(predict(jnp.asarray(padded_window(codes, n_context))))
+            code = np.asarray(predictor.predict(config.predictor, arrays['predictor'],
+                                                jnp.asarray(padded_window(codes, n_context))))
             played = play_episodes(task, act, hidden[:, i], code, n_envs=N_ENVS,
                                    seed=seed + i)
             episodes = to_deployments(played, task, episodes_per_deployment=1)
             total.append(_mean_return(episodes))
-            codes = np.concatenate([codes, np.asarray(encode(episodes))[:, None]], 1)
+            codes = np.concatenate(
+                [codes, np.asarray(_episode_codes(config, arrays, episodes))[:, None]], 1)
         returns.append(float(np.mean(total)))
     return np.array(returns)
 

@@ -45,7 +45,8 @@ def config_file(bringup: str) -> Path:
 
 def launch_description(bringup: str) -> Any:
     """The ROS launch description of a bring-up (for launch/*.launch.py): the same nodes and
-    YAML as `cospa launch`; ends the launch when the simulator exits."""
+    YAML as `cospa launch`; ends the launch when the simulator exits, or when another node
+    fails (a refused checkpoint: a lockstep simulator would wait for its commands forever)."""
     from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
     from launch.event_handlers import OnProcessExit
     from launch.events import Shutdown
@@ -53,6 +54,12 @@ def launch_description(bringup: str) -> Any:
     from launch_ros.actions import Node
 
     from launch import LaunchDescription
+
+    def shutdown_on_failure(event: Any, _context: Any) -> list[Any] | None:
+        if not event.returncode:
+            return None
+        return [EmitEvent(event=Shutdown(reason=f'{event.action.name} exited with '
+                                                f'{event.returncode}'))]
 
     params = str(config_file(bringup))
     overrides = {'policy_node': {'checkpoint': LaunchConfiguration('checkpoint')},
@@ -65,7 +72,9 @@ def launch_description(bringup: str) -> Any:
         DeclareLaunchArgument('output_dir', description='the archive the logger writes'),
         *nodes,
         RegisterEventHandler(OnProcessExit(target_action=nodes[0], on_exit=[
-            EmitEvent(event=Shutdown(reason='the simulator has finished'))]))])
+            EmitEvent(event=Shutdown(reason='the simulator has finished'))])),
+        *(RegisterEventHandler(OnProcessExit(target_action=node, on_exit=shutdown_on_failure))
+          for node in nodes[1:])])
 
 
 def node_commands(bringup: str, params: dict[str, list[str]],
