@@ -12,8 +12,11 @@ episodes are the spans between `episode_start` and `episode_end` events.
 
 Context. Each episode's transitions (what was observed, what was commanded, the reward) are
 kept; the k-th reward of an episode belongs to its k-th command, whatever order the topics
-arrive in. A finished episode goes to one background worker thread, which encodes it with
-the checkpoint's CPC encoder and predicts the next episode's code from the last N_c codes.
+arrive in. A task whose reward the messages determine (the legged robots) takes it from the
+states, as the bag reader does for an archive without /reward, so a robot that publishes no
+/reward still gets its context; /reward is then ignored. A finished episode goes to one
+background worker thread, which encodes it with the checkpoint's CPC encoder and predicts the
+next episode's code from the last N_c codes.
 The command stream never waits for it: the previous episode input is used until the new code
 is ready (in lockstep, typically the first few steps of the next episode, which on a schedule
 that alternates are steered toward the other goal). A lockstep simulator may grant the wait
@@ -180,8 +183,9 @@ class _ContextWorker:
         steps = min(steps, task.horizon)
         states = RobotState(*(np.stack(x) for x in zip(*episode.states[:steps + 1],
                                                          strict=True)))
-        t = episode_transitions(states, np.asarray(episode.commands[:steps]),
-                                np.asarray(episode.rewards[:steps], np.float32), task)
+        rewards = (None if task.reward_observable else
+                   np.asarray(episode.rewards[:steps], np.float32))
+        t = episode_transitions(states, np.asarray(episode.commands[:steps]), rewards, task)
         valid = t['mask']
         code = self.policy.encode(t['obs'][valid], t['action'][valid], t['reward'][valid],
                                   t['next_obs'][valid])
@@ -326,6 +330,8 @@ class PolicyController:
 
     def on_reward(self, reward: float) -> None:
         """The reward of the oldest command that has none yet."""
+        if self.task.reward_observable:
+            return
         if self.lockstep:
             for episode in self._open:
                 if len(episode.rewards) < self.horizon:
@@ -460,15 +466,16 @@ class PolicyController:
                              'keeps its previous input (it needs a simulator that sends z)')
 
     def _complete_lockstep_episodes(self) -> None:
-        while self._open and len(self._open[0].obs) == self.horizon + 1 \
-                and len(self._open[0].rewards) == self.horizon:
+        while self._open and len(self._open[0].obs) == self.horizon + 1 and (
+                self.task.reward_observable or len(self._open[0].rewards) == self.horizon):
             self._finish(self._open.pop(0), self.horizon)
 
     def _finish_timed_episode(self) -> None:
         episode, self._episode = self._episode, None
         if episode is not None:
-            self._finish(episode, min(len(episode.obs) - 1, len(episode.commands),
-                                      len(episode.rewards)))
+            rewarded = np.inf if self.task.reward_observable else len(episode.rewards)
+            self._finish(episode, int(min(len(episode.obs) - 1, len(episode.commands),
+                                          rewarded)))
 
     def _finish(self, episode: _Episode, steps: int) -> None:
         """Hand a finished episode to the worker, or report its return at once."""

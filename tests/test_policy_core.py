@@ -346,13 +346,17 @@ def test_the_worker_encodes_what_the_bag_reader_gives_training():
         commands = np.stack(sent[k * task.horizon:(k + 1) * task.horizon])
         np.testing.assert_allclose(action, task.action(commands), rtol=1e-6, atol=1e-6)
         assert not np.allclose(action, commands)       # Barkour's commands are not actions
-        np.testing.assert_allclose(reward, rewards[k * task.horizon:(k + 1) * task.horizon])
+        # Barkour's reward is the task's of the float32 states, as the bag reader computes it
+        # for an archive without /reward: the simulator's float64 value to float32 precision.
+        np.testing.assert_allclose(reward, rewards[k * task.horizon:(k + 1) * task.horizon],
+                                   rtol=1e-5, atol=1e-6)
         np.testing.assert_array_equal(next_obs[:-1], obs[1:])
 
 
 def test_the_worker_leaves_out_the_steps_after_a_fall_as_training_does():
     """A legged robot that falls lies there until the horizon; the bag reader masks those
-    steps, and the live episode the context worker encodes leaves them out alike."""
+    steps, and the live episode the context worker encodes leaves them out alike. Its reward
+    comes from the states, as for an archive without /reward: no /reward is sent here."""
     from sim_nodes.lockstep import LockstepRun, Reward, State
 
     task = dataclasses.replace(get_task('ant_weight'), horizon=6, episodes_per_deployment=1)
@@ -360,12 +364,12 @@ def test_the_worker_leaves_out_the_steps_after_a_fall_as_training_does():
     policy.method, policy.uses_context = 'cospa', True
     c = controller(policy)
     run = LockstepRun(task, deployments=1)
-    outputs, states = run.begin(), 0
+    outputs, states, rewards = run.begin(), 0, []
     while True:
         command = None
         for output in outputs:
             if isinstance(output, Reward):
-                c.on_reward(output.value)
+                rewards.append(output.value)
             elif isinstance(output, State) and command is None:
                 s = output.state
                 odometry = np.array(s.odometry, float)
@@ -379,6 +383,7 @@ def test_the_worker_leaves_out_the_steps_after_a_fall_as_training_does():
     wait_reports(c, 1)
     (obs, action, reward, next_obs), = policy.encoded
     assert len(obs) == len(action) == len(reward) == 3   # s_0..s_2, the last into the fall
+    np.testing.assert_allclose(reward[:2], rewards[:2], rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(next_obs[:-1], obs[1:])
 
 
