@@ -29,12 +29,15 @@ Oracle modes take z from each `episode_start` event's `hidden` as it arrives (si
 
 Safety. Commands come from `DeployedPolicy.act`: clipped to the action bounds, never NaN. A
 state with other joint names, another length, or a NaN or infinite value is dropped and
-counted. The watchdog measures state age in wall time (the caller's steady clock, so a stopped
-/clock cannot hide a dead stream): once the latest state is older than `state_timeout`, the
-safe command (`Task.safe_command`) is due. With a control rate it is repeated on every watchdog
-tick; in lockstep it is sent once when the stream turns stale, and never before the first
-state, because any extra command would be taken by a lockstep simulator as the answer to its
-next state. `state_timeout` must therefore exceed the simulator's longest step.
+counted. In lockstep a non-finite state of the robot's joints is still a step of the
+simulator's episode (the watchdog answers it): it keeps its place, so that s_H is still found,
+and its episode is no context. The watchdog measures state age in wall time (the caller's
+steady clock, so a stopped /clock cannot hide a dead stream): once the latest state is older
+than `state_timeout`, the safe command (`Task.safe_command`) is due. With a control rate it is
+repeated on every watchdog tick; in lockstep it is sent once when the stream turns stale, and
+never before the first state, because any extra command would be taken by a lockstep simulator
+as the answer to its next state. `state_timeout` must therefore exceed the simulator's longest
+step.
 
 Drift. Each encoded episode's code is compared with the training codes
 (`DeployedPolicy.drift_distance`); beyond the checkpoint's `drift_threshold` (a margin times
@@ -116,11 +119,11 @@ class Status:
 @dataclass
 class _Episode:
     states: list[RobotState] = field(default_factory=list)  # one per observation
-    obs: list[np.ndarray] = field(default_factory=list)
+    obs: list[np.ndarray | None] = field(default_factory=list)  # None: a dropped state
     commands: list[np.ndarray] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
 
-    def add(self, state: RobotState, obs: np.ndarray) -> None:
+    def add(self, state: RobotState, obs: np.ndarray | None) -> None:
         self.states.append(state)
         self.obs.append(obs)
 
@@ -302,11 +305,23 @@ class PolicyController:
         """Take a JointState (with its Odometry, for a floating base; `stamp_ns`, its header
         stamp, names it in a warning); in lockstep, the command to publish for it (None:
         none due)."""
+        try:
+            state = robot_state(names, position, velocity, odometry, self.task)
+        except ValueError as error:  # not this robot's joints: no step of its episodes
+            self._drop(str(error), stamp_ns)
+            return None
         new_episode = self.lockstep and (not self._open or
                                          len(self._open[-1].obs) >= self.horizon + 1)
-        obs = self._observation(names, position, velocity, odometry, new_episode, stamp_ns)
-        if obs is None:
+        if new_episode:
+            self._states, self._commands = [], []
+        if not all(np.isfinite(x).all() for x in state):
+            self._drop(f'state {np.concatenate(state).tolist()} holds NaN or infinite values',
+                       stamp_ns)
+            if self.lockstep:  # still a step of the simulator's episode: it keeps the count
+                self._lockstep_gap(state, new_episode)
             return None
+        self._states = [*self._states, state][-self.task.history:]
+        obs = self._window_observation()
         self._adopt_results()
         if self._stale_sent:
             self.log.info('state stream is back')
@@ -414,27 +429,21 @@ class PolicyController:
 
     # -- internals -------------------------------------------------------------------------
 
-    def _observation(self, names: Sequence[str], position: Sequence[float],
-                     velocity: Sequence[float] | None, odometry: Sequence[float] | None,
-                     new_episode: bool, stamp_ns: int) -> np.ndarray | None:
-        """The observation of this state and the episode's states before it; None (counted,
-        logged) for a state that is not one of the task's, or not finite."""
-        try:
-            state = robot_state(names, position, velocity, odometry, self.task)
-        except ValueError as error:
-            reason = str(error)
-        else:
-            if all(np.isfinite(x).all() for x in state):
-                if new_episode:
-                    self._states, self._commands = [], []
-                self._states = [*self._states, state][-self.task.history:]
-                return self._window_observation()
-            reason = (f'state {np.concatenate(state).tolist()} holds NaN or infinite values')
+    def _drop(self, reason: str, stamp_ns: int) -> None:
         self.dropped_states += 1
         if self.dropped_states & (self.dropped_states - 1) == 0:  # 1st, 2nd, 4th, 8th, ...
             self.log.warning(f'dropped a state on {JOINT_STATES_TOPIC} stamped '
                              f'{stamp_ns * 1e-9:.3f} s ({self.dropped_states} so far): {reason}')
-        return None
+
+    def _lockstep_gap(self, state: RobotState, new_episode: bool) -> None:
+        """A dropped state of this robot takes its place in the episode (no command: the
+        watchdog answers it), so that s_H is still found; the episode is no context."""
+        if new_episode:
+            self._open.append(_Episode())
+        self._open[-1].add(state, None)
+        self._pending = None
+        if len(self._open[-1].obs) == self.horizon + 1:
+            self._complete_lockstep_episodes()
 
     def _window_observation(self) -> np.ndarray:
         """task.observation of the latest states and the commands between them, the same
@@ -484,6 +493,9 @@ class PolicyController:
         if steps < 1 or len(episode.commands) < steps:
             self.log.info(f'episode {number}: {len(episode.commands)} command(s) for '
                           f'{steps} step(s) (not all commanded here): not used as context')
+            return
+        if any(obs is None for obs in episode.obs[:steps + 1]):
+            self.log.info(f'episode {number}: a state was dropped: not used as context')
             return
         if self._worker is not None:
             self._worker.submit(number, episode, steps)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 import threading
 import time
 
@@ -194,16 +195,50 @@ def test_oracle_takes_z_from_episode_start() -> None:
     c.close()
 
 
-@pytest.mark.parametrize('names, position', [(['x'], [float('nan')]), (['x'], [1.0, 2.0]),
-                                             (['y'], [1.0]), (['x'], [float('inf')])])
-def test_bad_states_are_dropped_and_counted(names, position, caplog) -> None:
+@pytest.mark.parametrize('names, position', [(['x'], [1.0, 2.0]), (['y'], [1.0])])
+def test_a_state_of_other_joints_is_dropped_and_counted_outside_the_episode(names, position,
+                                                                            caplog) -> None:
     c = controller()
     with caplog.at_level(logging.WARNING):
         assert c.on_state(names, position, [], 0, stamp_ns=12_500_000_000) is None
     assert c.dropped_states == 1
     assert 'dropped a state on /joint_states stamped 12.500 s' in caplog.text
-    # The episode count is not disturbed: the next three valid states are commanded.
+    # Not a step of this robot: the next three valid states are commanded.
     assert all(cmd is not None for cmd in play_episode(c, [0.0, 0.0, 0.0])[:3])
+    c.close()
+
+
+@pytest.mark.parametrize('value', [float('nan'), float('inf')])
+def test_a_non_finite_state_keeps_its_place_in_the_lockstep_episode(value, caplog) -> None:
+    """The simulator's step all the same (the watchdog answers it): s_H is still found, and
+    the episode, which has a hole, is no context."""
+    c = controller()
+    with caplog.at_level(logging.INFO):
+        assert state(c, value) is None                              # s_0, dropped
+        c.on_reward(-1.0)                                           # for the safe command
+        rest = [state(c, 1.0)]
+        for k in (2, 3):
+            c.on_reward(-1.0)
+            rest.append(state(c, float(k)))
+    assert c.dropped_states == 1 and 'holds NaN or infinite values' in caplog.text
+    assert [cmd is None for cmd in rest] == [False, False, True]    # s_1, s_2, then s_H
+    assert [cmd is None for cmd in play_episode(c, [0.0, 0.0, 0.0])] == [False] * 3 + [True]
+    assert re.search(r'episode 0: .* not used as context', caplog.text)
+    c.close()
+
+
+def test_a_non_finite_last_state_still_ends_the_episode(caplog) -> None:
+    c = controller()
+    with caplog.at_level(logging.INFO):
+        commands = [state(c, 0.0)]
+        for k in (1, 2):
+            c.on_reward(-1.0)
+            commands.append(state(c, float(k)))
+        c.on_reward(-1.0)
+        assert state(c, float('nan')) is None                       # s_H, dropped
+    assert all(cmd is not None for cmd in commands)
+    assert [cmd is None for cmd in play_episode(c, [0.0, 0.0, 0.0])] == [False] * 3 + [True]
+    assert 'episode 0: a state was dropped: not used as context' in caplog.text
     c.close()
 
 
