@@ -86,6 +86,8 @@ def load_checkpoint(path: Path | str, expect: Mapping[str, Any] | None = None
         meta = json.loads(meta_path.read_text())
     except ValueError as error:
         raise CheckpointError(f'{meta_path}: unreadable JSON ({error})') from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f'{meta_path}: not a JSON object; not a cospa checkpoint')
     if meta.get('format_version') != FORMAT_VERSION:
         raise CheckpointError(f'{path}: checkpoint format {meta.get("format_version")!r}, this '
                               f'cospa_ros reads format {FORMAT_VERSION}; retrain or convert it')
@@ -99,16 +101,16 @@ def load_checkpoint(path: Path | str, expect: Mapping[str, Any] | None = None
     except ValueError as error:
         raise CheckpointError(f'{arrays_path}: unreadable arrays ({error})') from None
     manifest = meta.get('arrays', {})
-    if set(manifest) != set(flat):
+    if not isinstance(manifest, dict) or set(manifest) != set(flat):
         raise CheckpointError(f'{path}: arrays {sorted(set(flat) ^ set(manifest))} do not '
                               'match the manifest')
     for name, array in flat.items():
-        entry = manifest[name]
-        if (list(array.shape) != entry['shape'] or str(array.dtype) != entry['dtype']
-                or _sha256(np.ascontiguousarray(array).tobytes()) != entry['sha256']):
+        entry = manifest[name] if isinstance(manifest[name], dict) else {}
+        if (list(array.shape) != entry.get('shape') or str(array.dtype) != entry.get('dtype')
+                or _sha256(np.ascontiguousarray(array).tobytes()) != entry.get('sha256')):
             raise CheckpointError(f'{path}: array {name!r} has shape {list(array.shape)} '
-                                  f'{array.dtype}, the manifest says {entry["shape"]} '
-                                  f'{entry["dtype"]}, or its checksum differs')
+                                  f'{array.dtype}, the manifest says {entry.get("shape")} '
+                                  f'{entry.get("dtype")}, or its checksum differs')
     for key, wanted in (expect or {}).items():
         if meta.get(key) != wanted:
             raise CheckpointError(f'{path}: checkpoint {key} is {meta.get(key)!r}, '

@@ -11,6 +11,7 @@ import base64
 import html
 import io
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -170,7 +171,23 @@ def _aggregate_section(runs: dict[str, dict[str, Any]]) -> str:
 
 
 def render(runs: dict[Path, dict], base: Path) -> str:
-    """The page of `runs` (folders under `base`, with their metrics)."""
+    """The page of `runs` (folders under `base`, with their metrics); a run whose metrics
+    lack what a section needs (another version's, or edited by hand) is left out, and said so
+    on stderr and on the page, so that one old run does not stop the report of the others."""
+    sections, left_out = {}, []
+    for run, metrics in runs.items():
+        try:
+            sections[run] = _run_section(run, metrics, base)
+        except (KeyError, TypeError, IndexError, AttributeError, ValueError) as error:
+            left_out.append(f'{run / "metrics.json"} ({type(error).__name__}: {error})')
+            print(f'cospa report: left out {left_out[-1]}: not the metrics this cospa writes',
+                  file=sys.stderr)
+    if not sections:
+        raise ValueError(f'{base}: no run whose metrics this cospa can read: '
+                         + '; '.join(left_out))
+    runs = {run: runs[run] for run in sections}
+    note = (f'<p class="note">Left out, metrics this cospa cannot read: '
+            f'{html.escape("; ".join(left_out))}.</p>' if left_out else '')
     overview = [[html.escape(metrics['task']['name']),
                  html.escape(str(r.relative_to(base)) if r != base else r.name),
                  ', '.join(LABELS.get(m, m) for m in metrics['methods'])]
@@ -178,11 +195,11 @@ def render(runs: dict[Path, dict], base: Path) -> str:
     return ('<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
             '<title>COSPA report</title>'
             f'<style>{STYLE}</style></head><body><h1>COSPA report</h1>'
-            f'<p class="note">{len(runs)} run(s) under {html.escape(str(base))}.</p>'
+            f'<p class="note">{len(runs)} run(s) under {html.escape(str(base))}.</p>' + note
             + _table(['task', 'run', 'methods'], overview)
             + _aggregate_section({str(r.relative_to(base)) if r != base else r.name: metrics
                                   for r, metrics in runs.items()})
-            + ''.join(_run_section(r, metrics, base) for r, metrics in runs.items())
+            + ''.join(sections.values())
             + '</body></html>')
 
 

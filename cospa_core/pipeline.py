@@ -606,9 +606,11 @@ def with_task_action_units(task: Task, config: PipelineConfig) -> PipelineConfig
 
 
 def records_z(deployments: Deployments | Sequence[Deployments]) -> bool:
-    """True when every episode records its true z (simulated data)."""
+    """True when every episode played records its true z (simulated data); the padding of a
+    short or salvaged deployment, with no steps, records none and does not count."""
     parts = [deployments] if isinstance(deployments, Deployments) else deployments
-    return all(np.isfinite(p.hidden).all() for p in parts)
+    return all(np.isfinite(np.asarray(p.hidden)[np.asarray(p.mask).any(-1)]).all()
+               for p in parts)
 
 
 def check_methods(methods: tuple[str, ...],
@@ -647,7 +649,7 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     archives = split_archive_ids(deployments, config.train_fraction)
     rows = slice(None) if policy_from is None else np.isin(archives[0], policy_from)
     if curves is None:
-        curves = records_z(held) and has_jax_dynamics(task)
+        curves = bool(np.isfinite(held.hidden).all()) and has_jax_dynamics(task)
     results = {}
     for method in methods:
         start = time.perf_counter()

@@ -38,8 +38,10 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
                       for k, v in values.items() if k in fields})
     nested = {name: cls for name, cls in typing.get_type_hints(PipelineConfig).items()
               if dataclasses.is_dataclass(cls)}
-    top = {k: v for k, v in spec.items() if k not in nested}
-    # A checkpoint written before the baselines existed has no section for them: defaults.
+    # A setting this version no longer has is dropped, here and in the sections, and a
+    # checkpoint written before the baselines existed has no section for them: defaults.
+    fields = {f.name for f in dataclasses.fields(PipelineConfig)}
+    top = {k: v for k, v in spec.items() if k not in nested and k in fields}
     return PipelineConfig(**{name: build(cls, spec.get(name, {}))
                              for name, cls in nested.items()}, **top)
 

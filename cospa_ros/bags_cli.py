@@ -157,6 +157,8 @@ def run_generate(args: argparse.Namespace) -> int:
     if args.behaviour is not None and args.behaviour_out is not None:
         raise cli.UsageError('--behaviour-out saves a behaviour policy trained here; with '
                              '--behaviour none is trained')
+    if args.behaviour_out is not None:
+        cli.new_checkpoint_dir(args.behaviour_out, '--behaviour-out')
     behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
                                                                        args.seed)
     if not legged:

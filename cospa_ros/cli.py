@@ -180,12 +180,17 @@ def _fit_in_parallel(task, deployments, config, methods: tuple[str, ...], seed: 
 
 
 def _fit_and_report(task, deployments, config, methods, args, out: Path,
-                    archives: list[str]) -> dict:
+                    archives: list[str], replace: bool = False) -> dict:
+    """Train, then write the run to `out` (with `replace`, the run there is deleted first,
+    once training has succeeded: an interrupted demo keeps the last one)."""
     from cospa_core.html_report import write_report
     from cospa_core.report import format_table, write_run
     start = time.perf_counter()
     results = _fit_in_parallel(task, deployments, config, methods, args.seed, not args.quiet,
                                getattr(args, 'workers', 1))
+    if replace:
+        import shutil
+        shutil.rmtree(out)
     parts = deployments if isinstance(deployments, list) else [deployments]
     shape = [sum(p.shape[0] for p in parts), *parts[0].shape[1:]]  # no copy of the data
     metrics = write_run(out, task, results, config, {
@@ -198,13 +203,23 @@ def _fit_and_report(task, deployments, config, methods, args, out: Path,
     return metrics
 
 
-def _read_archives(paths: list[Path], args: argparse.Namespace):
-    """(task, [Deployments] one per archive) of archives that must hold the same task."""
+def _read_archives(paths: list[Path], args: argparse.Namespace,
+                   train_fraction: float | None = None):
+    """(task, [Deployments] one per archive) of archives that must hold the same task; with
+    `train_fraction`, each must have enough deployments to split (a BagError naming it)."""
     from cospa_ros.bag_format import read_archive
+    resolved = [p.resolve() for p in paths]
+    for i, a in enumerate(resolved):
+        for b in resolved[:i]:
+            if a == b or a in b.parents or b in a.parents:
+                raise UsageError(f'--bags {paths[i]} overlaps --bags {paths[resolved.index(b)]}: '
+                                 'each bag must be in one archive, or its deployments would '
+                                 'train in one and be held out in the other')
     task, parts = None, []
     for path in paths:
         archive = read_archive(path, task=args.task, skip_bad=args.skip_bad,
-                               salvage=args.salvage, progress=not args.quiet)
+                               salvage=args.salvage, progress=not args.quiet,
+                               train_fraction=train_fraction)
         for problem in archive.skipped:
             print(f'skipped: {problem}', file=sys.stderr)
         if task is not None and archive.task != task:
@@ -217,6 +232,7 @@ def _read_archives(paths: list[Path], args: argparse.Namespace):
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train from one or more bag archives."""
+    from cospa_core.configs import PipelineConfig
     from cospa_core.pipeline import records_z
     # The demo's own runs/demo: a previous demo's run there is replaced, once all is checked.
     replace = getattr(args, 'replace_out', False) and (args.out / 'metrics.json').is_file()
@@ -224,18 +240,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         new_run_dir(args.out)
     if isinstance(args.task, str):
         args.task = task_named(args.task)
-    task, parts = _read_archives(args.bags, args)
+    task, parts = _read_archives(args.bags, args, PipelineConfig.train_fraction)
     config = _config(args, task)
     methods = _methods(args.methods, records_z(parts))
-    out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
-    if replace:
-        import shutil
-        shutil.rmtree(out)
+    out = args.out or new_run_dir(
+        Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}')
     try:
         _fit_and_report(task, parts if len(parts) > 1 else parts[0], config, methods, args, out,
-                        [str(p.resolve()) for p in args.bags])
-    except ValueError as error:  # data that cannot be trained as asked, e.g. too few deployments
-        raise UsageError(str(error)) from None
+                        [str(p.resolve()) for p in args.bags], replace=replace)
+    except ValueError as error:  # data that cannot be trained as asked (episodes too short
+        # for a baseline's inference window, too few to evaluate after N_c), or a bug: the
+        # traceback goes to a file, as for an internal error
+        raise UsageError(f'{error} (traceback: {_traceback_file()})') from None
     return 0
 
 
@@ -272,7 +288,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if meta.get('kind') != POLICY_KIND:
         raise UsageError(f'{args.checkpoint}: a {meta.get("kind")!r} checkpoint; evaluate takes '
                          'a trained method, <run>/checkpoints/<method>')
-    task = task_from_dict(meta['task_spec'], source=str(args.checkpoint))
+    try:
+        task = task_from_dict(meta['task_spec'], source=str(args.checkpoint))
+        config, method, seeds = config_from_dict(meta['config']), meta['method'], meta['seeds']
+    except (KeyError, TypeError, ValueError) as error:
+        raise UsageError(f'{args.checkpoint}: checkpoint.json does not describe a trained '
+                         f'method this cospa can read ({type(error).__name__}: {error}); '
+                         'was it written by another version?') from None
     if args.out:
         check_writable(args.out, '--out', folder=False)
     if args.task and task_named(args.task) != task:
@@ -282,7 +304,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         require_evaluator(task, '`cospa evaluate`')
     except ValueError as error:
         raise UsageError(f'{args.checkpoint}: {error}') from None
-    config = config_from_dict(meta['config'])
     args.task = task  # every archive read below must hold the checkpoint's task
     if args.bags:  # another archive: all of it provides contexts
         _, parts = _read_archives(args.bags, args)
@@ -292,7 +313,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if not archives:
             raise UsageError(f'{args.checkpoint} records no training archive; pass --bags')
         _, parts = _read_archives([Path(a) for a in archives], args)
-        held = split(parts, config.train_fraction)[1]
+        try:
+            held = split(parts, config.train_fraction)[1]
+        except ValueError as error:
+            raise UsageError(f'{", ".join(archives)}: {error}') from None
     z = args.z or ('recorded' if np.isfinite(held.hidden).all() else 'schedule')
     if z == 'recorded' and not np.isfinite(held.hidden).all():
         raise UsageError('--z recorded: the archive does not record z; use --z schedule, the '
@@ -301,13 +325,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         n, m = held.hidden.shape
         held = held._replace(hidden=np.asarray(sample_hidden_parameters(
             jax.random.key(0), task.schedule, n, m, random_phase=False)))
-    result = MethodResult(meta['method'], trees, {}, [], np.zeros(0, int), np.zeros((0, 0)))
-    scored = evaluate(task, config, result, held, jax.random.key(args.seed),
-                      closed_loop=args.closed_loop)
-    report = {'checkpoint': str(args.checkpoint), 'method': meta['method'], 'task': task.name,
-              'z': z, 'held_out_deployments': int(held.shape[0]), 'seeds': meta['seeds'],
+    result = MethodResult(method, trees, {}, [], np.zeros(0, int), np.zeros((0, 0)))
+    try:
+        scored = evaluate(task, config, result, held, jax.random.key(args.seed),
+                          closed_loop=args.closed_loop)
+    except ValueError as error:  # e.g. deployments too short to leave an episode after N_c
+        raise UsageError(f'{args.checkpoint}: {error}') from None
+    report = {'checkpoint': str(args.checkpoint), 'method': method, 'task': task.name,
+              'z': z, 'held_out_deployments': int(held.shape[0]), 'seeds': seeds,
               'open_loop': summarize(scored.open_loop), 'per_seed': scored.open_loop.tolist()}
-    print(f'{meta["method"]} on {task.name}, {held.shape[0]} held-out deployments, z {z}: '
+    print(f'{method} on {task.name}, {held.shape[0]} held-out deployments, z {z}: '
           f'open loop {report["open_loop"]["mean"]:.2f} ± {report["open_loop"]["ci95"]:.2f}')
     if scored.closed_loop is not None:
         report['closed_loop'] = summarize(scored.closed_loop)
@@ -316,9 +343,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
               f'{report["closed_loop"]["ci95"]:.2f}')
     elif args.closed_loop:
         from cospa_core.pipeline import CLOSED_LOOP
-        print(f'no closed loop: a {meta["method"]} policy ' + (
+        print(f'no closed loop: a {method} policy ' + (
             'keeps no context of episodes, so its closed loop is its open loop'
-            if meta['method'] not in CLOSED_LOOP else f'has no closed loop in {task.name}\'s '
+            if method not in CLOSED_LOOP else f'has no closed loop in {task.name}\'s '
             'simulator (only the point masses replay one for it)'))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1))
@@ -340,6 +367,15 @@ def new_run_dir(path: Path, option: str = '--out') -> Path:
     check_writable(path, option, folder=True)
     if path.is_dir() and any(path.iterdir()):
         raise UsageError(f'{option} {path} holds files already (a run?); give a new folder, or '
+                         'delete it first')
+    return path
+
+
+def new_checkpoint_dir(path: Path, option: str = '--out') -> Path:
+    """A checkpoint's folder, checked before training: a checkpoint there is not replaced."""
+    check_writable(path, option, folder=True)
+    if (path / 'checkpoint.json').exists():
+        raise UsageError(f'{option} {path} holds a checkpoint already; give a new folder, or '
                          'delete it first')
     return path
 
@@ -373,10 +409,7 @@ def cmd_behaviour(args: argparse.Namespace) -> int:
     )
     task = task_named(args.task)
     config = _config(args, task)
-    check_writable(args.out, '--out', folder=True)
-    if (args.out / 'checkpoint.json').exists():
-        raise UsageError(f'--out {args.out} holds a checkpoint already; give a new folder, or '
-                         'delete it first')
+    new_checkpoint_dir(args.out)
     if args.source is not None:
         return _reuse_behaviour(args, task, config)
     try:
@@ -439,7 +472,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     config = _config(args, task, **overrides)
     deployments, _, _ = generate_deployments(task, config, jax.random.key(args.seed + 1000),
                                              progress=not args.quiet)
-    out = args.out or Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}'
+    out = args.out or new_run_dir(
+        Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}')
     _fit_and_report(task, deployments, config, _methods(args.methods, True), args, out, [])
     return 0
 
@@ -552,9 +586,14 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument('--closed-loop', action='store_true',
                           help="also feed COSPA its own episodes, as on a robot")
     evaluate.add_argument('--out', type=Path, help='write the figures as JSON here')
+    evaluate.add_argument('--skip-bad', action='store_true',
+                          help='skip deployments that fail validation (as `train --skip-bad`)')
+    evaluate.add_argument('--salvage', action='store_true',
+                          help='read cut-off bags up to their last complete chunk (as `train '
+                               '--salvage`)')
     evaluate.add_argument('--seed', type=int, default=0)
     evaluate.add_argument('--quiet', action='store_true')
-    evaluate.set_defaults(func=cmd_evaluate, skip_bad=False, salvage=False)
+    evaluate.set_defaults(func=cmd_evaluate)
 
     behaviour = commands.add_parser(
         'behaviour', help='train a behaviour policy to record datasets with',
@@ -593,6 +632,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _traceback_file() -> str:
+    """The exception being handled, its traceback written to a new temporary file: its path."""
+    import tempfile
+    import traceback
+    fd, log = tempfile.mkstemp(prefix='cospa-traceback-', suffix='.log')
+    with open(fd, 'w') as stream:
+        traceback.print_exc(file=stream)
+    return log
+
+
 def main(argv: list[str] | None = None) -> int:
     from cospa_core.checkpoint import CheckpointError
     from cospa_ros.bag_format.checks import BagError
@@ -608,13 +657,8 @@ def main(argv: list[str] | None = None) -> int:
         print('cospa: interrupted', file=sys.stderr)
         return 130
     except Exception as error:  # noqa: BLE001 - a bug: one line here, the traceback in a file
-        import tempfile
-        import traceback
-        fd, log = tempfile.mkstemp(prefix='cospa-traceback-', suffix='.log')
-        with open(fd, 'w') as stream:
-            traceback.print_exc(file=stream)
         print(f'cospa {args.command}: internal error {type(error).__name__}: {error}; the '
-              f'full traceback is in {log} (please report it)', file=sys.stderr)
+              f'full traceback is in {_traceback_file()} (please report it)', file=sys.stderr)
         return 1
 
 

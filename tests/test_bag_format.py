@@ -203,6 +203,10 @@ def test_cache_hit_is_identical_and_a_changed_bag_invalidates_it(tmp_path):
     entries[0].write_bytes(b'not an npz')                  # a broken entry is ignored
     assert masked_equal(read_archive(tmp_path / 'a', progress=False).deployments,
                         first.deployments)
+    data = entries[0].read_bytes()                         # rewritten; now cut off mid-zip
+    entries[0].write_bytes(data[:len(data) // 2])
+    assert masked_equal(read_archive(tmp_path / 'a', progress=False).deployments,
+                        first.deployments)
 
     bag = tmp_path / 'a' / 'deployment_00001'              # replace one bag with other data
     shutil.rmtree(bag)
@@ -268,9 +272,14 @@ def test_cache_is_bounded_and_clears(tmp_path, monkeypatch, capsys):
     keys = {n: bag_cache.cache_key([CACHE_VERSION, FORMAT_VERSION, False, None],
                                    [tmp_path / n / 'deployment_00000']) for n in 'abc'}
     assert {p.stem for p in cache_dir().glob('*.npz')} == {keys['a'], keys['c']}
+    monkeypatch.setenv('COSPA_CACHE_MAX_BYTES', '2G')      # a typo: warned, the default used
+    make_archive(tmp_path / 'd', task, n=1, seed=5)
+    read_archive(tmp_path / 'd', progress=False)
+    assert "COSPA_CACHE_MAX_BYTES='2G' is not a number of bytes" in capsys.readouterr().err
+    assert len(list(cache_dir().glob('*.npz'))) == 3
     from cospa_ros import cli
     assert cli.main(['cache', 'clear']) == 0
-    assert 'removed 2 cached archive(s)' in capsys.readouterr().out
+    assert 'removed 3 cached archive(s)' in capsys.readouterr().out
     assert not any(cache_dir().iterdir())
 
 

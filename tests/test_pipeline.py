@@ -22,6 +22,7 @@ from cospa_core.pipeline import (
     generate_deployments,
     make_policy,
     padded_window,
+    records_z,
 )
 from cospa_core.policy import load_policy
 from cospa_core.predictor import predict
@@ -122,6 +123,18 @@ def test_oracle_requires_recorded_z(tiny_data):
     unknown = deployments._replace(hidden=np.full_like(deployments.hidden, np.nan))
     with pytest.raises(ValueError, match='true hidden parameter'):
         fit(task, unknown, dataclasses.replace(config, seeds=1), ('oracle',), progress=False)
+
+
+def test_a_short_deployments_padding_does_not_make_a_simulated_archive_one_without_z(
+        tiny_data):
+    """A salvaged or short deployment is padded to M episodes with no steps and NaN z: still
+    an archive that records z. A played episode without z is not."""
+    _, _, d = tiny_data
+    hidden, mask = np.array(d.hidden), np.array(d.mask)
+    hidden[0, -2:], mask[0, -2:] = np.nan, False                # deployment 0: two episodes short
+    assert records_z(d._replace(hidden=hidden, mask=mask))
+    hidden[1, 0] = np.nan                                       # a played episode without z
+    assert not records_z(d._replace(hidden=hidden, mask=mask))
 
 
 def test_deployment_windows_are_the_policy_nodes_padded_windows():

@@ -72,6 +72,39 @@ def test_the_checkpoint_evaluates_with_the_schedules_z(robot_run, tmp_path):
     assert refused.returncode == 2 and 'does not record z' in refused.stderr
 
 
+def test_a_checkpoint_or_run_another_version_wrote_is_refused_or_left_out(robot_run,
+                                                                           tmp_path):
+    """checkpoint.json without a field this cospa reads: one error line naming it, exit 2.
+    A run whose metrics.json lacks a section's data is left out of `cospa report`, the
+    page and the other runs kept."""
+    import shutil
+    _, out = robot_run
+    blind = out / 'checkpoints' / 'blind'
+    if not blind.is_dir():
+        pytest.skip('the tiny budget left no healthy Blind seed')
+    old = shutil.copytree(blind, tmp_path / 'old_checkpoint')
+    meta = json.loads((old / 'checkpoint.json').read_text())
+    del meta['task_spec']
+    (old / 'checkpoint.json').write_text(json.dumps(meta))
+    refused = cospa('evaluate', old)
+    assert refused.returncode == 2, refused.stderr
+    assert 'old_checkpoint: checkpoint.json does not describe a trained method' in refused.stderr
+    assert 'Traceback' not in refused.stderr
+
+    runs = tmp_path / 'runs'
+    shutil.copytree(out, runs / 'good')
+    shutil.copytree(out, runs / 'old')
+    metrics = json.loads((runs / 'old' / 'metrics.json').read_text())
+    for entry in metrics['methods'].values():
+        del entry['health']
+    (runs / 'old' / 'metrics.json').write_text(json.dumps(metrics))
+    report = cospa('report', runs, '-o', tmp_path / 'report.html')
+    assert report.returncode == 0, report.stderr
+    assert 'left out' in report.stderr and 'old/metrics.json' in report.stderr
+    page = (tmp_path / 'report.html').read_text()
+    assert '1 run(s) under' in page and 'Left out' in page
+
+
 def test_oracle_on_an_archive_without_z_is_one_clear_line(robot_archive, tmp_path):
     _, _, archive = robot_archive
     run = cospa('train', '--bags', archive, '--methods', 'oracle', '--budget', 'tiny',
@@ -89,7 +122,9 @@ def test_too_few_deployments_to_hold_any_out_is_a_usage_error(robot_archive, tmp
     run = cospa('train', '--bags', small, '--budget', 'tiny', '--out', tmp_path / 'run',
                 timeout=300)
     assert run.returncode == 2, run.stderr
-    assert 'cannot split 1 deployments' in run.stderr and 'Traceback' not in run.stderr
+    assert f'{small}: 1 readable deployment(s); a train fraction of 0.8 needs at least 3' in \
+        run.stderr and 'Traceback' not in run.stderr
+    assert not (tmp_path / 'run').exists()           # refused before any training
 
 
 def _children(pid: int) -> list[int]:
@@ -145,9 +180,13 @@ def test_outputs_are_checked_before_any_work_and_nothing_is_overwritten(tmp_path
         ('train', '--bags', 'bags/goal2d', '--out', a_file / 'run'): 'is a file, so a folder',
         ('train', '--bags', 'bags/goal2d', '--out', run): 'holds files already',
         ('train', '--bags', 'bags/goal2d', '--task', 'nosuch'): "unknown task 'nosuch'",
+        ('train', '--bags', 'bags/goal2d', '--bags', 'bags/goal2d/'): 'overlaps --bags',
+        ('train', '--bags', 'bags', '--bags', 'bags/goal2d'): 'overlaps --bags',
         ('behaviour', '--task', 'goal1d', '--out', checkpoint): 'holds a checkpoint already',
         ('bags', 'generate', '--task', 'goal1d', '--out', notes, '--force'):
             'is not a bag archive',
+        ('bags', 'generate', '--task', 'goal1d', '--out', tmp_path / 'new',
+         '--behaviour-out', checkpoint): f'--behaviour-out {checkpoint} holds a checkpoint',
         ('report', tmp_path, '-o', notes): 'a folder is in the way',
         ('report', run, '-o', tmp_path / 'r.html'): 'metrics.json: not the metrics of a run',
         ('demo', '--bags', tmp_path / 'nowhere'): 'nowhere: no such archive'}
@@ -159,6 +198,16 @@ def test_outputs_are_checked_before_any_work_and_nothing_is_overwritten(tmp_path
     assert (run / 'metrics.json').read_text() == '{}' and list(run.iterdir()) == [
         run / 'metrics.json']
     assert (checkpoint / 'checkpoint.json').read_text() == '{}'
+
+
+def test_the_default_run_folder_is_checked_before_training(tmp_path, monkeypatch, capsys):
+    from cospa_ros import cli
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / 'runs').write_text('mine')        # in the way of runs/<task>-<time>
+    assert cli.main(['train', '--bags', str(REPO / 'bags' / 'goal2d'), '--quiet']) == 2
+    err = capsys.readouterr().err
+    assert 'runs' in err and 'is a file' in err and 'Traceback' not in err, err
+    assert (tmp_path / 'runs').read_text() == 'mine'
 
 
 def test_counts_probabilities_and_launch_files_are_checked_before_anything_runs(tmp_path, capsys):

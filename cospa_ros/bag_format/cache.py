@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,7 +26,17 @@ DEFAULT_MAX_BYTES = 2 * 2**30
 
 
 def max_bytes() -> int:
-    return int(os.environ.get('COSPA_CACHE_MAX_BYTES', DEFAULT_MAX_BYTES))
+    """COSPA_CACHE_MAX_BYTES, a number of bytes; the default, with a warning, where it is
+    not one (the cache is an optimisation: a typo must not stop a read)."""
+    value = os.environ.get('COSPA_CACHE_MAX_BYTES')
+    if value is None:
+        return DEFAULT_MAX_BYTES
+    try:
+        return int(value)
+    except ValueError:
+        print(f'cospa: COSPA_CACHE_MAX_BYTES={value!r} is not a number of bytes (e.g. '
+              f'2000000000); using {DEFAULT_MAX_BYTES}', file=sys.stderr)
+        return DEFAULT_MAX_BYTES
 
 
 def cache_key(request: object, bags: list[Path]) -> str:
@@ -54,9 +65,9 @@ def load(key: str) -> tuple[dict[str, np.ndarray], dict] | None:
         with np.load(path.with_suffix('.npz'), allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in npz.files}
         _touch(path.with_suffix('.json'))  # recently used: evicted last
-    except (OSError, ValueError, EOFError):
+    except Exception:  # noqa: BLE001 - any damage (a cut-off npz is a BadZipFile): recompute
         return None
-    return (arrays, info) if info.get('key') == key else None
+    return (arrays, info) if isinstance(info, dict) and info.get('key') == key else None
 
 
 def save(key: str, arrays: Mapping[str, np.ndarray], info: dict) -> None:
