@@ -204,12 +204,15 @@ class OdometryPairing:
     whichever of the two arrives first: a floating base's state is the pair.
 
     The last `keep` odometry messages are kept; a JointState whose odometry has not arrived
-    waits for it (the latest such state only: a newer one replaces it).
+    waits for it (the latest such state only: a newer one replaces it, and the one replaced
+    is counted in `unpaired`, the stamp of the latest in `unpaired_stamp_ns`).
     """
 
     def __init__(self, tolerance_ns: int, keep: int = 16) -> None:
         self.tolerance_ns = tolerance_ns
         self.keep = keep
+        self.unpaired = 0
+        self.unpaired_stamp_ns: int | None = None
         self._odometry: dict[int, np.ndarray] = {}
         self._waiting: tuple[int, object] | None = None
 
@@ -228,6 +231,9 @@ class OdometryPairing:
         near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
         if near:
             return self._odometry[min(near, key=lambda t: abs(t - stamp_ns))]
+        if self._waiting is not None:
+            self.unpaired += 1
+            self.unpaired_stamp_ns = self._waiting[0]
         self._waiting = (stamp_ns, state)
         return None
 

@@ -286,7 +286,14 @@ class PolicyNode(LifecycleNode):
     def _on_state(self, msg: JointState) -> None:
         odometry = None
         if self._pairing is not None:
+            unpaired = self._pairing.unpaired
             odometry = self._pairing.on_joint_state(_stamp_ns(msg), msg)
+            if self._pairing.unpaired > unpaired:
+                self.get_logger().warning(
+                    f'dropped the JointState stamped {self._pairing.unpaired_stamp_ns * 1e-9:.3f}'
+                    f' s: no {ODOMETRY_TOPIC} stamped within odom_tolerance of it '
+                    f'({self._pairing.unpaired} so far); is {ODOMETRY_TOPIC} published, with '
+                    'the header stamps of the states?', throttle_duration_sec=5.0)
             if odometry is None:
                 return  # it waits for its /odom
         self._take_state(msg, odometry)
@@ -358,6 +365,8 @@ class PolicyNode(LifecycleNode):
                   'state_age_s': 'none yet' if status.state_age is None
                   else f'{status.state_age:.3f}',
                   'episodes': status.episodes, 'dropped_states': status.dropped_states}
+        if self._pairing is not None:
+            values['states_without_odom'] = self._pairing.unpaired
         if status.needs_context:
             values.update(context_episodes=status.context_episodes,
                           drift_distance='none yet' if status.drift_distance is None

@@ -434,6 +434,7 @@ def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
     assert pairing.on_odometry(149 * MS, np.full(13, 149.0))[0] == 'state 150'
     assert pairing.on_joint_state(200 * MS, 'state 200') is None
     assert pairing.on_joint_state(250 * MS, 'state 250') is None     # replaces state 200
+    assert pairing.unpaired == 1 and pairing.unpaired_stamp_ns == 200 * MS
     assert pairing.on_odometry(200 * MS, np.full(13, 200.0)) is None
     state, odometry = pairing.on_odometry(250 * MS, np.full(13, 250.0))
     assert state == 'state 250' and odometry[0] == 250
