@@ -17,7 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from cospa_core.report import LABELS, paper_results, plot_performance_profiles
+from cospa_core.report import (
+    DIAGNOSTICS_HEADER,
+    LABELS,
+    RESULTS_HEADER,
+    diagnostics_rows,
+    evaluated,
+    failed_seed_lines,
+    plot_performance_profiles,
+    results_rows,
+)
 from cospa_core.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
 
 PROFILE_THRESHOLDS = np.linspace(-0.5, 1.5, 81)
@@ -60,58 +69,20 @@ def _figure(png: Path) -> str:
     return _png_figure(png.read_bytes(), CAPTIONS.get(png.name, png.stem.replace('_', ' ')))
 
 
-def _mean_ci(summary: dict[str, float] | None, digits: int = 2) -> str:
-    if not summary:
-        return '–'
-    return f'{summary["mean"]:.{digits}f} ± {summary["ci95"]:.{digits}f}'
-
-
 def _table(header: list[str], rows: list[list[str]]) -> str:
     head = ''.join(f'<th>{html.escape(h)}</th>' for h in header)
-    body = ''.join('<tr>' + ''.join(f'<td>{c}</td>' for c in row) + '</tr>' for row in rows)
+    body = ''.join('<tr>' + ''.join(f'<td>{html.escape(c)}</td>' for c in row) + '</tr>'
+                   for row in rows)
     return f'<table><tr>{head}</tr>{body}</table>'
 
 
 def _results_table(metrics: dict[str, Any]) -> str:
-    """Evaluated runs: returns beside the paper's; every run: what training tells without z."""
-    task = metrics['task']['name']
-    paper = paper_results()['final_reward'].get(task, {})
-    methods = metrics['methods']
-    parts = []
-    if any('open_loop' in entry for entry in methods.values()):
-        rows = []
-        for name, entry in methods.items():
-            ref = paper.get(name)
-            rows.append([LABELS.get(name, name), _mean_ci(entry.get('open_loop')),
-                         f'{entry["open_loop"]["iqm"]:.2f}' if 'open_loop' in entry else '–',
-                         str(len(entry['health'])), _mean_ci(entry.get('closed_loop')),
-                         _mean_ci(entry.get('probe_accuracy'), 3),
-                         f'{ref[0]:g} ± {ref[1]:g}' if ref else '–'])
-        parts.append(_table(['method', 'return (mean ± 95% CI)', 'IQM', 'seeds', 'closed loop',
-                             'probe of the code → z', 'paper'], rows))
-    rows = []
-    for name, entry in methods.items():
-        d = entry['diagnostics']
-        losses = d.get('td3bc_losses', {})
-        separation = d.get('code_separation')
-        silhouette = (sum(s['silhouette'] for s in separation) / len(separation)
-                      if separation else None)
-        healthy = len(entry['health']) - len(entry['failed_seeds'])
-        rows.append([LABELS.get(name, name), f'{healthy}/{len(entry["health"])}',
-                     *(f'{sum(v) / len(v):.4g}' if v else '–'
-                       for v in (losses.get('critic_loss'), losses.get('actor_loss'))),
-                     _mean_ci(d.get('cpc_accuracy_held_out'), 3),
-                     _mean_ci(d.get('predictor_mse_held_out'), 4),
-                     '–' if silhouette is None else f'{silhouette:.3f}'])
+    """Evaluated runs: returns beside the paper's; every run: what training tells without z
+    (the rows of cospa_core.report, which prints the same tables)."""
+    parts = [_table(RESULTS_HEADER, results_rows(metrics))] if evaluated(metrics) else []
     parts.append('<p class="note">Training diagnostics, which need no z (mean over seeds):</p>'
-                 + _table(['method', 'healthy seeds', 'critic loss', 'actor loss',
-                           'CPC accuracy (held out)', 'predictor MSE (held out)',
-                           'code silhouette'], rows))
-    for name, entry in methods.items():
-        for seed in entry['failed_seeds']:
-            reasons = html.escape('; '.join(entry['health'][seed]['reasons']))
-            parts.append(f'<p class="failed">{LABELS.get(name, name)} seed {seed} failed (no '
-                         f'checkpoint kept): {reasons}</p>')
+                 + _table(DIAGNOSTICS_HEADER, diagnostics_rows(metrics)))
+    parts += [f'<p class="failed">{html.escape(line)}</p>' for line in failed_seed_lines(metrics)]
     return ''.join(parts)
 
 

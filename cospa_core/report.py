@@ -58,7 +58,56 @@ def metrics_of(task: Task, results: dict[str, MethodResult], config: PipelineCon
             **(extra or {})}
 
 
-def _failed_lines(metrics: dict[str, Any]) -> list[str]:
+RESULTS_HEADER = ['method', 'return (mean ± 95% CI)', 'IQM', 'seeds', 'closed loop',
+                  'probe of the code → z', 'paper']
+DIAGNOSTICS_HEADER = ['method', 'healthy seeds', 'critic loss', 'actor loss', 'Q',
+                      'CPC accuracy (held out)', 'predictor MSE (held out)', 'code silhouette']
+MISSING = '–'
+
+
+def _mean_ci(summary: dict[str, float] | None, digits: int = 2) -> str:
+    if not summary:
+        return MISSING
+    return f'{summary["mean"]:.{digits}f} ± {summary["ci95"]:.{digits}f}'
+
+
+def evaluated(metrics: dict[str, Any]) -> bool:
+    return any('open_loop' in entry for entry in metrics['methods'].values())
+
+
+def results_rows(metrics: dict[str, Any]) -> list[list[str]]:
+    """RESULTS_HEADER's cells per method of an evaluated run (closed loop '=' where it is the
+    open loop), beside the paper's figure for the task; the table and the report share them."""
+    paper = paper_results()['final_reward'].get(metrics['task']['name'], {})
+    rows = []
+    for name, entry in metrics['methods'].items():
+        s, ref = entry['open_loop'], paper.get(name)
+        rows.append([LABELS.get(name, name), _mean_ci(s), f'{s["iqm"]:.2f}', str(s['seeds']),
+                     _mean_ci(entry['closed_loop']) if entry.get('closed_loop') else '=',
+                     _mean_ci(entry.get('probe_accuracy'), 3),
+                     f'{ref[0]:.2f} ± {ref[1]:.2f}' if ref else MISSING])
+    return rows
+
+
+def diagnostics_rows(metrics: dict[str, Any]) -> list[list[str]]:
+    """DIAGNOSTICS_HEADER's cells per method: what training tells without z (seed means)."""
+    rows = []
+    for name, entry in metrics['methods'].items():
+        d = entry['diagnostics']
+        losses = d.get('td3bc_losses', {})
+        separation = d.get('code_separation')
+        healthy = len(entry['health']) - len(entry['failed_seeds'])
+        rows.append([LABELS.get(name, name), f'{healthy}/{len(entry["health"])}',
+                     *(f'{np.mean(losses[k]):.4g}' if losses.get(k) else MISSING
+                       for k in ('critic_loss', 'actor_loss', 'q')),
+                     _mean_ci(d.get('cpc_accuracy_held_out'), 3),
+                     _mean_ci(d.get('predictor_mse_held_out'), 4),
+                     f'{np.mean([x["silhouette"] for x in separation]):.3f}' if separation
+                     else MISSING])
+    return rows
+
+
+def failed_seed_lines(metrics: dict[str, Any]) -> list[str]:
     lines = []
     for name, entry in metrics['methods'].items():
         for seed in entry['failed_seeds']:
@@ -68,53 +117,22 @@ def _failed_lines(metrics: dict[str, Any]) -> list[str]:
     return lines
 
 
-def format_diagnostics(metrics: dict[str, Any]) -> str:
-    """What training tells without z: held-out CPC and predictor figures, losses, health."""
-    lines = ['Training diagnostics (no z needed; mean over seeds)', '',
-             '| method | healthy seeds | critic loss | actor loss | Q | CPC acc. (held out) '
-             '| predictor MSE (held out) | code silhouette |', '|---|---|---|---|---|---|---|---|']
-    for name, entry in metrics['methods'].items():
-        d = entry['diagnostics']
-        losses = {k: float(np.mean(v)) for k, v in d['td3bc_losses'].items()}
-        healthy = len(entry['health']) - len(entry['failed_seeds'])
-        cpc_acc = d.get('cpc_accuracy_held_out')
-        mse = d.get('predictor_mse_held_out')
-        separation = d.get('code_separation')
-        lines.append(
-            f'| {LABELS.get(name, name)} | {healthy}/{len(entry["health"])} | '
-            f'{losses["critic_loss"]:.4g} | {losses["actor_loss"]:.4g} | {losses["q"]:.4g} | '
-            f'{f"{cpc_acc['mean']:.3f}" if cpc_acc else "-"} | '
-            f'{f"{mse['mean']:.4f}" if mse else "-"} | '
-            + (f'{np.mean([s["silhouette"] for s in separation]):.3f}' if separation else '-')
-            + ' |')
-    return '\n'.join(lines + [''] + _failed_lines(metrics)).rstrip()
+def _markdown(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header),
+            *('| ' + ' | '.join(row) + ' |' for row in rows)]
 
 
 def format_table(metrics: dict[str, Any]) -> str:
     """A markdown table of the run beside the paper's numbers for the same task; the
     diagnostics alone where the run could not be evaluated (no z, no simulator)."""
-    if not any('open_loop' in entry for entry in metrics['methods'].values()):
-        return format_diagnostics(metrics)
-    task = metrics['task']['name']
-    paper = paper_results()['final_reward'].get(task, {})
-    lines = [f'Final return on {task} (mean ± 95% CI over seeds; evaluation contexts are '
-             'held-out deployments, never chosen by z)', '',
-             '| method | this run | IQM | seeds | closed loop | paper |',
-             '|---|---|---|---|---|---|']
-    for name, entry in metrics['methods'].items():
-        s = entry['open_loop']
-        closed = entry.get('closed_loop')
-        closed_text = f'{closed["mean"]:.2f} ± {closed["ci95"]:.2f}' if closed else '='
-        ref = paper.get(name)
-        ref_text = f'{ref[0]:.2f} ± {ref[1]:.2f}' if ref else '-'
-        lines.append(f'| {LABELS.get(name, name)} | {s["mean"]:.2f} ± {s["ci95"]:.2f} | '
-                     f'{s["iqm"]:.2f} | {s["seeds"]} | {closed_text} | {ref_text} |')
-    probes = {name: entry['probe_accuracy'] for name, entry in metrics['methods'].items()
-              if 'probe_accuracy' in entry}
-    if probes:
-        lines += ['', 'Linear probe of each latent -> true z (disjoint deployments): ' + ', '.join(
-            f'{LABELS.get(n, n)} {p["mean"]:.3f} ± {p["ci95"]:.3f}' for n, p in probes.items())]
-    return '\n'.join(lines + [''] + _failed_lines(metrics)).rstrip()
+    if evaluated(metrics):
+        lines = [f'Final return on {metrics["task"]["name"]} (mean ± 95% CI over seeds; '
+                 'evaluation contexts are held-out deployments, never chosen by z)', '',
+                 *_markdown(RESULTS_HEADER, results_rows(metrics))]
+    else:
+        lines = ['Training diagnostics (no z needed; mean over seeds)', '',
+                 *_markdown(DIAGNOSTICS_HEADER, diagnostics_rows(metrics))]
+    return '\n'.join(lines + [''] + failed_seed_lines(metrics)).rstrip()
 
 
 def _plot_curves(results: dict[str, MethodResult], path: Path, title: str) -> None:
