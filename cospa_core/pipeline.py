@@ -616,14 +616,14 @@ def records_z(deployments: Deployments | Sequence[Deployments]) -> bool:
 def check_methods(methods: tuple[str, ...],
                   deployments: Deployments | Sequence[Deployments]) -> None:
     """Raise ValueError for an unknown method, or one that needs z the data lacks."""
-    unknown = set(methods) - set(METHODS)
-    if unknown:
-        raise ValueError(f'unknown methods {sorted(unknown)}; choose from {METHODS}')
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ValueError(f'unknown methods {unknown}; choose from {", ".join(METHODS)}')
     needs_z = [m for m in methods if m in NEEDS_Z]
     if needs_z and not records_z(deployments):
-        raise ValueError(f'{", ".join(needs_z)} need the true hidden parameter, which these '
-                         'deployments do not record (only simulated bags have it); train '
-                         'cospa and blind instead')
+        raise ValueError(f'{",".join(needs_z)} needs the true hidden parameter z, which this '
+                         'data does not record (a robot never does; only simulated bags have '
+                         'it); train cospa,blind')
 
 
 def fit(task: Task, deployments: Deployments | Sequence[Deployments],

@@ -104,18 +104,17 @@ def _config(args: argparse.Namespace, task, **overrides: object):
     return config
 
 
-def _methods(text: str | None, records_z: bool) -> tuple[str, ...]:
-    from cospa_core.pipeline import METHODS, NEEDS_Z
+def _methods(text: str | None, deployments) -> tuple[str, ...]:
+    """The methods --methods names (default: COSPA, Blind, and the Oracle where the data
+    records z), checked against the data by pipeline.check_methods."""
+    from cospa_core.pipeline import check_methods, records_z
     if text is None:
-        return ('cospa', 'blind', 'oracle') if records_z else ('cospa', 'blind')
+        return ('cospa', 'blind', 'oracle') if records_z(deployments) else ('cospa', 'blind')
     methods = tuple(m.strip() for m in text.split(',') if m.strip())
-    bad = [m for m in methods if m not in METHODS]
-    if bad or not methods:
-        raise UsageError(f'--methods: unknown {bad}; choose from {", ".join(METHODS)}')
-    needs_z = [m for m in methods if m in NEEDS_Z]
-    if needs_z and not records_z:
-        raise UsageError(f'--methods {",".join(needs_z)} needs the true z, which this archive '
-                         'does not record (a robot never does); train cospa,blind')
+    try:
+        check_methods(methods, deployments)
+    except ValueError as error:
+        raise UsageError(f'--methods: {error}') from None
     return methods
 
 
@@ -233,7 +232,6 @@ def _read_archives(paths: list[Path], args: argparse.Namespace,
 def cmd_train(args: argparse.Namespace) -> int:
     """Train from one or more bag archives."""
     from cospa_core.configs import PipelineConfig
-    from cospa_core.pipeline import records_z
     # The demo's own runs/demo: a previous demo's run there is replaced, once all is checked.
     replace = getattr(args, 'replace_out', False) and (args.out / 'metrics.json').is_file()
     if args.out is not None and not replace:
@@ -242,7 +240,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.task = task_named(args.task)
     task, parts = _read_archives(args.bags, args, PipelineConfig.train_fraction)
     config = _config(args, task)
-    methods = _methods(args.methods, records_z(parts))
+    methods = _methods(args.methods, parts)
     out = args.out or new_run_dir(
         Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}')
     try:
@@ -474,7 +472,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                                              progress=not args.quiet)
     out = args.out or new_run_dir(
         Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}')
-    _fit_and_report(task, deployments, config, _methods(args.methods, True), args, out, [])
+    _fit_and_report(task, deployments, config, _methods(args.methods, deployments), args, out,
+                    [])
     return 0
 
 

@@ -108,7 +108,7 @@ def test_a_checkpoint_or_run_another_version_wrote_is_refused_or_left_out(robot_
 def test_oracle_on_an_archive_without_z_is_one_clear_line(robot_archive, tmp_path):
     _, _, archive = robot_archive
     run = cospa('train', '--bags', archive, '--methods', 'oracle', '--budget', 'tiny',
-                '--out', tmp_path / 'run', timeout=300)
+                '--out', tmp_path / 'run', '--quiet', timeout=300)   # no progress bar lines
     assert run.returncode == 2
     assert run.stderr.strip().count('\n') == 0, run.stderr
     assert 'oracle' in run.stderr and 'does not record' in run.stderr
