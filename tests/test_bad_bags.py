@@ -273,8 +273,12 @@ def test_salvage_truncated_bag_keeps_complete_episodes(tmp_path):
     bag = tmp_path / 'a' / 'deployment_00000'
     mcap = next(bag.glob('*.mcap'))
     mcap.write_bytes(mcap.read_bytes()[:int(mcap.stat().st_size * 0.7)])
-    with pytest.raises(BagError, match='cut off'):
+    with pytest.raises(BagError, match='cut off') as refused:
         read_archive(tmp_path / 'a', cache=False, progress=False)
+    # The error's time is where the cut chunk begins: after every message salvage keeps.
+    from cospa_ros.bag_format.storage import read_storage
+    kept_times = read_storage(bag, salvage=True).times.values()
+    assert refused.value.problems[0].time_ns > max(int(max(t)) for t in kept_times if len(t))
     data = read_archive(tmp_path / 'a', salvage=True, cache=False, progress=False)
     kept = int(data.deployments.mask.any(-1).sum())
     assert 0 < kept < 200 and data.salvaged == [bag]

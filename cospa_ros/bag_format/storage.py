@@ -112,9 +112,9 @@ def _walk(buf: bytes, pos: int, end: int, mcap: _Mcap) -> None:
                           'and messages')
 
 
-def _chunk_records(data: bytes, body: int, end: int) -> tuple[bytes, int]:
-    """(the uncompressed records, their first message time) of the chunk record data[body:end]."""
-    start_ns, _, size, crc = _CHUNK.unpack_from(data, body)
+def _chunk_records(data: bytes, body: int, end: int) -> bytes:
+    """The uncompressed records of the chunk record data[body:end]."""
+    _, _, size, crc = _CHUNK.unpack_from(data, body)
     compression, at = _string(data, body + _CHUNK.size, end)
     (n,) = _U64.unpack_from(data, at)
     if at + 8 + n != end:
@@ -134,7 +134,7 @@ def _chunk_records(data: bytes, body: int, end: int) -> tuple[bytes, int]:
         raise _DamageError(f'the chunk decompresses to {len(records)} bytes, not {size}')
     if crc and zlib.crc32(records) != crc:
         raise _DamageError('the chunk fails its CRC: its bytes changed after it was written')
-    return records, start_ns
+    return records
 
 
 def _read_mcap(path: Path) -> _Mcap:
@@ -151,12 +151,14 @@ def _read_mcap(path: Path) -> _Mcap:
             return mcap
         op, (length,) = data[pos], _U64.unpack_from(data, pos + 1)
         body, end = pos + 9, pos + 9 + length
+        if op == 0x06 and body + _CHUNK.size <= len(data):  # where a damage here begins
+            mcap.cut_ns = _CHUNK.unpack_from(data, body)[0]
         if end > len(data):
             mcap.cut = f'{path.name} is cut off inside a record at byte {pos} of {len(data)}'
             return mcap
         try:
             if op == 0x06:
-                records, mcap.cut_ns = _chunk_records(data, body, end)
+                records = _chunk_records(data, body, end)
                 _walk(records, 0, len(records), mcap)
             elif op in (0x03, 0x04, 0x05):
                 _walk(data, pos, end, mcap)
