@@ -35,7 +35,6 @@ import heapq
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 from cospa_core.task_interface import Task
 from cospa_core.tasks import task_from_dict
@@ -56,15 +55,8 @@ from cospa_ros.contract import (
     EpisodeEvent,
     recorded_topics,
 )
+from cospa_ros.core_log import Log
 from cospa_ros.paths import make_folder
-
-
-class Log(Protocol):
-    """The part of a logger the recorder uses (rclpy's node logger or `logging.Logger`)."""
-
-    def info(self, message: str) -> object: ...
-    def warning(self, message: str) -> object: ...
-    def error(self, message: str) -> object: ...
 
 
 def _task(start: EpisodeEvent) -> Task | None:

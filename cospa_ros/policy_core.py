@@ -52,7 +52,6 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
@@ -67,14 +66,8 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     EpisodeEvent,
 )
+from cospa_ros.core_log import Log
 from cospa_ros.observations import command_from_action, robot_state
-
-
-class Log(Protocol):
-    """The part of a logger the controller uses (rclpy's node logger or `logging.Logger`)."""
-
-    def info(self, message: str) -> object: ...
-    def warning(self, message: str) -> object: ...
 
 
 @dataclass(frozen=True)

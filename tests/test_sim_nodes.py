@@ -136,7 +136,8 @@ def test_a_lockstep_simulator_left_without_its_command_says_so(tmp_path: Path):
     ''', tmp_path, domain=65, timeout=120)
 
 
-@pytest.mark.parametrize('module', ['cospa_ros.deployment_recorder', 'sim_nodes.lockstep'])
+@pytest.mark.parametrize('module', ['cospa_ros.deployment_recorder', 'cospa_ros.policy_core',
+                                    'sim_nodes.lockstep'])
 def test_node_cores_import_no_rclpy(module: str):
     """The cores that the nodes glue to the graph run, and are tested, without ROS."""
     code = f'import sys, {module}; print("rclpy" in sys.modules)'
