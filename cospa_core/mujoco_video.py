@@ -50,16 +50,22 @@ class GifRecorder:
         """Render a frame of `data` if one is due at `sim_time_s` (seconds since the start)."""
         if self.full or sim_time_s * self.fps < len(self.frames) - 1e-6:
             return  # the frame of this moment is taken
+        renderer = self.renderer(model)
+        renderer.update_scene(data, self._camera)
+        self.frames.append(renderer.render().copy())
+
+    def renderer(self, model: mujoco.MjModel) -> mujoco.Renderer:
+        """The renderer of `model` (one per model: the payload's or the legs' z); VideoError
+        where MuJoCo cannot render offscreen, so a node can ask before its run starts."""
         renderer = self._renderers.get(id(model))
-        if renderer is None:  # one per model: the payload's or the legs' z
+        if renderer is None:
             try:
                 renderer = mujoco.Renderer(model, self.size[1], self.size[0])
             except Exception as error:  # noqa: BLE001  (GL errors have no common type)
                 raise VideoError(f'cannot render offscreen ({error}); MuJoCo needs EGL or '
                                  'OSMesa (Debian: libegl1; then MUJOCO_GL=egl)') from None
             self._renderers[id(model)] = renderer
-        renderer.update_scene(data, self._camera)
-        self.frames.append(renderer.render().copy())
+        return renderer
 
     def close(self) -> Path | None:
         """Write the GIF (None when no frame was taken) and free the renderers."""

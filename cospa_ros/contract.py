@@ -63,8 +63,21 @@ META_JOINT_NAMES = 'cospa.joint_names'    # JSON list, the order of states and c
 META_DEPLOYMENT_ID = 'cospa.deployment_id'
 META_HIDDEN_RECORDED = 'cospa.hidden_recorded'  # 'true' in simulation only
 
+# Sim time per step of a point mass (the paper's tasks have no time step), in the stamps the
+# simulator node and the in-process writer give.
+POINT_MASS_STEP_NS = 20_000_000
+
+# One bag per deployment, named by its id: five digits keep an archive's bags in order.
+MAX_DEPLOYMENT_ID = 99_999
+
+
+def bag_name(deployment: int) -> str:
+    """The folder name of a deployment's bag in its archive."""
+    return f'deployment_{deployment:05d}'
+
+
 # Episode events, sent as JSON in std_msgs/String on EPISODE_TOPIC.
-DEPLOYMENT_START = 'deployment_start'  # {deployment, task, joint_names}
+DEPLOYMENT_START = 'deployment_start'  # {deployment, task, joint_names, hidden_recorded?}
 EPISODE_START = 'episode_start'        # {deployment, episode, hidden?}  (hidden: sim only)
 EPISODE_END = 'episode_end'            # {deployment, episode, steps}
 DEPLOYMENT_END = 'deployment_end'      # {deployment, episodes}
@@ -111,4 +124,5 @@ class EpisodeEvent:
         return EpisodeEvent(event, deployment, episode, tuple(sorted(body.items())))
 
     def get(self, name: str, default: object = None) -> object:
+        """A field beyond deployment and episode (task, hidden, steps, ...), or `default`."""
         return dict(self.fields).get(name, default)

@@ -53,6 +53,7 @@ from cospa_ros.contract import (
     STATE_TOPICS,
     TOPIC_TYPES,
     EpisodeEvent,
+    bag_name,
     recorded_topics,
 )
 from cospa_ros.core_log import Log
@@ -71,7 +72,7 @@ def _task(start: EpisodeEvent) -> Task | None:
 
 def bag_path(output_dir: Path | str, deployment: int) -> Path:
     """Where the bag of a deployment goes."""
-    return Path(output_dir) / f'deployment_{deployment:05d}'
+    return Path(output_dir) / bag_name(deployment)
 
 
 def prepare_output_dir(output_dir: Path | str) -> Path:

@@ -20,6 +20,7 @@ from cospa_ros.contract import (
     DEPLOYMENT_START,
     EPISODE_END,
     EPISODE_START,
+    POINT_MASS_STEP_NS,
     EpisodeEvent,
 )
 from sim_nodes.simulators import simulator_for
@@ -72,19 +73,22 @@ class LockstepRun:
     a robot that falls stays as it fell until the episode's end (the state repeats, the reward
     is 0), and the task's `terminated` finds the fall in the recorded states. With
     `hidden_in_events` false, the events do not reveal z (`hidden` stays the schedule's truth,
-    for tests).
+    for tests). A deployment's z and initial states depend on the seed and its id alone, so a
+    run continued at `first_deployment` draws new ones, not the first run's again.
     """
 
     def __init__(self, task: Task, deployments: int, first_deployment: int = 0,
-                 seed: int = 0, random_phase: bool = False, step_ns: int = 20_000_000,
+                 seed: int = 0, random_phase: bool = False, step_ns: int = POINT_MASS_STEP_NS,
                  hidden_in_events: bool = True) -> None:
         self.task = task
         self.first_deployment = first_deployment
         self.step_ns = step_ns
         self.hidden_in_events = hidden_in_events
         hidden_key, _ = jax.random.split(jax.random.PRNGKey(seed))  # the second: the simulator
+        # Row k is deployment k's whatever the count drawn (JAX's counter-based draws).
         self.hidden = np.asarray(sample_hidden_parameters(
-            hidden_key, task.schedule, deployments, task.episodes_per_deployment, random_phase))
+            hidden_key, task.schedule, first_deployment + deployments,
+            task.episodes_per_deployment, random_phase))[first_deployment:]
         self.simulator = simulator_for(task, seed)
         self.deployment = self.episode = self.t = 0
         self.time_ns = 0
@@ -102,8 +106,17 @@ class LockstepRun:
         return list(self._start_deployment())
 
     def command(self, action: np.ndarray) -> list[Output]:
-        """Step with the awaited command; then the next state, episode or deployment."""
+        """Step with the awaited command; then the next state, episode or deployment.
+        RuntimeError when no state awaits one: the outputs would break the contract."""
+        if not self.waiting:
+            raise RuntimeError(f'no state awaits a command at sim time {self.where()}')
         return list(self._command(action))
+
+    def where(self) -> str:
+        """The run's place, for messages: sim time, deployment id, episode and step."""
+        return (f'{self.time_ns / 1e9:.3f} s (deployment '
+                f'{self.first_deployment + self.deployment}, episode {self.episode}, '
+                f'step {self.t})')
 
     def _command(self, action: np.ndarray) -> Iterator[Output]:
         if not self.fallen:
@@ -139,7 +152,8 @@ class LockstepRun:
     def _start_episode(self, episode: int) -> Iterator[Output]:
         self.episode, self.t = episode, 0
         z = self.hidden[self.deployment, episode]
-        self.state = state = self.simulator.reset(float(z), self.deployment, episode)
+        self.state = state = self.simulator.reset(float(z), self.first_deployment +
+                                                  self.deployment, episode)
         self.fallen = False
         fields = {'hidden': float(z)} if self.hidden_in_events else {}
         yield self._event(EPISODE_START, episode, **fields)

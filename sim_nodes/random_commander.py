@@ -47,12 +47,16 @@ class RandomCommander(Node):
             self, 'horizon', 0, 'steps per episode (0: from the deployment_start events)',
             value_range=(0, MAX_INT))
         self.horizon_from_events = not self.horizon
+        self.command_subscribers = declare_read_only(
+            self, 'command_subscribers', 1, f'subscriptions {COMMANDS_TOPIC} must have matched '
+            'before a command goes out: the simulator, and 2 with a logger, whose bag would '
+            'miss the commands sent before it matched', value_range=(1, 1000))
         self.states = 0
         self.pub = self.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
         self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)
         subscribe_episode_events(self, self._on_event)
         # A command sent before this side has matched the simulator would be lost, and a
-        # lockstep simulator would wait for it forever: hold it until the match.
+        # lockstep simulator would wait for it forever: hold it until the matches.
         self.pending: Float64MultiArray | None = None
         self.create_timer(0.05, self._flush, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -70,7 +74,8 @@ class RandomCommander(Node):
         self._flush()
 
     def _flush(self) -> None:
-        if self.pending is not None and self.pub.get_subscription_count() > 0:
+        if (self.pending is not None and
+                self.pub.get_subscription_count() >= self.command_subscribers):
             self.pub.publish(self.pending)
             self.pending = None
 

@@ -31,6 +31,7 @@ import dataclasses
 import functools
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rclpy
@@ -40,6 +41,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
@@ -51,7 +53,9 @@ from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
     JOINT_STATES_TOPIC,
+    MAX_DEPLOYMENT_ID,
     ODOMETRY_TOPIC,
+    POINT_MASS_STEP_NS,
     REWARD_TOPIC,
     EpisodeEvent,
 )
@@ -67,10 +71,11 @@ from cospa_ros.observations import fill_odometry
 from cospa_ros.paths import make_folder, write_problem
 from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, command_problem
 
+if TYPE_CHECKING:  # imported when a GIF is asked for: MuJoCo must load after MUJOCO_GL
+    from cospa_core.mujoco_video import GifRecorder
+
 ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 MODES = ('lockstep', 'realtime')
-POINT_MASS_STEP = 0.02  # s of sim time per point-mass step (the paper's tasks have none)
-MAX_DEPLOYMENT_ID = 99_999  # deployment_NNNNN: five digits keep the bags in order
 COMMAND_WAIT_WARNING_S = 5.0  # lockstep: a state unanswered this long is warned of
 
 
@@ -93,7 +98,7 @@ class SimPublishers:
         self.joint_names = list(task.joint_names)
 
     @property
-    def reliable(self) -> list:
+    def reliable(self) -> list[Publisher]:
         """The publishers whose every message a recording needs."""
         return [p for p in (self.episode, self.odometry, self.state, self.reward) if p]
 
@@ -139,15 +144,22 @@ class SimNode(Node):
         self.video = self._video(param('gif', '', 'write a GIF of the run here (legged tasks; '
                                        'empty: none)'),
                                  param('gif_seconds', 10.0, 'seconds of sim time the GIF shows',
-                                       value_range=(0.0, 3600.0)))
+                                       value_range=(1e-3, 3600.0)))
         self.mode = param('mode', 'lockstep', 'lockstep (step on each command) or realtime '
                           '(step on the clock, holding the last command)')
         if self.mode not in MODES:
             raise ParameterError(f'mode {self.mode!r} is not one of {MODES}')
-        control_step = getattr(task, 'control_dt', POINT_MASS_STEP)
+        control_step = getattr(task, 'control_dt', POINT_MASS_STEP_NS / 1e9)
         step_period = param('step_period', 0.0, 'sim time per step, seconds (0: the task\'s '
-                            f'control step, here {control_step:g})',
-                            value_range=(0.0, 3600.0)) or control_step
+                            f'control step, here {control_step:g}; a point mass only)',
+                            value_range=(0.0, 3600.0))
+        if step_period and hasattr(task, 'control_dt'):
+            raise ParameterError(f'step_period {step_period:g}: {task.name} steps its physics '
+                                 f'{control_step:g} s a command; the stamps must keep that time')
+        step_period = step_period or control_step
+        if round(step_period * 1e9) < 1:
+            raise ParameterError(f'step_period {step_period:g}: under a nanosecond, the '
+                                 'stamps would not advance')
         self.real_time_factor = param('real_time_factor', 1.0, 'realtime mode: sim seconds per '
                                       'wall second', value_range=(1e-3, 1e6))
         deployments = param('deployments', 1, 'deployments to run', value_range=(1, MAX_INT))
@@ -158,7 +170,8 @@ class SimNode(Node):
                                  f'ids would pass {MAX_DEPLOYMENT_ID}, the most a bag name holds')
         self.run = LockstepRun(
             task, deployments, first,
-            param('seed', 0, 'seed of the schedule phase and the initial states'),
+            param('seed', 0, 'seed of the schedule phase and the initial states',
+                  value_range=(0, MAX_INT)),
             param('random_phase', False, 'draw the schedule phase per deployment'),
             round(step_period * 1e9),
             param('hidden_in_events', True, 'send z with each episode_start (false: record '
@@ -179,6 +192,7 @@ class SimNode(Node):
         self.matched_at = None
         self.step_timer = None
         self.awaited_since = None  # steady time the state now awaiting its command went out
+        self.delivered = True      # every subscriber acknowledged all (wait_for_delivery)
         self.create_timer(1.0, self._check_commander, clock=self.steady)
         self.start_timer = self.create_timer(0.1, self._try_start, clock=self.steady)
         self.get_logger().info(
@@ -187,7 +201,7 @@ class SimNode(Node):
             f'waiting for {self.wait_for} state subscriber(s)'
             + (' and a commander' if self.mode == 'lockstep' else ''))
 
-    def _video(self, path: str, seconds: float):
+    def _video(self, path: str, seconds: float) -> GifRecorder | None:
         """The GIF recorder, made before the simulator so that MuJoCo loads with its GL."""
         if not path:
             return None
@@ -197,19 +211,29 @@ class SimNode(Node):
         # At start: a GIF that cannot be written would be lost after the whole run.
         if (problem := write_problem(Path(path), folder=False)) is not None:
             raise ParameterError(f'gif {path}: {problem}')
+        from cospa_core.mujoco_video import GifRecorder, VideoError
+        try:
+            recorder = GifRecorder(path, self.task.robot, seconds=seconds)
+        except ValueError as error:
+            raise ParameterError(f'gif: {error}') from None
         try:
             make_folder(Path(path).parent, f'gif {path}: its folder')
         except ValueError as error:
             raise ParameterError(str(error)) from None
-        from cospa_core.mujoco_video import GifRecorder
-        return GifRecorder(path, self.task.robot, seconds=seconds)
+        try:
+            recorder.renderer(self.task.model(1.0))  # no EGL: refused now, not mid-deployment
+        except VideoError as error:
+            raise ParameterError(f'gif {path}: {error}') from None
+        return recorder
 
-    def close_video(self) -> None:
-        """Write the GIF, if one is being recorded."""
+    def close(self) -> int:
+        """Write the GIF, if one is being recorded; the exit status: 1 where the last
+        messages may not have reached a subscriber (a recording may lack its end)."""
         if self.video is not None:
             written = self.video.close()
             self.get_logger().info(f'wrote {written}' if written else 'no frame for the GIF')
             self.video = None
+        return 0 if self.delivered else 1
 
     def finished(self) -> bool:
         """True once the last deployment has ended and the node should exit."""
@@ -217,9 +241,15 @@ class SimNode(Node):
 
     def wait_for_delivery(self) -> None:
         """Block until every subscriber acknowledged everything: a sample lost on the way is
-        only resent at the next heartbeat, seconds later, and exiting first would lose it."""
+        only resent at the next heartbeat, seconds later, and exiting first would lose it.
+        A topic whose subscribers did not acknowledge it all is an error in the log."""
         for pub in self.pubs.reliable:
-            pub.wait_for_all_acked(ACK_TIMEOUT)
+            if not pub.wait_for_all_acked(ACK_TIMEOUT):
+                self.delivered = False
+                self.get_logger().error(
+                    f'{pub.topic_name}: not every subscriber acknowledged the last messages '
+                    f'within {ACK_TIMEOUT.nanoseconds / 1e9:g} s; a recording of it may lack '
+                    f'the end of deployment {self.run.first_deployment + self.run.deployment}')
 
     def _try_start(self) -> None:
         now = self.steady.now()
@@ -246,9 +276,7 @@ class SimNode(Node):
         if waited >= COMMAND_WAIT_WARNING_S:
             self.get_logger().warning(
                 f'no command for {waited:.0f} s for the state at sim time '
-                f'{self.run.time_ns / 1e9:.3f} s (deployment '
-                f'{self.run.first_deployment + self.run.deployment}, episode '
-                f'{self.run.episode}, step {self.run.t}): is a commander running on '
+                f'{self.run.where()}: is a commander running on '
                 f'{COMMANDS_TOPIC}, answering every state but each episode\'s last?',
                 throttle_duration_sec=COMMAND_WAIT_WARNING_S)
 
@@ -259,12 +287,14 @@ class SimNode(Node):
     def _on_command(self, msg: Float64MultiArray) -> None:
         command = np.asarray(msg.data, np.float64)
         if (problem := command_problem(self.task, command)) is not None:
-            self.get_logger().warning(f'{problem}: ignored', throttle_duration_sec=1.0)
+            self.get_logger().warning(f'{COMMANDS_TOPIC}: {problem} at sim time '
+                                      f'{self.run.where()}: ignored', throttle_duration_sec=1.0)
             return
         if self.mode == 'realtime':
             self.last_command = command
         elif not self.run.waiting:
-            self.get_logger().warning('command while no state awaits one; ignored',
+            self.get_logger().warning(f'{COMMANDS_TOPIC}: a command while no state awaits one, '
+                                      f'at sim time {self.run.where()}; ignored',
                                       throttle_duration_sec=1.0)
         else:
             self._step(command)
@@ -292,7 +322,7 @@ def spin_until_done(node: SimNode) -> None:
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(SimNode, args, spin=spin_until_done, close=SimNode.close_video)
+    run_node(SimNode, args, spin=spin_until_done, close=SimNode.close)
 
 
 if __name__ == '__main__':

@@ -27,7 +27,8 @@ class Simulator(Protocol):
         """Do the first-call work (compiling) now, not on the first command."""
 
     def reset(self, z: float, deployment: int, episode: int) -> RobotState:
-        """Start an episode under z; its first state s_0 (reproducible per episode)."""
+        """Start episode `episode` of deployment id `deployment` under z; its first state s_0
+        (reproducible per deployment id and episode)."""
 
     def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
         """Apply a command, clipped to the task's bounds; (s_{t+1}, r_t, the episode fell)."""

@@ -89,17 +89,19 @@ def _flip_in_chunk(data):
     return data[:i] + bytes([data[i] ^ 0x10]) + data[i + 1:]
 
 
+# Each damage, and what salvage makes of it: the whole deployment where the damage lies after
+# the last message (or in a record no message needs), nothing where it is in the first chunk.
 CHUNK_DAMAGE = {
-    'flipped byte in a zstd chunk': _flip_in_chunk,
-    'broken lz4 frame': lambda d: (lambda x: x[:-40] + bytes(40))(
-        _rebuild_chunk(d, b'lz4', lz4.frame.compress)),
-    'compression name not UTF-8': lambda d: _rebuild_chunk(d, b'\xff\xfe\xfd\xfc',
-                                                          lambda r: r),
-    'top-level message on an unknown channel': lambda d: _top_level(d, _mcap_record(
-        0x05, struct.pack('<HIQQ', 99, 0, 5, 5) + b'\0\1\0\0')),
-    'top-level channel with invalid UTF-8': lambda d: _top_level(d, _mcap_record(
+    'flipped byte in a zstd chunk': (_flip_in_chunk, 'refused'),
+    'broken lz4 frame': (lambda d: (lambda x: x[:-40] + bytes(40))(
+        _rebuild_chunk(d, b'lz4', lz4.frame.compress)), 'whole'),
+    'compression name not UTF-8': (lambda d: _rebuild_chunk(d, b'\xff\xfe\xfd\xfc',
+                                                           lambda r: r), 'refused'),
+    'top-level message on an unknown channel': (lambda d: _top_level(d, _mcap_record(
+        0x05, struct.pack('<HIQQ', 99, 0, 5, 5) + b'\0\1\0\0')), 'whole'),
+    'top-level channel with invalid UTF-8': (lambda d: _top_level(d, _mcap_record(
         0x04, struct.pack('<HHI', 9, 1, 2) + b'\xff\xfe' + struct.pack('<I', 0)
-        + struct.pack('<I', 0))),
+        + struct.pack('<I', 0))), 'whole'),
 }
 
 
@@ -107,7 +109,8 @@ CHUNK_DAMAGE = {
 def test_damaged_storage_is_a_problem_of_its_bag(good, tmp_path, name, capsys):
     archive, bag = _copy(good, tmp_path)
     mcap = bag / f'{BAG}.mcap'
-    mcap.write_bytes(CHUNK_DAMAGE[name](mcap.read_bytes()))
+    damage, salvaged = CHUNK_DAMAGE[name]
+    mcap.write_bytes(damage(mcap.read_bytes()))
     with pytest.raises(BagError, match='corrupt') as info:
         read_archive(archive, cache=False, progress=False)
     assert [p.bag for p in info.value.problems] == [bag]
@@ -116,10 +119,14 @@ def test_damaged_storage_is_a_problem_of_its_bag(good, tmp_path, name, capsys):
     assert data.deployment_ids == [0, 2]
     assert validate_archive(archive) == info.value.problems
     assert inspect_archive(archive)['deployments'] == 2
-    try:  # salvage keeps what precedes the damage, and says so
-        assert bag in read_archive(archive, salvage=True, cache=False, progress=False).salvaged
-    except BagError as error:
-        assert {p.bag for p in error.problems} == {bag}
+    if salvaged == 'whole':  # salvage keeps what precedes the damage, and says so
+        data = read_archive(archive, salvage=True, cache=False, progress=False)
+        assert bag in data.salvaged and data.deployment_ids == [0, 1, 2]
+        assert masked_equal(data.deployments, good[1])
+    else:
+        with pytest.raises(BagError, match='no complete messages to salvage') as refused:
+            read_archive(archive, salvage=True, cache=False, progress=False)
+        assert {p.bag for p in refused.value.problems} == {bag}
     assert bags_cli.main(['validate', str(archive)]) == 2
     assert str(bag) in capsys.readouterr().err
 

@@ -103,10 +103,13 @@ def test_every_baseline_is_scored_open_and_closed_loop_with_z_free_diagnostics(b
 
 def test_a_baseline_checkpoint_scores_alike_and_is_refused_by_the_policy_node(baseline_run):
     task, config, key, results, held, out = baseline_run
+    checked = 0
     for method in baselines.BASELINES:
         kept = results[method].healthy_seeds
-        if not kept:
+        if not kept:  # every seed failed: the method gets no checkpoint
+            assert not (out / 'checkpoints' / method).exists(), method
             continue
+        checked += 1
         trees, meta = load_checkpoint(out / 'checkpoints' / method)
         assert meta['method'] == method
         reloaded = MethodResult(method, trees, {}, [], np.zeros(0, int), np.zeros((0, 0)))
@@ -116,3 +119,4 @@ def test_a_baseline_checkpoint_scores_alike_and_is_refused_by_the_policy_node(ba
                                    rtol=1e-5)
         with pytest.raises(CheckpointError, match='baseline'):
             load_policy(out / 'checkpoints' / method)
+    assert checked, 'no baseline kept a healthy seed: nothing was reloaded'

@@ -112,10 +112,13 @@ def test_launch_files_describe_the_same_bringup(bringup: str) -> None:
 
 
 @pytest.mark.parametrize('bringup', ['record', 'deploy'])
-def test_launch_starts_each_node_with_the_bringup_yaml(bringup: str) -> None:
+def test_launch_starts_each_node_with_the_bringup_yaml(bringup: str,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     import yaml
 
+    from cospa_ros import launcher
     from cospa_ros.launcher import NODES, config_file, main, node_commands
+    monkeypatch.setattr(launcher, 'run', lambda *_: pytest.fail('the nodes were started'))
 
     config = config_file(bringup)
     assert config == REPO / 'config' / f'{bringup}.yaml'

@@ -24,14 +24,14 @@ def ant_archives(tmp_path_factory: pytest.TempPathFactory) -> Path:
         full = start('full', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/full')
         field = start('field', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/field',
                       'reward_topic:=/not_published', '__node:=field_logger')
-        commander = start('commander', 'sim_nodes.random_commander', 'max_action:=1.0')
+        commander = start('commander', 'sim_nodes.random_commander', 'max_action:=1.0',
+                          'command_subscribers:=3')  # the sim and both loggers
         rclpy.init()
         watcher = rclpy.create_node('watcher')
         ex = SingleThreadedExecutor()
         ex.add_node(watcher)
         spin_until(ex, lambda: watcher.count_subscribers('/commands') >= 2
                    and watcher.count_publishers('/commands') >= 1, 60, 'the loggers')
-        spin_for(ex, 1.0)  # their discovery of each other, beyond the watcher's
         sim = start('sim', 'sim_nodes.sim_node', 'task:=ant_weight',
                     'horizon:={HORIZON}', 'episodes:={EPISODES}',
                     'deployments:={DEPLOYMENTS}', 'hidden_in_events:=false',
@@ -112,7 +112,9 @@ def test_the_policy_node_drives_the_ant_from_joint_states_and_odometry(ant_run, 
     deployed = read_archive(tmp_path / 'deployed', cache=False, progress=False).deployments
     assert deployed.mask.sum() == EPISODES * HORIZON or deployed.terminal.any()
     assert np.abs(deployed.action).max() <= 1.0 and np.isfinite(deployed.action).all()
-    assert 'dropped a state' not in (tmp_path / 'policy.log').read_text()
+    log = (tmp_path / 'policy.log').read_text()
+    assert 'dropped a state' not in log          # every state matched the robot's joints
+    assert 'dropped the JointState' not in log   # and was paired with its /odom
 
 
 @needs_netns

@@ -248,10 +248,24 @@ def test_the_output_folder_is_made_or_refused_before_any_deployment(tmp_path: Pa
             prepare_output_dir(wrong)
     locked = tmp_path / 'locked'
     locked.mkdir(mode=0o500)
-    if os.access(locked, os.W_OK):  # root writes anywhere
+    if not os.access(locked, os.W_OK):
+        with pytest.raises(ValueError, match='not writable'):
+            prepare_output_dir(locked)
         return
-    with pytest.raises(ValueError, match='not writable'):
-        prepare_output_dir(locked)
+    # Root writes past any mode bits, but not into a read-only mount: one of its own, in a
+    # mount namespace of its own.
+    check = (f'mount -t tmpfs -o ro none {locked} && {sys.executable} -c "from '
+             f'cospa_ros.deployment_recorder import prepare_output_dir; '
+             f'prepare_output_dir(\'{locked}/bags\')"')
+    try:
+        result = subprocess.run(['unshare', '-m', 'sh', '-c', check], capture_output=True,
+                                text=True, timeout=120, cwd=REPO)
+    except FileNotFoundError:
+        pytest.skip('root, and no `unshare` to make a read-only mount (Debian: util-linux)')
+    if 'Traceback' not in result.stderr and result.returncode != 0:
+        pytest.skip(f'root, and no read-only mount can be made here: {result.stderr.strip()}')
+    assert f'ValueError: output_dir {locked}/bags: {locked} is not writable' in result.stderr, \
+        result.stderr
 
 
 # -- graphs in a network namespace --------------------------------------------------------------
@@ -287,13 +301,12 @@ def test_sim_commander_logger_record_two_deployments(tmp_path: Path) -> None:
     run_graph(f'''
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags',
                        'use_sim_time:=true')
-        commander = start('commander', 'sim_nodes.random_commander')
-        # The sim sees the logger's and the commander's /joint_states subscriptions; the
-        # logger's /commands subscription must also match the commander, which discovery on
-        # a loaded machine can take seconds to do: the sim waits start_delay for it.
+        # The sim starts once the logger and the commander subscribe to /joint_states, and the
+        # commander sends once the sim and the logger subscribe to /commands.
+        commander = start('commander', 'sim_nodes.random_commander', 'command_subscribers:=2')
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal2d', 'deployments:=2',
                     'episodes:={episodes}', 'horizon:={horizon}', 'wait_for_subscribers:=2',
-                    'first_deployment:=3', 'start_delay:=5.0')
+                    'first_deployment:=3')
         assert sim.wait(timeout=90) == 0, 'sim failed'
         wait_for(lambda: (OUT / 'bags/deployment_00004/metadata.yaml').exists(), 20, 'bag 4')
         for p in (logger, commander):
@@ -322,12 +335,20 @@ def test_sim_commander_logger_record_two_deployments(tmp_path: Path) -> None:
 @pytest.mark.parametrize('sig', ['SIGINT', 'SIGTERM'])
 def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> None:
     run_graph(f'''
+        from sensor_msgs.msg import JointState
+        from cospa_ros.node_runtime import DATA_QOS
+        rclpy.init()
+        watcher = rclpy.create_node('watcher')
+        states = []
+        watcher.create_subscription(JointState, '/joint_states', states.append, DATA_QOS)
+        ex = SingleThreadedExecutor()
+        ex.add_node(watcher)
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags')
         commander = start('commander', 'sim_nodes.random_commander')
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=100000',
-                    'wait_for_subscribers:=2')
+                    'wait_for_subscribers:=3')
         wait_for(lambda: log_has('logger', 'recording deployment 0'), 60, 'the recording')
-        time.sleep(1.0)
+        spin_until(ex, lambda: len(states) > 100, 60, 'the states the logger records too')
         logger.send_signal(signal.{sig})
         assert logger.wait(timeout=20) == 0, 'logger rc'
         for p in (sim, commander):
@@ -410,7 +431,7 @@ def test_soak_500_hz_loses_nothing(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != 'COSPA_SOAK_NETNS'}
     subprocess.run([sys.executable, str(REPO / 'benchmarks' / 'logger_soak.py'), '--seconds',
                     '30', '--rates', '500', '--out', str(out), '--work', str(tmp_path),
-                    '--domain', '34'], check=True, timeout=150, env=env)
+                    '--domain', '37'], check=True, timeout=150, env=env)
     case = json.loads(out.read_text())['cases'][0]
     with AnyReader([tmp_path / 'rate_500' / 'deployment_00000'],
                    default_typestore=TYPESTORE) as reader:

@@ -153,21 +153,25 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
         from cospa_ros.node_runtime import DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
                        'state_timeout:=1.0')
-        sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=3',
-                    'horizon:=10', 'start_delay:=3.0')
         rclpy.init()
         mon = rclpy.create_node('monitor')
         got = {'commands': [], 'returns': [], 'codes': [], 'diagnostics': []}
-        mon.create_subscription(Float64MultiArray, '/commands', lambda m: got['commands']
-                                .append((time.monotonic(), list(m.data))), DATA_QOS)
-        mon.create_subscription(Float64, '/cospa/episode_return',
-                                lambda m: got['returns'].append(m.data), 10)
-        mon.create_subscription(Float64MultiArray, '/cospa/predicted_code',
-                                lambda m: got['codes'].append(list(m.data)), 10)
-        mon.create_subscription(DiagnosticArray, '/diagnostics', lambda m: got['diagnostics']
-                                .append([(ord(s.level), s.message) for s in m.status]), 10)
+        subscriptions = [
+            mon.create_subscription(Float64MultiArray, '/commands', lambda m: got['commands']
+                                    .append((time.monotonic(), list(m.data))), DATA_QOS),
+            mon.create_subscription(Float64, '/cospa/episode_return',
+                                    lambda m: got['returns'].append(m.data), 10),
+            mon.create_subscription(Float64MultiArray, '/cospa/predicted_code',
+                                    lambda m: got['codes'].append(list(m.data)), 10),
+            mon.create_subscription(DiagnosticArray, '/diagnostics', lambda m: got['diagnostics']
+                                    .append([(ord(s.level), s.message) for s in m.status]), 10)]
         ex = SingleThreadedExecutor()
         ex.add_node(mon)
+        # Every count below is exact: the monitor hears the policy node before the sim starts.
+        spin_until(ex, lambda: all(s.get_publisher_count() >= 1 for s in subscriptions), 60,
+                   "the policy node's topics")
+        sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=3',
+                    'horizon:=10', 'start_delay:=3.0')
         spin_until(ex, lambda: sim.poll() is not None, 120, 'the simulator to finish')
         assert sim.returncode == 0, 'sim rc'
         spin_for(ex, 2.5)
@@ -189,7 +193,7 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
     assert len(got['codes']) == 3 and len({len(c) for c in got['codes']}) == 1
     messages = [s[0][1] for s in got['diagnostics']]
     assert 'no context yet' in messages[0]
-    assert any('no context yet' not in m for m in messages[1:])   # context after episode 0
+    assert 'ok' in messages[1:-1]                                  # context after episode 0
     assert 'stale state' in messages[-1] and got['diagnostics'][-1][0][0] == 2  # ERROR
     assert 'stale state' in policy_log
 
@@ -248,8 +252,9 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         result['initial'] = state_label()
         result['configure'] = transition(Transition.TRANSITION_CONFIGURE, 'configure')
         result['after_configure'] = state_label()
-        spin_until(ex, lambda: state_pub.get_subscription_count() > 0, 30, 'the state match')
-        spin_for(ex, 3.0)
+        spin_until(ex, lambda: state_pub.get_subscription_count() > 0 and
+                   driver.get_publisher_count() > 0, 30, 'the state and command matches')
+        spin_for(ex, 3.0)  # states flow, and an inactive node must answer none of them
         result['inactive_commands'] = len(commands)
         result['activate'] = transition(Transition.TRANSITION_ACTIVATE, 'activate')
         spin_for(ex, 2.0)
@@ -365,11 +370,15 @@ REFUSED_PARAMETERS = [
     ('sim_nodes.sim_node', 'deployments:=0', 'deployments out of range'),
     ('sim_nodes.sim_node', 'first_deployment:=99999 deployments:=2', 'the ids would pass 99999'),
     ('sim_nodes.sim_node', 'task:=ant_weight gif:=/proc/none/run.gif', '/proc/none: cannot be'),
+    ('sim_nodes.sim_node', 'task:=ant_weight gif:=/tmp/run.png', 'name it *.gif'),
+    ('sim_nodes.sim_node', 'seed:=-1', 'seed out of range'),
+    ('sim_nodes.sim_node', 'task:=ant_weight step_period:=0.01', 'steps its physics 0.05 s'),
     ('sim_nodes.random_commander', 'horizon:=-1', 'horizon out of range'),
     ('cospa_ros.logger_node', 'compress:=maybe', "parameter 'compress'"),
     ('cospa_ros.logger_node', 'output_dir:=/proc/bags', 'output_dir /proc/bags: cannot be')]
 
 
+@needs_netns
 @pytest.mark.parametrize(('module', 'parameter', 'named'), REFUSED_PARAMETERS)
 def test_a_refused_parameter_is_one_error_line_and_exit_2(module: str, parameter: str,
                                                           named: str) -> None:

@@ -119,6 +119,41 @@ def test_a_command_of_the_wrong_length_or_not_finite_is_refused_and_one_out_of_b
     assert np.array_equal(states[0], states[1])  # the simulator clips, as a robot's drivers do
 
 
+def _first_states_and_z(run: LockstepRun) -> list[tuple[np.ndarray, float]]:
+    """(s_0 of episode 0, z of episode 0) of each deployment of `run`, played with zeros."""
+    starts, outputs = [], run.begin()
+    while True:
+        begun = [isinstance(o, EpisodeEvent) and o.event == DEPLOYMENT_START for o in outputs]
+        if any(begun):
+            state = next(o for o in outputs[begun.index(True):] if isinstance(o, State))
+            starts.append((state.state.position, run.hidden[run.deployment, 0]))
+        if run.done:
+            return starts
+        outputs = run.command(np.zeros(TASK.act_dim))
+
+
+def test_a_run_continued_at_first_deployment_draws_new_initial_states_and_z():
+    """Deployment k's s_0 and z depend on the seed and k, not on where the run started: the
+    same as in one long run, and not the first run's again."""
+    one_run = _first_states_and_z(LockstepRun(TASK, 4, seed=3, random_phase=True))
+    first = _first_states_and_z(LockstepRun(TASK, 2, seed=3, random_phase=True))
+    continued = _first_states_and_z(LockstepRun(TASK, 2, 2, seed=3, random_phase=True))
+    for (s, z), (s_long, z_long) in zip(first + continued, one_run, strict=True):
+        np.testing.assert_array_equal(s, s_long)
+        assert z == z_long
+    assert not np.array_equal(continued[0][0], first[0][0])
+    assert len({z for _, z in one_run}) > 1   # the phases differ too: a test that could fail
+
+
+def test_a_command_no_state_awaits_is_refused_by_the_core():
+    run = LockstepRun(TASK, deployments=1)
+    with pytest.raises(RuntimeError, match='no state awaits a command'):
+        run.command(np.zeros(TASK.act_dim))     # before begin()
+    _first_states_and_z(run)
+    with pytest.raises(RuntimeError, match=r'at sim time .* \(deployment 0, episode 3, step 3\)'):
+        run.command(np.zeros(TASK.act_dim))     # after the last deployment
+
+
 @needs_netns
 def test_a_lockstep_simulator_left_without_its_command_says_so(tmp_path: Path):
     """A commander that skips states (its horizon is not the task's) would hang the run in
@@ -225,7 +260,8 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
 
-    assert {'max_action', 'seed', 'horizon'} == set(report['parameters']['commander'])
+    assert {'max_action', 'seed', 'horizon', 'command_subscribers'} == \
+        set(report['parameters']['commander'])
     assert {'task', 'hidden_in_events', 'step_period'} < set(report['parameters']['sim'])
     for node, params in report['parameters'].items():
         for name, outcome in params.items():
@@ -242,7 +278,6 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
                                'state']
 
 
-@needs_netns
 def offscreen_rendering() -> str | None:
     """Why MuJoCo cannot render offscreen here (no EGL), or None when it can."""
     probe = subprocess.run([sys.executable, '-c', textwrap.dedent('''
@@ -253,6 +288,7 @@ def offscreen_rendering() -> str | None:
     return None if probe.returncode == 0 else probe.stderr.strip().splitlines()[-1]
 
 
+@needs_netns
 def test_a_real_time_run_can_be_watched_as_a_gif(tmp_path: Path):
     """`-p gif:=...` renders the Ant offscreen as it walks in real time and writes the GIF when
     the run ends: frames at 20 per sim second, the camera following the torso."""
@@ -285,6 +321,7 @@ def test_a_real_time_run_can_be_watched_as_a_gif(tmp_path: Path):
     assert np.abs(frames[-1].astype(int) - frames[0]).mean() > 1  # the commands moved it
 
 
+@needs_netns
 def test_the_legged_robot_over_ros_in_lockstep_and_in_real_time(tmp_path: Path):
     """sim_node on the Ant: /odom beside each /joint_states (one stamp, velocity included); in
     lockstep driven by a commander, in real time on its own clock with no commander at all."""

@@ -210,8 +210,11 @@ def test_the_default_run_folder_is_checked_before_training(tmp_path, monkeypatch
     assert (tmp_path / 'runs').read_text() == 'mine'
 
 
-def test_counts_probabilities_and_launch_files_are_checked_before_anything_runs(tmp_path, capsys):
-    from cospa_ros import cli
+def test_counts_probabilities_and_launch_files_are_checked_before_anything_runs(tmp_path, capsys,
+                                                                              monkeypatch):
+    from cospa_ros import cli, launcher
+    # Refused before any node starts; were it not, no node may start outside a netns.
+    monkeypatch.setattr(launcher, 'run', lambda *_: pytest.fail('the nodes were started'))
     for argv, message in (
             (['train', '--bags', 'bags/goal2d', '--td3bc-steps', '0'], 'must be at least 1'),
             (['train', '--bags', 'bags/goal2d', '--seeds', '-2'], 'must be at least 1'),

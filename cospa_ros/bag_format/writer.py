@@ -52,9 +52,11 @@ from cospa_ros.contract import (
     META_JOINT_NAMES,
     META_TASK,
     ODOMETRY_TOPIC,
+    POINT_MASS_STEP_NS,
     REWARD_TOPIC,
     REWARD_TYPE,
     EpisodeEvent,
+    bag_name,
     recorded_topics,
 )
 from cospa_ros.observations import command_from_action, joint_state_arrays
@@ -278,7 +280,7 @@ def _check_writable(d: Deployments, task: Task) -> None:
 
 
 def write_deployments(deployments: Deployments, task: Task, out_dir: Path,
-                      dt: float = 0.02, start_ns: int = 0, first_id: int = 0,
+                      dt: float = POINT_MASS_STEP_NS / 1e9, start_ns: int = 0, first_id: int = 0,
                       progress: bool = True) -> list[Path]:
     """Write each deployment to its own bag, out_dir/deployment_{id:05d}; returns their paths.
 
@@ -336,7 +338,7 @@ def _write_deployment(out_dir: Path, deployment: int, task: Task, states: RobotS
     dt_ns = round(dt * 1e9)
     if dt_ns <= 0:
         raise ValueError(f'dt must be positive, got {dt}')
-    path = Path(out_dir) / f'deployment_{deployment:05d}'
+    path = Path(out_dir) / bag_name(deployment)
     path.parent.mkdir(parents=True, exist_ok=True)
     episode_start = start_ns + dt_ns * (1 + np.concatenate([[0], np.cumsum(steps + 1)[:-1]]))
     stamps = np.concatenate([t + dt_ns * np.arange(s + 1)
