@@ -94,7 +94,7 @@ def closed_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
                         held: Deployments, seed: int = 0) -> np.ndarray:
     """COSPA per seed on its own episodes: episode i's code is predicted from the policy's
     episodes before it (the behaviour's first N_c episodes start each deployment)."""
-    from cospa_core.pipeline import episode_codes, padded_window
+    from cospa_core.pipeline import episode_codes
     n_context = config.predictor.context
     hidden = np.asarray(held.hidden)
     context = Deployments(*(np.asarray(x)[:, :n_context] for x in held))
@@ -105,8 +105,8 @@ def closed_loop_returns(task: MujocoTask, config: PipelineConfig, policy: dict,
         codes = np.asarray(episode_codes(config, arrays, context))
         total = []
         for i in range(n_context, hidden.shape[1]):
-            code = np.asarray(predictor.predict(config.predictor, arrays['predictor'],
-                                                jnp.asarray(padded_window(codes, n_context))))
+            window = jnp.asarray(predictor.padded_window(codes, n_context))
+            code = np.asarray(predictor.predict(config.predictor, arrays['predictor'], window))
             played = play_episodes(task, act, hidden[:, i], code, n_envs=N_ENVS,
                                    seed=seed + i)
             episodes = to_deployments(played, task, episodes_per_deployment=1)

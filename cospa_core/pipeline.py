@@ -41,6 +41,7 @@ from cospa_core.deployments import (
 )
 from cospa_core.mujoco_tasks import MujocoTask
 from cospa_core.point_mass import PointMassTask
+from cospa_core.predictor import deployment_windows, padded_window
 from cospa_core.probe import class_ids, linear_probe_accuracy
 from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.seed_training import train_seeds
@@ -154,15 +155,6 @@ def episode_codes(config: PipelineConfig, arrays: dict, deployments: Deployments
     features = Normalizer(**arrays['feature_norm'])(transition_features(deployments))
     latents = cpc.encode_episodes(config.cpc, arrays['cpc'], features, deployments.mask)
     return Normalizer(**arrays['latent_norm'])(latents)
-
-
-def deployment_windows(codes: jax.Array, n_context: int) -> jax.Array:
-    """[N, M, d] -> [N, M, N_c, d]: for every episode i, `padded_window` of the codes before it
-    (the zero code for the first episode)."""
-    m = codes.shape[1]
-    index = jnp.clip(jnp.arange(m)[:, None] + jnp.arange(-n_context, 0)[None], 0, None)
-    first = (jnp.arange(m) == 0)[None, :, None, None]
-    return jnp.where(first, 0.0, codes[:, index])
 
 
 def predicted_codes(config: PipelineConfig, arrays: dict, codes: jax.Array) -> jax.Array:
@@ -457,21 +449,6 @@ def open_loop_scorer(task: PointMassTask, config: PipelineConfig, result: Method
     inputs = episode_inputs(task, config, result, held, input_key)
     return jax.jit(lambda actors: evaluate_open_loop(task, config.td3bc, actors, norms, held,
                                                      inputs, config.predictor.context, key))
-
-
-def padded_window(codes: np.ndarray, n_context: int) -> np.ndarray:
-    """The predictor's window [..., N_c, d] from the latest k codes [..., k, d].
-
-    With k < N_c (the first episodes of a deployment) the window is left-padded with the
-    oldest code, and with no code at all it is the zero code, the training codes' mean (codes
-    are standardised). The policy node and the closed-loop rollouts share this fallback.
-    """
-    codes = np.asarray(codes, np.float32)[..., -n_context:, :]
-    k = codes.shape[-2]
-    if k == 0:
-        return np.zeros((*codes.shape[:-2], n_context, codes.shape[-1]), np.float32)
-    pad = np.repeat(codes[..., :1, :], n_context - k, -2)
-    return np.concatenate([pad, codes], -2)
 
 
 def play_closed_loop(task: PointMassTask, config: PipelineConfig, policy: dict,

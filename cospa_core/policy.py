@@ -40,6 +40,8 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
               if dataclasses.is_dataclass(cls)}
     # A setting this version no longer has is dropped, here and in the sections, and a
     # checkpoint written before the baselines existed has no section for them: defaults.
+    # A predictor written before `full_windows_only` existed trained on full windows only.
+    spec = {**spec, 'predictor': {'full_windows_only': True, **spec.get('predictor', {})}}
     fields = {f.name for f in dataclasses.fields(PipelineConfig)}
     top = {k: v for k, v in spec.items() if k not in nested and k in fields}
     return PipelineConfig(**{name: build(cls, spec.get(name, {}))
@@ -239,9 +241,9 @@ class DeployedPolicy:
         return np.asarray(self._encode(episode))
 
     def predict(self, codes: np.ndarray) -> np.ndarray:
-        """The next episode's code from the latest codes [k, d] (fallback for k < N_c:
-        pipeline.padded_window)."""
-        window = pipeline.padded_window(np.reshape(codes, (-1, self.latent_dim)),
+        """The next episode's code from the latest codes [k, d], k >= 0 (for k < N_c the
+        window is `predictor.padded_window`'s)."""
+        window = predictor.padded_window(np.reshape(codes, (-1, self.latent_dim)),
                                         self.n_context)
         return np.asarray(self._predict(window[None]))[0]
 

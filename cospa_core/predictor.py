@@ -3,6 +3,12 @@
 Each of the N_c previous (standardised) episode codes goes through the same MLP (two ReLU hidden
 layers, as the paper says; the reference code has one), a GRU runs over them and a linear layer
 reads the next code off its final carry. Loss: MSE against the code of episode i.
+
+Episode i's window is `padded_window` of the codes before it, for every i: before N_c codes
+exist it is left-padded with the oldest one, and before any it is the zero code. The paper and
+the reference code train on full windows only (episodes N_c..), so a policy that has just
+started, on a robot or in the closed loop, was forecast from windows the predictor never saw;
+`full_windows_only` keeps theirs.
 """
 from __future__ import annotations
 
@@ -28,6 +34,7 @@ class PredictorConfig:
     lr: float = 1e-3
     train_steps: int = 5_000
     updates_per_call: int = 100
+    full_windows_only: bool = False  # the paper's: train on episodes N_c.. only
 
     def __post_init__(self) -> None:
         if self.train_steps % self.updates_per_call:
@@ -71,17 +78,41 @@ def init(config: PredictorConfig, key: jax.Array, latent_dim: int) -> PredictorS
     return PredictorState(params, optax.adam(config.lr).init(params), key)
 
 
-def sample_windows(config: PredictorConfig, key: jax.Array,
+def padded_window(codes: np.ndarray, n_context: int) -> np.ndarray:
+    """The window [..., N_c, d] from the latest k codes [..., k, d], as a policy meets it.
+
+    With k < N_c (the first episodes of a deployment) it is left-padded with the oldest code,
+    and with no code at all it is the zero code, the training codes' mean (codes are
+    standardised). The policy node, the closed loop and training share it."""
+    codes = np.asarray(codes, np.float32)[..., -n_context:, :]
+    k = codes.shape[-2]
+    if k == 0:
+        return np.zeros((*codes.shape[:-2], n_context, codes.shape[-1]), np.float32)
+    pad = np.repeat(codes[..., :1, :], n_context - k, -2)
+    return np.concatenate([pad, codes], -2)
+
+
+def deployment_windows(codes: jax.Array, n_context: int) -> jax.Array:
+    """[N, M, d] -> [N, M, N_c, d]: for every episode i, `padded_window` of the codes before
+    it (the zero code for the first episode)."""
+    m = codes.shape[1]
+    index = jnp.clip(jnp.arange(m)[:, None] + jnp.arange(-n_context, 0)[None], 0, None)
+    first = (jnp.arange(m) == 0)[None, :, None, None]
+    return jnp.where(first, 0.0, codes[:, index])
+
+
+def sample_windows(config: PredictorConfig, key: jax.Array, windows: jax.Array,
                    latents: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(latents i-N_c .. i-1 [B, N_c, d], latent i [B, d]) at a random deployment and i."""
+    """(window [B, N_c, d], latent i [B, d]) at a random deployment and episode i, from
+    `deployment_windows(latents)` [N, M, N_c, d]."""
     n, m, _ = latents.shape
-    if m <= config.context:
-        raise ValueError(f'{m} episodes per deployment leave no target after {config.context}')
+    first = config.context if config.full_windows_only else 0
+    if m <= first:
+        raise ValueError(f'{m} episodes per deployment leave no target after {first}')
     k_dep, k_ep = jax.random.split(key)
-    deployment = jax.random.randint(k_dep, (config.batch, 1), 0, n)
-    i = jax.random.randint(k_ep, (config.batch, 1), config.context, m)
-    windows = latents[deployment, i + jnp.arange(-config.context, 0)]
-    return windows, latents[deployment[:, 0], i[:, 0]]
+    deployment = jax.random.randint(k_dep, (config.batch,), 0, n)
+    i = jax.random.randint(k_ep, (config.batch,), first, m)
+    return windows[deployment, i], latents[deployment, i]
 
 
 def make_update(config: PredictorConfig) -> Callable[[PredictorState, jax.Array],
@@ -89,13 +120,13 @@ def make_update(config: PredictorConfig) -> Callable[[PredictorState, jax.Array]
     """update(state, latents [N, M, d]): updates_per_call Adam steps (lax.scan) on MSE."""
     optimizer = optax.adam(config.lr)
 
-    def one_update(state: PredictorState, latents: jax.Array):
+    def one_update(state: PredictorState, windows: jax.Array, latents: jax.Array):
         key, batch_key = jax.random.split(state.key)
-        windows, target = sample_windows(config, batch_key, latents)
+        window, target = sample_windows(config, batch_key, windows, latents)
         network = _network(config, latents.shape[-1])
 
         def loss_fn(params: dict) -> jax.Array:
-            return jnp.mean((network.apply({'params': params}, windows) - target) ** 2)
+            return jnp.mean((network.apply({'params': params}, window) - target) ** 2)
 
         loss, grads = jax.value_and_grad(loss_fn)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -103,7 +134,8 @@ def make_update(config: PredictorConfig) -> Callable[[PredictorState, jax.Array]
                 {'loss': loss})
 
     def update(state: PredictorState, latents: jax.Array):
-        return jax.lax.scan(lambda s, _: one_update(s, latents), state,
+        windows = deployment_windows(latents, config.context)
+        return jax.lax.scan(lambda s, _: one_update(s, windows, latents), state,
                             length=config.updates_per_call)
 
     return update

@@ -22,9 +22,10 @@ is ready (in lockstep, typically the first few steps of the next episode, which 
 that alternates are steered toward the other goal). A lockstep simulator may grant the wait
 a robot's reset between episodes would: with `code_wait` > 0 the first state of an episode
 waits up to that long for the code of the episode before. Before the first
-code the input is the policy's fallback (the training codes' mean); with fewer than N_c codes
-the predictor's window is padded with the oldest code (`DeployedPolicy.predict`), and the
-status says "no context yet". A context can be primed from an archive (`context_codes`).
+code the input is the predictor's forecast from the zero window, and with fewer than N_c codes
+from a window padded with the oldest code (`predictor.padded_window`): the windows the
+predictor trained on for a deployment's first episodes. The status says "no context yet"
+until the first code. A context can be primed from an archive (`context_codes`).
 Oracle modes take z from each `episode_start` event's `hidden` as it arrives (simulation only).
 
 Safety. Commands come from `DeployedPolicy.act`: clipped to the action bounds, never NaN. A
@@ -255,9 +256,7 @@ class PolicyController:
         self._context_episodes = len(codes)
         self._worker = _ContextWorker(policy, codes) if self.needs_context else None
         self._encoding = 0                      # episodes handed to the worker, not yet adopted
-        self._input = policy.fallback_input()
-        if self.needs_context and len(codes):
-            self._input = policy.predict(codes)
+        self._input = policy.predict(codes) if self.needs_context else policy.fallback_input()
         self._open: list[_Episode] = []       # lockstep: episodes still missing rewards
         self._episode: _Episode | None = None  # control-rate mode: the current episode
         self._pending: np.ndarray | None = None  # lockstep: a state that awaits its command

@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from cospa_core.configs import BUDGETS, default_config
+from cospa_core.policy import config_from_dict
 from cospa_core.tasks import TASKS, get_task, task_from_dict
 
 CUSTOM_TASK = Path(__file__).resolve().parents[1] / 'config' / 'custom_task.yaml'
@@ -43,3 +44,12 @@ def test_unknown_task_name_and_budget_are_refused():
         default_config('no_such_task')
     with pytest.raises(ValueError, match='budget'):
         default_config('goal2d', 'huge')
+
+
+def test_a_checkpoints_config_round_trips_and_an_older_predictor_trained_on_full_windows():
+    config = default_config('goal1d', 'tiny')
+    assert not config.predictor.full_windows_only
+    assert config_from_dict(config.to_dict()) == config
+    older = config.to_dict()
+    del older['predictor']['full_windows_only']
+    assert config_from_dict(older).predictor.full_windows_only

@@ -13,7 +13,6 @@ from cospa_core.diagnostics import code_separation, drift_reference, seed_health
 from cospa_core.pipeline import (
     MethodResult,
     context_windows,
-    deployment_windows,
     episode_codes,
     evaluate,
     evaluation_key,
@@ -21,11 +20,10 @@ from cospa_core.pipeline import (
     fit_and_evaluate,
     generate_deployments,
     make_policy,
-    padded_window,
     records_z,
 )
 from cospa_core.policy import load_policy
-from cospa_core.predictor import predict
+from cospa_core.predictor import deployment_windows, padded_window, predict
 from cospa_core.report import write_run
 from cospa_core.schedules import sample_hidden_parameters
 from cospa_core.tasks import TASKS

@@ -20,6 +20,7 @@ from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, Epi
 from cospa_ros.policy_core import PolicyController
 
 MS = 1_000_000
+NO_CODE_FORECAST = -0.25  # the stand-in's forecast from the zero window
 TASK = dataclasses.replace(get_task('goal1d'), horizon=3, episodes_per_deployment=4)
 
 
@@ -50,7 +51,7 @@ class StandIn:
         return np.array([np.mean(reward)], np.float32)
 
     def predict(self, codes: np.ndarray) -> np.ndarray:
-        return np.asarray(codes)[-1] + 0.5
+        return np.asarray(codes)[-1] + 0.5 if len(codes) else np.array([NO_CODE_FORECAST])
 
     def drift_distance(self, code: np.ndarray) -> float:
         return abs(float(code[0]))
@@ -120,10 +121,10 @@ def test_rewards_pair_with_commands_in_any_topic_order() -> None:
     c.close()
 
 
-def test_context_codes_feed_the_next_input_and_fallbacks_come_first() -> None:
+def test_context_codes_feed_the_next_input_and_the_forecast_from_no_code_comes_first() -> None:
     c = controller()
     assert c.status(0).conditions == ['no context yet']
-    np.testing.assert_array_equal(c.episode_input(), [0.0])          # the fallback
+    np.testing.assert_array_equal(c.episode_input(), [NO_CODE_FORECAST])
     play_episode(c, [-2.0, -2.0, -2.0])
     report, = wait_reports(c, 1)
     assert report.code[0] == -2.0 and report.next_input[0] == -1.5  # predict = last + 0.5
@@ -150,7 +151,7 @@ def test_encoding_never_stalls_commands_within_an_episode() -> None:
         c.on_reward(r)
         rest.append(state(c, k + 1.0))
     assert time.perf_counter() - t0 < 0.05
-    assert [cmd[0] for cmd in rest[:3]] == [0.0, 0.0, 0.0]  # still the fallback
+    assert [cmd[0] for cmd in rest[:3]] == [0.01 * NO_CODE_FORECAST] * 3  # the first input
     policy.gate.set()
     assert len(wait_reports(c, 2)) == 2
     assert state(c, 0.0)[0] == pytest.approx(0.01 * (-1.0 + 0.5))

@@ -1,4 +1,5 @@
-"""The latent predictor learns periodic codes: its error is far below the codes' variance."""
+"""The latent predictor learns periodic codes: its error is far below the codes' variance, on
+full windows and on the padded windows of a deployment's first episodes."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,3 +32,23 @@ def test_predictor_learns_a_periodic_code(kind):
     assert predicted.shape == latents[:, CONFIG.context:].shape
     mse = float(jnp.mean((predicted - latents[:, CONFIG.context:]) ** 2))
     assert mse < 0.02 * float(latents.var())
+    # One code tells the phase, so the padded windows of episodes 1..N_c-1 forecast as well.
+    padded = predictor.predict(CONFIG, state.params, predictor.deployment_windows(
+        latents, CONFIG.context))[:, 1:CONFIG.context]
+    mse = float(jnp.mean((padded - latents[:, 1:CONFIG.context]) ** 2))
+    assert mse < 0.02 * float(latents.var())
+
+
+@pytest.mark.parametrize('full_windows_only', [False, True])
+def test_training_windows_are_the_padded_windows_a_deployment_meets(full_windows_only):
+    n, m, context = 4, 8, 3
+    latents = (100 * np.arange(n)[:, None] + np.arange(m)[None] + 1.0)[..., None]  # 100 d + i + 1
+    config = predictor.PredictorConfig(context=context, batch=512,
+                                       full_windows_only=full_windows_only)
+    windows, targets = predictor.sample_windows(
+        config, jax.random.key(0), predictor.deployment_windows(jnp.asarray(latents), context),
+        jnp.asarray(latents))
+    deployment, episode = np.divmod(np.asarray(targets)[:, 0].astype(int) - 1, 100)
+    for w, d, i in zip(np.asarray(windows), deployment, episode, strict=True):
+        np.testing.assert_array_equal(w, predictor.padded_window(latents[d, :i], context))
+    assert set(episode) == set(range(context if full_windows_only else 0, m))
