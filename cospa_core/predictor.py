@@ -6,9 +6,9 @@ reads the next code off its final carry. Loss: MSE against the code of episode i
 
 Episode i's window is `padded_window` of the codes before it, for every i: before N_c codes
 exist it is left-padded with the oldest one, and before any it is the zero code. The paper and
-the reference code train on full windows only (episodes N_c..), so a policy that has just
-started, on a robot or in the closed loop, was forecast from windows the predictor never saw;
-`full_windows_only` keeps theirs.
+the reference code train on full windows only (episodes N_c..), and a policy that has just
+started, on a robot or in the closed loop, then forecasts its first episodes from windows the
+predictor never saw (docs/results.md measures the cost); `full_windows_only` keeps theirs.
 """
 from __future__ import annotations
 
