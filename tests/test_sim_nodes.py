@@ -370,6 +370,9 @@ def test_the_legged_robot_over_ros_in_lockstep_and_in_real_time(tmp_path: Path):
         assert all(o[1] == 'base_link' and 0 < abs(o[2]) <= 1 for o in got['odom'])
         stamps = np.diff([j[0] for j in got['joint']])
         assert np.all(stamps == round(ant.control_dt * 1e9)), mode          # its control step
-    arrivals = [j[4] for j in report['realtime']['joint']]
-    expected = (len(arrivals) - 1) * ant.control_dt / 2.0                     # factor 2
-    assert 0.8 * expected <= arrivals[-1] - arrivals[0] <= 10 * expected
+    arrivals = np.asarray([j[4] for j in report['realtime']['joint']])
+    step = ant.control_dt / 2.0                                               # factor 2
+    assert arrivals[-1] - arrivals[0] >= 0.8 * step * (len(arrivals) - 1)     # never faster
+    # The median interval is the timer's period, whatever a busy machine stalls now and then
+    # (a stalled timer skips ahead, it does not burst); factor 1 would give twice the step.
+    assert 0.8 * step <= np.median(np.diff(arrivals)) <= 1.5 * step
