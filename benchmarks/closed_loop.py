@@ -9,7 +9,7 @@ Per task, in one run:
    on it (round 1) and are scored on its held-out deployments: `cospa_open` (the behaviour
    policy's episodes as context) and `cospa_closed` (the policy's own episodes);
 2. the first healthy COSPA seed is deployed, as on a robot, on new deployments of the same
-   schedule, its first episodes from the predictor's fallback (as the policy node does), and
+   schedule, its first episodes forecast from padded windows (as the policy node does), and
    its own deployments are recorded;
 3. COSPA retrains on both archives together (round 2, as `cospa train --bags A --bags B`) and
    is scored in the closed loop on the same held-out deployments: `cospa_closed_retrained`.

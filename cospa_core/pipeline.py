@@ -459,7 +459,7 @@ def play_closed_loop(task: PointMassTask, config: PipelineConfig, policy: dict,
     Episode i's code is predicted from the codes of the policy's own episodes before it. With
     `context` (the behaviour policy's first N_c episodes of each deployment, the evaluation
     protocol) the policy plays episodes N_c.. of `hidden` [N, M]; without, it plays them all,
-    the first N_c from the `padded_window` fallback, as the policy node does.
+    the first N_c from padded windows (`predictor.padded_window`), as the policy node does.
     """
     n_context = config.predictor.context
     norms = Normalizer(**policy['state_norm'])

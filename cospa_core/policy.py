@@ -188,8 +188,9 @@ class DeployedPolicy:
                         np.zeros(h), np.zeros((h, self.task.obs_dim)))
 
     def fallback_input(self) -> np.ndarray:
-        """The episode input before any context: the training codes' mean (zero: codes are
-        standardised), or the middle of the schedule for the Oracle."""
+        """The episode input of a mode that does not forecast one: before the first z, the
+        middle of the schedule for the Oracle (zero: z is standardised); nothing for Blind.
+        COSPA's input before any code is `predict` of no codes."""
         return np.zeros(self.input_dim, np.float32)
 
     def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
