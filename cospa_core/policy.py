@@ -30,21 +30,30 @@ BEHAVIOUR_KIND = 'behaviour_policy'
 MODES = ('cospa', 'blind', 'oracle', 'noisy_oracle', 'behaviour')
 
 
+# What a checkpoint written before a setting existed trained with, where that is not today's
+# default: a predictor before `full_windows_only` trained on full windows only.
+OLDER_DEFAULTS = {'predictor': {'full_windows_only': True}}
+
+
 def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
-    """The PipelineConfig whose `to_dict()` is `spec` (as stored in a checkpoint)."""
-    def build(cls: type, values: dict) -> Any:
+    """The PipelineConfig whose `to_dict()` is `spec` (as stored in a checkpoint); ValueError
+    naming the part that is not a mapping."""
+    def build(cls: type, name: str, values: Any) -> Any:
+        if not isinstance(values, dict):
+            raise ValueError(f'its config.{name} is {values!r}, not a mapping')
         fields = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: tuple(v) if isinstance(v, list) else v
-                      for k, v in values.items() if k in fields})
+                      for k, v in {**OLDER_DEFAULTS.get(name, {}), **values}.items()
+                      if k in fields})
+    if not isinstance(spec, dict):
+        raise ValueError(f'its config is {spec!r}, not a mapping')
     nested = {name: cls for name, cls in typing.get_type_hints(PipelineConfig).items()
               if dataclasses.is_dataclass(cls)}
     # A setting this version no longer has is dropped, here and in the sections, and a
     # checkpoint written before the baselines existed has no section for them: defaults.
-    # A predictor written before `full_windows_only` existed trained on full windows only.
-    spec = {**spec, 'predictor': {'full_windows_only': True, **spec.get('predictor', {})}}
     fields = {f.name for f in dataclasses.fields(PipelineConfig)}
     top = {k: v for k, v in spec.items() if k not in nested and k in fields}
-    return PipelineConfig(**{name: build(cls, spec.get(name, {}))
+    return PipelineConfig(**{name: build(cls, name, spec.get(name, {}))
                              for name, cls in nested.items()}, **top)
 
 
@@ -272,6 +281,7 @@ def load_policy(path: Path | str, task: Task | None = None, seed: int = 0,
         if meta['obs_dim'] != stored.obs_dim or meta['joint_names'] != list(stored.joint_names):
             raise CheckpointError(f'{path}: its joint names and sizes contradict its task')
         seeds = len(meta['seeds'])
+        config_from_dict(meta['config'])
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(f'{path}: incomplete policy metadata ({error})') from None
     if task is not None:

@@ -1,14 +1,18 @@
 """Per-task defaults follow the dynamics, and the shipped custom-task example loads."""
 import dataclasses
+import json
+import shutil
 from pathlib import Path
 
 import pytest
 
+from cospa_core.checkpoint import CheckpointError
 from cospa_core.configs import BUDGETS, default_config
-from cospa_core.policy import config_from_dict
+from cospa_core.policy import config_from_dict, load_policy
 from cospa_core.tasks import TASKS, get_task, task_from_dict
 
 CUSTOM_TASK = Path(__file__).resolve().parents[1] / 'config' / 'custom_task.yaml'
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / 'policies' / 'ant_weight'
 
 
 def test_shipped_custom_task_yaml_is_a_wind2d_variant():
@@ -53,3 +57,20 @@ def test_a_checkpoints_config_round_trips_and_an_older_predictor_trained_on_full
     older = config.to_dict()
     del older['predictor']['full_windows_only']
     assert config_from_dict(older).predictor.full_windows_only
+
+
+@pytest.mark.parametrize('damage', ['section', 'whole'])
+def test_a_checkpoint_with_a_damaged_config_is_refused_naming_what_is_damaged(tmp_path, damage):
+    checkpoint = tmp_path / 'ant_weight'
+    shutil.copytree(SHIPPED_POLICY, checkpoint)
+    meta_path = checkpoint / 'checkpoint.json'
+    meta = json.loads(meta_path.read_text())
+    if damage == 'section':
+        meta['config']['predictor'] = 'garbage'
+    else:
+        meta['config'] = 3
+    meta_path.write_text(json.dumps(meta))
+    name = 'config.predictor' if damage == 'section' else 'config'
+    with pytest.raises(CheckpointError, match=rf'{checkpoint}: incomplete policy metadata '
+                                              rf'\(its {name} is .*, not a mapping\)'):
+        load_policy(checkpoint)
