@@ -20,7 +20,7 @@ setup(
     version='0.1.0',
     packages=find_packages(include=['cospa_core', 'cospa_core.*', 'cospa_ros', 'cospa_ros.*',
                                     'sim_nodes', 'sim_nodes.*']),
-    package_data={'cospa_core': ['data/*.json', 'models/*.xml']},
+    package_data={'cospa_core': ['analysis/*.json', 'tasks/models/*.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),

@@ -31,7 +31,7 @@ from helpers import (  # noqa: E402 - tests/ holds the mutations the CI test use
     small_task,
 )
 
-from cospa_core.tasks import TASKS  # noqa: E402
+from cospa_core.tasks.registry import TASKS  # noqa: E402
 from cospa_ros.bag_format import read_archive  # noqa: E402
 
 

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/barkour_gait.py [--search] [--iterations 12] [--population 16]
         [--eval-episodes 4]
 
-The gait is cospa_core/mujoco_gait.py. With --search, the cross-entropy method tunes its
+The gait is cospa_core/behaviour/gait.py. With --search, the cross-entropy method tunes its
 parameters from the shipped ones (GaitParameters' defaults) on the task's reward: each
 candidate walks 700 steps under every payload, two episodes deterministic and two with the
 behaviour's exploration noise; its score is the deterministic return plus 10 x the least
@@ -27,15 +27,15 @@ from pathlib import Path
 import numpy as np
 from behaviour_mujoco import evaluate_per_z
 
-from cospa_core.mujoco_gait import EXPLORATION_NOISE as NOISE
+from cospa_core.behaviour.gait import EXPLORATION_NOISE as NOISE
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def score(task, params, seed: int, steps: int = 700) -> float:
     """The search's objective: walk fast enough, stay up, with and without the noise."""
-    from cospa_core.mujoco_gait import gait_action, noisy
-    from cospa_core.mujoco_rollout import per_z_figures, play_episodes
+    from cospa_core.behaviour.gait import gait_action, noisy
+    from cospa_core.sim.rollout import per_z_figures, play_episodes
     short = dataclasses.replace(task, horizon=steps)
     figures = {}
     for noise in (0.0, NOISE):
@@ -51,7 +51,7 @@ def score(task, params, seed: int, steps: int = 700) -> float:
 
 def search(task, start, iterations: int, population: int, seed: int):
     """The cross-entropy method over the gait's parameters, from `start`."""
-    from cospa_core.mujoco_gait import GaitParameters
+    from cospa_core.behaviour.gait import GaitParameters
     names = [f.name for f in dataclasses.fields(GaitParameters)]
     mean = np.array(dataclasses.astuple(start))
     std = np.abs(mean) * 0.15 + 0.1
@@ -83,11 +83,11 @@ def main() -> None:
 
     import jax
 
-    from cospa_core.configs import default_config
-    from cospa_core.mujoco_gait import GaitParameters, distill, gait_action, gait_metadata
+    from cospa_core.behaviour.gait import GaitParameters, distill, gait_action, gait_metadata
     from cospa_core.networks import Actor
-    from cospa_core.policy import save_behaviour_checkpoint
-    from cospa_core.tasks import TASKS
+    from cospa_core.policy.deployed import save_behaviour_checkpoint
+    from cospa_core.tasks.registry import TASKS
+    from cospa_core.training.configs import default_config
     task = TASKS['barkour_weight']
     start = time.perf_counter()
     params = GaitParameters()

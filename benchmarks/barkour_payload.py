@@ -19,7 +19,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from cospa_core.mujoco_tasks import BARKOUR_MIN_HEIGHT, MUJOCO_TASKS
+from cospa_core.tasks.legged import BARKOUR_MIN_HEIGHT, MUJOCO_TASKS
 
 ROOT = Path(__file__).resolve().parent.parent
 

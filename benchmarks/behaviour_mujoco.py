@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--algorithm sac|td3]
         [--steps 10000000] [--hours 1.0] [--state runs/behaviour/ant_weight]
 
-Trains the blind behaviour learner (cospa_core/mujoco_behaviour.py with mujoco_td3.py or
+Trains the blind behaviour learner (cospa_core/behaviour/legged.py with mujoco_td3.py or
 mujoco_sac.py, the `fast` budget of configs.mujoco_behaviour_config) until --steps env steps or
 --hours of wall time, saving its state every 500k steps to --state/ALGORITHM so that a rerun
 resumes. Then plays
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def evaluate_per_z(task, policy, episodes: int, noise: float, seed: int) -> dict:
     """Return, forward velocity and falls per z value of `policy` (observations [n, obs] ->
     actions), with Gaussian `noise` added, over `episodes` full episodes per z."""
-    from cospa_core.mujoco_rollout import per_z_figures, play_episodes
+    from cospa_core.sim.rollout import per_z_figures, play_episodes
     rng = np.random.default_rng(seed)
 
     def act(obs: np.ndarray, _inputs: np.ndarray) -> np.ndarray:
@@ -70,14 +70,14 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'sim.json')
     args = parser.parse_args()
 
-    from cospa_core.configs import (
+    from cospa_core.behaviour.legged import learner_metadata, policy_act_fn, train_behaviour
+    from cospa_core.policy.deployed import save_behaviour_checkpoint
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import (
         DEFAULT_BEHAVIOUR_ALGORITHM,
         default_config,
         mujoco_behaviour_config,
     )
-    from cospa_core.mujoco_behaviour import learner_metadata, policy_act_fn, train_behaviour
-    from cospa_core.policy import save_behaviour_checkpoint
-    from cospa_core.tasks import get_task
     task = get_task(args.task)
     if getattr(task, 'robot', None) != 'ant':
         parser.error(f'{task.name}: this script trains an Ant\'s learner; Barkour\'s behaviour '

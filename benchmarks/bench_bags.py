@@ -23,8 +23,8 @@ import numpy as np
 from rosbags.rosbag2 import Reader
 
 from cospa_core.deployments import Deployments
-from cospa_core.pipeline import has_jax_dynamics
-from cospa_core.tasks import TASKS
+from cospa_core.tasks.registry import TASKS
+from cospa_core.training.generate import has_jax_dynamics
 from cospa_ros.bag_format import read_archive, write_deployments, write_robot_deployments
 
 
@@ -45,7 +45,7 @@ def write_archive(task, n: int, out: Path, seed: int = 0) -> Deployments:
         d = synthetic(task, n, seed)
         write_deployments(d, task, out, progress=False)
         return d
-    from cospa_core.mujoco_rollout import play_episodes, to_deployments
+    from cospa_core.sim.rollout import play_episodes, to_deployments
     rng = np.random.default_rng(seed)
     hidden = np.resize(task.schedule.support(), n * task.episodes_per_deployment)
     episodes = play_episodes(task, lambda obs, _: rng.uniform(-1, 1, (len(obs), task.act_dim)),

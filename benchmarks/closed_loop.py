@@ -53,18 +53,14 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
              with_reencoded: bool = True) -> dict:
     import jax
 
-    from cospa_core.configs import default_config
+    from cospa_core.analysis.stats import summarize
     from cospa_core.deployments import episode_returns
-    from cospa_core.pipeline import (
-        evaluate,
-        fit,
-        fit_and_evaluate,
-        generate_deployments,
-        play_closed_loop,
-    )
-    from cospa_core.schedules import sample_hidden_parameters
-    from cospa_core.stats import summarize
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.tasks.schedules import sample_hidden_parameters
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.evaluate import evaluate, play_closed_loop
+    from cospa_core.training.generate import generate_deployments
+    from cospa_core.training.pipeline import fit, fit_and_evaluate
     task = get_task(task_name)
     config = overridden(default_config(task, budget, seeds=seeds), settings)
     key = jax.random.key(seed)

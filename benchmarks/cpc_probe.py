@@ -5,10 +5,10 @@
 
 On the archive benchmarks/paper_table_mujoco.py records (its --work folder; recorded here with
 the shipped behaviour policy when absent), CPC and the predictor train as COSPA's fit does
-(pipeline.fit_cospa, every seed in one vmapped program) at each CPC budget, on the first 80%
-of the deployments. The linear probe (per-dimension standardisation, disjoint deployments)
-classifies z from the codes of the other 20%. No TD3+BC: this measures the code alone, at a
-fraction of a table's cost. Writes results/cpc_probe.json.
+(cospa_core.training.cospa_fit.fit_cospa, every seed in one vmapped program) at each CPC
+budget, on the first 80% of the deployments. The linear probe (per-dimension standardisation,
+disjoint deployments) classifies z from the codes of the other 20%. No TD3+BC: this measures
+the code alone, at a fraction of a table's cost. Writes results/cpc_probe.json.
 """
 from __future__ import annotations
 
@@ -37,9 +37,10 @@ def main() -> None:
     check_settings(parser, args.set)
     import jax
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import fit_cospa, split
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.cospa_fit import fit_cospa
+    from cospa_core.training.pipeline import split
     from cospa_ros.shipped import behaviour_policy
     task = get_task(args.task)
     checkpoint = behaviour_policy(task.name)

@@ -4,7 +4,7 @@ Three ways to step n_envs simulations with a policy (here random actions) in the
 control step (frame_skip physics steps) per Python call, each env on its z's model:
   loop     a Python loop of mj_step over one MjData per env;
   rollout  mujoco.rollout, one call of frame_skip steps per control step (it is open loop);
-  batch    mujoco.batch, one call per control step (what cospa_core.mujoco_batch uses).
+  batch    mujoco.batch, one call per control step (what cospa_core.sim.batch uses).
 Then the whole BatchedEnv (observations, rewards, terminations in NumPy) for each task, counting
 only the env steps it took (an env that fell stops). Each figure is the best of --repeats runs,
 since the machine is shared; the load average is recorded beside them. Prints a table and
@@ -26,8 +26,8 @@ import numpy as np
 from mujoco import batch as mj_batch
 from mujoco import rollout
 
-from cospa_core.mujoco_batch import BatchedEnv
-from cospa_core.mujoco_tasks import MUJOCO_TASKS, MujocoTask
+from cospa_core.sim.batch import BatchedEnv
+from cospa_core.tasks.legged import MUJOCO_TASKS, MujocoTask
 
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 

@@ -35,10 +35,11 @@ def main() -> None:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import fit_and_evaluate, generate_deployments
-    from cospa_core.stats import summarize
-    from cospa_core.tasks import get_task
+    from cospa_core.analysis.stats import summarize
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import generate_deployments
+    from cospa_core.training.pipeline import fit_and_evaluate
     task = get_task(args.task)
     config = default_config(task, args.budget, seeds=args.seeds)
     key = jax.random.key(args.seed)

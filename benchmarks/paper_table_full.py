@@ -29,7 +29,7 @@ GROUPS = (('cospa', 'vrnn', 'borel'), ('blind', 'oracle', 'contrabar'))
 
 def probe_lines(table: dict) -> list[str]:
     """The probe of each method's latent -> z (disjoint deployments), beside the paper's."""
-    from cospa_core.report import paper_results
+    from cospa_core.analysis.report import paper_results
     paper = paper_results()['linear_probe_accuracy']
     lines = ['| task | method | probe (mean ± 95% CI) | paper |', '|---|---|---|---|']
     for task_name, methods in table['tasks'].items():
@@ -45,9 +45,9 @@ def aggregate(table: dict, figure: Path) -> tuple[dict, list[str]]:
     """rliable's IQM over tasks and seeds, each task's returns normalised by its Blind (0) and
     Oracle (1) means (a task whose Oracle is not above Blind is left out, as the report does),
     and the performance profiles drawn to `figure`."""
-    from cospa_core.html_report import PROFILE_THRESHOLDS
-    from cospa_core.report import LABELS, plot_performance_profiles
-    from cospa_core.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
+    from cospa_core.analysis.html_report import PROFILE_THRESHOLDS
+    from cospa_core.analysis.report import LABELS, plot_performance_profiles
+    from cospa_core.analysis.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
     scores, left_out = blind_oracle_scores({
         task: {method: row['per_seed'] for method, row in rows.items()}
         for task, rows in table['tasks'].items()})
@@ -80,7 +80,7 @@ def main() -> None:
     parser.add_argument('--cache', type=Path, default=ROOT / 'runs' / 'paper_table_full',
                         help='where each task\'s dataset is kept (default: %(default)s)')
     args = parser.parse_args()
-    from cospa_core.point_mass import POINT_MASS_TASKS
+    from cospa_core.tasks.point_mass import POINT_MASS_TASKS
     args.out = args.out or ROOT / ('results/paper_table_full.json' if args.budget == 'fast'
                                    else 'runs/paper_table_full_tiny.json')
     args.workdir = args.workdir or args.out.with_name(args.out.stem + '_unfinished')

@@ -32,10 +32,10 @@ def worker(args: argparse.Namespace) -> None:
     resumes at the next method (each method's key is its own, so the order changes nothing)."""
     import jax
 
-    from cospa_core.configs import default_config
     from cospa_core.deployments import Deployments
-    from cospa_core.pipeline import fit_and_evaluate
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.pipeline import fit_and_evaluate
     task = get_task(args.task)
     config = default_config(task, args.budget, seeds=args.seeds)
     with np.load(args.data) as data:
@@ -68,9 +68,9 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
     """
     import jax
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import generate_deployments
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import generate_deployments
     task = get_task(task_name)
     config = default_config(task, budget, seeds=seeds)
     start = time.perf_counter()
@@ -136,7 +136,7 @@ def finished_method(path: Path) -> dict:
 
 def table_lines(table: dict) -> list[str]:
     """The markdown rows of every task in `table`, beside the paper's numbers."""
-    from cospa_core.report import paper_results
+    from cospa_core.analysis.report import paper_results
     paper = paper_results()['final_reward']
     lines = ['| task | method | this run (mean ± 95% CI) | IQM | seeds | closed loop | paper | '
              'COSPA target |', '|---|---|---|---|---|---|---|---|']
@@ -155,7 +155,7 @@ def table_lines(table: dict) -> list[str]:
 
 def task_rows(run: dict) -> dict:
     """Per method of one `run_task`: its summary row (mean, CI, IQM, closed loop, probe)."""
-    from cospa_core.stats import summarize
+    from cospa_core.analysis.stats import summarize
     rows = {}
     for method, entry in run['methods'].items():
         s = summarize(np.array(entry['per_seed']))

@@ -9,7 +9,7 @@ Per task, in stages, each kept in --work so that a rerun resumes where the last 
    SAC policy, Barkour's gait as a network), or the checkpoint given by --behaviour TASK=DIR;
    for a task with neither, trained here (SAC's `fast` budget, resumable; or the gait);
 2. --deployments deployments recorded with it and its exploration noise, in MuJoCo in
-   process (cospa_core/mujoco_rollout.py), z on the task's schedule;
+   process (cospa_core/sim/rollout.py), z on the task's schedule;
 3. every method, seed by seed: trained on the first 80% of the deployments (the `fast`
    budget of configs.default_config) and scored on the rest in MuJoCo, from episode N_c on,
    open loop and, for COSPA, closed loop; COSPA's linear probe of its codes against z.
@@ -39,8 +39,8 @@ PAPER_SCALE = ('the paper: behaviour policies trained to convergence, 100 deploy
 def behaviour(task, work: Path, given: Path | None, progress: bool) -> Path:
     """Stage 1: the behaviour checkpoint of the task (trained once, or copied from `given`,
     then reused; the archive of stage 2 is only valid for the policy that recorded it)."""
-    from cospa_core.behaviour import save_trained_behaviour, train_task_behaviour
-    from cospa_core.configs import default_config
+    from cospa_core.behaviour.train import save_trained_behaviour, train_task_behaviour
+    from cospa_core.training.configs import default_config
     path = work / 'behaviour'
     if given is not None:  # main checked it is a behaviour checkpoint of the task
         if not path.exists():
@@ -62,9 +62,9 @@ def deployments(task, checkpoint: Path, n: int, work: Path, progress: bool):
     import jax
 
     from cospa_core.deployments import Deployments
-    from cospa_core.mujoco_rollout import play_episodes, to_deployments
-    from cospa_core.policy import load_policy
-    from cospa_core.schedules import sample_hidden_parameters
+    from cospa_core.policy.deployed import load_policy
+    from cospa_core.sim.rollout import play_episodes, to_deployments
+    from cospa_core.tasks.schedules import sample_hidden_parameters
     path = work / f'deployments_{n}.npz'
     if not path.exists():
         policy = load_policy(checkpoint, task, noise_seed=1)
@@ -84,8 +84,8 @@ def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dic
     holds the seeds --out already has from a run at the same scale, e.g. on another machine)."""
     import jax
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import fit_and_evaluate
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.pipeline import fit_and_evaluate
     path = work / f'{method}_seed{seed}.json'
     if not path.exists() and seed < len(stored):
         path.write_text(json.dumps(stored[seed]))
@@ -108,7 +108,7 @@ def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dic
 def summary(entries: list[dict]) -> dict:
     """A method's row, in the low-dimensional tables' shape (per_seed: the returns;
     failed_seeds: those training flagged), plus `seed_runs`: each seed's record, to resume."""
-    from cospa_core.stats import summarize
+    from cospa_core.analysis.stats import summarize
     returns = [e['return'] for e in entries]
     row = {**summarize(np.array(returns)), 'per_seed': returns,
            'seconds': float(sum(e['seconds'] for e in entries)),
@@ -122,7 +122,7 @@ def summary(entries: list[dict]) -> dict:
 
 
 def table_lines(table: dict) -> list[str]:
-    from cospa_core.report import paper_results
+    from cospa_core.analysis.report import paper_results
     paper = paper_results()
     lines = ['| task | method | this run (mean ± 95% CI) | IQM | seeds | closed loop | probe | '
              'paper | paper probe |', '|---|---|---|---|---|---|---|---|---|']
@@ -160,8 +160,8 @@ def main() -> None:
     parser.add_argument('--quiet', action='store_true')
     args = parser.parse_args()
 
-    from cospa_core.configs import default_config
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
     tasks = args.tasks.split(',')
     seeds = [int(s) for s in args.seeds.split(',')]
     if len(seeds) == 1:
@@ -175,8 +175,8 @@ def main() -> None:
     for name in tasks:
         if name not in given and (shipped := behaviour_policy(name)) is not None:
             given[name] = shipped.relative_to(ROOT) if shipped.is_relative_to(ROOT) else shipped
-    from cospa_core.checkpoint import CheckpointError
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.checkpoint import CheckpointError
+    from cospa_core.policy.deployed import load_policy
     for name, path in given.items():
         try:
             if load_policy(path, get_task(name)).method != 'behaviour':

@@ -64,12 +64,12 @@ def train_checkpoint(out: Path) -> Path:
     import jax
     import numpy as np
 
-    from cospa_core.configs import default_config
-    from cospa_core.deployments import rollout
-    from cospa_core.pipeline import fit
-    from cospa_core.policy import save_policy_checkpoint
-    from cospa_core.schedules import sample_hidden_parameters
-    from cospa_core.tasks import get_task
+    from cospa_core.policy.deployed import save_policy_checkpoint
+    from cospa_core.sim.point_mass import rollout
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.tasks.schedules import sample_hidden_parameters
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.pipeline import fit
 
     task = get_task('goal1d')
     config = default_config(task, 'tiny', n_deployments=40, seeds=1)
@@ -89,7 +89,7 @@ def controller_cost(checkpoint: Path, rate: float, seconds: float) -> dict:
 
     import numpy as np
 
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.deployed import load_policy
     from cospa_ros.policy_core import PolicyController
 
     policy = load_policy(checkpoint)
@@ -126,7 +126,7 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, Float64MultiArray, String
 
-    from cospa_core.tasks import get_task, task_to_dict
+    from cospa_core.tasks.registry import get_task, task_to_dict
     from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
     from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
 
@@ -265,7 +265,7 @@ def echo(task_name: str) -> None:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
     from cospa_ros.contract import COMMANDS_TOPIC, EPISODE_START, JOINT_STATES_TOPIC
     from cospa_ros.node_runtime import DATA_QOS, run_node, subscribe_episode_events
     h = get_task(task_name).horizon
@@ -338,7 +338,7 @@ def main() -> None:
                   f'{os.getloadavg()[0]:.2f} at the start')
     work = Path(tempfile.mkdtemp(prefix='policy_latency_'))
     checkpoint = args.checkpoint or train_checkpoint(work / 'cospa')
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.deployed import load_policy
     task = load_policy(checkpoint).task.name
     shown, policy_rc = measure(
         [sys.executable, '-m', 'cospa_ros.policy_node', '--ros-args', '-p',

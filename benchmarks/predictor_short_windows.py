@@ -5,8 +5,8 @@ windows of a deployment's first episodes?
         [--budget fast]
 
 A policy node started without `context_bag` forecasts its first N_c episodes from padded
-windows (`predictor.padded_window`). The paper and the reference code train the predictor on
-full windows only, so it has never seen those windows. Per task, in one run:
+windows (`cospa_core.policy.codes.padded_window`). The paper and the reference code train the
+predictor on full windows only, so it has never seen those windows. Per task, in one run:
 1. the behaviour policy records the dataset, and COSPA trains on it;
 2. two predictors train on the same seeds' training codes, with the same keys: one on full
    windows only (`full_windows_only`, the paper's) and one on every episode's window (the
@@ -35,13 +35,16 @@ VARIANTS = {'full_windows_only': True, 'every_window': False}
 def run_task(task_name: str, seeds: int, budget: str, seed: int) -> dict:
     import jax
 
-    from cospa_core import predictor
-    from cospa_core.configs import default_config
+    from cospa_core.analysis.stats import summarize
     from cospa_core.deployments import split
-    from cospa_core.pipeline import episode_codes, fit, generate_deployments, play_closed_loop
-    from cospa_core.seed_training import train_seeds
-    from cospa_core.stats import summarize
-    from cospa_core.tasks import get_task
+    from cospa_core.learners import predictor
+    from cospa_core.learners.seed_training import train_seeds
+    from cospa_core.policy.codes import deployment_windows, episode_codes, predict
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.evaluate import play_closed_loop
+    from cospa_core.training.generate import generate_deployments
+    from cospa_core.training.pipeline import fit
 
     start = time.perf_counter()
     task = get_task(task_name)
@@ -70,8 +73,8 @@ def run_task(task_name: str, seeds: int, budget: str, seed: int) -> dict:
         state, _ = train_seeds(predictor.make_update(pred_config), state, (codes_train,), (0,),
                                pred_config.train_steps // pred_config.updates_per_call,
                                name, False)
-        forecast = jax.vmap(lambda p, c, pc=pred_config: predictor.predict(
-            pc, p, predictor.deployment_windows(c, n_context)))(state.params, codes_held)
+        forecast = jax.vmap(lambda p, c, pc=pred_config: predict(
+            pc, p, deployment_windows(c, n_context)))(state.params, codes_held)
         mse = np.asarray(((forecast - codes_held) ** 2).mean((1, 3)))        # [S, M]
         policy = {**cospa, 'predictor': jax.tree.map(np.asarray, state.params)}
         played = play_closed_loop(task, config, policy, np.asarray(held.hidden),

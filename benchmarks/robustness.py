@@ -58,10 +58,11 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
         ) -> dict:
     import jax
 
-    from cospa_core.configs import default_config
     from cospa_core.deployments import episode_returns
-    from cospa_core.pipeline import fit_and_evaluate, generate_deployments
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import generate_deployments
+    from cospa_core.training.pipeline import fit_and_evaluate
     task = get_task(task_name)
     config = overridden(default_config(task, budget, seeds=seeds, random_phase=random_phase),
                         settings)
@@ -89,7 +90,7 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
 
 def check_settings(parser: argparse.ArgumentParser, settings: list[str]) -> None:
     """Exit with the parser's one-line usage error where a --set is not a valid setting."""
-    from cospa_core.configs import default_config
+    from cospa_core.training.configs import default_config
     try:
         overridden(default_config('goal1d'), settings)
     except ValueError as error:

@@ -30,11 +30,12 @@ def run_sigma(sigma: float, methods: tuple[str, ...], seeds: int, deployments: i
               seed: int) -> dict:
     import jax
 
-    from cospa_core.configs import default_config
+    from cospa_core.analysis.stats import summarize
     from cospa_core.deployments import episode_returns
-    from cospa_core.pipeline import fit_and_evaluate, generate_deployments
-    from cospa_core.stats import summarize
-    from cospa_core.tasks import TASKS
+    from cospa_core.tasks.registry import TASKS
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import generate_deployments
+    from cospa_core.training.pipeline import fit_and_evaluate
     base = TASKS['goal1d']
     task = dataclasses.replace(base, schedule=dataclasses.replace(base.schedule, sigma=sigma))
     config = default_config(task, 'fast', seeds=seeds, n_deployments=deployments)
@@ -59,7 +60,7 @@ def plot(table: dict, path: Path) -> None:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
-    from cospa_core.report import LABELS
+    from cospa_core.analysis.report import LABELS
     sigmas = sorted(table['sigmas'], key=float)
     fig, ax = plt.subplots(figsize=(6, 4))
     for method in table['methods']:

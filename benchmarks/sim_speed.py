@@ -51,9 +51,9 @@ def policy_in_loop_rate(task, n_envs: int, steps: int) -> tuple[float, Workload]
     work it did."""
     import jax
 
-    from cospa_core.mujoco_batch import BatchedEnv
-    from cospa_core.mujoco_behaviour import init, policy_act_fn
-    from cospa_core.mujoco_td3 import MujocoTD3Config
+    from cospa_core.behaviour.legged import init, policy_act_fn
+    from cospa_core.learners.td3_mujoco import MujocoTD3Config
+    from cospa_core.sim.batch import BatchedEnv
     config = MujocoTD3Config(total_env_steps=8)
     actor = init(task, config, jax.random.key(0)).learner.actor
     act = policy_act_fn(task, config)
@@ -146,7 +146,7 @@ def main() -> None:
 
     from mujoco_step_rate import run_batch, run_env, run_rollout
 
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
     from cospa_ros.shipped import behaviour_policy
     task = get_task(args.task)
     checkpoint = args.checkpoint or behaviour_policy(task.name)  # checked before measuring

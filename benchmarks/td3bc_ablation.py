@@ -19,9 +19,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from cospa_core.configs import default_config
-from cospa_core.pipeline import fit_and_evaluate, generate_deployments
-from cospa_core.tasks import get_task
+from cospa_core.tasks.registry import get_task
+from cospa_core.training.configs import default_config
+from cospa_core.training.generate import generate_deployments
+from cospa_core.training.pipeline import fit_and_evaluate
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cospa_core import cpc, td3bc
-from cospa_core.configs import default_config
+from cospa_core.learners import cpc, td3bc
+from cospa_core.training.configs import default_config
 
 
 def flops_of(compiled) -> float:

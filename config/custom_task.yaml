@@ -12,5 +12,5 @@ episodes_per_deployment: 12  # M
 horizon: 50                  # H, steps per episode
 max_action: 0.1              # commands are clipped to [-max_action, max_action] per joint
 schedule:                    # z, the wind's direction in radians, per episode
-  shape: cycle               # sawtooth | triangle | flipflop | cycle (see cospa_core/schedules.py)
+  shape: cycle               # sawtooth | triangle | flipflop | cycle (see cospa_core/tasks/schedules.py)
   values: [0.0, 2.094, 4.189]

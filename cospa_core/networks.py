@@ -69,3 +69,34 @@ class DoubleCritic(nn.Module):
         q1 = QNetwork(self.hidden, self.layer_norm, self.action_scale, name='q1')(obs, action)
         q2 = QNetwork(self.hidden, self.layer_norm, self.action_scale, name='q2')(obs, action)
         return q1, q2
+
+
+class MLP(nn.Module):
+    """Two ReLU hidden layers and a linear output: g_enc (out = d) and f (out = 1)."""
+
+    hidden: int
+    out: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        return nn.Dense(self.out)(x)
+
+
+class Predictor(nn.Module):
+    """windows [..., N_c, d] -> the next code [..., d]."""
+
+    latent_dim: int
+    hidden: int
+    gru_size: int
+
+    @nn.compact
+    def __call__(self, windows: jax.Array) -> jax.Array:
+        x = nn.relu(nn.Dense(self.hidden)(windows))
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        cell = nn.GRUCell(self.gru_size)
+        carry = jnp.zeros(x.shape[:-2] + (self.gru_size,), x.dtype)
+        for t in range(x.shape[-2]):
+            carry, _ = cell(carry, x[..., t, :])
+        return nn.Dense(self.latent_dim)(carry)

@@ -14,8 +14,8 @@ import json
 import sys
 from pathlib import Path
 
-from cospa_core.task_interface import Task
-from cospa_core.tasks import task_to_dict
+from cospa_core.tasks.interface import Task
+from cospa_core.tasks.registry import task_to_dict
 from cospa_ros import cli, user_cache
 from cospa_ros.bag_format import (
     BagError,
@@ -100,7 +100,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         'metadata), for recording with `ros2 bag record --custom-data cospa.task=...` '
         '(docs/bag-format.md). The robot must be one cospa knows: a built-in task or a YAML '
         'variant of one (its own schedule, horizon, episodes); a robot with other joints or '
-        'observations is a Task of its own in code (cospa_core/task_interface.py).',
+        'observations is a Task of its own in code (cospa_core/tasks/interface.py).',
         epilog=EPILOG)
     task.add_argument('task', metavar='TASK', help='a built-in name (goal1d, goal2d, wind2d, '
                       'ant_weight, ant_leg, barkour_weight) or a task YAML')
@@ -144,7 +144,7 @@ def run_generate(args: argparse.Namespace) -> int:
     if legged and args.behaviour is None:
         args.behaviour = behaviour_policy(task.name)
         if args.behaviour is None:
-            from cospa_core.tasks import TASKS
+            from cospa_core.tasks.registry import TASKS
             same_robot = [str(path) for name, other in TASKS.items()
                           if getattr(other, 'robot', None) == task.robot
                           and (path := behaviour_policy(name)) is not None]
@@ -162,7 +162,7 @@ def run_generate(args: argparse.Namespace) -> int:
     behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
                                                                        args.seed)
     if not legged:
-        from cospa_core.pipeline import require_jax_dynamics
+        from cospa_core.training.generate import require_jax_dynamics
         try:
             require_jax_dynamics(task, '`cospa bags generate`')
         except ValueError as error:
@@ -179,7 +179,7 @@ def run_generate(args: argparse.Namespace) -> int:
 
 def _behaviour_policy(path: Path, task: Task, seed: int):
     """The behaviour policy at `path`, checked against the task; its noise seeded by `seed`."""
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.deployed import load_policy
     policy = load_policy(resolve(path), task, noise_seed=seed)
     if policy.method != 'behaviour':
         raise cli.UsageError(f'{path} holds a {policy.method} policy; record with a behaviour '
@@ -191,9 +191,9 @@ def _generate_point_mass(task, policy, args: argparse.Namespace) -> list[Path]:
     import jax
     import numpy as np
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import generate_deployments, record_deployments
-    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.policy.deployed import save_behaviour_checkpoint
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import generate_deployments, record_deployments
     config = default_config(task, n_deployments=args.deployments,
                             random_phase=args.random_phase)
     key = jax.random.key(args.seed)
@@ -218,8 +218,8 @@ def _generate_legged(task, policy, args: argparse.Namespace) -> list[Path]:
     import jax
     import numpy as np
 
-    from cospa_core.mujoco_rollout import play_waves
-    from cospa_core.schedules import sample_hidden_parameters
+    from cospa_core.sim.rollout import play_waves
+    from cospa_core.tasks.schedules import sample_hidden_parameters
     m = task.episodes_per_deployment
     hidden = np.asarray(sample_hidden_parameters(jax.random.key(args.seed), task.schedule,
                                                  args.deployments, m, args.random_phase))

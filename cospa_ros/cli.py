@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 from cospa_ros.shipped import ARCHIVE, candidates, shipped
 
 if TYPE_CHECKING:  # the parser imports no JAX: the learning code loads per command
-    from cospa_core.task_interface import Task
+    from cospa_core.tasks.interface import Task
 
 # The demo's budget: 2 seeds and 6k TD3+BC updates (the paper: 10k) keep it near 5 minutes.
 DEMO_SEEDS, DEMO_TD3BC_STEPS = 2, 6_000
@@ -88,7 +88,7 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _config(args: argparse.Namespace, task, **overrides: object):
-    from cospa_core.configs import default_config
+    from cospa_core.training.configs import default_config
     config = default_config(task, getattr(args, 'budget', 'fast'),
                             noisy_oracle_p=getattr(args, 'noisy_p', 0.84), **overrides)
     if getattr(args, 'seeds', None) is not None:
@@ -107,7 +107,7 @@ def _config(args: argparse.Namespace, task, **overrides: object):
 def _methods(text: str | None, deployments) -> tuple[str, ...]:
     """The methods --methods names (default: COSPA, Blind, and the Oracle where the data
     records z), checked against the data by pipeline.check_methods."""
-    from cospa_core.pipeline import check_methods, records_z
+    from cospa_core.training.pipeline import check_methods, records_z
     if text is None:
         return ('cospa', 'blind', 'oracle') if records_z(deployments) else ('cospa', 'blind')
     methods = tuple(m.strip() for m in text.split(',') if m.strip())
@@ -123,7 +123,7 @@ def _fit_group(task, deployments, config, methods: tuple[str, ...], seed: int,
     """One worker's share of the methods (a separate process: picklable in and out)."""
     import jax
 
-    from cospa_core.pipeline import fit_and_evaluate
+    from cospa_core.training.pipeline import fit_and_evaluate
     return fit_and_evaluate(task, deployments, config, methods, jax.random.key(seed),
                             progress=progress)[0]
 
@@ -182,8 +182,8 @@ def _fit_and_report(task, deployments, config, methods, args, out: Path,
                     archives: list[str], replace: bool = False) -> dict:
     """Train, then write the run to `out` (with `replace`, the run there is deleted first,
     once training has succeeded: an interrupted demo keeps the last one)."""
-    from cospa_core.html_report import write_report
-    from cospa_core.report import format_table, write_run
+    from cospa_core.analysis.html_report import write_report
+    from cospa_core.analysis.report import format_table, write_run
     start = time.perf_counter()
     results = _fit_in_parallel(task, deployments, config, methods, args.seed, not args.quiet,
                                getattr(args, 'workers', 1))
@@ -231,7 +231,7 @@ def _read_archives(paths: list[Path], args: argparse.Namespace,
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train from one or more bag archives."""
-    from cospa_core.configs import PipelineConfig
+    from cospa_core.config import PipelineConfig
     # The demo's own runs/demo: a previous demo's run there is replaced, once all is checked.
     replace = getattr(args, 'replace_out', False) and (args.out / 'metrics.json').is_file()
     if args.out is not None and not replace:
@@ -275,13 +275,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
-    from cospa_core.checkpoint import load_checkpoint
+    from cospa_core.analysis.stats import summarize
     from cospa_core.deployments import join, split
-    from cospa_core.pipeline import MethodResult, evaluate, require_evaluator
-    from cospa_core.policy import POLICY_KIND, config_from_dict
-    from cospa_core.schedules import sample_hidden_parameters
-    from cospa_core.stats import summarize
-    from cospa_core.tasks import task_from_dict
+    from cospa_core.policy.checkpoint import load_checkpoint
+    from cospa_core.policy.deployed import POLICY_KIND, config_from_dict
+    from cospa_core.tasks.registry import task_from_dict
+    from cospa_core.tasks.schedules import sample_hidden_parameters
+    from cospa_core.training.evaluate import evaluate
+    from cospa_core.training.generate import require_evaluator
+    from cospa_core.training.offline_rl import MethodResult
     trees, meta = load_checkpoint(args.checkpoint)
     if meta.get('kind') != POLICY_KIND:
         raise UsageError(f'{args.checkpoint}: a {meta.get("kind")!r} checkpoint; evaluate takes '
@@ -340,7 +342,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(f'closed loop {report["closed_loop"]["mean"]:.2f} ± '
               f'{report["closed_loop"]["ci95"]:.2f}')
     elif args.closed_loop:
-        from cospa_core.pipeline import CLOSED_LOOP
+        from cospa_core.methods import CLOSED_LOOP
         print(f'no closed loop: a {method} policy ' + (
             'keeps no context of episodes, so its closed loop is its open loop'
             if method not in CLOSED_LOOP else f'has no closed loop in {task.name}\'s '
@@ -380,7 +382,7 @@ def new_checkpoint_dir(path: Path, option: str = '--out') -> Path:
 
 def task_named(spec: str) -> Task:
     """The task `spec` names (a built-in name or a YAML path), or a UsageError saying why not."""
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
     try:
         return get_task(spec)
     except ValueError as error:
@@ -389,7 +391,7 @@ def task_named(spec: str) -> Task:
 
 def simulated_task(spec: str, what: str) -> Task:
     """The task named `spec`, which `what` must be able to simulate in process."""
-    from cospa_core.pipeline import require_jax_dynamics
+    from cospa_core.training.generate import require_jax_dynamics
     task = task_named(spec)
     try:
         require_jax_dynamics(task, what)
@@ -400,7 +402,7 @@ def simulated_task(spec: str, what: str) -> Task:
 
 def cmd_behaviour(args: argparse.Namespace) -> int:
     """Train a behaviour policy in simulation and save it for the policy node."""
-    from cospa_core.behaviour import (
+    from cospa_core.behaviour.train import (
         check_behaviour_learner,
         save_trained_behaviour,
         train_task_behaviour,
@@ -426,9 +428,9 @@ def _reuse_behaviour(args: argparse.Namespace, task, config) -> int:
     saved for `task` and, on a legged robot, played once per z with its recording noise."""
     import numpy as np
 
-    from cospa_core.checkpoint import CheckpointError
-    from cospa_core.mujoco_tasks import MujocoTask
-    from cospa_core.policy import load_policy, retarget_behaviour_checkpoint
+    from cospa_core.policy.checkpoint import CheckpointError
+    from cospa_core.policy.deployed import load_policy, retarget_behaviour_checkpoint
+    from cospa_core.tasks.legged import MujocoTask
     if args.algorithm is not None:
         raise UsageError('--from reuses a trained policy and --algorithm chooses a learner: '
                          'give one or the other')
@@ -441,7 +443,7 @@ def _reuse_behaviour(args: argparse.Namespace, task, config) -> int:
     print(f'behaviour policy for {task.name}, trained on {policy.meta["learner"]["task"]}: '
           f'{args.out}/')
     if isinstance(task, MujocoTask):
-        from cospa_core.mujoco_rollout import per_z_figures, play_episodes
+        from cospa_core.sim.rollout import per_z_figures, play_episodes
         z = np.asarray(task.schedule.support())
         figures = per_z_figures(task, play_episodes(
             task, policy.act_batch, z, n_envs=len(z), seed=args.seed, progress=not args.quiet))
@@ -457,7 +459,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Generate deployments in-process (behaviour policy + recording), then train."""
     import jax
 
-    from cospa_core.pipeline import generate_deployments
+    from cospa_core.training.generate import generate_deployments
     task = simulated_task(args.task, '`cospa run`')
     if args.out is not None:
         new_run_dir(args.out)
@@ -479,7 +481,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Write every run under RUNS_DIR into one self-contained HTML page."""
-    from cospa_core.html_report import write_report
+    from cospa_core.analysis.html_report import write_report
     check_writable(args.out, '-o', folder=False)
     try:
         out = write_report(args.runs, args.out)
@@ -602,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
                     'robot trains with MuJoCo in the loop and saves its state in '
                     'OUT/training_state, so an interrupted run resumes where it stopped. '
                     'Barkour-Weight\'s behaviour is a trotting gait tuned on the task\'s reward '
-                    '(cospa_core/mujoco_gait.py), fitted into the policy network in a few '
+                    '(cospa_core/behaviour/gait.py), fitted into the policy network in a few '
                     'minutes.')
     behaviour.add_argument('--task', default='goal2d', help='task name or YAML')
     behaviour.add_argument('--out', type=Path, required=True, help='checkpoint directory')
@@ -612,7 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "the reference's 10M with 96). Default: %(default)s")
     behaviour.add_argument('--algorithm', choices=('td3', 'sac'),
                            help='an Ant\'s learner (no other task takes it): SAC (its entropy '
-                                'term keeps it exploring; cospa_core/mujoco_sac.py), or TD3. '
+                                'term keeps it exploring; cospa_core/learners/sac.py), or TD3. '
                                 'Default: sac')
     behaviour.add_argument('--from', dest='source', type=Path, metavar='DIR',
                            help='reuse this behaviour policy of another drift of the same robot '
@@ -642,7 +644,7 @@ def _traceback_file() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cospa_core.checkpoint import CheckpointError
+    from cospa_core.policy.checkpoint import CheckpointError
     from cospa_ros.bag_format.checks import BagError
     from cospa_ros.user_cache import use_compilation_cache
     args = build_parser().parse_args(argv)

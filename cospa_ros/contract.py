@@ -58,7 +58,7 @@ EPISODE_DEPTH = 100   # latched episode events
 
 # Custom metadata of each bag (rosbag2 custom_data, string values).
 META_FORMAT_VERSION = 'cospa.format_version'
-META_TASK = 'cospa.task'                  # JSON of cospa_core.tasks.task_to_dict
+META_TASK = 'cospa.task'                  # JSON of cospa_core.tasks.registry.task_to_dict
 META_JOINT_NAMES = 'cospa.joint_names'    # JSON list, the order of states and commands
 META_DEPLOYMENT_ID = 'cospa.deployment_id'
 META_HIDDEN_RECORDED = 'cospa.hidden_recorded'  # 'true' in simulation only

@@ -36,8 +36,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cospa_core.task_interface import Task
-from cospa_core.tasks import task_from_dict
+from cospa_core.tasks.interface import Task
+from cospa_core.tasks.registry import task_from_dict
 from cospa_ros.bag_format.cdr import event_from_cdr
 from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import (

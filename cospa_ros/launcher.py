@@ -144,7 +144,7 @@ def check_config(path: Path) -> None:
     rclpy reads it (it would fail in every node at once, with a traceback each)."""
     import yaml
 
-    from cospa_core.tasks import yaml_error_line
+    from cospa_core.tasks.registry import yaml_error_line
     if not path.is_file():
         raise ValueError(f'--config {path}: ' + ('a folder, not a parameters file'
                                                  if path.is_dir() else 'no such file'))

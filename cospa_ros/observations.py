@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cospa_core.task_interface import ODOMETRY_DIM, RobotState, Task
+from cospa_core.tasks.interface import ODOMETRY_DIM, RobotState, Task
 
 
 def check_joint_names(names: Sequence[str], task: Task) -> None:
@@ -32,7 +32,7 @@ def robot_state(names: Sequence[str], position: np.ndarray, velocity: np.ndarray
     """The checked float64 arrays [..., n] of JointState (and Odometry) messages.
 
     `velocity` may be None or empty unless the task uses it; `odometry` [..., 13] (pose, then
-    twist, as cospa_core.mujoco_tasks.odometry_of lays it out) is required for a floating base
+    twist, as cospa_core.tasks.legged.odometry_of lays it out) is required for a floating base
     and ignored otherwise. Raises ValueError naming what is wrong.
     """
     check_joint_names(names, task)

@@ -23,7 +23,7 @@ that alternates are steered toward the other goal). A lockstep simulator may gra
 a robot's reset between episodes would: with `code_wait` > 0 the first state of an episode
 waits up to that long for the code of the episode before. Before the first
 code the input is the predictor's forecast from the zero window, and with fewer than N_c codes
-from a window padded with the oldest code (`predictor.padded_window`): the windows the
+from a window padded with the oldest code (`cospa_core.policy.codes.padded_window`): the windows the
 predictor trained on for a deployment's first episodes. The status says "no context yet"
 until the first code. A context can be primed from an archive (`context_codes`).
 Oracle modes take z from each `episode_start` event's `hidden` as it arrives (simulation only).
@@ -42,7 +42,7 @@ step.
 
 Drift. Each encoded episode's code is compared with the training codes
 (`DeployedPolicy.drift_distance`); beyond the checkpoint's `drift_threshold` (a margin times
-the 99th percentile of held-out codes' distances, `cospa_core.diagnostics.drift_reference`)
+the 99th percentile of held-out codes' distances, `cospa_core.policy.drift.drift_reference`)
 the drift alarm is raised, and it stays raised until an episode's code is back in range.
 """
 from __future__ import annotations
@@ -57,9 +57,9 @@ from pathlib import Path
 import numpy as np
 
 from cospa_core.deployments import episode_transitions
-from cospa_core.pipeline import NEEDS_Z
-from cospa_core.policy import DeployedPolicy
-from cospa_core.task_interface import RobotState
+from cospa_core.methods import NEEDS_Z
+from cospa_core.policy.deployed import DeployedPolicy
+from cospa_core.tasks.interface import RobotState
 from cospa_ros.contract import (
     DEPLOYMENT_START,
     EPISODE_END,

@@ -49,9 +49,9 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from cospa_core.checkpoint import CheckpointError
-from cospa_core.policy import MODES, load_policy
-from cospa_core.tasks import get_task
+from cospa_core.policy.checkpoint import CheckpointError
+from cospa_core.policy.deployed import MODES, load_policy
+from cospa_core.tasks.registry import get_task
 from cospa_ros.bag_format.checks import BagError
 from cospa_ros.contract import (
     COMMANDS_TOPIC,

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.task_interface import RobotState, Task
-from cospa_core.tasks import task_to_dict
+from cospa_core.tasks.interface import RobotState, Task
+from cospa_core.tasks.registry import task_to_dict
+from cospa_core.tasks.schedules import sample_hidden_parameters
 from cospa_ros.contract import (
     DEPLOYMENT_END,
     DEPLOYMENT_START,

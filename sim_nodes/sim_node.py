@@ -20,7 +20,7 @@ Modes:
   does.
 
 To watch a legged robot without a display, `-p gif:=runs/ant.gif` renders the first
-`gif_seconds` of sim time offscreen (cospa_core.mujoco_video) and writes the GIF when the node
+`gif_seconds` of sim time offscreen (cospa_core.sim.video) and writes the GIF when the node
 stops, at the end of the run or on Ctrl-C.
 
 The simulation is sim_nodes.lockstep.LockstepRun (ROS-free), compiled before the node spins.
@@ -46,8 +46,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from cospa_core.task_interface import Task
-from cospa_core.tasks import get_task
+from cospa_core.tasks.interface import Task
+from cospa_core.tasks.registry import get_task
 from cospa_ros.contract import (
     CLOCK_TOPIC,
     COMMANDS_TOPIC,
@@ -72,7 +72,7 @@ from cospa_ros.paths import make_folder, write_problem
 from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, command_problem
 
 if TYPE_CHECKING:  # imported when a GIF is asked for: MuJoCo must load after MUJOCO_GL
-    from cospa_core.mujoco_video import GifRecorder
+    from cospa_core.sim.video import GifRecorder
 
 ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 MODES = ('lockstep', 'realtime')
@@ -211,7 +211,7 @@ class SimNode(Node):
         # At start: a GIF that cannot be written would be lost after the whole run.
         if (problem := write_problem(Path(path), folder=False)) is not None:
             raise ParameterError(f'gif {path}: {problem}')
-        from cospa_core.mujoco_video import GifRecorder, VideoError
+        from cospa_core.sim.video import GifRecorder, VideoError
         try:
             recorder = GifRecorder(path, self.task.robot, seconds=seconds)
         except ValueError as error:

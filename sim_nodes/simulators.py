@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING, Protocol
 import jax
 import numpy as np
 
-from cospa_core.mujoco_tasks import MujocoTask, robot_state_of
-from cospa_core.point_mass import PointMassTask
-from cospa_core.task_interface import RobotState, Task
+from cospa_core.tasks.interface import RobotState, Task
+from cospa_core.tasks.legged import MujocoTask, robot_state_of
+from cospa_core.tasks.point_mass import PointMassTask
 
 if TYPE_CHECKING:
     import mujoco

@@ -20,7 +20,7 @@ os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0.2'
 import pytest  # noqa: E402
 from helpers import make_archive, small_task  # noqa: E402
 
-from cospa_core.tasks import TASKS  # noqa: E402
+from cospa_core.tasks.registry import TASKS  # noqa: E402
 
 LONGEST_FIRST = ('test_end_to_end.py',)
 
@@ -53,8 +53,8 @@ def short_goal1d():
 
     import jax
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import generate_deployments
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import generate_deployments
 
     task = dataclasses.replace(TASKS['goal1d'], horizon=20)
     config = dataclasses.replace(default_config(task, 'tiny'), n_deployments=30, seeds=1)

@@ -21,9 +21,9 @@ import pytest
 import yaml
 
 from cospa_core.deployments import Deployments
-from cospa_core.point_mass import PointMassTask
-from cospa_core.task_interface import Task
-from cospa_core.tasks import task_to_dict
+from cospa_core.tasks.interface import Task
+from cospa_core.tasks.point_mass import PointMassTask
+from cospa_core.tasks.registry import task_to_dict
 from cospa_ros.bag_format import write_deployments
 from cospa_ros.bag_format.cdr import event_message
 from cospa_ros.bag_format.writer import DeploymentBagWriter

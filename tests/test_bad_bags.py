@@ -15,7 +15,7 @@ from helpers import (
     task_json,
 )
 
-from cospa_core.tasks import TASKS
+from cospa_core.tasks.registry import TASKS
 from cospa_ros import bags_cli, cli
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
 from cospa_ros.bag_format.cdr import TYPESTORE
@@ -327,13 +327,13 @@ def test_cli_reports_without_traceback(good, tmp_path, capsys):
 def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch, capsys):
     """`cospa bags generate` with the simulation stubbed out: --without-z, --behaviour-out,
     --force, and its refusal printed as every bags command prints one."""
-    import cospa_core.pipeline
-    import cospa_core.policy
+    import cospa_core.policy.deployed
+    import cospa_core.training.generate
     saved = []
     monkeypatch.setattr(cli, 'task_named', lambda name: TASK)
-    monkeypatch.setattr(cospa_core.pipeline, 'generate_deployments',
+    monkeypatch.setattr(cospa_core.training.generate, 'generate_deployments',
                         lambda task, config, key, progress: (good[1], 'actor', None))
-    monkeypatch.setattr(cospa_core.policy, 'save_behaviour_checkpoint',
+    monkeypatch.setattr(cospa_core.policy.deployed, 'save_behaviour_checkpoint',
                         lambda path, task, config, actor: saved.append((path, task, actor)))
     out, policy = tmp_path / 'generated', tmp_path / 'policy'
     generate = ['bags', 'generate', '--out', str(out), '--quiet']

@@ -14,7 +14,7 @@ import zstandard
 from helpers import make_archive, masked_equal, read_bag, rewrite_bag, small_task
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from cospa_core.tasks import TASKS, task_to_dict
+from cospa_core.tasks.registry import TASKS, task_to_dict
 from cospa_ros import bags_cli
 from cospa_ros.bag_format import (
     BagError,

@@ -13,8 +13,8 @@ import pytest
 from helpers import make_archive, make_deployments, masked_equal, read_bag, rewrite_bag, small_task
 
 from cospa_core.deployments import Deployments
-from cospa_core.point_mass import POINT_MASS_TASKS
-from cospa_core.tasks import TASKS, task_from_dict
+from cospa_core.tasks.point_mass import POINT_MASS_TASKS
+from cospa_core.tasks.registry import TASKS, task_from_dict
 from cospa_ros import user_cache
 from cospa_ros.bag_format import cache as bag_cache
 from cospa_ros.bag_format import (

@@ -9,7 +9,7 @@ from helpers import FUZZ_KINDS, fuzz_clean_archive, fuzz_outcome, mutate_bag, sm
 from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
-from cospa_core.tasks import TASKS
+from cospa_core.tasks.registry import TASKS
 from cospa_ros.bag_format import read_archive
 
 TASK = small_task(TASKS['goal2d'], horizon=8, episodes=4)

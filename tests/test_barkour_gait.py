@@ -7,10 +7,10 @@ import sys
 
 import numpy as np
 
-from cospa_core.mujoco_gait import DIAGONAL, GaitParameters, gait_action
-from cospa_core.mujoco_rollout import per_z_figures, play_episodes
-from cospa_core.mujoco_tasks import BARKOUR_ACTION_SCALE, BARKOUR_FRAME_DIM, BARKOUR_HOME
-from cospa_core.tasks import TASKS
+from cospa_core.behaviour.gait import DIAGONAL, GaitParameters, gait_action
+from cospa_core.sim.rollout import per_z_figures, play_episodes
+from cospa_core.tasks.legged import BARKOUR_ACTION_SCALE, BARKOUR_FRAME_DIM, BARKOUR_HOME
+from cospa_core.tasks.registry import TASKS
 
 TASK = TASKS['barkour_weight']
 PARAMS = GaitParameters()
@@ -58,7 +58,7 @@ def test_the_gait_walks_under_the_lightest_and_the_heaviest_payload():
 
 
 def test_cospa_behaviour_fits_the_gait_into_a_policy_the_node_loads(tmp_path):
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.deployed import load_policy
     out = tmp_path / 'barkour'
     result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task',
                              'barkour_weight', '--budget', 'tiny', '--out', str(out), '--quiet'],

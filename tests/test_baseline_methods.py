@@ -11,20 +11,19 @@ import numpy as np
 import pytest
 from helpers import small_task
 
-from cospa_core import baselines, borel, contrabar
-from cospa_core.checkpoint import CheckpointError, load_checkpoint
-from cospa_core.configs import default_config
-from cospa_core.deployments import Normalizer, belief_rollout, rollout, transition_features
-from cospa_core.pipeline import (
-    MethodResult,
-    evaluate,
-    evaluation_key,
-    fit_and_evaluate,
-)
-from cospa_core.policy import config_from_dict, load_policy
-from cospa_core.report import write_run
-from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.tasks import TASKS
+from cospa_core.analysis.report import write_run
+from cospa_core.baselines import borel, contrabar
+from cospa_core.baselines import fitting as baselines
+from cospa_core.deployments import Normalizer, transition_features
+from cospa_core.policy.checkpoint import CheckpointError, load_checkpoint
+from cospa_core.policy.deployed import config_from_dict, load_policy
+from cospa_core.sim.point_mass import belief_rollout, rollout
+from cospa_core.tasks.registry import TASKS
+from cospa_core.tasks.schedules import sample_hidden_parameters
+from cospa_core.training.configs import default_config
+from cospa_core.training.evaluate import evaluate, evaluation_key
+from cospa_core.training.offline_rl import MethodResult
+from cospa_core.training.pipeline import fit_and_evaluate
 
 BELIEF_CONFIGS = {
     'borel': borel.BORELConfig(hidden=16, gru_size=8, decode_steps=4, inference_steps=4),

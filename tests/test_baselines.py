@@ -11,11 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cospa_core import borel, contrabar, vrnn
-from cospa_core.deployments import Normalizer, rollout, transition_features
-from cospa_core.probe import linear_probe_accuracy
-from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.tasks import TASKS
+from cospa_core.analysis.probe import linear_probe_accuracy
+from cospa_core.baselines import borel, contrabar, vrnn
+from cospa_core.deployments import Normalizer, transition_features
+from cospa_core.sim.point_mass import rollout
+from cospa_core.tasks.registry import TASKS
+from cospa_core.tasks.schedules import sample_hidden_parameters
 
 N, M, H, TRAIN = 64, 6, 20, 48   # deployments, episodes, steps; the first TRAIN train the probe
 UPDATES = 100

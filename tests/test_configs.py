@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from cospa_core.checkpoint import CheckpointError
-from cospa_core.configs import BUDGETS, default_config
-from cospa_core.policy import config_from_dict, load_policy
-from cospa_core.tasks import TASKS, get_task, task_from_dict
+from cospa_core.policy.checkpoint import CheckpointError
+from cospa_core.policy.deployed import config_from_dict, load_policy
+from cospa_core.tasks.registry import TASKS, get_task, task_from_dict
+from cospa_core.training.configs import BUDGETS, default_config
 
 CUSTOM_TASK = Path(__file__).resolve().parents[1] / 'config' / 'custom_task.yaml'
 SHIPPED_POLICY = Path(__file__).resolve().parents[1] / 'policies' / 'ant_weight'

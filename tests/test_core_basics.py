@@ -1,9 +1,9 @@
 """Tasks and schedules against the paper's appendix; statistics; checkpoints; imports."""
 import json
 import math
+import pkgutil
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import cospa_core
-from cospa_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from cospa_core.schedules import Schedule, sample_hidden_parameters
-from cospa_core.stats import ci95, iqm, summarize
-from cospa_core.tasks import TASKS, get_task, task_from_dict, task_to_dict
+from cospa_core.analysis.stats import ci95, iqm, summarize
+from cospa_core.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cospa_core.tasks.registry import TASKS, get_task, task_from_dict, task_to_dict
+from cospa_core.tasks.schedules import Schedule, sample_hidden_parameters
 
 
 def test_goal1d_dynamics_and_reward():
@@ -131,10 +131,17 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
         load_checkpoint(tmp_path)
 
 
+# The modules that load MuJoCo when imported: the robots' models, MuJoCo's simulation, the legged
+# behaviour learners and the legged evaluation. Everything else, the task registry and the whole
+# point-mass pipeline included, loads without it.
+MUJOCO_MODULES = ('cospa_core.tasks.robot_models', 'cospa_core.sim.batch',
+                  'cospa_core.sim.rollout', 'cospa_core.sim.video', 'cospa_core.behaviour.legged',
+                  'cospa_core.behaviour.gait', 'cospa_core.training.evaluate_legged')
+
+
 def test_cospa_core_imports_no_rclpy_and_mujoco_only_for_its_robots():
-    """docs/architecture.md's imports column: never rclpy; MuJoCo only in the mujoco_* modules,
-    so that the point-mass pipeline loads without it."""
-    modules = sorted(f'cospa_core.{p.stem}' for p in Path(cospa_core.__file__).parent.glob('*.py'))
+    """docs/architecture.md's imports column: never rclpy; MuJoCo only in MUJOCO_MODULES."""
+    modules = sorted(m.name for m in pkgutil.walk_packages(cospa_core.__path__, 'cospa_core.'))
     code = ('import importlib, sys\n'
             'names = sys.argv[1:]\n'
             'for name in names: importlib.import_module(name)\n'
@@ -146,13 +153,15 @@ def test_cospa_core_imports_no_rclpy_and_mujoco_only_for_its_robots():
         assert result.returncode == 0, result.stderr
         return result.stdout.split()
 
-    point_mass = [m for m in modules if not m.startswith('cospa_core.mujoco')]
+    assert set(MUJOCO_MODULES) <= set(modules)
+    point_mass = [m for m in modules if m not in MUJOCO_MODULES]
     assert imported(point_mass) == ['[]'], 'update the imports column of docs/architecture.md'
-    assert imported(modules) == ["['mujoco']"]
+    for module in MUJOCO_MODULES:
+        assert imported([module]) == ["['mujoco']"], module
 
 
 def test_rliable_aggregates_resample_seeds_within_each_task():
-    from cospa_core.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
+    from cospa_core.analysis.stats import blind_oracle_scores, bootstrap_iqm, performance_profile
     by_method, left_out = blind_oracle_scores({
         'a': {'cospa': [0.0, 10.0, 20.0], 'blind': [0.0, 0.0], 'oracle': [20.0, 20.0]},
         'b': {'cospa': [-1.0, -1.0, 3.0], 'blind': [-1.0], 'oracle': [3.0]},

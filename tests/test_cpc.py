@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cospa_core import cpc
-from cospa_core.probe import linear_probe_accuracy
+from cospa_core.analysis.probe import linear_probe_accuracy
+from cospa_core.learners import cpc
+from cospa_core.policy.codes import encode_episodes
 
 TINY = cpc.CPCConfig(hidden=32, gru_size=8, batch=16, steps_per_episode=4, train_steps=20,
                      updates_per_call=10)
@@ -105,8 +106,8 @@ def test_encode_episodes_ignores_invalid_steps_and_chunking():
     features = jax.random.normal(jax.random.key(0), (n, m, h, 3))
     mask = jnp.arange(h) < jnp.arange(1, n * m + 1).reshape(n, m, 1) % (h + 1)  # some empty
     params = cpc.init(TINY, jax.random.key(1), 3).params
-    codes = cpc.encode_episodes(TINY, params, jnp.where(mask[..., None], features, jnp.nan), mask)
-    np.testing.assert_allclose(codes, cpc.encode_episodes(TINY, params, features, mask, chunk=4),
+    codes = encode_episodes(TINY, params, jnp.where(mask[..., None], features, jnp.nan), mask)
+    np.testing.assert_allclose(codes, encode_episodes(TINY, params, features, mask, chunk=4),
                                rtol=1e-5, atol=1e-6)
     encoder = cpc.MLP(TINY.hidden, TINY.latent_dim)
     per_step = encoder.apply({'params': params['encoder']}, features)
@@ -145,7 +146,7 @@ def test_cpc_identifies_the_deployment_on_a_toy_problem(trained_toy):
 
 def test_linear_probe_reads_the_toy_code_from_episode_codes(trained_toy):
     config, state, _, features, mask, labels = trained_toy
-    codes = np.asarray(cpc.encode_episodes(config, state.params, features, mask))
+    codes = np.asarray(encode_episodes(config, state.params, features, mask))
     d = config.latent_dim
     accuracy = linear_probe_accuracy(codes[:192].reshape(-1, d), labels[:192].ravel(),
                                      codes[192:].reshape(-1, d), labels[192:].ravel())

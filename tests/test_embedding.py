@@ -1,7 +1,7 @@
 """PCA and t-SNE, the report's two views of the latents."""
 import numpy as np
 
-from cospa_core.embedding import pca_2d, tsne_2d
+from cospa_core.analysis.embedding import pca_2d, tsne_2d
 
 
 def nearest_label_agreement(x: np.ndarray, labels: np.ndarray) -> float:

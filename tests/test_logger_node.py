@@ -24,7 +24,7 @@ from helpers import (
 )
 from rosbags.highlevel import AnyReader
 
-from cospa_core.tasks import get_task, task_to_dict
+from cospa_core.tasks.registry import get_task, task_to_dict
 from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -473,7 +473,7 @@ def publish():
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import Float64MultiArray
-    from cospa_core.tasks import get_task
+    from cospa_core.tasks.registry import get_task
     from cospa_ros.contract import EpisodeEvent
     from cospa_ros.node_runtime import DATA_QOS
     from sim_nodes.lockstep import LockstepRun, Reward, State

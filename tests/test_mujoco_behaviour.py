@@ -11,11 +11,11 @@ import jax
 import numpy as np
 import pytest
 
-from cospa_core.checkpoint import CheckpointError
-from cospa_core.mujoco_behaviour import policy_act_fn, train_behaviour
-from cospa_core.mujoco_sac import MujocoSACConfig
-from cospa_core.mujoco_td3 import MujocoTD3Config
-from cospa_core.tasks import TASKS
+from cospa_core.behaviour.legged import policy_act_fn, train_behaviour
+from cospa_core.learners.sac import MujocoSACConfig
+from cospa_core.learners.td3_mujoco import MujocoTD3Config
+from cospa_core.policy.checkpoint import CheckpointError
+from cospa_core.tasks.registry import TASKS
 
 TASK = dataclasses.replace(TASKS['ant_weight'], horizon=50, episodes_per_deployment=4)
 CADENCE = dict(n_envs=8, total_env_steps=2_400, warmup_env_steps=800, steps_per_iteration=4,
@@ -49,7 +49,7 @@ def test_episodes_follow_the_schedule_and_a_saved_run_resumes(tmp_path, config):
     action = np.asarray(policy_act_fn(TASK, config)(actor, obs))
     assert action.shape == (5, TASK.act_dim) and np.all(np.abs(action) <= 1)
     # the policy node's NumPy forward pass gives the same deterministic action
-    from cospa_core.policy import actor_forward, actor_layers
+    from cospa_core.policy.deployed import actor_forward, actor_layers
     np.testing.assert_allclose(actor_forward(actor_layers(actor), obs.astype(np.float64)),
                                action, atol=1e-5)
 
@@ -59,7 +59,7 @@ def test_sac_log_prob_is_the_density_of_the_squashed_gaussian():
     matches the density of u less log |da/du|, also where tanh saturates."""
     import jax.numpy as jnp
 
-    from cospa_core.mujoco_sac import GaussianActor, sample_action
+    from cospa_core.learners.sac import GaussianActor, sample_action
     actor = GaussianActor((8,), 1)
     params = actor.init(jax.random.key(0), jnp.zeros((1, 3)))
     obs = jnp.ones((20_000, 3))
@@ -83,7 +83,7 @@ def test_sac_log_prob_is_the_density_of_the_squashed_gaussian():
 def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_generate(tmp_path):
     """`cospa behaviour --task ant_weight` saves a behaviour checkpoint that the policy node
     loads and that `cospa bags generate` records an archive with, in process."""
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.deployed import load_policy
     out = tmp_path / 'behaviour'
     result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task',
                              'ant_weight', '--budget', 'tiny', '--out', str(out), '--quiet'],
@@ -126,8 +126,8 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
 def test_the_shipped_ant_policy_walks_and_records_ant_weight_by_default(tmp_path):
     """policies/ant_weight (the SAC hour of docs/results.md) is what `cospa bags generate --task
     ant_weight` records with when no --behaviour is given: it must load for the task and walk."""
-    from cospa_core.mujoco_rollout import per_z_figures, play_episodes
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.deployed import load_policy
+    from cospa_core.sim.rollout import per_z_figures, play_episodes
     from cospa_ros.bag_format import validate_archive
     from cospa_ros.shipped import behaviour_policy
     for name in ('ant_weight', 'ant_leg', 'barkour_weight'):   # every legged task has one
@@ -155,8 +155,8 @@ def test_ant_leg_records_with_the_ant_weight_policy_saved_for_its_task(tmp_path)
     """policies/ant_leg is policies/ant_weight's actor, saved for Ant-Leg by `cospa behaviour
     --from` (blind to z, one policy records either drift): the command must rebuild it exactly,
     and refuse a policy of another robot or a checkpoint that is no behaviour policy."""
-    from cospa_core.checkpoint import load_checkpoint
-    from cospa_core.policy import load_policy
+    from cospa_core.policy.checkpoint import load_checkpoint
+    from cospa_core.policy.deployed import load_policy
     from cospa_ros.shipped import behaviour_policy
     out = tmp_path / 'ant_leg'
     command = [sys.executable, '-m', 'cospa_ros.cli', 'behaviour', '--task', 'ant_leg',
@@ -186,7 +186,7 @@ def test_ant_leg_records_with_the_ant_weight_policy_saved_for_its_task(tmp_path)
 def test_the_cli_offers_the_behaviour_learners_that_configs_defines():
     """`cospa behaviour --algorithm` lists its choices and its default literally (the parser
     imports no JAX): they must be configs'."""
-    from cospa_core.configs import BEHAVIOUR_ALGORITHMS, DEFAULT_BEHAVIOUR_ALGORITHM
+    from cospa_core.training.configs import BEHAVIOUR_ALGORITHMS, DEFAULT_BEHAVIOUR_ALGORITHM
     from cospa_ros.cli import build_parser
     parser = build_parser()
     behaviour = next(a for a in parser._subparsers._group_actions[0].choices['behaviour']._actions

@@ -6,8 +6,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cospa_core.mujoco_rollout import play_episodes, play_waves, to_deployments
-from cospa_core.tasks import TASKS
+from cospa_core.sim.rollout import play_episodes, play_waves, to_deployments
+from cospa_core.tasks.registry import TASKS
 from cospa_ros.bag_format import read_archive, validate_archive, write_robot_deployments
 
 
@@ -56,9 +56,10 @@ def test_a_legged_belief_policy_plays_on_the_belief_it_is_trained_on():
     import jax
     import jax.numpy as jnp
 
-    from cospa_core import baselines, borel
-    from cospa_core.configs import default_config
+    from cospa_core.baselines import borel
+    from cospa_core.baselines import fitting as baselines
     from cospa_core.deployments import Normalizer, transition_features
+    from cospa_core.training.configs import default_config
     task = dataclasses.replace(TASKS['ant_weight'], horizon=30, episodes_per_deployment=1)
     cfg = borel.BORELConfig(hidden=16, gru_size=8, decode_steps=4, inference_steps=20)
     config = dataclasses.replace(default_config(task, 'tiny'), borel=cfg)

@@ -10,8 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from cospa_core.mujoco_batch import BatchedEnv
-from cospa_core.mujoco_tasks import (
+from cospa_core.sim.batch import BatchedEnv
+from cospa_core.tasks.interface import RobotState
+from cospa_core.tasks.legged import (
     BARKOUR_HOME,
     BARKOUR_JOINTS,
     MUJOCO_TASKS,
@@ -19,7 +20,6 @@ from cospa_core.mujoco_tasks import (
     odometry_of,
     quat_rotate,
 )
-from cospa_core.task_interface import RobotState
 
 ANT_WEIGHT, ANT_LEG, BARKOUR = (MUJOCO_TASKS[n] for n in ('ant_weight', 'ant_leg',
                                                           'barkour_weight'))

@@ -6,27 +6,26 @@ import jax
 import numpy as np
 import pytest
 
-from cospa_core.checkpoint import CheckpointError, load_checkpoint
-from cospa_core.configs import default_config
+from cospa_core.analysis.diagnostics import code_separation, seed_health
+from cospa_core.analysis.report import write_run
 from cospa_core.deployments import Normalizer, split
-from cospa_core.diagnostics import code_separation, drift_reference, seed_health
-from cospa_core.pipeline import (
-    MethodResult,
+from cospa_core.policy.checkpoint import CheckpointError, load_checkpoint
+from cospa_core.policy.codes import (
     context_windows,
+    deployment_windows,
     episode_codes,
-    evaluate,
-    evaluation_key,
-    fit,
-    fit_and_evaluate,
-    generate_deployments,
-    make_policy,
-    records_z,
+    padded_window,
+    predict,
 )
-from cospa_core.policy import load_policy
-from cospa_core.predictor import deployment_windows, padded_window, predict
-from cospa_core.report import write_run
-from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.tasks import TASKS
+from cospa_core.policy.deployed import load_policy
+from cospa_core.policy.drift import drift_reference
+from cospa_core.tasks.registry import TASKS
+from cospa_core.tasks.schedules import sample_hidden_parameters
+from cospa_core.training.configs import default_config
+from cospa_core.training.evaluate import evaluate, evaluation_key, make_policy
+from cospa_core.training.generate import generate_deployments
+from cospa_core.training.offline_rl import MethodResult
+from cospa_core.training.pipeline import fit, fit_and_evaluate, records_z
 
 
 @pytest.fixture(scope='module')
@@ -246,7 +245,7 @@ def test_deployed_policy_acts_in_bounds_and_refuses_another_robot(tiny_run, tmp_
     policy = load_policy(tmp_path / 'checkpoints' / 'cospa', task)
     policy.warm_up()
     code = policy.predict(np.zeros((0, policy.latent_dim)))
-    act_fn = make_policy(task, policy.config.td3bc, policy.arrays['actor'],
+    act_fn = make_policy(task, policy.arrays['actor'],
                          Normalizer(**policy.arrays['state_norm']))
     for x in (-3.0, 0.0, 3.0):
         obs = np.array([x], np.float32)
@@ -276,8 +275,8 @@ def test_a_method_without_healthy_seeds_writes_no_checkpoint(tiny_run, tmp_path)
 def test_behaviour_noise_has_its_own_seed(tmp_path):
     """Two recording sessions of one behaviour checkpoint replay the same exploration noise
     unless each takes its own noise_seed."""
-    from cospa_core import td3
-    from cospa_core.policy import save_behaviour_checkpoint
+    from cospa_core.learners import td3
+    from cospa_core.policy.deployed import save_behaviour_checkpoint
 
     task, config = TASKS['goal1d'], default_config('goal1d', 'tiny')
     actor = td3.init(task, config.behaviour, jax.random.key(0)).learner.actor

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from cospa_core.tasks import get_task
+from cospa_core.tasks.registry import get_task
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
 from cospa_ros.policy_core import PolicyController
 
@@ -319,7 +319,7 @@ class Recording(StandIn):
 def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
     """Barkour observes its last three states and the two commands between them: the live
     window at each step equals the task's observation of the whole episode, as in training."""
-    from cospa_core.task_interface import RobotState
+    from cospa_core.tasks.interface import RobotState
     from sim_nodes.lockstep import LockstepRun, State
 
     task = dataclasses.replace(get_task('barkour_weight'), horizon=6, episodes_per_deployment=2)

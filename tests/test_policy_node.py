@@ -23,9 +23,9 @@ from helpers import REPO, needs_netns, run_in_netns
 from helpers import run_graph as helpers_run_graph
 
 from cospa_core.deployments import Deployments
-from cospa_core.point_mass import PointMassTask
-from cospa_core.policy import load_policy
-from cospa_core.tasks import get_task
+from cospa_core.policy.deployed import load_policy
+from cospa_core.tasks.point_mass import PointMassTask
+from cospa_core.tasks.registry import get_task
 from cospa_ros.policy_core import PolicyController, context_codes_from_archive
 
 
@@ -40,7 +40,7 @@ def random_episodes(task: PointMassTask, hidden: np.ndarray, seed: int) -> Deplo
     encoder's training distribution for `checkpoint`."""
     import jax
 
-    from cospa_core.deployments import rollout
+    from cospa_core.sim.point_mass import rollout
 
     def act(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
         return jax.random.uniform(key, (task.act_dim,), minval=-task.max_action,
@@ -53,10 +53,10 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One seed of COSPA at the tiny budget on 40 random-command goal1d deployments, no z."""
     import jax
 
-    from cospa_core.configs import default_config
-    from cospa_core.pipeline import fit
-    from cospa_core.policy import save_policy_checkpoint
-    from cospa_core.schedules import sample_hidden_parameters
+    from cospa_core.policy.deployed import save_policy_checkpoint
+    from cospa_core.tasks.schedules import sample_hidden_parameters
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.pipeline import fit
 
     task = get_task('goal1d')
     config = default_config(task, 'tiny', n_deployments=40, seeds=1)
@@ -131,7 +131,7 @@ def test_a_context_archive_of_other_dynamics_is_refused(tmp_path: Path) -> None:
 
     from helpers import make_deployments, small_task
 
-    from cospa_core.tasks import TASKS
+    from cospa_core.tasks.registry import TASKS
     from cospa_ros.bag_format import write_deployments
     goal2d = small_task(TASKS['goal2d'])
     write_deployments(make_deployments(goal2d, 2), goal2d, tmp_path / 'goal', progress=False)

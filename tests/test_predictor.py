@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cospa_core import predictor
+from cospa_core.learners import predictor
+from cospa_core.policy.codes import deployment_windows, padded_window, predict
 
 CONFIG = predictor.PredictorConfig(hidden=64, batch=128, lr=3e-3, train_steps=1500,
                                    updates_per_call=100)
@@ -28,12 +29,12 @@ def test_predictor_learns_a_periodic_code(kind):
     state, metrics = predictor.train(CONFIG, jax.random.key(0), latents)
     assert metrics['loss'].shape == (CONFIG.train_steps,)
     windows = jnp.stack([latents[:, i - CONFIG.context:i] for i in range(CONFIG.context, 20)], 1)
-    predicted = predictor.predict(CONFIG, state.params, windows)  # [N, M - N_c, d]
+    predicted = predict(CONFIG, state.params, windows)  # [N, M - N_c, d]
     assert predicted.shape == latents[:, CONFIG.context:].shape
     mse = float(jnp.mean((predicted - latents[:, CONFIG.context:]) ** 2))
     assert mse < 0.02 * float(latents.var())
     # One code tells the phase, so the padded windows of episodes 1..N_c-1 forecast as well.
-    padded = predictor.predict(CONFIG, state.params, predictor.deployment_windows(
+    padded = predict(CONFIG, state.params, deployment_windows(
         latents, CONFIG.context))[:, 1:CONFIG.context]
     mse = float(jnp.mean((padded - latents[:, 1:CONFIG.context]) ** 2))
     assert mse < 0.02 * float(latents.var())
@@ -46,9 +47,9 @@ def test_training_windows_are_the_padded_windows_a_deployment_meets(full_windows
     config = predictor.PredictorConfig(context=context, batch=512,
                                        full_windows_only=full_windows_only)
     windows, targets = predictor.sample_windows(
-        config, jax.random.key(0), predictor.deployment_windows(jnp.asarray(latents), context),
+        config, jax.random.key(0), deployment_windows(jnp.asarray(latents), context),
         jnp.asarray(latents))
     deployment, episode = np.divmod(np.asarray(targets)[:, 0].astype(int) - 1, 100)
     for w, d, i in zip(np.asarray(windows), deployment, episode, strict=True):
-        np.testing.assert_array_equal(w, predictor.padded_window(latents[d, :i], context))
+        np.testing.assert_array_equal(w, padded_window(latents[d, :i], context))
     assert set(episode) == set(range(context if full_windows_only else 0, m))

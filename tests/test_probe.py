@@ -1,7 +1,7 @@
 """The linear probe: near-perfect on separable classes, chance on random labels."""
 import numpy as np
 
-from cospa_core.probe import class_ids, linear_probe_accuracy
+from cospa_core.analysis.probe import class_ids, linear_probe_accuracy
 
 
 def test_class_ids_maps_to_the_nearest_support_value():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from helpers import REPO, bag_metadata, needs_netns, run_graph, run_in_netns
 
-from cospa_core.tasks import TASKS
+from cospa_core.tasks.registry import TASKS
 from cospa_ros.bag_format import read_archive
 from cospa_ros.bag_format.cdr import TYPESTORE, event_message
 from cospa_ros.contract import (
@@ -281,7 +281,7 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
 def offscreen_rendering() -> str | None:
     """Why MuJoCo cannot render offscreen here (no EGL), or None when it can."""
     probe = subprocess.run([sys.executable, '-c', textwrap.dedent('''
-        from cospa_core.mujoco_video import mujoco
+        from cospa_core.sim.video import mujoco
         model = mujoco.MjModel.from_xml_string('<mujoco><worldbody/></mujoco>')
         mujoco.Renderer(model, 8, 8).render()
     ''')], capture_output=True, text=True, timeout=120)

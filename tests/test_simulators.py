@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cospa_core.task_interface import RobotState
-from cospa_core.tasks import TASKS
+from cospa_core.tasks.interface import RobotState
+from cospa_core.tasks.registry import TASKS
 from cospa_ros.contract import EPISODE_END, EPISODE_START, EpisodeEvent
 from sim_nodes.lockstep import LockstepRun, Reward, State
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from helpers import make_deployments, small_task
 
-from cospa_core.configs import default_config
-from cospa_core.mujoco_tasks import MujocoTask
-from cospa_core.pipeline import has_jax_dynamics, require_jax_dynamics
-from cospa_core.point_mass import PointMassTask
-from cospa_core.tasks import TASKS, get_task, task_from_dict, task_to_dict
+from cospa_core.tasks.legged import MujocoTask
+from cospa_core.tasks.point_mass import PointMassTask
+from cospa_core.tasks.registry import TASKS, get_task, task_from_dict, task_to_dict
+from cospa_core.training.configs import default_config
+from cospa_core.training.generate import has_jax_dynamics, require_jax_dynamics
 from cospa_ros.bag_format import write_deployments
 from cospa_ros.observations import (
     action_from_command,

@@ -3,11 +3,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cospa_core import td3
-from cospa_core.deployments import episode_returns, rollout
+from cospa_core.deployments import episode_returns
+from cospa_core.learners import td3
 from cospa_core.networks import Actor
-from cospa_core.schedules import sample_hidden_parameters
-from cospa_core.tasks import TASKS
+from cospa_core.sim.point_mass import rollout
+from cospa_core.tasks.registry import TASKS
+from cospa_core.tasks.schedules import sample_hidden_parameters
 
 TASK = TASKS['goal1d']
 CONFIG = td3.TD3Config(total_env_steps=60_000, hidden=(64, 64))

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cospa_core import td3bc
+from cospa_core.learners import td3bc
 from cospa_core.networks import Actor
 
 CONFIG = td3bc.TD3BCConfig(hidden=(32, 32), batch_size=128, actor_lr=1e-3, critic_lr=1e-3,

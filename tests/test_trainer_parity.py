@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from cospa_core.pipeline import fit_and_evaluate
+from cospa_core.training.pipeline import fit_and_evaluate
 from cospa_ros.bag_format import read_archive, write_deployments
 
 

@@ -15,8 +15,8 @@ import numpy as np
 from tqdm import tqdm
 
 from cospa_core.deployments import Deployments
-from cospa_core.task_interface import Task
-from cospa_core.tasks import get_task, task_from_dict, task_to_dict
+from cospa_core.tasks.interface import Task
+from cospa_core.tasks.registry import get_task, task_from_dict, task_to_dict
 from cospa_ros.bag_format import cache as bag_cache
 from cospa_ros.bag_format.bag import LoadedBag, load_bag, task_difference
 from cospa_ros.bag_format.checks import (

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from cospa_core.deployments import episode_transitions, transition_arrays
-from cospa_core.task_interface import RobotState, Task
-from cospa_core.tasks import task_from_dict, task_to_dict
+from cospa_core.tasks.interface import RobotState, Task
+from cospa_core.tasks.registry import task_from_dict, task_to_dict
 from cospa_ros.bag_format.cdr import (
     TYPESTORE,
     bulk_decode,

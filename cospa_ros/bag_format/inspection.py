@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cospa_core.tasks import task_to_dict
+from cospa_core.tasks.registry import task_to_dict
 from cospa_ros.bag_format.archive import find_bags, scan
 
 

@@ -25,8 +25,8 @@ import zstandard
 from tqdm import tqdm
 
 from cospa_core.deployments import Deployments
-from cospa_core.task_interface import RobotEpisodes, RobotState, Task
-from cospa_core.tasks import task_to_dict
+from cospa_core.tasks.interface import RobotEpisodes, RobotState, Task
+from cospa_core.tasks.registry import task_to_dict
 from cospa_ros.bag_format.cdr import (
     TYPESTORE,
     bulk_encode,
@@ -310,7 +310,7 @@ def write_deployments(deployments: Deployments, task: Task, out_dir: Path,
 def write_robot_deployments(episodes: RobotEpisodes, task: Task, out_dir: Path,
                             start_ns: int = 0, first_id: int = 0,
                             progress: bool = True) -> list[Path]:
-    """Write episodes played in process (cospa_core.mujoco_rollout), M per deployment in
+    """Write episodes played in process (cospa_core.sim.rollout), M per deployment in
     order, as the simulator node and the logger would record them: JointState with
     velocities, /odom, /commands and /reward each control step, in sim time."""
     m = task.episodes_per_deployment

@@ -1,0 +1,113 @@
+"""Every task by name: the point-mass tasks and the MuJoCo robots, and custom tasks from YAML.
+
+A task's dictionary form (`task_to_dict`) is what checkpoints and bag metadata store; it names
+the robot for a MuJoCo task and the dynamics for a point mass, so that `task_from_dict` builds
+the same class back. Point-mass dictionaries written before the MuJoCo tasks existed read
+unchanged.
+"""
+from __future__ import annotations
+
+import dataclasses
+from numbers import Integral, Real
+from pathlib import Path
+
+import yaml
+
+from cospa_core.tasks.interface import Task
+from cospa_core.tasks.legged import MUJOCO_TASKS, MujocoTask
+from cospa_core.tasks.point_mass import POINT_MASS_TASKS, PointMassTask
+from cospa_core.tasks.schedules import Schedule
+
+TASKS: dict[str, Task] = {**POINT_MASS_TASKS, **MUJOCO_TASKS}
+
+
+def get_task(name_or_path: str) -> Task:
+    """A built-in task by name, or a task defined in a YAML file (see config/custom_task.yaml)."""
+    if name_or_path in TASKS:
+        return TASKS[name_or_path]
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ValueError(f'unknown task {name_or_path!r}: use one of {sorted(TASKS)} '
+                         'or the path of a task YAML file')
+    try:
+        spec = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ValueError(f'{path}: not a task YAML ({yaml_error_line(error)})') from None
+    return task_from_dict(spec, source=str(path))
+
+
+def yaml_error_line(error: yaml.YAMLError) -> str:
+    """A YAML parse error in one line: where, and what (PyYAML's own text spans several)."""
+    mark = getattr(error, 'problem_mark', None)
+    where = f'line {mark.line + 1}, column {mark.column + 1}: ' if mark is not None else ''
+    return where + str(getattr(error, 'problem', None) or error)
+
+
+def task_from_dict(spec: dict, source: str = '<dict>') -> Task:
+    """Build a task from a mapping: optional `base` task, overrides, and a `schedule` mapping.
+
+    Without `base`, a point-mass mapping's `dynamics` names its base (goal1d, goal2d, wind2d);
+    a mapping with a `robot` is a MuJoCo task.
+    """
+    try:
+        return _task_from_mapping(spec)
+    except (TypeError, ValueError, AttributeError) as error:
+        raise ValueError(f'{source}: invalid task definition: {error}') from None
+
+
+def _task_from_mapping(spec: object) -> Task:
+    if not isinstance(spec, dict):
+        raise ValueError(f'a task is a mapping of its fields (base, schedule, horizon, ...), '
+                         f'not {type(spec).__name__}')
+    spec = dict(spec)
+    base_name = spec.pop('base', None) or spec.get('dynamics')
+    if base_name is not None and base_name not in TASKS:
+        raise ValueError(f'base {base_name!r} is not a built-in task: use one of {sorted(TASKS)}')
+    base = TASKS.get(base_name)
+    kind = MujocoTask if 'robot' in spec or isinstance(base, MujocoTask) else PointMassTask
+    if base is None and kind is PointMassTask:
+        raise ValueError(f'no base task: give `base:` (one of {sorted(TASKS)}), or the '
+                         '`dynamics` of a point mass or the `robot` of a MuJoCo task')
+    known = {f.name for f in dataclasses.fields(kind)}
+    if unknown := sorted(set(spec) - known):
+        raise ValueError(f'unknown field(s) {unknown}; a {kind.__name__} has {sorted(known)}')
+    schedule_spec = spec.pop('schedule', None)
+    if schedule_spec is not None and not isinstance(schedule_spec, dict):
+        raise ValueError(f'schedule must be a mapping (shape, low, high, period, sigma, '
+                         f'values), not {schedule_spec!r}')
+    if not schedule_spec and base is None:
+        raise ValueError(f'no schedule: give `schedule:`, or a `base:` task (one of '
+                         f'{sorted(TASKS)}) to take it from')
+    schedule = (Schedule(**{**schedule_spec, 'values': tuple(schedule_spec.get('values', ()))})
+                if schedule_spec else base.schedule)
+    fields = dataclasses.asdict(base) if base else {}
+    fields.pop('schedule', None)
+    if foreign := sorted(set(fields) - known):
+        raise ValueError(f'base {base_name!r} is not a {kind.__name__} (its field(s) '
+                         f'{foreign}): a legged task\'s base is a legged task')
+    fields.update(spec)
+    required = {f.name for f in dataclasses.fields(kind)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    if missing := sorted(required - set(fields) - {'schedule'}):
+        raise ValueError(f'missing field(s) {missing}: give them, or a `base:` task')
+    for name in ('horizon', 'episodes_per_deployment'):
+        value = fields.get(name)
+        if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+            raise ValueError(f'{name} must be an integer of at least 1, got {value!r}')
+    max_action = fields.get('max_action')
+    if isinstance(max_action, bool) or not isinstance(max_action, Real) or not (
+            0 < max_action < float('inf')):
+        raise ValueError(f'max_action must be a finite number above 0, got {max_action!r}')
+    if not isinstance(fields.get('name'), str):
+        raise ValueError(f'name must be a string, got {fields.get("name")!r}')
+    if kind is MujocoTask and not (schedule.support() > 0).all():
+        raise ValueError(f'every z scales a body of the robot ({fields.get("hidden")}), so it '
+                         f'must be above 0; the schedule gives {schedule.support().tolist()}')
+    return kind(schedule=schedule, **fields)
+
+
+def task_to_dict(task: Task) -> dict:
+    """The JSON/YAML form of a task, stored in checkpoints and bag metadata."""
+    fields = dataclasses.asdict(task)
+    fields['schedule']['values'] = list(fields['schedule']['values'])
+    return fields

@@ -1,0 +1,3 @@
+"""Fitting and evaluating: the per-task configurations, the pipeline that fits every method on
+deployment arrays, and evaluation in simulation.
+"""
