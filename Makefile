@@ -4,7 +4,7 @@ VENV := .venv
 STAMP := $(VENV)/.installed
 PYTHON := $(VENV)/bin/python
 
-.PHONY: demo test lint venv clean bags chromium
+.PHONY: demo test lint venv clean bags chromium results-doc
 
 venv: $(STAMP)
 
@@ -29,6 +29,12 @@ chromium:
 
 bags: $(STAMP)
 	$(VENV)/bin/cospa bags generate --task goal2d --out bags/goal2d --deployments 150 --force
+
+# docs/results.md is generated from results/*.json and the narrative in docs/results/*.md; the
+# script needs only the standard library (`--check` says whether the file is stale, and
+# tests/test_results_doc.py runs that in the suite).
+results-doc:
+	$(PYTHON) scripts/results_doc.py
 
 clean:
 	rm -rf $(VENV) build install log .pytest_cache

@@ -8,6 +8,7 @@ import pytest
 
 from cospa_core.analysis.probe import linear_probe_accuracy
 from cospa_core.learners import cpc
+from cospa_core.learners.seed_training import train_seeds
 from cospa_core.policy.codes import encode_episodes
 
 TINY = cpc.CPCConfig(hidden=32, gru_size=8, batch=16, steps_per_episode=4, train_steps=20,
@@ -133,8 +134,17 @@ def trained_toy():
     features, mask, labels = toy_deployments(jax.random.key(0))
     config = cpc.CPCConfig(hidden=64, batch=32, steps_per_episode=8, lr=3e-3, train_steps=1500,
                            updates_per_call=100)
-    state, metrics = cpc.train(config, jax.random.key(1), features, mask)
+    state, metrics = train_one_seed(config, jax.random.key(1), features, mask)
     return config, state, metrics, features, mask, labels
+
+
+def train_one_seed(config, key, features, mask):
+    """One seed through the loop that trains COSPA's five (seed_training.train_seeds)."""
+    state = jax.vmap(lambda k: cpc.init(config, k, features.shape[-1]))(jax.random.split(key, 1))
+    state, history = train_seeds(cpc.make_update(config), state, (features, mask), (None, None),
+                                 config.train_steps // config.updates_per_call, 'cpc', False)
+    metrics = {name: np.concatenate([m[name][0] for m in history]) for name in history[0]}
+    return jax.tree.map(lambda x: x[0], state), metrics
 
 
 def test_cpc_identifies_the_deployment_on_a_toy_problem(trained_toy):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cospa_core.learners import predictor
+from cospa_core.learners.seed_training import train_seeds
 from cospa_core.policy.codes import deployment_windows, padded_window, predict
 
 CONFIG = predictor.PredictorConfig(hidden=64, batch=128, lr=3e-3, train_steps=1500,
@@ -26,7 +27,12 @@ def periodic_latents(kind, n=64, m=20):
 @pytest.mark.parametrize('kind', ['triangle', 'alternating'])
 def test_predictor_learns_a_periodic_code(kind):
     latents = periodic_latents(kind)
-    state, metrics = predictor.train(CONFIG, jax.random.key(0), latents)
+    state = jax.vmap(lambda k: predictor.init(CONFIG, k, latents.shape[-1]))(
+        jax.random.split(jax.random.key(0), 1))
+    state, history = train_seeds(predictor.make_update(CONFIG), state, (latents,), (None,),
+                                 CONFIG.train_steps // CONFIG.updates_per_call, 'predictor', False)
+    state = jax.tree.map(lambda x: x[0], state)
+    metrics = {name: np.concatenate([m[name][0] for m in history]) for name in history[0]}
     assert metrics['loss'].shape == (CONFIG.train_steps,)
     windows = jnp.stack([latents[:, i - CONFIG.context:i] for i in range(CONFIG.context, 20)], 1)
     predicted = predict(CONFIG, state.params, windows)  # [N, M - N_c, d]

@@ -25,9 +25,7 @@ from typing import NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-from tqdm import tqdm
 
 from cospa_core.config import CPCConfig
 from cospa_core.networks import MLP
@@ -202,21 +200,3 @@ def make_update(config: CPCConfig) -> Callable[..., tuple[CPCState, dict]]:
                             length=config.updates_per_call)
 
     return update
-
-
-def train(config: CPCConfig, key: jax.Array, features: jax.Array, mask: jax.Array,
-          progress: bool = False) -> tuple[CPCState, dict[str, np.ndarray]]:
-    """Train from scratch for config.train_steps; metrics per update, [train_steps]."""
-    features, mask = jnp.asarray(features, jnp.float32), jnp.asarray(mask, bool)
-    state = init(config, key, features.shape[-1])
-    update = jax.jit(make_update(config))
-    history = []
-    bar = tqdm(range(config.train_steps // config.updates_per_call), desc='cpc',
-               disable=not progress)
-    for _ in bar:
-        state, metrics = update(state, features, mask)
-        history.append(metrics)
-        if progress:
-            bar.set_postfix(loss=f'{metrics["loss"].mean():.3f}',
-                            accuracy=f'{metrics["accuracy"].mean():.3f}')
-    return state, {k: np.concatenate([np.asarray(m[k]) for m in history]) for k in history[0]}

@@ -18,9 +18,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-from tqdm import tqdm
 
 from cospa_core.config import PredictorConfig
 from cospa_core.networks import Predictor
@@ -84,20 +82,3 @@ def make_update(config: PredictorConfig) -> Callable[[PredictorState, jax.Array]
                             length=config.updates_per_call)
 
     return update
-
-
-def train(config: PredictorConfig, key: jax.Array, latents: jax.Array,
-          progress: bool = False) -> tuple[PredictorState, dict[str, np.ndarray]]:
-    """Train from scratch on standardised latents [N, M, d]; metrics per update."""
-    latents = jnp.asarray(latents, jnp.float32)
-    state = init(config, key, latents.shape[-1])
-    update = jax.jit(make_update(config))
-    history = []
-    bar = tqdm(range(config.train_steps // config.updates_per_call), desc='predictor',
-               disable=not progress)
-    for _ in bar:
-        state, metrics = update(state, latents)
-        history.append(metrics)
-        if progress:
-            bar.set_postfix(loss=f'{metrics["loss"].mean():.4f}')
-    return state, {k: np.concatenate([np.asarray(m[k]) for m in history]) for k in history[0]}

@@ -26,9 +26,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-from tqdm import tqdm
 
 from cospa_core.config import TD3BCConfig
 from cospa_core.learners import td3_core
@@ -111,22 +109,3 @@ def q_value(config: TD3BCConfig, critic_params: dict, obs: jax.Array,
             action: jax.Array) -> jax.Array:
     """Q1(s, a) for standardised `obs` and an action in normalised units."""
     return _networks(config, action.shape[-1])[1].apply(critic_params, obs, action)[0]
-
-
-def train(config: TD3BCConfig, key: jax.Array, buffer: Buffer, obs_dim: int, act_dim: int,
-          progress: bool = True) -> tuple[TD3BCState, dict[str, np.ndarray]]:
-    """One seed, config.train_steps updates: a jitted update called in a loop with a progress bar.
-
-    metrics: per call, the step count and the call's mean critic loss, actor loss and Q.
-    """
-    update = jax.jit(make_update(config), donate_argnums=0)
-    state = init(config, key, obs_dim, act_dim)
-    history = []
-    n_calls = config.train_steps // config.updates_per_call
-    for _ in tqdm(range(n_calls), desc='TD3+BC', disable=not progress):
-        state, metrics = update(state, buffer)
-        history.append(metrics)
-    history = jax.device_get(history)
-    metrics = {name: np.array([m[name] for m in history]) for name in history[0]}
-    metrics['step'] = config.updates_per_call * np.arange(1, n_calls + 1)
-    return state, metrics

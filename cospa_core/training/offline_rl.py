@@ -14,7 +14,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from cospa_core.analysis import diagnostics
 from cospa_core.config import PipelineConfig
@@ -23,6 +22,7 @@ from cospa_core.deployments import (
     Normalizer,
 )
 from cospa_core.learners import td3bc
+from cospa_core.learners.seed_training import train_seeds
 from cospa_core.tasks.interface import Task
 
 
@@ -118,18 +118,18 @@ def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
     obs_dim, act_dim = buffer.obs.shape[-1], buffer.action.shape[-1]
     state = jax.jit(jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim)))(
         jax.random.split(key, config.seeds))
-    update = jax.jit(jax.vmap(td3bc.make_update(cfg), in_axes=(0, None if shared else 0)),
-                     donate_argnums=0)
     n_calls = cfg.train_steps // cfg.updates_per_call
-    steps, curve, losses = [], [], []
-    for call in tqdm(range(1, n_calls + 1), desc=f'TD3+BC {desc}', disable=not progress):
-        state, metrics = update(state, buffer)
-        losses.append(metrics)
+    steps, curve = [], []
+
+    def record_curve(call: int, state: td3bc.TD3BCState) -> None:
         if evaluate is not None and (call % config.eval_every == 0 or call == n_calls):
             steps.append(call * cfg.updates_per_call)
             curve.append(np.asarray(evaluate(state.actor)))
-    losses = jax.device_get(losses)
-    losses = {name: np.stack([m[name] for m in losses]) for name in losses[0]}
+
+    state, history = train_seeds(td3bc.make_update(cfg), state, (buffer,),
+                                 (None if shared else 0,), n_calls, f'TD3+BC {desc}', progress,
+                                 record_curve)
+    losses = {name: np.stack([m[name] for m in history]) for name in history[0]}
     curve = np.stack(curve) if curve else np.zeros((0, config.seeds), np.float32)
     return state, np.array(steps, int), curve, losses
 
