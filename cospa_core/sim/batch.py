@@ -5,9 +5,10 @@ on the cached MjModel of its episode's z (`Batch.set_models`), swapped at the ep
 A control step is one native call of `frame_skip` physics steps for every running simulation,
 so Python costs one call per control step, not per simulation.
 
-The reward and the terminations are computed here from MuJoCo's own quantities (the torso's
-rotation matrix, the free joint's world-frame velocity), independently of the task's pure
-functions of the published messages: tests/test_mujoco_tasks.py checks the two agree.
+The reward and the terminations take their inputs here from MuJoCo's own quantities (the torso's
+rotation matrix, the free joint's world-frame velocity), and their formulas from the task
+(`tasks.legged.barkour_reward` and the others), which the task also applies to the published
+messages: tests/test_mujoco_tasks.py checks the two agree.
 """
 from __future__ import annotations
 
@@ -16,15 +17,13 @@ import numpy as np
 from mujoco import batch as mj_batch
 
 from cospa_core.tasks.legged import (
-    ANT_CTRL_COST,
-    ANT_HEALTHY_Z,
-    BARKOUR_LOWER,
-    BARKOUR_MIN_HEIGHT,
     BARKOUR_STACK,
-    BARKOUR_UPPER,
-    BARKOUR_VELOCITY,
     MujocoTask,
     RobotState,
+    ant_healthy,
+    ant_reward,
+    barkour_healthy,
+    barkour_reward,
     robot_state_of,
 )
 
@@ -120,28 +119,20 @@ class BatchedEnv:
         task = self.task
         action = task.action(command)
         if task.robot == 'ant':
-            forward = (self.qpos[:, 0] - x_before) / task.control_dt
-            return forward + 1.0 - ANT_CTRL_COST * np.sum(action ** 2, -1)
+            return ant_reward((self.qpos[:, 0] - x_before) / task.control_dt, action)
         rotation = self.torso_rotation
         linear_base = np.einsum('nji,nj->ni', rotation, self.qvel[:, :3])
         angular_world = np.einsum('nij,nj->ni', rotation, self.qvel[:, 3:6])
-        velocity_error = ((linear_base[:, 0] - BARKOUR_VELOCITY) ** 2 + linear_base[:, 1] ** 2)
         previous = task.action(self.commands[:, -1])
-        total = (1.5 * np.exp(-velocity_error / 0.25)
-                 - 2.0 * self.qvel[:, 2] ** 2
-                 - 0.05 * np.sum(angular_world[:, :2] ** 2, -1)
-                 - 5.0 * np.sum(rotation[:, :2, 2] ** 2, -1)
-                 - 0.01 * np.sum((action - previous) ** 2, -1))
-        return np.maximum(total * task.control_dt, 0.0)
+        return barkour_reward(linear_base[:, :2], self.qvel[:, 2], angular_world[:, :2],
+                              rotation[:, :2, 2], action, previous, task.control_dt)
 
     def _fallen(self) -> np.ndarray:
         """The episode-ending states, from MuJoCo's state and rotation matrices."""
         height = self.qpos[:, 2]
         finite = np.isfinite(self.qpos).all(-1) & np.isfinite(self.qvel).all(-1)
         if self.task.robot == 'ant':
-            healthy = (height >= ANT_HEALTHY_Z[0]) & (height <= ANT_HEALTHY_Z[1])
+            healthy = ant_healthy(height)
         else:
-            joints = self.qpos[:, 7:]
-            healthy = ((self.torso_rotation[:, 2, 2] >= 0.0) & (height >= BARKOUR_MIN_HEIGHT)
-                       & ((joints >= BARKOUR_LOWER) & (joints <= BARKOUR_UPPER)).all(-1))
+            healthy = barkour_healthy(self.torso_rotation[:, 2, 2], height, self.qpos[:, 7:])
         return ~(healthy & finite)

@@ -48,6 +48,43 @@ BARKOUR_FRAME_DIM = 16   # yaw rate, projected gravity, joint angles - home
 BARKOUR_STACK = 3        # (o_{t-2}, a_{t-2}, o_{t-1}, a_{t-1}, o_t)
 
 
+# The reward and the falls, once: the simulator (cospa_core.sim.batch) computes their inputs from
+# MuJoCo's state, the task (`MujocoTask.reward`, `.terminated`) from what a robot publishes.
+
+def ant_reward(forward_velocity: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """Brax Ant: forward velocity of the torso + 1 - 0.5 |a|^2."""
+    return forward_velocity + 1.0 - ANT_CTRL_COST * np.sum(action ** 2, -1)
+
+
+def ant_healthy(height: np.ndarray) -> np.ndarray:
+    """Brax Ant: the torso height inside [0.2, 1.0]."""
+    return (height >= ANT_HEALTHY_Z[0]) & (height <= ANT_HEALTHY_Z[1])
+
+
+def barkour_reward(velocity_base_xy: np.ndarray, velocity_world_z: np.ndarray,
+                   angular_world_xy: np.ndarray, up_world_xy: np.ndarray, action: np.ndarray,
+                   previous_action: np.ndarray, control_dt: float) -> np.ndarray:
+    """The tutorial's terms that the measurements determine, without its yaw-rate tracking, as
+    the paper: 1.5 exp(-|v_xy - (0.5, 0)|^2 / 0.25) in the base frame, - 2 v_z^2 - 0.05
+    |w_xy|^2 - 5 |up_xy|^2 (world frame) - 0.01 |a_t - a_{t-1}|^2, times the control step and
+    clipped at 0. The tutorial's torque, foot air-time, foot-slip and termination terms need
+    contacts or torques that JointState and Odometry do not carry."""
+    velocity_error = np.sum((velocity_base_xy - [BARKOUR_VELOCITY, 0.0]) ** 2, -1)
+    total = (1.5 * np.exp(-velocity_error / 0.25)
+             - 2.0 * velocity_world_z ** 2
+             - 0.05 * np.sum(angular_world_xy ** 2, -1)
+             - 5.0 * np.sum(up_world_xy ** 2, -1)
+             - 0.01 * np.sum((action - previous_action) ** 2, -1))
+    return np.maximum(total * control_dt, 0.0)
+
+
+def barkour_healthy(up_z: np.ndarray, height: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """The tutorial: upright, the torso at or above 0.18 m, every joint inside the target
+    bounds."""
+    return ((up_z >= 0.0) & (height >= BARKOUR_MIN_HEIGHT)
+            & ((joints >= BARKOUR_LOWER) & (joints <= BARKOUR_UPPER)).all(-1))
+
+
 def quat_rotate(quat_xyzw: np.ndarray, vector: np.ndarray) -> np.ndarray:
     """Rotate vectors [..., 3] by unit quaternions [..., 4] (ROS order x, y, z, w)."""
     u, w = quat_xyzw[..., :3], quat_xyzw[..., 3:]
@@ -197,32 +234,22 @@ class MujocoTask:
     def reward(self, states: RobotState, commands: np.ndarray) -> np.ndarray:
         """r_t [..., T] of states s_0..s_T [..., T+1, .] and commands c_0..c_{T-1} [..., T, J].
 
-        Ant (Brax): forward velocity of the torso (dx / dt) + 1 - 0.5 |a|^2.
-        Barkour (the tutorial's terms that the measurements determine, without its yaw-rate
-        tracking, as the paper): 1.5 exp(-|v_xy - (0.5, 0)|^2 / 0.25) in the base frame,
-        - 2 v_z^2 - 0.05 |w_xy|^2 - 5 |up_xy|^2 (world frame) - 0.01 |a_t - a_{t-1}|^2, times
-        the control step and clipped at 0. The tutorial's torque, foot air-time, foot-slip and
-        termination terms need contacts or torques that JointState and Odometry do not carry.
+        Ant: `ant_reward` of the torso's forward velocity (dx / dt); Barkour: `barkour_reward`
+        of the odometry's base-frame velocity and its world-frame rates and tilt.
         """
         odom = states.odometry
+        action = self.action(commands)
         if self.robot == 'ant':
             forward = (odom[..., 1:, 0] - odom[..., :-1, 0]) / self.control_dt
-            action = self.action(commands)
-            return (forward + 1.0 - ANT_CTRL_COST * np.sum(action ** 2, -1)).astype(np.float32)
+            return ant_reward(forward, action).astype(np.float32)
         after = odom[..., 1:, :]
         quat = after[..., 3:7]
-        velocity_error = np.sum((after[..., 7:9] - [BARKOUR_VELOCITY, 0.0]) ** 2, -1)
         linear_world = quat_rotate(quat, after[..., 7:10])
         angular_world = quat_rotate(quat, after[..., 10:13])
         up = quat_rotate(quat, np.array([0.0, 0.0, 1.0]))
-        action = self.action(commands)
         previous = np.concatenate([np.zeros_like(action[..., :1, :]), action[..., :-1, :]], -2)
-        total = (1.5 * np.exp(-velocity_error / 0.25)
-                 - 2.0 * linear_world[..., 2] ** 2
-                 - 0.05 * np.sum(angular_world[..., :2] ** 2, -1)
-                 - 5.0 * np.sum(up[..., :2] ** 2, -1)
-                 - 0.01 * np.sum((action - previous) ** 2, -1))
-        return np.maximum(total * self.control_dt, 0.0).astype(np.float32)
+        return barkour_reward(after[..., 7:9], linear_world[..., 2], angular_world[..., :2],
+                              up[..., :2], action, previous, self.control_dt).astype(np.float32)
 
     def terminated(self, states: RobotState) -> np.ndarray:
         """bool [..., T]: the state ends the episode (a fall), not a time limit.
@@ -234,12 +261,10 @@ class MujocoTask:
         height = odom[..., 2]
         finite = np.isfinite(odom).all(-1) & np.isfinite(states.position).all(-1)
         if self.robot == 'ant':
-            healthy = (height >= ANT_HEALTHY_Z[0]) & (height <= ANT_HEALTHY_Z[1])
+            healthy = ant_healthy(height)
         else:
             up_z = quat_rotate(odom[..., 3:7], np.array([0.0, 0.0, 1.0]))[..., 2]
-            joints_inside = ((states.position >= BARKOUR_LOWER)
-                             & (states.position <= BARKOUR_UPPER)).all(-1)
-            healthy = (up_z >= 0.0) & (height >= BARKOUR_MIN_HEIGHT) & joints_inside
+            healthy = barkour_healthy(up_z, height, states.position)
         return ~(healthy & finite)
 
     def initial_state(self, model: mujoco.MjModel,
