@@ -16,6 +16,14 @@ DECODES = ('reward', 'next_obs')       # what the baselines' VAEs reconstruct
 POLICY_CODES = ('inferred', 'predicted')
 
 
+def check_decoder(config: BORELConfig | VRNNConfig) -> None:
+    """A baseline VAE's settings: a known decode target, whole calls of updates."""
+    if config.decode not in DECODES:
+        raise ValueError(f'decode {config.decode!r} is not one of {DECODES}')
+    if config.train_steps % config.updates_per_call:
+        raise ValueError('train_steps must be a multiple of updates_per_call')
+
+
 class OnlineCadence:
     """How an online learner alternates collection and updates: every env takes
     steps_per_iteration steps, then one update per update_every of those transitions (a
@@ -171,10 +179,7 @@ class BORELConfig:
     updates_per_call: int = 100
 
     def __post_init__(self) -> None:
-        if self.decode not in DECODES:
-            raise ValueError(f'decode {self.decode!r} is not one of {DECODES}')
-        if self.train_steps % self.updates_per_call:
-            raise ValueError('train_steps must be a multiple of updates_per_call')
+        check_decoder(self)
 
 
 @dataclass(frozen=True)
@@ -193,10 +198,7 @@ class VRNNConfig:
     updates_per_call: int = 100
 
     def __post_init__(self) -> None:
-        if self.decode not in DECODES:
-            raise ValueError(f'decode {self.decode!r} is not one of {DECODES}')
-        if self.train_steps % self.updates_per_call:
-            raise ValueError('train_steps must be a multiple of updates_per_call')
+        check_decoder(self)
 
 
 @dataclass(frozen=True)
