@@ -6,10 +6,13 @@ The format is documented in docs/bag-format.md. One module per concept, as rosba
 - `writer`: a deployment's bag (MCAP chunks with CRCs, metadata.yaml), and
   `write_deployments` / `write_robot_deployments` for deployments generated in process;
 - `storage`: the one place where a bag's bytes are read, and salvage of a cut-off bag;
-- `checks`: the problems a bag can have, and the episode windows;
+- `checks`: the problems a bag can have, the one way to report them (`Problems`) and the one
+  place they become a BagError (`strict`), and the episode windows;
+- `decode`: a bag's topics decoded into arrays, in bulk or message by message;
 - `bag`: one bag decoded and checked, through the task's own functions of the messages;
 - `archive`: an archive read and checked as a whole (`read_archive`, `validate_archive`);
-- `cache`: decoded archives and compiled programs, kept between runs;
+- `cache`: decoded archives, kept between runs (compiled programs are kept by
+  cospa_ros.user_cache; `cache.clear` empties both);
 - `inspection`: what an archive holds (`cospa bags inspect`).
 """
 from cospa_ros.bag_format.archive import (

@@ -2,7 +2,9 @@
 
 One task for the archive (the majority's, naming the odd bags out), each deployment once (no
 repeated ids, no copies of one recording), enough deployments to hold some out; decoded
-archives are cached (cospa_ros.bag_format.cache).
+archives are cached (cospa_ros.bag_format.cache). The checks report to Problems, each bag's
+own or the archive's; `read_archive` is where they become a BagError (`checks.strict`), unless
+`skip_bad` leaves the bad bags out.
 """
 from __future__ import annotations
 
@@ -19,13 +21,8 @@ from cospa_core.tasks.interface import Task
 from cospa_core.tasks.registry import get_task, task_from_dict, task_to_dict
 from cospa_ros.bag_format import cache as bag_cache
 from cospa_ros.bag_format.bag import LoadedBag, load_bag, task_difference
-from cospa_ros.bag_format.checks import (
-    BagError,
-    BagProblem,
-)
-from cospa_ros.contract import (
-    FORMAT_VERSION,
-)
+from cospa_ros.bag_format.checks import BagProblem, Problems, strict
+from cospa_ros.contract import FORMAT_VERSION
 
 CACHE_VERSION = '3'  # bump when a change of the reader changes what it accepts
 
@@ -42,20 +39,28 @@ class ArchiveData:
     salvaged: list[Path]           # bags read up to their cut (salvage)
 
 
-def find_bags(path: Path) -> list[Path]:
-    """The deployment bags of an archive (a directory of bag directories, or one bag)."""
+def find_bags(path: Path, problems: Problems | None = None) -> list[Path]:
+    """The deployment bags of an archive (a directory of bag directories, or one bag).
+
+    No such directory, or no bag in it, is reported to `problems`; without `problems`, it is
+    a BagError."""
     path = Path(path)
+    if problems is None:
+        problems = Problems(path)
+        bags = find_bags(path, problems)
+        strict(problems)
+        return bags
     if not path.is_dir():
         reason = 'does not exist' if not path.exists() else 'is not a directory'
-        raise BagError([BagProblem(path, None, None, f'archive {reason}',
-                                   'pass a bag directory or a directory of bag directories')])
+        problems.add(None, None, f'archive {reason}',
+                     'pass a bag directory or a directory of bag directories')
+        return []
     if (path / 'metadata.yaml').exists() or any(path.glob('*.mcap')):
         return [path]
     bags = sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith('.'))
     if not bags:
-        raise BagError([BagProblem(path, None, None, 'no bags found',
-                                   'an archive holds one bag directory per deployment, '
-                                   'e.g. deployment_00000/metadata.yaml')])
+        problems.add(None, None, 'no bags found', 'an archive holds one bag directory per '
+                     'deployment, e.g. deployment_00000/metadata.yaml')
     return bags
 
 
@@ -71,11 +76,10 @@ def _check_one_task(loaded: list[LoadedBag]) -> None:
     main = holders[0].task
     for x in loaded:
         if x.task is not None and x.task != main:
-            x.refuse(BagProblem(x.path, None, None, f'task {x.task.name!r} differs from the '
-                                f'task {main.name!r} of {n} of the {sum(tasks.values())} bags '
-                                f'(e.g. {holders[0].path.name}) in '
-                                f'{task_difference(x.task, main)}',
-                                'keep one task per archive, or pass --task'))
+            x.refuse(f'task {x.task.name!r} differs from the task {main.name!r} of {n} of the '
+                     f'{sum(tasks.values())} bags (e.g. {holders[0].path.name}) in '
+                     f'{task_difference(x.task, main)}',
+                     'keep one task per archive, or pass --task')
 
 
 def _check_duplicates(loaded: list[LoadedBag]) -> None:
@@ -86,20 +90,19 @@ def _check_duplicates(loaded: list[LoadedBag]) -> None:
     for x in (x for x in loaded if x.arrays is not None):
         by_id.setdefault(x.deployment_id, []).append(x)
         if first_of.setdefault(x.digest, x) is not x:
-            x.refuse(BagProblem(x.path, None, None, f'holds the same states, commands and '
-                                f'rewards as {first_of[x.digest].path.name}: a copy of that '
-                                'recording', 'remove the copy from the archive'))
+            x.refuse(f'holds the same states, commands and rewards as '
+                     f'{first_of[x.digest].path.name}: a copy of that recording',
+                     'remove the copy from the archive')
     for deployment, holders in by_id.items():
         names = [x.path.name for x in holders]
         for x in holders if len(holders) > 1 else ():
-            x.refuse(BagProblem(x.path, None, None, f'deployment id {deployment} is in '
-                                f'{len(holders)} bags ({", ".join(names)})',
-                                'give each deployment its own id (cospa.deployment_id and '
-                                'the events), or remove the wrong bag'))
+            x.refuse(f'deployment id {deployment} is in {len(holders)} bags '
+                     f'({", ".join(names)})', 'give each deployment its own id '
+                     '(cospa.deployment_id and the events), or remove the wrong bag')
 
 
 def scan(bags: list[Path], task: Task | None, salvage: bool, bulk: bool,
-          progress: bool) -> list[LoadedBag]:
+         progress: bool) -> list[LoadedBag]:
     """Load every bag, then check the archive as a whole: one task, each deployment once."""
     loaded = [load_bag(bag, task, salvage, bulk)
               for bag in tqdm(bags, 'reading bags', unit='bag', disable=not progress)]
@@ -113,11 +116,9 @@ def validate_archive(path: Path, task: Task | str | None = None,
                      salvage: bool = False) -> list[BagProblem]:
     """Every problem that `read_archive` would raise or skip; [] for a clean archive."""
     task = get_task(task) if isinstance(task, str) else task
-    try:
-        bags = find_bags(path)
-    except BagError as error:
-        return error.problems
-    return [p for x in scan(bags, task, salvage, True, False) for p in x.problems]
+    problems = Problems(Path(path))
+    bags = find_bags(path, problems)
+    return [*problems, *(p for x in scan(bags, task, salvage, True, False) for p in x.problems)]
 
 
 def read_archive(path: Path, task: Task | str | None = None, skip_bad: bool = False,
@@ -140,35 +141,44 @@ def read_archive(path: Path, task: Task | str | None = None, skip_bad: bool = Fa
                                task and task_to_dict(task)], bags) if cache else None
     data = _from_cache(key, bags) if key else None
     if data is None:
-        data = _assemble(scan(bags, task, salvage, bulk, progress), task)
+        loaded = scan(bags, task, salvage, bulk, progress)
+        data = _assemble(loaded, task)
+        if data is None:  # not one readable bag, so nothing to skip to
+            strict([p for x in loaded for p in x.problems]
+                   or [BagProblem(bags[0], None, None, 'no deployments')])
         if key:
             _to_cache(key, bags, data)
-    if data.skipped and not skip_bad:
-        raise BagError(data.skipped)
+    if not skip_bad:
+        strict(data.skipped)
     if train_fraction is not None:
-        _check_split(path, data, train_fraction)
+        strict(_split_problems(Path(path), data, train_fraction))
     return data
 
 
-def _check_split(path: Path, data: ArchiveData, fraction: float) -> None:
+def _split_problems(path: Path, data: ArchiveData, fraction: float) -> Problems:
+    """Too few readable deployments to hold some out at this train fraction."""
+    problems = Problems(path)
     n = len(data.bags)
     if 0 < round(n * fraction) < n:
-        return
+        return problems
     need = next(k for k in range(2, 10**6) if 0 < round(k * fraction) < k)
     skipped = sorted({p.bag.name for p in data.skipped})
-    raise BagError([BagProblem(Path(path), None, None, f'{n} readable deployment(s)'
-                               + (f' ({len(skipped)} bad bag(s) skipped: {", ".join(skipped)})'
-                                  if skipped else '')
-                               + f'; a train fraction of {fraction} needs at least {need}, so '
-                               'that training and held-out evaluation each get one',
-                               'record more deployments, or fix the skipped bags')])
+    problems.add(None, None, f'{n} readable deployment(s)'
+                 + (f' ({len(skipped)} bad bag(s) skipped: {", ".join(skipped)})'
+                    if skipped else '')
+                 + f'; a train fraction of {fraction} needs at least {need}, so that '
+                 'training and held-out evaluation each get one',
+                 'record more deployments, or fix the skipped bags')
+    return problems
 
 
-def _assemble(loaded: list[LoadedBag], task: Task | None) -> ArchiveData:
+def _assemble(loaded: list[LoadedBag], task: Task | None) -> ArchiveData | None:
+    """The readable bags as one ArchiveData, the others' problems as skipped; None when no bag
+    is readable."""
     good = [x for x in loaded if x.arrays is not None]
     skipped = [p for x in loaded for p in x.problems]
     if not good:
-        raise BagError(skipped or [BagProblem(loaded[0].path, None, None, 'no deployments')])
+        return None
     task = task or good[0].task
     m = task.episodes_per_deployment
     arrays = {}

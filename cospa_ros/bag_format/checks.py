@@ -3,10 +3,17 @@
 The reader (`bag_format.read_archive`) and the validator (`bag_format.validate_archive`) call
 the same checks, so a bag that validates is a bag that reads. Each problem names the bag, the
 topic and the time, and says how to fix it.
+
+One way to report a problem: every check of the package adds it to the `Problems` of its bag
+(or archive) and goes on; a check after which the bag holds nothing more to read returns None
+in place of what it reads, and its caller stops there. No check raises and none returns a list
+of problems. `strict` is the one place where problems become a BagError, called only where the
+caller asks for a readable archive (`read_archive` without `skip_bad`, and `find_bags` and
+`read_storage` called without a `Problems` to report into).
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,6 +78,37 @@ class BagError(Exception):
         super().__init__('\n'.join([head, *(f'  {p}' for p in self.problems)]))
 
 
+class Problems:
+    """What the checks found wrong with one bag (or archive), in the order they found it."""
+
+    def __init__(self, bag: Path) -> None:
+        self.bag = Path(bag)
+        self.found: list[BagProblem] = []
+
+    def add(self, topic: str | None, time_ns: int | None, message: str, hint: str = '') -> None:
+        """Report one problem of this bag: on `topic` (or the bag) at receive time `time_ns`.
+
+        It returns None, so that a check after which there is nothing more to read can
+        `return problems.add(...)`."""
+        self.found.append(BagProblem(self.bag, topic, time_ns, message, hint))
+
+    def __bool__(self) -> bool:
+        return bool(self.found)
+
+    def __len__(self) -> int:
+        return len(self.found)
+
+    def __iter__(self) -> Iterator[BagProblem]:
+        return iter(self.found)
+
+
+def strict(problems: Iterable[BagProblem]) -> None:
+    """The one boundary between reporting and refusing: a BagError naming every problem, if any."""
+    found = list(problems)
+    if found:
+        raise BagError(found)
+
+
 @dataclass(frozen=True)
 class Episode:
     """One complete episode of a bag: its events and its messages (slices of each topic)."""
@@ -83,8 +121,8 @@ class Episode:
     slices: dict[str, slice]     # each step topic -> the episode's messages in bag order
 
 
-def check_finite(bag: Path, topic: str, times: np.ndarray, values: np.ndarray, what: str,
-                 recorded: np.ndarray | None = None) -> list[BagProblem]:
+def check_finite(problems: Problems, topic: str, times: np.ndarray, values: np.ndarray,
+                 what: str, recorded: np.ndarray | None = None) -> None:
     """NaN or infinite `values` [n, ...] (message i was received at times[i]).
 
     `values` are what training gets (float32); `recorded` [n, ...] are the values as the bag
@@ -92,34 +130,33 @@ def check_finite(bag: Path, topic: str, times: np.ndarray, values: np.ndarray, w
     """
     bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
     if not bad.any():
-        return []
+        return
     recorded = values if recorded is None else recorded
     first = int(np.argmax(bad))
-    return [BagProblem(bag, topic, int(times[first]),
-                       f'{int(bad.sum())} message(s) with NaN, infinite or beyond-float32 '
-                       f'(|x| > {np.finfo(np.float32).max:.4g}) {what}, the first '
-                       f'{recorded[first].tolist()}',
-                       'fix the source of the values (a sensor fault or a diverged simulator), '
-                       'or leave the deployment out with `cospa train --skip-bad`')]
+    problems.add(topic, int(times[first]),
+                 f'{int(bad.sum())} message(s) with NaN, infinite or beyond-float32 '
+                 f'(|x| > {np.finfo(np.float32).max:.4g}) {what}, the first '
+                 f'{recorded[first].tolist()}',
+                 'fix the source of the values (a sensor fault or a diverged simulator), '
+                 'or leave the deployment out with `cospa train --skip-bad`')
 
 
-def check_increasing(bag: Path, topic: str, times: np.ndarray,
-                     stamps: np.ndarray) -> list[BagProblem]:
+def check_increasing(problems: Problems, topic: str, times: np.ndarray,
+                     stamps: np.ndarray) -> None:
     """header.stamp must increase from one message to the next."""
     back = np.flatnonzero(np.diff(stamps) <= 0)
     if not len(back):
-        return []
+        return
     i = int(back[0]) + 1
-    return [BagProblem(bag, topic, int(times[i]),
-                       f'header.stamp goes backwards: {format_time(int(stamps[i]))} after '
-                       f'{format_time(int(stamps[i - 1]))} ({len(back)} time(s))',
-                       'stamp each JointState with the time its states were sampled '
-                       '(sim time in simulation) and keep one clock per deployment')]
+    problems.add(topic, int(times[i]),
+                 f'header.stamp goes backwards: {format_time(int(stamps[i]))} after '
+                 f'{format_time(int(stamps[i - 1]))} ({len(back)} time(s))',
+                 'stamp each JointState with the time its states were sampled '
+                 '(sim time in simulation) and keep one clock per deployment')
 
 
-def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
-                     times: Mapping[str, np.ndarray], salvage: bool
-                     ) -> tuple[list[Episode], list[BagProblem]]:
+def segment_episodes(problems: Problems, events: Sequence[tuple[int, EpisodeEvent]],
+                     times: Mapping[str, np.ndarray], salvage: bool) -> list[Episode]:
     """Split the step topics into episodes by the episode events, checking every boundary.
 
     `times` holds the sorted receive times of each step topic the bag records (STEP_TOPICS: the
@@ -128,45 +165,44 @@ def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
     state topic (STATE_TOPICS) and steps of the others. With `salvage`, an episode left open at
     the end of the bag (the cut) is dropped with its messages instead of being a problem.
     """
-    problems: list[BagProblem] = []
     windows: list[tuple[int, int, EpisodeEvent, EpisodeEvent]] = []
     open_event: tuple[int, EpisodeEvent] | None = None
     for t, event in events:
         if event.event == EPISODE_START:
             if open_event is not None:
-                problems.append(BagProblem(
-                    bag, EPISODE_TOPIC, open_event[0],
+                problems.add(
+                    EPISODE_TOPIC, open_event[0],
                     f'episode {open_event[1].episode} has no episode_end before the '
                     f'episode_start of episode {event.episode} at {format_time(t)}',
-                    BOUNDARY_HINT))
+                    BOUNDARY_HINT)
             expected = windows[-1][2].episode + 1 if windows else 0
             if event.episode != expected:
-                problems.append(BagProblem(bag, EPISODE_TOPIC, t,
-                                           f'episode_start of episode {event.episode}; '
-                                           f'expected episode {expected}',
-                                           'number the episodes 0, 1, 2, ... in order'))
+                problems.add(EPISODE_TOPIC, t,
+                             f'episode_start of episode {event.episode}; '
+                             f'expected episode {expected}',
+                             'number the episodes 0, 1, 2, ... in order')
             open_event = (t, event)
         elif event.event == EPISODE_END:
             if open_event is None or open_event[1].episode != event.episode:
-                problems.append(BagProblem(bag, EPISODE_TOPIC, t,
-                                           f'episode_end of episode {event.episode} without '
-                                           'its episode_start', BOUNDARY_HINT))
+                problems.add(EPISODE_TOPIC, t,
+                             f'episode_end of episode {event.episode} without '
+                             'its episode_start', BOUNDARY_HINT)
             else:
                 windows.append((open_event[0], t, open_event[1], event))
             open_event = None
         elif event.event == DEPLOYMENT_END and event.get('episodes') not in (None, len(windows)):
-            problems.append(BagProblem(bag, EPISODE_TOPIC, t,
-                                       f'deployment_end says {event.get("episodes")} episodes; '
-                                       f'the bag holds {len(windows)}', BOUNDARY_HINT))
+            problems.add(EPISODE_TOPIC, t,
+                         f'deployment_end says {event.get("episodes")} episodes; '
+                         f'the bag holds {len(windows)}', BOUNDARY_HINT)
     cut_ns = None
     if open_event is not None:
         if salvage:
             cut_ns = open_event[0]
         else:
-            problems.append(BagProblem(bag, EPISODE_TOPIC, open_event[0],
-                                       f'episode {open_event[1].episode} starts but has no '
-                                       'episode_end: the recording stopped mid-episode',
-                                       SALVAGE_HINT))
+            problems.add(EPISODE_TOPIC, open_event[0],
+                         f'episode {open_event[1].episode} starts but has no '
+                         'episode_end: the recording stopped mid-episode',
+                         SALVAGE_HINT)
 
     starts = np.array([w[0] for w in windows], np.int64)
     ends = np.array([w[1] for w in windows], np.int64)
@@ -183,33 +219,33 @@ def segment_episodes(bag: Path, events: Sequence[tuple[int, EpisodeEvent]],
             for a, b in zip(first, last, strict=True):
                 inside[a:b] = True
             outside = np.flatnonzero(~inside[:n_considered])
-            problems.append(BagProblem(bag, topic, int(t[outside[0]]),
-                                       f'{len(outside)} message(s) lie outside any episode',
-                                       BOUNDARY_HINT))
+            problems.add(topic, int(t[outside[0]]),
+                         f'{len(outside)} message(s) lie outside any episode',
+                         BOUNDARY_HINT)
 
     episodes = []
     for k, (t_start, t_end, start, end) in enumerate(windows):
         counts = {topic: int(bounds[topic][1][k] - bounds[topic][0][k]) for topic in topics}
         steps, hidden = end.get('steps', counts[COMMANDS_TOPIC]), start.get('hidden')
         if not isinstance(steps, int) or not isinstance(hidden, int | float | None):
-            problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
-                                       f'episode {start.episode}: malformed steps {steps!r} or '
-                                       f'hidden {hidden!r}', 'steps is an int, hidden a number'))
+            problems.add(EPISODE_TOPIC, t_start,
+                         f'episode {start.episode}: malformed steps {steps!r} or '
+                         f'hidden {hidden!r}', 'steps is an int, hidden a number')
             continue
         expected = {t: steps + (t in STATE_TOPICS) for t in topics}
         if counts != expected:
             got = ', '.join(f'{counts[x]} on {x}' for x in topics)
             want = ', '.join(f'{expected[x]} on {x}' for x in topics)
-            problems.append(BagProblem(bag, EPISODE_TOPIC, t_start,
-                                       f'episode {start.episode} of {steps} steps has {got}; '
-                                       f'expected {steps + 1} states and {steps} commands '
-                                       f'({want})', 'publish H+1 messages of each state topic '
-                                       '(s_0..s_H), and H commands (and rewards) between the '
-                                       'episode events'))
+            problems.add(EPISODE_TOPIC, t_start,
+                         f'episode {start.episode} of {steps} steps has {got}; '
+                         f'expected {steps + 1} states and {steps} commands '
+                         f'({want})', 'publish H+1 messages of each state topic '
+                         '(s_0..s_H), and H commands (and rewards) between the '
+                         'episode events')
             continue
         episodes.append(Episode(
             start.episode, t_start, t_end, steps,
             float('nan') if hidden is None else float(hidden),
             {topic: slice(int(bounds[topic][0][k]), int(bounds[topic][1][k]))
              for topic in topics}))
-    return episodes, problems
+    return episodes

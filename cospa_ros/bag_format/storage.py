@@ -1,12 +1,13 @@
 """The one place where a bag's bytes are read: metadata.yaml and its MCAP files.
 
-`read_storage` turns a bag directory into its undecoded messages per topic, or raises a
-BagError that names the bag, the file and, where known, the topic and the time. Whatever goes
-wrong while parsing damaged bytes (a bad zstd frame, a CRC mismatch, invalid UTF-8, a record
-that points past its end, a message on an unknown channel), and whatever exception the parser
-raises for it, it is a problem of that bag, so `--skip-bad` can leave the bag out. The
-metadata.yaml is checked against the storage (version, files, topics, types, counts) rather
-than taken on trust. MCAP records: https://mcap.dev/spec.
+`read_storage` turns a bag directory into its undecoded messages per topic, or reports to the
+bag's Problems what stops it, naming the bag, the file and, where known, the topic and the
+time (called without Problems, it raises them as a BagError). Whatever goes wrong while
+parsing damaged bytes (a bad zstd frame, a CRC mismatch, invalid UTF-8, a record that points
+past its end, a message on an unknown channel), and whatever exception the parser raises for
+it, it is a problem of that bag, so `--skip-bad` can leave the bag out. The metadata.yaml is
+checked against the storage (version, files, topics, types, counts) rather than taken on
+trust. MCAP records: https://mcap.dev/spec.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import numpy as np
 import yaml
 import zstandard
 
-from cospa_ros.bag_format.checks import SALVAGE_HINT, BagError, BagProblem
+from cospa_ros.bag_format.checks import SALVAGE_HINT, Problems, strict
 from cospa_ros.bag_format.writer import MCAP_MAGIC
 
 RECORD_HINT = 'record with the cospa logger or write_deployments (see docs/bag-format.md)'
@@ -181,13 +182,8 @@ class _Metadata:
     total: int
 
 
-def _problem(bag: Path, message: str, hint: str = RECORD_HINT, topic: str | None = None,
-             time_ns: int | None = None) -> BagError:
-    return BagError([BagProblem(bag, topic, time_ns, message, hint)])
-
-
-def _read_metadata(bag: Path) -> _Metadata:
-    """metadata.yaml, checked for what this reader relies on."""
+def _read_metadata(bag: Path, problems: Problems) -> _Metadata | None:
+    """metadata.yaml, checked for what this reader relies on; None when it cannot be relied on."""
     try:
         info = yaml.load((bag / 'metadata.yaml').read_text(),
                          _YAML_LOADER)['rosbag2_bagfile_information']
@@ -205,24 +201,28 @@ def _read_metadata(bag: Path) -> _Metadata:
                             count + int(entry['message_count']))
         total = int(info['message_count'])
     except Exception as error:  # noqa: BLE001 - YAML of any shape: a broken file, not a bug
-        raise _problem(bag, f'metadata.yaml is unreadable: {type(error).__name__}: '
-                       f'{error}') from None
+        return problems.add(None, None, f'metadata.yaml is unreadable: '
+                            f'{type(error).__name__}: {error}', RECORD_HINT)
     if type(version) is not int or version not in ROSBAG2_VERSIONS:
-        raise _problem(bag, f'metadata.yaml has version {version!r}; rosbag2 writes versions '
-                       f'{ROSBAG2_VERSIONS[0]} to {ROSBAG2_VERSIONS[-1]}')
+        return problems.add(None, None, f'metadata.yaml has version {version!r}; rosbag2 '
+                            f'writes versions {ROSBAG2_VERSIONS[0]} to {ROSBAG2_VERSIONS[-1]}',
+                            RECORD_HINT)
     if storage != 'mcap' or str(mode).lower() not in ('none', ''):
-        raise _problem(bag, f'storage {storage!r} with compression mode {mode!r}; cospa bags are '
-                       'mcap with zstd chunks', 'convert with rosbags-convert or re-record with '
-                       '--storage mcap --storage-preset-profile zstd_small')
+        return problems.add(None, None, f'storage {storage!r} with compression mode {mode!r}; '
+                            'cospa bags are mcap with zstd chunks', 'convert with '
+                            'rosbags-convert or re-record with --storage mcap '
+                            '--storage-preset-profile zstd_small')
     bad = [f for f in files if not f or Path(f).name != f or not (bag / f).is_file()]
     if bad or not files:
-        raise _problem(bag, f'metadata.yaml lists bag files {files}, of which {bad} are not '
-                       'files of this bag directory', 'copy the whole bag directory; '
-                       'relative_file_paths name the .mcap files beside metadata.yaml')
+        return problems.add(None, None, f'metadata.yaml lists bag files {files}, of which {bad} '
+                            'are not files of this bag directory', 'copy the whole bag '
+                            'directory; relative_file_paths name the .mcap files beside '
+                            'metadata.yaml')
     unlisted = sorted({p.name for p in bag.glob('*.mcap')} - set(files))
     if unlisted:
-        raise _problem(bag, f'{unlisted} are in the bag directory but not in metadata.yaml',
-                       'remove the stray files, or restore the metadata.yaml that lists them')
+        return problems.add(None, None, f'{unlisted} are in the bag directory but not in '
+                            'metadata.yaml', 'remove the stray files, or restore the '
+                            'metadata.yaml that lists them')
     return _Metadata(custom, files, topics, total)
 
 
@@ -231,18 +231,28 @@ def _natural(path: Path) -> tuple:
     return tuple(int(p) if p.isdigit() else p for p in re.split(r'(\d+)', path.name))
 
 
-def read_storage(bag: Path, salvage: bool) -> RawBag:
-    """Every message of `bag`; with `salvage`, a cut or damaged bag up to its first damage."""
+def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> RawBag | None:
+    """Every message of `bag`; with `salvage`, a cut or damaged bag up to its first damage.
+
+    What stops the read is reported to `problems`, and None returned; without `problems`, it is
+    raised as a BagError (`strict`)."""
+    if problems is None:
+        problems = Problems(bag)
+        raw = read_storage(bag, salvage, problems)
+        strict(problems)
+        return raw
     if (bag / 'metadata.yaml').exists():
-        meta = _read_metadata(bag)
+        meta = _read_metadata(bag, problems)
+        if meta is None:
+            return None
         files, custom = meta.files, meta.custom
     elif not any(bag.glob('*.mcap')):
-        raise _problem(bag, 'not a bag directory: no metadata.yaml and no .mcap file',
-                       'an archive is a directory of deployment bag directories; remove '
-                       'anything else')
+        return problems.add(None, None, 'not a bag directory: no metadata.yaml and no .mcap '
+                            'file', 'an archive is a directory of deployment bag directories; '
+                            'remove anything else')
     elif not salvage:
-        raise _problem(bag, 'metadata.yaml is missing (the recorder was killed before it '
-                       'closed the bag?)', SALVAGE_HINT)
+        return problems.add(None, None, 'metadata.yaml is missing (the recorder was killed '
+                            'before it closed the bag?)', SALVAGE_HINT)
     else:
         meta, custom = None, None
         files = [p.name for p in sorted(bag.glob('*.mcap'), key=_natural)]
@@ -253,28 +263,29 @@ def read_storage(bag: Path, salvage: bool) -> RawBag:
         try:
             mcap = _read_mcap(bag / name)
         except OSError as error:
-            raise _problem(bag, f'{name} cannot be read: {error}', 'check the disk and the '
-                           'file permissions') from None
+            return problems.add(None, None, f'{name} cannot be read: {error}', 'check the disk '
+                                'and the file permissions')
         for channel, (topic, schema) in mcap.channels.items():
             msgtype = mcap.schemas[schema]
             if types.setdefault(topic, msgtype) != msgtype:
-                raise _problem(bag, f'{name}: topic {topic} is recorded as both '
-                               f'{types[topic]} and {msgtype}', f'record one type per topic; '
-                               f'{RECORD_HINT}', topic)
+                return problems.add(topic, None, f'{name}: topic {topic} is recorded as both '
+                                    f'{types[topic]} and {msgtype}', 'record one type per '
+                                    f'topic; {RECORD_HINT}')
             times, raws = mcap.messages[channel]
             per_topic.setdefault(topic, []).append((times, raws, i))
         if mcap.cut is not None:
             if not salvage:
-                raise _problem(bag, f'cut off mid-write or corrupt: {mcap.cut}', SALVAGE_HINT,
-                               time_ns=mcap.cut_ns)
+                return problems.add(None, mcap.cut_ns, f'cut off mid-write or corrupt: '
+                                    f'{mcap.cut}', SALVAGE_HINT)
             cut, files = mcap.cut, files[:i + 1]
             break  # salvage keeps what precedes the first damage, never data past a hole
     times, raws, origin = _group(per_topic)
     if cut is not None and not any(len(t) for t in times.values()):
-        raise _problem(bag, f'no complete messages to salvage: {cut}',
-                       'the file holds no complete chunk; re-record')
-    if meta is not None and cut is None:
-        _check_against_metadata(bag, meta, types, times)
+        return problems.add(None, None, f'no complete messages to salvage: {cut}',
+                            'the file holds no complete chunk; re-record')
+    if meta is not None and cut is None and not _agrees_with_metadata(problems, meta, types,
+                                                                      times):
+        return None
     return RawBag(types, times, raws, custom, files, origin,
                   salvaged=meta is None or cut is not None)
 
@@ -294,28 +305,24 @@ def _group(per_topic: dict[str, list[tuple[list[int], list[bytes], int]]]
     return times, raws, origin
 
 
-def _check_against_metadata(bag: Path, meta: _Metadata, types: dict[str, str],
-                            times: dict[str, np.ndarray]) -> None:
+def _agrees_with_metadata(problems: Problems, meta: _Metadata, types: dict[str, str],
+                          times: dict[str, np.ndarray]) -> bool:
     """metadata.yaml must describe the storage: the same topics, types and counts."""
-    problems = []
+    found = len(problems)
     for topic in sorted(set(meta.topics) | set(types)):
         listed, stored = meta.topics.get(topic), types.get(topic)
         count = len(times.get(topic, ()))
         if listed is None or stored is None:
             where = 'metadata.yaml' if listed is None else 'the storage'
-            problems.append(BagProblem(bag, topic, None, f'topic {topic} is missing from '
-                                       f'{where}', 'metadata.yaml and the .mcap files disagree; '
-                                       'restore the bag from a copy, or delete metadata.yaml '
-                                       'and read it with --salvage'))
+            problems.add(topic, None, f'topic {topic} is missing from {where}', 'metadata.yaml '
+                         'and the .mcap files disagree; restore the bag from a copy, or delete '
+                         'metadata.yaml and read it with --salvage')
         elif listed != (stored, count):
-            problems.append(BagProblem(bag, topic, None, f'metadata.yaml says {listed[1]} '
-                                       f'messages of {listed[0]}; the storage holds {count} of '
-                                       f'{stored}', 'restore the bag from a copy, or delete '
-                                       'metadata.yaml and read it with --salvage'))
+            problems.add(topic, None, f'metadata.yaml says {listed[1]} messages of {listed[0]}; '
+                         f'the storage holds {count} of {stored}', 'restore the bag from a '
+                         'copy, or delete metadata.yaml and read it with --salvage')
     stored_total = sum(len(t) for t in times.values())
-    if not problems and meta.total != stored_total:
-        problems.append(BagProblem(bag, None, None, f'metadata.yaml says {meta.total} messages; '
-                                   f'the storage holds {stored_total}', 'restore the bag from '
-                                   'a copy'))
-    if problems:
-        raise BagError(problems)
+    if len(problems) == found and meta.total != stored_total:
+        problems.add(None, None, f'metadata.yaml says {meta.total} messages; the storage holds '
+                     f'{stored_total}', 'restore the bag from a copy')
+    return len(problems) == found
