@@ -30,7 +30,7 @@ that answers each commanded state with its positions (`--role echo`). "floor" ho
 figures, and "over_floor" the node's p99 and longest gap as ratios of the floor's, measured in
 the same run: what rclpy and DDS cost on this machine, apart from what the node adds.
 
-It also runs the node's controller (cospa_ros.policy_core.PolicyController) in this process
+It also runs the node's controller (cospa_ros.policy_modes.LockstepController) in this process
 on the same state stream at 500 Hz, with no ROS: "controller" in the results is what the
 node's own work (observation, forward pass, context hand-off) costs per state.
 
@@ -90,12 +90,12 @@ def controller_cost(checkpoint: Path, rate: float, seconds: float) -> dict:
     import numpy as np
 
     from cospa_core.policy.deployed import load_policy
-    from cospa_ros.policy_core import PolicyController
+    from cospa_ros.policy_modes import LockstepController
 
     policy = load_policy(checkpoint)
     policy.warm_up()
     task, h = policy.task, policy.task.horizon
-    controller = PolicyController(policy, logging.getLogger('latency'), state_timeout=30.0)
+    controller = LockstepController(policy, logging.getLogger('latency'), state_timeout=30.0)
     controller.activate(time.monotonic_ns())
     names, rng, cost = list(task.joint_names), np.random.default_rng(0), []
     t_next = time.perf_counter()

@@ -2,9 +2,10 @@
 
 `ros2 run cospa_ros policy_node --ros-args -p checkpoint:=runs/mine/checkpoints/cospa`
 
-A managed (lifecycle) node, as ros2_control's controllers are, and thin glue over
-`cospa_ros.policy_core.PolicyController`, which holds every rule (lockstep counting, context,
-watchdog, drift alarm):
+A managed (lifecycle) node, as ros2_control's controllers are, and thin glue over its ROS-free
+core, `cospa_ros.policy_core`: the parameters are its `PARAMETERS`, and `configure_controller`
+returns the controller of the mode (`cospa_ros.policy_modes`), which holds every rule
+(lockstep counting, odometry pairing, context, watchdog, drift alarm):
 
 * configure: load and check the checkpoint (a refusal is one error line; with `autostart`
   the process then exits with code 2), compile the policy, prime the context from
@@ -49,10 +50,6 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from cospa_core.policy.checkpoint import CheckpointError
-from cospa_core.policy.deployed import MODES, load_policy
-from cospa_core.tasks.registry import get_task
-from cospa_ros.bag_format.checks import BagError
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     DIAGNOSTICS_TOPIC,
@@ -64,7 +61,8 @@ from cospa_ros.contract import (
 )
 from cospa_ros.node_runtime import DATA_QOS, declare_read_only, run_node, subscribe_episode_events
 from cospa_ros.observations import odometry_values
-from cospa_ros.policy_core import OdometryPairing, PolicyController, context_codes_from_archive
+from cospa_ros.policy_controller import PolicyController
+from cospa_ros.policy_core import PARAMETERS, ConfigureError, PolicySettings, configure_controller
 from cospa_ros.user_cache import use_compilation_cache
 
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
@@ -77,10 +75,6 @@ LEVELS = {'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus
 
 def _stamp_ns(msg: JointState | Odometry) -> int:
     return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-
-
-class ConfigureError(Exception):
-    """A checkpoint, mode or context the node refuses: one line for the log."""
 
 
 def _logged_transition(callback: Callable[..., TransitionCallbackReturn]
@@ -103,31 +97,9 @@ class PolicyNode(LifecycleNode):
     def __init__(self) -> None:
         super().__init__('policy_node')
 
-        param = functools.partial(declare_read_only, self)
-        param('checkpoint', '', 'policy checkpoint directory (<run>/checkpoints/<method>)')
-        param('mode', '', f'one of {", ".join(MODES)}; it must be the checkpoint\'s method '
-              '(empty: the checkpoint\'s)')
-        param('task', '', 'the robot\'s task (name or YAML): refuse a checkpoint of another '
-              '(empty: no check beyond the states\' joint names)')
-        param('seed', 0, 'which of the checkpoint\'s seeds drives')
-        param('noise_seed', -1, 'seed of the behaviour mode\'s exploration noise (negative: the '
-              'seed parameter); give each recording session its own, or it replays the same noise')
-        param('control_rate', 0.0, 'commands per second from the latest state; 0: one per '
-              'state, lockstep (the last state of each episode gets none)',
-              value_range=(0.0, 10_000.0))
-        param('state_timeout', 0.5, 'seconds without a valid state before the safe command '
-              '(in lockstep it must exceed the simulator\'s longest step)',
-              value_range=(0.001, 3600.0))
-        param('code_wait', 0.0, 'lockstep: seconds the first state of an episode may wait for '
-              'the code of the episode before, as in a reset between episodes (0: never wait)',
-              value_range=(0.0, 10.0))
-        param('odom_tolerance', 0.01, 'floating base: seconds between the stamps of a JointState '
-              'and of the /odom it is paired with', value_range=(0.0, 1.0))
-        param('context_bag', '', 'archive whose last episodes prime the context (empty: none)')
-        param('command_subscribers', 1, 'subscriptions /commands must have matched before the '
-              'first command goes out: the robot or simulator, and 2 with a logger, whose bag '
-              'would miss the commands sent before it matched', value_range=(1, 1000))
-        param('autostart', True, 'configure and activate at start')
+        for name, default, description, value_range in PARAMETERS:
+            declare_read_only(self, name, default, description, value_range)
+        declare_read_only(self, 'autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None
         self._unsent: list[Float64MultiArray] = []
         self._awaited_subscribers = 1  # matches of /commands the next command waits for
@@ -185,41 +157,12 @@ class PolicyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _configure(self) -> None:
-        value = {p: self.get_parameter(p).value for p in (
-            'checkpoint', 'mode', 'task', 'seed', 'noise_seed', 'control_rate', 'state_timeout',
-            'context_bag', 'code_wait', 'odom_tolerance', 'command_subscribers')}
-        if not value['checkpoint']:
-            raise ConfigureError('no checkpoint: pass -p checkpoint:=DIR (a directory under '
-                                 '<run>/checkpoints/, or a behaviour policy)')
-        if value['mode'] and value['mode'] not in MODES:
-            raise ConfigureError(f'mode {value["mode"]!r} is not one of {", ".join(MODES)} '
-                                 '(or empty: the checkpoint\'s)')
-        try:
-            task = get_task(value['task']) if value['task'] else None
-            policy = load_policy(value['checkpoint'], task=task, seed=value['seed'],
-                                 noise_seed=None if value['noise_seed'] < 0 else
-                                 value['noise_seed'])
-        except (CheckpointError, ValueError) as error:
-            raise ConfigureError(f'checkpoint refused: {error}') from None
-        if value['mode'] and value['mode'] != policy.method:
-            raise ConfigureError(f'checkpoint refused: {value["checkpoint"]} holds a '
-                                 f'{policy.method!r} policy, not the {value["mode"]!r} mode; '
-                                 f'pass a checkpoints/{value["mode"]} directory')
-        context = None
-        if value['context_bag'] and policy.uses_context:
-            try:
-                context = context_codes_from_archive(policy, value['context_bag'])
-            except (BagError, ValueError) as error:
-                raise ConfigureError(f'context_bag refused: {error}') from None
-        policy.warm_up()
-        rate = value['control_rate']
-        self.controller = PolicyController(policy, self.get_logger(), lockstep=rate == 0,
-                                           state_timeout=value['state_timeout'],
-                                           context=context, code_wait=value['code_wait'])
-
+        settings = PolicySettings.from_values(
+            {name: self.get_parameter(name).value for name, *_ in PARAMETERS})
+        self.controller = configure_controller(settings, self.get_logger())
         self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
                                                            DATA_QOS)
-        self._awaited_subscribers = value['command_subscribers']  # until the first command
+        self._awaited_subscribers = settings.command_subscribers  # until the first command
         self.code_pub = self.create_publisher(Float64MultiArray, PREDICTED_CODE_TOPIC, 10)
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
@@ -227,25 +170,16 @@ class PolicyNode(LifecycleNode):
             subscribe_episode_events(self, self.controller.on_event),
             self.create_subscription(Float64, REWARD_TOPIC, self._on_reward, DATA_QOS),
             self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)]
-        self._pairing = None
-        if policy.task.needs_odometry:
-            self._pairing = OdometryPairing(round(value['odom_tolerance'] * 1e9))
+        if self.controller.task.needs_odometry:
             self._policy_subscriptions.append(self.create_subscription(
                 Odometry, ODOMETRY_TOPIC, self._on_odometry, DATA_QOS))
-        watchdog_period = 1.0 / rate if rate else min(0.05, value['state_timeout'] / 2)
         self._policy_timers = [
-            self.create_timer(watchdog_period, self._on_watchdog, clock=self._steady),
+            self.create_timer(settings.watchdog_period, self._on_watchdog, clock=self._steady),
             self.create_timer(DIAGNOSTICS_PERIOD, self._diagnose, clock=self._steady),
             self.create_timer(FLUSH_PERIOD, self._flush, clock=self._steady)]
-        if rate:
-            self._policy_timers.append(self.create_timer(1.0 / rate, self._on_tick))
-        what = f'{rate:g} Hz' if rate else 'one command per state (lockstep)'
-        context_text = (f', context primed with {len(context)} episode(s)'
-                        if context is not None else '')
-        self.get_logger().info(
-            f'configured: {policy.method} policy for {policy.task.name} (joints '
-            f'{", ".join(policy.task.joint_names)}) from {value["checkpoint"]}, seed '
-            f'{value["seed"]}, {what}{context_text}')
+        if settings.control_rate:
+            self._policy_timers.append(self.create_timer(1.0 / settings.control_rate,
+                                                         self._on_tick))
 
     def _teardown(self) -> None:
         self._unsent.clear()
@@ -284,28 +218,13 @@ class PolicyNode(LifecycleNode):
     # -- callbacks -------------------------------------------------------------------------
 
     def _on_state(self, msg: JointState) -> None:
-        odometry = None
-        if self._pairing is not None:
-            unpaired = self._pairing.unpaired
-            odometry = self._pairing.on_joint_state(_stamp_ns(msg), msg)
-            if self._pairing.unpaired > unpaired:
-                self.get_logger().warning(
-                    f'dropped the JointState stamped {self._pairing.unpaired_stamp_ns * 1e-9:.3f}'
-                    f' s: no {ODOMETRY_TOPIC} stamped within odom_tolerance of it '
-                    f'({self._pairing.unpaired} so far); is {ODOMETRY_TOPIC} published, with '
-                    'the header stamps of the states?', throttle_duration_sec=5.0)
-            if odometry is None:
-                return  # it waits for its /odom
-        self._take_state(msg, odometry)
+        self._publish(self.controller.on_joint_state(msg.name, msg.position, msg.velocity,
+                                                     time.monotonic_ns(), _stamp_ns(msg)))
+        self._report()
 
     def _on_odometry(self, msg: Odometry) -> None:
-        paired = self._pairing.on_odometry(_stamp_ns(msg), odometry_values(msg))
-        if paired is not None:
-            self._take_state(*paired)
-
-    def _take_state(self, msg: JointState, odometry: np.ndarray | None) -> None:
-        self._publish(self.controller.on_state(msg.name, msg.position, msg.velocity,
-                                               time.monotonic_ns(), odometry, _stamp_ns(msg)))
+        self._publish(self.controller.on_odometry(_stamp_ns(msg), odometry_values(msg),
+                                                  time.monotonic_ns()))
         self._report()
 
     def _on_reward(self, msg: Float64) -> None:
@@ -365,8 +284,8 @@ class PolicyNode(LifecycleNode):
                   'state_age_s': 'none yet' if status.state_age is None
                   else f'{status.state_age:.3f}',
                   'episodes': status.episodes, 'dropped_states': status.dropped_states}
-        if self._pairing is not None:
-            values['states_without_odom'] = self._pairing.unpaired
+        if policy.task.needs_odometry:
+            values['states_without_odom'] = status.states_without_odom
         if status.needs_context:
             values.update(context_episodes=status.context_episodes,
                           drift_distance='none yet' if status.drift_distance is None

@@ -113,8 +113,8 @@ def test_the_policy_node_drives_the_ant_from_joint_states_and_odometry(ant_run, 
     assert deployed.mask.sum() == EPISODES * HORIZON or deployed.terminal.any()
     assert np.abs(deployed.action).max() <= 1.0 and np.isfinite(deployed.action).all()
     log = (tmp_path / 'policy.log').read_text()
-    assert 'dropped a state' not in log          # every state matched the robot's joints
-    assert 'dropped the JointState' not in log   # and was paired with its /odom
+    # Every state matched the robot's joints and was paired with its /odom: both drops log so.
+    assert 'dropped a state' not in log
 
 
 @needs_netns

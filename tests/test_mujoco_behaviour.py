@@ -93,7 +93,8 @@ def test_cospa_behaviour_trains_a_legged_robot_for_the_policy_node_and_bags_gene
     policy = load_policy(out)
     assert policy.method == 'behaviour' and policy.task.name == 'ant_weight'
     action = policy.act(np.zeros(policy.task.obs_dim, np.float32), policy.fallback_input())
-    assert action.shape == (8,) and np.all(np.abs(action) <= 1)
+    assert action.shape == (8,) and np.isfinite(action).all()
+    assert np.all(np.abs(policy.task.command(action)) <= 1)   # its command: clipped to bounds
 
     from cospa_ros.bag_format import read_archive, validate_archive
     archive = tmp_path / 'archive'

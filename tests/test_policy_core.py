@@ -1,8 +1,9 @@
 """The policy node's controller without ROS: lockstep counting, context, watchdog, drops, drift.
 
-The tests drive `PolicyController` with a stand-in policy whose calls are plain arithmetic, so
-that each rule is checked exactly and nothing is trained; tests/test_policy_node.py runs the
-controller with a real checkpoint (drift alarm, context from an archive) and in ROS graphs.
+The tests drive the two modes' controllers (`cospa_ros.policy_modes`) with a stand-in policy
+whose calls are plain arithmetic, so that each rule is checked exactly and nothing is trained;
+tests/test_policy_node.py runs the controller with a real checkpoint (drift alarm, context from
+an archive) and in ROS graphs.
 """
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ import pytest
 
 from cospa_core.tasks.registry import get_task
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
-from cospa_ros.policy_core import PolicyController
+from cospa_ros.policy_controller import PolicyController
+from cospa_ros.policy_modes import ControlRateController, LockstepController, make_controller
 
 MS = 1_000_000
 NO_CODE_FORECAST = -0.25  # the stand-in's forecast from the zero window
@@ -58,7 +60,7 @@ class StandIn:
 
 
 def controller(policy: StandIn | None = None, **kwargs: object) -> PolicyController:
-    c = PolicyController(policy or StandIn(), logging.getLogger('test'), **kwargs)
+    c = make_controller(policy or StandIn(), logging.getLogger('test'), **kwargs)
     c.activate(0)
     return c
 
@@ -285,11 +287,78 @@ def test_control_rate_episodes_come_from_events() -> None:
 
 
 def test_inactive_controller_holds_then_answers_the_waiting_state() -> None:
-    c = PolicyController(StandIn(), logging.getLogger('test'))
+    c = LockstepController(StandIn(), logging.getLogger('test'))
     assert state(c, 0.0) is None                    # configured, not active
     assert c.activate(0) is not None                # the waiting s_0 is answered now
     np.testing.assert_array_equal(c.deactivate(), TASK.safe_command)
     assert state(c, 1.0) is None and not c.status(0).stale
+    c.close()
+
+
+def test_each_mode_is_a_controller_of_its_own_that_runs_alone() -> None:
+    """make_controller picks the mode's class; each drives without the other's machinery:
+    lockstep answers states and has no tick, the control rate answers ticks and no state."""
+    lockstep = LockstepController(StandIn('blind'), logging.getLogger('test'))
+    timed = ControlRateController(StandIn('blind'), logging.getLogger('test'))
+    assert lockstep.lockstep and not timed.lockstep and not hasattr(lockstep, 'tick')
+    for c in (lockstep, timed):
+        made = make_controller(StandIn('blind'), logging.getLogger('test'), lockstep=c.lockstep)
+        assert type(made) is type(c)
+        c.activate(0)
+    assert state(lockstep, 0.5) is not None
+    assert state(timed, 0.5) is None and timed.tick(1 * MS) is not None
+    timed.on_event(EpisodeEvent(DEPLOYMENT_START, 0, fields=(('task', {'horizon': 1}),)))
+    lockstep.on_event(EpisodeEvent(EPISODE_END, 0, 0, (('steps', 3),)))  # not a lockstep span
+    # s_1, s_2 of the episode begun above, its s_H (the checkpoint's horizon), the next s_0
+    assert [cmd is None for cmd in play_episode(lockstep, [0.0, 0.0, 0.0])] == \
+        [False, False, True, False]
+    for c in (lockstep, timed):
+        c.close()
+
+
+class Reckless(StandIn):
+    """Acts far beyond the action bounds, as exploration noise may."""
+
+    def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
+        return np.full(self.task.act_dim, 5.0 if obs[0] >= 0 else -5.0)
+
+
+@pytest.mark.parametrize('lockstep', [True, False])
+def test_only_commands_inside_the_action_bounds_leave_either_mode(lockstep) -> None:
+    """The one clip on the way out: the policy's commands, the watchdog's and the last."""
+    c = controller(Reckless('blind'), lockstep=lockstep, state_timeout=0.05)
+    sent = []
+    for k, x in enumerate((0.5, -0.5)):
+        sent.append(c.on_state(['x'], [x], [], k * MS))
+        sent.append(None if lockstep else c.tick(k * MS))
+    sent += [c.watchdog(100 * MS), c.deactivate()]
+    sent = [cmd for cmd in sent if cmd is not None]
+    assert len(sent) == 4
+    np.testing.assert_array_equal(np.concatenate(sent),
+                                  [TASK.max_action, -TASK.max_action, *TASK.safe_command,
+                                   *TASK.safe_command])
+    c.close()
+
+
+def test_a_floating_base_state_without_its_odometry_is_one_more_dropped_state(caplog) -> None:
+    """A JointState waits for its /odom; one replaced by a newer is dropped, and counted with
+    the other drops (one count, its cause kept for the diagnostics)."""
+    ant = dataclasses.replace(get_task('ant_weight'), horizon=3)
+    c = controller(StandIn('blind', ant))
+    names, position, velocity = ant.joint_names, np.zeros(8), np.zeros(8)
+    odometry = np.array([0, 0, 0.55, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0], float)
+    with caplog.at_level(logging.WARNING):
+        assert c.on_joint_state(names, position, velocity, 0, 100 * MS) is None  # waits
+        assert c.on_joint_state(names, position, velocity, 0, 200 * MS) is None  # replaces it
+    assert c.dropped_states == 1 and c.status(0).states_without_odom == 1
+    assert 'stamped 0.100 s (1 so far): no /odom stamped within odom_tolerance' in caplog.text
+    assert c.on_odometry(200 * MS, odometry, 0) is not None          # s_0, paired: answered
+    assert c.on_odometry(300 * MS, odometry, 0) is None              # its state comes later
+    assert c.on_joint_state(names, position, velocity, 0, 300 * MS) is not None  # s_1
+    velocity[0] = np.nan
+    assert c.on_joint_state(names, position, velocity, 0, 300 * MS) is None      # NaN
+    status = c.status(0)
+    assert (status.dropped_states, status.states_without_odom) == (2, 1)
     c.close()
 
 
@@ -426,8 +495,9 @@ def test_the_worker_leaves_out_the_steps_after_a_fall_as_training_does():
 def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
     """Whichever comes first: a JointState takes the nearest /odom within the tolerance, or
     waits for it; a newer waiting state replaces an older one."""
-    from cospa_ros.policy_core import OdometryPairing
-    pairing = OdometryPairing(tolerance_ns=2 * MS)
+    from cospa_ros.policy_controller import OdometryPairing
+    replaced = []
+    pairing = OdometryPairing(tolerance_ns=2 * MS, replaced=replaced.append)
     for t in (0, 50, 100):
         assert pairing.on_odometry(t * MS, np.full(13, t)) is None
     assert pairing.on_joint_state(51 * MS, 'state 51')[0] == 50     # the nearest
@@ -435,7 +505,7 @@ def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
     assert pairing.on_odometry(149 * MS, np.full(13, 149.0))[0] == 'state 150'
     assert pairing.on_joint_state(200 * MS, 'state 200') is None
     assert pairing.on_joint_state(250 * MS, 'state 250') is None     # replaces state 200
-    assert pairing.unpaired == 1 and pairing.unpaired_stamp_ns == 200 * MS
+    assert replaced == [200 * MS]
     assert pairing.on_odometry(200 * MS, np.full(13, 200.0)) is None
     state, odometry = pairing.on_odometry(250 * MS, np.full(13, 250.0))
     assert state == 'state 250' and odometry[0] == 250

@@ -26,7 +26,8 @@ from cospa_core.deployments import Deployments
 from cospa_core.policy.deployed import load_policy
 from cospa_core.tasks.point_mass import PointMassTask
 from cospa_core.tasks.registry import get_task
-from cospa_ros.policy_core import PolicyController, context_codes_from_archive
+from cospa_ros.policy_context import context_codes_from_archive
+from cospa_ros.policy_modes import LockstepController
 
 
 def run_graph(script: str, out: Path, checkpoint: Path, domain: int, timeout: float) -> None:
@@ -89,7 +90,7 @@ def test_drift_alarm_fires_out_of_support_and_stays_quiet_in_support(checkpoint:
         (in_support, policy.drift_threshold, out_of_support)
 
     # The controller raises it from an episode it drives itself under z = 6.
-    c = PolicyController(policy, logging.getLogger('test'))
+    c = LockstepController(policy, logging.getLogger('test'))
     c.activate(0)
     obs = np.array([0.5], np.float32)
     command = c.on_state(['x'], obs, [], 0)
@@ -119,7 +120,7 @@ def test_context_primed_from_an_archive(checkpoint: Path, tmp_path: Path,
     assert codes.shape == (policy.n_context, policy.latent_dim)
     last = policy.encode(d.obs[0, -1], d.action[0, -1], d.reward[0, -1], d.next_obs[0, -1])
     np.testing.assert_allclose(codes[-1], last, rtol=1e-5, atol=1e-5)
-    c = PolicyController(policy, logging.getLogger('test'), context=codes)
+    c = LockstepController(policy, logging.getLogger('test'), context=codes)
     assert c.status(0).conditions == []
     np.testing.assert_allclose(c.episode_input(), policy.predict(codes), rtol=1e-5, atol=1e-6)
     c.close()

@@ -189,7 +189,9 @@ class DeployedPolicy:
         return np.zeros(self.input_dim, np.float32)
 
     def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
-        """The command for `obs` in the task's units, inside the action bounds, never NaN."""
+        """The action for `obs` in the task's units, never NaN. With exploration noise (the
+        behaviour mode) it may lie beyond the action bounds: not clipped here, for its command
+        (`Task.command`) clips it, the one clip on the policy node's way out."""
         state = np.concatenate([np.asarray(obs, np.float64).ravel(),
                                 np.asarray(episode_input, np.float64).ravel()])
         if self._state_mean is not None:
@@ -197,12 +199,11 @@ class DeployedPolicy:
         action = actor_forward(self._layers, state)
         if self.noise_std > 0:
             action = action + self.noise_std * self._rng.standard_normal(action.shape)
-        action = np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0)
-        return self.task.max_action * action
+        return np.nan_to_num(self.task.max_action * action, nan=0.0)
 
     def act_batch(self, obs: np.ndarray, episode_inputs: np.ndarray) -> np.ndarray:
         """`act` for many robots at once, [n, obs_dim] and [n, input_dim]: one jitted forward
-        pass (simulations stepped together; cospa_core.sim.rollout)."""
+        pass (simulations stepped together; cospa_core.sim.rollout), clipped to the bounds."""
         state = np.concatenate([np.asarray(obs, np.float32),
                                 np.asarray(episode_inputs, np.float32)], -1)
         if self._state_mean is not None:

@@ -1,0 +1,380 @@
+"""What the policy node's two modes share, ROS-free: the policy, its input, safety, drift.
+
+`PolicyController` is the base of the two controllers in `cospa_ros.policy_modes` (lockstep
+and control rate), which differ only in when they command and how they count episodes. The
+base holds the rest:
+
+Input. The command stream never waits for the context worker
+(`cospa_ros.policy_context.ContextWorker`): the previous episode input is used until the new
+code is ready. Before the first code the input is the predictor's forecast from the zero
+window, and with fewer than N_c codes from a window padded with the oldest code
+(`cospa_core.policy.codes.padded_window`): the windows the predictor trained on for a
+deployment's first episodes. The status says "no context yet" until the first code. Oracle
+modes take z from each `episode_start` event's `hidden` as it arrives (simulation only).
+
+Safety. Every command leaves through one function, `_command`: `Task.command` of an action,
+which clips it into the action bounds - the one clip on the way out, so that the policy's
+actions (a behaviour policy's noise included: `DeployedPolicy.act` does not clip) and the
+safe command (`Task.safe_command`, as the action it carries out) alike are inside the bounds.
+A state with other joint names, another length, or a NaN or infinite value is dropped, and so
+is a floating base's JointState whose /odom never came (`OdometryPairing`); every drop is
+counted in one place, `_drop`. The watchdog measures state age in wall time (the caller's
+steady clock, so a stopped /clock cannot hide a dead stream): once the latest state is older
+than `state_timeout`, the safe command is due (each mode says how often it is sent).
+
+Drift. Each encoded episode's code is compared with the training codes
+(`DeployedPolicy.drift_distance`); beyond the checkpoint's `drift_threshold` (a margin times
+the 99th percentile of held-out codes' distances, `cospa_core.policy.drift.drift_reference`)
+the drift alarm is raised, and it stays raised until an episode's code is back in range.
+"""
+from __future__ import annotations
+
+import queue
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from cospa_core.methods import NEEDS_Z
+from cospa_core.policy.deployed import DeployedPolicy
+from cospa_core.tasks.interface import RobotState
+from cospa_ros.contract import EPISODE_START, JOINT_STATES_TOPIC, ODOMETRY_TOPIC, EpisodeEvent
+from cospa_ros.core_log import Log
+from cospa_ros.observations import command_from_action, robot_state
+from cospa_ros.policy_context import ContextWorker, EpisodeRecord, EpisodeReport
+
+NO_ODOMETRY = 'no odometry'   # the cause of a drop that `Status.states_without_odom` counts
+
+
+@dataclass(frozen=True)
+class Status:
+    """What the diagnostics report: every condition that is not ok, worst first."""
+
+    active: bool
+    state_age: float | None            # seconds since the latest valid state; None: none yet
+    stale: bool
+    context_episodes: int              # codes in the context (modes with a context)
+    needs_context: bool                # the mode predicts from a context
+    drift_alarm: bool
+    drift_distance: float | None
+    episodes: int
+    dropped_states: int                # every state dropped, whatever the cause
+    states_without_odom: int           # of them, a floating base's with no /odom paired
+
+    @property
+    def conditions(self) -> list[str]:
+        found = []
+        if self.stale:
+            found.append('stale state')
+        if self.drift_alarm:
+            found.append('drift alarm')
+        if self.needs_context and self.context_episodes == 0:
+            found.append('no context yet')
+        return found
+
+
+class OdometryPairing:
+    """Pairs each JointState with the Odometry stamped nearest to it, within `tolerance_ns`,
+    whichever of the two arrives first: a floating base's state is the pair.
+
+    The last `keep` odometry messages are kept; a JointState whose odometry has not arrived
+    waits for it (the latest such state only: a newer one replaces it, and `replaced` is
+    called with the stamp of the one replaced).
+    """
+
+    def __init__(self, tolerance_ns: int, replaced: Callable[[int], object],
+                 keep: int = 16) -> None:
+        self.tolerance_ns = tolerance_ns
+        self.replaced = replaced
+        self.keep = keep
+        self._odometry: dict[int, np.ndarray] = {}
+        self._waiting: tuple[int, object] | None = None
+
+    def on_odometry(self, stamp_ns: int, values: np.ndarray) -> tuple[object, np.ndarray] | None:
+        """Keep an odometry; (the waiting state, its odometry) when it completes that one."""
+        self._odometry[stamp_ns] = values
+        while len(self._odometry) > self.keep:
+            del self._odometry[next(iter(self._odometry))]
+        if self._waiting is not None and abs(self._waiting[0] - stamp_ns) <= self.tolerance_ns:
+            state, self._waiting = self._waiting[1], None
+            return state, values
+        return None
+
+    def on_joint_state(self, stamp_ns: int, state: object) -> np.ndarray | None:
+        """The odometry of a JointState, or None: then the state waits for it."""
+        near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
+        if near:
+            return self._odometry[min(near, key=lambda t: abs(t - stamp_ns))]
+        if self._waiting is not None:
+            self.replaced(self._waiting[0])
+        self._waiting = (stamp_ns, state)
+        return None
+
+
+class PolicyController:
+    """The shared core of one deployed policy's controller; see the module docstring.
+
+    Times are nanoseconds of one steady clock, supplied by the caller. The caller publishes
+    every command returned, in order. All methods run on one thread (the executor's); only
+    the context worker runs beside it. A mode fills in the hooks `_begin_state`, `_hole`,
+    `_take`, `_reward`, `_safe_due` and `_on_activate`.
+    """
+
+    lockstep: bool  # each command answers one state (the node keeps a backlog in order)
+
+    def __init__(self, policy: DeployedPolicy, log: Log, *, state_timeout: float = 0.5,
+                 context: np.ndarray | None = None, odom_tolerance: float = 0.01) -> None:
+        self.policy = policy
+        self.task = policy.task
+        self.log = log
+        self.timeout_ns = round(state_timeout * 1e9)
+        self.active = False
+        self.needs_context = policy.uses_context
+        codes = np.zeros((0, policy.latent_dim)) if context is None else np.asarray(context)
+        self._context_episodes = len(codes)
+        self._worker = ContextWorker(policy, codes) if self.needs_context else None
+        self._encoding = 0                      # episodes handed to the worker, not yet adopted
+        self._input = policy.predict(codes) if self.needs_context else policy.fallback_input()
+        self._safe_action = np.asarray(self.task.action(self.task.safe_command))
+        self._pairing = (OdometryPairing(round(odom_tolerance * 1e9), self._unpaired)
+                         if self.task.needs_odometry else None)
+        # This episode's latest states and the commands after them: what an observation of
+        # `task.history` states needs (Barkour stacks three).
+        self._states: list[RobotState] = []
+        self._commands: list[np.ndarray] = []
+        self._last_state_ns: int | None = None
+        self._active_since_ns: int | None = None
+        self._stale_sent = False
+        self._finished = 0
+        self._reports: list[EpisodeReport] = []
+        self._drift_alarm = False
+        self._drift_distance: float | None = None
+        self.drops: Counter[str] = Counter()    # dropped states by cause: the one count
+
+    @property
+    def dropped_states(self) -> int:
+        return self.drops.total()
+
+    # -- inputs ----------------------------------------------------------------------------
+
+    def on_event(self, event: EpisodeEvent) -> None:
+        """z for the oracle modes; each mode reads the rest of the events it needs."""
+        if event.event == EPISODE_START and self.policy.method in NEEDS_Z:
+            z = event.get('hidden')
+            if isinstance(z, (int, float)) and np.isfinite(z):
+                self._input = self.policy.oracle_input(float(z))
+            else:
+                self.log.warning(f'episode_start without hidden z: the {self.policy.method} '
+                                 'mode keeps its previous input (it needs a simulator that '
+                                 'sends z)')
+
+    def on_joint_state(self, names: Sequence[str], position: Sequence[float],
+                       velocity: Sequence[float] | None, now_ns: int, stamp_ns: int
+                       ) -> np.ndarray | None:
+        """A JointState message; for a floating base, paired with its Odometry first (it may
+        wait for it: `on_odometry` then takes it). What `on_state` returns."""
+        if self._pairing is None:
+            return self.on_state(names, position, velocity, now_ns, None, stamp_ns)
+        odometry = self._pairing.on_joint_state(stamp_ns, (names, position, velocity, stamp_ns))
+        if odometry is None:
+            return None
+        return self.on_state(names, position, velocity, now_ns, odometry, stamp_ns)
+
+    def on_odometry(self, stamp_ns: int, values: np.ndarray, now_ns: int) -> np.ndarray | None:
+        """An Odometry message (a floating base); `on_state` of the JointState it completes."""
+        paired = self._pairing.on_odometry(stamp_ns, values)
+        if paired is None:
+            return None
+        (names, position, velocity, state_stamp_ns), odometry = paired
+        return self.on_state(names, position, velocity, now_ns, odometry, state_stamp_ns)
+
+    def on_state(self, names: Sequence[str], position: Sequence[float],
+                 velocity: Sequence[float] | None, now_ns: int,
+                 odometry: Sequence[float] | None = None, stamp_ns: int = 0
+                 ) -> np.ndarray | None:
+        """Take a state (with its Odometry, for a floating base; `stamp_ns`, its header
+        stamp, names it in a warning); in lockstep, the command to publish for it (None:
+        none due)."""
+        try:
+            state = robot_state(names, position, velocity, odometry, self.task)
+        except ValueError as error:  # not this robot's joints: no step of its episodes
+            self._drop(str(error), stamp_ns)
+            return None
+        self._begin_state()
+        if not all(np.isfinite(x).all() for x in state):
+            self._drop(f'state {np.concatenate(state).tolist()} holds NaN or infinite values',
+                       stamp_ns)
+            self._hole(state)
+            return None
+        self._states = [*self._states, state][-self.task.history:]
+        obs = self._window_observation()
+        self._adopt_results()
+        if self._stale_sent:
+            self.log.info('state stream is back')
+        self._last_state_ns, self._stale_sent = now_ns, False
+        return self._take(state, obs)
+
+    def on_reward(self, reward: float) -> None:
+        """The reward of the oldest command that has none yet."""
+        if not self.task.reward_observable:
+            self._reward(float(reward))
+
+    def watchdog(self, now_ns: int) -> np.ndarray | None:
+        """The safe command when it is due (see the module docstring), else None."""
+        self._adopt_results()
+        if not self.stale(now_ns) or not self._safe_due():
+            return None
+        if not self._stale_sent:
+            age = ('no state yet' if self._last_state_ns is None else
+                   f'latest state {(now_ns - self._last_state_ns) / 1e9:.3f} s old')
+            self.log.warning(f'stale state ({age}, timeout {self.timeout_ns / 1e9:g} s): '
+                             'publishing the safe command')
+        self._stale_sent = True
+        return self._command(self._safe_action)
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def activate(self, now_ns: int) -> np.ndarray | None:
+        """Start commanding; in lockstep, the command for a state that is already waiting."""
+        self.active, self._active_since_ns, self._stale_sent = True, now_ns, False
+        return self._on_activate()
+
+    def deactivate(self) -> np.ndarray:
+        """Stop commanding; the safe command to publish last, so the robot holds still."""
+        self.active = False
+        return self._command(self._safe_action)
+
+    def close(self) -> None:
+        """Stop the context worker (it finishes the episode it is encoding)."""
+        if self._worker is not None:
+            self._worker.close()
+
+    # -- state -----------------------------------------------------------------------------
+
+    def stale(self, now_ns: int) -> bool:
+        """Active, and no valid state for `state_timeout` (since activation, if none yet)."""
+        if not self.active:
+            return False
+        since = self._active_since_ns if self._last_state_ns is None else self._last_state_ns
+        return now_ns - since > self.timeout_ns
+
+    def episode_input(self) -> np.ndarray:
+        """What the policy is conditioned on now (code, z feature, or empty)."""
+        return self._input
+
+    def take_reports(self) -> list[EpisodeReport]:
+        """The episodes finished since the last call, oldest first."""
+        self._adopt_results()
+        reports, self._reports = self._reports, []
+        return reports
+
+    def status(self, now_ns: int) -> Status:
+        self._adopt_results()
+        age = None if self._last_state_ns is None else (now_ns - self._last_state_ns) / 1e9
+        return Status(self.active, age, self.stale(now_ns),
+                      self._context_episodes, self.needs_context, self._drift_alarm,
+                      self._drift_distance, self._finished, self.dropped_states,
+                      self.drops[NO_ODOMETRY])
+
+    # -- the modes' hooks ------------------------------------------------------------------
+
+    def _begin_state(self) -> None:
+        """A state of this robot's joints arrives (valid or not), before it is taken."""
+
+    def _hole(self, state: RobotState) -> None:
+        """A state of this robot's joints that was dropped (NaN or infinite)."""
+
+    def _take(self, state: RobotState, obs: np.ndarray) -> np.ndarray | None:
+        raise NotImplementedError
+
+    def _reward(self, reward: float) -> None:
+        raise NotImplementedError
+
+    def _safe_due(self) -> bool:
+        """Stale: whether the safe command goes out now."""
+        raise NotImplementedError
+
+    def _on_activate(self) -> np.ndarray | None:
+        return None
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _drop(self, reason: str, stamp_ns: int, cause: str = 'state') -> None:
+        """Count a dropped state (every drop is counted here) and warn at the 1st, 2nd, 4th,
+        8th, ... drop."""
+        self.drops[cause] += 1
+        n = self.dropped_states
+        if n & (n - 1) == 0:
+            self.log.warning(f'dropped a state on {JOINT_STATES_TOPIC} stamped '
+                             f'{stamp_ns * 1e-9:.3f} s ({n} so far): {reason}')
+
+    def _unpaired(self, stamp_ns: int) -> None:
+        self._drop(f'no {ODOMETRY_TOPIC} stamped within odom_tolerance of it; is '
+                   f'{ODOMETRY_TOPIC} published, with the header stamps of the states?',
+                   stamp_ns, NO_ODOMETRY)
+
+    def _window_observation(self) -> np.ndarray:
+        """task.observation of the latest states and the commands between them, the same
+        function the bag reader applies to whole episodes (the episode's start pads alike)."""
+        n = len(self._states)
+        states = RobotState(*(np.stack(x) for x in zip(*self._states, strict=True)))
+        commands = self._commands[-(n - 1):] if n > 1 else []
+        commands = [self.task.safe_command] * (n - 1 - len(commands)) + commands
+        commands = (np.stack(commands) if commands else
+                    np.zeros((0, self.task.act_dim)))
+        return self.task.observation(states, commands)[-1]
+
+    def _command(self, action: np.ndarray) -> np.ndarray:
+        """The one way out: the command of an action, clipped into the action bounds by
+        `Task.command` (`command_from_action`). Every command returned comes from here."""
+        return command_from_action(action, self.task)
+
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's command for `obs`, kept in the observation window."""
+        command = self._command(self.policy.act(obs, self._input))
+        self._commands = [*self._commands, command][-self.task.history:]
+        return command
+
+    def _finish(self, episode: EpisodeRecord, steps: int) -> None:
+        """Hand a finished episode to the worker, or report its return at once."""
+        number = self._finished
+        self._finished += 1
+        if steps < 1 or len(episode.commands) < steps:
+            self.log.info(f'episode {number}: {len(episode.commands)} command(s) for '
+                          f'{steps} step(s) (not all commanded here): not used as context')
+            return
+        if any(obs is None for obs in episode.obs[:steps + 1]):
+            self.log.info(f'episode {number}: a state was dropped: not used as context')
+            return
+        if self._worker is not None:
+            self._worker.submit(number, episode, steps)
+            self._encoding += 1
+            return
+        self._reports.append(EpisodeReport(number, steps, float(np.sum(episode.rewards[:steps])),
+                                           None, None, False, None))
+
+    def _adopt_results(self) -> None:
+        if self._worker is None:
+            return
+        while True:
+            try:
+                self._adopt(self._worker.results.get_nowait())
+            except queue.Empty:
+                return
+
+    def _adopt(self, report: EpisodeReport | Exception) -> None:
+        """Take the worker's result: the next input, the drift state and the report."""
+        self._encoding -= 1
+        if isinstance(report, Exception):
+            self.log.warning(f'encoding an episode failed ({report!r}); the input stays')
+            return
+        self._context_episodes += 1
+        self._input = report.next_input
+        self._drift_distance = report.drift_distance
+        if report.drift_alarm and not self._drift_alarm:
+            self.log.warning(f'drift alarm: episode {report.episode} code is '
+                             f'{report.drift_distance:.3f} from the training codes '
+                             f'(threshold {self.policy.drift_threshold:.3f})')
+        self._drift_alarm = report.drift_alarm
+        self._reports.append(report)
