@@ -4,19 +4,19 @@
 
 Per task, one dataset (behaviour policy + recording) is shared by every method and seed, as in
 the paper. Methods then train in two worker processes, one per core (COSPA in one, Blind and
-Oracle in the other), each with all its seeds in one vmapped program. Every number printed is
-measured in this run. Writes results/paper_table_lowdim.json and results/paper_table_lowdim.md.
+Oracle in the other: cospa_core/training/parallel.py, as `cospa train` trains), each with all
+its seeds in one vmapped program. Every number printed is measured in this run. Writes
+results/paper_table_lowdim.json and results/paper_table_lowdim.md.
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
 import json
-import os
-import subprocess
-import sys
 import tempfile
 import time
+import traceback
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -26,40 +26,26 @@ PAPER_TARGETS = {'goal1d': -20.4, 'goal2d': -39.1, 'wind2d': 21.3}
 WORKER_GROUPS = (('cospa',), ('blind', 'oracle'))
 
 
-def worker(args: argparse.Namespace) -> None:
-    """Train `args.methods` on a saved dataset, one at a time; write each method's per-seed
-    scores as `<method>.json` in `args.out` as soon as it is done, so that a stopped run
-    resumes at the next method (each method's key is its own, so the order changes nothing)."""
-    import jax
-
-    from cospa_core.deployments import Deployments
-    from cospa_core.tasks.registry import get_task
-    from cospa_core.training.configs import default_config
-    from cospa_core.training.pipeline import fit_and_evaluate
-    task = get_task(args.task)
-    config = default_config(task, args.budget, seeds=args.seeds)
-    with np.load(args.data) as data:
-        deployments = Deployments(*(data[name] for name in Deployments._fields))
-    for method in args.methods.split(','):
-        start = time.perf_counter()
-        results, _ = fit_and_evaluate(task, deployments, config, (method,),
-                                      jax.random.key(args.seed), progress=False)
-        r = results[method]
-        entry = {'per_seed': r.open_loop.tolist(),
-                 'closed_loop': None if r.closed_loop is None else r.closed_loop.tolist(),
-                 'probe_accuracy': r.diagnostics.get('probe_accuracy'),
-                 'failed_seeds': [s for s, h in enumerate(r.health) if not h['healthy']],
-                 'seconds': r.diagnostics['seconds'],
-                 'worker_seconds': time.perf_counter() - start}
-        done = Path(args.out) / f'{method}.json'
-        done.with_suffix('.part').write_text(json.dumps(entry))
-        done.with_suffix('.part').rename(done)  # a killed worker leaves no half-written result
+def keep_method(run_dir: Path, method: str, result, seconds: float) -> None:
+    """In the worker, as each method is done: its per-seed scores as `<method>.json` in
+    `run_dir`, so that a stopped run resumes at the next method (each method's key is its own,
+    so the order changes nothing)."""
+    entry = {'per_seed': result.open_loop.tolist(),
+             'closed_loop': None if result.closed_loop is None else result.closed_loop.tolist(),
+             'probe_accuracy': result.diagnostics.get('probe_accuracy'),
+             'failed_seeds': [s for s, h in enumerate(result.health) if not h['healthy']],
+             'seconds': result.diagnostics['seconds'],
+             'worker_seconds': seconds}
+    done = run_dir / f'{method}.json'
+    done.with_suffix('.part').write_text(json.dumps(entry))
+    done.with_suffix('.part').rename(done)  # a killed worker leaves no half-written result
 
 
 def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
              groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS, budget: str = 'fast',
              cache: Path | None = None) -> dict:
-    """Every method of `groups` on one task's shared dataset, a worker process per group.
+    """Every method of `groups` on one task's shared dataset, a worker process per group
+    (cospa_core/training/parallel.py, as `cospa train` trains), one method at a time.
 
     Each finished method is kept in `workdir/<task>-<budget>-<seeds>seeds-<seed>/` beside the
     dataset's SHA-256, and the dataset in `cache` (default: that folder). A rerun reuses the
@@ -68,9 +54,11 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
     """
     import jax
 
+    from cospa_core.deployments import Deployments
     from cospa_core.tasks.registry import get_task
     from cospa_core.training.configs import default_config
     from cospa_core.training.generate import generate_deployments
+    from cospa_core.training.parallel import fit_in_processes
     task = get_task(task_name)
     config = default_config(task, budget, seeds=seeds)
     start = time.perf_counter()
@@ -95,23 +83,18 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
             (run_dir / f'{method}.json').unlink()
     recorded.write_text(digest + '\n')
     data_seconds = time.perf_counter() - start
-    env = {**os.environ, 'XLA_FLAGS': '--xla_cpu_multi_thread_eigen=false '
-           'intra_op_parallelism_threads=1', 'PYTHONPATH': str(ROOT)}
     reused = [m for g in groups for m in g if (run_dir / f'{m}.json').exists()]
-    procs = []
-    for core, methods in enumerate(groups):
-        todo = [m for m in methods if m not in reused]
-        if todo:
-            cmd = ['taskset', '-c', str(core % os.cpu_count()), sys.executable, __file__,
-                   '--worker', '--task', task_name, '--data', str(data_path), '--methods',
-                   ','.join(todo), '--seeds', str(seeds), '--seed', str(seed),
-                   '--budget', budget, '--out', str(run_dir)]
-            procs.append(subprocess.Popen(cmd, env=env))
-    for proc in procs:
-        if proc.wait() != 0:
-            raise SystemExit(f'a worker for {task_name} failed with exit code '
-                             f'{proc.returncode}; the methods done so far are kept in '
-                             f'{run_dir}, and rerunning resumes from them')
+    with np.load(data_path) as data:
+        deployments = Deployments(*(data[name] for name in Deployments._fields))
+    try:  # each group's worker on a core of its own, with XLA on one thread
+        fit_in_processes(task, deployments, config,
+                         [tuple(m for m in g if m not in reused) for g in groups], seed,
+                         pin=True, done=partial(keep_method, run_dir))
+    except Exception as error:  # its traceback printed, then how to resume
+        traceback.print_exception(error)
+        raise SystemExit(f'a worker for {task_name} failed ({type(error).__name__}: {error}); '
+                         f'the methods done so far are kept in {run_dir}, and rerunning '
+                         'resumes from them') from None
     merged = {m: finished_method(run_dir / f'{m}.json') for g in groups for m in g}
     return {'methods': merged, 'data_seconds': data_seconds, 'run_dir': run_dir,
             'data_path': data_path, 'reused': reused,
@@ -205,14 +188,7 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_lowdim.json')
     parser.add_argument('--merge', nargs='+', type=Path, metavar='JSON',
                         help='combine the tables of earlier runs (e.g. one task each) into --out')
-    parser.add_argument('--budget', default='fast', help=argparse.SUPPRESS)
-    parser.add_argument('--worker', action='store_true', help=argparse.SUPPRESS)
-    parser.add_argument('--task', help=argparse.SUPPRESS)
-    parser.add_argument('--data', help=argparse.SUPPRESS)
-    parser.add_argument('--methods', help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.worker:
-        return worker(args)
     table = {'tasks': {}, 'timing': {}, 'budgets': {}}
     if args.merge:
         for path in args.merge:

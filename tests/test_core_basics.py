@@ -182,7 +182,7 @@ def test_rliable_aggregates_resample_seeds_within_each_task():
 
 
 def test_the_trainer_splits_methods_between_its_two_workers_by_cost():
-    from cospa_ros.cli import worker_groups
+    from cospa_core.training.parallel import worker_groups
     assert worker_groups(('cospa', 'blind', 'oracle')) == [('cospa',), ('blind', 'oracle')]
     assert worker_groups(('blind', 'cospa', 'vrnn', 'borel', 'contrabar', 'oracle')) == [
         ('cospa', 'contrabar', 'oracle'), ('vrnn', 'borel', 'blind')]   # costs 6 and 5
