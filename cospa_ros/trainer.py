@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from cospa_ros import cli
+from cospa_ros.cli.parser import main as cospa
 
 
 def strip_ros_args(argv: list[str]) -> list[str]:
@@ -25,7 +25,7 @@ def strip_ros_args(argv: list[str]) -> list[str]:
 
 def main(args: list[str] | None = None) -> int:
     argv = strip_ros_args(sys.argv[1:] if args is None else list(args))
-    return cli.main(['train', *argv])
+    return cospa(['train', *argv])
 
 
 if __name__ == '__main__':

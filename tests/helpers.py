@@ -138,8 +138,8 @@ def _kill_group(pgid: int) -> None:
 
 
 def run_bags_cli(*args: object) -> subprocess.CompletedProcess:
-    """`cospa_ros.bags_cli` in a real process: exit code and output as a user sees them."""
-    return subprocess.run([sys.executable, '-m', 'cospa_ros.bags_cli', *map(str, args)],
+    """`cospa_ros.cli.bags` in a real process: exit code and output as a user sees them."""
+    return subprocess.run([sys.executable, '-m', 'cospa_ros.cli.bags', *map(str, args)],
                           cwd=REPO, capture_output=True, text=True, timeout=120)
 
 

@@ -16,9 +16,10 @@ from helpers import (
 )
 
 from cospa_core.tasks.registry import TASKS
-from cospa_ros import bags_cli, cli
+from cospa_ros import cli
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
 from cospa_ros.bag_format.cdr import TYPESTORE
+from cospa_ros.cli import bags as bags_cli
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
@@ -330,7 +331,7 @@ def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch
     import cospa_core.policy.deployed
     import cospa_core.training.generate
     saved = []
-    monkeypatch.setattr(cli, 'task_named', lambda name: TASK)
+    monkeypatch.setattr(bags_cli, 'task_named', lambda name: TASK)
     monkeypatch.setattr(cospa_core.training.generate, 'generate_deployments',
                         lambda task, config, key, progress: (good[1], 'actor', None))
     monkeypatch.setattr(cospa_core.policy.deployed, 'save_behaviour_checkpoint',

@@ -15,7 +15,6 @@ from helpers import make_archive, masked_equal, read_bag, rewrite_bag, small_tas
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from cospa_core.tasks.registry import TASKS, task_to_dict
-from cospa_ros import bags_cli
 from cospa_ros.bag_format import (
     BagError,
     format_inspection,
@@ -25,6 +24,7 @@ from cospa_ros.bag_format import (
 )
 from cospa_ros.bag_format.cdr import TYPESTORE, event_message
 from cospa_ros.bag_format.writer import DeploymentBagWriter
+from cospa_ros.cli import bags as bags_cli
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_TOPIC,

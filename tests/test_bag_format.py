@@ -284,7 +284,8 @@ def test_cache_is_bounded_and_clears(tmp_path, monkeypatch, capsys):
 
 
 def test_cli_last_resort_is_one_line_and_a_log(monkeypatch, capsys):
-    from cospa_ros import bags_cli, cli
+    from cospa_ros import cli
+    from cospa_ros.cli import bags as bags_cli
 
     def broken(args):
         raise ZeroDivisionError('a bug')

@@ -121,7 +121,8 @@ def test_launch_starts_each_node_with_the_bringup_yaml(bringup: str,
     import yaml
 
     from cospa_ros import launcher
-    from cospa_ros.launcher import NODES, config_file, main, node_commands
+    from cospa_ros.cli.launch import main
+    from cospa_ros.launcher import NODES, config_file, node_commands
     monkeypatch.setattr(launcher, 'run', lambda *_: pytest.fail('the nodes were started'))
 
     config = config_file(bringup)

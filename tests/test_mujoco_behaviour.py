@@ -188,7 +188,7 @@ def test_the_cli_offers_the_behaviour_learners_that_configs_defines():
     """`cospa behaviour --algorithm` lists its choices and its default literally (the parser
     imports no JAX): they must be configs'."""
     from cospa_core.training.configs import BEHAVIOUR_ALGORITHMS, DEFAULT_BEHAVIOUR_ALGORITHM
-    from cospa_ros.cli import build_parser
+    from cospa_ros.cli.parser import build_parser
     parser = build_parser()
     behaviour = next(a for a in parser._subparsers._group_actions[0].choices['behaviour']._actions
                      if a.dest == 'algorithm')

@@ -1,11 +1,11 @@
-"""`cospa bags generate|validate|inspect`: make, check and summarise bag archives;
-`cospa cache clear`: empty the cache of decoded archives.
+"""`cospa bags generate|validate|inspect|task`: make, check and summarise bag archives, and
+print a task's JSON as a bag names it; `cospa cache clear`: empty the cache of decoded archives.
 
-`register` adds the `bags` group to the commands of cospa_ros.cli, and `register_cache` the
-`cache` group; each command sets `func(args) -> exit code`. What the user can fix is raised,
-as a UsageError or the reader's BagError, and cospa_ros.cli.main prints it once, as
-`cospa: error: ...`, with exit 2 and no traceback. `inspect` prints its summary, and exits 2
-when the summary lists problems.
+`register` adds the `bags` group to the top-level commands (cospa_ros/cli/parser.py), and
+`register_cache` the `cache` group; each command sets `func(args) -> exit code`. What the user
+can fix is raised, as a UsageError or the reader's BagError, and cospa_ros.cli.usage.run prints
+it once, as `cospa: error: ...`, with exit 2 and no traceback. `inspect` prints its summary,
+and exits 2 when the summary lists problems.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from cospa_core.tasks.interface import Task
 from cospa_core.tasks.registry import task_to_dict
-from cospa_ros import cli, user_cache
+from cospa_ros import user_cache
 from cospa_ros.bag_format import (
     BagError,
     format_inspection,
@@ -26,6 +26,14 @@ from cospa_ros.bag_format import (
     write_robot_deployments,
 )
 from cospa_ros.bag_format import cache as bag_cache
+from cospa_ros.cli.usage import (
+    UsageError,
+    check_writable,
+    new_checkpoint_dir,
+    positive_int,
+    run,
+    task_named,
+)
 from cospa_ros.shipped import behaviour_policy, resolve
 
 LEGGED_ENVS = 40  # simulations stepped together when recording a legged task in process
@@ -34,8 +42,10 @@ EPILOG = 'The bag format, its checks and salvage are described in docs/bag-forma
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    """Add the `bags` group (`generate`, `validate`, `inspect`) to the top-level commands."""
-    bags = commands.add_parser('bags', help='generate, validate and inspect bag archives')
+    """Add the `bags` group (`generate`, `validate`, `inspect`, `task`) to the top-level
+    commands."""
+    bags = commands.add_parser('bags', help="generate, validate and inspect bag archives; print "
+                               "a task's JSON")
     actions = bags.add_subparsers(dest='bags_command', required=True, metavar='ACTION')
     generate = actions.add_parser(
         'generate', help='simulate deployments and write them as bags',
@@ -49,7 +59,7 @@ def register(commands: argparse._SubParsersAction) -> None:
                     'my_ant_bags`).')
     generate.add_argument('--task', default='goal2d', help='task name or YAML')
     generate.add_argument('--out', type=Path, required=True, help='archive directory to write')
-    generate.add_argument('--deployments', type=cli.positive_int, default=200,
+    generate.add_argument('--deployments', type=positive_int, default=200,
                           help='default: %(default)s')
     generate.add_argument('--random-phase', action='store_true')
     generate.add_argument('--force', action='store_true', help='replace an existing --out')
@@ -93,7 +103,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     inspect.add_argument('--json', action='store_true', help='print the summary as JSON')
     inspect.set_defaults(func=run_inspect)
 
-
     task = actions.add_parser(
         'task', help="print a task's JSON, as a bag's cospa.task metadata holds it",
         description='Print the task as the JSON that a bag names it by (its cospa.task custom '
@@ -134,12 +143,12 @@ def run_generate(args: argparse.Namespace) -> int:
     """Record deployments in simulation as bags, with a given or a newly trained behaviour."""
     import shutil
 
-    task = cli.task_named(args.task)
-    cli.check_writable(args.out, '--out', folder=True)
+    task = task_named(args.task)
+    check_writable(args.out, '--out', folder=True)
     if args.out.exists() and args.force and not _is_archive(args.out):
-        raise cli.UsageError(f'--out {args.out} is not a bag archive (it holds other files than '
-                             'deployment bags): --force replaces an archive only; give a new '
-                             'folder')
+        raise UsageError(f'--out {args.out} is not a bag archive (it holds other files than '
+                         'deployment bags): --force replaces an archive only; give a new '
+                         'folder')
     legged = getattr(task, 'robot', None) in ('ant', 'barkour')
     if legged and args.behaviour is None:
         args.behaviour = behaviour_policy(task.name)
@@ -148,17 +157,18 @@ def run_generate(args: argparse.Namespace) -> int:
             same_robot = [str(path) for name, other in TASKS.items()
                           if getattr(other, 'robot', None) == task.robot
                           and (path := behaviour_policy(name)) is not None]
-            reuse = (f' (or reuse the shipped policy of its robot, blind to z: add --from '
-                     f'{same_robot[0]})' if same_robot else '')
-            raise cli.UsageError(f'{task.name} records with a trained behaviour policy: train '
-                                 f'one with `cospa behaviour --task {args.task} --out DIR`'
-                                 f'{reuse}, then pass --behaviour DIR')
+            reuse = (f' (or reuse the shipped policy of its robot, blind to z: `cospa '
+                     f'behaviour --task {args.task} --from {same_robot[0]} --out DIR`)'
+                     if same_robot else '')
+            raise UsageError(f'{task.name} records with a trained behaviour policy: train '
+                             f'one with `cospa behaviour --task {args.task} --out DIR`'
+                             f'{reuse}, then pass --behaviour DIR')
         print(f'recording with the shipped behaviour policy {args.behaviour}', flush=True)
     if args.behaviour is not None and args.behaviour_out is not None:
-        raise cli.UsageError('--behaviour-out saves a behaviour policy trained here; with '
-                             '--behaviour none is trained')
+        raise UsageError('--behaviour-out saves a behaviour policy trained here; with '
+                         '--behaviour none is trained')
     if args.behaviour_out is not None:
-        cli.new_checkpoint_dir(args.behaviour_out, '--behaviour-out')
+        new_checkpoint_dir(args.behaviour_out, '--behaviour-out')
     behaviour = None if args.behaviour is None else _behaviour_policy(args.behaviour, task,
                                                                        args.seed)
     if not legged:
@@ -166,10 +176,10 @@ def run_generate(args: argparse.Namespace) -> int:
         try:
             require_jax_dynamics(task, '`cospa bags generate`')
         except ValueError as error:
-            raise cli.UsageError(str(error)) from None
+            raise UsageError(str(error)) from None
     if args.out.exists():  # only once every input is checked: a refusal loses no archive
         if not args.force:
-            raise cli.UsageError(f'{args.out} exists; pass --force to replace it')
+            raise UsageError(f'{args.out} exists; pass --force to replace it')
         shutil.rmtree(args.out)
     paths = (_generate_legged(task, behaviour, args) if legged
              else _generate_point_mass(task, behaviour, args))
@@ -182,8 +192,8 @@ def _behaviour_policy(path: Path, task: Task, seed: int):
     from cospa_core.policy.deployed import load_policy
     policy = load_policy(resolve(path), task, noise_seed=seed)
     if policy.method != 'behaviour':
-        raise cli.UsageError(f'{path} holds a {policy.method} policy; record with a behaviour '
-                             'policy (`cospa behaviour`)')
+        raise UsageError(f'{path} holds a {policy.method} policy; record with a behaviour '
+                         'policy (`cospa behaviour`)')
     return policy
 
 
@@ -235,7 +245,7 @@ def _generate_legged(task, policy, args: argparse.Namespace) -> list[Path]:
 
 
 def run_validate(args: argparse.Namespace) -> int:
-    problems = validate_archive(args.dir, cli.task_named(args.task) if args.task else None,
+    problems = validate_archive(args.dir, task_named(args.task) if args.task else None,
                                 salvage=args.salvage)
     if problems:
         raise BagError(problems)
@@ -250,7 +260,7 @@ def run_inspect(args: argparse.Namespace) -> int:
 
 
 def run_task(args: argparse.Namespace) -> int:
-    print(json.dumps(task_to_dict(cli.task_named(args.task)), sort_keys=True))
+    print(json.dumps(task_to_dict(task_named(args.task)), sort_keys=True))
     return 0
 
 
@@ -262,8 +272,10 @@ def run_cache_clear(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m cospa_ros.bags_cli ACTION ...`: the same as `cospa bags ACTION ...`."""
-    return cli.main(['bags', *(sys.argv[1:] if argv is None else argv)])
+    """`python -m cospa_ros.cli.bags ACTION ...`: the same as `cospa bags ACTION ...`."""
+    parser = argparse.ArgumentParser(prog='cospa')
+    register(parser.add_subparsers(dest='command', required=True))
+    return run(parser.parse_args(['bags', *(sys.argv[1:] if argv is None else argv)]))
 
 
 if __name__ == '__main__':
