@@ -40,7 +40,7 @@ def stand(z: float, gain: float, seconds: float) -> dict[str, float]:
         return {'torso_height_m': float(data.qpos[2]),
                 'max_torque_nm': float(np.abs(data.actuator_force).max()),
                 'total_mass_kg': float(model.body_mass.sum())}
-    finally:  # the compiled model is shared (mujoco_models.compiled)
+    finally:  # the compiled model is shared (tasks.robot_models.compiled)
         model.actuator_gainprm[:], model.actuator_biasprm[:] = gains, biases
 
 

@@ -3,9 +3,9 @@
     .venv/bin/python benchmarks/behaviour_mujoco.py [--task ant_weight] [--algorithm sac|td3]
         [--steps 10000000] [--hours 1.0] [--state runs/behaviour/ant_weight]
 
-Trains the blind behaviour learner (cospa_core/behaviour/legged.py with mujoco_td3.py or
-mujoco_sac.py, the `fast` budget of configs.mujoco_behaviour_config) until --steps env steps or
---hours of wall time, saving its state every 500k steps to --state/ALGORITHM so that a rerun
+Trains the blind behaviour learner (cospa_core/behaviour/legged.py with learners/td3_mujoco.py
+or learners/sac.py, the `fast` budget of training.configs.mujoco_behaviour_config) until --steps
+env steps or --hours of wall time, saving its state every 500k steps to --state/ALGORITHM so that a rerun
 resumes. Then plays
 the deterministic policy and the noisy one (the recording policy) for one full episode per z
 value and --eval-episodes seeds, and reports the return, the forward velocity and the falls

@@ -15,6 +15,7 @@ from cospa_core.analysis.report import write_run
 from cospa_core.baselines import borel, contrabar
 from cospa_core.baselines import fitting as baselines
 from cospa_core.deployments import Normalizer, transition_features
+from cospa_core.methods import BASELINES, WITHIN_EPISODE
 from cospa_core.policy.checkpoint import CheckpointError, load_checkpoint
 from cospa_core.policy.deployed import config_from_dict, load_policy
 from cospa_core.sim.point_mass import belief_rollout, rollout
@@ -70,7 +71,7 @@ def baseline_run(tmp_path_factory):
     config = dataclasses.replace(   # half the tiny budget: this checks the plumbing
         config, td3bc=dataclasses.replace(config.td3bc, train_steps=200),
         **{m: dataclasses.replace(getattr(config, m), train_steps=100)
-           for m in baselines.BASELINES})
+           for m in BASELINES})
     hidden = sample_hidden_parameters(jax.random.key(0), task.schedule, 40,
                                       task.episodes_per_deployment)
 
@@ -80,7 +81,7 @@ def baseline_run(tmp_path_factory):
 
     deployments = rollout(task, explore, jax.random.key(1), hidden)
     key = jax.random.key(5)
-    results, held = fit_and_evaluate(task, deployments, config, baselines.BASELINES, key,
+    results, held = fit_and_evaluate(task, deployments, config, BASELINES, key,
                                      progress=False)
     out = tmp_path_factory.mktemp('baselines')
     write_run(out, task, results, config, {})
@@ -89,11 +90,11 @@ def baseline_run(tmp_path_factory):
 
 def test_every_baseline_is_scored_open_and_closed_loop_with_z_free_diagnostics(baseline_run):
     _, config, _, results, _, _ = baseline_run
-    for method in baselines.BASELINES:
+    for method in BASELINES:
         result = results[method]
         assert result.open_loop.shape == (config.seeds,) and np.isfinite(result.open_loop).all()
         assert np.isfinite(result.closed_loop).all()
-        if method in baselines.WITHIN_EPISODE:      # no context: its own episodes are all
+        if method in WITHIN_EPISODE:      # no context: its own episodes are all
             np.testing.assert_array_equal(result.closed_loop, result.open_loop)
         assert 0.0 <= result.diagnostics['probe_accuracy']['mean'] <= 1.0
         assert len(result.diagnostics['code_separation']) == config.seeds
@@ -103,7 +104,7 @@ def test_every_baseline_is_scored_open_and_closed_loop_with_z_free_diagnostics(b
 def test_a_baseline_checkpoint_scores_alike_and_is_refused_by_the_policy_node(baseline_run):
     task, config, key, results, held, out = baseline_run
     checked = 0
-    for method in baselines.BASELINES:
+    for method in BASELINES:
         kept = results[method].healthy_seeds
         if not kept:  # every seed failed: the method gets no checkpoint
             assert not (out / 'checkpoints' / method).exists(), method

@@ -96,7 +96,7 @@ def gait_action(obs: np.ndarray, params: GaitParameters, control_dt: float) -> n
 
 def noisy(policy: Callable[[np.ndarray], np.ndarray], noise: float, seed: int
           ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """A batch policy (mujoco_rollout.BatchPolicy) of `policy` plus Gaussian noise, clipped."""
+    """A batch policy (sim.rollout.BatchPolicy) of `policy` plus Gaussian noise, clipped."""
     rng = np.random.default_rng(seed)
 
     def act(obs: np.ndarray, _inputs: np.ndarray) -> np.ndarray:

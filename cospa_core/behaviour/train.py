@@ -2,8 +2,8 @@
 
 One choice for `cospa behaviour` and the benchmarks: the point masses train TD3
 (cospa_core/learners/td3.py); the Ants train SAC or TD3 with MuJoCo in the loop
-(mujoco_behaviour.py, resumable from `state_dir`); Barkour's trotting gait is distilled into
-the network (mujoco_gait.py), as no learner here reaches a walk on this CPU.
+(behaviour/legged.py, resumable from `state_dir`); Barkour's trotting gait is distilled into
+the network (behaviour/gait.py), as no learner here reaches a walk on this CPU.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """SAC (Haarnoja et al. 2018), with a learned temperature, as a legged robot's behaviour learner.
 
-One of the two learners of mujoco_behaviour's loop (the other is mujoco_td3.py). TD3's Ant
+One of the two learners of behaviour.legged's loop (the other is td3_mujoco.py). TD3's Ant
 learns to stand and stays there once its exploration noise no longer moves it off that
 optimum (docs/results.md); SAC's entropy term, held at a target of -act_dim nats by the learned
 temperature alpha, keeps it exploring. As in SAC's paper, an update per transition (there from

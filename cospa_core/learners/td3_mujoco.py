@@ -1,4 +1,4 @@
-"""TD3 (Fujimoto et al. 2018), the legged robots' behaviour learner in mujoco_behaviour's loop.
+"""TD3 (Fujimoto et al. 2018), the legged robots' behaviour learner in behaviour.legged's loop.
 
 The defaults are the COSPA reference's behaviour TD3 for the Ants: many envs and few updates
 (96 envs, 16 steps each, then 8 updates: about 0.005 updates per env step, 10M steps). With 8
