@@ -5,8 +5,8 @@
 
 Trains the blind behaviour learner (cospa_core/behaviour/legged.py with learners/td3_mujoco.py
 or learners/sac.py, the `fast` budget of training.configs.mujoco_behaviour_config) until --steps
-env steps or --hours of wall time, saving its state every 500k steps to --state/ALGORITHM so that a rerun
-resumes. Then plays
+env steps or --hours of wall time, saving its state every 500k steps to --state/ALGORITHM so
+that a rerun resumes. Then plays
 the deterministic policy and the noisy one (the recording policy) for one full episode per z
 value and --eval-episodes seeds, and reports the return, the forward velocity and the falls
 per z. (Barkour's behaviour is its gait, distilled: benchmarks/barkour_gait.py.) Prints the learning
