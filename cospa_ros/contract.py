@@ -2,8 +2,14 @@
 
 Every node and the bag format use these names, so that a deployment recorded from a robot,
 from a simulator node, or written by the fast in-process path reads back the same way.
-Within an episode of H steps the robot publishes H+1 states (s_0 .. s_H), H commands
-(a_0 .. a_{H-1}) and H rewards (r_0 .. r_{H-1}); the k-th reward is for the k-th command.
+
+A deployment's `timing` (in its deployment_start) says how its streams line up. `lockstep`
+(a simulator that steps on each command; the default): within an episode of H steps the robot
+publishes H+1 states (s_0 .. s_H), H commands (a_0 .. a_{H-1}) and H rewards; the k-th reward
+is for the k-th command. `realtime` (a robot, or a simulator on its own clock): states,
+commands and rewards come at their own rates, and docs/bag-format.md's pairing rule turns
+them into transitions at the control period. The policy node publishes, with each command,
+the stamp of the state it acted on (COMMAND_STAMP_TOPIC), which makes the pairing exact.
 """
 from __future__ import annotations
 
@@ -11,10 +17,10 @@ import json
 from dataclasses import dataclass
 
 # 2 added /odom (nav_msgs/Odometry, for a floating base), JointState velocities for the legged
-# robots, and bags without /reward where the task computes its reward from the states. A bag
-# of version 1 (point masses only) reads unchanged.
-FORMAT_VERSION = '2'
-READABLE_FORMAT_VERSIONS = ('1', '2')
+# robots, and bags without /reward where the task computes its reward from the states. 3 added
+# realtime deployments (`timing`) and the command stamps. Older bags read unchanged.
+FORMAT_VERSION = '3'
+READABLE_FORMAT_VERSIONS = ('1', '2', '3')
 
 JOINT_STATES_TOPIC = '/joint_states'
 COMMANDS_TOPIC = '/commands'
@@ -22,6 +28,9 @@ REWARD_TOPIC = '/reward'
 EPISODE_TOPIC = '/cospa/episode'
 CLOCK_TOPIC = '/clock'
 ODOMETRY_TOPIC = '/odom'   # a floating base's pose and twist, beside each JointState
+# std_msgs/Header published with each command: its stamp is the header.stamp of the JointState
+# the command was computed from (zero for a command that answered no state: the safe command).
+COMMAND_STAMP_TOPIC = '/cospa/command_stamp'
 
 # The policy node's monitoring topics (not recorded in bags).
 PREDICTED_CODE_TOPIC = '/cospa/predicted_code'   # std_msgs/Float64MultiArray, once per episode
@@ -33,6 +42,11 @@ COMMANDS_TYPE = 'std_msgs/msg/Float64MultiArray'
 REWARD_TYPE = 'std_msgs/msg/Float64'
 EPISODE_TYPE = 'std_msgs/msg/String'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
+COMMAND_STAMP_TYPE = 'std_msgs/msg/Header'
+
+TIMING_LOCKSTEP = 'lockstep'   # a deployment_start without `timing` is lockstep
+TIMING_REALTIME = 'realtime'
+TIMINGS = (TIMING_LOCKSTEP, TIMING_REALTIME)
 
 TOPIC_TYPES = {  # every recorded topic
     JOINT_STATES_TOPIC: JOINT_STATE_TYPE,
@@ -77,13 +91,13 @@ def bag_name(deployment: int) -> str:
 
 
 # Episode events, sent as JSON in std_msgs/String on EPISODE_TOPIC.
-DEPLOYMENT_START = 'deployment_start'  # {deployment, task, joint_names, hidden_recorded?}
+DEPLOYMENT_START = 'deployment_start'  # {deployment, task, joint_names, hidden_recorded?, timing?}
 EPISODE_START = 'episode_start'        # {deployment, episode, hidden?}  (hidden: sim only)
 EPISODE_END = 'episode_end'            # {deployment, episode, steps}
 DEPLOYMENT_END = 'deployment_end'      # {deployment, episodes}
 EVENTS = (DEPLOYMENT_START, EPISODE_START, EPISODE_END, DEPLOYMENT_END)
-FIELD_TYPES = {'task': dict, 'joint_names': list, 'steps': int, 'episodes': int}
-FIELD_NAMES = {dict: 'object', list: 'array', int: 'integer'}
+FIELD_TYPES = {'task': dict, 'joint_names': list, 'steps': int, 'episodes': int, 'timing': str}
+FIELD_NAMES = {dict: 'object', list: 'array', int: 'integer', str: 'string'}
 
 
 @dataclass(frozen=True)
@@ -121,6 +135,8 @@ class EpisodeEvent:
             if not isinstance(value, kind) or isinstance(value, bool):
                 raise ValueError(f'{event}: {name} must be a JSON {FIELD_NAMES[kind]}, not '
                                  f'{value!r:.40}')
+        if body.get('timing', TIMING_LOCKSTEP) not in TIMINGS:
+            raise ValueError(f'{event}: timing {body["timing"]!r} is not one of {TIMINGS}')
         return EpisodeEvent(event, deployment, episode, tuple(sorted(body.items())))
 
     def get(self, name: str, default: object = None) -> object:
