@@ -27,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from netns import rerun_in_own_netns
+
 REPO = Path(__file__).resolve().parents[1]
 JOINTS = 12
 TOPICS = ('/joint_states', '/commands', '/reward')
@@ -202,13 +204,7 @@ def main() -> None:
     if args.role == 'publisher':
         publisher(args.rate, args.seconds)
         return
-    if os.environ.get('COSPA_SOAK_NETNS') != '1':  # re-run this script in its own netns
-        env = {**os.environ, 'COSPA_SOAK_NETNS': '1', 'ROS_DOMAIN_ID': str(args.domain),
-               'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-        env.pop('ROS_LOCALHOST_ONLY', None)
-        cmd = ['unshare', '-n', 'sh', '-c', 'ip link set lo up && exec "$0" "$@"',
-               sys.executable, *sys.argv]
-        raise SystemExit(subprocess.call(cmd, env=env))
+    rerun_in_own_netns(args.domain)
     work = args.work or Path(tempfile.mkdtemp(prefix='logger_soak_'))
     work.mkdir(parents=True, exist_ok=True)
     try:

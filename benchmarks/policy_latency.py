@@ -54,6 +54,8 @@ import threading
 import time
 from pathlib import Path
 
+from netns import rerun_in_own_netns
+
 REPO = Path(__file__).resolve().parents[1]
 MATCH_TIMEOUT_S = 60.0
 WARM_UP_EPISODES = 3
@@ -327,13 +329,7 @@ def main() -> None:
     if args.role == 'echo':
         echo(args.task)
         return
-    if os.environ.get('COSPA_LATENCY_NETNS') != '1':  # re-run this script in its own netns
-        env = {**os.environ, 'COSPA_LATENCY_NETNS': '1', 'ROS_DOMAIN_ID': str(args.domain),
-               'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-        env.pop('ROS_LOCALHOST_ONLY', None)
-        raise SystemExit(subprocess.call(['unshare', '-n', 'sh', '-c',
-                                          'ip link set lo up && exec "$0" "$@"',
-                                          sys.executable, *sys.argv], env=env))
+    rerun_in_own_netns(args.domain)
     conditions = (f'{" ".join(sys.argv)}, {time.strftime("%Y-%m-%d %H:%M")}, load average '
                   f'{os.getloadavg()[0]:.2f} at the start')
     work = Path(tempfile.mkdtemp(prefix='policy_latency_'))
