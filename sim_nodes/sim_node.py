@@ -14,10 +14,21 @@ goes out with each episode_start unless `hidden_in_events` is false, as on a rea
 
 Modes:
 * `lockstep` (default): a state goes out and the node steps when its command arrives, so a run
-  is deterministic and as fast as the graph allows;
+  is deterministic and as fast as the graph allows; its deployment_start says no timing (the
+  contract's default, lockstep);
 * `realtime`: the node steps on a steady timer, every control step divided by
   `real_time_factor`, holding the last command (the safe command until one arrives), as a robot
-  does.
+  does; its deployment_start says `timing: realtime`. `step_jitter` j makes each control step
+  last period * (1 + U(-j, j)) on the wall, drawn from `seed` (runs repeat), while sim time
+  advances exactly one control step a step. `state_rate` k publishes k states per control
+  step, evenly spaced over it, as a joint_state_broadcaster at k times the control rate: a
+  MuJoCo robot steps its physics in k sub-steps of frame_skip / k physics steps under the
+  step's command (k must divide frame_skip), the last one's state being the step's, bit for
+  bit; a point mass (discrete in time) publishes its latest state again with a fresh stamp
+  (sample and hold). /reward goes out once per control step, with its last state.
+
+`-p horizon:=H` or `-p episodes:=M` other than the task's renames it, `goal2d_h10_m4` (H 10,
+M 4), so that bags and checkpoints of the run do not claim the built-in task.
 
 To watch a legged robot without a display, `-p gif:=runs/ant.gif` renders the first
 `gif_seconds` of sim time offscreen (cospa_core.sim.video) and writes the GIF when the node
@@ -27,7 +38,6 @@ The simulation is sim_nodes.lockstep.LockstepRun (ROS-free), compiled before the
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Iterable
 from pathlib import Path
@@ -57,6 +67,8 @@ from cospa_ros.contract import (
     ODOMETRY_TOPIC,
     POINT_MASS_STEP_NS,
     REWARD_TOPIC,
+    TIMING_LOCKSTEP,
+    TIMING_REALTIME,
     EpisodeEvent,
 )
 from cospa_ros.node_runtime import (
@@ -69,7 +81,17 @@ from cospa_ros.node_runtime import (
 )
 from cospa_ros.observations import fill_odometry
 from cospa_ros.paths import make_folder, write_problem
-from sim_nodes.lockstep import LockstepRun, Output, Reward, SimTime, State, command_problem
+from sim_nodes.lockstep import (
+    LockstepRun,
+    Output,
+    Reward,
+    SimTime,
+    State,
+    command_problem,
+    sized_task,
+)
+from sim_nodes.pacing import StepPacer
+from sim_nodes.simulators import state_rate_problem
 
 if TYPE_CHECKING:  # imported when a GIF is asked for: MuJoCo must load after MUJOCO_GL
     from cospa_core.sim.video import GifRecorder
@@ -138,8 +160,7 @@ class SimNode(Node):
                          value_range=(0, MAX_INT))
         horizon = param('horizon', 0, 'steps per episode (0: the task\'s H)',
                         value_range=(0, MAX_INT))
-        task = dataclasses.replace(task, episodes_per_deployment=episodes or
-                                   task.episodes_per_deployment, horizon=horizon or task.horizon)
+        task = sized_task(task, horizon, episodes)
         self.task = task
         self.video = self._video(param('gif', '', 'write a GIF of the run here (legged tasks; '
                                        'empty: none)'),
@@ -162,20 +183,36 @@ class SimNode(Node):
                                  'stamps would not advance')
         self.real_time_factor = param('real_time_factor', 1.0, 'realtime mode: sim seconds per '
                                       'wall second', value_range=(1e-3, 1e6))
+        state_rate = param('state_rate', 1, 'realtime mode: states per control step, evenly '
+                           'spaced (MuJoCo: physics sub-steps, a divisor of frame_skip; a point '
+                           'mass: its latest state again)', value_range=(1, 1000))
+        self.step_jitter = param('step_jitter', 0.0, 'realtime mode: each control step lasts '
+                                 'period * (1 + U(-j, j)) on the wall, drawn from the seed',
+                                 value_range=(0.0, 1.0))
+        if self.mode == 'lockstep' and (state_rate != 1 or self.step_jitter):
+            raise ParameterError(
+                f'state_rate {state_rate}, step_jitter {self.step_jitter:g}: a lockstep run '
+                'publishes one state per command, the next when it arrives; use mode:=realtime '
+                'for more states per step or a jittered step, or state_rate 1 and step_jitter 0')
+        if (problem := state_rate_problem(task, state_rate)) is not None:
+            raise ParameterError(problem)
         deployments = param('deployments', 1, 'deployments to run', value_range=(1, MAX_INT))
         first = param('first_deployment', 0, 'id of the first deployment',
                       value_range=(0, MAX_DEPLOYMENT_ID))
         if first + deployments - 1 > MAX_DEPLOYMENT_ID:
             raise ParameterError(f'first_deployment {first} and deployments {deployments}: the '
                                  f'ids would pass {MAX_DEPLOYMENT_ID}, the most a bag name holds')
+        seed = param('seed', 0, 'seed of the schedule phase, the initial states and the step '
+                     'jitter', value_range=(0, MAX_INT))
         self.run = LockstepRun(
-            task, deployments, first,
-            param('seed', 0, 'seed of the schedule phase and the initial states',
-                  value_range=(0, MAX_INT)),
+            task, deployments, first, seed,
             param('random_phase', False, 'draw the schedule phase per deployment'),
             round(step_period * 1e9),
             param('hidden_in_events', True, 'send z with each episode_start (false: record '
-                  'no z, as on a real robot)'))
+                  'no z, as on a real robot)'),
+            TIMING_REALTIME if self.mode == 'realtime' else TIMING_LOCKSTEP, state_rate)
+        self.pacer = StepPacer(max(1, round(self.run.step_ns / self.real_time_factor)),
+                               state_rate, self.step_jitter, seed)
         self.wait_for = param('wait_for_subscribers', 1,
                               f'subscriptions {JOINT_STATES_TOPIC} must have (and, in lockstep, '
                               f'a {COMMANDS_TOPIC} publisher) before the first deployment')
@@ -195,8 +232,11 @@ class SimNode(Node):
         self.delivered = True      # every subscriber acknowledged all (wait_for_delivery)
         self.create_timer(1.0, self._check_commander, clock=self.steady)
         self.start_timer = self.create_timer(0.1, self._try_start, clock=self.steady)
+        realtime = (f' at {self.real_time_factor:g} x real time, {state_rate} state(s) a step'
+                    + (f', jitter {self.step_jitter:g}' if self.step_jitter else '')
+                    if self.mode == 'realtime' else '')
         self.get_logger().info(
-            f'task {task.name}, {self.mode}: {len(self.run.hidden)} deployment(s) of '
+            f'task {task.name}, {self.mode}{realtime}: {len(self.run.hidden)} deployment(s) of '
             f'{task.episodes_per_deployment} x {task.horizon} steps of {step_period:g} s; '
             f'waiting for {self.wait_for} state subscriber(s)'
             + (' and a commander' if self.mode == 'lockstep' else ''))
@@ -263,8 +303,10 @@ class SimNode(Node):
             self.pubs.publish(self.run.begin())
             self.awaited_since = self.steady.now()
             if self.mode == 'realtime':
-                period = self.run.step_ns / 1e9 / self.real_time_factor
-                self.step_timer = self.create_timer(period, self._on_tick, clock=self.steady)
+                # One shot, re-armed at each tick for the pacer's next deadline: no busy wait.
+                now = self.awaited_since.nanoseconds
+                self.step_timer = self.create_timer(
+                    max(1, self.pacer.start(now) - now) / 1e9, self._on_tick, clock=self.steady)
 
     def _check_commander(self) -> None:
         """Lockstep: say so when a state has waited long for its command, instead of a silent
@@ -282,7 +324,12 @@ class SimNode(Node):
 
     def _on_tick(self) -> None:
         if self.run.waiting:
-            self._step(self.last_command)
+            self._publish_step(self.run.tick(self.last_command))
+        if self.run.done:
+            return
+        deadline = self.pacer.next(self.steady.now().nanoseconds)
+        self.step_timer.timer_period_ns = max(1, deadline - self.steady.now().nanoseconds)
+        self.step_timer.reset()
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         command = np.asarray(msg.data, np.float64)
@@ -297,10 +344,10 @@ class SimNode(Node):
                                       f'at sim time {self.run.where()}; ignored',
                                       throttle_duration_sec=1.0)
         else:
-            self._step(command)
+            self._publish_step(self.run.command(command))
 
-    def _step(self, command: np.ndarray) -> None:
-        self.pubs.publish(self.run.command(command))
+    def _publish_step(self, outputs: list[Output]) -> None:
+        self.pubs.publish(outputs)
         self.awaited_since = self.steady.now()
         if self.video is not None and not self.video.full:
             simulator = self.run.simulator

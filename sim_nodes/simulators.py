@@ -6,6 +6,13 @@ mass steps with cospa_core's jitted PointMassTask.step; a MuJoCo task steps `fra
 physics steps of the model compiled for the episode's z (the payload or the legs change only
 here, at an episode's start), and its reward and falls are the task's own functions of the
 published states, the ones an archive without /reward is trained with.
+
+A simulator made with `state_rate` k > 1 splits each control step into k parts, one state
+each: `advance` for the first k-1, `step` for the last. MuJoCo steps `frame_skip / k` physics
+steps a part under the same command, so the state after the k-th part is bit for bit the state
+of one whole step (k must divide `frame_skip`); a point mass, whose dynamics are discrete in
+time, has no state between two steps: `advance` returns the latest state again (sample and
+hold) and `step` takes the whole step.
 """
 from __future__ import annotations
 
@@ -23,6 +30,8 @@ if TYPE_CHECKING:
 
 
 class Simulator(Protocol):
+    state_rate: int  # states per control step: `advance` k - 1 times, then `step`
+
     def warm_up(self) -> None:
         """Do the first-call work (compiling) now, not on the first command."""
 
@@ -30,15 +39,35 @@ class Simulator(Protocol):
         """Start episode `episode` of deployment id `deployment` under z; its first state s_0
         (reproducible per deployment id and episode)."""
 
+    def advance(self, command: np.ndarray) -> RobotState:
+        """One of the first `state_rate` - 1 parts of a control step under a command, clipped
+        to the task's bounds; the state it reaches (never at state_rate 1)."""
+
     def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
-        """Apply a command, clipped to the task's bounds; (s_{t+1}, r_t, the episode fell)."""
+        """Apply a command, clipped to the task's bounds, for the (last part of the) control
+        step; (s_{t+1}, r_t, the episode fell)."""
+
+
+def state_rate_problem(task: Task, state_rate: int) -> str | None:
+    """Why a simulator of `task` cannot publish `state_rate` states per control step, or None."""
+    if isinstance(state_rate, bool) or not isinstance(state_rate, int) or state_rate < 1:
+        return f'state_rate {state_rate!r}: states per control step, an integer of at least 1'
+    frame_skip = getattr(task, 'frame_skip', None)
+    if frame_skip is not None and frame_skip % state_rate:
+        allowed = [k for k in range(1, frame_skip + 1) if frame_skip % k == 0]
+        return (f'state_rate {state_rate}: a control step of {task.name} is {frame_skip} '
+                f'physics steps, which do not split into {state_rate} equal sub-steps; use one '
+                f'of {", ".join(map(str, allowed))}')
+    return None
 
 
 class PointMassSimulator:
-    """The paper's point masses: JointState positions only; they never fall."""
+    """The paper's point masses: JointState positions only; they never fall. Discrete in time,
+    they hold the latest state between two steps."""
 
-    def __init__(self, task: PointMassTask, seed: int) -> None:
+    def __init__(self, task: PointMassTask, seed: int, state_rate: int = 1) -> None:
         self.task = task
+        self.state_rate = state_rate
         _, self._key = jax.random.split(jax.random.PRNGKey(seed))  # the first half: the schedule
         self._step = jax.jit(task.step)
         self._reset = jax.jit(task.reset)
@@ -55,6 +84,9 @@ class PointMassSimulator:
         self._obs = np.asarray(self._reset(key, z))
         return self._state()
 
+    def advance(self, command: np.ndarray) -> RobotState:
+        return self._state()  # sample and hold: the dynamics step once per control step
+
     def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
         obs, reward = self._step(self._obs, np.asarray(command, np.float32), self._z)
         self._obs = np.asarray(obs)
@@ -65,12 +97,17 @@ class PointMassSimulator:
 
 
 class MujocoSimulator:
-    """A legged robot in MuJoCo, one native call of `frame_skip` physics steps per command."""
+    """A legged robot in MuJoCo, one native call of `frame_skip / state_rate` physics steps per
+    part of a control step."""
 
-    def __init__(self, task: MujocoTask, seed: int) -> None:
+    def __init__(self, task: MujocoTask, seed: int, state_rate: int = 1) -> None:
         import mujoco
+        if (problem := state_rate_problem(task, state_rate)) is not None:
+            raise ValueError(problem)
         self._mujoco = mujoco
         self.task = task
+        self.state_rate = state_rate
+        self._nstep = task.frame_skip // state_rate
         self.seed = seed
         self._model = task.model(1.0)
         self._data = mujoco.MjData(self._model)
@@ -105,11 +142,13 @@ class MujocoSimulator:
         self._previous = self.task.safe_command
         return state
 
+    def advance(self, command: np.ndarray) -> RobotState:
+        self._physics(command)
+        return self._state()
+
     def step(self, command: np.ndarray) -> tuple[RobotState, float, bool]:
         task = self.task
-        command = task.command(task.action(np.asarray(command, np.float64)))
-        self._data.ctrl[:] = command
-        self._mujoco.mj_step(self._model, self._data, nstep=task.frame_skip)
+        command = self._physics(command)
         state = self._state()
         window = RobotState(*(np.concatenate([h, x[None]]) for h, x in
                               zip(self._states, state, strict=True)))
@@ -119,14 +158,25 @@ class MujocoSimulator:
         self._previous = command
         return state, float(reward), fell
 
+    def _physics(self, command: np.ndarray) -> np.ndarray:
+        """Step the physics one part of a control step under `command`, clipped; the command."""
+        task = self.task
+        command = task.command(task.action(np.asarray(command, np.float64)))
+        self._data.ctrl[:] = command
+        self._mujoco.mj_step(self._model, self._data, nstep=self._nstep)
+        return command
+
     def _state(self) -> RobotState:
         return robot_state_of(self._data.qpos.copy(), self._data.qvel.copy())
 
 
-def simulator_for(task: Task, seed: int) -> Simulator:
-    """The simulator of a task."""
+def simulator_for(task: Task, seed: int, state_rate: int = 1) -> Simulator:
+    """The simulator of a task, publishing `state_rate` states per control step; ValueError
+    with the allowed values where the task cannot (state_rate_problem)."""
+    if (problem := state_rate_problem(task, state_rate)) is not None:
+        raise ValueError(problem)
     if isinstance(task, PointMassTask):
-        return PointMassSimulator(task, seed)
+        return PointMassSimulator(task, seed, state_rate)
     if isinstance(task, MujocoTask):
-        return MujocoSimulator(task, seed)
+        return MujocoSimulator(task, seed, state_rate)
     raise ValueError(f'no simulator for task {task.name!r}')

@@ -53,7 +53,8 @@ def ant_archives(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_an_archive_without_reward_reads_as_the_one_with_it(ant_archives: Path):
     full = read_archive(ant_archives / 'full', cache=False, progress=False)
     field = read_archive(ant_archives / 'field', cache=False, progress=False)
-    assert full.task == field.task and full.task.name == 'ant_weight'
+    # Not the built-in task's H and M: named for them (sim_nodes.lockstep.sized_task).
+    assert full.task == field.task and full.task.name == f'ant_weight_h{HORIZON}_m{EPISODES}'
     assert field.deployment_ids == full.deployment_ids == list(range(DEPLOYMENTS))
     a, b = full.deployments, field.deployments
     assert a.obs.shape == (DEPLOYMENTS, EPISODES, HORIZON, 26)
@@ -67,7 +68,7 @@ def test_an_archive_without_reward_reads_as_the_one_with_it(ant_archives: Path):
                                  str(ant_archives / 'field')], capture_output=True, text=True,
                                 timeout=120, cwd=REPO)
     assert inspection.returncode == 0, inspection.stderr
-    assert 'ant_weight (ant, z scales torso_mass, H=20, M=6)' in inspection.stdout
+    assert 'ant_weight_h20_m6 (ant, z scales torso_mass, H=20, M=6)' in inspection.stdout
     assert '/odom' in inspection.stdout
 
 
@@ -132,7 +133,7 @@ def test_the_field_policy_is_scored_in_mujoco_under_the_tasks_schedule(ant_run, 
         assert result.returncode == 0, result.stdout + result.stderr
         reports.append(json.loads(out.read_text()))
     report = reports[0]
-    assert report['task'] == 'ant_weight' and report['z'] == 'schedule'
+    assert report['task'] == 'ant_weight_h20_m6' and report['z'] == 'schedule'
     # Per episode of H steps, the Ant earns its speed + 1 - 0.5 |a|^2 a step, until it falls.
     for figure in (report['open_loop'], report['closed_loop']):
         assert np.isfinite(figure['mean']) and abs(figure['mean']) < 5 * HORIZON

@@ -32,7 +32,7 @@ from cospa_ros.contract import (
     EpisodeEvent,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder
-from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State, command_problem
+from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State, command_problem, sized_task
 
 TASK = dataclasses.replace(TASKS['goal2d'], horizon=3, episodes_per_deployment=4)
 
@@ -145,6 +145,21 @@ def test_a_run_continued_at_first_deployment_draws_new_initial_states_and_z():
     assert len({z for _, z in one_run}) > 1   # the phases differ too: a test that could fail
 
 
+def test_a_task_run_with_another_horizon_or_episodes_is_named_for_them():
+    """`-p horizon:=10 -p episodes:=4` on goal2d records `goal2d_h10_m4`: its bags and
+    checkpoints must not claim the built-in goal2d (H 50, M 20)."""
+    goal2d = TASKS['goal2d']
+    assert sized_task(goal2d) is goal2d and sized_task(goal2d, 50, 20) is goal2d
+    short = sized_task(goal2d, horizon=10, episodes=4)
+    assert (short.name, short.horizon, short.episodes_per_deployment) == ('goal2d_h10_m4', 10, 4)
+    assert dataclasses.replace(short, name='goal2d', horizon=50, episodes_per_deployment=20) \
+        == goal2d                                      # nothing else changes
+    assert sized_task(goal2d, horizon=10).name == 'goal2d_h10_m20'
+    assert sized_task(goal2d, episodes=4).name == 'goal2d_h50_m4'
+    assert sized_task(short, horizon=7).name == 'goal2d_h7_m4'   # renamed, not suffixed twice
+    assert sized_task(TASKS['ant_weight'], 20, 6).name == 'ant_weight_h20_m6'
+
+
 def test_a_command_no_state_awaits_is_refused_by_the_core():
     run = LockstepRun(TASK, deployments=1)
     with pytest.raises(RuntimeError, match='no state awaits a command'):
@@ -172,7 +187,7 @@ def test_a_lockstep_simulator_left_without_its_command_says_so(tmp_path: Path):
 
 
 @pytest.mark.parametrize('module', ['cospa_ros.deployment_recorder', 'cospa_ros.policy_core',
-                                    'sim_nodes.lockstep'])
+                                    'sim_nodes.lockstep', 'sim_nodes.pacing'])
 def test_node_cores_import_no_rclpy(module: str):
     """The cores that the nodes glue to the graph run, and are tested, without ROS."""
     code = f'import sys, {module}; print("rclpy" in sys.modules)'
@@ -238,7 +253,9 @@ report = {'parameters': {'sim': parameters(sim, rclpy_own),
 order = []
 for topic in ('clock', 'reward', 'state', 'episode'):
     setattr(sim.pubs, topic, Recorder(order, topic))
-sim.pubs.publish(sim.run.begin())
+begun = sim.run.begin()
+report['task'] = [sim.task.name, begun[0].get('task')['name'], begun[0].get('task')['horizon']]
+sim.pubs.publish(begun)
 for _ in range(2):
     order.append('|')
     sim.pubs.publish(sim.run.command(np.zeros(1)))
@@ -262,7 +279,9 @@ def test_nodes_parameters_qos_and_clock_first(tmp_path: Path):
 
     assert {'max_action', 'seed', 'horizon', 'command_subscribers'} == \
         set(report['parameters']['commander'])
-    assert {'task', 'hidden_in_events', 'step_period'} < set(report['parameters']['sim'])
+    assert {'task', 'hidden_in_events', 'step_period', 'state_rate', 'step_jitter'} < \
+        set(report['parameters']['sim'])
+    assert report['task'] == ['goal1d_h2_m10', 'goal1d_h2_m10', 2]  # -p horizon:=2 renames it
     for node, params in report['parameters'].items():
         for name, outcome in params.items():
             assert outcome == {'read_only': True, 'refused': True, 'unchanged': True}, \

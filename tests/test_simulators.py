@@ -1,5 +1,5 @@
-"""The simulator node's core on the legged robots: z per episode, the task's own reward, and
-falls, without ROS (a few seconds)."""
+"""The simulator node's core on the legged robots: z per episode, the task's own reward, falls,
+and states between two commands, without ROS (a few seconds)."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,8 +9,8 @@ import pytest
 
 from cospa_core.tasks.interface import RobotState
 from cospa_core.tasks.registry import TASKS
-from cospa_ros.contract import EPISODE_END, EPISODE_START, EpisodeEvent
-from sim_nodes.lockstep import LockstepRun, Reward, State
+from cospa_ros.contract import EPISODE_END, EPISODE_START, TIMING_REALTIME, EpisodeEvent
+from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State
 
 
 def play(run: LockstepRun, command_of) -> list[dict]:
@@ -87,3 +87,49 @@ def test_a_fallen_robot_stays_down_until_the_episodes_end():
     first = int(np.argmax(fallen))
     assert np.all(states.odometry[first:] == states.odometry[first])   # it stays as it fell
     assert np.all(np.asarray(episode['rewards'][first:]) == 0.0)
+
+
+def _same_output(a: object, b: object) -> bool:
+    """Equal outputs of a run, a State's arrays bit for bit."""
+    if isinstance(a, State) and isinstance(b, State):
+        return a.stamp_ns == b.stamp_ns and all(
+            np.array_equal(x, y) for x, y in zip(a.state, b.state, strict=True))
+    return type(a) is type(b) and a == b
+
+
+def test_sub_steps_end_in_the_state_of_a_whole_control_step():
+    """state_rate 5 on the Ant: 5 ticks a step of 1 physics step each (frame_skip 5), under the
+    command of the step's first tick; the 5th tick returns what a whole step does, bit for
+    bit, and the 4 before it real intermediate states, stamped a fifth of a step apart."""
+    task = dataclasses.replace(TASKS['ant_weight'], horizon=6, episodes_per_deployment=2)
+    k, step_ns = 5, round(task.control_dt * 1e9)
+    whole = LockstepRun(task, 1, step_ns=step_ns, timing=TIMING_REALTIME)
+    parts = LockstepRun(task, 1, step_ns=step_ns, timing=TIMING_REALTIME, state_rate=k)
+    rng = np.random.default_rng(0)
+    assert all(_same_output(a, b) for a, b in zip(whole.begin(), parts.begin(), strict=True))
+    steps = 0
+    while not whole.done:
+        command = rng.uniform(-1, 1, task.act_dim)
+        expected = whole.command(command)
+        start = parts.time_ns
+        between = [parts.tick(command if j == 0 else -command) for j in range(k - 1)]
+        assert all(_same_output(a, b) for a, b in zip(expected, parts.tick(-command),
+                                                      strict=True))
+        for j, outputs in enumerate(between, start=1):
+            assert [type(o) for o in outputs] == [SimTime, State]
+            assert outputs[0].stamp_ns == outputs[1].stamp_ns == start + j * step_ns // k
+        states = [o[1].state.position for o in between]
+        assert all(not np.array_equal(a, b) for a, b in zip(states[:-1], states[1:],
+                                                            strict=True))  # it moves
+        steps += 1
+    assert parts.done and steps == 2 * 6
+
+
+def test_a_state_rate_that_does_not_divide_frame_skip_or_in_lockstep_is_refused():
+    task = dataclasses.replace(TASKS['ant_weight'], horizon=2, episodes_per_deployment=1)
+    with pytest.raises(ValueError, match=r'state_rate 2: a control step of ant_weight is 5 '
+                                         r'physics steps.*use one of 1, 5'):
+        LockstepRun(task, 1, timing=TIMING_REALTIME, state_rate=2)
+    with pytest.raises(ValueError, match='state_rate 5: a lockstep run publishes one state per '
+                                         'command'):
+        LockstepRun(task, 1, state_rate=5)
