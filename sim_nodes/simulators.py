@@ -8,11 +8,14 @@ here, at an episode's start), and its reward and falls are the task's own functi
 published states, the ones an archive without /reward is trained with.
 
 A simulator made with `state_rate` k > 1 splits each control step into k parts, one state
-each: `advance` for the first k-1, `step` for the last. MuJoCo steps `frame_skip / k` physics
-steps a part under the same command, so the state after the k-th part is bit for bit the state
-of one whole step (k must divide `frame_skip`); a point mass, whose dynamics are discrete in
-time, has no state between two steps: `advance` returns the latest state again (sample and
-hold) and `step` takes the whole step.
+each: `advance` for the first k-1, `step` for the last. MuJoCo runs, by the end of part j, the
+first floor(j * frame_skip / k) of the step's `frame_skip` physics steps under the same
+command: frame_skip / k a part where k divides it, else some parts run one step more than
+others and, for k > frame_skip, some none (their state is the last one again, as a
+broadcaster publishing faster than the physics updates). The state after the k-th part is bit
+for bit the state of one whole step. A point mass, whose dynamics are discrete in time, has no
+state between two steps: `advance` returns the latest state again (sample and hold) and `step`
+takes the whole step.
 """
 from __future__ import annotations
 
@@ -52,12 +55,6 @@ def state_rate_problem(task: Task, state_rate: int) -> str | None:
     """Why a simulator of `task` cannot publish `state_rate` states per control step, or None."""
     if isinstance(state_rate, bool) or not isinstance(state_rate, int) or state_rate < 1:
         return f'state_rate {state_rate!r}: states per control step, an integer of at least 1'
-    frame_skip = getattr(task, 'frame_skip', None)
-    if frame_skip is not None and frame_skip % state_rate:
-        allowed = [k for k in range(1, frame_skip + 1) if frame_skip % k == 0]
-        return (f'state_rate {state_rate}: a control step of {task.name} is {frame_skip} '
-                f'physics steps, which do not split into {state_rate} equal sub-steps; use one '
-                f'of {", ".join(map(str, allowed))}')
     return None
 
 
@@ -97,8 +94,8 @@ class PointMassSimulator:
 
 
 class MujocoSimulator:
-    """A legged robot in MuJoCo, one native call of `frame_skip / state_rate` physics steps per
-    part of a control step."""
+    """A legged robot in MuJoCo: each part of a control step one native call of the physics
+    steps that bring the step to its share of `frame_skip` (none where that share is 0)."""
 
     def __init__(self, task: MujocoTask, seed: int, state_rate: int = 1) -> None:
         import mujoco
@@ -107,7 +104,7 @@ class MujocoSimulator:
         self._mujoco = mujoco
         self.task = task
         self.state_rate = state_rate
-        self._nstep = task.frame_skip // state_rate
+        self._part = 0   # parts of the running control step already taken
         self.seed = seed
         self._model = task.model(1.0)
         self._data = mujoco.MjData(self._model)
@@ -140,6 +137,7 @@ class MujocoSimulator:
         state = self._state()
         self._states = RobotState(*(np.stack([x, x]) for x in state))
         self._previous = self.task.safe_command
+        self._part = 0
         return state
 
     def advance(self, command: np.ndarray) -> RobotState:
@@ -163,7 +161,11 @@ class MujocoSimulator:
         task = self.task
         command = task.command(task.action(np.asarray(command, np.float64)))
         self._data.ctrl[:] = command
-        self._mujoco.mj_step(self._model, self._data, nstep=self._nstep)
+        k, skip = self.state_rate, task.frame_skip
+        nstep = (self._part + 1) * skip // k - self._part * skip // k
+        self._part = (self._part + 1) % k
+        if nstep:
+            self._mujoco.mj_step(self._model, self._data, nstep=nstep)
         return command
 
     def _state(self) -> RobotState:

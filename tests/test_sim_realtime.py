@@ -221,9 +221,6 @@ def test_realtime_deployments_say_timing_realtime(realtime_runs: dict):
 REFUSED = [
     (['task:=goal1d', 'state_rate:=2'], 'a lockstep run publishes one state per command'),
     (['task:=goal1d', 'step_jitter:=0.2'], 'use mode:=realtime'),
-    (['task:=ant_weight', 'mode:=realtime', 'state_rate:=2'],
-     'state_rate 2: a control step of ant_weight is 5 physics steps, which do not split into 2 '
-     'equal sub-steps; use one of 1, 5'),
 ]
 
 

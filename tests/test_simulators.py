@@ -97,14 +97,18 @@ def _same_output(a: object, b: object) -> bool:
     return type(a) is type(b) and a == b
 
 
-def test_sub_steps_end_in_the_state_of_a_whole_control_step():
-    """state_rate 5 on the Ant: 5 ticks a step of 1 physics step each (frame_skip 5), under the
-    command of the step's first tick; the 5th tick returns what a whole step does, bit for
-    bit, and the 4 before it real intermediate states, stamped a fifth of a step apart."""
+@pytest.mark.parametrize('k', [2, 5, 10])
+def test_sub_steps_end_in_the_state_of_a_whole_control_step(k):
+    """state_rate k on the Ant (frame_skip 5): k ticks a step, under the command of the step's
+    first tick; the k-th tick returns what a whole step does, bit for bit, and the ticks before
+    it the intermediate states, stamped k-ths of a step apart: real ones where a physics step
+    ran since the tick before (2 and 3 of the 5 at k 2, one each at k 5), the same state again
+    where none did (every other tick at k 10)."""
     task = dataclasses.replace(TASKS['ant_weight'], horizon=6, episodes_per_deployment=2)
-    k, step_ns = 5, round(task.control_dt * 1e9)
+    step_ns = round(task.control_dt * 1e9)
     whole = LockstepRun(task, 1, step_ns=step_ns, timing=TIMING_REALTIME)
     parts = LockstepRun(task, 1, step_ns=step_ns, timing=TIMING_REALTIME, state_rate=k)
+    physics = [(j + 1) * task.frame_skip // k - j * task.frame_skip // k for j in range(k)]
     rng = np.random.default_rng(0)
     assert all(_same_output(a, b) for a, b in zip(whole.begin(), parts.begin(), strict=True))
     steps = 0
@@ -119,17 +123,16 @@ def test_sub_steps_end_in_the_state_of_a_whole_control_step():
             assert [type(o) for o in outputs] == [SimTime, State]
             assert outputs[0].stamp_ns == outputs[1].stamp_ns == start + j * step_ns // k
         states = [o[1].state.position for o in between]
-        assert all(not np.array_equal(a, b) for a, b in zip(states[:-1], states[1:],
-                                                            strict=True))  # it moves
+        moved = [not np.array_equal(a, b) for a, b in zip(states[:-1], states[1:], strict=True)]
+        assert moved == [n > 0 for n in physics[1:k - 1]], (k, moved)
         steps += 1
     assert parts.done and steps == 2 * 6
 
 
-def test_a_state_rate_that_does_not_divide_frame_skip_or_in_lockstep_is_refused():
+def test_a_state_rate_in_lockstep_is_refused():
     task = dataclasses.replace(TASKS['ant_weight'], horizon=2, episodes_per_deployment=1)
-    with pytest.raises(ValueError, match=r'state_rate 2: a control step of ant_weight is 5 '
-                                         r'physics steps.*use one of 1, 5'):
-        LockstepRun(task, 1, timing=TIMING_REALTIME, state_rate=2)
     with pytest.raises(ValueError, match='state_rate 5: a lockstep run publishes one state per '
                                          'command'):
         LockstepRun(task, 1, state_rate=5)
+    with pytest.raises(ValueError, match='an integer of at least 1'):
+        LockstepRun(task, 1, timing=TIMING_REALTIME, state_rate=0)
