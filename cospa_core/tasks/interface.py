@@ -47,12 +47,14 @@ class Task(Protocol):
     name: str
     horizon: int                  # H: steps per episode
     episodes_per_deployment: int  # M
-    schedule: Schedule            # of z, from episode to episode
+    schedule: Schedule            # of z, from episode to episode; a robot of one's own may
+                                  # declare none (reading it then raises, saying what needs it)
     max_action: float             # policy actions lie in [-max_action, max_action]
 
     @property
     def dynamics(self) -> str:
-        """The built-in task whose dynamics (and default hyperparameters) this task has."""
+        """The built-in task whose dynamics (and default hyperparameters) this task has; for
+        a robot of one's own (tasks/robot.py), the one whose training defaults it takes."""
 
     @property
     def joint_names(self) -> tuple[str, ...]:

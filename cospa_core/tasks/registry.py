@@ -1,9 +1,9 @@
 """Every task by name: the point-mass tasks and the MuJoCo robots, and custom tasks from YAML.
 
 A task's dictionary form (`task_to_dict`) is what checkpoints and bag metadata store; it names
-the robot for a MuJoCo task and the dynamics for a point mass, so that `task_from_dict` builds
-the same class back. Point-mass dictionaries written before the MuJoCo tasks existed read
-unchanged.
+the robot for a MuJoCo task, the dynamics for a point mass and `kind: robot` for a robot of
+one's own (cospa_core/tasks/robot.py), so that `task_from_dict` builds the same class back.
+Point-mass dictionaries written before the MuJoCo tasks existed read unchanged.
 """
 from __future__ import annotations
 
@@ -16,13 +16,16 @@ import yaml
 from cospa_core.tasks.interface import Task
 from cospa_core.tasks.legged import MUJOCO_TASKS, MujocoTask
 from cospa_core.tasks.point_mass import POINT_MASS_TASKS, PointMassTask
+from cospa_core.tasks.robot import RobotTask
+from cospa_core.tasks.robot_spec import ROBOT_KIND, robot_task_from_mapping, robot_task_to_dict
 from cospa_core.tasks.schedules import Schedule
 
 TASKS: dict[str, Task] = {**POINT_MASS_TASKS, **MUJOCO_TASKS}
 
 
 def get_task(name_or_path: str) -> Task:
-    """A built-in task by name, or a task defined in a YAML file (see config/custom_task.yaml)."""
+    """A built-in task by name, or a task defined in a YAML file: a variant of a built-in task
+    (config/custom_task.yaml) or a robot of one's own (config/quadruped.yaml)."""
     if name_or_path in TASKS:
         return TASKS[name_or_path]
     path = Path(name_or_path)
@@ -47,7 +50,7 @@ def task_from_dict(spec: dict, source: str = '<dict>') -> Task:
     """Build a task from a mapping: optional `base` task, overrides, and a `schedule` mapping.
 
     Without `base`, a point-mass mapping's `dynamics` names its base (goal1d, goal2d, wind2d);
-    a mapping with a `robot` is a MuJoCo task.
+    a mapping with a `robot` is a MuJoCo task, and one of `kind: robot` a robot of one's own.
     """
     try:
         return _task_from_mapping(spec)
@@ -59,6 +62,12 @@ def _task_from_mapping(spec: object) -> Task:
     if not isinstance(spec, dict):
         raise ValueError(f'a task is a mapping of its fields (base, schedule, horizon, ...), '
                          f'not {type(spec).__name__}')
+    if 'kind' in spec:
+        if spec['kind'] != ROBOT_KIND:
+            raise ValueError(f'kind {spec["kind"]!r} is not a kind of task: `kind: '
+                             f'{ROBOT_KIND}` declares a robot of your own '
+                             '(config/quadruped.yaml); a variant of a built-in task has none')
+        return robot_task_from_mapping(spec)
     spec = dict(spec)
     base_name = spec.pop('base', None) or spec.get('dynamics')
     if base_name is not None and base_name not in TASKS:
@@ -108,6 +117,8 @@ def _task_from_mapping(spec: object) -> Task:
 
 def task_to_dict(task: Task) -> dict:
     """The JSON/YAML form of a task, stored in checkpoints and bag metadata."""
+    if isinstance(task, RobotTask):
+        return robot_task_to_dict(task)
     fields = dataclasses.asdict(task)
     fields['schedule']['values'] = list(fields['schedule']['values'])
     return fields

@@ -17,6 +17,7 @@ from cospa_core.sim.point_mass import rollout
 from cospa_core.tasks.interface import Task
 from cospa_core.tasks.legged import MujocoTask
 from cospa_core.tasks.point_mass import PointMassTask
+from cospa_core.tasks.robot import RobotTask
 from cospa_core.tasks.schedules import sample_hidden_parameters
 
 
@@ -28,6 +29,11 @@ def has_jax_dynamics(task: Task) -> bool:
 
 def require_jax_dynamics(task: Task, what: str) -> None:
     """Raise ValueError, saying what to do instead, unless the task `has_jax_dynamics`."""
+    if isinstance(task, RobotTask):
+        raise ValueError(f'{what} plays the task in simulation, and {task.name!r} is a robot '
+                         'of your own, simulated nowhere here: record its deployments on the '
+                         'robot (its own controller driving it, the logger node recording; '
+                         'docs/bag-format.md), then `cospa train --bags DIR`')
     if not has_jax_dynamics(task):
         raise ValueError(f'{what} plays the task in JAX, as the point-mass tasks are; '
                          f'{task.name!r} is not: record its deployments with '

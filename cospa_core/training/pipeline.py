@@ -85,6 +85,10 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     curves; it never changes what is trained.
     """
     check_methods(methods, deployments)
+    if records_z(deployments):
+        # Recorded z is read against the schedule's values (the Oracle's input, the probes):
+        # a robot task that declares none says so here, not after training.
+        task.schedule.support()
     key = jax.random.key(0) if key is None else key
     config = with_task_action_units(task, config)
     train, held = split(deployments, config.train_fraction)

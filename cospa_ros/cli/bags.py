@@ -107,9 +107,9 @@ def register(commands: argparse._SubParsersAction) -> None:
         'task', help="print a task's JSON, as a bag's cospa.task metadata holds it",
         description='Print the task as the JSON that a bag names it by (its cospa.task custom '
         'metadata), for recording with `ros2 bag record --custom-data cospa.task=...` '
-        '(docs/bag-format.md). The robot must be one cospa knows: a built-in task or a YAML '
-        'variant of one (its own schedule, horizon, episodes); a robot with other joints or '
-        'observations is a Task of its own in code (cospa_core/tasks/interface.py).',
+        '(docs/bag-format.md). The task is a built-in one, a YAML variant of one (its own '
+        'schedule, horizon, episodes; config/custom_task.yaml) or a robot of your own in YAML '
+        '(its joints, observation, reward; config/quadruped.yaml).',
         epilog=EPILOG)
     task.add_argument('task', metavar='TASK', help='a built-in name (goal1d, goal2d, wind2d, '
                       'ant_weight, ant_leg, barkour_weight) or a task YAML')
