@@ -358,7 +358,8 @@ def test_an_archive_of_the_quadruped_trains_and_its_policy_commands_its_joints(t
     episodes = quadruped_episodes(task, 12, np.random.default_rng(0))
     write_robot_deployments(episodes, task, tmp_path / 'bags', progress=False)
 
-    data = read_archive(tmp_path / 'bags', progress=False, cache=False)
+    data = read_archive(tmp_path / 'bags', task=str(tmp_path / 'quadruped.yaml'),
+                        progress=False, cache=False)   # the bags name the YAML's task
     assert data.task == task and data.deployments.obs.shape == (12, 6, 20, task.obs_dim)
     first = episode_transitions(RobotState(*(x[0] for x in episodes.states)),
                                 episodes.commands[0], None, task)
