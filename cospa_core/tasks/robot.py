@@ -155,7 +155,7 @@ class RobotTask:
     episodes_per_deployment: int
     control_dt: float                 # s per control step
     observation_spec: ObservationSpec
-    reward_terms: tuple[RewardTerm, ...]   # () : recorded on /reward
+    reward_terms: tuple[RewardTerm, ...]   # none: the reward is recorded on /reward
     termination: Termination
     defaults: str                     # the built-in task whose training settings it takes
     declared_schedule: Schedule | None = None
