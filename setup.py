@@ -44,6 +44,7 @@ setup(
             'policy_node = cospa_ros.policy_node:main',
             'sim_node = sim_nodes.sim_node:main',
             'random_commander = sim_nodes.random_commander:main',
+            'episode_node = cospa_ros.episode_node:main',
         ],
     },
 )

@@ -21,7 +21,8 @@ import pytest
 from helpers import REPO, needs_netns, run_in_netns
 
 PACKAGE = 'cospa_ros'
-EXECUTABLES = ('logger_node', 'trainer', 'policy_node', 'sim_node', 'random_commander')
+EXECUTABLES = ('logger_node', 'trainer', 'policy_node', 'sim_node', 'random_commander',
+               'episode_node')
 COLCON = shutil.which('colcon') or shutil.which('colcon', path=str(Path(sys.executable).parent))
 
 RESOLVE = '''

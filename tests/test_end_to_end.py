@@ -122,13 +122,13 @@ def test_launch_starts_each_node_with_the_bringup_yaml(bringup: str,
 
     from cospa_ros import launcher
     from cospa_ros.cli.launch import main
-    from cospa_ros.launcher import NODES, config_file, node_commands
+    from cospa_ros.launcher import config_file, node_commands, nodes
     monkeypatch.setattr(launcher, 'run', lambda *_: pytest.fail('the nodes were started'))
 
     config = config_file(bringup)
     assert config == REPO / 'config' / f'{bringup}.yaml'
     sections = yaml.safe_load(config.read_text())
-    assert sorted(sections) == sorted(name for name, _, _ in NODES)
+    assert sorted(sections) == sorted(name for name, _, _ in nodes(bringup))
     assert sections['policy_node']['ros__parameters']['mode'] == \
         {'record': 'behaviour', 'deploy': 'cospa'}[bringup]
     assert sections['sim_node']['ros__parameters']['hidden_in_events'] is False
