@@ -43,7 +43,6 @@ window holds more commands than its `steps`.
 """
 from __future__ import annotations
 
-import dataclasses
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,21 +110,6 @@ def joint_names_problem(task: Task, names: list[str] | tuple[str, ...]) -> str |
     return (f'the robot publishes joints {list(names)}, but task {task.name} has '
             f'{list(task.joint_names)} in that order: the bags will be refused; publish the '
             "task's joints, or give the robot's task")
-
-
-def sized_task(task: Task, horizon: int = 0, episodes: int = 0) -> Task:
-    """`task` with H = `horizon` and M = `episodes` (0: the task's own), named for them when
-    either differs (goal2d with H 10 and M 4 is `goal2d_h10_m4`), by the simulator node's rule
-    (sim_nodes.lockstep.sized_task), so that a robot's bags and a simulator's of one size name
-    one task, and neither claims to be the task of the plain name. The deployment_start
-    carries the result, and the reader checks the bags against it."""
-    horizon = horizon or task.horizon
-    episodes = episodes or task.episodes_per_deployment
-    if (horizon, episodes) == (task.horizon, task.episodes_per_deployment):
-        return task
-    base = re.sub(f'_h{task.horizon}_m{task.episodes_per_deployment}$', '', task.name)
-    return dataclasses.replace(task, name=f'{base}_h{horizon}_m{episodes}', horizon=horizon,
-                               episodes_per_deployment=episodes)
 
 
 @dataclass(frozen=True)

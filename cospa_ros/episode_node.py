@@ -59,7 +59,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from cospa_core.tasks.registry import get_task
+from cospa_core.tasks.registry import get_task, sized_task
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
     EPISODE_END,
@@ -74,7 +74,6 @@ from cospa_ros.episode_core import (
     EpisodeRun,
     deployment_id,
     joint_names_problem,
-    sized_task,
 )
 from cospa_ros.node_runtime import (
     DATA_QOS,

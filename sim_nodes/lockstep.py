@@ -2,13 +2,10 @@
 
 ROS-free (it imports no rclpy): sim_nodes.sim_node publishes what it returns, and a plain unit
 test plays it. The stepping is the task's simulator (sim_nodes.simulators): the point masses'
-jitted JAX dynamics, or MuJoCo for the legged robots. `sized_task` names a task run with
-another H or M.
+jitted JAX dynamics, or MuJoCo for the legged robots.
 """
 from __future__ import annotations
 
-import dataclasses
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -56,20 +53,6 @@ class State:
 
 # What a run returns, in publication order: an EpisodeEvent goes to the episode topic.
 Output = EpisodeEvent | SimTime | Reward | State
-
-
-def sized_task(task: Task, horizon: int = 0, episodes: int = 0) -> Task:
-    """`task` with H = `horizon` and M = `episodes` (0: the task's own), named for them when
-    either differs: goal2d with H 10 and M 4 is `goal2d_h10_m4`, so that its bags and
-    checkpoints do not claim to be the task of that name. A name this rule made (ending in
-    the task's own `_h<H>_m<M>`) is renamed, not suffixed twice."""
-    horizon = horizon or task.horizon
-    episodes = episodes or task.episodes_per_deployment
-    if (horizon, episodes) == (task.horizon, task.episodes_per_deployment):
-        return task
-    base = re.sub(f'_h{task.horizon}_m{task.episodes_per_deployment}$', '', task.name)
-    return dataclasses.replace(task, name=f'{base}_h{horizon}_m{episodes}', horizon=horizon,
-                               episodes_per_deployment=episodes)
 
 
 def command_problem(task: Task, command: np.ndarray) -> str | None:

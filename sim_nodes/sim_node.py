@@ -57,7 +57,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from cospa_core.tasks.interface import Task
-from cospa_core.tasks.registry import get_task
+from cospa_core.tasks.registry import get_task, sized_task
 from cospa_ros.contract import (
     CLOCK_TOPIC,
     COMMANDS_TOPIC,
@@ -88,7 +88,6 @@ from sim_nodes.lockstep import (
     SimTime,
     State,
     command_problem,
-    sized_task,
 )
 from sim_nodes.pacing import StepPacer
 from sim_nodes.simulators import state_rate_problem

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from helpers import REPO, needs_netns, run_graph, run_in_netns
 
-from cospa_core.tasks.registry import TASKS, task_to_dict
+from cospa_core.tasks.registry import TASKS, sized_task, task_to_dict
 from cospa_ros.contract import (
     DEPLOYMENT_END,
     DEPLOYMENT_START,
@@ -26,7 +26,7 @@ from cospa_ros.contract import (
     EpisodeEvent,
     bag_name,
 )
-from cospa_ros.episode_core import EpisodeRun, deployment_id, joint_names_problem, sized_task
+from cospa_ros.episode_core import EpisodeRun, deployment_id, joint_names_problem
 
 TASK = sized_task(TASKS['goal2d'], horizon=3, episodes=2)
 LOG = logging.getLogger('episode_core')
@@ -62,14 +62,6 @@ def test_the_next_free_id_is_one_past_the_highest_bag_of_the_archive(tmp_path: P
     (tmp_path / 'file').write_text('x')
     with pytest.raises(ValueError, match='a file is in the way'):
         deployment_id(tmp_path / 'file')
-
-
-def test_a_resized_task_is_named_as_the_simulator_names_it() -> None:
-    from sim_nodes.lockstep import sized_task as simulator_sized
-    assert TASK.name == 'goal2d_h3_m2'
-    for task, horizon, episodes in ((TASKS['goal2d'], 0, 0), (TASKS['goal2d'], 3, 0),
-                                    (TASKS['ant_weight'], 0, 4), (TASK, 7, 0)):
-        assert sized_task(task, horizon, episodes) == simulator_sized(task, horizon, episodes)
 
 
 def test_a_robot_of_other_joints_is_named() -> None:

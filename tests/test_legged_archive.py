@@ -53,7 +53,7 @@ def ant_archives(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_an_archive_without_reward_reads_as_the_one_with_it(ant_archives: Path):
     full = read_archive(ant_archives / 'full', cache=False, progress=False)
     field = read_archive(ant_archives / 'field', cache=False, progress=False)
-    # Not the built-in task's H and M: named for them (sim_nodes.lockstep.sized_task).
+    # Not the built-in task's H and M: named for them (cospa_core.tasks.registry.sized_task).
     assert full.task == field.task and full.task.name == f'ant_weight_h{HORIZON}_m{EPISODES}'
     assert field.deployment_ids == full.deployment_ids == list(range(DEPLOYMENTS))
     a, b = full.deployments, field.deployments

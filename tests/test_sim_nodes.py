@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from helpers import REPO, bag_metadata, needs_netns, run_graph, run_in_netns
 
-from cospa_core.tasks.registry import TASKS
+from cospa_core.tasks.registry import TASKS, sized_task
 from cospa_ros.bag_format import read_archive
 from cospa_ros.bag_format.cdr import TYPESTORE, event_message
 from cospa_ros.contract import (
@@ -32,7 +32,7 @@ from cospa_ros.contract import (
     EpisodeEvent,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder
-from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State, command_problem, sized_task
+from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State, command_problem
 
 TASK = dataclasses.replace(TASKS['goal2d'], horizon=3, episodes_per_deployment=4)
 

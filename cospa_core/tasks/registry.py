@@ -8,6 +8,7 @@ Point-mass dictionaries written before the MuJoCo tasks existed read unchanged.
 from __future__ import annotations
 
 import dataclasses
+import re
 from numbers import Integral, Real
 from pathlib import Path
 
@@ -122,3 +123,19 @@ def task_to_dict(task: Task) -> dict:
     fields = dataclasses.asdict(task)
     fields['schedule']['values'] = list(fields['schedule']['values'])
     return fields
+
+
+def sized_task(task: Task, horizon: int = 0, episodes: int = 0) -> Task:
+    """`task` with H = `horizon` and M = `episodes` (0: the task's own), named for them when
+    either differs: goal2d with H 10 and M 4 is `goal2d_h10_m4`, so that its bags and
+    checkpoints do not claim to be the task of that name. The simulator node and a robot's
+    episode node both size a task this way, so that their bags of one size name one task. A
+    name this rule made (ending in the task's own `_h<H>_m<M>`) is renamed, not suffixed
+    twice."""
+    horizon = horizon or task.horizon
+    episodes = episodes or task.episodes_per_deployment
+    if (horizon, episodes) == (task.horizon, task.episodes_per_deployment):
+        return task
+    base = re.sub(f'_h{task.horizon}_m{task.episodes_per_deployment}$', '', task.name)
+    return dataclasses.replace(task, name=f'{base}_h{horizon}_m{episodes}', horizon=horizon,
+                               episodes_per_deployment=episodes)
