@@ -1,15 +1,15 @@
 """The `cospa` command: its parser, each command group added by its own module, and `main`.
 
-demo, train, run: cospa_ros/cli/train.py; report, evaluate, behaviour: a module each; bags and
-cache: cospa_ros/cli/bags.py; launch: cospa_ros/cli/launch.py. What they share (the usage error,
-the argument types, the checks of outputs and tasks, how errors are printed) is
+demo, train, run: cospa_ros/cli/train.py; report, evaluate, behaviour, export: a module each;
+bags and cache: cospa_ros/cli/bags.py; launch: cospa_ros/cli/launch.py. What they share (the
+usage error, the argument types, the checks of outputs and tasks, how errors are printed) is
 cospa_ros/cli/usage.py.
 """
 from __future__ import annotations
 
 import argparse
 
-from cospa_ros.cli import bags, behaviour, evaluate, launch, report, train, usage
+from cospa_ros.cli import bags, behaviour, evaluate, export, launch, report, train, usage
 
 EPILOG = """\
 typical use:
@@ -20,6 +20,7 @@ typical use:
   cospa train --bags behaviour_archive/ --bags policy_archive/   retrain on the policy's own
   cospa evaluate runs/mine/checkpoints/cospa --closed-loop
   cospa behaviour --task goal1d --out policies/goal1d_behaviour   a policy to record with
+  cospa export runs/mine/checkpoints/cospa -o cospa.onnx   for a C++ (ros2_control) controller
   cospa run --task wind2d --seeds 5       generate data in-process and train (benchmarks)
   cospa bags generate --task goal1d --out my_bags/goal1d --deployments 200
 """
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.register_run(commands)
     evaluate.register(commands)
     behaviour.register(commands)
+    export.register(commands)
     bags.register(commands)
     launch.register(commands)
     bags.register_cache(commands)
