@@ -54,15 +54,19 @@ TOPIC_TYPES = {  # every recorded topic
     REWARD_TOPIC: REWARD_TYPE,
     EPISODE_TOPIC: EPISODE_TYPE,
     ODOMETRY_TOPIC: ODOMETRY_TYPE,
+    COMMAND_STAMP_TOPIC: COMMAND_STAMP_TYPE,   # optional: a bag without it pairs by time
 }
 STEP_TOPICS = (JOINT_STATES_TOPIC, COMMANDS_TOPIC, REWARD_TOPIC,  # s_t, a_t, r_t of each step
                ODOMETRY_TOPIC)                                   # and s_t's base, if floating
-STATE_TOPICS = (JOINT_STATES_TOPIC, ODOMETRY_TOPIC)  # one message per state: H+1 per episode
+STATE_TOPICS = (JOINT_STATES_TOPIC, ODOMETRY_TOPIC)  # one message per state (lockstep: H+1)
 
 
-def recorded_topics(odometry: bool) -> dict[str, str]:
-    """The topics (and types) a bag of a task records: /odom for a floating base only."""
-    return {t: m for t, m in TOPIC_TYPES.items() if odometry or t != ODOMETRY_TOPIC}
+def recorded_topics(odometry: bool, command_stamps: bool = False) -> dict[str, str]:
+    """The topics (and types) a bag of a task records: /odom for a floating base only, and the
+    command stamps where a policy node may send them (the logger's bags; a bag written in
+    process has none)."""
+    return {t: m for t, m in TOPIC_TYPES.items()
+            if (odometry or t != ODOMETRY_TOPIC) and (command_stamps or t != COMMAND_STAMP_TOPIC)}
 
 # QoS of the contract topics, all reliable: a lost state or command stalls a lockstep simulator
 # and a lost message breaks a bag's episode. The episode topic is also transient_local, so that

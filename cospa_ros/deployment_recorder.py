@@ -20,14 +20,18 @@ until it arrives or `gap_timeout_ns` passes (then it is counted as lost and logg
 with two publishers at once defeats the numbering (each restarts); the recorder then treats
 every restart as a new stream and relies on the window. Nor do the numbers show a hole that
 nothing has followed yet: a lost `episode_end` (with the `episode_start` sent beside it) shows
-only at the writer's next heartbeat, while the states go on. So, since an episode holds exactly
-H+1 states, a state past s_H of the open episode waits for the episode's next event, up to
-`gap_timeout_ns`.
+only at the writer's next heartbeat, while the states go on. So, since a lockstep episode holds
+exactly H+1 states, a state past s_H of the open episode waits for the episode's next event, up
+to `gap_timeout_ns`. A realtime deployment (`timing: realtime` in its deployment_start: a robot
+that keeps its own time) has no such count, and its states never wait.
 
 Bag time. Each message is written at the time it is given (the node gives its receive time),
 raised where needed to 1 ns after the previous message, so that bag time follows publication
-order and the episode windows [episode_start, episode_end] of the bag reader hold exactly their
-states, commands and rewards. Header stamps stay in the messages.
+order: the episode windows [episode_start, episode_end] of the bag reader hold exactly their
+states, commands and rewards, and a realtime deployment's pairing rule (cospa_ros.pairing)
+finds the latest state before each command as the policy saw it. The policy node's command
+stamps (/cospa/command_stamp) are recorded beside the commands. Header stamps stay in the
+messages.
 """
 from __future__ import annotations
 
@@ -51,6 +55,7 @@ from cospa_ros.contract import (
     META_JOINT_NAMES,
     META_TASK,
     STATE_TOPICS,
+    TIMING_REALTIME,
     TOPIC_TYPES,
     EpisodeEvent,
     bag_name,
@@ -91,6 +96,7 @@ class _Deployment:
     refused: bool = False
     hidden_recorded: bool = False
     task: Task | None = None
+    realtime: bool = False          # timing: realtime, so no count of states per episode
     episode_open: bool = False      # between an episode_start and its episode_end
     episode_states: dict[str, int] = field(default_factory=dict)  # per state topic, this episode
     held_since_ns: int | None = None  # a state past s_H waits for the episode's end from then
@@ -215,11 +221,12 @@ class DeploymentRecorder:
         return min(bounds, default=None)
 
     def _past_horizon(self, topic: str, time_ns: int, now_ns: int) -> bool:
-        """Whether a state must wait: the open episode has its H+1 states already. It waits
-        for the episode's next event up to `gap_timeout_ns`, then goes through with a warning."""
+        """Whether a state must wait: the open (lockstep) episode has its H+1 states already.
+        It waits for the episode's next event up to `gap_timeout_ns`, then goes through with a
+        warning."""
         current = self._current
-        if (current is None or current.task is None or not current.episode_open
-                or current.held_out or topic not in STATE_TOPICS
+        if (current is None or current.task is None or current.realtime
+                or not current.episode_open or current.held_out or topic not in STATE_TOPICS
                 or current.episode_states.get(topic, 0) <= current.task.horizon):
             return False
         if current.held_since_ns is None:
@@ -270,7 +277,8 @@ class DeploymentRecorder:
             event = None
         if event is not None and event.event == DEPLOYMENT_START:
             self._finish(f'deployment {event.deployment} started')
-            self._current = _Deployment(event, task=_task(event))
+            self._current = _Deployment(event, task=_task(event),
+                                        realtime=event.get('timing') == TIMING_REALTIME)
             self._warned_outside = False
         current = self._current
         if current is None:
@@ -326,7 +334,7 @@ class DeploymentRecorder:
         try:
             self.output_dir.mkdir(parents=True, exist_ok=True)
             odometry = current.task is None or current.task.needs_odometry
-            current.bag = DeploymentBagWriter(path, recorded_topics(odometry),
+            current.bag = DeploymentBagWriter(path, recorded_topics(odometry, command_stamps=True),
                                               compress=self.compress)
         except OSError as error:  # a bag already there, a file in the way, no permission
             current.refused = True

@@ -3,11 +3,11 @@
 `ros2 run cospa_ros logger_node --ros-args -p output_dir:=bags/field`
 
 It subscribes with `raw=True` to the contract topics (joint states, commands, reward, episode
-events, and odometry, which a bag keeps for a floating-base task) and hands the CDR bytes as
-they came, with their DDS times and sequence numbers, to a `DeploymentRecorder`
-(cospa_ros.deployment_recorder: when a bag opens and closes, the reorder window, sequence
-gaps), so nothing is deserialized on the hot path but the episode events (docs/bag-format.md,
-"Recording with logger_node"). SIGINT and SIGTERM close the open bag.
+events, the policy node's command stamps, and odometry, which a bag keeps for a floating-base
+task) and hands the CDR bytes as they came, with their DDS times and sequence numbers, to a
+`DeploymentRecorder` (cospa_ros.deployment_recorder: when a bag opens and closes, the reorder
+window, sequence gaps), so nothing is deserialized on the hot path but the episode events
+(docs/bag-format.md, "Recording with logger_node"). SIGINT and SIGTERM close the open bag.
 
 Before each release the node takes everything waiting in its DDS reader queues: when the
 executor lags (a loaded CPU), the dense data topics can sit there longer than the window while
@@ -26,6 +26,7 @@ from rclpy.node import Node
 from rclpy.subscription import Subscription
 
 from cospa_ros.contract import (
+    COMMAND_STAMP_TOPIC,
     COMMANDS_TOPIC,
     EPISODE_TOPIC,
     JOINT_STATES_TOPIC,
@@ -45,7 +46,7 @@ from cospa_ros.node_runtime import (
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
 TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
                     'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC,
-                    'odom_topic': ODOMETRY_TOPIC}
+                    'odom_topic': ODOMETRY_TOPIC, 'command_stamp_topic': COMMAND_STAMP_TOPIC}
 
 
 def message_class(type_name: str) -> type:

@@ -25,9 +25,23 @@ from cospa_core.tasks.interface import Task
 from cospa_core.tasks.point_mass import PointMassTask
 from cospa_core.tasks.registry import task_to_dict
 from cospa_ros.bag_format import write_deployments
-from cospa_ros.bag_format.cdr import event_message
+from cospa_ros.bag_format.cdr import TYPESTORE, event_message, serialize
 from cospa_ros.bag_format.writer import DeploymentBagWriter
-from cospa_ros.contract import EpisodeEvent
+from cospa_ros.contract import (
+    COMMAND_STAMP_TYPE,
+    COMMANDS_TYPE,
+    DEPLOYMENT_START,
+    EPISODE_TOPIC,
+    JOINT_STATE_TYPE,
+    META_DEPLOYMENT_ID,
+    META_HIDDEN_RECORDED,
+    META_JOINT_NAMES,
+    META_TASK,
+    REWARD_TYPE,
+    TIMING_REALTIME,
+    EpisodeEvent,
+    recorded_topics,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -214,6 +228,55 @@ def masked_equal(a: Deployments, b: Deployments) -> bool:
 def event_bytes(name: str, deployment: int, episode: int = -1, **fields: object) -> bytes:
     """The CDR bytes of an episode event, as the simulator publishes it."""
     return event_message(EpisodeEvent(name, deployment, episode, tuple(sorted(fields.items()))))
+
+
+def _time(stamp_ns: int) -> object:
+    return TYPESTORE.types['builtin_interfaces/msg/Time'](*divmod(int(stamp_ns), 10**9))
+
+
+def joint_state_bytes(names: Sequence[str], position: Sequence[float], stamp_ns: int,
+                      velocity: Sequence[float] = ()) -> bytes:
+    """The CDR bytes of a JointState stamped `stamp_ns`."""
+    types = TYPESTORE.types
+    return serialize(types[JOINT_STATE_TYPE](
+        types['std_msgs/msg/Header'](_time(stamp_ns), ''), list(names),
+        np.asarray(position, float), np.asarray(velocity, float), np.zeros(0)),
+        JOINT_STATE_TYPE)
+
+
+def command_bytes(values: Sequence[float]) -> bytes:
+    types = TYPESTORE.types
+    return serialize(types[COMMANDS_TYPE](types['std_msgs/msg/MultiArrayLayout']([], 0),
+                                          np.asarray(values, float)), COMMANDS_TYPE)
+
+
+def command_stamp_bytes(stamp_ns: int) -> bytes:
+    """The CDR bytes of a command stamp (std_msgs/Header) naming the state stamped `stamp_ns`."""
+    return serialize(TYPESTORE.types[COMMAND_STAMP_TYPE](_time(stamp_ns), ''), COMMAND_STAMP_TYPE)
+
+
+def reward_bytes(value: float) -> bytes:
+    return serialize(TYPESTORE.types[REWARD_TYPE](float(value)), REWARD_TYPE)
+
+
+def write_realtime_bag(bag: Path, task: Task, messages: Sequence[Message],
+                       deployment: int = 0) -> Path:
+    """A bag of a realtime deployment as the logger records one: its deployment_start (at the
+    first message's time, `timing: realtime`), then `messages` in time order."""
+    start = EpisodeEvent(DEPLOYMENT_START, deployment, fields=(
+        ('joint_names', list(task.joint_names)), ('task', task_to_dict(task)),
+        ('timing', TIMING_REALTIME)))
+    first = min(t for _, t, _ in messages)
+    with DeploymentBagWriter(bag, recorded_topics(task.needs_odometry,
+                                                  command_stamps=True)) as writer:
+        writer.set_metadata(META_TASK, json.dumps(task_to_dict(task), sort_keys=True))
+        writer.set_metadata(META_JOINT_NAMES, json.dumps(list(task.joint_names)))
+        writer.set_metadata(META_DEPLOYMENT_ID, str(deployment))
+        writer.set_metadata(META_HIDDEN_RECORDED, 'false')
+        writer.write(EPISODE_TOPIC, first - 1, event_message(start))
+        for topic, t, data in sorted(messages, key=lambda m: m[1]):
+            writer.write(topic, t, data)
+    return bag
 
 
 def mcap_chunks(mcap_file: Path) -> list[list[tuple[str, bytes]]]:

@@ -16,7 +16,10 @@ import pytest
 from helpers import (
     REPO,
     bag_metadata,
+    command_bytes,
+    command_stamp_bytes,
     event_bytes,
+    joint_state_bytes,
     mcap_chunks,
     needs_netns,
     run_bags_cli,
@@ -25,8 +28,10 @@ from helpers import (
 from rosbags.highlevel import AnyReader
 
 from cospa_core.tasks.registry import get_task, task_to_dict
+from cospa_ros.bag_format import read_archive
 from cospa_ros.bag_format.cdr import TYPESTORE
 from cospa_ros.contract import (
+    COMMAND_STAMP_TOPIC,
     COMMANDS_TOPIC,
     DEPLOYMENT_END,
     DEPLOYMENT_START,
@@ -41,6 +46,7 @@ from cospa_ros.contract import (
     ODOMETRY_TOPIC,
     REWARD_TOPIC,
     STEP_TOPICS,
+    TIMING_REALTIME,
     EpisodeEvent,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder, bag_path, prepare_output_dir
@@ -199,6 +205,42 @@ def test_recorder_holds_states_past_the_horizon_until_the_episode_ends(
     assert sum(topic == JOINT_STATES_TOPIC for topic, _, _ in _read(bag_path(tmp_path, 1))) == 5
 
 
+def test_recorder_holds_no_state_of_a_realtime_deployment_and_records_its_command_stamps(
+        tmp_path: Path) -> None:
+    """A robot keeps its own time: a realtime deployment's episode holds as many states as the
+    robot published (here 3 per command, 7 past s_H of H = 2), none waits for the episode's
+    end, the command stamps are recorded beside the commands, and the bag reads by the
+    pairing rule into the transitions of the states the stamps name."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    task = dataclasses.replace(get_task('goal1d'), horizon=2, episodes_per_deployment=1)
+    published = [(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 0, task=task_to_dict(task),
+                                             joint_names=['x'], timing=TIMING_REALTIME)),
+                 (EPISODE_TOPIC, event_bytes(EPISODE_START, 0, 0))]
+    for k in range(3):
+        for i in range(3 * k, 3 * k + 3):
+            published += [(REWARD_TOPIC, _reward(1.0)),
+                          (JOINT_STATES_TOPIC, joint_state_bytes(['x'], [0.1 * i], i * MS))]
+        computed_from = 3 * k + 1             # not the latest state: the policy lags behind
+        published += [(COMMANDS_TOPIC, command_bytes([0.01 * k])),
+                      (COMMAND_STAMP_TOPIC, command_stamp_bytes(computed_from * MS))]
+    published += [(JOINT_STATES_TOPIC, joint_state_bytes(['x'], [0.9], 9 * MS)),
+                  (EPISODE_TOPIC, event_bytes(EPISODE_END, 0, 0, steps=2)),
+                  (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 0, episodes=1))]
+    numbers: dict[str, int] = {}
+    for source, (topic, data) in enumerate(published, start=10):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        rec.push(topic, data, source * MS, source * MS, 0, numbers[topic])
+    assert rec.release(now_ns=200 * MS) == len(published) and not rec.active
+    bag = bag_path(tmp_path, 0)
+    assert [topic for topic, _, _ in _read(bag)] == [topic for topic, _ in published]
+    d = read_archive(bag, cache=False, progress=False).deployments
+    np.testing.assert_allclose(np.asarray(d.obs)[0, 0, :, 0], [0.1, 0.4], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(d.next_obs)[0, 0, :, 0], [0.4, 0.7], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(d.reward)[0, 0], [3.0, 3.0])
+    rec.close()
+
+
 def test_recorder_keeps_a_corrupt_episode_event_and_goes_on(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """A String whose CDR length field is garbage (a flipped bit on the wire) is not an event:
@@ -234,7 +276,7 @@ def test_recorder_refuses_to_overwrite_and_skips_data_less_deployments(tmp_path:
     assert rec.bags == [] and not bag_path(tmp_path, 0).exists()
     assert list(bag_path(tmp_path, 1).iterdir()) == []
     assert rec.unrecorded == {JOINT_STATES_TOPIC: 0, COMMANDS_TOPIC: 0, REWARD_TOPIC: 1,
-                              EPISODE_TOPIC: 4, ODOMETRY_TOPIC: 0}
+                              EPISODE_TOPIC: 4, ODOMETRY_TOPIC: 0, COMMAND_STAMP_TOPIC: 0}
     assert sum(rec.written.values()) == 0
     assert rec.refused == [1]  # what makes the logger exit 1 (logger_node.close)
 
@@ -421,7 +463,7 @@ def test_a_stop_right_after_the_last_message_still_records_it(tmp_path: Path) ->
     with AnyReader([bag_path(tmp_path / 'bags', 0)], default_typestore=TYPESTORE) as reader:
         in_bag = {c.topic: c.msgcount for c in reader.connections}
     assert in_bag == {EPISODE_TOPIC: 4, JOINT_STATES_TOPIC: 6, COMMANDS_TOPIC: 5,
-                      REWARD_TOPIC: 5}, in_bag
+                      REWARD_TOPIC: 5, COMMAND_STAMP_TOPIC: 0}, in_bag  # no policy: no stamps
 
 
 @needs_netns
@@ -586,7 +628,7 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     assert len(chunks) >= 2 and n == episode_ends >= KILL_EPISODES_ON_DISK
     assert sum(t == JOINT_STATES_TOPIC for c in chunks for t, _ in c) >= n * (KILL_HORIZON + 1)
     # What the kill cost: the time between the last message on disk and the kill (<= 1 s).
-    last_ns = max(int(t[-1]) for t in read_storage(bag, salvage=True).times.values())
+    last_ns = max(int(t[-1]) for t in read_storage(bag, salvage=True).times.values() if len(t))
     assert int((tmp_path / 'kill_ns.txt').read_text()) - last_ns <= 1_000_000_000
 
     # Bit-exact: what the publisher sent, and the goal1d dynamics next = clip(s + clip(a)).

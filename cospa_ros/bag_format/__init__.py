@@ -9,6 +9,7 @@ The format is documented in docs/bag-format.md. One module per concept, as rosba
 - `checks`: the problems a bag can have, the one way to report them (`Problems`) and the one
   place they become a BagError (`strict`), and the episode windows;
 - `decode`: a bag's topics decoded into arrays, in bulk or message by message;
+- `realtime`: a realtime deployment's episodes, by the pairing rule of cospa_ros.pairing;
 - `bag`: one bag decoded and checked, through the task's own functions of the messages;
 - `archive`: an archive read and checked as a whole (`read_archive`, `validate_archive`);
 - `cache`: decoded archives, kept between runs (compiled programs are kept by

@@ -24,7 +24,7 @@ from cospa_ros.bag_format.bag import LoadedBag, load_bag, task_difference
 from cospa_ros.bag_format.checks import BagProblem, Problems, strict
 from cospa_ros.contract import FORMAT_VERSION
 
-CACHE_VERSION = '3'  # bump when a change of the reader changes what it accepts
+CACHE_VERSION = '4'  # bump when a change of the reader changes what it accepts
 
 
 @dataclass

@@ -25,6 +25,7 @@ from cospa_ros.bag_format.checks import (
     Problems,
     check_finite,
     check_increasing,
+    episode_windows,
     format_time,
     segment_episodes,
 )
@@ -36,6 +37,7 @@ from cospa_ros.bag_format.decode import (
     decode_states,
     found_undecodable,
 )
+from cospa_ros.bag_format.realtime import command_stamps, realtime_episodes
 from cospa_ros.bag_format.storage import RECORD_HINT, RawBag, read_storage
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -51,6 +53,8 @@ from cospa_ros.contract import (
     READABLE_FORMAT_VERSIONS,
     REWARD_TOPIC,
     STEP_TOPICS,
+    TIMING_LOCKSTEP,
+    TIMING_REALTIME,
     TOPIC_TYPES,
     EpisodeEvent,
 )
@@ -221,13 +225,15 @@ def _decode_and_check(problems: Problems, raw: RawBag, events: list, task: Task,
     if decoded is None:
         return None
     names, stamps, position, velocity = decoded
-    odometry = None
+    realtime = events[0][1].get('timing', TIMING_LOCKSTEP) == TIMING_REALTIME
+    odometry = odometry_stamps = None
     if ODOMETRY_TOPIC in times:
         odometry_stamps, odometry = decode_odometry(raw.raws[ODOMETRY_TOPIC], bulk)
         odometry = _float32_values(problems, ODOMETRY_TOPIC, times[ODOMETRY_TOPIC], odometry,
                                    'poses or twists')
         check_increasing(problems, ODOMETRY_TOPIC, times[ODOMETRY_TOPIC], odometry_stamps)
-        if len(odometry_stamps) == len(stamps) and (odometry_stamps != stamps).any():
+        if not realtime and len(odometry_stamps) == len(stamps) and (
+                odometry_stamps != stamps).any():
             k = int(np.argmax(odometry_stamps != stamps))
             problems.add(ODOMETRY_TOPIC, int(times[ODOMETRY_TOPIC][k]),
                          f'odometry stamped {format_time(int(odometry_stamps[k]))} beside the '
@@ -254,20 +260,26 @@ def _decode_and_check(problems: Problems, raw: RawBag, events: list, task: Task,
                                 'ignores other lengths)')
     commands = _float32_values(problems, COMMANDS_TOPIC, times[COMMANDS_TOPIC],
                                np.asarray(commands), 'commands')
-    rewards = (_float32_values(problems, REWARD_TOPIC, times[REWARD_TOPIC],
-                               decode_rewards(raw.raws[REWARD_TOPIC], bulk), 'rewards')
-               if REWARD_TOPIC in times else None)
+    recorded = decode_rewards(raw.raws[REWARD_TOPIC], bulk) if REWARD_TOPIC in times else None
+    rewards = (None if recorded is None else
+               _float32_values(problems, REWARD_TOPIC, times[REWARD_TOPIC], recorded, 'rewards'))
     check_increasing(problems, JOINT_STATES_TOPIC, state_times, stamps)
-    episodes = segment_episodes(problems, events, times, salvage)
-    long = [e for e in episodes if e.steps > task.horizon]
-    if long:
-        problems.add(EPISODE_TOPIC, long[0].start_ns, f'episode {long[0].index} has '
-                     f'{long[0].steps} steps; task {task.name!r} has horizon {task.horizon}',
-                     'end episodes at the task horizon, or use a task (YAML) with a longer '
-                     'horizon')
+    windows, cut_ns = episode_windows(problems, events, salvage)
+    if realtime:
+        episodes, rewards = realtime_episodes(
+            problems, windows, times, stamps, command_stamps(problems, raw, bulk), recorded,
+            odometry_stamps, task.horizon)
+    else:
+        episodes = segment_episodes(problems, windows, cut_ns, times)
+        long = [e for e in episodes if e.steps > task.horizon]
+        if long:
+            problems.add(EPISODE_TOPIC, long[0].window.start_ns, f'episode '
+                         f'{long[0].window.index} has {long[0].steps} steps; task '
+                         f'{task.name!r} has horizon {task.horizon}', 'end episodes at the '
+                         'task horizon, or use a task (YAML) with a longer horizon')
     if len(episodes) > task.episodes_per_deployment:
         extra = episodes[task.episodes_per_deployment]
-        problems.add(EPISODE_TOPIC, extra.start_ns, f'{len(episodes)} episodes; task '
+        problems.add(EPISODE_TOPIC, extra.window.start_ns, f'{len(episodes)} episodes; task '
                      f'{task.name!r} has {task.episodes_per_deployment} per deployment (M)',
                      'end the deployment after M episodes, or use a task (YAML) with a larger '
                      'episodes_per_deployment')
@@ -281,15 +293,15 @@ def _episode_arrays(episodes: list[Episode], states: RobotState, commands: np.nd
     """[M, H, ...] arrays of the episodes (cospa_core.deployments.episode_transitions)."""
     arrays = []
     for e in episodes:
-        s = RobotState(*(x[e.slices[JOINT_STATES_TOPIC]] for x in states[:2]),
-                       states.odometry[e.slices[ODOMETRY_TOPIC]] if task.needs_odometry
-                       else states.odometry[e.slices[JOINT_STATES_TOPIC]])
+        s = RobotState(*(x[e.messages[JOINT_STATES_TOPIC]] for x in states[:2]),
+                       states.odometry[e.messages[ODOMETRY_TOPIC]] if task.needs_odometry
+                       else states.odometry[e.messages[JOINT_STATES_TOPIC]])
         arrays.append(episode_transitions(
-            s, commands[e.slices[COMMANDS_TOPIC]],
-            None if rewards is None else rewards[e.slices[REWARD_TOPIC]], task))
+            s, commands[e.messages[COMMANDS_TOPIC]],
+            None if rewards is None else rewards[e.messages[REWARD_TOPIC]], task))
     out = ({key: np.stack([a[key] for a in arrays]) for key in arrays[0]} if arrays
            else transition_arrays(task, 0))
-    out['hidden'] = np.array([e.hidden for e in episodes], np.float32)
+    out['hidden'] = np.array([e.window.hidden for e in episodes], np.float32)
     return out
 
 

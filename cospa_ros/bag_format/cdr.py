@@ -119,6 +119,15 @@ def odometry_layout(raw: bytes) -> Layout:
     return c.layout()
 
 
+def header_layout(raw: bytes) -> Layout:
+    """A std_msgs/Header: stamp and frame_id (a command stamp)."""
+    c = Cursor(raw)
+    c.scalar('sec', '<i4')
+    c.scalar('nanosec', '<u4')
+    c.string()  # frame_id
+    return c.layout()
+
+
 def multiarray_layout(raw: bytes) -> Layout:
     c = Cursor(raw)
     for _ in range(c.count()):  # layout.dim: label, size, stride

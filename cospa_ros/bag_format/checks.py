@@ -110,15 +110,23 @@ def strict(problems: Iterable[BagProblem]) -> None:
 
 
 @dataclass(frozen=True)
-class Episode:
-    """One complete episode of a bag: its events and its messages (slices of each topic)."""
+class Window:
+    """The events of one complete episode: [start_ns, end_ns], inclusive, in bag time."""
 
     index: int
     start_ns: int
     end_ns: int
-    steps: int
+    steps: int | None            # what episode_end says; None when it says nothing
     hidden: float                # NaN when not recorded
-    slices: dict[str, slice]     # each step topic -> the episode's messages in bag order
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One complete episode of a bag: its window and the messages of its transitions."""
+
+    window: Window
+    steps: int
+    messages: dict[str, slice | np.ndarray]  # each step topic -> its messages, in step order
 
 
 def check_finite(problems: Problems, topic: str, times: np.ndarray, values: np.ndarray,
@@ -155,18 +163,14 @@ def check_increasing(problems: Problems, topic: str, times: np.ndarray,
                  '(sim time in simulation) and keep one clock per deployment')
 
 
-def segment_episodes(problems: Problems, events: Sequence[tuple[int, EpisodeEvent]],
-                     times: Mapping[str, np.ndarray], salvage: bool) -> list[Episode]:
-    """Split the step topics into episodes by the episode events, checking every boundary.
-
-    `times` holds the sorted receive times of each step topic the bag records (STEP_TOPICS: the
-    states, the commands and, where recorded, the rewards and the odometry). An episode is the
-    window [episode_start, episode_end] (inclusive); it must hold steps+1 messages of each
-    state topic (STATE_TOPICS) and steps of the others. With `salvage`, an episode left open at
-    the end of the bag (the cut) is dropped with its messages instead of being a problem.
-    """
-    windows: list[tuple[int, int, EpisodeEvent, EpisodeEvent]] = []
+def episode_windows(problems: Problems, events: Sequence[tuple[int, EpisodeEvent]],
+                    salvage: bool) -> tuple[list[Window], int | None]:
+    """The complete episodes' windows by the episode events, checking every boundary; and the
+    time of the cut (the start of an episode left open at the end of the bag, which `salvage`
+    drops with its messages instead of reporting it), or None."""
+    windows: list[Window] = []
     open_event: tuple[int, EpisodeEvent] | None = None
+    complete, last_index = 0, -1   # complete episodes, malformed ones included
     for t, event in events:
         if event.event == EPISODE_START:
             if open_event is not None:
@@ -175,7 +179,7 @@ def segment_episodes(problems: Problems, events: Sequence[tuple[int, EpisodeEven
                     f'episode {open_event[1].episode} has no episode_end before the '
                     f'episode_start of episode {event.episode} at {format_time(t)}',
                     BOUNDARY_HINT)
-            expected = windows[-1][2].episode + 1 if windows else 0
+            expected = last_index + 1
             if event.episode != expected:
                 problems.add(EPISODE_TOPIC, t,
                              f'episode_start of episode {event.episode}; '
@@ -188,24 +192,42 @@ def segment_episodes(problems: Problems, events: Sequence[tuple[int, EpisodeEven
                              f'episode_end of episode {event.episode} without '
                              'its episode_start', BOUNDARY_HINT)
             else:
-                windows.append((open_event[0], t, open_event[1], event))
+                complete, last_index = complete + 1, event.episode
+                steps, hidden = event.get('steps'), open_event[1].get('hidden')
+                if (steps is not None and not isinstance(steps, int)) or not isinstance(
+                        hidden, int | float | None):
+                    problems.add(EPISODE_TOPIC, open_event[0],
+                                 f'episode {open_event[1].episode}: malformed steps {steps!r} '
+                                 f'or hidden {hidden!r}', 'steps is an int, hidden a number')
+                else:
+                    windows.append(Window(open_event[1].episode, open_event[0], t, steps,
+                                          float('nan') if hidden is None else float(hidden)))
             open_event = None
-        elif event.event == DEPLOYMENT_END and event.get('episodes') not in (None, len(windows)):
+        elif event.event == DEPLOYMENT_END and event.get('episodes') not in (None, complete):
             problems.add(EPISODE_TOPIC, t,
                          f'deployment_end says {event.get("episodes")} episodes; '
-                         f'the bag holds {len(windows)}', BOUNDARY_HINT)
-    cut_ns = None
-    if open_event is not None:
-        if salvage:
-            cut_ns = open_event[0]
-        else:
-            problems.add(EPISODE_TOPIC, open_event[0],
-                         f'episode {open_event[1].episode} starts but has no '
-                         'episode_end: the recording stopped mid-episode',
-                         SALVAGE_HINT)
+                         f'the bag holds {complete}', BOUNDARY_HINT)
+    if open_event is None:
+        return windows, None
+    if not salvage:
+        problems.add(EPISODE_TOPIC, open_event[0],
+                     f'episode {open_event[1].episode} starts but has no '
+                     'episode_end: the recording stopped mid-episode',
+                     SALVAGE_HINT)
+    return windows, open_event[0]
 
-    starts = np.array([w[0] for w in windows], np.int64)
-    ends = np.array([w[1] for w in windows], np.int64)
+
+def segment_episodes(problems: Problems, windows: Sequence[Window], cut_ns: int | None,
+                     times: Mapping[str, np.ndarray]) -> list[Episode]:
+    """A lockstep deployment's episodes: its step topics split at the episode windows.
+
+    `times` holds the sorted receive times of each step topic the bag records (STEP_TOPICS: the
+    states, the commands and, where recorded, the rewards and the odometry). Every message lies
+    in a window (up to the cut), and an episode of `steps` steps holds steps+1 messages of each
+    state topic (STATE_TOPICS) and steps of the others, the k-th of each topic its step k.
+    """
+    starts = np.array([w.start_ns for w in windows], np.int64)
+    ends = np.array([w.end_ns for w in windows], np.int64)
     topics = [t for t in STEP_TOPICS if t in times]
     bounds = {}
     for topic in topics:
@@ -224,28 +246,21 @@ def segment_episodes(problems: Problems, events: Sequence[tuple[int, EpisodeEven
                          BOUNDARY_HINT)
 
     episodes = []
-    for k, (t_start, t_end, start, end) in enumerate(windows):
+    for k, window in enumerate(windows):
         counts = {topic: int(bounds[topic][1][k] - bounds[topic][0][k]) for topic in topics}
-        steps, hidden = end.get('steps', counts[COMMANDS_TOPIC]), start.get('hidden')
-        if not isinstance(steps, int) or not isinstance(hidden, int | float | None):
-            problems.add(EPISODE_TOPIC, t_start,
-                         f'episode {start.episode}: malformed steps {steps!r} or '
-                         f'hidden {hidden!r}', 'steps is an int, hidden a number')
-            continue
+        steps = counts[COMMANDS_TOPIC] if window.steps is None else window.steps
         expected = {t: steps + (t in STATE_TOPICS) for t in topics}
         if counts != expected:
             got = ', '.join(f'{counts[x]} on {x}' for x in topics)
             want = ', '.join(f'{expected[x]} on {x}' for x in topics)
-            problems.add(EPISODE_TOPIC, t_start,
-                         f'episode {start.episode} of {steps} steps has {got}; '
+            problems.add(EPISODE_TOPIC, window.start_ns,
+                         f'episode {window.index} of {steps} steps has {got}; '
                          f'expected {steps + 1} states and {steps} commands '
                          f'({want})', 'publish H+1 messages of each state topic '
                          '(s_0..s_H), and H commands (and rewards) between the '
-                         'episode events')
+                         'episode events, or record the deployment as realtime '
+                         '(docs/bag-format.md)')
             continue
-        episodes.append(Episode(
-            start.episode, t_start, t_end, steps,
-            float('nan') if hidden is None else float(hidden),
-            {topic: slice(int(bounds[topic][0][k]), int(bounds[topic][1][k]))
-             for topic in topics}))
+        episodes.append(Episode(window, steps, {
+            topic: slice(int(bounds[topic][0][k]), int(bounds[topic][1][k])) for topic in topics}))
     return episodes

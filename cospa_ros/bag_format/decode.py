@@ -17,6 +17,7 @@ from cospa_ros.bag_format.cdr import (
     bulk_records,
     event_from_cdr,
     float64_layout,
+    header_layout,
     joint_state_layout,
     multiarray_layout,
     odometry_layout,
@@ -24,6 +25,7 @@ from cospa_ros.bag_format.cdr import (
 from cospa_ros.bag_format.checks import Problems
 from cospa_ros.bag_format.storage import RECORD_HINT, RawBag
 from cospa_ros.contract import (
+    COMMAND_STAMP_TYPE,
     COMMANDS_TYPE,
     EPISODE_TOPIC,
     JOINT_STATE_TYPE,
@@ -124,6 +126,15 @@ def decode_rewards(raws: list[bytes], bulk: bool) -> np.ndarray:
     if records is not None:
         return records['data']
     return np.array([TYPESTORE.deserialize_cdr(r, REWARD_TYPE).data for r in raws], np.float64)
+
+
+def decode_header_stamps(raws: list[bytes], bulk: bool) -> np.ndarray:
+    """The stamps (int64 ns) of std_msgs/Header messages: the command stamps."""
+    records = bulk_records(raws, header_layout) if bulk and raws else None
+    if records is not None:
+        return records['sec'].astype(np.int64) * 10**9 + records['nanosec']
+    msgs = [TYPESTORE.deserialize_cdr(r, COMMAND_STAMP_TYPE) for r in raws]
+    return np.array([m.stamp.sec * 10**9 + m.stamp.nanosec for m in msgs], np.int64)
 
 
 def found_undecodable(problems: Problems, raw: RawBag) -> bool:

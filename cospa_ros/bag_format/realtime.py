@@ -1,0 +1,117 @@
+"""A realtime deployment's episodes: a robot's own streams made transitions by the pairing rule.
+
+A deployment_start with `timing: realtime` says that the robot kept its own time: its states,
+the commands and the rewards came at their own rates, and nothing lined them up. Its episodes
+are read with `cospa_ros.pairing.pair_episode`, the rule by which the policy node's
+control-rate episodes are encoded too (docs/bag-format.md, "Realtime deployments"). What is
+checked is what fits such streams: the command stamps do not go back, and every episode holds
+a transition. States, commands and rewards outside the episodes are no error (a robot's
+streams never stop), nor are more than H transitions (the first H are kept), nor states
+between commands.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from cospa_ros.bag_format.checks import Episode, Problems, Window, check_finite, format_time
+from cospa_ros.bag_format.decode import decode_header_stamps
+from cospa_ros.bag_format.storage import RawBag
+from cospa_ros.contract import (
+    COMMAND_STAMP_TOPIC,
+    COMMANDS_TOPIC,
+    EPISODE_TOPIC,
+    JOINT_STATES_TOPIC,
+    ODOMETRY_TOPIC,
+    REWARD_TOPIC,
+)
+from cospa_ros.pairing import pair_episode
+
+RULE_HINT = ('command the robot from its states between the episode events; see '
+             'docs/bag-format.md, "Realtime deployments"')
+
+
+def command_stamps(problems: Problems, raw: RawBag, bulk: bool) -> np.ndarray | None:
+    """The stamp of each command's state (0: none recorded for it), or None for a bag without
+    command stamps. A command's stamp is the first one recorded after it and before the next
+    command; the nonzero stamps must not go back."""
+    times = raw.times.get(COMMAND_STAMP_TOPIC)
+    if times is None or not len(times):
+        return None
+    stamps = decode_header_stamps(raw.raws[COMMAND_STAMP_TOPIC], bulk)
+    named = stamps != 0
+    back = np.flatnonzero(np.diff(stamps[named]) < 0)
+    if len(back):
+        i = int(np.flatnonzero(named)[back[0] + 1])
+        problems.add(COMMAND_STAMP_TOPIC, int(times[i]),
+                     f'the command stamps go back: {format_time(int(stamps[i]))} after '
+                     f'{format_time(int(stamps[np.flatnonzero(named)[back[0]]]))} '
+                     f'({len(back)} time(s))', 'publish one commander per deployment, and '
+                     'stamp each command with the header.stamp of the JointState it was '
+                     'computed from')
+    command_times = raw.times[COMMANDS_TOPIC]
+    owner = np.searchsorted(command_times, times, 'right') - 1  # the command each follows
+    first = (owner >= 0) & np.append(True, owner[1:] != owner[:-1])
+    out = np.zeros(len(command_times), np.int64)
+    out[owner[first]] = stamps[first]
+    return out
+
+
+def realtime_episodes(problems: Problems, windows: Sequence[Window],
+                      times: Mapping[str, np.ndarray], state_stamps: np.ndarray,
+                      stamps_of_commands: np.ndarray | None, rewards: np.ndarray | None,
+                      odometry_stamps: np.ndarray | None, horizon: int
+                      ) -> tuple[list[Episode], np.ndarray | None]:
+    """The episodes of a realtime deployment, and the reward of each of their transitions in
+    order (float32; None without /reward), which their REWARD_TOPIC slices index.
+
+    `times` are the step topics' receive times, `state_stamps` the JointStates' header stamps,
+    `rewards` the recorded float64 values. A floating base's states are the JointStates that
+    have the /odom of their stamp (the policy node drops the others alike).
+    """
+    state_times = times[JOINT_STATES_TOPIC]
+    usable = np.arange(len(state_times))
+    odometry = None
+    if odometry_stamps is not None:
+        at = np.minimum(np.searchsorted(odometry_stamps, state_stamps), len(odometry_stamps) - 1)
+        usable = np.flatnonzero(odometry_stamps[at] == state_stamps)
+        odometry = at[usable]
+    episodes, sums, at_commands = [], [], []
+    for window in windows:
+        steps = pair_episode(
+            (window.start_ns, window.end_ns), state_times[usable], times[COMMANDS_TOPIC],
+            horizon, None if stamps_of_commands is None else state_stamps[usable],
+            stamps_of_commands, times.get(REWARD_TOPIC), rewards)
+        if not steps.count:
+            problems.add(EPISODE_TOPIC, window.start_ns, f'episode {window.index} holds no '
+                         f'transition: {_count(times[COMMANDS_TOPIC], window)} command(s) and '
+                         f'{_count(state_times[usable], window)} state(s) in its window, and '
+                         'a transition is a command after a state of the deployment with a '
+                         'newer state before the next command or the episode_end', RULE_HINT)
+            continue
+        messages = {JOINT_STATES_TOPIC: usable[steps.states], COMMANDS_TOPIC: steps.commands}
+        if odometry is not None:
+            messages[ODOMETRY_TOPIC] = odometry[steps.states]
+        if steps.rewards is not None:
+            done = sum(len(x) for x in sums)
+            messages[REWARD_TOPIC] = slice(done, done + steps.count)
+            sums.append(steps.rewards)
+            at_commands.append(times[COMMANDS_TOPIC][steps.commands])
+        episodes.append(Episode(window, steps.count, messages))
+    if rewards is None:
+        return episodes, None
+    summed = np.concatenate([np.zeros(0), *sums])
+    with np.errstate(over='ignore'):
+        single = summed.astype(np.float32)
+    if not problems:  # finite rewards whose sum is beyond float32
+        check_finite(problems, REWARD_TOPIC, np.concatenate([np.zeros(0, np.int64),
+                                                             *at_commands]),
+                     single, 'reward sums (named at the command of the transition)', summed)
+    return episodes, single
+
+
+def _count(times: np.ndarray, window: Window) -> int:
+    """How many of the sorted `times` lie in the window."""
+    return int(np.searchsorted(times, window.end_ns, 'right')
+               - np.searchsorted(times, window.start_ns, 'left'))
