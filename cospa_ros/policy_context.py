@@ -1,13 +1,15 @@
 """The policy node's context, ROS-free: finished episodes in, codes and reports out.
 
 Each episode's transitions (what was observed, what was commanded, the reward) are kept in an
-`EpisodeRecord`; the k-th reward of an episode belongs to its k-th command, whatever order the
-topics arrive in. A task whose reward the messages determine (the legged robots) takes it from
-the states, as the bag reader does for an archive without /reward, so a robot that publishes
-no /reward still gets its context; /reward is then ignored. A finished episode goes to one
-background thread (`ContextWorker`), which encodes it with the checkpoint's CPC encoder and
-predicts the next episode's code from the last N_c codes; the controller adopts the result
-when it is ready (`cospa_ros.policy_controller`). A context can be primed from an archive
+`EpisodeRecord`: in lockstep the k-th reward of an episode belongs to its k-th command,
+whatever order the topics arrive in; at a control rate the pairing rule (cospa_ros.pairing)
+makes them of what the node saw, as the bag reader does of a realtime bag. A task whose reward
+the messages determine (the legged robots) takes it from the states, as the bag reader does for
+an archive without /reward, so a robot that publishes no /reward still gets its context;
+/reward is then ignored. A finished episode goes to one background thread (`ContextWorker`),
+which encodes it with the checkpoint's CPC encoder and predicts the next episode's code from
+the last N_c codes; the controller adopts the result when it is ready
+(`cospa_ros.policy_controller`). A context can be primed from an archive
 (`context_codes_from_archive`).
 """
 from __future__ import annotations
@@ -39,13 +41,14 @@ class EpisodeReport:
 
 @dataclass
 class EpisodeRecord:
-    """One episode as the controller saw it: a state per observation, the commands sent and
-    the rewards received."""
+    """One episode's transitions as the controller saw them: s_0..s_T, the commands
+    c_0..c_{T-1} and their rewards (lockstep: as they come, a state per observation)."""
 
     states: list[RobotState] = field(default_factory=list)  # one per observation
     obs: list[np.ndarray | None] = field(default_factory=list)  # None: a dropped state
     commands: list[np.ndarray] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
+    dropped: bool = False  # a state of the robot's joints was dropped: the episode is no context
 
     def add(self, state: RobotState, obs: np.ndarray | None) -> None:
         self.states.append(state)

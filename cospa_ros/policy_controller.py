@@ -12,6 +12,10 @@ window, and with fewer than N_c codes from a window padded with the oldest code
 deployment's first episodes. The status says "no context yet" until the first code. Oracle
 modes take z from each `episode_start` event's `hidden` as it arrives (simulation only).
 
+Stamps. Each command returned comes with the header stamp of the state it was computed from,
+`command_stamp_ns` (0 for the safe command, which answers no state), which the node publishes
+on /cospa/command_stamp right after it: the bag reader pairs the command with that state.
+
 Safety. Every command leaves through one function, `_command`: `Task.command` of an action,
 which clips it into the action bounds - the one clip on the way out, so that the policy's
 actions (a behaviour policy's noise included: `DeployedPolicy.act` does not clip) and the
@@ -39,7 +43,13 @@ import numpy as np
 from cospa_core.methods import NEEDS_Z
 from cospa_core.policy.deployed import DeployedPolicy
 from cospa_core.tasks.interface import RobotState
-from cospa_ros.contract import EPISODE_START, JOINT_STATES_TOPIC, ODOMETRY_TOPIC, EpisodeEvent
+from cospa_ros.contract import (
+    DEPLOYMENT_START,
+    EPISODE_START,
+    JOINT_STATES_TOPIC,
+    ODOMETRY_TOPIC,
+    EpisodeEvent,
+)
 from cospa_ros.core_log import Log
 from cospa_ros.observations import command_from_action, robot_state
 from cospa_ros.policy_context import ContextWorker, EpisodeRecord, EpisodeReport
@@ -118,7 +128,8 @@ class PolicyController:
     Times are nanoseconds of one steady clock, supplied by the caller. The caller publishes
     every command returned, in order. All methods run on one thread (the executor's); only
     the context worker runs beside it. A mode fills in the hooks `_begin_state`, `_hole`,
-    `_take`, `_reward`, `_safe_due` and `_on_activate`.
+    `_take`, `_reward`, `_safe_due`, `_on_activate` and `_sent`. The episodes' horizon H is
+    the latest `deployment_start` task's, else the checkpoint's.
     """
 
     lockstep: bool  # each command answers one state (the node keeps a backlog in order)
@@ -127,6 +138,7 @@ class PolicyController:
                  context: np.ndarray | None = None, odom_tolerance: float = 0.01) -> None:
         self.policy = policy
         self.task = policy.task
+        self.horizon = policy.task.horizon
         self.log = log
         self.timeout_ns = round(state_timeout * 1e9)
         self.active = False
@@ -139,10 +151,7 @@ class PolicyController:
         self._safe_action = np.asarray(self.task.action(self.task.safe_command))
         self._pairing = (OdometryPairing(round(odom_tolerance * 1e9), self._unpaired)
                          if self.task.needs_odometry else None)
-        # This episode's latest states and the commands after them: what an observation of
-        # `task.history` states needs (Barkour stacks three).
-        self._states: list[RobotState] = []
-        self._commands: list[np.ndarray] = []
+        self.command_stamp_ns = 0               # the stamp of the latest command's state
         self._last_state_ns: int | None = None
         self._active_since_ns: int | None = None
         self._stale_sent = False
@@ -159,7 +168,12 @@ class PolicyController:
     # -- inputs ----------------------------------------------------------------------------
 
     def on_event(self, event: EpisodeEvent) -> None:
-        """z for the oracle modes; each mode reads the rest of the events it needs."""
+        """The horizon, and z for the oracle modes; each mode reads the rest of the events it
+        needs."""
+        if event.event == DEPLOYMENT_START:
+            horizon = (event.get('task') or {}).get('horizon')
+            if isinstance(horizon, int) and horizon > 0:
+                self.horizon = horizon
         if event.event == EPISODE_START and self.policy.method in NEEDS_Z:
             z = event.get('hidden')
             if isinstance(z, (int, float)) and np.isfinite(z):
@@ -194,8 +208,8 @@ class PolicyController:
                  odometry: Sequence[float] | None = None, stamp_ns: int = 0
                  ) -> np.ndarray | None:
         """Take a state (with its Odometry, for a floating base; `stamp_ns`, its header
-        stamp, names it in a warning); in lockstep, the command to publish for it (None:
-        none due)."""
+        stamp, goes with the commands computed from it); in lockstep, the command to publish
+        for it (None: none due)."""
         try:
             state = robot_state(names, position, velocity, odometry, self.task)
         except ValueError as error:  # not this robot's joints: no step of its episodes
@@ -207,13 +221,11 @@ class PolicyController:
                        stamp_ns)
             self._hole(state)
             return None
-        self._states = [*self._states, state][-self.task.history:]
-        obs = self._window_observation()
         self._adopt_results()
         if self._stale_sent:
             self.log.info('state stream is back')
         self._last_state_ns, self._stale_sent = now_ns, False
-        return self._take(state, obs)
+        return self._take(state, stamp_ns)
 
     def on_reward(self, reward: float) -> None:
         """The reward of the oldest command that has none yet."""
@@ -285,7 +297,7 @@ class PolicyController:
     def _hole(self, state: RobotState) -> None:
         """A state of this robot's joints that was dropped (NaN or infinite)."""
 
-    def _take(self, state: RobotState, obs: np.ndarray) -> np.ndarray | None:
+    def _take(self, state: RobotState, stamp_ns: int) -> np.ndarray | None:
         raise NotImplementedError
 
     def _reward(self, reward: float) -> None:
@@ -297,6 +309,10 @@ class PolicyController:
 
     def _on_activate(self) -> np.ndarray | None:
         return None
+
+    def _sent(self, command: np.ndarray) -> None:
+        """A command is returned (the policy's or the safe command), after `command_stamp_ns`
+        was set."""
 
     # -- internals -------------------------------------------------------------------------
 
@@ -314,27 +330,30 @@ class PolicyController:
                    f'{ODOMETRY_TOPIC} published, with the header stamps of the states?',
                    stamp_ns, NO_ODOMETRY)
 
-    def _window_observation(self) -> np.ndarray:
-        """task.observation of the latest states and the commands between them, the same
-        function the bag reader applies to whole episodes (the episode's start pads alike)."""
-        n = len(self._states)
-        states = RobotState(*(np.stack(x) for x in zip(*self._states, strict=True)))
-        commands = self._commands[-(n - 1):] if n > 1 else []
+    def _observation(self, states: list[RobotState], commands: list[np.ndarray]) -> np.ndarray:
+        """task.observation of the latest states and the commands between them (the latest
+        `task.history` of them), the same function the bag reader applies to whole episodes
+        (the episode's start pads alike)."""
+        states = states[-self.task.history:]
+        n = len(states)
+        commands = commands[-(n - 1):] if n > 1 else []
         commands = [self.task.safe_command] * (n - 1 - len(commands)) + commands
-        commands = (np.stack(commands) if commands else
-                    np.zeros((0, self.task.act_dim)))
+        states = RobotState(*(np.stack(x) for x in zip(*states, strict=True)))
+        commands = np.stack(commands) if commands else np.zeros((0, self.task.act_dim))
         return self.task.observation(states, commands)[-1]
 
-    def _command(self, action: np.ndarray) -> np.ndarray:
+    def _command(self, action: np.ndarray, stamp_ns: int = 0) -> np.ndarray:
         """The one way out: the command of an action, clipped into the action bounds by
-        `Task.command` (`command_from_action`). Every command returned comes from here."""
-        return command_from_action(action, self.task)
-
-    def _act(self, obs: np.ndarray) -> np.ndarray:
-        """The policy's command for `obs`, kept in the observation window."""
-        command = self._command(self.policy.act(obs, self._input))
-        self._commands = [*self._commands, command][-self.task.history:]
+        `Task.command` (`command_from_action`), computed from the state stamped `stamp_ns` (0:
+        none). Every command returned comes from here."""
+        command = command_from_action(action, self.task)
+        self.command_stamp_ns = stamp_ns
+        self._sent(command)
         return command
+
+    def _act(self, obs: np.ndarray, stamp_ns: int) -> np.ndarray:
+        """The policy's command for `obs`, the observation of the state stamped `stamp_ns`."""
+        return self._command(self.policy.act(obs, self._input), stamp_ns)
 
     def _finish(self, episode: EpisodeRecord, steps: int) -> None:
         """Hand a finished episode to the worker, or report its return at once."""
@@ -344,7 +363,7 @@ class PolicyController:
             self.log.info(f'episode {number}: {len(episode.commands)} command(s) for '
                           f'{steps} step(s) (not all commanded here): not used as context')
             return
-        if any(obs is None for obs in episode.obs[:steps + 1]):
+        if episode.dropped:
             self.log.info(f'episode {number}: a state was dropped: not used as context')
             return
         if self._worker is not None:

@@ -23,7 +23,9 @@ Topics: subscribes to the contract's /joint_states, /reward and /cospa/episode (
 floating base, /odom: each JointState is paired with the Odometry stamped nearest to it, within
 `odom_tolerance`, and waits for it if it comes later), publishes
 /commands (std_msgs/Float64MultiArray in the checkpoint's joint order; remap it onto a
-ros2_control command topic with `-r /commands:=/forward_position_controller/commands`),
+ros2_control command topic with `-r /commands:=/forward_position_controller/commands`), right
+after each command /cospa/command_stamp (std_msgs/Header: the header.stamp of the JointState it
+was computed from, zero for the safe command), so that a bag pairs each command with its state,
 /cospa/predicted_code and /cospa/episode_return for monitoring, and /diagnostics: one
 DiagnosticStatus whose message is "ok", or the conditions that hold ("stale state", "drift
 alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep, the
@@ -48,9 +50,10 @@ from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, Header
 
 from cospa_ros.contract import (
+    COMMAND_STAMP_TOPIC,
     COMMANDS_TOPIC,
     DIAGNOSTICS_TOPIC,
     EPISODE_RETURN_TOPIC,
@@ -101,7 +104,7 @@ class PolicyNode(LifecycleNode):
             declare_read_only(self, name, default, description, value_range)
         declare_read_only(self, 'autostart', True, 'configure and activate at start')
         self.controller: PolicyController | None = None
-        self._unsent: list[Float64MultiArray] = []
+        self._unsent: list[tuple[Float64MultiArray, Header]] = []  # a command and its stamp
         self._awaited_subscribers = 1  # matches of /commands the next command waits for
         self._last_conditions: list[str] | None = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -162,6 +165,7 @@ class PolicyNode(LifecycleNode):
         self.controller = configure_controller(settings, self.get_logger())
         self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
                                                            DATA_QOS)
+        self.stamp_pub = self.create_lifecycle_publisher(Header, COMMAND_STAMP_TOPIC, DATA_QOS)
         self._awaited_subscribers = settings.command_subscribers  # until the first command
         self.code_pub = self.create_publisher(Float64MultiArray, PREDICTED_CODE_TOPIC, 10)
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
@@ -190,6 +194,7 @@ class PolicyNode(LifecycleNode):
         for subscription in self._policy_subscriptions:
             self.destroy_subscription(subscription)
         self.destroy_lifecycle_publisher(self.command_pub)
+        self.destroy_lifecycle_publisher(self.stamp_pub)
         for publisher in (self.code_pub, self.return_pub, self.diagnostics_pub):
             self.destroy_publisher(publisher)
         self.controller.close()
@@ -247,10 +252,12 @@ class PolicyNode(LifecycleNode):
         simulator would wait for it forever."""
         if command is None:
             return
-        msg = Float64MultiArray(data=command.tolist())
+        stamp = Header()
+        stamp.stamp.sec, stamp.stamp.nanosec = divmod(self.controller.command_stamp_ns, 10**9)
+        sent = (Float64MultiArray(data=command.tolist()), stamp)
         # In lockstep each command answers one state, in order; at a control rate only the
         # latest one holds, and a backlog would reach the robot as a burst of stale commands.
-        self._unsent = [*self._unsent, msg] if self.controller.lockstep else [msg]
+        self._unsent = [*self._unsent, sent] if self.controller.lockstep else [sent]
         self._flush()
 
     def _flush(self) -> None:
@@ -264,8 +271,9 @@ class PolicyNode(LifecycleNode):
                 throttle_duration_sec=5.0, skip_first=True)
             return
         self._awaited_subscribers = 1  # then any subscriber will do: a logger may stop
-        for msg in self._unsent:
+        for msg, stamp in self._unsent:
             self.command_pub.publish(msg)
+            self.stamp_pub.publish(stamp)
         self._unsent.clear()
 
     def _report(self) -> None:

@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+from cospa_core.tasks.legged import BARKOUR_HOME
 from cospa_core.tasks.registry import get_task
 from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
 from cospa_ros.policy_controller import PolicyController
@@ -509,3 +510,114 @@ def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
     assert pairing.on_odometry(200 * MS, np.full(13, 200.0)) is None
     state, odometry = pairing.on_odometry(250 * MS, np.full(13, 250.0))
     assert state == 'state 250' and odometry[0] == 250
+
+
+def _robot_timeline(task, seed: int = 0) -> list[tuple[int, str]]:
+    """(time ns, what) of a robot kept on its own clock, for two episodes: states at twice the
+    control rate, jittered ticks (some superseded, some skipping a state), a tick right after
+    each episode_start (from the state before it), a reward before each state, and in the
+    second episode a stale spell that brings the safe command."""
+    rng = np.random.default_rng(seed)
+    span = (task.horizon + 2) * 20
+    starts = [15, 15 + span + 40]
+    items = [(s * MS, 'start') for s in starts] + [((s + span) * MS, 'end') for s in starts]
+    quiet = (starts[1] + 40, starts[1] + 110)              # no state: the watchdog's turn
+    for k in range(1, (starts[1] + span + 30) // 10):
+        t = k * 10 * MS + int(rng.integers(-2, 3)) * MS // 2
+        if not quiet[0] * MS <= t <= quiet[1] * MS:
+            items += [(t - MS // 10, 'reward'), (t, 'state')]
+    items += [(k * 20 * MS + 5 * MS + int(rng.integers(-8, 9)) * MS, 'tick')
+              for k in range((starts[1] + span + 30) // 20)]
+    items += [(s * MS + MS, 'tick') for s in starts]
+    return sorted(items)
+
+
+@pytest.mark.parametrize('name', ['goal1d', 'barkour_weight'])
+def test_a_control_rate_episode_is_encoded_as_the_bag_reader_reads_it(tmp_path, name):
+    """At a control rate the node encodes each episode from what it saw, by the pairing rule,
+    and the bag of the same messages (its commands with their stamps, and the safe command's
+    zero stamp) reads into the same transitions, bit for bit: the code computed on the robot
+    is the one training computes. Barkour's stacked observation, which the policy acted on,
+    is the one the bag reader gives each transition's state."""
+    from helpers import (
+        command_bytes,
+        command_stamp_bytes,
+        joint_state_bytes,
+        reward_bytes,
+        write_realtime_bag,
+    )
+
+    from cospa_ros.bag_format import read_archive
+    from cospa_ros.bag_format.cdr import bulk_encode, event_message, odometry_template
+    from cospa_ros.contract import (
+        COMMAND_STAMP_TOPIC,
+        COMMANDS_TOPIC,
+        EPISODE_TOPIC,
+        JOINT_STATES_TOPIC,
+        ODOMETRY_TOPIC,
+        REWARD_TOPIC,
+    )
+
+    task = dataclasses.replace(get_task(name), horizon=6, episodes_per_deployment=2)
+    policy = Recording(task)
+    policy.method, policy.uses_context = 'cospa', True
+    c = controller(policy, lockstep=False, state_timeout=0.05)
+    template, layout = odometry_template()
+    messages, sent, episode = [], [], -1
+    for i, (t, what) in enumerate(_robot_timeline(task)):
+        if what in ('start', 'end'):
+            episode += what == 'start'
+            event = EpisodeEvent(EPISODE_START if what == 'start' else EPISODE_END, 0, episode,
+                                 (('steps', task.horizon),) if what == 'end' else ())
+            c.on_event(event)
+            messages.append((EPISODE_TOPIC, t, event_message(event)))
+        elif what == 'reward' and not task.reward_observable:
+            c.on_reward(float(i % 5))
+            messages.append((REWARD_TOPIC, t, reward_bytes(float(i % 5))))
+        elif what == 'state':
+            stamp = 5 * 10**9 + t
+            position = (BARKOUR_HOME if task.history > 1 else 0) + 0.001 * (i % 97)
+            position = np.broadcast_to(position, (len(task.joint_names),)).astype(float)
+            velocity = np.full(len(task.joint_names), 0.01) if task.needs_velocity else []
+            odometry = None
+            if task.needs_odometry:
+                odometry = np.array([0, 0, 0.3, 0, 0, 0.01 * (i % 7), 1.0, *np.zeros(6)])
+                record, = bulk_encode(template, layout, sec=np.array([stamp // 10**9]),
+                                      nanosec=np.array([stamp % 10**9]),
+                                      pose=odometry[None, :7], twist=odometry[None, 7:])
+                messages.append((ODOMETRY_TOPIC, t - 1, record))
+            c.on_state(task.joint_names, position, velocity, t, odometry, stamp)
+            messages.append((JOINT_STATES_TOPIC, t, joint_state_bytes(
+                task.joint_names, position, stamp, velocity)))
+        elif what == 'tick':
+            command = c.tick(t)
+            if command is None:
+                command = c.watchdog(t)
+            if command is not None:
+                sent.append((command, len(policy.seen) if c.command_stamp_ns else None))
+                messages += [(COMMANDS_TOPIC, t, command_bytes(command)),
+                             (COMMAND_STAMP_TOPIC, t + 1, command_stamp_bytes(c.command_stamp_ns))]
+    assert any(stamp is None for _, stamp in sent)            # the safe command went out
+    wait_reports(c, 2)
+    c.close()
+    assert len(policy.encoded) == 2
+    write_realtime_bag(tmp_path / 'a' / 'deployment_00000', task, messages)
+    d = read_archive(tmp_path / 'a', cache=False, progress=False).deployments
+    safe = np.float32(task.action(np.float32(task.safe_command)))
+    assert (np.asarray(d.action)[0, 1][np.asarray(d.mask)[0, 1]] == safe).all(-1).any()
+    for e, (obs, action, reward, next_obs) in enumerate(policy.encoded):
+        mask = np.asarray(d.mask)[0, e]
+        assert mask.sum() >= 3 and len(obs) == mask.sum()
+        for got, want in ((obs, d.obs), (action, d.action), (reward, d.reward),
+                          (next_obs, d.next_obs)):
+            np.testing.assert_array_equal(got, np.asarray(want)[0, e][mask])
+        if task.history == 1:
+            continue
+        for k, a in enumerate(action):   # the stacked observation the policy acted on for c_k
+            acted = [seen for command, seen in sent if seen is not None and
+                     np.allclose(task.action(np.float32(command)), a, atol=1e-6)]
+            if not acted:                # the safe command: it acted on no observation
+                np.testing.assert_allclose(a, task.action(task.safe_command), atol=1e-6)
+                continue
+            np.testing.assert_allclose(policy.seen[acted[0] - 1], obs[k], rtol=1e-6,
+                                       atol=1e-6)

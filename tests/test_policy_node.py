@@ -200,6 +200,50 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
 
 
 @needs_netns
+def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
+        checkpoint: Path, tmp_path: Path) -> None:
+    """Against the simulator in realtime mode (2 states a control step, jittered steps), with
+    the logger: /cospa/command_stamp follows each command, every nonzero stamp names a
+    JointState of the bag, and the deployment validates and reads by the pairing rule."""
+    from helpers import read_bag
+
+    from cospa_ros.bag_format import read_archive, validate_archive
+    from cospa_ros.bag_format.cdr import TYPESTORE
+    from cospa_ros.contract import COMMAND_STAMP_TOPIC, COMMANDS_TOPIC, JOINT_STATES_TOPIC
+
+    run_graph('''
+        logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={OUT}/archive')
+        policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
+                       'control_rate:=100.0', 'state_timeout:=1.0', 'command_subscribers:=2')
+        sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'mode:=realtime',
+                    'real_time_factor:=2.0', 'state_rate:=2', 'step_jitter:=0.2',
+                    'episodes:=3', 'horizon:=10', 'wait_for_subscribers:=2')
+        wait_for(lambda: sim.poll() is not None, 150, 'the simulator to finish')
+        assert sim.returncode == 0, 'sim rc'
+        time.sleep(1.0)
+        for node in (policy, logger):
+            node.send_signal(signal.SIGINT)
+        assert logger.wait(timeout=30) == 0, 'logger rc'
+        assert policy.wait(timeout=30) == 0, 'policy rc'
+    ''', tmp_path, checkpoint, domain=43, timeout=240)
+
+    archive = tmp_path / 'archive'
+    assert validate_archive(archive) == []
+    d = read_archive(archive, cache=False, progress=False).deployments
+    assert d.mask.shape[:2] == (1, 3) and (d.mask.sum(-1) >= 5).all()
+    messages, types, _ = read_bag(archive / 'deployment_00000')
+    decoded = {topic: [TYPESTORE.deserialize_cdr(raw, types[topic])
+                       for x, _, raw in messages if x == topic]
+               for topic in (COMMAND_STAMP_TOPIC, JOINT_STATES_TOPIC)}
+    order = [x for x, _, _ in messages if x in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
+    assert order == [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC] * (len(order) // 2)
+    recorded = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                for m in decoded[JOINT_STATES_TOPIC]}
+    named = [m.stamp.sec * 10**9 + m.stamp.nanosec for m in decoded[COMMAND_STAMP_TOPIC]]
+    assert len(named) > 30 and all(stamp in recorded for stamp in named if stamp)
+
+
+@needs_netns
 def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path,
                                                                  tmp_path: Path) -> None:
     """A robot-like client at 50 Hz drives the node's lifecycle through its services."""
