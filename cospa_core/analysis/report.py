@@ -239,7 +239,8 @@ def write_run(out_dir: Path, task: Task, results: dict[str, MethodResult],
     _plot_losses(results, out_dir / 'td3bc_losses.png', f'TD3+BC losses on {task.name}')
     if any('held_latents' in r.extras for r in results.values()):
         _plot_latents(results, out_dir / 'latents.png')
-    if 'cospa' in results:
+    if 'cospa' in results and results['cospa'].extras['predicted'].size:
+        # (none where no held-out episode has N_c episodes before it: M <= N_c)
         _plot_prediction(results['cospa'].extras, out_dir / 'predicted_vs_inferred.png')
     for name, result in results.items():
         kept = result.healthy_seeds
