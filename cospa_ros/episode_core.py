@@ -19,10 +19,11 @@ episode.
 
 Modes, which say what else ends and starts an episode:
 
-* `count`: episode 0 starts with the deployment; the H-th command ends each episode (at its
-  state, above), and the next starts at once, or `reset_ns` later (a reset the robot's
-  driver carries out on its own; commands in that gap lie outside any episode). Without
-  commands the open episode waits.
+* `count`: episode 0 starts at the first state after the deployment_start, so that the bag
+  holds the state its first command answers; the H-th command ends each episode (at its
+  state, above), and the next starts at once, or at the first state `reset_ns` later (a reset
+  the robot's driver carries out on its own; commands in that gap lie outside any episode).
+  Without commands the open episode waits.
 * `service`: the operator's `start_episode` and `end_episode` requests; one out of order (an
   end without a start, a second start, anything after the deployment's end) is refused, with
   a message saying why and what to call instead, and changes nothing.
@@ -156,6 +157,8 @@ class EpisodeRun:
         self._start_ns = 0          # when the open (or last) episode started
         self._end_ns = -1           # when the last episode ended
         self._resetting: bool | None = None  # the reset signal's latest value
+        # count mode: the next episode starts at the first state published after this time
+        self._start_after_ns: int | None = None
 
     @property
     def horizon(self) -> int:
@@ -174,8 +177,7 @@ class EpisodeRun:
         events = [self._event(DEPLOYMENT_START, task=task_to_dict(self.task),
                               joint_names=list(self.task.joint_names), timing=TIMING_REALTIME,
                               hidden_recorded=False)]
-        if self.mode == 'count':
-            events += self._start(now_ns)
+        self._start_after_ns = now_ns if self.mode == 'count' else None
         return events
 
     def command(self, sent_ns: int, now_ns: int) -> list[EpisodeEvent]:
@@ -207,6 +209,9 @@ class EpisodeRun:
         """A state (JointState) published at `sent_ns` came in: the one after an episode's
         H-th command ends the episode."""
         self.states_seen = True
+        if self._start_after_ns is not None and sent_ns > self._start_after_ns:
+            self._start_after_ns = None
+            return self._start(now_ns)
         if self.closing is None or sent_ns <= self.closing[0] or self.ended:
             return []
         return self._end_at_horizon(now_ns)
@@ -225,7 +230,8 @@ class EpisodeRun:
         if self.next_start_ns is None or now_ns < self.next_start_ns:
             return []
         self.next_start_ns = None
-        return self._start(now_ns)
+        self._start_after_ns = now_ns
+        return []
 
     def _end_at_horizon(self, now_ns: int) -> list[EpisodeEvent]:
         events = self._end(now_ns, at_horizon=True)

@@ -7,7 +7,10 @@ and without them the logger records nothing (docs/bag-format.md). This node publ
 one deployment, on the episode topic with the simulator's QoS (reliable, transient_local, so a
 logger started late still gets the deployment_start), and exits when the deployment ends:
 
-* at start, `deployment_start`: the task (`task`: a built-in name or a task YAML path, with
+* once `wait_for_subscribers` (default 1: the logger) subscribe to the episode topic, and
+  `start_delay` seconds later (default 2, for their state and command subscriptions to match
+  too, so that the bag holds the states the first commands answer), `deployment_start`: the
+  task (`task`: a built-in name or a task YAML path, with
   `horizon` and `episodes` replacing its H and M where given), its joint names,
   `timing: realtime`, and the deployment id: `deployment`, or else the next free id of the
   archive in `output_dir` (the logger's folder: one past its highest `deployment_NNNNN`); an id
@@ -19,10 +22,11 @@ logger started late still gets the deployment_start), and exits when the deploym
   rule needs to make it a transition; at once where no state has come, and after 1 s without
   one); a command that comes in between is counted in the episode too (the reader keeps the
   first H transitions). What else starts and ends one is the `mode`:
-  - `count` (default): episode 0 starts with the deployment, each ends at its H-th command and
-    the next starts at once, or `reset_seconds` later, while the robot resets (commands in the
-    gap belong to no episode). Boundaries follow the commands, not a clock: without a
-    commander the open episode waits, and a warning says so every 10 s;
+  - `count` (default): episode 0 starts at the first state after the deployment_start (so
+    the bag holds the state its first command answers), each ends at its H-th command and the
+    next starts at once, or at the first state `reset_seconds` later, while the robot resets
+    (commands in the gap belong to no episode). Boundaries follow the commands, not a clock:
+    without a commander the open episode waits, and a warning says so every 10 s;
   - `service`: std_srvs/Trigger services `~/start_episode` and `~/end_episode` (an operator,
     or a script that resets the robot); a call out of order (an end with no episode open, a
     start while one is, anything after the deployment's end) answers success=false with the
@@ -125,6 +129,12 @@ class EpisodeNode(Node):
                               value_range=(0.0, 3600.0))
         reset_topic = param('reset_topic', '/reset', 'reset_topic mode: the std_msgs/Bool '
                             'topic, true while the robot resets')
+        self.wait_for = param('wait_for_subscribers', 1, 'subscribers of the episode topic (the '
+                              'logger) to wait for before the deployment starts',
+                              value_range=(0, 100))
+        self.start_delay = param('start_delay', 2.0, 'seconds after they matched before the '
+                                 'deployment starts, for their state and command subscriptions '
+                                 'to match too', value_range=(0.0, 60.0))
         try:
             deployment = deployment_id(output_dir, requested)
             self.run = EpisodeRun(task, deployment, mode, self.get_logger(),
@@ -159,7 +169,21 @@ class EpisodeNode(Node):
         self.get_logger().info(f'deployment {deployment} of task {task.name} '
                                f'({task.episodes_per_deployment} episodes; {how}), for the '
                                f'archive {output_dir}')
-        self._publish(self.run.begin(time.time_ns()))
+        self._matched_at: float | None = None
+        self._start_timer = self.create_timer(0.05, self._try_begin, clock=steady)
+
+    def _try_begin(self) -> None:
+        """The deployment starts once `wait_for_subscribers` receive its events, and
+        `start_delay` later: a logger that matched the episode topic but not yet the robot's
+        states would lose the first states, and the first commands would have none."""
+        now = time.monotonic()
+        if self._matched_at is None:
+            if self.pub.get_subscription_count() >= self.wait_for:
+                self._matched_at = now
+            return
+        if now - self._matched_at >= self.start_delay:
+            self._start_timer.cancel()
+            self._publish(self.run.begin(time.time_ns()))
 
     def _publish(self, events: list[EpisodeEvent]) -> None:
         for event in events:

@@ -75,29 +75,36 @@ def test_a_robot_of_other_joints_is_named() -> None:
 def test_count_mode_cuts_an_episode_at_every_h_th_command_and_ends_after_m() -> None:
     run = EpisodeRun(TASK, 7, 'count', LOG)
     begun = run.begin(0)
-    assert _names(begun) == [(DEPLOYMENT_START, -1, None), (EPISODE_START, 0, None)]
+    assert _names(begun) == [(DEPLOYMENT_START, -1, None)]
     start = EpisodeEvent.from_json(begun[0].to_json())   # what the logger parses
     assert start.deployment == 7 and start.get('timing') == TIMING_REALTIME
     assert start.get('task') == task_to_dict(TASK) and start.get('task')['horizon'] == 3
     assert start.get('joint_names') == ['x', 'y'] and start.get('hidden_recorded') is False
-    assert _commands(run, [1, 2]) == []
-    assert _names(_commands(run, [3])) == [(EPISODE_END, 0, 3), (EPISODE_START, 1, None)]
-    assert _names(_commands(run, [4, 5, 6])) == [(EPISODE_END, 1, 3), (DEPLOYMENT_END, -1, 2)]
-    assert run.done and _commands(run, [7]) == [] and run.between == 1
-    assert run.end_deployment(8)[0].success is False and run.tick(9) == []
+    assert _commands(run, [1]) == [] and run.between == 1   # no state yet: no episode
+    # episode 0 starts at the first state after the deployment_start, which the bag then holds
+    assert _names(run.state(2, 2)) == [(EPISODE_START, 0, None)]
+    assert _commands(run, [3, 4, 5]) == []                   # the 3rd waits for its state
+    assert _names(run.state(6, 6)) == [(EPISODE_END, 0, 3), (EPISODE_START, 1, None)]
+    assert _commands(run, [7, 8, 9]) == []
+    assert _names(run.state(10, 10)) == [(EPISODE_END, 1, 3), (DEPLOYMENT_END, -1, 2)]
+    assert run.done and _commands(run, [11]) == [] and run.between == 2
+    assert run.end_deployment(12)[0].success is False and run.tick(13) == []
     assert run.counted == 6
 
 
 def test_count_mode_waits_reset_seconds_between_episodes() -> None:
     run = EpisodeRun(TASK, 0, 'count', LOG, reset_ns=100)
     run.begin(0)
-    assert _names(_commands(run, [1, 2, 10])) == [(EPISODE_END, 0, 3)]
-    assert _commands(run, [20, 30]) == [] and run.tick(109) == []   # the robot resets
-    assert _names(run.tick(110)) == [(EPISODE_START, 1, None)]
-    assert run.command(105, 111) == []          # published in the reset, received after it
+    assert _names(run.state(1, 1)) == [(EPISODE_START, 0, None)]
+    assert _commands(run, [1, 2, 10]) == []
+    assert _names(run.state(11, 11)) == [(EPISODE_END, 0, 3)]
+    assert _commands(run, [20, 30]) == [] and run.tick(110) == []   # the robot resets
+    assert run.tick(111) == [] and run.state(100, 112) == []  # over: but a state before it
+    assert run.command(105, 113) == []          # published in the reset, received after it
+    assert _names(run.state(114, 114)) == [(EPISODE_START, 1, None)]   # the next state
     assert run.between == 3 and run.steps == 0
-    assert _names(_commands(run, [112, 113, 114])) == [(EPISODE_END, 1, 3),
-                                                        (DEPLOYMENT_END, -1, 2)]
+    assert _commands(run, [115, 116, 117]) == []
+    assert _names(run.state(118, 118)) == [(EPISODE_END, 1, 3), (DEPLOYMENT_END, -1, 2)]
 
 
 def test_the_h_th_command_ends_its_episode_at_the_state_it_led_to(caplog) -> None:
@@ -105,7 +112,7 @@ def test_the_h_th_command_ends_its_episode_at_the_state_it_led_to(caplog) -> Non
     (the pairing rule's s_H); a command before that state still counts in it."""
     run = EpisodeRun(TASK, 0, 'count', LOG, state_wait_ns=50)
     run.begin(0)
-    assert run.state(1, 1) == []                                   # s_0
+    assert _names(run.state(1, 1)) == [(EPISODE_START, 0, None)]   # s_0 starts episode 0
     assert _commands(run, [2, 3, 4]) == []                          # the 3rd: wait for s_3
     assert run.state(4, 5) == []             # published with the 3rd command, not after it
     assert _commands(run, [6]) == [] and run.steps == 4             # counted in episode 0
@@ -133,12 +140,15 @@ def test_a_command_published_before_an_episode_end_it_came_after_is_late(caplog)
     next episode must not count it."""
     run = EpisodeRun(TASK, 0, 'count', LOG)
     run.begin(0)
-    _commands(run, [1, 2, 3])                           # episode 0 ends at 3, 1 starts at 3
+    run.state(1, 1)
+    _commands(run, [1, 2, 3])
+    run.state(4, 4)                                     # episode 0 ends at 4, 1 starts at 4
     with caplog.at_level(logging.WARNING):
-        assert run.command(2, 4) == []
+        assert run.command(3, 5) == []
     assert run.late == 1 and run.steps == 0
     assert 'before the episode_end of episode 0' in caplog.text
-    assert _names(_commands(run, [5, 6, 7]))[0] == (EPISODE_END, 1, 3)
+    _commands(run, [6, 7, 8])
+    assert _names(run.state(9, 9))[0] == (EPISODE_END, 1, 3)
     assert 'late' in run.summary()
 
 
@@ -209,6 +219,7 @@ def test_reset_topic_mode_after_the_horizon_waits_for_the_next_reset() -> None:
 def test_shutdown_ends_the_open_episode_then_the_deployment() -> None:
     run = EpisodeRun(TASK, 5, 'count', LOG)
     run.begin(0)
+    run.state(1, 1)
     _commands(run, [1])
     answer, events = run.end_deployment(2)
     assert answer.success and 'after 1 episode' in answer.message
@@ -216,8 +227,10 @@ def test_shutdown_ends_the_open_episode_then_the_deployment() -> None:
     assert all(e.deployment == 5 for e in events)
     waiting = EpisodeRun(TASK, 0, 'count', LOG, reset_ns=100)   # ... in a reset: none open
     waiting.begin(0)
+    waiting.state(1, 1)
     _commands(waiting, [1, 2, 3])
-    assert _names(waiting.end_deployment(4)[1]) == [(DEPLOYMENT_END, -1, 1)]
+    assert _names(waiting.state(4, 4)) == [(EPISODE_END, 0, 3)]
+    assert _names(waiting.end_deployment(5)[1]) == [(DEPLOYMENT_END, -1, 1)]
     assert waiting.tick(200) == []
 
 
@@ -293,8 +306,9 @@ def test_count_mode_over_ros_ends_after_m_episodes_of_h_commands(tmp_path: Path)
     events, _ = _graph('''
         node = start('episode', 'cospa_ros.episode_node', 'task:=goal1d', 'horizon:=5',
                      'episodes:=3', f'output_dir:={OUT}/bags')
-        spin_until(ex, lambda: commands.get_subscription_count() >= 1, 20, 'the subscription')
-        wait_events(2, 'deployment_start and episode_start')
+        spin_until(ex, lambda: commands.get_subscription_count() >= 1 and
+                   states.get_subscription_count() >= 1, 20, 'the subscriptions')
+        wait_events(1, 'deployment_start')   # episode 0 starts at the first state after it
         drive(15, settle=False)      # 3 x 5 commands: the node ends the deployment and exits
         assert node.wait(timeout=20) == 0, 'episode node rc'
         wait_events(8, 'every event')
@@ -572,8 +586,9 @@ def test_launch_field_records_a_robot_deployment(tmp_path: Path) -> None:
              '--output-dir', str(OUT / 'bags'), '--param', 'episode_node:horizon:=5',
              '--param', 'episode_node:episodes:=2'],
             stdout=open(OUT / 'launch.log', 'w'), stderr=subprocess.STDOUT)
-        spin_until(ex, lambda: commands.get_subscription_count() >= 2, 30, 'the bring-up')
-        wait_events(2, 'deployment_start and episode_start')
+        spin_until(ex, lambda: commands.get_subscription_count() >= 2 and
+                   states.get_subscription_count() >= 2, 30, 'the bring-up')
+        wait_events(1, 'deployment_start')   # episode 0 starts at the first state after it
         drive(10, settle=False)
         assert bringup.wait(timeout=40) == 0, 'cospa launch rc'
         save()
