@@ -1,0 +1,133 @@
+"""Does an archive recorded in real time train as well as a lockstep one? (issue 31, 2D-Goal)
+
+    .venv/bin/python benchmarks/realtime_archive.py [--deployments 150] [--seeds 3]
+        [--speed 10] [--state-rate 2] [--jitter 0.1] [--work runs/realtime_archive]
+
+A robot keeps its own time: its states come at their own rate, the policy commands on a timer,
+and the bag reader pairs the two streams (docs/bag-format.md). In one run, with one behaviour
+policy:
+1. `cospa bags generate` records a lockstep archive of --deployments (the in-process path,
+   which reads bit for bit as a lockstep recording over ROS);
+2. `cospa launch record` records an archive of the same size over ROS with the simulator in
+   real time (`--speed` times faster than the wall clock, states at --state-rate times the
+   control rate, its step timer jittered by --jitter) and the policy node at the control rate;
+3. `cospa train` trains COSPA and Blind (--seeds) on each; both runs score their policies in
+   simulation on their archive's held-out deployments, open and closed loop;
+4. the policy trained on the realtime archive drives the realtime simulator over ROS
+   (`cospa launch deploy`, its own context, as on a robot) for --deployed deployments.
+Prints the table and writes results/realtime_archive.json. The whole run is in its own network
+namespace. About 30 minutes on 2 cores at the defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from netns import rerun_in_own_netns
+
+REPO = Path(__file__).resolve().parents[1]
+TASK = 'goal2d'
+CONTROL_RATE = 50.0   # Hz: a point mass's step (contract.POINT_MASS_STEP_NS) in sim time
+
+
+def cospa(*args: object, timeout: float = 7200) -> None:
+    """Run the `cospa` CLI, failing with its output when it fails."""
+    command = [sys.executable, '-m', 'cospa_ros.cli', *map(str, args)]
+    print('$ cospa', *map(str, args), flush=True)
+    result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    if result.returncode != 0:
+        raise SystemExit(f'cospa {" ".join(map(str, args))} failed '
+                         f'({result.returncode}):\n{result.stdout[-3000:]}{result.stderr[-3000:]}')
+
+
+def realtime_params(args: argparse.Namespace, seed: int) -> list[str]:
+    """`cospa launch` parameters of a realtime simulator and a policy node at its rate."""
+    params = {'sim_node:task': TASK, 'sim_node:mode': 'realtime', 'sim_node:seed': seed,
+              'sim_node:real_time_factor': args.speed, 'sim_node:state_rate': args.state_rate,
+              'sim_node:step_jitter': args.jitter, 'sim_node:hidden_in_events': 'true',
+              'policy_node:control_rate': CONTROL_RATE * args.speed,
+              'policy_node:state_timeout': 0.5}
+    return [part for name, value in params.items() for part in ('--param', f'{name}:={value}')]
+
+
+def scores(run: Path) -> dict:
+    """COSPA's and Blind's returns in a run's metrics.json."""
+    methods = json.loads((run / 'metrics.json').read_text())['methods']
+    return {name: {key: entry[key] for key in ('open_loop', 'closed_loop') if key in entry}
+            for name, entry in methods.items()}
+
+
+def deployed_return(archive: Path) -> dict:
+    """The mean return per episode of a recorded archive, with a 95% CI over deployments."""
+    from cospa_core.analysis.stats import summarize
+    from cospa_ros.bag_format import read_archive
+    d = read_archive(archive, progress=False).deployments
+    per_deployment = np.where(d.mask, d.reward, 0.0).sum(-1).mean(-1)
+    return summarize(per_deployment)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--deployments', type=int, default=150)
+    parser.add_argument('--deployed', type=int, default=10,
+                        help='deployments the realtime-trained policy drives over ROS')
+    parser.add_argument('--seeds', type=int, default=3)
+    parser.add_argument('--speed', type=float, default=10.0,
+                        help='sim seconds per wall second of the realtime simulator')
+    parser.add_argument('--state-rate', type=int, default=2)
+    parser.add_argument('--jitter', type=float, default=0.1)
+    parser.add_argument('--work', type=Path, default=REPO / 'runs' / 'realtime_archive')
+    parser.add_argument('--domain', type=int, default=63, help='ROS_DOMAIN_ID of the run')
+    args = parser.parse_args()
+    rerun_in_own_netns(args.domain)
+    start = time.perf_counter()
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    lockstep, realtime, behaviour = work / 'lockstep', work / 'realtime', work / 'behaviour'
+    if not (lockstep / 'deployment_00000').exists():
+        cospa('bags', 'generate', '--task', TASK, '--deployments', args.deployments, '--out',
+              lockstep, '--behaviour-out', behaviour, '--force', '--quiet')
+    if not (realtime / f'deployment_{args.deployments - 1:05d}').exists():
+        cospa('launch', 'record', '--checkpoint', behaviour, '--output-dir', realtime,
+              '--deployments', args.deployments, *realtime_params(args, seed=1))
+    cospa('bags', 'validate', realtime)
+    runs = {}
+    for name, archive in (('lockstep', lockstep), ('realtime', realtime)):
+        run = work / f'run_{name}'
+        if not (run / 'metrics.json').exists():
+            cospa('train', '--bags', archive, '--methods', 'cospa,blind', '--seeds', args.seeds,
+                  '--out', run, '--quiet')
+        runs[name] = scores(run)
+    deployed = work / 'deployed'
+    if not (deployed / f'deployment_{args.deployed - 1:05d}').exists():
+        cospa('launch', 'deploy', '--checkpoint', work / 'run_realtime' / 'checkpoints' / 'cospa',
+              '--output-dir', deployed, '--deployments', args.deployed,
+              *realtime_params(args, seed=2))
+    result = {
+        'task': TASK, 'deployments': args.deployments, 'seeds': args.seeds,
+        'speed': args.speed, 'state_rate': args.state_rate, 'jitter': args.jitter,
+        'lockstep': runs['lockstep'], 'realtime': runs['realtime'],
+        'realtime_deployment': deployed_return(deployed),
+        'command': ' '.join(sys.argv), 'seconds': time.perf_counter() - start,
+        'date': time.strftime('%Y-%m-%d %H:%M')}
+    for name in ('lockstep', 'realtime'):
+        for method, entry in result[name].items():
+            print(f'{name:9s} {method:6s} open {entry["open_loop"]["mean"]:8.2f} ± '
+                  f'{entry["open_loop"]["ci95"]:.2f}' + (
+                      f'   closed {entry["closed_loop"]["mean"]:8.2f} ± '
+                      f'{entry["closed_loop"]["ci95"]:.2f}' if 'closed_loop' in entry else ''))
+    own = result['realtime_deployment']
+    print(f'realtime deployment over ROS: {own["mean"]:.2f} ± {own["ci95"]:.2f} '
+          f'({args.deployed} deployments)')
+    out = REPO / 'results' / 'realtime_archive.json'
+    out.write_text(json.dumps(result, indent=1))
+    print(f'wrote {out}')
+
+
+if __name__ == '__main__':
+    main()
