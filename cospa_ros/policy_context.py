@@ -68,6 +68,9 @@ def context_codes_from_archive(policy: DeployedPolicy, path: Path | str) -> np.n
     if list(data.task.joint_names) != list(policy.task.joint_names):
         raise ValueError(f'{path}: recorded joints {list(data.task.joint_names)}, the policy '
                          f'drives {list(policy.task.joint_names)}')
+    if data.task.obs_dim != policy.task.obs_dim:
+        raise ValueError(f'{path}: observations of {data.task.obs_dim} values '
+                         f'({data.task.name}); the policy observes {policy.task.obs_dim}')
     if data.task.dynamics != policy.task.dynamics:
         raise ValueError(f'{path}: an archive of {data.task.dynamics} dynamics ({data.task.name}); '
                          f'the policy was trained on {policy.task.dynamics} ({policy.task.name})')

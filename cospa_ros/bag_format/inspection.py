@@ -40,7 +40,11 @@ def inspect_archive(path: Path, salvage: bool = False) -> dict:
 def format_inspection(info: dict) -> str:
     """The text form of `inspect_archive`."""
     task = info['task']
-    kind = task and (task.get('dynamics') or f'{task.get("robot")}, z scales {task.get("hidden")}')
+    if task and task.get('kind') == 'robot':
+        kind = f'a robot of {len(task["joints"])} joints, training defaults of {task["defaults"]}'
+    else:
+        kind = task and (task.get('dynamics')
+                         or f'{task.get("robot")}, z scales {task.get("hidden")}')
     lines = [f'archive   {info["archive"]}',
              f'task      {task["name"]} ({kind}, H={task["horizon"]}, '
              f'M={task["episodes_per_deployment"]})' if task else 'task      unknown',
