@@ -54,7 +54,6 @@ from collections.abc import Callable
 
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -86,9 +85,9 @@ from cospa_ros.node_runtime import (
     ParameterError,
     declare_read_only,
     run_node,
+    wait_for_acks,
 )
 
-ACK_TIMEOUT = Duration(seconds=10)  # for the last events to be acknowledged before exiting
 SIGNAL_POLL_S = 0.1   # the spin returns to Python this often, for SIGINT / SIGTERM
 LINGER_S = 0.5        # spun after the deployment's end, so a service's answer goes out
 IDLE_WARNING_S = 10.0  # count mode: an open episode without commands this long is warned of
@@ -249,15 +248,9 @@ class EpisodeNode(Node):
                 throttle_duration_sec=IDLE_WARNING_S)
 
     def wait_for_delivery(self) -> None:
-        """Block until every subscriber acknowledged every event (a sample lost on the way is
-        resent only at the next heartbeat, and exiting first would lose it); an error naming
-        the topic where one did not."""
-        if not self.pub.wait_for_all_acked(ACK_TIMEOUT):
+        """Block until every subscriber acknowledged every event (node_runtime.wait_for_acks)."""
+        if not wait_for_acks(self, [self.pub], f'the end of deployment {self.run.deployment}'):
             self.delivered = False
-            self.get_logger().error(
-                f'{EPISODE_TOPIC}: not every subscriber acknowledged the last events within '
-                f'{ACK_TIMEOUT.nanoseconds / 1e9:g} s; a recording of deployment '
-                f'{self.run.deployment} may lack its end')
 
     def close(self) -> int:
         """At exit: end the deployment where it is still running (SIGINT, SIGTERM), wait for

@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TypeVar
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
@@ -124,3 +126,21 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
         rclpy.try_shutdown()
     if status:
         raise SystemExit(status)
+
+
+ACK_TIMEOUT = Duration(seconds=10)  # for a node's last messages to be acknowledged at exit
+
+
+def wait_for_acks(node: Node, publishers: Iterable[Publisher], lacking: str) -> bool:
+    """Block until every subscriber acknowledged every message of `publishers`: a sample lost
+    on the way is resent only at the next heartbeat, seconds later, and exiting first would
+    lose it. False, with an error naming each topic not acknowledged within ACK_TIMEOUT and
+    what a recording of it may then lack (`lacking`)."""
+    delivered = True
+    for pub in publishers:
+        if not pub.wait_for_all_acked(ACK_TIMEOUT):
+            delivered = False
+            node.get_logger().error(
+                f'{pub.topic_name}: not every subscriber acknowledged the last messages within '
+                f'{ACK_TIMEOUT.nanoseconds / 1e9:g} s; a recording of it may lack {lacking}')
+    return delivered

@@ -48,7 +48,6 @@ import rclpy
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.publisher import Publisher
@@ -78,6 +77,7 @@ from cospa_ros.node_runtime import (
     ParameterError,
     declare_read_only,
     run_node,
+    wait_for_acks,
 )
 from cospa_ros.observations import fill_odometry
 from cospa_ros.paths import make_folder, write_problem
@@ -95,7 +95,6 @@ from sim_nodes.simulators import state_rate_problem
 if TYPE_CHECKING:  # imported when a GIF is asked for: MuJoCo must load after MUJOCO_GL
     from cospa_core.sim.video import GifRecorder
 
-ACK_TIMEOUT = Duration(seconds=10)  # for the last messages to be acknowledged before exiting
 MODES = ('lockstep', 'realtime')
 COMMAND_WAIT_WARNING_S = 5.0  # lockstep: a state unanswered this long is warned of
 
@@ -279,16 +278,10 @@ class SimNode(Node):
         return self.exit_when_done and self.run.done
 
     def wait_for_delivery(self) -> None:
-        """Block until every subscriber acknowledged everything: a sample lost on the way is
-        only resent at the next heartbeat, seconds later, and exiting first would lose it.
-        A topic whose subscribers did not acknowledge it all is an error in the log."""
-        for pub in self.pubs.reliable:
-            if not pub.wait_for_all_acked(ACK_TIMEOUT):
-                self.delivered = False
-                self.get_logger().error(
-                    f'{pub.topic_name}: not every subscriber acknowledged the last messages '
-                    f'within {ACK_TIMEOUT.nanoseconds / 1e9:g} s; a recording of it may lack '
-                    f'the end of deployment {self.run.first_deployment + self.run.deployment}')
+        """Block until every subscriber acknowledged everything (node_runtime.wait_for_acks)."""
+        deployment = self.run.first_deployment + self.run.deployment
+        if not wait_for_acks(self, self.pubs.reliable, f'the end of deployment {deployment}'):
+            self.delivered = False
 
     def _try_start(self) -> None:
         now = self.steady.now()

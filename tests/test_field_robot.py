@@ -26,6 +26,15 @@ from cospa_ros.bag_format import read_archive, validate_archive
 
 HORIZON, EPISODES, DEPLOYMENTS = 8, 4, 3
 
+# How the two scripts below spin until SIGINT.
+SPIN = '''executor = SingleThreadedExecutor()
+executor.add_node(node)
+try:
+    executor.spin()
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+'''
+
 # The stand-in robot: states at 100 Hz (the control period is 0.02 s), each joint moving a fifth
 # of the way to its command per state; upright, walking forward at a speed its thighs set.
 ROBOT = '''
@@ -71,13 +80,7 @@ def publish():
 
 node.create_subscription(Float64MultiArray, '/commands', on_command, 100)
 node.create_timer(0.01, publish)
-executor = SingleThreadedExecutor()
-executor.add_node(node)
-try:
-    executor.spin()
-except (KeyboardInterrupt, ExternalShutdownException):
-    pass
-json.dump(received, open(sys.argv[2], 'w'))
+''' + SPIN + '''json.dump(received, open(sys.argv[2], 'w'))
 '''
 
 # An external controller at the control rate: a trotting-like sine on every joint, inside its
@@ -107,13 +110,7 @@ def command():
     pub.publish(Float64MultiArray(data=np.clip(mid + 0.6 * half * wave, low, high).tolist()))
 
 node.create_timer(0.02, command)
-executor = SingleThreadedExecutor()
-executor.add_node(node)
-try:
-    executor.spin()
-except (KeyboardInterrupt, ExternalShutdownException):
-    pass
-'''
+''' + SPIN
 
 
 def short_quadruped(out: Path) -> Path:
