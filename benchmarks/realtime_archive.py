@@ -13,10 +13,13 @@ policy:
    control rate, its step timer jittered by --jitter) and the policy node at the control rate;
 3. `cospa train` trains COSPA and Blind (--seeds) on each; both runs score their policies in
    simulation on their archive's held-out deployments, open and closed loop;
-4. the policy trained on the realtime archive drives the realtime simulator over ROS
+4. both runs' COSPA checkpoints are scored again on one fresh lockstep archive that neither
+   trained on (`cospa evaluate --bags`, another seed): the same held-out deployments for both,
+   open and closed loop;
+5. the policy trained on the realtime archive drives the realtime simulator over ROS
    (`cospa launch deploy`, its own context, as on a robot) for --deployed deployments.
 Prints the table and writes results/realtime_archive.json. The whole run is in its own network
-namespace. About 30 minutes on 2 cores at the defaults.
+namespace. About 15 minutes on 2 cores at the defaults (100 deployments: 800 s here).
 """
 from __future__ import annotations
 
@@ -71,12 +74,36 @@ def deployed_return(archive: Path) -> dict:
     return summarize(per_deployment)
 
 
+def within(value: float, summary: dict) -> bool:
+    return abs(value - summary['mean']) <= summary['ci95']
+
+
+def checks(result: dict) -> dict[str, bool]:
+    """Issue 31's acceptance 2 on the common evaluation, read both ways where it can be: the
+    realtime archive's COSPA within the lockstep one's CI (and the other way round); the
+    realtime deployment within the CI of the same policy's lockstep closed loop (simulated),
+    and of the lockstep-trained policy's."""
+    lock, real = (result['common_evaluation'][name] for name in ('lockstep', 'realtime'))
+    own = result['realtime_deployment']['mean']
+    return {
+        'realtime-trained COSPA within the lockstep-trained CI':
+            within(real['open_loop']['mean'], lock['open_loop']),
+        'lockstep-trained COSPA within the realtime-trained CI':
+            within(lock['open_loop']['mean'], real['open_loop']),
+        'realtime deployment within the same policy\'s lockstep closed-loop CI':
+            within(own, real['closed_loop']),
+        'realtime deployment within the lockstep-trained policy\'s closed-loop CI':
+            within(own, lock['closed_loop'])}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--deployments', type=int, default=150)
     parser.add_argument('--deployed', type=int, default=10,
                         help='deployments the realtime-trained policy drives over ROS')
     parser.add_argument('--seeds', type=int, default=3)
+    parser.add_argument('--evaluation', type=int, default=30,
+                        help='deployments of the archive both policies are scored on')
     parser.add_argument('--speed', type=float, default=10.0,
                         help='sim seconds per wall second of the realtime simulator')
     parser.add_argument('--state-rate', type=int, default=2)
@@ -103,6 +130,19 @@ def main() -> None:
             cospa('train', '--bags', archive, '--methods', 'cospa,blind', '--seeds', args.seeds,
                   '--out', run, '--quiet')
         runs[name] = scores(run)
+    evaluation = work / 'evaluation'
+    if not (evaluation / f'deployment_{args.evaluation - 1:05d}').exists():
+        cospa('bags', 'generate', '--task', TASK, '--deployments', args.evaluation, '--out',
+              evaluation, '--behaviour', behaviour, '--seed', 7, '--force', '--quiet')
+    common = {}
+    for name in ('lockstep', 'realtime'):
+        scored = work / f'evaluation_{name}.json'
+        if not scored.exists():
+            cospa('evaluate', work / f'run_{name}' / 'checkpoints' / 'cospa', '--bags',
+                  evaluation, '--closed-loop', '--out', scored, '--quiet')
+        entry = json.loads(scored.read_text())
+        common[name] = {key: entry[key] for key in ('open_loop', 'per_seed', 'closed_loop',
+                                                    'closed_loop_per_seed')}
     deployed = work / 'deployed'
     if not (deployed / f'deployment_{args.deployed - 1:05d}').exists():
         cospa('launch', 'deploy', '--checkpoint', work / 'run_realtime' / 'checkpoints' / 'cospa',
@@ -112,9 +152,15 @@ def main() -> None:
         'task': TASK, 'deployments': args.deployments, 'seeds': args.seeds,
         'speed': args.speed, 'state_rate': args.state_rate, 'jitter': args.jitter,
         'lockstep': runs['lockstep'], 'realtime': runs['realtime'],
+        'common_evaluation': {'deployments': args.evaluation, **common},
         'realtime_deployment': deployed_return(deployed),
         'command': ' '.join(sys.argv), 'seconds': time.perf_counter() - start,
         'date': time.strftime('%Y-%m-%d %H:%M')}
+    result['checks'] = checks(result)
+    for name, entry in common.items():
+        print(f'{name}-trained COSPA on the common evaluation: open '
+              f'{entry["open_loop"]["mean"]:.2f} ± {entry["open_loop"]["ci95"]:.2f}, closed '
+              f'{entry["closed_loop"]["mean"]:.2f} ± {entry["closed_loop"]["ci95"]:.2f}')
     for name in ('lockstep', 'realtime'):
         for method, entry in result[name].items():
             print(f'{name:9s} {method:6s} open {entry["open_loop"]["mean"]:8.2f} ± '
@@ -124,6 +170,8 @@ def main() -> None:
     own = result['realtime_deployment']
     print(f'realtime deployment over ROS: {own["mean"]:.2f} ± {own["ci95"]:.2f} '
           f'({args.deployed} deployments)')
+    for name, holds in result['checks'].items():
+        print(f'{name}: {holds}')
     out = REPO / 'results' / 'realtime_archive.json'
     out.write_text(json.dumps(result, indent=1))
     print(f'wrote {out}')
