@@ -14,9 +14,10 @@
    its return beats the behaviour policy's on the same schedule (same simulator seed: the same
    z and initial states, deployment by deployment).
 
-It takes about 4 minutes alone on two quiet cores (about a minute per training round), and 7
+It takes about 4 minutes alone on two quiet cores (about a minute per training round), and 3
 to 9 minutes inside `make test`, where it runs first, on one core beside the rest of the suite
-(427 s in the last CI run, 521 s in the one before; the README says the same).
+(183 s in a fresh-clone run of the development machine, 427 s and 521 s in the last CI runs;
+the README says the same).
 """
 from __future__ import annotations
 
