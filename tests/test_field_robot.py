@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,14 @@ node.create_timer(0.02, command)
 ''' + SPIN
 
 
+# The graphs below start the scripts above as a robot's own processes, each with its log.
+SCRIPTS = '''
+def script(name, *args):
+    return subprocess.Popen([sys.executable, str(OUT / f'{name}.py'), *map(str, args)],
+                            stdout=open(OUT / f'{name}.log', 'w'), stderr=subprocess.STDOUT)
+'''
+
+
 def short_quadruped(out: Path) -> Path:
     """config/quadruped.yaml at H = HORIZON and M = EPISODES, under a name of its own, with
     rewards of both signs: the tiny budget's critic has barely moved from 0, which the seed
@@ -134,12 +143,7 @@ def test_a_robot_defined_in_yaml_records_validates_trains_and_deploys(tmp_path: 
     task = get_task(str(task_yaml))
     (tmp_path / 'robot.py').write_text(ROBOT)
     (tmp_path / 'controller.py').write_text(CONTROLLER)
-    run_graph(f'''
-        def script(name, *args):
-            return subprocess.Popen([sys.executable, str(OUT / f'{{name}}.py'), *map(str, args)],
-                                    stdout=open(OUT / f'{{name}}.log', 'w'),
-                                    stderr=subprocess.STDOUT)
-
+    run_graph(SCRIPTS + textwrap.dedent(f'''
         robot = script('robot', '{task_yaml}', OUT / 'received_recording.json')
         controller = script('controller', '{task_yaml}')
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/archive')
@@ -155,7 +159,7 @@ def test_a_robot_defined_in_yaml_records_validates_trains_and_deploys(tmp_path: 
         for p in (controller, logger, robot):
             p.send_signal(signal.SIGINT)
             assert p.wait(timeout=30) == 0
-    ''', tmp_path, domain=82, timeout=300)
+    '''), tmp_path, domain=82, timeout=300)
 
     archive = tmp_path / 'archive'
     assert validate_archive(archive, task=task) == []
@@ -177,12 +181,7 @@ def test_a_robot_defined_in_yaml_records_validates_trains_and_deploys(tmp_path: 
     checkpoint = run / 'checkpoints' / 'cospa'
     assert checkpoint.is_dir(), 'no healthy COSPA seed at the tiny budget'
 
-    run_graph(f'''
-        def script(name, *args):
-            return subprocess.Popen([sys.executable, str(OUT / f'{{name}}.py'), *map(str, args)],
-                                    stdout=open(OUT / f'{{name}}.log', 'w'),
-                                    stderr=subprocess.STDOUT)
-
+    run_graph(SCRIPTS + textwrap.dedent(f'''
         robot = script('robot', '{task_yaml}', OUT / 'received_deployed.json')
         field = subprocess.Popen([sys.executable, '-m', 'cospa_ros.cli', 'launch', 'field',
                                   '--task', '{task_yaml}', '--output-dir', str(OUT / 'deployed'),
@@ -191,7 +190,7 @@ def test_a_robot_defined_in_yaml_records_validates_trains_and_deploys(tmp_path: 
         assert field.wait(timeout=120) == 0, 'cospa launch field failed'
         robot.send_signal(signal.SIGINT)
         assert robot.wait(timeout=30) == 0
-    ''', tmp_path, domain=83, timeout=300)
+    '''), tmp_path, domain=83, timeout=300)
 
     received = json.loads((tmp_path / 'received_deployed.json').read_text())
     assert len(received) >= EPISODES * HORIZON
