@@ -65,6 +65,20 @@ def scores(run: Path) -> dict:
             for name, entry in methods.items()}
 
 
+def step_spans(archive: Path) -> dict:
+    """How many sim steps an archive's transitions span, from the point mass's own motion
+    (it moves by its action each step): the share of steps kept as transitions, of
+    transitions that moved by about two actions (a command held over two steps) and of those
+    that did not move (its effect not yet in the next state)."""
+    from cospa_ros.bag_format import read_archive
+    d = read_archive(archive, progress=False).deployments
+    mask = np.asarray(d.mask)
+    moved = np.abs(np.asarray(d.next_obs) - np.asarray(d.obs)).max(-1)[mask]
+    ratio = moved / np.maximum(np.abs(np.asarray(d.action)).max(-1)[mask], 1e-9)
+    return {'kept': float(mask.mean()), 'two_steps': float((ratio > 1.5).mean()),
+            'no_step': float((ratio < 0.5).mean())}
+
+
 def deployed_return(archive: Path) -> dict:
     """The mean return per episode of a recorded archive, with a 95% CI over deployments."""
     from cospa_core.analysis.stats import summarize
@@ -154,6 +168,7 @@ def main() -> None:
         'lockstep': runs['lockstep'], 'realtime': runs['realtime'],
         'common_evaluation': {'deployments': args.evaluation, **common},
         'realtime_deployment': deployed_return(deployed),
+        'step_spans': {'lockstep': step_spans(lockstep), 'realtime': step_spans(realtime)},
         'command': ' '.join(sys.argv), 'seconds': time.perf_counter() - start,
         'date': time.strftime('%Y-%m-%d %H:%M')}
     result['checks'] = checks(result)
@@ -170,6 +185,9 @@ def main() -> None:
     own = result['realtime_deployment']
     print(f'realtime deployment over ROS: {own["mean"]:.2f} ± {own["ci95"]:.2f} '
           f'({args.deployed} deployments)')
+    for name, spans in result['step_spans'].items():
+        print(f'{name} archive: {spans["kept"]:.1%} of steps are transitions; of those '
+              f'{spans["two_steps"]:.1%} span two sim steps, {spans["no_step"]:.1%} none')
     for name, holds in result['checks'].items():
         print(f'{name}: {holds}')
     out = REPO / 'results' / 'realtime_archive.json'
