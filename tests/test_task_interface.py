@@ -33,6 +33,10 @@ def test_cospa_bags_task_prints_the_json_a_bag_names_its_task_by(tmp_path):
                                 capture_output=True, text=True, timeout=120)
         assert result.returncode == 0, result.stderr
         assert task_from_dict(json.loads(result.stdout)) == get_task(spec)
+        names = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task', spec,
+                                '--joint-names'], capture_output=True, text=True, timeout=120)
+        assert names.returncode == 0, names.stderr
+        assert json.loads(names.stdout) == list(get_task(spec).joint_names)  # cospa.joint_names
     refused = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'task', 'nope'],
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and 'unknown task' in refused.stderr

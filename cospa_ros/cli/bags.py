@@ -113,6 +113,9 @@ def register(commands: argparse._SubParsersAction) -> None:
         epilog=EPILOG)
     task.add_argument('task', metavar='TASK', help='a built-in name (goal1d, goal2d, wind2d, '
                       'ant_weight, ant_leg, barkour_weight) or a task YAML')
+    task.add_argument('--joint-names', action='store_true',
+                      help='print the joint names instead, as the JSON list of the bag\'s '
+                      'cospa.joint_names metadata (the order of JointState and /commands)')
     task.set_defaults(func=run_task)
 
 
@@ -260,7 +263,9 @@ def run_inspect(args: argparse.Namespace) -> int:
 
 
 def run_task(args: argparse.Namespace) -> int:
-    print(json.dumps(task_to_dict(task_named(args.task)), sort_keys=True))
+    task = task_named(args.task)
+    print(json.dumps(list(task.joint_names)) if args.joint_names
+          else json.dumps(task_to_dict(task), sort_keys=True))
     return 0
 
 
