@@ -155,8 +155,10 @@ class DeploymentRecorder:
     """
 
     def __init__(self, output_dir: Path | str, log: Log, compress: bool = True,
-                 window_ns: int = 200_000_000, gap_timeout_ns: int = 5_000_000_000) -> None:
+                 window_ns: int = 200_000_000, gap_timeout_ns: int = 5_000_000_000,
+                 left_out: frozenset[str] = frozenset()) -> None:
         self.output_dir = Path(output_dir)
+        self.left_out = left_out  # optional topics the bags have no channel of
         self.compress = compress
         self.window_ns = window_ns
         self.gap_timeout_ns = gap_timeout_ns
@@ -334,8 +336,9 @@ class DeploymentRecorder:
         try:
             self.output_dir.mkdir(parents=True, exist_ok=True)
             odometry = current.task is None or current.task.needs_odometry
-            current.bag = DeploymentBagWriter(path, recorded_topics(odometry, command_stamps=True),
-                                              compress=self.compress)
+            topics = {topic: kind for topic, kind in recorded_topics(
+                odometry, command_stamps=True).items() if topic not in self.left_out}
+            current.bag = DeploymentBagWriter(path, topics, compress=self.compress)
         except OSError as error:  # a bag already there, a file in the way, no permission
             current.refused = True
             self.refused.append(start.deployment)

@@ -44,6 +44,9 @@ from cospa_ros.node_runtime import (
 )
 
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
+# An optional topic's parameter may be empty: the bags then have no channel of it (a robot
+# that measures no reward, whose task computes it from the states).
+OPTIONAL_TOPICS = (REWARD_TOPIC, ODOMETRY_TOPIC, COMMAND_STAMP_TOPIC)
 TOPIC_PARAMETERS = {'episode_topic': EPISODE_TOPIC, 'joint_states_topic': JOINT_STATES_TOPIC,
                     'commands_topic': COMMANDS_TOPIC, 'reward_topic': REWARD_TOPIC,
                     'odom_topic': ODOMETRY_TOPIC, 'command_stamp_topic': COMMAND_STAMP_TOPIC}
@@ -74,9 +77,20 @@ class LoggerNode(Node):
             output = prepare_output_dir(output_dir)
         except ValueError as error:
             raise ParameterError(str(error)) from None
-        self.recorder = DeploymentRecorder(output, self.get_logger(), compress,
-                                           round(window * 1e9), round(gap_timeout * 1e9))
         self.topics: dict[str, str] = {}
+        for param, topic in TOPIC_PARAMETERS.items():
+            optional = '; empty: left out of the bags' if topic in OPTIONAL_TOPICS else ''
+            name = declare_read_only(self, param, topic,
+                                     f'topic recorded as {topic} in the bag{optional}')
+            if not name and topic not in OPTIONAL_TOPICS:
+                raise ParameterError(f'{param} is empty: every bag records {topic}; only '
+                                     f'{", ".join(OPTIONAL_TOPICS)} may be left out')
+            if name:
+                self.topics[topic] = name
+        left_out = frozenset(TOPIC_PARAMETERS.values()) - set(self.topics)
+        self.recorder = DeploymentRecorder(output, self.get_logger(), compress,
+                                           round(window * 1e9), round(gap_timeout * 1e9),
+                                           left_out)
         # The subscriptions live on a node that no executor spins: the timer below takes their
         # messages in batches, so a message costs no executor wake-up (the executor's wait-set
         # rebuild per message was 80% of the logger's CPU at 2 kHz).
@@ -88,9 +102,7 @@ class LoggerNode(Node):
                              cli_args=['--ros-args', '-r', f'__node:={readers}'])
         self._recorded_subscriptions: list[tuple[str, Subscription]] = []
         self._matched: dict[str, int] = {}
-        for param, topic in TOPIC_PARAMETERS.items():
-            name = declare_read_only(self, param, topic, f'topic recorded as {topic} in the bag')
-            self.topics[topic] = name
+        for topic, name in self.topics.items():
             self._recorded_subscriptions.append((topic, self._readers.create_subscription(
                 message_class(TOPIC_TYPES[topic]), name, lambda *_: None,
                 EPISODE_QOS if topic == EPISODE_TOPIC else DATA_QOS, raw=True)))

@@ -109,6 +109,36 @@ def test_recorder_orders_by_publication_and_rotates_bags(tmp_path: Path) -> None
     assert rec.written[REWARD_TOPIC] == 2 and rec.unrecorded[REWARD_TOPIC] == 2
 
 
+def test_a_left_out_topic_has_no_channel_in_the_bags(tmp_path: Path) -> None:
+    """A robot that measures no reward: the logger's reward_topic is empty, and its bags have
+    no /reward channel at all (an empty one would read as a robot that published none)."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), window_ns=0,
+                             left_out=frozenset({REWARD_TOPIC}))
+    ant = get_task('ant_weight')
+    joints = list(ant.joint_names)
+    rec.push(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 0, task=task_to_dict(ant),
+                                        joint_names=joints), time_ns=1, source_ns=1, arrival_ns=0)
+    rec.push(EPISODE_TOPIC, event_bytes(EPISODE_START, 0, 0), time_ns=2, source_ns=2,
+             arrival_ns=0)
+    rec.push(JOINT_STATES_TOPIC, joint_state_bytes(joints, [0.0] * len(joints), 3), time_ns=3,
+             source_ns=3, arrival_ns=0)
+    rec.release(now_ns=10)
+    rec.close()
+    with AnyReader([bag_path(tmp_path, 0)], default_typestore=TYPESTORE) as reader:
+        topics = {c.topic for c in reader.connections}
+    assert REWARD_TOPIC not in topics and {EPISODE_TOPIC, JOINT_STATES_TOPIC} <= topics
+
+
+@needs_netns
+def test_the_logger_leaves_out_only_optional_topics(tmp_path: Path) -> None:
+    from helpers import run_in_netns
+    refused = run_in_netns([sys.executable, '-m', 'cospa_ros.logger_node', '--ros-args', '-p',
+                            f'output_dir:={tmp_path}/bags', '-p', "commands_topic:=''"], 44,
+                           timeout=60, cwd=REPO)
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert 'commands_topic is empty: every bag records /commands' in refused.stderr
+
+
 def test_recorder_holds_back_what_a_resent_message_must_precede(tmp_path: Path) -> None:
     """A lost datagram is resent seconds later, far past the window: the sequence numbers keep
     the bag in publication order meanwhile, and a number that never comes is counted lost."""
