@@ -23,7 +23,7 @@ import numpy as np
 
 from cospa_core.deployments import episode_transitions
 from cospa_core.policy.deployed import DeployedPolicy
-from cospa_core.tasks.interface import RobotState
+from cospa_core.tasks.interface import RobotState, Task
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,17 @@ def context_codes_from_archive(policy: DeployedPolicy, path: Path | str) -> np.n
     return np.asarray(codes, np.float32).reshape(len(codes), policy.latent_dim)
 
 
+def episode_arrays(task: Task, episode: EpisodeRecord, steps: int) -> dict[str, np.ndarray]:
+    """The episode's transitions as the trainer reads them from a bag of it (the same
+    function: the actions the commands carried out, the task's reward where the robot
+    publishes none, no step after a fall)."""
+    steps = min(steps, task.horizon)
+    states = RobotState(*(np.stack(x) for x in zip(*episode.states[:steps + 1], strict=True)))
+    rewards = (None if task.reward_observable else
+               np.asarray(episode.rewards[:steps], np.float32))
+    return episode_transitions(states, np.asarray(episode.commands[:steps]), rewards, task)
+
+
 class ContextWorker:
     """One background thread: encode each finished episode, then predict the next code.
 
@@ -113,16 +124,9 @@ class ContextWorker:
                 self.results.put(error)
 
     def _encode(self, number: int, episode: EpisodeRecord, steps: int) -> EpisodeReport:
-        """The episode's transitions as the trainer reads them from a bag of it (the same
-        function: the actions the commands carried out, no step after a fall), its code, and
-        the code predicted for the next episode."""
-        task = self.policy.task
-        steps = min(steps, task.horizon)
-        states = RobotState(*(np.stack(x) for x in zip(*episode.states[:steps + 1],
-                                                         strict=True)))
-        rewards = (None if task.reward_observable else
-                   np.asarray(episode.rewards[:steps], np.float32))
-        t = episode_transitions(states, np.asarray(episode.commands[:steps]), rewards, task)
+        """The episode's transitions (`episode_arrays`), its code, and the code predicted for
+        the next episode."""
+        t = episode_arrays(self.policy.task, episode, steps)
         valid = t['mask']
         code = self.policy.encode(t['obs'][valid], t['action'][valid], t['reward'][valid],
                                   t['next_obs'][valid])

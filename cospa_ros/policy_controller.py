@@ -52,7 +52,7 @@ from cospa_ros.contract import (
 )
 from cospa_ros.core_log import Log
 from cospa_ros.observations import command_from_action, robot_state
-from cospa_ros.policy_context import ContextWorker, EpisodeRecord, EpisodeReport
+from cospa_ros.policy_context import ContextWorker, EpisodeRecord, EpisodeReport, episode_arrays
 
 NO_ODOMETRY = 'no odometry'   # the cause of a drop that `Status.states_without_odom` counts
 
@@ -370,8 +370,9 @@ class PolicyController:
             self._worker.submit(number, episode, steps)
             self._encoding += 1
             return
-        self._reports.append(EpisodeReport(number, steps, float(np.sum(episode.rewards[:steps])),
-                                           None, None, False, None))
+        arrays = episode_arrays(self.task, episode, steps)  # the task's reward where none came
+        reward = float(arrays['reward'][arrays['mask']].sum())
+        self._reports.append(EpisodeReport(number, steps, reward, None, None, False, None))
 
     def _adopt_results(self) -> None:
         if self._worker is None:

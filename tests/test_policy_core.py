@@ -421,6 +421,42 @@ def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
                                    whole[:task.horizon], rtol=1e-6, atol=1e-6)
 
 
+def test_a_mode_without_context_reports_the_tasks_return_where_no_reward_comes():
+    """Behaviour mode on the Ant, whose simulator and robot publish no /reward: each
+    episode's /cospa/episode_return is the task's reward of its states, as training reads it
+    (it was 0.0, the sum of no /reward message)."""
+    from cospa_core.deployments import episode_transitions
+    from cospa_core.tasks.interface import RobotState
+    from sim_nodes.lockstep import LockstepRun, State
+
+    task = dataclasses.replace(get_task('ant_weight'), horizon=5, episodes_per_deployment=2)
+    c = controller(Recording(task))
+    run = LockstepRun(task, deployments=1)
+    episodes, commands, outputs = [[]], [[]], run.begin()
+    while True:
+        command = None
+        for output in outputs:
+            if isinstance(output, State):
+                if len(episodes[-1]) == task.horizon + 1:
+                    episodes.append([])
+                    commands.append([])
+                episodes[-1].append(output.state)
+                s = output.state
+                command = c.on_state(task.joint_names, s.position, s.velocity, 0,
+                                     s.odometry) if command is None else command
+        if run.done:
+            break
+        commands[-1].append(command)
+        outputs = run.command(command)
+    reports = wait_reports(c, 2)
+    for report, states, sent in zip(reports, episodes, commands, strict=True):
+        t = episode_transitions(RobotState(*(np.stack(x) for x in zip(*states, strict=True))),
+                                np.stack(sent), None, task)
+        expected = float(t['reward'][t['mask']].sum())
+        assert abs(expected) > 0 and report.episode_return == pytest.approx(expected, rel=1e-6)
+    c.close()
+
+
 def test_the_worker_encodes_what_the_bag_reader_gives_training():
     """The live episode the context worker encodes is the one a bag of it trains on: the
     policy's actions (task.action of the commands sent), not the commands themselves, which
