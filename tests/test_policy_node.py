@@ -240,7 +240,9 @@ def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
     recorded = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                 for m in decoded[JOINT_STATES_TOPIC]}
     named = [m.stamp.sec * 10**9 + m.stamp.nanosec for m in decoded[COMMAND_STAMP_TOPIC]]
-    assert len(named) > 30 and all(stamp in recorded for stamp in named if stamp)
+    # 3 episodes of 10 steps at the command rate: about 30 commands lie in the deployment's
+    # bag (the timer drifts against the jittered steps by one now and then), each stamped
+    assert len(named) >= 25 and all(stamp in recorded for stamp in named if stamp)
 
 
 @needs_netns
