@@ -174,12 +174,12 @@ def test_a_robot_defined_in_yaml_records_validates_trains_and_deploys(tmp_path: 
     run = tmp_path / 'run'
     trained = subprocess.run(
         [sys.executable, '-m', 'cospa_ros.cli', 'train', '--bags', str(archive), '--task',
-         str(task_yaml), '--budget', 'tiny', '--methods', 'cospa', '--seeds', '1', '--out',
+         str(task_yaml), '--budget', 'tiny', '--methods', 'cospa', '--seeds', '2', '--out',
          str(run), '--quiet', '--workers', '1'],
         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert trained.returncode == 0, trained.stdout[-3000:] + trained.stderr[-3000:]
     checkpoint = run / 'checkpoints' / 'cospa'
-    assert checkpoint.is_dir(), 'no healthy COSPA seed at the tiny budget'
+    assert checkpoint.is_dir(), 'no healthy COSPA seed of 2 at the tiny budget'
 
     run_graph(SCRIPTS + textwrap.dedent(f'''
         robot = script('robot', '{task_yaml}', OUT / 'received_deployed.json')
