@@ -386,51 +386,10 @@ class Recording(StandIn):
         return np.sin(np.arange(self.task.act_dim) + len(self.seen))
 
 
-def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
-    """Barkour observes its last three states and the two commands between them: the live
-    window at each step equals the task's observation of the whole episode, as in training."""
-    from cospa_core.tasks.interface import RobotState
+def drive_lockstep(c: PolicyController, task) -> tuple[list, list]:
+    """One deployment of the task's lockstep simulator driven by the controller: the states
+    of each episode and the commands it answered them with."""
     from sim_nodes.lockstep import LockstepRun, State
-
-    task = dataclasses.replace(get_task('barkour_weight'), horizon=6, episodes_per_deployment=2)
-    policy = Recording(task)
-    c = controller(policy)
-    run = LockstepRun(task, deployments=1)
-    episodes, outputs = [[]], run.begin()
-    commands = [[]]
-    while True:
-        command = None
-        for output in outputs:
-            if isinstance(output, State):
-                if len(episodes[-1]) == task.horizon + 1:
-                    episodes.append([])
-                    commands.append([])
-                episodes[-1].append(output.state)
-                s = output.state
-                command = c.on_state(task.joint_names, s.position, s.velocity, 0,
-                                     s.odometry) if command is None else command
-        if run.done:
-            break
-        commands[-1].append(command)
-        outputs = run.command(command)
-    assert len(policy.seen) == 2 * task.horizon
-    for k, (states, sent) in enumerate(zip(episodes, commands, strict=True)):
-        whole = task.observation(RobotState(*(np.stack(x) for x in zip(*states, strict=True))),
-                                 np.stack(sent))
-        np.testing.assert_allclose(np.stack(policy.seen[k * task.horizon:(k + 1) * task.horizon]),
-                                   whole[:task.horizon], rtol=1e-6, atol=1e-6)
-
-
-def test_a_mode_without_context_reports_the_tasks_return_where_no_reward_comes():
-    """Behaviour mode on the Ant, whose simulator and robot publish no /reward: each
-    episode's /cospa/episode_return is the task's reward of its states, as training reads it
-    (it was 0.0, the sum of no /reward message)."""
-    from cospa_core.deployments import episode_transitions
-    from cospa_core.tasks.interface import RobotState
-    from sim_nodes.lockstep import LockstepRun, State
-
-    task = dataclasses.replace(get_task('ant_weight'), horizon=5, episodes_per_deployment=2)
-    c = controller(Recording(task))
     run = LockstepRun(task, deployments=1)
     episodes, commands, outputs = [[]], [[]], run.begin()
     while True:
@@ -445,9 +404,38 @@ def test_a_mode_without_context_reports_the_tasks_return_where_no_reward_comes()
                 command = c.on_state(task.joint_names, s.position, s.velocity, 0,
                                      s.odometry) if command is None else command
         if run.done:
-            break
+            return episodes, commands
         commands[-1].append(command)
         outputs = run.command(command)
+
+
+def test_a_stacked_observation_is_the_one_the_bag_reader_computes():
+    """Barkour observes its last three states and the two commands between them: the live
+    window at each step equals the task's observation of the whole episode, as in training."""
+    from cospa_core.tasks.interface import RobotState
+
+    task = dataclasses.replace(get_task('barkour_weight'), horizon=6, episodes_per_deployment=2)
+    policy = Recording(task)
+    c = controller(policy)
+    episodes, commands = drive_lockstep(c, task)
+    assert len(policy.seen) == 2 * task.horizon
+    for k, (states, sent) in enumerate(zip(episodes, commands, strict=True)):
+        whole = task.observation(RobotState(*(np.stack(x) for x in zip(*states, strict=True))),
+                                 np.stack(sent))
+        np.testing.assert_allclose(np.stack(policy.seen[k * task.horizon:(k + 1) * task.horizon]),
+                                   whole[:task.horizon], rtol=1e-6, atol=1e-6)
+
+
+def test_a_mode_without_context_reports_the_tasks_return_where_no_reward_comes():
+    """Behaviour mode on the Ant, whose simulator and robot publish no /reward: each
+    episode's /cospa/episode_return is the task's reward of its states, as training reads it
+    (it was 0.0, the sum of no /reward message)."""
+    from cospa_core.deployments import episode_transitions
+    from cospa_core.tasks.interface import RobotState
+
+    task = dataclasses.replace(get_task('ant_weight'), horizon=5, episodes_per_deployment=2)
+    c = controller(Recording(task))
+    episodes, commands = drive_lockstep(c, task)
     reports = wait_reports(c, 2)
     for report, states, sent in zip(reports, episodes, commands, strict=True):
         t = episode_transitions(RobotState(*(np.stack(x) for x in zip(*states, strict=True))),
