@@ -22,10 +22,10 @@ Modes:
   last period * (1 + U(-j, j)) on the wall, drawn from `seed` (runs repeat), while sim time
   advances exactly one control step a step. `state_rate` k publishes k states per control
   step, evenly spaced over it, as a joint_state_broadcaster at k times the control rate: a
-  MuJoCo robot steps its physics in k sub-steps of frame_skip / k physics steps under the
-  step's command (k must divide frame_skip), the last one's state being the step's, bit for
-  bit; a point mass (discrete in time) publishes its latest state again with a fresh stamp
-  (sample and hold). /reward goes out once per control step, with its last state.
+  MuJoCo robot runs its step's frame_skip physics steps across the k states under the step's
+  command (sim_nodes.simulators), the last one's state being the step's, bit for bit; a
+  point mass (discrete in time) publishes its latest state again with a fresh stamp (sample
+  and hold). /reward goes out once per control step, with its last state.
 
 `-p horizon:=H` or `-p episodes:=M` other than the task's renames it, `goal2d_h10_m4` (H 10,
 M 4), so that bags and checkpoints of the run do not claim the built-in task.
@@ -182,7 +182,7 @@ class SimNode(Node):
         self.real_time_factor = param('real_time_factor', 1.0, 'realtime mode: sim seconds per '
                                       'wall second', value_range=(1e-3, 1e6))
         state_rate = param('state_rate', 1, 'realtime mode: states per control step, evenly '
-                           'spaced (MuJoCo: physics sub-steps, a divisor of frame_skip; a point '
+                           'spaced (MuJoCo: the step\'s physics steps split among them; a point '
                            'mass: its latest state again)', value_range=(1, 1000))
         self.step_jitter = param('step_jitter', 0.0, 'realtime mode: each control step lasts '
                                  'period * (1 + U(-j, j)) on the wall, drawn from the seed',

@@ -174,7 +174,7 @@ class MujocoSimulator:
 
 def simulator_for(task: Task, seed: int, state_rate: int = 1) -> Simulator:
     """The simulator of a task, publishing `state_rate` states per control step; ValueError
-    with the allowed values where the task cannot (state_rate_problem)."""
+    saying why where it cannot (state_rate_problem)."""
     if (problem := state_rate_problem(task, state_rate)) is not None:
         raise ValueError(problem)
     if isinstance(task, PointMassTask):

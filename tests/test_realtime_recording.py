@@ -52,7 +52,8 @@ def test_a_realtime_recording_at_a_control_rate_validates_and_trains(case: str, 
     run_graph(f'''
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/archive')
         policy = start('policy', 'cospa_ros.policy_node', 'checkpoint:={checkpoint}',
-                       'mode:=behaviour', 'control_rate:={rate}', 'state_timeout:=1.0')
+                       'mode:=behaviour', 'control_rate:={rate}', 'state_timeout:=1.0',
+                       'command_subscribers:=2')    # the logger and the simulator hear it
         for deployment, state_rate in enumerate({list(STATE_RATES)}):
             sim = start(f'sim{{deployment}}', 'sim_nodes.sim_node', 'task:={task_name}',
                         'mode:=realtime', 'real_time_factor:={speed}',
