@@ -221,10 +221,12 @@ def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
         wait_for(lambda: sim.poll() is not None, 150, 'the simulator to finish')
         assert sim.returncode == 0, 'sim rc'
         time.sleep(1.0)
-        for node in (policy, logger):
-            node.send_signal(signal.SIGINT)
-        assert logger.wait(timeout=30) == 0, 'logger rc'
+        # The controller stops before its recorder, as on a robot, so that the logger hears
+        # its last command and that command's stamp.
+        policy.send_signal(signal.SIGINT)
         assert policy.wait(timeout=30) == 0, 'policy rc'
+        logger.send_signal(signal.SIGINT)
+        assert logger.wait(timeout=30) == 0, 'logger rc'
     ''', tmp_path, checkpoint, domain=43, timeout=240)
 
     archive = tmp_path / 'archive'
