@@ -146,7 +146,7 @@ class PolicyController:
         codes = np.zeros((0, policy.latent_dim)) if context is None else np.asarray(context)
         self._context_episodes = len(codes)
         self._worker = ContextWorker(policy, codes) if self.needs_context else None
-        self._encoding = 0                      # episodes handed to the worker, not yet adopted
+        self.encoding = 0                       # episodes handed to the worker, not yet adopted
         self._input = policy.predict(codes) if self.needs_context else policy.fallback_input()
         self._safe_action = np.asarray(self.task.action(self.task.safe_command))
         self._pairing = (OdometryPairing(round(odom_tolerance * 1e9), self._unpaired)
@@ -368,7 +368,7 @@ class PolicyController:
             return
         if self._worker is not None:
             self._worker.submit(number, episode, steps)
-            self._encoding += 1
+            self.encoding += 1
             return
         arrays = episode_arrays(self.task, episode, steps)  # the task's reward where none came
         reward = float(arrays['reward'][arrays['mask']].sum())
@@ -385,7 +385,7 @@ class PolicyController:
 
     def _adopt(self, report: EpisodeReport | Exception) -> None:
         """Take the worker's result: the next input, the drift state and the report."""
-        self._encoding -= 1
+        self.encoding -= 1
         if isinstance(report, Exception):
             self.log.warning(f'encoding an episode failed ({report!r}); the input stays')
             return

@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from cospa_core.policy.checkpoint import CheckpointError
-from cospa_core.policy.deployed import MODES, load_policy
+from cospa_core.policy.deployed import BACKENDS, MODES, load_policy
 from cospa_core.tasks.registry import get_task
 from cospa_ros.core_log import Log
 from cospa_ros.policy_context import context_codes_from_archive
@@ -51,7 +51,13 @@ PARAMETERS: tuple[tuple[str, object, str, tuple[float, float] | None], ...] = (
     ('context_bag', '', 'archive whose last episodes prime the context (empty: none)', None),
     ('command_subscribers', 1, 'subscriptions /commands must have matched before the first '
      'command goes out: the robot or simulator, and 2 with a logger, whose bag would miss the '
-     'commands sent before it matched', (1, 1000)))
+     'commands sent before it matched', (1, 1000)),
+    ('backend', 'jax', f'the per-step forward pass, one of {", ".join(BACKENDS)}: the '
+     'checkpoint\'s arrays in NumPy, or ONNX Runtime on the graph `cospa export` writes '
+     '(built from the checkpoint at configure); the episode encoder is JAX in both', None),
+    ('code_only', False, 'command nothing: publish each episode\'s code on '
+     '/cospa/predicted_code at its start, for an external controller running the exported '
+     'graph (docs/ros2_control.md); needs control_rate, the rate that controller runs at', None))
 
 
 class ConfigureError(Exception):
@@ -73,6 +79,8 @@ class PolicySettings:
     odom_tolerance: float = 0.01
     context_bag: str = ''
     command_subscribers: int = 1
+    backend: str = 'jax'
+    code_only: bool = False
 
     @classmethod
     def from_values(cls, values: Mapping[str, object]) -> PolicySettings:
@@ -103,6 +111,13 @@ def configure_controller(settings: PolicySettings, log: Log) -> PolicyController
     if settings.mode and settings.mode not in MODES:
         raise ConfigureError(f'mode {settings.mode!r} is not one of {", ".join(MODES)} '
                              '(or empty: the checkpoint\'s)')
+    if settings.backend not in BACKENDS:
+        raise ConfigureError(f'backend {settings.backend!r}: the backend parameter is one of '
+                             f'{", ".join(BACKENDS)}')
+    if settings.code_only and settings.lockstep:
+        raise ConfigureError('code_only needs control_rate: the rate the external controller '
+                             'commands at (1 / the export\'s cospa.control_dt), at which the '
+                             'node pairs what it saw into the episodes it encodes')
     try:
         task = get_task(settings.task) if settings.task else None
         policy = load_policy(settings.checkpoint, task=task, seed=settings.seed,
@@ -113,6 +128,16 @@ def configure_controller(settings: PolicySettings, log: Log) -> PolicyController
         raise ConfigureError(f'checkpoint refused: {settings.checkpoint} holds a '
                              f'{policy.method!r} policy, not the {settings.mode!r} mode; '
                              f'pass a checkpoints/{settings.mode} directory')
+    if settings.code_only and policy.input_dim == 0:
+        raise ConfigureError(f'code_only: a {policy.method} policy has no episode code to '
+                             'publish; run its export with an empty episode_input')
+    if settings.backend == 'onnx':
+        from cospa_core.policy.onnx_backend import use_onnx  # onnx and ONNX Runtime: here only
+        from cospa_core.policy.onnx_export import ExportError
+        try:
+            use_onnx(policy)
+        except ExportError as error:
+            raise ConfigureError(f'backend onnx refused: {error}') from None
     context = None
     if settings.context_bag and policy.uses_context:
         try:
@@ -126,6 +151,7 @@ def configure_controller(settings: PolicySettings, log: Log) -> PolicyController
                                  odom_tolerance=settings.odom_tolerance)
     rate = settings.control_rate
     what = f'{rate:g} Hz' if rate else 'one command per state (lockstep)'
+    what += f', backend {settings.backend}' + (', code only' if settings.code_only else '')
     context_text = (f', context primed with {len(context)} episode(s)'
                     if context is not None else '')
     log.info(f'configured: {policy.method} policy for {policy.task.name} (joints '

@@ -112,7 +112,7 @@ class LockstepController(PolicyController):
     def _await_code(self) -> None:
         """At an episode's first state: up to `code_wait` for the worker's codes."""
         deadline = time.monotonic() + self.code_wait
-        while self._encoding and (left := deadline - time.monotonic()) > 0:
+        while self.encoding and (left := deadline - time.monotonic()) > 0:
             try:
                 self._adopt(self._worker.results.get(timeout=left))
             except queue.Empty:

@@ -31,6 +31,15 @@ DiagnosticStatus whose message is "ok", or the conditions that hold ("stale stat
 alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep, the
 simulator's mode); otherwise a timer on the node clock (sim time under `use_sim_time`)
 commands from the latest state. The watchdog runs on the steady clock.
+
+`backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or
+'onnx' (ONNX Runtime on the graph `cospa export` writes, built from the checkpoint at
+configure: cospa_core.policy.onnx_backend). With 'onnx' a state's way to its command runs no
+JAX, but the process still loads it: the checkpoint loads into JAX arrays, and COSPA's episode
+encoder and predictor are JAX, on the context worker. With `code_only` (and a `control_rate`)
+the node commands nothing and has no /commands or /cospa/command_stamp: it publishes each
+episode's code on /cospa/predicted_code at the episode's start (`cospa_ros.code_only`), for an
+external controller that runs the exported graph (docs/ros2_control.md).
 """
 from __future__ import annotations
 
@@ -52,6 +61,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
 
+from cospa_ros.code_only import EpisodeCodes
 from cospa_ros.contract import (
     COMMAND_STAMP_TOPIC,
     COMMANDS_TOPIC,
@@ -61,6 +71,7 @@ from cospa_ros.contract import (
     ODOMETRY_TOPIC,
     PREDICTED_CODE_TOPIC,
     REWARD_TOPIC,
+    EpisodeEvent,
 )
 from cospa_ros.node_runtime import DATA_QOS, declare_read_only, run_node, subscribe_episode_events
 from cospa_ros.observations import odometry_values
@@ -128,8 +139,9 @@ class PolicyNode(LifecycleNode):
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         result = super().on_activate(state)  # enables the command publisher
         self._publish(self.controller.activate(time.monotonic_ns()))
-        self.get_logger().info(f'active: {self.controller.policy.method} policy commanding '
-                               f'{COMMANDS_TOPIC}')
+        doing = (f'publishing its codes on {PREDICTED_CODE_TOPIC} (code only)' if self.codes
+                 else f'commanding {COMMANDS_TOPIC}')
+        self.get_logger().info(f'active: {self.controller.policy.method} policy {doing}')
         self._diagnose()
         return result
 
@@ -163,15 +175,20 @@ class PolicyNode(LifecycleNode):
         settings = PolicySettings.from_values(
             {name: self.get_parameter(name).value for name, *_ in PARAMETERS})
         self.controller = configure_controller(settings, self.get_logger())
-        self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
-                                                           DATA_QOS)
-        self.stamp_pub = self.create_lifecycle_publisher(Header, COMMAND_STAMP_TOPIC, DATA_QOS)
+        # Code only: no command topics, and the episode events go through EpisodeCodes.
+        self.codes = EpisodeCodes(self.controller) if settings.code_only else None
+        self.command_pub = self.stamp_pub = None
+        if self.codes is None:
+            self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
+                                                               DATA_QOS)
+            self.stamp_pub = self.create_lifecycle_publisher(Header, COMMAND_STAMP_TOPIC, DATA_QOS)
         self._awaited_subscribers = settings.command_subscribers  # until the first command
         self.code_pub = self.create_publisher(Float64MultiArray, PREDICTED_CODE_TOPIC, 10)
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._policy_subscriptions = [
-            subscribe_episode_events(self, self.controller.on_event),
+            subscribe_episode_events(self, self.controller.on_event if self.codes is None
+                                     else self._on_code_event),
             self.create_subscription(Float64, REWARD_TOPIC, self._on_reward, DATA_QOS),
             self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)]
         if self.controller.task.needs_odometry:
@@ -193,8 +210,9 @@ class PolicyNode(LifecycleNode):
             self.destroy_timer(timer)
         for subscription in self._policy_subscriptions:
             self.destroy_subscription(subscription)
-        self.destroy_lifecycle_publisher(self.command_pub)
-        self.destroy_lifecycle_publisher(self.stamp_pub)
+        for publisher in (self.command_pub, self.stamp_pub):
+            if publisher is not None:  # none in code-only mode
+                self.destroy_lifecycle_publisher(publisher)
         for publisher in (self.code_pub, self.return_pub, self.diagnostics_pub):
             self.destroy_publisher(publisher)
         self.controller.close()
@@ -211,7 +229,7 @@ class PolicyNode(LifecycleNode):
 
     def _send_safe_command(self) -> None:
         """An active node's last command, waited for until delivered (or EXIT_ACK_TIMEOUT_S)."""
-        if self.controller is None or not self.controller.active:
+        if self.controller is None or not self.controller.active or self.command_pub is None:
             return
         self._publish(self.controller.deactivate())
         if self._unsent or not self.command_pub.wait_for_all_acked(
@@ -232,6 +250,11 @@ class PolicyNode(LifecycleNode):
                                                   time.monotonic_ns()))
         self._report()
 
+    def _on_code_event(self, event: EpisodeEvent) -> None:
+        """Code only: an episode_start's code goes out at once where it is ready."""
+        self.codes.on_event(event)
+        self._report()
+
     def _on_reward(self, msg: Float64) -> None:
         self.controller.on_reward(msg.data)
 
@@ -250,7 +273,7 @@ class PolicyNode(LifecycleNode):
         """Publish a command, or hold it until /commands has a subscriber (at first,
         `command_subscribers`): a command sent before the match is lost, and a lockstep
         simulator would wait for it forever."""
-        if command is None:
+        if command is None or self.command_pub is None:  # code only: nothing is sent
             return
         stamp = Header()
         stamp.stamp.sec, stamp.stamp.nanosec = divmod(self.controller.command_stamp_ns, 10**9)
@@ -279,9 +302,11 @@ class PolicyNode(LifecycleNode):
     def _report(self) -> None:
         for report in self.controller.take_reports():
             self.return_pub.publish(Float64(data=report.episode_return))
-            if report.next_input is not None:
+            if report.next_input is not None and self.codes is None:
                 self.code_pub.publish(Float64MultiArray(
                     data=np.asarray(report.next_input, float).tolist()))
+        if self.codes is not None and (code := self.codes.take()) is not None:
+            self.code_pub.publish(Float64MultiArray(data=code.tolist()))
 
     def _diagnose(self) -> None:
         status = self.controller.status(time.monotonic_ns())

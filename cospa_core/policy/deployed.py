@@ -5,6 +5,11 @@ the first axis of every array, and in its JSON the task, the joint names, the si
 pipeline configuration. `load_policy` checks all of it and returns a `DeployedPolicy`: one
 seed, with the jitted, pre-compiled calls a controller needs (act every step; encode an
 episode and predict the next code once per episode). The policy node is thin glue over it.
+
+The per-step forward pass is a backend's (`BACKENDS`, the policy node's `backend`): 'jax', the
+checkpoint's arrays in NumPy (`forward`), or 'onnx', ONNX Runtime on the graph `cospa export`
+writes (cospa_core.policy.onnx_backend sets `DeployedPolicy.actor`). Either way `act` adds the
+exploration noise and the units, and the encoder and predictor stay JAX.
 """
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ from cospa_core.tasks.registry import task_from_dict, task_to_dict
 POLICY_KIND = 'cospa_policy'
 BEHAVIOUR_KIND = 'behaviour_policy'
 MODES = ('cospa', 'blind', 'oracle', 'noisy_oracle', 'behaviour')
+BACKENDS = ('jax', 'onnx')   # what computes the per-step forward pass (the module docstring)
 
 
 # What a checkpoint written before a setting existed trained with, where that is not today's
@@ -57,6 +63,13 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
     top = {k: v for k, v in spec.items() if k not in nested and k in fields}
     return PipelineConfig(**{name: build(cls, name, spec.get(name, {}))
                              for name, cls in nested.items()}, **top)
+
+
+class Actor(Protocol):
+    """A backend's per-step forward pass: the actor's tanh output in [-1, 1] (NaN where the
+    pass gives NaN) for one observation and episode input, the state normaliser applied."""
+
+    def __call__(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray: ...
 
 
 class TrainedMethod(Protocol):
@@ -152,6 +165,7 @@ class DeployedPolicy:
         norm = self.arrays.get('state_norm')
         self._state_mean = None if norm is None else np.asarray(norm['mean'], np.float64)
         self._state_std = None if norm is None else np.asarray(norm['std'], np.float64)
+        self.actor: Actor = self.forward   # the 'jax' backend; onnx_backend.use_onnx swaps it
         if self.method == 'cospa':
             self._encode = jax.jit(lambda d: episode_codes(self.config, self.arrays,
                                                                     d)[0, 0])
@@ -188,15 +202,20 @@ class DeployedPolicy:
         COSPA's input before any code is `predict` of no codes."""
         return np.zeros(self.input_dim, np.float32)
 
-    def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
-        """The action for `obs` in the task's units, never NaN. With exploration noise (the
-        behaviour mode) it may lie beyond the action bounds: not clipped here, for its command
-        (`Task.command`) clips it, the one clip on the policy node's way out."""
+    def forward(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
+        """The 'jax' backend's `Actor`: the forward pass in NumPy, in float64."""
         state = np.concatenate([np.asarray(obs, np.float64).ravel(),
                                 np.asarray(episode_input, np.float64).ravel()])
         if self._state_mean is not None:
             state = (state - self._state_mean) / self._state_std
-        action = actor_forward(self._layers, state)
+        return actor_forward(self._layers, state)
+
+    def act(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
+        """The action for `obs` in the task's units, never NaN, from the backend's forward
+        pass (`actor`). With exploration noise (the behaviour mode) it may lie beyond the
+        action bounds: not clipped here, for its command (`Task.command`) clips it, the one
+        clip on the policy node's way out."""
+        action = self.actor(obs, episode_input)
         if self.noise_std > 0:
             action = action + self.noise_std * self._rng.standard_normal(action.shape)
         return np.nan_to_num(self.task.max_action * action, nan=0.0)
