@@ -60,3 +60,31 @@ def short_goal1d():
     config = dataclasses.replace(default_config(task, 'tiny'), n_deployments=30, seeds=1)
     deployments, _, _ = generate_deployments(task, config, jax.random.key(5), progress=False)
     return task, config, deployments
+
+
+@pytest.fixture(scope='session')
+def tiny_goal1d_cospa(tmp_path_factory: pytest.TempPathFactory):
+    """A one-seed COSPA checkpoint at the tiny budget on 40 random-command goal1d deployments,
+    no z recorded (the policy node's backend and code-only tests)."""
+    import jax
+    import numpy as np
+
+    from cospa_core.policy.deployed import save_policy_checkpoint
+    from cospa_core.sim.point_mass import rollout
+    from cospa_core.tasks.schedules import sample_hidden_parameters
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.pipeline import fit
+
+    task = TASKS['goal1d']
+    config = default_config(task, 'tiny', n_deployments=40, seeds=1)
+    hidden = sample_hidden_parameters(jax.random.key(1), task.schedule, 40,
+                                      task.episodes_per_deployment, False)
+
+    def act(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
+        return jax.random.uniform(key, (task.act_dim,), minval=-task.max_action,
+                                  maxval=task.max_action)
+    d = rollout(task, act, jax.random.key(2), np.asarray(hidden, np.float32)).to_numpy()
+    d = d._replace(hidden=np.full_like(d.hidden, np.nan))
+    results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
+    return save_policy_checkpoint(tmp_path_factory.mktemp('policy') / 'cospa', task, config,
+                                  results['cospa'], [0])

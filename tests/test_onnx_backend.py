@@ -25,32 +25,6 @@ from cospa_ros.policy_core import ConfigureError, PolicySettings, configure_cont
 ANT = REPO / 'policies' / 'ant_weight'
 
 
-@pytest.fixture(scope='module')
-def goal1d_cospa(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One seed of COSPA at the tiny budget on 40 random-command goal1d deployments, no z."""
-    import jax
-
-    from cospa_core.policy.deployed import save_policy_checkpoint
-    from cospa_core.sim.point_mass import rollout
-    from cospa_core.tasks.schedules import sample_hidden_parameters
-    from cospa_core.training.configs import default_config
-    from cospa_core.training.pipeline import fit
-
-    task = get_task('goal1d')
-    config = default_config(task, 'tiny', n_deployments=40, seeds=1)
-    hidden = sample_hidden_parameters(jax.random.key(1), task.schedule, 40,
-                                      task.episodes_per_deployment, False)
-
-    def act(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
-        return jax.random.uniform(key, (task.act_dim,), minval=-task.max_action,
-                                  maxval=task.max_action)
-    d = rollout(task, act, jax.random.key(2), np.asarray(hidden, np.float32)).to_numpy()
-    d = d._replace(hidden=np.full_like(d.hidden, np.nan))
-    results, _ = fit(task, d, config, ('cospa',), jax.random.key(0), progress=False)
-    return save_policy_checkpoint(tmp_path_factory.mktemp('policy') / 'cospa', task, config,
-                                  results['cospa'], [0])
-
-
 def controllers(checkpoint: Path, **settings: object) -> dict[str, PolicyController]:
     """One active lockstep controller per backend, as the node configures them."""
     built = {backend: configure_controller(
@@ -97,8 +71,8 @@ def drive_both(c: dict[str, PolicyController], sim_task: object) -> tuple[np.nda
 
 
 def test_onnx_commands_what_jax_commands_on_a_point_mass_with_its_codes(
-        goal1d_cospa: Path) -> None:
-    c = controllers(goal1d_cospa, code_wait=10.0)
+        tiny_goal1d_cospa: Path) -> None:
+    c = controllers(tiny_goal1d_cospa, code_wait=10.0)
     assert isinstance(c['onnx'].policy.actor, OnnxActor)
     assert not isinstance(c['jax'].policy.actor, OnnxActor)
     sim_task = dataclasses.replace(get_task('goal1d'), horizon=20, episodes_per_deployment=5)
