@@ -175,10 +175,11 @@ def closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dic
     return np.asarray(played.reward.sum(-1).mean((1, 2)))
 
 
-def vrnn_closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dict,
-                             held: Deployments, key: jax.Array) -> np.ndarray:
-    """VRNN on its own episodes: `closed_loop_returns`, with the prior's forecast after every
-    episode before (the first N_c are the behaviour policy's, the rest the policy's own). [S]."""
+def play_vrnn_closed_loop(task: PointMassTask, config: PipelineConfig, policy: dict,
+                          held: Deployments, key: jax.Array) -> Deployments:
+    """Every seed of a VRNN policy on its own episodes, [S, N, M, H, ...]: the first N_c
+    episodes are the behaviour policy's from `held`, and each later episode is played on the
+    prior's forecast after every episode before it."""
     n_context, m = config.predictor.context, held.shape[1]
     norms = Normalizer(**policy['state_norm'])
 
@@ -196,15 +197,22 @@ def vrnn_closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy
     # played are masked out, and the filter carries its state over them.
     history = Deployments(*(np.repeat(np.asarray(x)[None], seeds, 0) for x in held))
     history = history._replace(mask=history.mask & (np.arange(m) < n_context)[:, None])
-    hidden, returns = np.asarray(held.hidden), []
+    hidden = np.asarray(held.hidden)
     for i in range(n_context, m):
         played = jax.tree.map(np.asarray, step(policy['actor'], norms, learned, history,
                                                jnp.asarray(hidden[:, i]),
                                                jax.random.fold_in(key, i)))
-        returns.append(played.reward.sum(-1)[:, :, 0])
         history = Deployments(*(np.concatenate([h[:, :, :i], p, h[:, :, i + 1:]], 2)
                                 for h, p in zip(history, played, strict=True)))
-    return np.stack(returns, -1).mean((1, 2))
+    return history
+
+
+def vrnn_closed_loop_returns(task: PointMassTask, config: PipelineConfig, policy: dict,
+                             held: Deployments, key: jax.Array) -> np.ndarray:
+    """VRNN on its own episodes (`play_vrnn_closed_loop`): mean return per seed over episodes
+    N_c..M-1, [S]."""
+    played = play_vrnn_closed_loop(task, config, policy, held, key)
+    return played.reward[:, :, config.predictor.context:].sum(-1).mean((1, 2))
 
 
 def evaluate(task: Task, config: PipelineConfig, result: MethodResult,
