@@ -5,7 +5,8 @@ state stream from an in-process lockstep simulator (the JAX one's commands step 
 COSPA on 1D-Goal, whose episode codes the context worker computes between episodes (`code_wait`
 makes each episode's first state wait for its code, in both), and the shipped Ant behaviour
 policy, a floating base with exploration noise (the same noise seed in both). Every command
-agrees within 1e-5. An unknown backend is refused, naming the parameter and the choices.
+agrees within 1e-5. Under a profiler, a state's whole way to its command with the ONNX backend
+calls nothing of JAX. An unknown backend is refused, naming the parameter and the choices.
 """
 from __future__ import annotations
 
@@ -106,3 +107,34 @@ def test_an_unknown_backend_is_refused_naming_the_parameter_and_the_choices() ->
                                              r'one of jax, onnx'):
         configure_controller(PolicySettings(checkpoint=str(ANT), backend='tensorrt'),
                              logging.getLogger('test'))
+
+
+def test_a_state_to_its_command_calls_no_jax_with_the_onnx_backend() -> None:
+    """The controller's whole per-state path (observation, forward pass, noise, command) under
+    a profiler: no function of a jax module is called, Python or native."""
+    import sys
+
+    c = configure_controller(PolicySettings(checkpoint=str(ANT), backend='onnx'),
+                             logging.getLogger('test'))
+    c.activate(0)
+    task, rng = c.task, np.random.default_rng(0)
+    modules: set[str] = set()
+
+    def profile(frame: object, event: str, arg: object) -> None:
+        if event == 'call':
+            modules.add(frame.f_globals.get('__name__') or '')
+        elif event == 'c_call':
+            modules.add(getattr(arg, '__module__', None) or '')
+    commands = []
+    sys.setprofile(profile)
+    try:
+        for k in range(20):
+            odometry = np.concatenate([[0, 0, 0.55, 0, 0, 0, 1], rng.uniform(-0.5, 0.5, 6)])
+            commands.append(c.on_state(task.joint_names, rng.uniform(-1, 1, 8),
+                                       rng.uniform(-1, 1, 8), 0, odometry, k + 1))
+    finally:
+        sys.setprofile(None)
+    c.close()
+    assert all(command is not None for command in commands)
+    assert 'cospa_core.policy.onnx_backend' in modules
+    assert [m for m in modules if m == 'jax' or m.startswith(('jax.', 'jaxlib'))] == []
