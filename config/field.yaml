@@ -14,7 +14,8 @@ episode_node:
 policy_node:
   ros__parameters:
     mode: ''                       # the checkpoint's (behaviour records a dataset, cospa deploys)
-    state_timeout: 0.5             # seconds without a state before the safe command
+    state_timeout: 0.0             # 0: 3 control periods (at least 20 ms) without a state,
+                                   # then the safe command
     command_subscribers: 3         # the robot's driver, the logger and the episode node
 logger_node:
   ros__parameters:

@@ -35,6 +35,7 @@ COMMAND_STAMP_TOPIC = '/cospa/command_stamp'
 # The policy node's monitoring topics (not recorded in bags).
 PREDICTED_CODE_TOPIC = '/cospa/predicted_code'   # std_msgs/Float64MultiArray, once per episode
 EPISODE_RETURN_TOPIC = '/cospa/episode_return'   # std_msgs/Float64, each finished episode
+ESTOP_TOPIC = '/cospa/estop'                     # std_msgs/Bool (True latches) and std_srvs/Trigger
 DIAGNOSTICS_TOPIC = '/diagnostics'               # diagnostic_msgs/DiagnosticArray (ROS standard)
 
 JOINT_STATE_TYPE = 'sensor_msgs/msg/JointState'
@@ -84,6 +85,12 @@ META_HIDDEN_RECORDED = 'cospa.hidden_recorded'  # 'true' in simulation only
 # Sim time per step of a point mass (the paper's tasks have no time step), in the stamps the
 # simulator node and the in-process writer give.
 POINT_MASS_STEP_NS = 20_000_000
+
+
+def control_period(task: object) -> float:
+    """Seconds a task's policy was trained to command at: a legged or YAML robot's
+    `control_dt`, a point mass's step."""
+    return float(getattr(task, 'control_dt', POINT_MASS_STEP_NS / 1e9))
 
 # One bag per deployment, named by its id: five digits keep an archive's bags in order.
 MAX_DEPLOYMENT_ID = 99_999

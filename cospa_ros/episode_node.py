@@ -85,6 +85,7 @@ from cospa_ros.node_runtime import (
     ParameterError,
     declare_read_only,
     run_node,
+    stop_requested,
     wait_for_acks,
 )
 
@@ -268,10 +269,10 @@ def spin_until_done(node: EpisodeNode) -> None:
     signal stops it with the context up (close then publishes the end)."""
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    while rclpy.ok() and not node.run.done:
+    while rclpy.ok() and not node.run.done and not stop_requested():
         executor.spin_once(timeout_sec=SIGNAL_POLL_S)
     deadline = time.monotonic() + LINGER_S
-    while rclpy.ok() and time.monotonic() < deadline:
+    while rclpy.ok() and time.monotonic() < deadline and not stop_requested():
         executor.spin_once(timeout_sec=0.05)
 
 

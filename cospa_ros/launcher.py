@@ -60,8 +60,8 @@ def nodes(bringup: str, policy: bool = True) -> tuple[tuple[str, str, str], ...]
 def control_rate(task: Task) -> float:
     """Commands per second of the task on a robot: one per control step (a MuJoCo robot's,
     or the point masses' step in the simulator node's stamps)."""
-    from cospa_ros.contract import POINT_MASS_STEP_NS
-    return round(1.0 / getattr(task, 'control_dt', POINT_MASS_STEP_NS / 1e9), 6)
+    from cospa_ros.contract import control_period
+    return round(1.0 / control_period(task), 6)
 
 
 def field_parameters(task_spec: str, output_dir: str | None = None,

@@ -41,6 +41,7 @@ from cospa_ros.node_runtime import (
     ParameterError,
     declare_read_only,
     run_node,
+    spin_until_stopped,
 )
 
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
@@ -156,7 +157,7 @@ def close(node: LoggerNode) -> int:
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(LoggerNode, args, close=close)
+    run_node(LoggerNode, args, spin=spin_until_stopped, close=close, publish_at_close=True)
 
 
 if __name__ == '__main__':

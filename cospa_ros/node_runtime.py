@@ -6,8 +6,11 @@ sides built from the same profile cannot end up incompatible.
 """
 from __future__ import annotations
 
+import functools
 import signal
 import sys
+import threading
+import traceback
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TypeVar
@@ -17,7 +20,8 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -87,17 +91,18 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     line and exit code 2, not a traceback.
 
     rclpy's own signal handlers shut the context down before `close` runs, so nothing can be
-    published there. With `publish_at_close`, SIGINT and SIGTERM instead raise
-    KeyboardInterrupt in this thread, the context still up: `close` can publish (the policy
-    node's safe command). Then `spin` must return to Python often (spin_once with a timeout),
-    or a signal waits for the next callback.
+    published there, not even its log to /rosout. With `publish_at_close`, SIGINT and SIGTERM
+    instead ask the spin to return (`stop_requested`), the context still up: `close` can
+    publish (the policy node's safe command, the logger's last lines). A request never cuts a
+    callback short (a bag write, a command). Then `spin` must return once `stop_requested()`
+    (spin_once with a timeout: `spin_until_stopped`).
     """
     program = Path(sys.argv[0]).stem or 'cospa_ros'  # policy_node, under ros2 run too
     try:
         if publish_at_close:
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-            signal.signal(signal.SIGINT, signal.default_int_handler)
-            signal.signal(signal.SIGTERM, signal.default_int_handler)
+            signal.signal(signal.SIGINT, lambda *_: _STOP.set())
+            signal.signal(signal.SIGTERM, lambda *_: _STOP.set())
         else:
             rclpy.init(args=args)
     except RCLError as error:  # --ros-args rclpy cannot parse: a missing params file, `-p x:=`
@@ -126,6 +131,37 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
         rclpy.try_shutdown()
     if status:
         raise SystemExit(status)
+
+
+_STOP = threading.Event()   # a SIGINT or SIGTERM came, where run_node has publish_at_close
+STOP_POLL_S = 0.1           # the longest a stop request waits for the executor to return
+
+
+def stop_requested() -> bool:
+    """A SIGINT or SIGTERM asked a node run with `publish_at_close` to stop."""
+    return _STOP.is_set()
+
+
+def spin_until_stopped(node: Node) -> None:
+    """Spin on the single-threaded executor until rclpy shuts down or a stop is requested."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    while rclpy.ok() and not stop_requested():
+        executor.spin_once(timeout_sec=STOP_POLL_S)
+
+
+def logged_transition(callback: Callable[..., TransitionCallbackReturn]
+                      ) -> Callable[..., TransitionCallbackReturn]:
+    """rclpy turns an exception in a lifecycle transition callback into ERROR without a
+    word: log it, with its traceback, first (the node's on_error then runs)."""
+    @functools.wraps(callback)
+    def logged(node: LifecycleNode, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return callback(node, state)
+        except Exception:  # noqa: BLE001 - any error, reported once and here
+            node.get_logger().error(f'{callback.__name__} failed:\n{traceback.format_exc()}')
+            return TransitionCallbackReturn.ERROR
+    return logged
 
 
 ACK_TIMEOUT = Duration(seconds=10)  # for a node's last messages to be acknowledged at exit

@@ -109,3 +109,17 @@ def command_from_action(action: np.ndarray, task: Task) -> np.ndarray:
         raise ValueError(f'action has {action.shape[-1]} values; task {task.name!r} has '
                          f'act_dim {task.act_dim}')
     return np.asarray(task.command(action), np.float64)
+
+
+def latest_observation(task: Task, states: Sequence[RobotState],
+                       commands: Sequence[np.ndarray]) -> np.ndarray:
+    """task.observation of the latest states and the commands between them (the latest
+    `task.history` of them), the same function the bag reader applies to whole episodes (the
+    episode's start pads alike): the policy node's observation of now."""
+    states = list(states)[-task.history:]
+    n = len(states)
+    commands = list(commands)[-(n - 1):] if n > 1 else []
+    commands = [task.safe_command] * (n - 1 - len(commands)) + commands
+    stacked = RobotState(*(np.stack(x) for x in zip(*states, strict=True)))
+    commands = np.stack(commands) if commands else np.zeros((0, task.act_dim))
+    return task.observation(stacked, commands)[-1]

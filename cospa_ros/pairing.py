@@ -24,6 +24,7 @@ the order in which the policy node saw them); numpy only, no ROS.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,3 +96,41 @@ def pair_episode(window: tuple[int, int], state_times: np.ndarray, command_times
         rewards = np.array([values[a:b].sum() for a, b in zip(at[:-1], at[1:], strict=True)],
                            np.float64)
     return EpisodeSteps(states.astype(np.int64), kept[:count].astype(np.int64), rewards)
+
+
+class OdometryPairing:
+    """Pairs each JointState with the Odometry stamped nearest to it, within `tolerance_ns`,
+    whichever of the two arrives first: a floating base's state is the pair.
+
+    The last `keep` odometry messages are kept; a JointState whose odometry has not arrived
+    waits for it (the latest such state only: a newer one replaces it, and `replaced` is
+    called with the stamp of the one replaced).
+    """
+
+    def __init__(self, tolerance_ns: int, replaced: Callable[[int], object],
+                 keep: int = 16) -> None:
+        self.tolerance_ns = tolerance_ns
+        self.replaced = replaced
+        self.keep = keep
+        self._odometry: dict[int, np.ndarray] = {}
+        self._waiting: tuple[int, object] | None = None
+
+    def on_odometry(self, stamp_ns: int, values: np.ndarray) -> tuple[object, np.ndarray] | None:
+        """Keep an odometry; (the waiting state, its odometry) when it completes that one."""
+        self._odometry[stamp_ns] = values
+        while len(self._odometry) > self.keep:
+            del self._odometry[next(iter(self._odometry))]
+        if self._waiting is not None and abs(self._waiting[0] - stamp_ns) <= self.tolerance_ns:
+            state, self._waiting = self._waiting[1], None
+            return state, values
+        return None
+
+    def on_joint_state(self, stamp_ns: int, state: object) -> np.ndarray | None:
+        """The odometry of a JointState, or None: then the state waits for it."""
+        near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
+        if near:
+            return self._odometry[min(near, key=lambda t: abs(t - stamp_ns))]
+        if self._waiting is not None:
+            self.replaced(self._waiting[0])
+        self._waiting = (stamp_ns, state)
+        return None

@@ -16,15 +16,18 @@ Stamps. Each command returned comes with the header stamp of the state it was co
 `command_stamp_ns` (0 for the safe command, which answers no state), which the node publishes
 on /cospa/command_stamp right after it: the bag reader pairs the command with that state.
 
-Safety. Every command leaves through one function, `_command`: `Task.command` of an action,
-which clips it into the action bounds - the one clip on the way out, so that the policy's
-actions (a behaviour policy's noise included: `DeployedPolicy.act` does not clip) and the
-safe command (`Task.safe_command`, as the action it carries out) alike are inside the bounds.
-A state with other joint names, another length, or a NaN or infinite value is dropped, and so
-is a floating base's JointState whose /odom never came (`OdometryPairing`); every drop is
-counted in one place, `_drop`. The watchdog measures state age in wall time (the caller's
-steady clock, so a stopped /clock cannot hide a dead stream): once the latest state is older
-than `state_timeout`, the safe command is due (each mode says how often it is sent).
+Safety (its rules: `cospa_ros.policy_safety`). Every command leaves through one function,
+`_command`: `Task.command` of an action, which clips it into the action bounds - the one clip on
+the way out, after the blend-in and the rate limit (`CommandShaper`), so that the policy's
+actions (a behaviour policy's noise included: `DeployedPolicy.act` does not clip) and the safe
+command (`Task.safe_command`, as the action it carries out) alike are inside the bounds. An
+e-stop (`estop`) or a tilt past `max_tilt` latches the safe command until deactivate and
+activate (`SafetyLatch`). A state with other joint names, another length, or a NaN or infinite
+value is dropped, and so is a floating base's JointState whose /odom never came
+(`OdometryPairing`); every drop is counted in one place, `_drop`, and warned of per reason
+(`DropLog`). The watchdog measures state age in wall time (the caller's steady clock, so a
+stopped /clock cannot hide a dead stream): once the latest state is older than
+`state_timeout`, the safe command is due (each mode says how often it is sent).
 
 Drift. Each encoded episode's code is compared with the training codes
 (`DeployedPolicy.drift_distance`); beyond the checkpoint's `drift_threshold` (a margin times
@@ -34,9 +37,9 @@ the drift alarm is raised, and it stays raised until an episode's code is back i
 from __future__ import annotations
 
 import queue
+import time
 from collections import Counter
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -49,77 +52,25 @@ from cospa_ros.contract import (
     JOINT_STATES_TOPIC,
     ODOMETRY_TOPIC,
     EpisodeEvent,
+    control_period,
 )
 from cospa_ros.core_log import Log
 from cospa_ros.observations import command_from_action, robot_state
+from cospa_ros.pairing import OdometryPairing
 from cospa_ros.policy_context import ContextWorker, EpisodeRecord, EpisodeReport, episode_arrays
+from cospa_ros.policy_safety import (
+    E_STOP,
+    TILT_CUTOFF,
+    CommandShaper,
+    DropLog,
+    InferenceTimes,
+    PeriodMonitor,
+    SafetyLatch,
+    Status,
+    tilt_problem,
+)
 
 NO_ODOMETRY = 'no odometry'   # the cause of a drop that `Status.states_without_odom` counts
-
-
-@dataclass(frozen=True)
-class Status:
-    """What the diagnostics report: every condition that is not ok, worst first."""
-
-    active: bool
-    state_age: float | None            # seconds since the latest valid state; None: none yet
-    stale: bool
-    context_episodes: int              # codes in the context (modes with a context)
-    needs_context: bool                # the mode predicts from a context
-    drift_alarm: bool
-    drift_distance: float | None
-    episodes: int
-    dropped_states: int                # every state dropped, whatever the cause
-    states_without_odom: int           # of them, a floating base's with no /odom paired
-
-    @property
-    def conditions(self) -> list[str]:
-        found = []
-        if self.stale:
-            found.append('stale state')
-        if self.drift_alarm:
-            found.append('drift alarm')
-        if self.needs_context and self.context_episodes == 0:
-            found.append('no context yet')
-        return found
-
-
-class OdometryPairing:
-    """Pairs each JointState with the Odometry stamped nearest to it, within `tolerance_ns`,
-    whichever of the two arrives first: a floating base's state is the pair.
-
-    The last `keep` odometry messages are kept; a JointState whose odometry has not arrived
-    waits for it (the latest such state only: a newer one replaces it, and `replaced` is
-    called with the stamp of the one replaced).
-    """
-
-    def __init__(self, tolerance_ns: int, replaced: Callable[[int], object],
-                 keep: int = 16) -> None:
-        self.tolerance_ns = tolerance_ns
-        self.replaced = replaced
-        self.keep = keep
-        self._odometry: dict[int, np.ndarray] = {}
-        self._waiting: tuple[int, object] | None = None
-
-    def on_odometry(self, stamp_ns: int, values: np.ndarray) -> tuple[object, np.ndarray] | None:
-        """Keep an odometry; (the waiting state, its odometry) when it completes that one."""
-        self._odometry[stamp_ns] = values
-        while len(self._odometry) > self.keep:
-            del self._odometry[next(iter(self._odometry))]
-        if self._waiting is not None and abs(self._waiting[0] - stamp_ns) <= self.tolerance_ns:
-            state, self._waiting = self._waiting[1], None
-            return state, values
-        return None
-
-    def on_joint_state(self, stamp_ns: int, state: object) -> np.ndarray | None:
-        """The odometry of a JointState, or None: then the state waits for it."""
-        near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
-        if near:
-            return self._odometry[min(near, key=lambda t: abs(t - stamp_ns))]
-        if self._waiting is not None:
-            self.replaced(self._waiting[0])
-        self._waiting = (stamp_ns, state)
-        return None
 
 
 class PolicyController:
@@ -135,7 +86,9 @@ class PolicyController:
     lockstep: bool  # each command answers one state (the node keeps a backlog in order)
 
     def __init__(self, policy: DeployedPolicy, log: Log, *, state_timeout: float = 0.5,
-                 context: np.ndarray | None = None, odom_tolerance: float = 0.01) -> None:
+                 context: np.ndarray | None = None, odom_tolerance: float = 0.01,
+                 blend_periods: int = 0, rate_limit: float = 0.0, max_tilt: float = 0.0,
+                 period_tolerance: float = 0.0) -> None:
         self.policy = policy
         self.task = policy.task
         self.horizon = policy.task.horizon
@@ -160,10 +113,23 @@ class PolicyController:
         self._drift_alarm = False
         self._drift_distance: float | None = None
         self.drops: Counter[str] = Counter()    # dropped states by cause: the one count
+        self._drop_log = DropLog(log, JOINT_STATES_TOPIC)
+        self._now_ns = 0                        # the latest input's time
+        self.max_tilt = max_tilt
+        self.latch = SafetyLatch()
+        self._shaper = CommandShaper(self._safe_action, self.task.max_action, blend_periods,
+                                     rate_limit)
+        self._period = PeriodMonitor(log, control_period(self.task), period_tolerance)
+        self._inference = InferenceTimes()
 
     @property
     def dropped_states(self) -> int:
         return self.drops.total()
+
+    @property
+    def last_state_ns(self) -> int | None:
+        """When the latest valid state was taken (None: none yet)."""
+        return self._last_state_ns
 
     # -- inputs ----------------------------------------------------------------------------
 
@@ -188,6 +154,7 @@ class PolicyController:
                        ) -> np.ndarray | None:
         """A JointState message; for a floating base, paired with its Odometry first (it may
         wait for it: `on_odometry` then takes it). What `on_state` returns."""
+        self._now_ns = now_ns
         if self._pairing is None:
             return self.on_state(names, position, velocity, now_ns, None, stamp_ns)
         odometry = self._pairing.on_joint_state(stamp_ns, (names, position, velocity, stamp_ns))
@@ -197,6 +164,7 @@ class PolicyController:
 
     def on_odometry(self, stamp_ns: int, values: np.ndarray, now_ns: int) -> np.ndarray | None:
         """An Odometry message (a floating base); `on_state` of the JointState it completes."""
+        self._now_ns = now_ns
         paired = self._pairing.on_odometry(stamp_ns, values)
         if paired is None:
             return None
@@ -209,23 +177,38 @@ class PolicyController:
                  ) -> np.ndarray | None:
         """Take a state (with its Odometry, for a floating base; `stamp_ns`, its header
         stamp, goes with the commands computed from it); in lockstep, the command to publish
-        for it (None: none due)."""
+        for it (None: none due). A tilt past `max_tilt` while active latches the safe command."""
+        self._now_ns = now_ns
         try:
             state = robot_state(names, position, velocity, odometry, self.task)
         except ValueError as error:  # not this robot's joints: no step of its episodes
-            self._drop(str(error), stamp_ns)
+            self._drop(str(error), str(error), stamp_ns)
             return None
         self._begin_state()
         if not all(np.isfinite(x).all() for x in state):
-            self._drop(f'state {np.concatenate(state).tolist()} holds NaN or infinite values',
-                       stamp_ns)
+            self._drop('NaN or infinite values', f'state {np.concatenate(state).tolist()} '
+                       'holds NaN or infinite values', stamp_ns)
             self._hole(state)
             return None
         self._adopt_results()
         if self._stale_sent:
             self.log.info('state stream is back')
         self._last_state_ns, self._stale_sent = now_ns, False
+        if not self.lockstep:
+            self._period.state(now_ns)
+        if self.max_tilt > 0 and self.active and self.task.needs_odometry and (
+                problem := tilt_problem(state.odometry, self.max_tilt)):
+            self._trip(TILT_CUTOFF, problem)
         return self._take(state, stamp_ns)
+
+    def estop(self, source: str) -> np.ndarray | None:
+        """Latch the safe command (an e-stop from `source`, active or not); at a control rate
+        and active, the safe command to publish now (in lockstep the next state's answer is
+        it: an extra command would answer the simulator's next state)."""
+        self._trip(E_STOP, f'from {source}')
+        if self.lockstep or not self.active:
+            return None
+        return self._command(self._safe_action)
 
     def on_reward(self, reward: float) -> None:
         """The reward of the oldest command that has none yet."""
@@ -248,14 +231,20 @@ class PolicyController:
     # -- lifecycle -------------------------------------------------------------------------
 
     def activate(self, now_ns: int) -> np.ndarray | None:
-        """Start commanding; in lockstep, the command for a state that is already waiting."""
+        """Start commanding, blending in from the safe command (a latch acknowledged by a
+        deactivate is cleared); in lockstep, the command for a state that is already waiting."""
         self.active, self._active_since_ns, self._stale_sent = True, now_ns, False
+        self._shaper.activate()
+        if self.latch.activated():
+            self.log.info('safety latch cleared by deactivate and activate')
         return self._on_activate()
 
-    def deactivate(self) -> np.ndarray:
-        """Stop commanding; the safe command to publish last, so the robot holds still."""
+    def deactivate(self) -> np.ndarray | None:
+        """Stop commanding; the safe command to publish last, so the robot holds still (none
+        where nothing awaits a command: a lockstep deployment that has ended)."""
         self.active = False
-        return self._command(self._safe_action)
+        self.latch.deactivated()
+        return None if self._idle() else self._command(self._safe_action)
 
     def close(self) -> None:
         """Stop the context worker (it finishes the episode it is encoding)."""
@@ -265,8 +254,9 @@ class PolicyController:
     # -- state -----------------------------------------------------------------------------
 
     def stale(self, now_ns: int) -> bool:
-        """Active, and no valid state for `state_timeout` (since activation, if none yet)."""
-        if not self.active:
+        """Active, and no valid state for `state_timeout` (since activation, if none yet),
+        while a state is expected (not after a lockstep deployment's end)."""
+        if not self.active or self._idle():
             return False
         since = self._active_since_ns if self._last_state_ns is None else self._last_state_ns
         return now_ns - since > self.timeout_ns
@@ -287,7 +277,9 @@ class PolicyController:
         return Status(self.active, age, self.stale(now_ns),
                       self._context_episodes, self.needs_context, self._drift_alarm,
                       self._drift_distance, self._finished, self.dropped_states,
-                      self.drops[NO_ODOMETRY])
+                      self.drops[NO_ODOMETRY], self.latch.reason,
+                      self._drop_log.invalid(now_ns), self._inference.percentiles_ms(),
+                      self._period.period)
 
     # -- the modes' hooks ------------------------------------------------------------------
 
@@ -310,37 +302,31 @@ class PolicyController:
     def _on_activate(self) -> np.ndarray | None:
         return None
 
+    def _idle(self) -> bool:
+        """Nothing awaits a command: no stale state, no safe command at deactivate."""
+        return False
+
     def _sent(self, command: np.ndarray) -> None:
         """A command is returned (the policy's or the safe command), after `command_stamp_ns`
         was set."""
 
     # -- internals -------------------------------------------------------------------------
 
-    def _drop(self, reason: str, stamp_ns: int, cause: str = 'state') -> None:
-        """Count a dropped state (every drop is counted here) and warn at the 1st, 2nd, 4th,
-        8th, ... drop."""
+    def _drop(self, reason: str, detail: str, stamp_ns: int, cause: str = 'state') -> None:
+        """Count a dropped state (every drop is counted here) and warn, throttled per
+        `reason` (`DropLog`)."""
         self.drops[cause] += 1
-        n = self.dropped_states
-        if n & (n - 1) == 0:
-            self.log.warning(f'dropped a state on {JOINT_STATES_TOPIC} stamped '
-                             f'{stamp_ns * 1e-9:.3f} s ({n} so far): {reason}')
+        self._drop_log.drop(reason, detail, stamp_ns, self._now_ns, self.dropped_states)
 
     def _unpaired(self, stamp_ns: int) -> None:
-        self._drop(f'no {ODOMETRY_TOPIC} stamped within odom_tolerance of it; is '
+        self._drop(NO_ODOMETRY, f'no {ODOMETRY_TOPIC} stamped within odom_tolerance of it; is '
                    f'{ODOMETRY_TOPIC} published, with the header stamps of the states?',
                    stamp_ns, NO_ODOMETRY)
 
-    def _observation(self, states: list[RobotState], commands: list[np.ndarray]) -> np.ndarray:
-        """task.observation of the latest states and the commands between them (the latest
-        `task.history` of them), the same function the bag reader applies to whole episodes
-        (the episode's start pads alike)."""
-        states = states[-self.task.history:]
-        n = len(states)
-        commands = commands[-(n - 1):] if n > 1 else []
-        commands = [self.task.safe_command] * (n - 1 - len(commands)) + commands
-        states = RobotState(*(np.stack(x) for x in zip(*states, strict=True)))
-        commands = np.stack(commands) if commands else np.zeros((0, self.task.act_dim))
-        return self.task.observation(states, commands)[-1]
+    def _trip(self, cause: str, detail: str) -> None:
+        if self.latch.trip(cause, detail):
+            self.log.error(f'{cause} ({detail}): the safe command is latched until '
+                           'deactivate and activate')
 
     def _command(self, action: np.ndarray, stamp_ns: int = 0) -> np.ndarray:
         """The one way out: the command of an action, clipped into the action bounds by
@@ -348,12 +334,19 @@ class PolicyController:
         none). Every command returned comes from here."""
         command = command_from_action(action, self.task)
         self.command_stamp_ns = stamp_ns
+        self._shaper.sent(self.task.action(command))
         self._sent(command)
         return command
 
     def _act(self, obs: np.ndarray, stamp_ns: int) -> np.ndarray:
-        """The policy's command for `obs`, the observation of the state stamped `stamp_ns`."""
-        return self._command(self.policy.act(obs, self._input), stamp_ns)
+        """The policy's command for `obs`, the observation of the state stamped `stamp_ns`,
+        blended in and rate limited (`CommandShaper`); latched, the safe command."""
+        if self.latch.reason is not None:
+            return self._command(self._safe_action)
+        started = time.perf_counter_ns()
+        action = self.policy.act(obs, self._input)
+        self._inference.add(time.perf_counter_ns() - started)
+        return self._command(self._shaper.shape(action), stamp_ns)
 
     def _finish(self, episode: EpisodeRecord, steps: int) -> None:
         """Hand a finished episode to the worker, or report its return at once."""

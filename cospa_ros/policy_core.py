@@ -42,8 +42,9 @@ PARAMETERS: tuple[tuple[str, object, str, tuple[float, float] | None], ...] = (
      'parameter); give each recording session its own, or it replays the same noise', None),
     ('control_rate', 0.0, 'commands per second from the latest state; 0: one per state, '
      'lockstep (the last state of each episode gets none)', (0.0, 10_000.0)),
-    ('state_timeout', 0.5, 'seconds without a valid state before the safe command (in '
-     'lockstep it must exceed the simulator\'s longest step)', (0.001, 3600.0)),
+    ('state_timeout', 0.0, 'seconds without a valid state before the safe command (in '
+     'lockstep it must exceed the simulator\'s longest step); 0: 0.5 in lockstep, at a '
+     'control rate 3 control periods but at least 0.02', (0.0, 3600.0)),
     ('code_wait', 0.0, 'lockstep: seconds the first state of an episode may wait for the code '
      'of the episode before, as in a reset between episodes (0: never wait)', (0.0, 10.0)),
     ('odom_tolerance', 0.01, 'floating base: seconds between the stamps of a JointState and of '
@@ -52,12 +53,30 @@ PARAMETERS: tuple[tuple[str, object, str, tuple[float, float] | None], ...] = (
     ('command_subscribers', 1, 'subscriptions /commands must have matched before the first '
      'command goes out: the robot or simulator, and 2 with a logger, whose bag would miss the '
      'commands sent before it matched', (1, 1000)),
+    ('blend_periods', 0, 'at each activation, ramp from the safe command to the policy\'s over '
+     'this many control periods (0: none; for a robot that holds the safe command when '
+     'activated: from another pose the ramp would first pull it toward the safe one)',
+     (0, 100_000)),
+    ('rate_limit', 0.0, 'the most each joint\'s command may change in one control period, as '
+     'a fraction of that joint\'s command range (0: no limit); the command is then clipped '
+     'into the task\'s limits', (0.0, 1.0)),
+    ('max_tilt', 0.0, 'floating base: a roll or pitch (rad, from /odom) past it latches the '
+     'safe command, with an ERROR on /diagnostics, until deactivate and activate (0: off)',
+     (0.0, 3.15)),
+    ('period_tolerance', 0.004, 'at a control rate, warn (throttled) when the measured state '
+     'period differs from the task\'s control period by more than this many seconds (0: '
+     'never)', (0.0, 1.0)),
     ('backend', 'jax', f'the per-step forward pass, one of {", ".join(BACKENDS)}: the '
      'checkpoint\'s arrays in NumPy, or ONNX Runtime on the graph `cospa export` writes '
      '(built from the checkpoint at configure); the episode encoder is JAX in both', None),
     ('code_only', False, 'command nothing: publish each episode\'s code on '
      '/cospa/predicted_code at its start, for an external controller running the exported '
      'graph (docs/ros2_control.md); needs control_rate, the rate that controller runs at', None))
+
+
+LOCKSTEP_STATE_TIMEOUT_S = 0.5  # the state timeout in lockstep, where none is given
+STATE_TIMEOUT_PERIODS = 3       # ... at a control rate: these control periods,
+MIN_STATE_TIMEOUT_S = 0.02      # but no less
 
 
 class ConfigureError(Exception):
@@ -74,11 +93,15 @@ class PolicySettings:
     seed: int = 0
     noise_seed: int = -1
     control_rate: float = 0.0
-    state_timeout: float = 0.5
+    state_timeout: float = 0.0
     code_wait: float = 0.0
     odom_tolerance: float = 0.01
     context_bag: str = ''
     command_subscribers: int = 1
+    blend_periods: int = 0
+    rate_limit: float = 0.0
+    max_tilt: float = 0.0
+    period_tolerance: float = 0.004
     backend: str = 'jax'
     code_only: bool = False
 
@@ -92,12 +115,24 @@ class PolicySettings:
         return self.control_rate == 0
 
     @property
+    def timeout(self) -> float:
+        """`state_timeout`, or where it is 0 the default: in lockstep LOCKSTEP_STATE_TIMEOUT_S,
+        at a control rate STATE_TIMEOUT_PERIODS control periods but at least
+        MIN_STATE_TIMEOUT_S, so that the safe command follows a lost stream within a few
+        periods, as in ros2_control's policy controllers."""
+        if self.state_timeout:
+            return self.state_timeout
+        if self.lockstep:
+            return LOCKSTEP_STATE_TIMEOUT_S
+        return max(STATE_TIMEOUT_PERIODS / self.control_rate, MIN_STATE_TIMEOUT_S)
+
+    @property
     def watchdog_period(self) -> float:
         """Seconds between watchdog checks: a control period, or at most 50 ms in lockstep
-        (twice per `state_timeout` at least)."""
+        (twice per state timeout at least)."""
         if self.control_rate:
             return 1.0 / self.control_rate
-        return min(0.05, self.state_timeout / 2)
+        return min(0.05, self.timeout / 2)
 
 
 def configure_controller(settings: PolicySettings, log: Log) -> PolicyController:
@@ -147,8 +182,11 @@ def configure_controller(settings: PolicySettings, log: Log) -> PolicyController
     policy.warm_up()
     controller = make_controller(policy, log, lockstep=settings.lockstep,
                                  code_wait=settings.code_wait,
-                                 state_timeout=settings.state_timeout, context=context,
-                                 odom_tolerance=settings.odom_tolerance)
+                                 state_timeout=settings.timeout, context=context,
+                                 odom_tolerance=settings.odom_tolerance,
+                                 blend_periods=settings.blend_periods,
+                                 rate_limit=settings.rate_limit, max_tilt=settings.max_tilt,
+                                 period_tolerance=settings.period_tolerance)
     rate = settings.control_rate
     what = f'{rate:g} Hz' if rate else 'one command per state (lockstep)'
     what += f', backend {settings.backend}' + (', code only' if settings.code_only else '')

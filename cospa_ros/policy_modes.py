@@ -11,7 +11,9 @@ a lockstep simulator may grant the wait a robot's reset between episodes would: 
 `code_wait` > 0 the first state of an episode waits up to that long for the code of the episode
 before. When the stream turns stale the safe command is sent once, and never before the first
 state, because any extra command would be taken by a lockstep simulator as the answer to its
-next state; `state_timeout` must therefore exceed the simulator's longest step.
+next state; `state_timeout` must therefore exceed the simulator's longest step. After a
+`deployment_end`, until the next `deployment_start`, no state awaits a command: the states
+stopping is no stale state, and a deactivate (or a stop) sends no safe command.
 
 Control rate (`ControlRateController`): `tick` commands from the latest state, and the
 episodes are the spans between `episode_start` and `episode_end` events; once the stream is
@@ -31,8 +33,15 @@ import numpy as np
 
 from cospa_core.policy.deployed import DeployedPolicy
 from cospa_core.tasks.interface import RobotState
-from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
+from cospa_ros.contract import (
+    DEPLOYMENT_END,
+    DEPLOYMENT_START,
+    EPISODE_END,
+    EPISODE_START,
+    EpisodeEvent,
+)
 from cospa_ros.core_log import Log
+from cospa_ros.observations import latest_observation
 from cospa_ros.pairing import pair_episode
 from cospa_ros.policy_context import EpisodeRecord
 from cospa_ros.policy_controller import PolicyController
@@ -53,6 +62,18 @@ class LockstepController(PolicyController):
         # `task.history` states needs (Barkour stacks three).
         self._states: list[RobotState] = []
         self._commands: list[np.ndarray] = []
+        self._ended = False   # a deployment_end came after the latest deployment_start
+
+    def on_event(self, event: EpisodeEvent) -> None:
+        """After a deployment_end no state awaits a command until the next deployment."""
+        super().on_event(event)
+        if event.event in (DEPLOYMENT_START, DEPLOYMENT_END):
+            self._ended = event.event == DEPLOYMENT_END
+
+    def _idle(self) -> bool:
+        """The deployment has ended (the simulator has stopped, or is between deployments):
+        its states stopping is no fault, and a command would answer no state."""
+        return self._ended
 
     def _begin_state(self) -> None:
         """At s_0 (the first state, or the one after an s_H), a new episode."""
@@ -71,7 +92,7 @@ class LockstepController(PolicyController):
 
     def _take(self, state: RobotState, stamp_ns: int) -> np.ndarray | None:
         self._states = [*self._states, state][-self.task.history:]
-        obs = self._observation(self._states, self._commands)
+        obs = latest_observation(self.task, self._states, self._commands)
         episode = self._open[-1]
         episode.add(state, obs)
         if len(episode.obs) == 1:
@@ -187,8 +208,8 @@ class ControlRateController(PolicyController):
             return None
         self._adopt_results()
         state, stamp_ns = self._latest
-        obs = self._observation([s for s, _ in self._window] + [state],
-                                [c for _, c in self._window])
+        obs = latest_observation(self.task, [s for s, _ in self._window] + [state],
+                                 [c for _, c in self._window])
         return self._act(obs, stamp_ns)
 
     def _take(self, state: RobotState, stamp_ns: int) -> None:

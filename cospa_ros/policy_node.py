@@ -32,6 +32,16 @@ alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep
 simulator's mode); otherwise a timer on the node clock (sim time under `use_sim_time`)
 commands from the latest state. The watchdog runs on the steady clock.
 
+Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_timeout` (0:
+0.5 s in lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
+`blend_periods` (0: no blend-in at activation); `rate_limit` (0: none; a fraction of each
+joint's range per control period, before the one clip); `max_tilt` (0: off; a floating base's
+roll or pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop
+or a std_srvs/Trigger call of the /cospa/estop service, latches it too (both until deactivate,
+then activate); `period_tolerance` (4 ms: a throttled warning when states come at another
+period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..." (ERROR),
+"invalid state: <the latest reason>" (WARN), and the forward pass's p50 and p99.
+
 `backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or
 'onnx' (ONNX Runtime on the graph `cospa export` writes, built from the checkpoint at
 configure: cospa_core.policy.onnx_backend). With 'onnx' a state's way to its command runs no
@@ -43,23 +53,20 @@ external controller that runs the exported graph (docs/ros2_control.md).
 """
 from __future__ import annotations
 
-import functools
 import gc
 import sys
 import time
-import traceback
-from collections.abc import Callable
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, Header
+from std_msgs.msg import Bool, Float64, Float64MultiArray, Header
+from std_srvs.srv import Trigger
 
 from cospa_ros.code_only import EpisodeCodes
 from cospa_ros.contract import (
@@ -67,13 +74,22 @@ from cospa_ros.contract import (
     COMMANDS_TOPIC,
     DIAGNOSTICS_TOPIC,
     EPISODE_RETURN_TOPIC,
+    ESTOP_TOPIC,
     JOINT_STATES_TOPIC,
     ODOMETRY_TOPIC,
     PREDICTED_CODE_TOPIC,
     REWARD_TOPIC,
     EpisodeEvent,
 )
-from cospa_ros.node_runtime import DATA_QOS, declare_read_only, run_node, subscribe_episode_events
+from cospa_ros.node_runtime import (
+    ACK_TIMEOUT,
+    DATA_QOS,
+    declare_read_only,
+    logged_transition,
+    run_node,
+    stop_requested,
+    subscribe_episode_events,
+)
 from cospa_ros.observations import odometry_values
 from cospa_ros.policy_controller import PolicyController
 from cospa_ros.policy_core import PARAMETERS, ConfigureError, PolicySettings, configure_controller
@@ -82,27 +98,14 @@ from cospa_ros.user_cache import use_compilation_cache
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
 SIGNAL_POLL_S = 0.1        # the longest a signal waits for the executor to return to Python
-EXIT_ACK_TIMEOUT_S = 1.0   # at exit, the longest the safe command waits for its delivery
-LEVELS = {'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus.WARN,
+LEVELS = {'e-stop': DiagnosticStatus.ERROR, 'tilt cutoff': DiagnosticStatus.ERROR,
+          'invalid state': DiagnosticStatus.WARN,
+          'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus.WARN,
           'no context yet': DiagnosticStatus.WARN}
 
 
 def _stamp_ns(msg: JointState | Odometry) -> int:
     return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-
-
-def _logged_transition(callback: Callable[..., TransitionCallbackReturn]
-                       ) -> Callable[..., TransitionCallbackReturn]:
-    """rclpy turns an exception in a transition callback into ERROR without a word: log it,
-    with its traceback, first (on_error then stops commanding)."""
-    @functools.wraps(callback)
-    def logged(node: PolicyNode, state: LifecycleState) -> TransitionCallbackReturn:
-        try:
-            return callback(node, state)
-        except Exception:  # noqa: BLE001 - any error, reported once and here
-            node.get_logger().error(f'{callback.__name__} failed:\n{traceback.format_exc()}')
-            return TransitionCallbackReturn.ERROR
-    return logged
 
 
 class PolicyNode(LifecycleNode):
@@ -122,7 +125,7 @@ class PolicyNode(LifecycleNode):
 
     # -- transitions -----------------------------------------------------------------------
 
-    @_logged_transition
+    @logged_transition
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             self._configure()
@@ -135,7 +138,7 @@ class PolicyNode(LifecycleNode):
         gc.freeze()
         return TransitionCallbackReturn.SUCCESS
 
-    @_logged_transition
+    @logged_transition
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         result = super().on_activate(state)  # enables the command publisher
         self._publish(self.controller.activate(time.monotonic_ns()))
@@ -145,20 +148,22 @@ class PolicyNode(LifecycleNode):
         self._diagnose()
         return result
 
-    @_logged_transition
+    @logged_transition
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._publish(self.controller.deactivate())
+        command = self.controller.deactivate()
+        self._publish(command)
         self._unsent.clear()  # not sent by now: never replayed after the next activate
-        self.get_logger().info('inactive: published the safe command; holding')
+        self.get_logger().info('inactive: ' + ('published the safe command; holding' if command
+                                               is not None else 'the deployment has ended'))
         self._diagnose()
         return super().on_deactivate(state)
 
-    @_logged_transition
+    @logged_transition
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._teardown()
         return TransitionCallbackReturn.SUCCESS
 
-    @_logged_transition
+    @logged_transition
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._send_safe_command()
         self._teardown()
@@ -194,7 +199,13 @@ class PolicyNode(LifecycleNode):
         if self.controller.task.needs_odometry:
             self._policy_subscriptions.append(self.create_subscription(
                 Odometry, ODOMETRY_TOPIC, self._on_odometry, DATA_QOS))
+        self._policy_subscriptions.append(self.create_subscription(
+            Bool, ESTOP_TOPIC, self._on_estop, DATA_QOS))
+        self._estop_service = self.create_service(Trigger, ESTOP_TOPIC, self._on_estop_call)
+        self._deadline = self.create_timer(settings.timeout, self._on_watchdog,
+                                           clock=self._steady)
         self._policy_timers = [
+            self._deadline,
             self.create_timer(settings.watchdog_period, self._on_watchdog, clock=self._steady),
             self.create_timer(DIAGNOSTICS_PERIOD, self._diagnose, clock=self._steady),
             self.create_timer(FLUSH_PERIOD, self._flush, clock=self._steady)]
@@ -210,6 +221,7 @@ class PolicyNode(LifecycleNode):
             self.destroy_timer(timer)
         for subscription in self._policy_subscriptions:
             self.destroy_subscription(subscription)
+        self.destroy_service(self._estop_service)
         for publisher in (self.command_pub, self.stamp_pub):
             if publisher is not None:  # none in code-only mode
                 self.destroy_lifecycle_publisher(publisher)
@@ -228,32 +240,55 @@ class PolicyNode(LifecycleNode):
         self.controller.close()
 
     def _send_safe_command(self) -> None:
-        """An active node's last command, waited for until delivered (or EXIT_ACK_TIMEOUT_S)."""
+        """An active node's last command, waited for until delivered (or ACK_TIMEOUT: Fast
+        DDS acknowledges a lone sample at its writer's next heartbeat, 1.3 to 1.6 s measured)."""
         if self.controller is None or not self.controller.active or self.command_pub is None:
             return
-        self._publish(self.controller.deactivate())
-        if self._unsent or not self.command_pub.wait_for_all_acked(
-                Duration(seconds=EXIT_ACK_TIMEOUT_S)):
+        command = self.controller.deactivate()
+        if command is None:  # nothing awaits one: a lockstep deployment has ended
+            return
+        self._publish(command)
+        if self._unsent or not self.command_pub.wait_for_all_acked(ACK_TIMEOUT):
             self.get_logger().warning(f'the safe command may not have reached {COMMANDS_TOPIC}: '
                                       f'no subscriber acknowledged it within '
-                                      f'{EXIT_ACK_TIMEOUT_S:g} s')
+                                      f'{ACK_TIMEOUT.nanoseconds / 1e9:g} s')
 
     # -- callbacks -------------------------------------------------------------------------
 
     def _on_state(self, msg: JointState) -> None:
+        now = time.monotonic_ns()
         self._publish(self.controller.on_joint_state(msg.name, msg.position, msg.velocity,
-                                                     time.monotonic_ns(), _stamp_ns(msg)))
-        self._report()
+                                                     now, _stamp_ns(msg)))
+        self._rearm(now)
 
     def _on_odometry(self, msg: Odometry) -> None:
-        self._publish(self.controller.on_odometry(_stamp_ns(msg), odometry_values(msg),
-                                                  time.monotonic_ns()))
+        now = time.monotonic_ns()
+        self._publish(self.controller.on_odometry(_stamp_ns(msg), odometry_values(msg), now))
+        self._rearm(now)
+
+    def _rearm(self, now_ns: int) -> None:
+        """After a message: a valid state taken at `now_ns` re-arms the stale deadline, so
+        that the safe command comes state_timeout after it, whatever the watchdog's phase."""
+        if self.controller.last_state_ns == now_ns:
+            self._deadline.reset()
         self._report()
 
     def _on_code_event(self, event: EpisodeEvent) -> None:
         """Code only: an episode_start's code goes out at once where it is ready."""
         self.codes.on_event(event)
         self._report()
+
+    def _on_estop(self, msg: Bool) -> None:
+        if msg.data:
+            self._publish(self.controller.estop(ESTOP_TOPIC))
+            self._diagnose()
+
+    def _on_estop_call(self, request: Trigger.Request, response: Trigger.Response
+                       ) -> Trigger.Response:
+        self._publish(self.controller.estop(f'the {ESTOP_TOPIC} service'))
+        self._diagnose()
+        response.success, response.message = True, self.controller.latch.reason
+        return response
 
     def _on_reward(self, msg: Float64) -> None:
         self.controller.on_reward(msg.data)
@@ -313,19 +348,11 @@ class PolicyNode(LifecycleNode):
         conditions = status.conditions
         self._last_conditions = conditions
         policy = self.controller.policy
-        values = {'mode': policy.method, 'active': status.active,
-                  'state_age_s': 'none yet' if status.state_age is None
-                  else f'{status.state_age:.3f}',
-                  'episodes': status.episodes, 'dropped_states': status.dropped_states}
-        if policy.task.needs_odometry:
-            values['states_without_odom'] = status.states_without_odom
-        if status.needs_context:
-            values.update(context_episodes=status.context_episodes,
-                          drift_distance='none yet' if status.drift_distance is None
-                          else f'{status.drift_distance:.4f}',
-                          drift_threshold=f'{policy.drift_threshold:.4f}')
+        values = status.values(policy.method, policy.task.needs_odometry,
+                               policy.drift_threshold if status.needs_context else None)
         diagnostic = DiagnosticStatus(
-            level=max((LEVELS[c] for c in conditions), default=DiagnosticStatus.OK),
+            level=max((LEVELS[c.split(':')[0]] for c in conditions),
+                      default=DiagnosticStatus.OK),
             name=f'{self.get_name()}: policy', message=', '.join(conditions) or 'ok',
             hardware_id=self.get_parameter('checkpoint').value,
             values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
@@ -353,7 +380,7 @@ def spin(node: PolicyNode) -> None:
     # it waits, so the context worker never runs and SIGTERM goes unhandled.
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    while rclpy.ok():
+    while rclpy.ok() and not stop_requested():
         executor.spin_once(timeout_sec=SIGNAL_POLL_S)
 
 

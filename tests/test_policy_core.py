@@ -520,7 +520,7 @@ def test_the_worker_leaves_out_the_steps_after_a_fall_as_training_does():
 def test_each_joint_state_is_paired_with_the_odometry_of_its_stamp():
     """Whichever comes first: a JointState takes the nearest /odom within the tolerance, or
     waits for it; a newer waiting state replaces an older one."""
-    from cospa_ros.policy_controller import OdometryPairing
+    from cospa_ros.pairing import OdometryPairing
     replaced = []
     pairing = OdometryPairing(tolerance_ns=2 * MS, replaced=replaced.append)
     for t in (0, 50, 100):

@@ -2,7 +2,7 @@
 
 In process: the drift alarm (out-of-support z fires it, in-support z does not) and a context
 primed from an archive. In real graphs on loopback, each in its own netns: lockstep against
-the simulator (s_H unanswered, context, monitoring, the stale safe command, SIGINT); a
+the simulator (s_H unanswered, context, monitoring, a quiet end, SIGINT); a
 robot-like client at a control rate (lifecycle transitions through the change_state service,
 bad states dropped, the watchdog within 2 control periods, SIGTERM and its safe command);
 refused checkpoints (one error line, exit 2, no traceback).
@@ -143,17 +143,18 @@ def test_a_context_archive_of_other_dynamics_is_refused(tmp_path: Path) -> None:
 # -- graphs in a network namespace ---------------------------------------------------------------
 
 @needs_netns
-def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
+def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
         checkpoint: Path, tmp_path: Path) -> None:
     """3 episodes of 10 steps (the sim's horizon, not the checkpoint's 50): every state but
     s_H answered, a return and a predicted code per episode, diagnostics from "no context
-    yet" to "ok", and once the sim is gone one safe command and "stale state"."""
+    yet" to "ok"; once the sim has ended its deployment and exited, no state is stale and
+    SIGINT sends no command (none awaits one), so the run ends without a warning."""
     run_graph('''
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64, Float64MultiArray
         from cospa_ros.node_runtime import DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
-                       'state_timeout:=1.0')
+                       'state_timeout:=1.0', 'command_subscribers:=2')  # the sim and this
         rclpy.init()
         mon = rclpy.create_node('monitor')
         got = {'commands': [], 'returns': [], 'codes': [], 'diagnostics': []}
@@ -185,18 +186,21 @@ def test_lockstep_with_the_simulator_context_monitoring_stale_and_sigint(
     policy_log, sim_log = (tmp_path / 'policy.log').read_text(), (tmp_path / 'sim.log').read_text()
     assert got['policy_rc'] == 0 and 'Traceback' not in policy_log
     assert 'ignored' not in sim_log          # no command without a state awaiting one
-    # 10 commands per episode (none for s_H), then once the states stop the safe command, once.
-    times, commands = zip(*got['commands'], strict=True)
-    assert len(commands) == 3 * 10 + 1 and commands[-1] == [0.0]
-    assert all(0 < abs(c[0]) <= 0.1 for c in commands[:-1])
-    assert 1.0 <= times[-1] - times[-2] < 1.0 + 0.5       # state_timeout, and a watchdog tick
+    # 10 commands per episode (none for s_H), and after the deployment's end none: no stale
+    # state's safe command (2.5 s > state_timeout), none at SIGINT.
+    _, commands = zip(*got['commands'], strict=True)
+    assert len(commands) == 3 * 10
+    assert all(0 < abs(c[0]) <= 0.1 for c in commands)
     assert len(got['returns']) == 3 and all(r < 0 for r in got['returns'])
     assert len(got['codes']) == 3 and len({len(c) for c in got['codes']}) == 1
     messages = [s[0][1] for s in got['diagnostics']]
     assert 'no context yet' in messages[0]
-    assert 'ok' in messages[1:-1]                                  # context after episode 0
-    assert 'stale state' in messages[-1] and got['diagnostics'][-1][0][0] == 2  # ERROR
-    assert 'stale state' in policy_log
+    assert 'ok' in messages[1:]                                    # context after episode 0
+    # (stale only while waiting for the simulator's first state:) none after the run's end
+    assert messages[-1] == 'ok' and 'stale state' not in ''.join(messages[messages.index('ok'):])
+    assert 'stale state' not in policy_log
+    assert [line for line in policy_log.splitlines()    # a drift alarm may be raised
+            if 'WARN' in line and 'drift alarm' not in line] == [], policy_log
 
 
 @needs_netns
@@ -352,7 +356,9 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     assert r['inactive_commands'] == 0                   # configured: no commands yet
     assert r['activate'] and len(r['active_commands']) >= 2.0 * rate
     assert all(c != [0.0] and abs(c[0]) <= 0.1 for c in r['active_commands'])
-    assert log.count('dropped a state') >= 2 and 'NaN' in log  # 1st and 2nd are logged
+    # each bad state has a reason of its own, and each new reason is logged at once
+    assert log.count('dropped a state') == 3 and 'NaN' in log
+    assert 'JointState has 2 positions for 1 names' in log and "joint names ['y']" in log
     # Watchdog: the first safe command within 2 control periods of the state turning stale,
     # then one every period; no policy command from a stale state.
     after_stop = r['stale_commands']
@@ -413,7 +419,7 @@ def test_refused_checkpoint_is_one_error_line_and_exit_2(checkpoint: Path, tmp_p
 
 
 REFUSED_PARAMETERS = [
-    ('cospa_ros.policy_node', 'state_timeout:=0.0', 'state_timeout out of range'),
+    ('cospa_ros.policy_node', 'state_timeout:=-1.0', 'state_timeout out of range'),
     ('cospa_ros.policy_node', 'seed:=abc', "parameter 'seed'"),
     ('sim_nodes.sim_node', 'task:=nope', "unknown task 'nope'"),
     ('sim_nodes.sim_node', 'deployments:=0', 'deployments out of range'),
@@ -442,3 +448,160 @@ def test_a_refused_parameter_is_one_error_line_and_exit_2(module: str, parameter
     assert 'Traceback' not in output
     errors = [line for line in output.splitlines() if 'ERROR' in line]
     assert len(errors) == 1 and 'refused parameters' in errors[0] and named in errors[0], output
+
+
+@needs_netns
+def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
+        tmp_path: Path) -> None:
+    """The shipped Ant behaviour policy (its exploration noise moves every command) at 20 Hz,
+    driven by a robot-like client whose states come every 20 ms: the blend-in and the rate
+    limit shape the first commands, a tilt and then an e-stop (topic, then service) latch the
+    safe command until deactivate and activate, and /diagnostics names each latch, an invalid
+    state's reason and the forward pass's times; the state period is warned of."""
+    blend, rate_limit, max_tilt = 40, 0.02, 0.5
+    run_graph(f'''
+        import math
+        from diagnostic_msgs.msg import DiagnosticArray
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Bool, Float64MultiArray
+        from std_srvs.srv import Trigger
+        from cospa_core.tasks.registry import get_task
+        from cospa_ros.node_runtime import DATA_QOS
+        from cospa_ros.observations import fill_odometry
+        policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
+                       'control_rate:=20.0', 'autostart:=false', 'blend_periods:={blend}',
+                       'rate_limit:={rate_limit}', 'max_tilt:={max_tilt}', 'noise_seed:=1')
+        rclpy.init()
+        robot = rclpy.create_node('robot')
+        names = list(get_task('ant_weight').joint_names)
+        commands, diagnostics, marks = [], [], {{}}
+        command_sub = robot.create_subscription(
+            Float64MultiArray, '/commands',
+            lambda m: commands.append((time.monotonic(), list(m.data))), DATA_QOS)
+        diagnostic_sub = robot.create_subscription(
+            DiagnosticArray, '/diagnostics', lambda m: diagnostics.append(
+                [time.monotonic(), ord(m.status[0].level), m.status[0].message,
+                 {{kv.key: kv.value for kv in m.status[0].values}}]), 10)
+        state_pub = robot.create_publisher(JointState, '/joint_states', DATA_QOS)
+        odom_pub = robot.create_publisher(Odometry, '/odom', DATA_QOS)
+        estop_pub = robot.create_publisher(Bool, '/cospa/estop', DATA_QOS)
+        pose = {{'roll': 0.0, 'names': names}}
+
+        def publish_state():
+            stamp = robot.get_clock().now().to_msg()
+            half = pose['roll'] / 2
+            odom = fill_odometry(Odometry(), [0, 0, 0.55, math.sin(half), 0, 0, math.cos(half),
+                                              0, 0, 0, 0, 0, 0])
+            odom.header.stamp = stamp
+            odom_pub.publish(odom)
+            msg = JointState(name=pose['names'], position=[0.0] * 8, velocity=[0.0] * 8)
+            msg.header.stamp = stamp
+            state_pub.publish(msg)
+        robot.create_timer(0.02, publish_state)
+        change = robot.create_client(ChangeState, '/policy_node/change_state')
+        estop = robot.create_client(Trigger, '/cospa/estop')
+        ex = SingleThreadedExecutor()
+        ex.add_node(robot)
+
+        def call(client, request, what):
+            future = client.call_async(request)
+            spin_until(ex, future.done, 120, what)
+            return future.result()
+
+        def transition(tid, what):
+            assert call(change, ChangeState.Request(transition=Transition(id=tid)),
+                        what).success, what
+
+        def mark(name, seconds):
+            marks[name] = time.monotonic()
+            spin_for(ex, seconds)
+
+        spin_until(ex, change.service_is_ready, 60, 'the lifecycle service')
+        transition(Transition.TRANSITION_CONFIGURE, 'configure')
+        spin_until(ex, lambda: all(p.get_subscription_count() >= 1
+                                   for p in (state_pub, odom_pub, estop_pub))
+                   and command_sub.get_publisher_count() >= 1
+                   and diagnostic_sub.get_publisher_count() >= 1 and estop.service_is_ready(),
+                   30, 'the matches')
+        spin_for(ex, 1.5)
+        transition(Transition.TRANSITION_ACTIVATE, 'activate')
+        mark('activated', 4.0)
+        pose['names'] = ['a'] * 8                  # wrongly named states, for a moment
+        spin_for(ex, 0.1)
+        pose['names'] = names
+        mark('invalid_done', 1.2)
+        pose['roll'] = 0.8                        # tipped past max_tilt...
+        mark('tilted', 0.3)
+        pose['roll'] = 0.0                        # ...and upright again: still latched
+        mark('upright', 1.0)
+        marks['clearing'] = time.monotonic()
+        transition(Transition.TRANSITION_DEACTIVATE, 'deactivate')
+        transition(Transition.TRANSITION_ACTIVATE, 'activate')
+        spin_for(ex, 1.0)
+        estop_pub.publish(Bool(data=True))
+        mark('estop_topic', 1.0)
+        marks['clearing_again'] = time.monotonic()
+        transition(Transition.TRANSITION_DEACTIVATE, 'deactivate')
+        transition(Transition.TRANSITION_ACTIVATE, 'activate')
+        spin_for(ex, 1.0)
+        marks['estop_service'] = time.monotonic()
+        answer = call(estop, Trigger.Request(), 'the e-stop service')
+        spin_for(ex, 1.5)
+        policy.send_signal(signal.SIGINT)
+        rc = policy.wait(timeout=30)
+        (OUT / 'got.json').write_text(json.dumps({{
+            'commands': commands, 'diagnostics': diagnostics, 'marks': marks, 'rc': rc,
+            'answer': [answer.success, answer.message]}}))
+    ''', tmp_path, REPO / 'policies' / 'ant_weight', domain=20, timeout=240)
+
+    got = json.loads((tmp_path / 'got.json').read_text())
+    log = (tmp_path / 'policy.log').read_text()
+    marks, commands = got['marks'], [(t, np.array(c)) for t, c in got['commands']]
+    assert got['rc'] == 0 and 'Traceback' not in log
+
+    def between(start: str, end: str | None = None, lag: float = 0.3) -> list[np.ndarray]:
+        hi = marks[end] if end else float('inf')
+        return [c for t, c in commands if marks[start] + lag < t <= hi]
+
+    # Blend-in: the k-th of the first 40 commands is at most k/40 of an action beyond the
+    # noise's reach (1.5) from the safe command (zero); then the policy's own, which goes
+    # further. Rate limit: no joint moves more than 0.02 of its range [-1, 1] a period, and
+    # the noise makes it bind; every command inside the bounds.
+    first = [c for t, c in commands if t < marks['invalid_done']]
+    steps = np.abs(np.diff(np.array(first), axis=0)).max(axis=1)
+    assert all(np.abs(c).max() <= 1.5 * (k + 1) / blend + 1e-9
+               for k, c in enumerate(first[:blend])), [np.abs(c).max() for c in first[:8]]
+    assert max(np.abs(c).max() for c in first[blend:]) > 1.5 * 8 / blend
+    assert steps.max() <= 2 * rate_limit + 1e-9 and steps.max() >= 2 * rate_limit - 1e-9
+    assert all(np.abs(c).max() <= 1.0 for _, c in commands)
+    # Tilt: the safe command from the tipped state on, upright or not, until deactivate and
+    # activate; then the policy again, blended in anew (its first command small).
+    latched = between('tilted', 'clearing')
+    assert latched and all(not c.any() for c in latched)
+    resumed = [c for c in between('clearing', 'estop_topic', lag=0.0) if c.any()]
+    assert len(resumed) > 5 and np.abs(resumed[0]).max() <= 1.5 / blend + 1e-9
+    assert 'tilt cutoff (roll 0.800 rad past max_tilt 0.5)' in log
+    # E-stop, the topic, then the service: latched until deactivate and activate.
+    assert all(not c.any() for c in between('estop_topic', 'clearing_again'))
+    assert between('clearing_again', 'estop_service', lag=0.8)[-1].any()
+    assert all(not c.any() for c in between('estop_service'))
+    assert got['answer'] == [True, 'e-stop: from the /cospa/estop service']
+    # Diagnostics: each latch (ERROR), the invalid state's reason (WARN), the forward pass.
+    by_message = {m: (level, values) for _, level, m, values in got['diagnostics']}
+    assert any(m.startswith('tilt cutoff: roll 0.800') and lv == 2
+               for m, (lv, _) in by_message.items())
+    assert any(m.startswith('e-stop: from /cospa/estop') and lv == 2
+               for m, (lv, _) in by_message.items())
+    assert any(m.startswith("invalid state: joint names ['a'") and lv == 1
+               for m, (lv, _) in by_message.items()), list(by_message)
+    values = got['diagnostics'][-1][3]
+    assert 0 < float(values['inference_p50_ms']) <= float(values['inference_p99_ms'])
+    # States every 20 ms for a task of 50 ms steps: warned of, at most every 10 s.
+    warned = [float(line.split('] [')[1]) for line in log.splitlines()
+              if 'states come every 20' in line]
+    assert warned and all(b - a >= 10.0 for a, b in zip(warned, warned[1:], strict=False))
+    assert log.count("joint names ['a', 'a'") == 1        # that reason, once
+    assert 'may not have reached' not in log              # the exit's safe command acknowledged

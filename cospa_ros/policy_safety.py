@@ -1,0 +1,267 @@
+"""The policy node's safety rules, ROS-free: what stands between the policy and the robot.
+
+`PolicyController` (cospa_ros.policy_controller) holds one of each and asks them; each rule is
+here so that a plain unit test checks it exactly:
+
+* `CommandShaper`: the blend-in at activation (the k-th policy command of N is k/N of the way
+  from the safe command to the policy's) and the per-joint rate limit (a joint's command moves
+  at most `rate_limit` of its range per control period from the last command sent). It works on
+  actions, before `Task.command`, so that the one clip into the task's limits still comes last;
+  the task maps each joint's action range [-max_action, max_action] affinely onto its command
+  range, so a fraction of the one is the same fraction of the other.
+* `SafetyLatch`: the e-stop and the tilt cutoff latch the safe command until the node has been
+  deactivated and activated again (an operator's act, as with ros2_control's controllers); a
+  trip while inactive is not cleared by the next activation alone.
+* `tilt_problem`: roll or pitch of a floating base's /odom orientation past a bound.
+* `DropLog`: the warnings of dropped states, throttled per reason (a new reason is logged at
+  once), and the latest reason for the diagnostics' "invalid state".
+* `PeriodMonitor`: warns, throttled, when the states come at another period than the task's
+  control period (ros2_control's ONNX controller warns beyond 4 ms); a broadcaster k times as
+  fast as the control rate is not warned of.
+* `InferenceTimes`: the policy's forward pass times over the latest window, for the
+  diagnostics' p50 and p99; recording one is an append, nothing is logged per command.
+* `Status`: what the diagnostics report.
+
+The node's defaults (cospa_ros.policy_core.PARAMETERS), and why: `blend_periods` 0, since the
+blend starts from the safe command, which a position-controlled robot holds only after a
+deactivate (from any other pose the ramp would first pull it toward the safe pose); set it
+where the robot holds the safe command when activated, or commands velocity or effort (safe:
+zero). `rate_limit` 0 (none): the policy learned without one, and a limit that binds makes its
+commands other than the ones it learned; it is a safety net to set on a robot. `max_tilt` 0
+(off): a simulated robot that falls lies there until its episode ends and the deployment goes
+on, which a latch would stop. `period_tolerance` 4 ms, ros2_control's ONNX controller's.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from cospa_ros.core_log import Log
+
+E_STOP, TILT_CUTOFF = 'e-stop', 'tilt cutoff'   # the latch's causes, as the status names them
+DROP_LOG_PERIOD_S = 5.0        # a reason already logged is logged again at most this often
+MAX_DROP_REASONS = 64          # reasons told apart; beyond, new ones share one throttle
+INVALID_STATE_HOLD_S = 1.0     # "invalid state" holds this long after the latest drop
+PERIOD_WINDOW = 50             # state intervals whose median is the measured state period
+PERIOD_LOG_PERIOD_S = 10.0     # the period warning at most this often
+INFERENCE_WINDOW = 1000        # forward passes the diagnostics' percentiles are over
+
+
+@dataclass(frozen=True)
+class Status:
+    """What the diagnostics report: every condition that is not ok, worst first."""
+
+    active: bool
+    state_age: float | None            # seconds since the latest valid state; None: none yet
+    stale: bool
+    context_episodes: int              # codes in the context (modes with a context)
+    needs_context: bool                # the mode predicts from a context
+    drift_alarm: bool
+    drift_distance: float | None
+    episodes: int
+    dropped_states: int                # every state dropped, whatever the cause
+    states_without_odom: int           # of them, a floating base's with no /odom paired
+    latched: str | None = None         # the e-stop's or the tilt cutoff's reason
+    invalid_state: str | None = None   # why the latest state was dropped, while recent
+    inference_ms: tuple[float, float] | None = None  # forward pass p50, p99 (latest window)
+    state_period: float | None = None  # the measured state period, seconds (control rate)
+
+    @property
+    def conditions(self) -> list[str]:
+        """Each one 'name' or 'name: detail'; the node's levels go by the name."""
+        found = [self.latched] if self.latched else []
+        if self.stale:
+            found.append('stale state')
+        if self.invalid_state:
+            found.append(f'invalid state: {self.invalid_state}')
+        if self.drift_alarm:
+            found.append('drift alarm')
+        if self.needs_context and self.context_episodes == 0:
+            found.append('no context yet')
+        return found
+
+    def values(self, mode: str, odometry: bool, drift_threshold: float | None
+               ) -> dict[str, str]:
+        """The diagnostics' key-value pairs (the floating base's and the context's where they
+        apply: `drift_threshold` with a context; the forward pass's times and the state period
+        once measured)."""
+        def shown(x: float | None, digits: int) -> str:
+            return 'none yet' if x is None else f'{x:.{digits}f}'
+        values = {'mode': mode, 'active': str(self.active),
+                  'state_age_s': shown(self.state_age, 3), 'episodes': str(self.episodes),
+                  'dropped_states': str(self.dropped_states)}
+        if odometry:
+            values['states_without_odom'] = str(self.states_without_odom)
+        if self.inference_ms is not None:
+            values['inference_p50_ms'], values['inference_p99_ms'] = (
+                f'{t:.3f}' for t in self.inference_ms)
+        if self.state_period is not None:
+            values['state_period_ms'] = f'{self.state_period * 1e3:.2f}'
+        if self.needs_context:
+            values.update(context_episodes=str(self.context_episodes),
+                          drift_distance=shown(self.drift_distance, 4),
+                          drift_threshold=f'{drift_threshold:.4f}')
+        return values
+
+
+class CommandShaper:
+    """Blend-in and rate limit of the policy's actions (see the module docstring)."""
+
+    def __init__(self, safe_action: np.ndarray, max_action: float, blend_periods: int = 0,
+                 rate_limit: float = 0.0) -> None:
+        self.safe_action = np.asarray(safe_action, np.float64)
+        self.blend_periods = blend_periods
+        # a fraction of the command range per period, as actions: the range is 2 max_action
+        self.max_step = rate_limit * 2.0 * max_action
+        self._blended = blend_periods     # policy commands since activation, up to N
+        self._last = self.safe_action     # the action the last command carried out
+
+    def activate(self) -> None:
+        """Blend in from the safe command again."""
+        self._blended = 0
+
+    def shape(self, action: np.ndarray) -> np.ndarray:
+        """The action to command in place of the policy's `action`."""
+        action = np.asarray(action, np.float64)
+        if self._blended < self.blend_periods:
+            self._blended += 1
+            weight = self._blended / self.blend_periods
+            action = self.safe_action + weight * (action - self.safe_action)
+        if self.max_step > 0:
+            action = self._last + np.clip(action - self._last, -self.max_step, self.max_step)
+        return action
+
+    def sent(self, action: np.ndarray) -> None:
+        """The action a command sent carried out (the policy's or the safe command)."""
+        self._last = np.asarray(action, np.float64)
+
+
+class SafetyLatch:
+    """The safe command, latched by an e-stop or a tilt until deactivate and activate."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None   # 'e-stop: ...' or 'tilt cutoff: ...'; None: clear
+        self._deactivated = False        # a deactivate came since the trip
+
+    def trip(self, cause: str, detail: str) -> bool:
+        """Latch; True if this trip latched it (the first reason holds)."""
+        if self.reason is not None:
+            return False
+        self.reason, self._deactivated = f'{cause}: {detail}', False
+        return True
+
+    def deactivated(self) -> None:
+        self._deactivated = self.reason is not None
+
+    def activated(self) -> bool:
+        """Clear a latch acknowledged by a deactivate; True if it was cleared."""
+        if self.reason is None or not self._deactivated:
+            return False
+        self.reason = None
+        return True
+
+
+def roll_pitch(quaternion_xyzw: np.ndarray) -> tuple[float, float]:
+    """Roll and pitch (rad, ZYX Euler angles) of a base orientation quaternion."""
+    x, y, z, w = (float(v) for v in quaternion_xyzw)
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    return float(roll), float(pitch)
+
+
+def tilt_problem(odometry: np.ndarray, max_tilt: float) -> str | None:
+    """What is past `max_tilt` (rad) in an odometry's orientation (values 3:7, xyzw), or None."""
+    roll, pitch = roll_pitch(np.asarray(odometry)[3:7])
+    for name, angle in (('roll', roll), ('pitch', pitch)):
+        if abs(angle) > max_tilt:
+            return f'{name} {angle:.3f} rad past max_tilt {max_tilt:g}'
+    return None
+
+
+class DropLog:
+    """The dropped states' warnings, throttled per reason, and the latest reason."""
+
+    def __init__(self, log: Log, topic: str) -> None:
+        self.log = log
+        self.topic = topic
+        self._reasons: dict[str, list[int]] = {}   # reason -> [time logged, drops since]
+        self.latest: tuple[int, str] | None = None  # (time, detail) of the latest drop
+
+    def drop(self, reason: str, detail: str, stamp_ns: int, now_ns: int, total: int) -> None:
+        """A state dropped for `reason` (what the throttle tells apart), described by
+        `detail`; `total`: every drop so far, this one included."""
+        self.latest = (now_ns, detail)
+        if reason not in self._reasons and len(self._reasons) >= MAX_DROP_REASONS:
+            reason = 'other reasons'
+        logged = self._reasons.get(reason)
+        if logged is not None:
+            logged[1] += 1
+            if now_ns - logged[0] < DROP_LOG_PERIOD_S * 1e9:
+                return
+        since = f', {logged[1]} of this reason since it was last logged' if logged else ''
+        self._reasons[reason] = [now_ns, 0]
+        self.log.warning(f'dropped a state on {self.topic} stamped {stamp_ns * 1e-9:.3f} s '
+                         f'({total} so far{since}): {detail}')
+
+    def invalid(self, now_ns: int) -> str | None:
+        """The latest drop's description, while it is recent (INVALID_STATE_HOLD_S)."""
+        if self.latest is None or now_ns - self.latest[0] > INVALID_STATE_HOLD_S * 1e9:
+            return None
+        return self.latest[1]
+
+
+class PeriodMonitor:
+    """The measured state period against the task's control period (see the module
+    docstring); `tolerance_s` 0 turns it off."""
+
+    def __init__(self, log: Log, control_period_s: float, tolerance_s: float) -> None:
+        self.log = log
+        self.control_period = control_period_s
+        self.tolerance = tolerance_s
+        self._intervals: deque[float] = deque(maxlen=PERIOD_WINDOW)
+        self._last_ns: int | None = None
+        self._warned_ns: int | None = None
+        self.period: float | None = None   # the latest window's median, seconds
+
+    def state(self, now_ns: int) -> None:
+        """A valid state arrived at `now_ns` (the receiver's steady clock)."""
+        if self.tolerance <= 0:
+            return
+        if self._last_ns is not None:
+            self._intervals.append((now_ns - self._last_ns) / 1e9)
+        self._last_ns = now_ns
+        if len(self._intervals) < PERIOD_WINDOW:
+            return
+        self.period = float(np.median(self._intervals))
+        self._intervals.clear()
+        fold = max(1, round(self.control_period / self.period))  # states a control period
+        if abs(fold * self.period - self.control_period) <= self.tolerance:
+            return
+        if (self._warned_ns is not None
+                and now_ns - self._warned_ns < PERIOD_LOG_PERIOD_S * 1e9):
+            return
+        self._warned_ns = now_ns
+        self.log.warning(f'states come every {self.period * 1e3:.1f} ms (median of the last '
+                         f'{PERIOD_WINDOW}); the task\'s control period is '
+                         f'{self.control_period * 1e3:.1f} ms, beyond period_tolerance '
+                         f'{self.tolerance * 1e3:g} ms: the policy was trained on states a '
+                         'control period apart')
+
+
+class InferenceTimes:
+    """The latest INFERENCE_WINDOW forward pass times, in nanoseconds."""
+
+    def __init__(self) -> None:
+        self._times: deque[int] = deque(maxlen=INFERENCE_WINDOW)
+
+    def add(self, duration_ns: int) -> None:
+        self._times.append(duration_ns)
+
+    def percentiles_ms(self) -> tuple[float, float] | None:
+        """(p50, p99) in milliseconds over the window; None before the first."""
+        if not self._times:
+            return None
+        p50, p99 = np.percentile(np.fromiter(self._times, np.int64), [50, 99]) / 1e6
+        return float(p50), float(p99)
