@@ -338,7 +338,8 @@ def test_service_mode_over_ros_answers_each_trigger(tmp_path: Path) -> None:
         clients = {name: robot.create_client(Trigger, f'/episode_node/{name}')
                    for name in ('start_episode', 'end_episode', 'end_deployment')}
         spin_until(ex, lambda: all(c.service_is_ready() for c in clients.values()) and
-                   commands.get_subscription_count() >= 1, 20, 'the services')
+                   commands.get_subscription_count() >= 1 and
+                   states.get_subscription_count() >= 1, 20, 'the services')
         wait_events(1, 'deployment_start')
         answers = []
 
@@ -382,7 +383,8 @@ def test_reset_topic_mode_over_ros_and_sigterm_ends_the_open_episode(tmp_path: P
         reset = robot.create_publisher(Bool, '/robot/resetting',
                                        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         spin_until(ex, lambda: reset.get_subscription_count() >= 1 and
-                   commands.get_subscription_count() >= 1, 20, 'the subscriptions')
+                   commands.get_subscription_count() >= 1 and
+                   states.get_subscription_count() >= 1, 20, 'the subscriptions')
         wait_events(1, 'deployment_start')
 
         def signal_(value, events_then):

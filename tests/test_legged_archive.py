@@ -97,7 +97,8 @@ def test_the_policy_node_drives_the_ant_from_joint_states_and_odometry(ant_run, 
     run_graph(f'''
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/deployed')
         policy = start('policy', 'cospa_ros.policy_node',
-                       'checkpoint:={run / "checkpoints" / "cospa"}')
+                       'checkpoint:={run / "checkpoints" / "cospa"}',
+                       'command_subscribers:=2')  # the sim and the logger
         sim = start('sim', 'sim_nodes.sim_node', 'task:=ant_weight', 'horizon:={HORIZON}',
                     'episodes:={EPISODES}', 'hidden_in_events:=false', 'first_deployment:=50',
                     'wait_for_subscribers:=2')

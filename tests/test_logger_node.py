@@ -416,7 +416,7 @@ def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> N
         ex = SingleThreadedExecutor()
         ex.add_node(watcher)
         logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags')
-        commander = start('commander', 'sim_nodes.random_commander')
+        commander = start('commander', 'sim_nodes.random_commander', 'command_subscribers:=2')
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=100000',
                     'wait_for_subscribers:=3')
         wait_for(lambda: log_has('logger', 'recording deployment 0'), 60, 'the recording')
