@@ -187,12 +187,13 @@ class DropLog:
         self.log = log
         self.topic = topic
         self._reasons: dict[str, list[int]] = {}   # reason -> [time logged, drops since]
-        self.latest: tuple[int, str] | None = None  # (time, detail) of the latest drop
+        self.latest: tuple[int, str] | None = None  # (time, reason) of the latest drop
 
     def drop(self, reason: str, detail: str, stamp_ns: int, now_ns: int, total: int) -> None:
         """A state dropped for `reason` (what the throttle tells apart), described by
-        `detail`; `total`: every drop so far, this one included."""
-        self.latest = (now_ns, detail)
+        `detail`; `total`: every drop so far, this one included. The diagnostics name the
+        reason, not the detail (a NaN state's values would change them with every state)."""
+        self.latest = (now_ns, reason)
         if reason not in self._reasons and len(self._reasons) >= MAX_DROP_REASONS:
             reason = 'other reasons'
         logged = self._reasons.get(reason)
@@ -206,7 +207,7 @@ class DropLog:
                          f'({total} so far{since}): {detail}')
 
     def invalid(self, now_ns: int) -> str | None:
-        """The latest drop's description, while it is recent (INVALID_STATE_HOLD_S)."""
+        """The latest drop's reason, while it is recent (INVALID_STATE_HOLD_S)."""
         if self.latest is None or now_ns - self.latest[0] > INVALID_STATE_HOLD_S * 1e9:
             return None
         return self.latest[1]

@@ -93,6 +93,7 @@ def test_each_new_drop_reason_is_logged_at_once_then_throttled_per_reason(caplog
         c.on_state(['x', 'y'], [np.nan, 0.0], [], 5200 * MS)
     said = warnings(caplog)
     assert len(said) == 1 and '130 of this reason since it was last logged' in said[0], said
+    assert c.status(5200 * MS).invalid_state == 'NaN or infinite values'  # not the values
     # valid states again: "invalid state" holds a second after the latest drop, then clears
     c.on_state(['x', 'y'], [0.0, 0.0], [], 5300 * MS)
     assert c.status(6100 * MS).invalid_state is not None
