@@ -93,9 +93,9 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
                            episode_returns(archives[-1])).mean()),
                        'closed_loop': float(policy.closed_loop.mean()),
                        'open_loop': float(policy.open_loop.mean())})
-    retrained = policy
+    retrained = policy if rounds else None
     reencoded = None
-    if with_reencoded:
+    if with_reencoded and rounds:
         reencoded_fit, _ = fit(task, archives[:2], config, ('cospa',),
                                jax.random.fold_in(key, 4), progress=False, curves=False,
                                policy_from=(0,))
@@ -108,17 +108,19 @@ def run_task(task_name: str, seeds: int, budget: str, policy_fraction: float,
 
     methods = {'cospa_open': entry(cospa.open_loop, cospa),
                'cospa_closed': entry(cospa.closed_loop, cospa),
-               'cospa_closed_retrained': entry(retrained.closed_loop, retrained),
-               'cospa_open_retrained': entry(retrained.open_loop, retrained),
                'blind': entry(round1['blind'].open_loop, round1['blind'])}
+    if retrained is not None:
+        methods['cospa_closed_retrained'] = entry(retrained.closed_loop, retrained)
+        methods['cospa_open_retrained'] = entry(retrained.open_loop, retrained)
     if reencoded is not None:
         methods['cospa_closed_reencoded'] = entry(reencoded.closed_loop, reencoded)
         methods['cospa_open_reencoded'] = entry(reencoded.open_loop, reencoded)
     return {**methods, 'behaviour': {'mean': behaviour_return},
             'retained_gain': retained_gains(methods), 'rounds': rounds,
-            'deployed_seed': rounds[0]['deployed_seed'], 'policy_deployments': n_policy,
+            'deployed_seed': rounds[0]['deployed_seed'] if rounds else None,
+            'policy_deployments': n_policy if rounds else 0,
             'behaviour_deployments': int(deployments.shape[0]),
-            'policy_recorded_return': rounds[0]['policy_recorded_return'],
+            'policy_recorded_return': rounds[0]['policy_recorded_return'] if rounds else None,
             'seconds': time.perf_counter() - start}
 
 
@@ -135,7 +137,8 @@ def main() -> None:
     parser.add_argument('--rounds', type=int, default=1,
                         help='retraining rounds: each deploys the latest policy, records its '
                              'deployments and retrains on every archive so far; '
-                             'cospa_closed_retrained is the last. Default: %(default)s')
+                             'cospa_closed_retrained is the last (0: none, the first '
+                             'deployment alone). Default: %(default)s')
     parser.add_argument('--reencoded', action=argparse.BooleanOptionalAction, default=True,
                         help='also train the re-encoded variant (step 4). Default: on')
     parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',

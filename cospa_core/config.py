@@ -230,6 +230,10 @@ class PipelineConfig:
     borel: BORELConfig = field(default_factory=BORELConfig)
     contrabar: ContraBARConfig = field(default_factory=ContraBARConfig)
     n_deployments: int = 1000       # recorded when generating a dataset
+    # The behaviour policy's exploration noise std per recorded episode, drawn from these
+    # (normalised action units); empty: behaviour.expl_noise for every episode. Several levels
+    # show CPC more than one way of acting under each z (`training.generate`).
+    behaviour_noise_levels: tuple[float, ...] = ()
     seeds: int = 5
     train_fraction: float = 0.8     # by deployment; the rest provide evaluation contexts
     noisy_oracle_p: float = 0.84    # P(z~ = z) of the noisy Oracle
@@ -241,6 +245,9 @@ class PipelineConfig:
     policy_code: str = 'inferred'
 
     def __post_init__(self) -> None:
+        if any(not level >= 0 for level in self.behaviour_noise_levels):
+            raise ValueError(f'behaviour_noise_levels must be >= 0, got '
+                             f'{self.behaviour_noise_levels}')
         if self.policy_code not in POLICY_CODES:
             raise ValueError(f'policy_code {self.policy_code!r} is not one of {POLICY_CODES}')
 

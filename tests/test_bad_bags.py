@@ -327,13 +327,16 @@ def test_cli_reports_without_traceback(good, tmp_path, capsys):
 
 def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch, capsys):
     """`cospa bags generate` with the simulation stubbed out: --without-z, --behaviour-out,
-    --force, and its refusal printed as every bags command prints one."""
+    --force, --noise-levels, and its refusal printed as every bags command prints one."""
     import cospa_core.policy.deployed
     import cospa_core.training.generate
-    saved = []
+    saved, configs = [], []
+
+    def generated(task, config, key, progress):
+        configs.append(config)
+        return good[1], 'actor', None
     monkeypatch.setattr(bags_cli, 'task_named', lambda name: TASK)
-    monkeypatch.setattr(cospa_core.training.generate, 'generate_deployments',
-                        lambda task, config, key, progress: (good[1], 'actor', None))
+    monkeypatch.setattr(cospa_core.training.generate, 'generate_deployments', generated)
     monkeypatch.setattr(cospa_core.policy.deployed, 'save_behaviour_checkpoint',
                         lambda path, task, config, actor: saved.append((path, task, actor)))
     out, policy = tmp_path / 'generated', tmp_path / 'policy'
@@ -348,6 +351,18 @@ def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch
     assert cli.main([*generate, '--force']) == 0
     hidden = read_archive(out, cache=False, progress=False).deployments.hidden
     assert np.array_equal(hidden, good[1].hidden)
+    assert cli.main([*generate, '--force', '--noise-levels', '0.1,0.5,1']) == 0
+    assert [c.behaviour_noise_levels for c in configs] == [(), (), (0.1, 0.5, 1.0)]
+    with pytest.raises(SystemExit):
+        cli.main([*generate, '--force', '--noise-levels', '0.1,-1'])
+    assert 'finite std >= 0' in capsys.readouterr().err
+
+
+def test_bags_generate_refuses_noise_levels_for_a_legged_robot(tmp_path, capsys):
+    out = tmp_path / 'ant'
+    assert cli.main(['bags', 'generate', '--task', 'ant_weight', '--noise-levels', '0.1,1',
+                     '--out', str(out), '--quiet']) == 2
+    assert '--noise-levels' in capsys.readouterr().err and not out.exists()
 
 
 def test_bags_commands_print_errors_once_as_cospa_does(good, tmp_path, capsys):

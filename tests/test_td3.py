@@ -69,3 +69,29 @@ def test_act_fn_respects_action_bounds():
     assert actions.shape == (256, 2)
     assert float(jnp.abs(actions).max()) <= 0.1 + 1e-7
     assert float(jnp.abs(actions).max()) > 0.09                # the noise reaches the bounds
+
+
+def test_record_deployments_draws_each_episodes_noise_from_the_levels():
+    """With behaviour_noise_levels each episode plays at one level: its actions' deviation from
+    the noiseless actor is 0 at level 0 and large at level 1, and both levels occur in one
+    deployment; without levels every episode has the behaviour's own noise."""
+    from cospa_core.config import PipelineConfig
+    from cospa_core.training.generate import record_deployments
+    task = TASKS['goal2d']
+    params = Actor(CONFIG.hidden, task.act_dim).init(jax.random.key(0), jnp.zeros((1, 2)))
+    noiseless = td3.behaviour_act_fn(CONFIG, params, task.max_action, noise_std=0.0)
+
+    def deviation(config: PipelineConfig) -> np.ndarray:
+        played = record_deployments(task, config, params, jax.random.key(1), jax.random.key(2))
+        clean = jax.vmap(lambda o: noiseless(o, jnp.zeros(0), jax.random.key(0)))(
+            jnp.asarray(played.obs).reshape(-1, task.obs_dim)).reshape(played.action.shape)
+        return np.abs(np.asarray(played.action) - np.asarray(clean)).max((-1, -2))  # [N, M]
+
+    base = PipelineConfig(behaviour=CONFIG, n_deployments=6)
+    mixed = deviation(PipelineConfig(behaviour=CONFIG, n_deployments=6,
+                                     behaviour_noise_levels=(0.0, 1.0)))
+    assert mixed.shape == (6, task.episodes_per_deployment)
+    quiet, loud = mixed < 1e-6, mixed > 0.5 * task.max_action
+    assert (quiet | loud).all() and (quiet.any(1) & loud.any(1)).all()
+    own = deviation(base)        # expl_noise 0.1: every episode noisy, none near the bounds
+    assert (own > 1e-3).all() and (own < 0.5 * task.max_action).all()

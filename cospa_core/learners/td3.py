@@ -213,19 +213,20 @@ def train_behaviour(task: PointMassTask, config: TD3Config, key: jax.Array,
 
 
 def behaviour_act_fn(config: TD3Config, params: dict, max_action: float,
-                     noise_std: float) -> ActFn:
+                     noise_std: float | None) -> ActFn:
     """act_fn(obs, episode_input, key) -> action in task units, for deployments.rollout.
 
-    The policy is blind: episode_input is ignored. With noise_std > 0, Gaussian noise of that
-    std (normalised units, unclipped) is added before clipping to the action box.
+    The policy is blind to z. With noise_std > 0, Gaussian noise of that std (normalised
+    units, unclipped) is added before clipping to the action box; with None, each episode's
+    std is its episode_input[0] (several noise levels in one archive).
     """
     actor = Actor(config.hidden, actor_act_dim(params))
 
     def act_fn(obs: jax.Array, episode_input: jax.Array, key: jax.Array) -> jax.Array:
-        del episode_input
         action = actor.apply(params, obs)
-        if noise_std > 0:
-            action = jnp.clip(action + noise_std * jax.random.normal(key, action.shape), -1, 1)
+        std = episode_input[0] if noise_std is None else noise_std
+        if noise_std is None or noise_std > 0:
+            action = jnp.clip(action + std * jax.random.normal(key, action.shape), -1, 1)
         return max_action * action
 
     return act_fn

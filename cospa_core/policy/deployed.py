@@ -60,7 +60,8 @@ def config_from_dict(spec: dict[str, Any]) -> PipelineConfig:
     # A setting this version no longer has is dropped, here and in the sections, and a
     # checkpoint written before the baselines existed has no section for them: defaults.
     fields = {f.name for f in dataclasses.fields(PipelineConfig)}
-    top = {k: v for k, v in spec.items() if k not in nested and k in fields}
+    top = {k: tuple(v) if isinstance(v, list) else v
+           for k, v in spec.items() if k not in nested and k in fields}
     return PipelineConfig(**{name: build(cls, name, spec.get(name, {}))
                              for name, cls in nested.items()}, **top)
 

@@ -7,6 +7,7 @@ reads bags only; `cospa bags generate` writes these same arrays as bags.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from cospa_core.config import PipelineConfig
 from cospa_core.deployments import (
@@ -67,9 +68,16 @@ def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.A
 
 def record_deployments(task: PointMassTask, config: PipelineConfig, behaviour: dict,
                        z_key: jax.Array, record_key: jax.Array) -> Deployments:
-    """`config.n_deployments` played by the behaviour policy with its exploration noise."""
+    """`config.n_deployments` played by the behaviour policy with its exploration noise: each
+    episode's std drawn from `config.behaviour_noise_levels` where it names any."""
     hidden = sample_hidden_parameters(z_key, task.schedule, config.n_deployments,
                                       task.episodes_per_deployment, config.random_phase)
-    act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action,
-                                  config.behaviour.expl_noise)
-    return jax.jit(lambda k, z: rollout(task, act_fn, k, z))(record_key, hidden).to_numpy()
+    if not config.behaviour_noise_levels:
+        act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action,
+                                      config.behaviour.expl_noise)
+        return jax.jit(lambda k, z: rollout(task, act_fn, k, z))(record_key, hidden).to_numpy()
+    levels = jnp.asarray(config.behaviour_noise_levels, jnp.float32)
+    level = jax.random.randint(jax.random.fold_in(z_key, 1), hidden.shape, 0, len(levels))
+    act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action, None)
+    return jax.jit(lambda k, z, std: rollout(task, act_fn, k, z, std))(
+        record_key, hidden, levels[level][..., None]).to_numpy()

@@ -30,6 +30,7 @@ from cospa_ros.cli.usage import (
     UsageError,
     check_writable,
     new_checkpoint_dir,
+    noise_levels,
     positive_int,
     run,
     task_named,
@@ -73,6 +74,13 @@ def register(commands: argparse._SubParsersAction) -> None:
                                '(the trotting gait as a network)')
     generate.add_argument('--behaviour-out', type=Path,
                           help='also save the trained behaviour policy here (point-mass tasks)')
+    generate.add_argument('--noise-levels', type=noise_levels, metavar='STD[,STD...]',
+                          help="point-mass tasks: each episode's exploration noise std "
+                               '(normalised action units) drawn from these, e.g. 0.1,0.5,1.0, '
+                               'so that CPC sees more than one way of acting under each z and '
+                               "its code follows the drift, not the policy (docs/results.md, "
+                               '"The first deployment"). Default: the behaviour\'s own 0.1 '
+                               'for every episode')
     generate.add_argument('--seed', type=int, default=0)
     generate.add_argument('--quiet', action='store_true')
     generate.set_defaults(func=run_generate)
@@ -167,6 +175,9 @@ def run_generate(args: argparse.Namespace) -> int:
                              f'one with `cospa behaviour --task {args.task} --out DIR`'
                              f'{reuse}, then pass --behaviour DIR')
         print(f'recording with the shipped behaviour policy {args.behaviour}', flush=True)
+    if legged and args.noise_levels:
+        raise UsageError('--noise-levels draws each episode\'s noise for the point-mass tasks; '
+                         f'{task.name} records with its behaviour policy\'s own noise')
     if args.behaviour is not None and args.behaviour_out is not None:
         raise UsageError('--behaviour-out saves a behaviour policy trained here; with '
                          '--behaviour none is trained')
@@ -208,7 +219,8 @@ def _generate_point_mass(task, policy, args: argparse.Namespace) -> list[Path]:
     from cospa_core.training.configs import default_config
     from cospa_core.training.generate import generate_deployments, record_deployments
     config = default_config(task, n_deployments=args.deployments,
-                            random_phase=args.random_phase)
+                            random_phase=args.random_phase,
+                            behaviour_noise_levels=args.noise_levels or ())
     key = jax.random.key(args.seed)
     if policy is None:
         deployments, behaviour, _ = generate_deployments(task, config, key,

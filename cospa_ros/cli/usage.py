@@ -21,6 +21,18 @@ class UsageError(Exception):
     """A user error: printed as one clear message, exit code 2, no traceback."""
 
 
+def noise_levels(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated exploration-noise stds, each finite and >= 0."""
+    try:
+        levels = tuple(float(part) for part in text.split(','))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a comma-separated list of numbers, '
+                                         'e.g. 0.1,0.5,1.0') from None
+    if not all(0 <= level < float('inf') for level in levels):
+        raise argparse.ArgumentTypeError(f'every level must be a finite std >= 0, got {text!r}')
+    return levels
+
+
 def positive_int(text: str) -> int:
     """An argparse type: an integer of at least 1 (a count of seeds, steps or deployments)."""
     try:
