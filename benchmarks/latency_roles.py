@@ -30,7 +30,8 @@ def states(task, rng):
 
 
 def client(task_name: str, rates: list[float], seconds: float) -> None:
-    """The robot side: match, then whole episodes at each rate; JSON figures on stdout."""
+    """The robot side: match, then whole episodes at each rate; on stdout, per rate, each
+    command's latency and its hops (JSON), which the parent pools over rounds."""
     import numpy as np
     import rclpy
     from nav_msgs.msg import Odometry
@@ -138,39 +139,14 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
         latency = np.array([stamps[i][0] - commanded[i][0] for i in range(n)]) / 1e6
         # The same latency in three hops: state -> the node's command publication, the
         # command's DDS delivery, the client's executor handing it to the callback.
-        node_ms = np.array([stamps[i][1] - commanded[i][2] for i in range(n)]) / 1e6
-        delivery_ms = np.array([stamps[i][2] - stamps[i][1] for i in range(n)]) / 1e6
-        period_ms = 1e3 / rate
-        figures = {'p50_ms': float(np.percentile(latency, 50)),
-                   'p99_ms': float(np.percentile(latency, 99)),
-                   'max_ms': float(latency.max()),
-                   'dropped': len(commanded) - len(stamps),
-                   'hops_ms': {name: {'p50': float(np.percentile(v, 50)),
-                                      'p99': float(np.percentile(v, 99))}
-                               for name, v in (('to_command_publication', node_ms),
-                                               ('command_delivery', delivery_ms),
-                                               ('client_dispatch',
-                                                latency - node_ms - delivery_ms))}}
-        worst = int(latency.argmax())  # which hop the slowest command lost its time in
-        figures['worst_hops_ms'] = {'to_command_publication': float(node_ms[worst]),
-                                    'command_delivery': float(delivery_ms[worst]),
-                                    'client_dispatch': float(latency[worst] - node_ms[worst]
-                                                             - delivery_ms[worst])}
-        if rate >= 500:
-            # The node's command stream, as it published it; and as this client received it,
-            # which adds the delivery and this process's own stalls.
-            figures['longest_gap_periods'] = float(1 + np.diff(node_ms).max() / period_ms)
-            figures['longest_gap_periods_received'] = float(1 + np.diff(latency).max()
-                                                            / period_ms)
-            # Where in the episode (state 0 .. H) the 8 largest gaps ended: after the last
-            # state is where the context worker encodes.
-            slots = np.array([commanded[i][1] for i in range(n)]) % (h + 1)
-            figures['largest_gaps_at_state'] = slots[np.argsort(np.diff(node_ms))[-8:] + 1].tolist()
-        figures.update(states=episodes * (h + 1), commands=len(stamps),
-                       achieved_hz=float(1e9 * (episodes * (h + 1) - 1) /
-                                         (commanded[-1][0] - commanded[0][0])))
-        results[f'hz{rate:g}'] = figures
-        print(json.dumps({f'hz{rate:g}': figures}), file=sys.stderr, flush=True)
+        results[f'hz{rate:g}'] = {
+            'latency_ms': latency.tolist(),
+            'node_ms': [(stamps[i][1] - commanded[i][2]) / 1e6 for i in range(n)],
+            'delivery_ms': [(stamps[i][2] - stamps[i][1]) / 1e6 for i in range(n)],
+            'slots': [commanded[i][1] % (h + 1) for i in range(n)],   # state 0 .. H-1
+            'dropped': len(commanded) - len(stamps)}
+        print(f'hz{rate:g}: {len(stamps)} of {len(commanded)} commands, p99 '
+              f'{np.percentile(latency, 99):.2f} ms', file=sys.stderr, flush=True)
     print(json.dumps(results), flush=True)
     executor.shutdown(timeout_sec=1.0)
     spinner.join(timeout=5.0)  # a thread still in rclpy at exit aborts the process

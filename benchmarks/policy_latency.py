@@ -2,25 +2,29 @@
 for both backends (`backend:=jax` and `backend:=onnx`) beside the floor, in one run.
 
     nice .venv/bin/python benchmarks/policy_latency.py [--tasks goal1d,ant_weight] [--seconds 60]
+        [--rounds 3]
 
 Per task, inside its own network namespace (loopback only), it starts `policy_node` (lockstep:
-one command per state, none for s_H) once per backend, then the floor, each against a client
-process, an rclpy node that plays a robot: per episode an `episode_start` event, H+1 states at
-a fixed rate from a dedicated thread (r_k published just before s_{k+1}, as the simulator
-does; a floating base's /odom just before its JointState, with the same stamp), then
-`episode_end`, in episodes of min(H, 100) steps (the deployment_start says so: the Ant's 1000
-would leave a minute few boundaries). goal1d runs a tiny COSPA checkpoint, trained first
-(latency does not depend on how good the policy is), so that every episode boundary makes the
-node encode the episode and predict the next code on its worker thread while it keeps
-commanding; ant_weight the shipped behaviour policy (policies/ant_weight: 26 observations, 8
-joints, a floating base, no encoder). The client's executor thread
-stamps each command as it arrives; the k-th command answers the k-th commanded state (the
-contract topics are reliable and ordered). The client freezes its heap and turns its garbage
-collector off while a rate plays, so that its own collections (20-50 ms over JAX's modules)
-do not count as the node's latency.
+one command per state, none for s_H) with each backend, and the floor, each against a client
+process, in `--rounds` rounds of seconds / rounds per rate, the three interleaved (their order
+rotated every round, every round's commands pooled), so that a shared machine's load that comes
+and goes weighs on the three alike. The client is an rclpy node that plays a robot: per episode
+an `episode_start` event, H+1 states at a fixed rate from a dedicated thread (r_k published
+just before s_{k+1}, as the simulator does; a floating base's /odom just before its JointState,
+with the same stamp), then `episode_end`, in episodes of min(H, 100) steps (the
+deployment_start says so: the Ant's 1000 would leave a minute few boundaries). goal1d runs a
+tiny COSPA checkpoint, trained first (latency does not depend on how good the policy is), so
+that every episode boundary makes the node encode the episode and predict the next code on its
+worker thread while it keeps commanding; ant_weight the shipped behaviour policy
+(policies/ant_weight: 26 observations, 8 joints, a floating base, no encoder). The client's
+executor thread stamps each command as it arrives; the k-th command answers the k-th commanded
+state (the contract topics are reliable and ordered). The client freezes its heap and turns its
+garbage collector off while a rate plays, so that its own collections (20-50 ms over JAX's
+modules) do not count as the node's latency.
 
-Per rate, over `--seconds` of whole episodes:
-* latency: command receipt - state publication (the client's monotonic clock): p50, p99, max;
+Per rate, over `--seconds` of whole episodes (all rounds):
+* latency: command receipt - state publication (the client's monotonic clock): p50, p99, max,
+  and each round's p99 (p99_ms_rounds: one round's stall stands out);
 * dropped: commanded states (H per episode) that got no command by 2 s after the last state;
 * longest_gap_periods (500 Hz): the longest gap in the node's command stream as it published
   it (rmw's source timestamps), in control periods, with the state stream's own spacing taken
@@ -42,11 +46,11 @@ It also runs the node's controller (cospa_ros.policy_modes.LockstepController) i
 on the same state stream at 500 Hz, with no ROS, per backend: "controller" in the results is
 what the node's own work (observation, forward pass, context hand-off) costs per state.
 
-Results go to results/policy_latency.json as {"<task>": {"checkpoint": "...", "jax": {"hz50":
-{...}, "hz500": {...}}, "onnx": {...}, "floor": {"hz50", "hz500"}, "over_floor": {"jax":
-{...}, "onnx": {...}}, "meets_target": {"jax": bool, "onnx": bool}, "controller": {"jax":
-{...}, "onnx": {...}}}, "conditions": "..."}; "conditions" says when it ran and the load
-average at the start.
+Results go to results/policy_latency.json as {"<task>": {"checkpoint": "...", "rounds": 3,
+"jax": {"hz50": {...}, "hz500": {...}}, "onnx": {...}, "floor": {"hz50", "hz500"},
+"over_floor": {"jax": {...}, "onnx": {...}}, "meets_target": {"jax": bool, "onnx": bool},
+"controller": {"jax": {...}, "onnx": {...}}}, "conditions": "..."}; "conditions" says when it
+ran and the load average at the start.
 """
 from __future__ import annotations
 
@@ -136,10 +140,10 @@ def controller_cost(checkpoint: Path, backend: str, rate: float, seconds: float)
             'p99_ms': float(np.percentile(cost_ms, 99)), 'max_ms': float(cost_ms.max())}
 
 
-def measure(responder: list[str], task: str, seconds: float, log: Path) -> tuple[dict, int]:
+def measure(responder: list[str], task: str, seconds: float, log: Path) -> dict:
     """Start `responder` (the policy node, or the echo), play the client against it, stop it
-    with SIGINT: the client's figures per rate, and the responder's exit code."""
-    process = subprocess.Popen(responder, stdout=open(log, 'w'), stderr=subprocess.STDOUT)
+    with SIGINT: the client's samples per rate (and the responder's exit code as 'rc')."""
+    process = subprocess.Popen(responder, stdout=open(log, 'a'), stderr=subprocess.STDOUT)
     try:
         out = subprocess.run([sys.executable, __file__, '--role', 'client', '--task', task,
                               '--seconds', str(seconds)], capture_output=True, text=True,
@@ -150,26 +154,63 @@ def measure(responder: list[str], task: str, seconds: float, log: Path) -> tuple
     sys.stderr.write(out.stderr)
     if out.returncode != 0:
         raise SystemExit(f'client failed ({out.returncode}); responder log: {log}')
-    figures = json.loads(out.stdout.strip().splitlines()[-1])
-    return {k: {m: v for m, v in f.items() if m in (
-        'p50_ms', 'p99_ms', 'max_ms', 'dropped', 'longest_gap_periods',
-        'longest_gap_periods_received', 'largest_gaps_at_state', 'hops_ms', 'worst_hops_ms')}
-        for k, f in figures.items()}, rc
+    return {**json.loads(out.stdout.strip().splitlines()[-1]), 'rc': rc}
 
 
-def run_task(task: str, checkpoint: Path, seconds: float, work: Path) -> dict:
-    """Both backends and the floor on one task, one after the other; the task's figures."""
+def summarise(rounds: list[dict], rate: float) -> dict:
+    """One responder's figures at one rate, every round's commands pooled (a gap lies within
+    one round)."""
+    import numpy as np
+    latency, node, delivery = (np.concatenate([r[key] for r in rounds])
+                               for key in ('latency_ms', 'node_ms', 'delivery_ms'))
+    hops = {'to_command_publication': node, 'command_delivery': delivery,
+            'client_dispatch': latency - node - delivery}
+    worst = int(latency.argmax())  # which hop the slowest command lost its time in
+    figures = {'p50_ms': float(np.percentile(latency, 50)),
+               'p99_ms': float(np.percentile(latency, 99)), 'max_ms': float(latency.max()),
+               'p99_ms_rounds': [float(np.percentile(r['latency_ms'], 99)) for r in rounds],
+               'dropped': sum(r['dropped'] for r in rounds),
+               'hops_ms': {name: {'p50': float(np.percentile(v, 50)),
+                                  'p99': float(np.percentile(v, 99))}
+                           for name, v in hops.items()},
+               'worst_hops_ms': {name: float(v[worst]) for name, v in hops.items()}}
+    if rate >= 500:
+        # The node's command stream, as it published it; and as the client received it, which
+        # adds the delivery and the client's own stalls.
+        period_ms = 1e3 / rate
+        gaps = np.concatenate([np.diff(r['node_ms']) for r in rounds])
+        received = np.concatenate([np.diff(r['latency_ms']) for r in rounds])
+        figures['longest_gap_periods'] = float(1 + gaps.max() / period_ms)
+        figures['longest_gap_periods_received'] = float(1 + received.max() / period_ms)
+        # Where in the episode (state 0 .. H-1) the 8 largest gaps ended: after the last
+        # state is where the context worker encodes.
+        slots = np.concatenate([r['slots'][1:] for r in rounds])
+        figures['largest_gaps_at_state'] = slots[np.argsort(gaps)[-8:]].tolist()
+    return figures
+
+
+def run_task(task: str, checkpoint: Path, seconds: float, rounds: int, work: Path) -> dict:
+    """Both backends and the floor on one task, interleaved: `rounds` rounds of each, the
+    order rotated every round, so that a load that comes and goes falls on all three alike.
+    The task's figures."""
     from cospa_core.policy.deployed import BACKENDS
-    shown: dict = {'checkpoint': str(checkpoint), 'over_floor': {}, 'meets_target': {},
-                   'controller': {}}
-    for backend in BACKENDS:
-        shown[backend], rc = measure(
-            [sys.executable, '-m', 'cospa_ros.policy_node', '--ros-args', '-p',
-             f'checkpoint:={checkpoint}', '-p', 'state_timeout:=30.0', '-p',
-             f'backend:={backend}'], task, seconds, work / f'{task}_{backend}.log')
-        print(f'{task} policy node, backend {backend}: exit {rc}')
-    shown['floor'], _ = measure([sys.executable, __file__, '--role', 'echo', '--task', task],
-                                task, seconds, work / f'{task}_echo.log')
+    responders = {backend: [sys.executable, '-m', 'cospa_ros.policy_node', '--ros-args',
+                            '-p', f'checkpoint:={checkpoint}', '-p', 'state_timeout:=30.0',
+                            '-p', f'backend:={backend}'] for backend in BACKENDS}
+    responders['floor'] = [sys.executable, __file__, '--role', 'echo', '--task', task]
+    samples: dict[str, list[dict]] = {who: [] for who in responders}
+    order = list(responders)
+    for k in range(rounds):
+        for who in order[k % len(order):] + order[:k % len(order)]:
+            samples[who].append(measure(responders[who], task, seconds / rounds,
+                                        work / f'{task}_{who}.log'))
+            print(f'{task} round {k + 1}/{rounds}, {who}: exit {samples[who][-1]["rc"]}',
+                  file=sys.stderr, flush=True)
+    shown: dict = {'checkpoint': str(checkpoint), 'rounds': rounds, 'over_floor': {},
+                   'meets_target': {}, 'controller': {}}
+    for who, taken in samples.items():
+        shown[who] = {rate: summarise([t[rate] for t in taken], float(rate[2:]))
+                      for rate in ('hz50', 'hz500')}
     floor = shown['floor']
     for backend in BACKENDS:
         node = shown[backend]
@@ -198,7 +239,9 @@ def main() -> None:
                         '(a COSPA checkpoint) and/or ant_weight (policies/ant_weight)')
     parser.add_argument('--checkpoint', type=Path, help='goal1d COSPA checkpoint (default: '
                         'train a tiny one on random-command goal1d data first)')
-    parser.add_argument('--seconds', type=float, default=60.0, help='per rate')
+    parser.add_argument('--seconds', type=float, default=60.0, help='per rate and responder')
+    parser.add_argument('--rounds', type=int, default=3, help='rounds the seconds are split '
+                        'into, the responders interleaved')
     parser.add_argument('--out', type=Path, default=REPO / 'results' / 'policy_latency.json')
     parser.add_argument('--domain', type=int, default=11, help='ROS_DOMAIN_ID of the run')
     parser.add_argument('--role', choices=('main', 'client', 'echo'), default='main',
@@ -223,7 +266,7 @@ def main() -> None:
             checkpoint = ANT
         else:
             raise SystemExit(f'--tasks: {task!r} is not goal1d or ant_weight')
-        results[task] = run_task(task, checkpoint, args.seconds, work)
+        results[task] = run_task(task, checkpoint, args.seconds, args.rounds, work)
     results['conditions'] = conditions
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + '\n')
