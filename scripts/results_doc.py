@@ -420,20 +420,41 @@ def table_noisy_oracle(data: dict) -> list[str]:
 
 
 def table_latency(data: dict, task: str = 'goal1d') -> list[str]:
-    """policy_latency.json: the node and the floor (a bare rclpy echo node) per rate."""
+    """policy_latency.json: the node per backend and the floor (a bare rclpy echo node) per
+    rate, measured in one run, and the node's controller alone per backend."""
     run = data['policy_latency'][task]
+    backends = [b for b in ('jax', 'onnx') if b in run]
     rows = []
     for rate in ('hz50', 'hz500'):
-        for who, r in (('policy node', run[rate]), ('the floor (bare echo)', run['floor'][rate])):
+        for who, r in [*((f'policy node, {b}', run[b][rate]) for b in backends),
+                       ('the floor (bare echo)', run['floor'][rate])]:
             gap = r.get('longest_gap_periods')
             rows.append([rate[2:] + ' Hz', who, fmt(r['p50_ms'], '.2f'), fmt(r['p99_ms'], '.2f'),
                          fmt(r['max_ms'], '.1f'), str(r['dropped']),
                          '' if gap is None else fmt(gap, '.2f')])
-    c = run['controller']
-    rows.append(['', 'controller alone, in process', fmt(c['p50_ms'], '.2f'),
-                 fmt(c['p99_ms'], '.2f'), fmt(c['max_ms'], '.1f'), '', ''])
+    for b in backends:
+        c = run['controller'][b]
+        rows.append(['', f'controller alone, {b}', fmt(c['p50_ms'], '.2f'),
+                     fmt(c['p99_ms'], '.2f'), fmt(c['max_ms'], '.1f'), '', ''])
     return markdown_table(['rate', '', 'p50 (ms)', 'p99 (ms)', 'max (ms)', 'dropped',
                            'longest gap, as published (periods)'], rows)
+
+
+def table_latency_over_floor(data: dict) -> list[str]:
+    """policy_latency.json: each task's and backend's p99 over the floor's, side by side."""
+    rows = []
+    for task, run in data['policy_latency'].items():
+        if not isinstance(run, dict):
+            continue
+        for b in ('jax', 'onnx'):
+            over, node = run['over_floor'][b], run[b]
+            rows.append([TASKS[task], b, fmt(over['hz50_p99'], '.2f'),
+                         fmt(over['hz500_p99'], '.2f'), fmt(over['hz500_longest_gap'], '.2f'),
+                         f"{node['hz50']['dropped']} / {node['hz500']['dropped']}",
+                         'yes' if run['meets_target'][b] else 'no'])
+    return markdown_table(['task', 'backend', 'p99 / floor, 50 Hz', 'p99 / floor, 500 Hz',
+                           'longest gap / floor, 500 Hz', 'dropped (50 / 500 Hz)',
+                           'p99 within 1.25 floor at 50 Hz, 0 dropped'], rows)
 
 
 def table_bags(data: dict) -> list[str]:

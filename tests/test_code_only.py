@@ -79,7 +79,7 @@ def test_over_ros_one_code_per_episode_at_its_start_and_no_commands(
         from std_msgs.msg import Float64MultiArray, String
         from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
-                       'code_only:=true', 'control_rate:=50.0', 'backend:=onnx')
+                       'code_only:=true', 'control_rate:=25.0', 'backend:=onnx')
         rclpy.init()
         mon = rclpy.create_node('monitor')
         got = {'codes': [], 'starts': [], 'commands': 0}
@@ -98,8 +98,9 @@ def test_over_ros_one_code_per_episode_at_its_start_and_no_commands(
         ex = SingleThreadedExecutor()
         ex.add_node(mon)
         spin_until(ex, lambda: codes.get_publisher_count() >= 1, 60, "the policy's code topic")
+        # At half real time: 25 steps a second, the node's control rate, 0.8 s an episode.
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'mode:=realtime',
-                    'episodes:=3', 'horizon:=20', 'start_delay:=2.0')
+                    'real_time_factor:=0.5', 'episodes:=3', 'horizon:=20', 'start_delay:=2.0')
         spin_until(ex, lambda: events.get_publisher_count() >= 1, 60, 'the episode topic')
         spin_until(ex, lambda: sim.poll() is not None, 120, 'the simulator to finish')
         assert sim.returncode == 0, 'sim rc'
@@ -118,7 +119,7 @@ def test_over_ros_one_code_per_episode_at_its_start_and_no_commands(
     assert got['command_publishers'] == got['stamp_publishers'] == got['commands'] == 0
     starts, (times, codes) = got['starts'], zip(*got['codes'], strict=True)
     assert len(starts) == len(codes) == 3, (starts, got['codes'])
-    # Each code after its episode's start, and before the next one's (episodes of 0.4 s). The
+    # Each code after its episode's start, and before the next one's (episodes of 0.8 s). The
     # monitor hears the two topics on their own ways: a code that is ready at the start may be
     # taken before the start that caused it (by a fraction of a millisecond, measured).
     assert all(start - 0.05 <= t for start, t in zip(starts, times, strict=True))
