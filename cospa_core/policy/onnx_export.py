@@ -137,7 +137,8 @@ def episode_input_doc(policy: DeployedPolicy) -> str:
         return (f"COSPA's predicted code of the coming episode: {policy.input_dim} floats, "
                 f'standardised, the predictor\'s forecast from the codes of the latest '
                 f'{policy.n_context} episodes (DeployedPolicy.predict). It is computed once '
-                'per episode outside this graph, by the policy node\'s "code only" mode, and '
+                'per episode outside this graph, by the policy node\'s "code only" mode '
+                '(on /cospa/predicted_code at each episode\'s start: docs/ros2_control.md), and '
                 'held for the whole episode; before any episode has been coded, '
                 f'{META}episode_input_default (the forecast from no codes)')
     support = policy.task.schedule.support()

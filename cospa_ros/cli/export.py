@@ -58,7 +58,9 @@ with ros2_control's ONNX policy controller (ros2_control_demos example 18, OnnxP
     updated once per episode; an empty [1, 0] tensor for Blind or a behaviour policy);
   - the output is already the joint command: set action_scale to 1 with no default offset
     (or bypass ActionProcessor); keep its rate and position limits as a safety net;
-  - set controller_manager's update_rate (and training_control_period) to 1 / cospa.control_dt.
+  - set controller_manager's update_rate (and training_control_period) to 1 / cospa.control_dt;
+  - run the policy node beside it with -p code_only:=true -p control_rate:=<1 / control_dt>:
+    it publishes each episode's code on /cospa/predicted_code (docs/ros2_control.md).
 """
 
 EPILOG = """\
