@@ -55,11 +55,13 @@ FUNCTIONS = {'abs': abs, 'min': min, 'max': max, 'len': len, 'sum': sum,
 METHODS = {'cospa': 'COSPA', 'vrnn': 'VRNN', 'borel': 'BOReL--', 'contrabar': 'ContraBAR--',
            'blind': 'Blind', 'oracle': 'Oracle'}
 TASKS = {'goal1d': '1D-Goal', 'goal2d': '2D-Goal', 'wind2d': '2D-Wind',
-         'ant_weight': 'Ant-Weight', 'ant_leg': 'Ant-Leg', 'barkour_weight': 'Barkour-Weight'}
+         'ant_weight': 'Ant-Weight', 'ant_leg': 'Ant-Leg', 'ant_wear': 'Ant-Wear',
+         'barkour_weight': 'Barkour-Weight', 'barkour_wear': 'Barkour-Wear'}
 # Per task: the format of a return (mean, CI, IQM) and of one seed's return.
 RETURN_FORMAT = {'goal1d': ('.2f', '.1f'), 'goal2d': ('.2f', '.1f'), 'wind2d': ('.2f', '.1f'),
                  'ant_weight': ('.1f', '.0f'), 'ant_leg': ('.1f', '.0f'),
-                 'barkour_weight': ('.2f', '.2f')}
+                 'ant_wear': ('.1f', '.0f'), 'barkour_weight': ('.2f', '.2f'),
+                 'barkour_wear': ('.2f', '.2f')}
 # The paper's figures are given to 2 decimals for the point masses and Barkour, whole for the Ants.
 PAPER_FORMAT = {'ant_weight': '.0f', 'ant_leg': '.0f'}
 PROBE = '.3f'

@@ -1,4 +1,5 @@
-"""The paper's legged tasks, Ant-Weight, Ant-Leg and Barkour-Weight, in MuJoCo.
+"""The legged tasks in MuJoCo: the paper's Ant-Weight, Ant-Leg and Barkour-Weight, as the paper
+defines them, and this project's Ant-Wear and Barkour-Wear, whose motors weaken and are renewed.
 
 A task is what the pipeline needs to know about a robot, as pure NumPy functions of what the
 robot publishes: JointState (position, velocity, in `joint_names` order) and, for the floating
@@ -299,6 +300,8 @@ def lowest_foot(model: mujoco.MjModel, qpos: np.ndarray) -> float:
     return float(np.min(data.geom_xpos[feet, 2] - model.geom_size[feet, 0]))
 
 
+WEAR = (1.0, 0.85, 0.7, 0.55, 0.4)  # the wear tasks' motor strength, episode by episode
+
 MUJOCO_TASKS: dict[str, MujocoTask] = {
     # z on the paper's sawtooth of period 5, listed: 0.5, 1.0, ..., 2.5 (torso mass x z).
     'ant_weight': MujocoTask(
@@ -314,4 +317,16 @@ MUJOCO_TASKS: dict[str, MujocoTask] = {
     'barkour_weight': MujocoTask(
         'barkour_weight', 'barkour', 'chassis_mass', horizon=1000, episodes_per_deployment=15,
         schedule=Schedule('cycle', values=(1.0, 1.75, 2.5, 3.25, 4.0))),
+    # Not the paper's: every motor's torque x z (robot_models.scale_actuator_strength), worn
+    # over five episodes from 1.0 to 0.4 and then renewed. Measured with the shipped behaviour
+    # policies, noiseless, per z 1.0 ... 0.4: the Ant's SAC walks at 2.7, 2.7, 2.3, 2.0 and
+    # 1.3 m/s; Barkour's gait at 0.4 makes a third of its 0.5 m/s, and holding the home targets
+    # there sinks it below its 0.18 m fall height (its knees at their 7.2 N m), which it does
+    # not at 0.42 or above: a policy blind to the wear walks as if the motors were new.
+    'ant_wear': MujocoTask(
+        'ant_wear', 'ant', 'actuator_strength', horizon=1000, episodes_per_deployment=20,
+        schedule=Schedule('cycle', values=WEAR)),
+    'barkour_wear': MujocoTask(
+        'barkour_wear', 'barkour', 'actuator_strength', horizon=1000,
+        episodes_per_deployment=15, schedule=Schedule('cycle', values=WEAR)),
 }

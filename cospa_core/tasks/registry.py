@@ -111,7 +111,7 @@ def _task_from_mapping(spec: object) -> Task:
     if not isinstance(fields.get('name'), str):
         raise ValueError(f'name must be a string, got {fields.get("name")!r}')
     if kind is MujocoTask and not (schedule.support() > 0).all():
-        raise ValueError(f'every z scales a body of the robot ({fields.get("hidden")}), so it '
+        raise ValueError(f'every z scales a part of the robot ({fields.get("hidden")}), so it '
                          f'must be above 0; the schedule gives {schedule.support().tolist()}')
     return kind(schedule=schedule, **fields)
 

@@ -48,8 +48,27 @@ def scale_chassis_mass(model_spec: mujoco.MjSpec, z: float) -> None:
     torso.fullinertia = torso.fullinertia * z
 
 
+def scale_actuator_strength(model_spec: mujoco.MjSpec, z: float) -> None:
+    """Ant-Wear and Barkour-Wear: every actuator's force x z, for every command and state.
+
+    MuJoCo's actuator force is gain * ctrl + bias, clipped to the force range. Scaling the gain,
+    the bias and the range together makes it exactly z times the nominal force: a worn motor
+    (a smaller torque constant) whose driver, current limit and commands are unchanged. On the
+    Ant's motors (gain 1, no bias, no range) that is the torque 150 z ctrl, what scaling the
+    gear gives; on Barkour's position actuators the whole PD law, z (Kp (target - q) - Kd
+    qdot), and its torque limit, 18 z N m, so that the same target gives less torque. Scaling
+    the gear instead would not do for Barkour: a joint's actuator length is gear * q, so its
+    Kp would act on a wrong angle. Joint damping and armature are the joint's, not the motor's,
+    and are kept.
+    """
+    for actuator in model_spec.actuators:
+        actuator.gainprm = actuator.gainprm * z
+        actuator.biasprm = actuator.biasprm * z
+        actuator.forcerange = actuator.forcerange * z
+
+
 EDITS = {'torso_mass': scale_torso_density, 'leg_length': scale_leg_length,
-         'chassis_mass': scale_chassis_mass}
+         'chassis_mass': scale_chassis_mass, 'actuator_strength': scale_actuator_strength}
 
 
 @functools.lru_cache(maxsize=64)

@@ -48,21 +48,23 @@ _TD3BC_PAPER = {
                    policy_freq=1, **_NO_SMOOTHING),  # the reference YAML's policy_freq
 }
 # The legged robots: the reference's Ant settings (2 x 128 units, layer norm, 2M updates), which
-# the paper also used for Barkour; TD3+BC's original alpha and learning rate.
-_TD3BC_PAPER.update(dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), dict(
+# the paper also used for Barkour; TD3+BC's original alpha and learning rate. The wear tasks,
+# which are not the paper's, take their robot's settings.
+_LEGGED = ('ant_weight', 'ant_leg', 'ant_wear', 'barkour_weight', 'barkour_wear')
+_TD3BC_PAPER.update(dict.fromkeys(_LEGGED, dict(
     layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=2_000_000,
     hidden=(128, 128), **_NO_SMOOTHING)))
 # The reference code's CPC step counts (its YAML's vae.train_steps).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000,
-                    'ant_weight': 300_000, 'ant_leg': 300_000, 'barkour_weight': 300_000}
+                    **dict.fromkeys(_LEGGED, 300_000)}
 
 # What the baselines' VAEs reconstruct: the reward where z moves the goal, the state change where
-# it changes the dynamics (wind, a payload, a leg's length).
-_DECODE = {'goal1d': 'reward', 'goal2d': 'reward', 'wind2d': 'next_obs', 'ant_weight': 'next_obs',
-           'ant_leg': 'next_obs', 'barkour_weight': 'next_obs'}
+# it changes the dynamics (wind, a payload, a leg's length, a motor's strength).
+_DECODE = {'goal1d': 'reward', 'goal2d': 'reward', 'wind2d': 'next_obs',
+           **dict.fromkeys(_LEGGED, 'next_obs')}
 # BOReL--'s inference truncation T (reference notes section 6): 50 steps on Ant-Weight, 10 on the
-# others. ContraBAR-- uses the same T.
-_INFERENCE_STEPS = {'ant_weight': 50}
+# others (Ant-Wear takes Ant-Weight's). ContraBAR-- uses the same T.
+_INFERENCE_STEPS = {'ant_weight': 50, 'ant_wear': 50}
 
 # CPU budgets: a larger learning rate and a subset of in-batch negatives (the paper's own
 # N^- negatives) cut CPC's cost ~10x; the 2D-Goal probe still reaches >= 0.99.
@@ -78,7 +80,7 @@ _FAST = {
     # The reference's Ant archive keeps 100 deployments of 20 x 1000 steps (2M transitions). On
     # the SAC archive (behaviour 2092), Blind scored 1390 after 20k TD3+BC updates and 2242
     # after 80k (docs/results.md).
-    **dict.fromkeys(('ant_weight', 'ant_leg', 'barkour_weight'), dict(
+    **dict.fromkeys(_LEGGED, dict(
         td3bc_steps=80_000, cpc_steps=3_000, predictor_steps=1_000, n_deployments=100)),
 }
 
