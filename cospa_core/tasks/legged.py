@@ -318,11 +318,12 @@ MUJOCO_TASKS: dict[str, MujocoTask] = {
         'barkour_weight', 'barkour', 'chassis_mass', horizon=1000, episodes_per_deployment=15,
         schedule=Schedule('cycle', values=(1.0, 1.75, 2.5, 3.25, 4.0))),
     # Not the paper's: every motor's torque x z (robot_models.scale_actuator_strength), worn
-    # over five episodes from 1.0 to 0.4 and then renewed. Measured with the shipped behaviour
-    # policies, noiseless, per z 1.0 ... 0.4: the Ant's SAC walks at 2.7, 2.7, 2.3, 2.0 and
-    # 1.3 m/s; Barkour's gait at 0.4 makes a third of its 0.5 m/s, and holding the home targets
-    # there sinks it below its 0.18 m fall height (its knees at their 7.2 N m), which it does
-    # not at 0.42 or above: a policy blind to the wear walks as if the motors were new.
+    # over five episodes from 1.0 to 0.4 and then renewed. The shipped behaviour policies, blind
+    # to z, noiseless, 8 episodes per z from 1.0 to 0.4: the Ant's SAC returns 2747, 2512,
+    # 2069, 1810 and 1390 (2.7 to 1.3 m/s); Barkour's gait makes 0.49, 0.70, 0.64, 0.62 and
+    # 0.17 m/s of its 0.5 (returns 20.1 to 27.1, and 18.8 at 0.4), and holding the home
+    # targets at 0.4 sinks it below its 0.18 m fall height (its knees at their 7.2 N m), which
+    # it does not at 0.42 or above.
     'ant_wear': MujocoTask(
         'ant_wear', 'ant', 'actuator_strength', horizon=1000, episodes_per_deployment=20,
         schedule=Schedule('cycle', values=WEAR)),
