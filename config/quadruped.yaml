@@ -15,7 +15,8 @@ kind: robot                  # a robot of your own (not a variant of a built-in 
 name: quadruped              # what bags, checkpoints and runs call it
 defaults: barkour_weight     # whose training settings it takes (training/configs.py): any
                              # built-in task; the legged ones (ant_weight, ant_leg,
-                             # barkour_weight) share theirs. Default: barkour_weight
+                             # ant_wear, barkour_weight, barkour_wear) share theirs.
+                             # Default: barkour_weight
 floating_base: true          # true: /odom beside /joint_states. Default: false (a fixed base)
 
 # What /commands means to the robot's driver: position (rad or m), velocity or effort. It is

@@ -103,7 +103,7 @@ class EpisodeNode(Node):
         super().__init__('episode_node')
         param = functools.partial(declare_read_only, self)
         spec = param('task', '', 'the task the robot runs: goal1d, goal2d, wind2d, ant_weight, '
-                     'ant_leg, barkour_weight, or a task YAML path')
+                     'ant_leg, ant_wear, barkour_weight, barkour_wear, or a task YAML path')
         if not spec:
             raise ParameterError('task: none given; pass -p task:=NAME, the task the robot '
                                  'runs (a built-in name or a task YAML path)')

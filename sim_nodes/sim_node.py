@@ -151,7 +151,8 @@ class SimNode(Node):
         param = functools.partial(declare_read_only, self)
         try:
             task = get_task(param('task', 'goal2d', 'goal1d, goal2d, wind2d, ant_weight, '
-                                  'ant_leg, barkour_weight, or a task YAML path'))
+                                  'ant_leg, ant_wear, barkour_weight, barkour_wear, or a '
+                                  'task YAML path'))
         except ValueError as error:
             raise ParameterError(f'task: {error}') from None
         episodes = param('episodes', 0, 'episodes per deployment (0: the task\'s M)',

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from cospa_core.tasks.interface import RobotState
+from cospa_core.tasks.legged import MUJOCO_TASKS
 from cospa_core.tasks.registry import TASKS
 from cospa_ros.contract import EPISODE_END, EPISODE_START, TIMING_REALTIME, EpisodeEvent
 from sim_nodes.lockstep import LockstepRun, Reward, SimTime, State
@@ -40,7 +41,7 @@ def stacked(states: list[RobotState]) -> RobotState:
     return RobotState(*(np.stack(x) for x in zip(*states, strict=True)))
 
 
-@pytest.mark.parametrize('name', ['ant_weight', 'ant_leg', 'barkour_weight'])
+@pytest.mark.parametrize('name', sorted(MUJOCO_TASKS))   # every legged task
 def test_z_changes_between_episodes_only_and_the_reward_is_the_tasks(name):
     task = dataclasses.replace(TASKS[name], horizon=8, episodes_per_deployment=6)
     run = LockstepRun(task, deployments=1)

@@ -70,8 +70,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                           help='record with this behaviour policy. Omitted, the point-mass '
                                'tasks train one and the legged tasks record with the one shipped '
                                'for them: policies/ant_weight (SAC, 2489 averaged over z), '
-                               'policies/ant_leg (the same actor) and policies/barkour_weight '
-                               '(the trotting gait as a network)')
+                               'policies/ant_leg and policies/ant_wear (the same actor), '
+                               'policies/barkour_weight (the trotting gait as a network) and '
+                               'policies/barkour_wear (the same gait)')
     generate.add_argument('--behaviour-out', type=Path,
                           help='also save the trained behaviour policy here (point-mass tasks)')
     generate.add_argument('--noise-levels', type=noise_levels, metavar='STD[,STD...]',
@@ -95,7 +96,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                           help='an archive (a directory of deployment bags) or one bag')
     validate.add_argument('--task', metavar='T',
                           help='the task the archive must match: a built-in name (goal1d, '
-                          'goal2d, wind2d, ant_weight, ant_leg, barkour_weight) or a task YAML; '
+                          'goal2d, wind2d, ant_weight, ant_leg, ant_wear, barkour_weight, '
+                          'barkour_wear) or a task YAML; '
                           'default: the task recorded in the bags')
     validate.add_argument('--salvage', action='store_true',
                           help='read cut-off bags (no metadata.yaml, or an mcap cut mid-write) '
@@ -120,7 +122,8 @@ def register(commands: argparse._SubParsersAction) -> None:
         '(its joints, observation, reward; config/quadruped.yaml).',
         epilog=EPILOG)
     task.add_argument('task', metavar='TASK', help='a built-in name (goal1d, goal2d, wind2d, '
-                      'ant_weight, ant_leg, barkour_weight) or a task YAML')
+                      'ant_weight, ant_leg, ant_wear, barkour_weight, barkour_wear) or a '
+                      'task YAML')
     task.add_argument('--joint-names', action='store_true',
                       help='print the joint names instead, as the JSON list of the bag\'s '
                       'cospa.joint_names metadata (the order of JointState and /commands)')

@@ -1,4 +1,4 @@
-<!-- The Ant of COSPA's Ant-Weight and Ant-Leg tasks, written by this project.
+<!-- The Ant of COSPA's Ant-Weight and Ant-Leg tasks (and Ant-Wear), written by this project.
 
      Every number is Brax's envs/assets/ant.xml (brax 0.14.2, the Ant COSPA builds on) unless a
      comment says otherwise. Kept from Brax: the torso sphere, four legs of three capsules (a
@@ -7,8 +7,9 @@
      are listed in joint order (Brax lists hip_4 first), so that commands, JointState and
      observations share one order; Brax's <custom> block (its own solver numerics) is dropped.
 
-     cospa_core/mujoco_models.py edits this file per hidden parameter z: the torso geom's
-     density (Ant-Weight) and every leg length (Ant-Leg); masses follow from the geometry. -->
+     cospa_core/tasks/robot_models.py edits this file per hidden parameter z: the torso geom's
+     density (Ant-Weight) and every leg length (Ant-Leg), masses following from the geometry;
+     or every motor's gain (Ant-Wear: the torque 150 z ctrl). -->
 <mujoco model="ant">
   <!-- Degrees as in Brax's file. Masses and inertias from the geoms (inertiafromgeom). -->
   <compiler angle="degree" inertiafromgeom="true"/>

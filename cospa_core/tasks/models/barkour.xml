@@ -13,7 +13,8 @@
      joint axes and so the signs and ranges of the angles are vB's. Left and right legs, and
      front and hind legs, are mirror images; vB's legs differ from the mirror by at most 0.2 mm.
 
-     cospa_core/mujoco_models.py scales the torso's mass and inertia by z (Barkour-Weight). -->
+     cospa_core/tasks/robot_models.py scales the torso's mass and inertia by z (Barkour-Weight),
+     or every actuator's gain, bias and force range (Barkour-Wear: z times the force). -->
 <mujoco model="barkour">
   <compiler angle="radian"/>
   <!-- [tut]: physics step 0.004 s, 5 per control step of 0.02 s. [vB]'s MJX numerics: 1 solver
