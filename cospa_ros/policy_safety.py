@@ -146,8 +146,10 @@ class SafetyLatch:
         self._deactivated = False        # a deactivate came since the trip
 
     def trip(self, cause: str, detail: str) -> bool:
-        """Latch; True if this trip latched it (the first reason holds)."""
+        """Latch; True if this trip latched it (the first reason holds, but a trip after a
+        deactivate needs another deactivate before an activate clears it)."""
         if self.reason is not None:
+            self._deactivated = False
             return False
         self.reason, self._deactivated = f'{cause}: {detail}', False
         return True

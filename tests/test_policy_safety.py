@@ -252,6 +252,16 @@ def test_the_latch_keeps_its_first_reason() -> None:
     assert latch.activated() and latch.reason is None
 
 
+def test_a_trip_while_latched_and_inactive_is_not_cleared_by_the_next_activation() -> None:
+    latch = SafetyLatch()
+    latch.trip('e-stop', 'a')
+    latch.deactivated()
+    assert not latch.trip('e-stop', 'b')           # again, while inactive: first reason holds
+    assert not latch.activated() and latch.reason == 'e-stop: a'
+    latch.deactivated()
+    assert latch.activated() and latch.reason is None
+
+
 # -- the state period and the forward pass -------------------------------------------------------
 
 def test_the_period_warning_is_throttled_and_spares_a_faster_broadcaster(caplog) -> None:
