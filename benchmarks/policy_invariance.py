@@ -1,7 +1,8 @@
 """Is an episode's code a function of the drift, or of the policy that played it? (issue 28)
 
     .venv/bin/python benchmarks/policy_invariance.py [--tasks goal1d,goal2d] [--seeds 5]
-        [--methods cospa,vrnn] [--budget fast] [--seed 0] [--set cpc.dynamics_weight=1]
+        [--methods cospa,vrnn] [--budget fast] [--seed 0]
+        [--set behaviour_noise_levels=(0.1,0.5,1.0)]
 
 Per task, in one run: the behaviour policy records the archive (as `cospa bags generate`),
 and each method trains on it beside the Oracle (`pipeline.fit`). On the held-out deployments,
@@ -27,15 +28,24 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from robustness import check_settings, overridden
+
+if TYPE_CHECKING:
+    import jax
+
+    from cospa_core.config import PipelineConfig
+    from cospa_core.deployments import Deployments
+    from cospa_core.tasks.point_mass import PointMassTask
 
 ROOT = Path(__file__).resolve().parent.parent
 PLAYERS = ('behaviour', 'own', 'oracle')
 
 
-def method_codes(config, method: str, policy: dict, played) -> np.ndarray:
+def method_codes(config: PipelineConfig, method: str, policy: dict,
+                 played: Deployments) -> np.ndarray:
     """Each seed's code of every episode of played [S, N, M, H, ...] (or one archive [N, M, H]
     shared by every seed): [S, N, M, d]."""
     import jax
@@ -57,7 +67,8 @@ def method_codes(config, method: str, policy: dict, played) -> np.ndarray:
         policy['vrnn'], policy['feature_norm'], played))
 
 
-def oracle_play(task, config, policy: dict, held, key):
+def oracle_play(task: PointMassTask, policy: dict, held: Deployments,
+                key: jax.Array) -> Deployments:
     """The Oracle's every seed on the held-out deployments' z: [S, N, M, H, ...]."""
     import jax
     import jax.numpy as jnp
@@ -111,7 +122,7 @@ def run_task(task_name: str, methods: tuple[str, ...], seeds: int, budget: str, 
                         jax.random.fold_in(key, 1), progress=False, curves=False)
     n_context = config.predictor.context
     labels = class_ids(np.asarray(held.hidden), task.schedule.support())
-    oracle = oracle_play(task, config, results['oracle'].policy, held, jax.random.fold_in(key, 2))
+    oracle = oracle_play(task, results['oracle'].policy, held, jax.random.fold_in(key, 2))
     out = {}
     for method in methods:
         policy = results[method].policy
@@ -147,7 +158,7 @@ def main() -> None:
     parser.add_argument('--budget', default='fast')
     parser.add_argument('--seed', type=int, default=0, help='the archive and training key')
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
-                        help='a config override, e.g. cpc.dynamics_weight=1')
+                        help='a config override, e.g. behaviour_noise_levels=(0.1,0.5,1.0)')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'policy_invariance.json')
     args = parser.parse_args()
     check_settings(parser, args.set)

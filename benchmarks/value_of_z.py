@@ -23,17 +23,23 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import jax
+
+    from cospa_core.config import TD3Config
+    from cospa_core.tasks.point_mass import PointMassTask
 
 ROOT = Path(__file__).resolve().parent.parent
 EVAL_DEPLOYMENTS = 200
 
 
-def z_observed(task):
+def z_observed(task: PointMassTask) -> PointMassTask:
     """`task` whose observation carries z standardised over the schedule's support, as the
     Oracle's input does (`cospa_core.policy.codes.hidden_feature`)."""
-    import jax
     import jax.numpy as jnp
 
     from cospa_core.tasks.point_mass import PointMassTask
@@ -60,7 +66,8 @@ def z_observed(task):
     return ZObserved(**{f.name: getattr(task, f.name) for f in dataclasses.fields(task)})
 
 
-def score(task, config, params, hidden, key) -> tuple[float, dict[str, float]]:
+def score(task: PointMassTask, config: TD3Config, params: dict, hidden: jax.Array,
+          key: jax.Array) -> tuple[float, dict[str, float]]:
     """Mean episode return of the noiseless policy over `hidden` [N, M], and per value of z."""
     import jax
 
