@@ -15,6 +15,7 @@ from cospa_core.behaviour.legged import policy_act_fn, train_behaviour
 from cospa_core.learners.sac import MujocoSACConfig
 from cospa_core.learners.td3_mujoco import MujocoTD3Config
 from cospa_core.policy.checkpoint import CheckpointError
+from cospa_core.tasks.legged import MUJOCO_TASKS
 from cospa_core.tasks.registry import TASKS
 
 TASK = dataclasses.replace(TASKS['ant_weight'], horizon=50, episodes_per_deployment=4)
@@ -131,7 +132,7 @@ def test_the_shipped_ant_policy_walks_and_records_ant_weight_by_default(tmp_path
     from cospa_core.sim.rollout import per_z_figures, play_episodes
     from cospa_ros.bag_format import validate_archive
     from cospa_ros.shipped import behaviour_policy
-    for name in ('ant_weight', 'ant_leg', 'barkour_weight'):   # every legged task has one
+    for name in MUJOCO_TASKS:   # every legged task has one
         assert load_policy(behaviour_policy(name), TASKS[name]).method == 'behaviour', name
     task = TASKS['ant_weight']
     path = behaviour_policy('ant_weight')
