@@ -153,6 +153,13 @@ def configure_controller(settings: PolicySettings, log: Log) -> PolicyController
         raise ConfigureError('code_only needs control_rate: the rate the external controller '
                              'commands at (1 / the export\'s cospa.control_dt), at which the '
                              'node pairs what it saw into the episodes it encodes')
+    shaping = [name for name in ('blend_periods', 'rate_limit', 'max_tilt')
+               if getattr(settings, name)]
+    if settings.code_only and shaping:
+        raise ConfigureError(f'code_only refuses {", ".join(shaping)}: they shape or latch '
+                             'commands, and in code-only mode the external controller '
+                             'commands, not the node, so its codes would come from commands '
+                             'the robot never received')
     try:
         task = get_task(settings.task) if settings.task else None
         policy = load_policy(settings.checkpoint, task=task, seed=settings.seed,

@@ -49,7 +49,9 @@ JAX, but the process still loads it: the checkpoint loads into JAX arrays, and C
 encoder and predictor are JAX, on the context worker. With `code_only` (and a `control_rate`)
 the node commands nothing and has no /commands or /cospa/command_stamp: it publishes each
 episode's code on /cospa/predicted_code at the episode's start (`cospa_ros.code_only`), for an
-external controller that runs the exported graph (docs/ros2_control.md).
+external controller that runs the exported graph (docs/ros2_control.md). Nor has it /cospa/estop
+(its latch would stop nothing: stop the external controller) or `blend_periods`, `rate_limit`
+and `max_tilt` (refused: they shape commands it does not send).
 """
 from __future__ import annotations
 
@@ -199,9 +201,12 @@ class PolicyNode(LifecycleNode):
         if self.controller.task.needs_odometry:
             self._policy_subscriptions.append(self.create_subscription(
                 Odometry, ODOMETRY_TOPIC, self._on_odometry, DATA_QOS))
-        self._policy_subscriptions.append(self.create_subscription(
-            Bool, ESTOP_TOPIC, self._on_estop, DATA_QOS))
-        self._estop_service = self.create_service(Trigger, ESTOP_TOPIC, self._on_estop_call)
+        self._estop_service = None
+        if self.codes is None:  # code only: the external controller is the one to stop
+            self._policy_subscriptions.append(self.create_subscription(
+                Bool, ESTOP_TOPIC, self._on_estop, DATA_QOS))
+            self._estop_service = self.create_service(Trigger, ESTOP_TOPIC,
+                                                      self._on_estop_call)
         self._deadline = self.create_timer(settings.timeout, self._on_watchdog,
                                            clock=self._steady)
         self._policy_timers = [
@@ -221,7 +226,8 @@ class PolicyNode(LifecycleNode):
             self.destroy_timer(timer)
         for subscription in self._policy_subscriptions:
             self.destroy_subscription(subscription)
-        self.destroy_service(self._estop_service)
+        if self._estop_service is not None:
+            self.destroy_service(self._estop_service)
         for publisher in (self.command_pub, self.stamp_pub):
             if publisher is not None:  # none in code-only mode
                 self.destroy_lifecycle_publisher(publisher)

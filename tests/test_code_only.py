@@ -6,7 +6,8 @@ while the worker encodes the episode that just ended, then gives the worker's pr
 input the controller then acts on, once. In a ROS graph on loopback (its own netns, domain 10):
 the node with `code_only` beside the simulator in real time publishes one code per episode,
 each after its episode's start and before the next one's, and has no /commands or
-/cospa/command_stamp publisher. A lockstep or blind code-only node is refused.
+/cospa/command_stamp publisher, and no /cospa/estop. A lockstep or blind code-only node is
+refused, and so is one with blend_periods, rate_limit or max_tilt.
 """
 from __future__ import annotations
 
@@ -70,6 +71,12 @@ def test_a_code_only_node_needs_a_control_rate_and_a_code() -> None:
     with pytest.raises(ConfigureError, match='a behaviour policy has no episode code'):
         configure_controller(PolicySettings(checkpoint=str(ant), code_only=True,
                                             control_rate=20.0), logging.getLogger('test'))
+    for shaping in ({'blend_periods': 10}, {'rate_limit': 0.1}, {'max_tilt': 0.5}):
+        with pytest.raises(ConfigureError, match=f'code_only refuses {next(iter(shaping))}: '
+                           '.* commands the robot never received'):
+            configure_controller(PolicySettings(checkpoint=str(ant), code_only=True,
+                                                control_rate=20.0, **shaping),
+                                 logging.getLogger('test'))
 
 
 @needs_netns
@@ -107,6 +114,8 @@ def test_over_ros_one_code_per_episode_at_its_start_and_no_commands(
         spin_for(ex, 2.0)
         got['command_publishers'] = mon.count_publishers('/commands')
         got['stamp_publishers'] = mon.count_publishers('/cospa/command_stamp')
+        got['estop'] = (mon.count_subscribers('/cospa/estop')
+                        + sum(n == '/cospa/estop' for n, _ in mon.get_service_names_and_types()))
         policy.send_signal(signal.SIGINT)
         got['policy_rc'] = policy.wait(timeout=30)
         (OUT / 'got.json').write_text(json.dumps(got))
@@ -117,6 +126,7 @@ def test_over_ros_one_code_per_episode_at_its_start_and_no_commands(
     assert got['policy_rc'] == 0 and 'Traceback' not in log
     assert 'backend onnx, code only' in log and '(code only)' in log
     assert got['command_publishers'] == got['stamp_publishers'] == got['commands'] == 0
+    assert got['estop'] == 0                          # no e-stop topic or service to mislead
     starts, (times, codes) = got['starts'], zip(*got['codes'], strict=True)
     assert len(starts) == len(codes) == 3, (starts, got['codes'])
     # Each code after its episode's start, and before the next one's (episodes of 0.8 s). The
