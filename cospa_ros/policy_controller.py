@@ -271,14 +271,17 @@ class PolicyController:
         reports, self._reports = self._reports, []
         return reports
 
-    def status(self, now_ns: int) -> Status:
+    def status(self, now_ns: int, timing: bool = True) -> Status:
+        """What the diagnostics report; `timing` False leaves out the forward pass's
+        percentiles (a sort of the window), for a caller that only compares the conditions."""
         self._adopt_results()
         age = None if self._last_state_ns is None else (now_ns - self._last_state_ns) / 1e9
         return Status(self.active, age, self.stale(now_ns),
                       self._context_episodes, self.needs_context, self._drift_alarm,
                       self._drift_distance, self._finished, self.dropped_states,
                       self.drops[NO_ODOMETRY], self.latch.reason,
-                      self._drop_log.invalid(now_ns), self._inference.percentiles_ms(),
+                      self._drop_log.invalid(now_ns),
+                      self._inference.percentiles_ms() if timing else None,
                       self._period.period)
 
     # -- the modes' hooks ------------------------------------------------------------------

@@ -303,9 +303,10 @@ class PolicyNode(LifecycleNode):
         self._publish(self.controller.tick(time.monotonic_ns()))
 
     def _on_watchdog(self) -> None:
-        self._publish(self.controller.watchdog(time.monotonic_ns()))
+        now = time.monotonic_ns()
+        self._publish(self.controller.watchdog(now))
         self._report()
-        if self.controller.status(time.monotonic_ns()).conditions != self._last_conditions:
+        if self.controller.status(now, timing=False).conditions != self._last_conditions:
             self._diagnose()
 
     # -- outputs ---------------------------------------------------------------------------

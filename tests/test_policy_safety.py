@@ -291,6 +291,8 @@ def test_the_forward_pass_times_are_over_the_latest_window() -> None:
     c.on_state(['x', 'y'], [0.0, 0.0], [], 0)
     c.tick(0)
     assert c.status(0).inference_ms is not None
+    untimed = c.status(0, timing=False)               # the watchdog's: the conditions only
+    assert untimed.inference_ms is None and untimed.conditions == c.status(0).conditions
     assert set(c.status(0).values('blind', False, 1.0)) >= {'inference_p50_ms',
                                                              'inference_p99_ms'}
     c.close()
