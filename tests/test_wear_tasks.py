@@ -1,10 +1,13 @@
 """Ant-Wear and Barkour-Wear: the motors' strength is z, the scheduled one, and it changes only
 between episodes, in the simulator node's stepper and in the one that records bags; the shipped
-behaviour policies are their robot's, and walk slower on worn motors (a few seconds each)."""
+behaviour policies are their robot's, walk slower on worn motors and record the tasks' bags
+(a few seconds each)."""
 from __future__ import annotations
 
 import copy
 import dataclasses
+import subprocess
+import sys
 
 import jax
 import mujoco
@@ -179,3 +182,21 @@ def test_barkour_wear_holds_its_home_pose_until_the_motors_are_at_0_4():
         heights[round(z, 2)] = data.qpos[2]
     assert min(heights[z] for z in (0.55, 0.7, 0.85, 1.0)) > 0.24, heights
     assert heights[0.4] < 0.18, heights
+
+
+def test_bags_generate_records_barkour_wear_with_its_shipped_policy(tmp_path):
+    """`cospa bags generate --task barkour_wear` finds policies/barkour_wear by itself, and its
+    bags record each episode's scheduled strength."""
+    from cospa_ros.bag_format import read_archive, validate_archive
+    from cospa_ros.shipped import behaviour_policy
+    archive = tmp_path / 'archive'
+    result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'bags', 'generate', '--task',
+                             'barkour_wear', '--out', str(archive), '--deployments', '1'],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    path = behaviour_policy('barkour_wear')
+    assert f'recording with the shipped behaviour policy {path}' in result.stdout
+    assert validate_archive(archive) == []
+    data = read_archive(archive, cache=False, progress=False)
+    assert data.task == MUJOCO_TASKS['barkour_wear']
+    np.testing.assert_allclose(data.deployments.hidden[0], np.tile(WEAR, 3), rtol=1e-6)
