@@ -197,8 +197,9 @@ class MujocoTask:
     def command(self, action: np.ndarray) -> np.ndarray:
         """The /commands values of policy actions in [-max_action, max_action].
 
-        Ant: the motor controls themselves (torque / 150 N m). Barkour: joint position targets
-        (rad), home + 0.3 a clipped to the tutorial's bounds, what a position controller takes.
+        Ant: the motor controls themselves (torque / 150 N m, on Ant-Wear / 150 z N m). Barkour:
+        joint position targets (rad), home + 0.3 a clipped to the tutorial's bounds, what a
+        position controller takes.
         """
         action = np.clip(action, -self.max_action, self.max_action)
         if self.robot == 'ant':
