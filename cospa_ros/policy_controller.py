@@ -106,6 +106,7 @@ class PolicyController:
                          if self.task.needs_odometry else None)
         self.command_stamp_ns = 0               # the stamp of the latest command's state
         self._last_state_ns: int | None = None
+        self.valid_states = 0                   # valid states taken: did a message bring one
         self._active_since_ns: int | None = None
         self._stale_sent = False
         self._finished = 0
@@ -125,11 +126,6 @@ class PolicyController:
     @property
     def dropped_states(self) -> int:
         return self.drops.total()
-
-    @property
-    def last_state_ns(self) -> int | None:
-        """When the latest valid state was taken (None: none yet)."""
-        return self._last_state_ns
 
     # -- inputs ----------------------------------------------------------------------------
 
@@ -194,6 +190,7 @@ class PolicyController:
         if self._stale_sent:
             self.log.info('state stream is back')
         self._last_state_ns, self._stale_sent = now_ns, False
+        self.valid_states += 1
         if not self.lockstep:
             self._period.state(now_ns)
         if self.max_tilt > 0 and self.active and self.task.needs_odometry and (

@@ -101,9 +101,8 @@ DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a chang
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
 SIGNAL_POLL_S = 0.1        # the longest a signal waits for the executor to return to Python
 LEVELS = {'e-stop': DiagnosticStatus.ERROR, 'tilt cutoff': DiagnosticStatus.ERROR,
-          'invalid state': DiagnosticStatus.WARN,
-          'stale state': DiagnosticStatus.ERROR, 'drift alarm': DiagnosticStatus.WARN,
-          'no context yet': DiagnosticStatus.WARN}
+          'invalid state': DiagnosticStatus.WARN, 'stale state': DiagnosticStatus.ERROR,
+          'drift alarm': DiagnosticStatus.WARN, 'no context yet': DiagnosticStatus.WARN}
 
 
 def _stamp_ns(msg: JointState | Odometry) -> int:
@@ -115,7 +114,6 @@ class PolicyNode(LifecycleNode):
 
     def __init__(self) -> None:
         super().__init__('policy_node')
-
         for name, default, description, value_range in PARAMETERS:
             declare_read_only(self, name, default, description, value_range)
         declare_read_only(self, 'autostart', True, 'configure and activate at start')
@@ -152,8 +150,7 @@ class PolicyNode(LifecycleNode):
 
     @logged_transition
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        command = self.controller.deactivate()
-        self._publish(command)
+        self._publish(command := self.controller.deactivate())
         self._unsent.clear()  # not sent by now: never replayed after the next activate
         self.get_logger().info('inactive: ' + ('published the safe command; holding' if command
                                                is not None else 'the deployment has ended'))
@@ -205,10 +202,9 @@ class PolicyNode(LifecycleNode):
         if self.codes is None:  # code only: the external controller is the one to stop
             self._policy_subscriptions.append(self.create_subscription(
                 Bool, ESTOP_TOPIC, self._on_estop, DATA_QOS))
-            self._estop_service = self.create_service(Trigger, ESTOP_TOPIC,
-                                                      self._on_estop_call)
-        self._deadline = self.create_timer(settings.timeout, self._on_watchdog,
-                                           clock=self._steady)
+            self._estop_service = self.create_service(Trigger, ESTOP_TOPIC, self._on_estop_call)
+        self._deadline = self.create_timer(settings.timeout, self._on_deadline, clock=self._steady,
+                                           autostart=False)  # armed by each valid state
         self._policy_timers = [
             self._deadline,
             self.create_timer(settings.watchdog_period, self._on_watchdog, clock=self._steady),
@@ -262,22 +258,27 @@ class PolicyNode(LifecycleNode):
     # -- callbacks -------------------------------------------------------------------------
 
     def _on_state(self, msg: JointState) -> None:
-        now = time.monotonic_ns()
+        taken = self.controller.valid_states
         self._publish(self.controller.on_joint_state(msg.name, msg.position, msg.velocity,
-                                                     now, _stamp_ns(msg)))
-        self._rearm(now)
+                                                     time.monotonic_ns(), _stamp_ns(msg)))
+        self._rearm(taken)
 
     def _on_odometry(self, msg: Odometry) -> None:
-        now = time.monotonic_ns()
-        self._publish(self.controller.on_odometry(_stamp_ns(msg), odometry_values(msg), now))
-        self._rearm(now)
+        taken = self.controller.valid_states
+        self._publish(self.controller.on_odometry(_stamp_ns(msg), odometry_values(msg),
+                                                  time.monotonic_ns()))
+        self._rearm(taken)
 
-    def _rearm(self, now_ns: int) -> None:
-        """After a message: a valid state taken at `now_ns` re-arms the stale deadline, so
-        that the safe command comes state_timeout after it, whatever the watchdog's phase."""
-        if self.controller.last_state_ns == now_ns:
+    def _rearm(self, taken: int) -> None:
+        """A valid state taken (the count was `taken` before the message) re-arms the one-shot
+        deadline: the safe command comes state_timeout after it, whatever the watchdog's phase."""
+        if self.controller.valid_states != taken:
             self._deadline.reset()
         self._report()
+
+    def _on_deadline(self) -> None:
+        self._deadline.cancel()  # one-shot: the next valid state re-arms it
+        self._on_watchdog()
 
     def _on_code_event(self, event: EpisodeEvent) -> None:
         """Code only: an episode_start's code goes out at once where it is ready."""
@@ -368,9 +369,8 @@ class PolicyNode(LifecycleNode):
         self.diagnostics_pub.publish(array)
 
 
-# While the context worker encodes an episode in Python, the executor's thread waits for the
-# GIL up to the switch interval (5 ms by default, 2.5 control periods at 500 Hz): a shorter one
-# bounds how long a command can wait behind it.
+# While the context worker encodes in Python, the executor's thread waits for the GIL up to the
+# switch interval (5 ms by default, 2.5 periods at 500 Hz): a shorter one bounds a command's wait.
 GIL_SWITCH_INTERVAL_S = 0.0005
 
 

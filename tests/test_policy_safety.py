@@ -130,6 +130,9 @@ def test_invalid_states_do_not_keep_a_control_rate_commanding_from_an_older_stat
     assert all(ticks[k][0] is not None and ticks[k][1] is None for k in (1, 2, 3))
     assert all(ticks[k][0] is None for k in (4, 5, 6, 7))         # 80 ms > 60 ms
     assert all(np.array_equal(ticks[k][1], GOAL2D.safe_command) for k in (4, 5, 6, 7))
+    assert c.valid_states == 1                    # what re-arms the node's stale deadline
+    c.on_state(['x', 'y'], [0.0, 0.0], [], 9 * 20 * MS)
+    assert c.valid_states == 2
     c.close()
 
 
