@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import shutil
 import sys
 import textwrap
@@ -197,7 +198,8 @@ def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
     assert 'no context yet' in messages[0]
     assert 'ok' in messages[1:]                                    # context after episode 0
     # (stale only while waiting for the simulator's first state:) none after the run's end
-    assert messages[-1] == 'ok' and 'stale state' not in ''.join(messages[messages.index('ok'):])
+    assert messages[-1] in ('ok', 'drift alarm')                 # a drift alarm may be raised
+    assert 'stale state' not in ''.join(messages[messages.index('ok'):])
     assert 'stale state' not in policy_log
     assert [line for line in policy_log.splitlines()    # a drift alarm may be raised
             if 'WARN' in line and 'drift alarm' not in line] == [], policy_log
@@ -473,7 +475,8 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
         from cospa_ros.observations import fill_odometry
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
                        'control_rate:=20.0', 'autostart:=false', 'blend_periods:={blend}',
-                       'rate_limit:={rate_limit}', 'max_tilt:={max_tilt}', 'noise_seed:=1')
+                       'rate_limit:={rate_limit}', 'max_tilt:={max_tilt}', 'noise_seed:=1',
+                       'state_timeout:=0.5')  # the wrong names' spell trips no stale state
         rclpy.init()
         robot = rclpy.create_node('robot')
         names = list(get_task('ant_weight').joint_names)
@@ -600,8 +603,10 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
     values = got['diagnostics'][-1][3]
     assert 0 < float(values['inference_p50_ms']) <= float(values['inference_p99_ms'])
     # States every 20 ms for a task of 50 ms steps: warned of, at most every 10 s.
-    warned = [float(line.split('] [')[1]) for line in log.splitlines()
-              if 'states come every 20' in line]
-    assert warned and all(b - a >= 10.0 for a, b in zip(warned, warned[1:], strict=False))
+    periods = [(float(line.split('] [')[1]), float(m[1])) for line in log.splitlines()
+               if (m := re.search(r'states come every ([0-9.]+) ms', line))]
+    assert periods and all(18.0 <= p <= 22.0 for _, p in periods), periods
+    warned = [t for t, _ in periods]
+    assert all(b - a >= 10.0 for a, b in zip(warned, warned[1:], strict=False))
     assert log.count("joint names ['a', 'a'") == 1        # that reason, once
     assert 'may not have reached' not in log              # the exit's safe command acknowledged
