@@ -48,7 +48,7 @@ class EpisodeRecord:
     obs: list[np.ndarray | None] = field(default_factory=list)  # None: a dropped state
     commands: list[np.ndarray] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
-    dropped: bool = False  # a state of the robot's joints was dropped: the episode is no context
+    dropped: bool = False  # a state dropped, or the safe command sent: the episode is no context
 
     def add(self, state: RobotState, obs: np.ndarray | None) -> None:
         self.states.append(state)

@@ -27,7 +27,8 @@ value is dropped, and so is a floating base's JointState whose /odom never came
 (`OdometryPairing`); every drop is counted in one place, `_drop`, and warned of per reason
 (`DropLog`). The watchdog measures state age in wall time (the caller's steady clock, so a
 stopped /clock cannot hide a dead stream): once the latest state is older than
-`state_timeout`, the safe command is due (each mode says how often it is sent).
+`state_timeout`, the safe command is due (each mode says how often it is sent). An episode in
+which the safe command went out while active (latched or stale) is no context.
 
 Drift. Each encoded episode's code is compared with the training codes
 (`DeployedPolicy.drift_distance`); beyond the checkpoint's `drift_threshold` (a margin times
@@ -310,6 +311,9 @@ class PolicyController:
         """A command is returned (the policy's or the safe command), after `command_stamp_ns`
         was set."""
 
+    def _spoil(self) -> None:
+        """The safe command goes out while active: the episode underway is no context."""
+
     # -- internals -------------------------------------------------------------------------
 
     def _drop(self, reason: str, detail: str, stamp_ns: int, cause: str = 'state') -> None:
@@ -332,6 +336,8 @@ class PolicyController:
         """The one way out: the command of an action, clipped into the action bounds by
         `Task.command` (`command_from_action`), computed from the state stamped `stamp_ns` (0:
         none). Every command returned comes from here."""
+        if self.active and action is self._safe_action:  # latched or stale
+            self._spoil()
         command = command_from_action(action, self.task)
         self.command_stamp_ns = stamp_ns
         self._shaper.sent(self.task.action(command))
@@ -357,7 +363,8 @@ class PolicyController:
                           f'{steps} step(s) (not all commanded here): not used as context')
             return
         if episode.dropped:
-            self.log.info(f'episode {number}: a state was dropped: not used as context')
+            self.log.info(f'episode {number}: a state was dropped or the safe command sent: '
+                          'not used as context')
             return
         if self._worker is not None:
             self._worker.submit(number, episode, steps)

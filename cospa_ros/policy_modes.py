@@ -90,6 +90,10 @@ class LockstepController(PolicyController):
         if len(self._open[-1].obs) == self.horizon + 1:
             self._complete_episodes()
 
+    def _spoil(self) -> None:
+        if self._open and len(self._open[-1].obs) <= self.horizon:  # an episode underway
+            self._open[-1].dropped = True
+
     def _take(self, state: RobotState, stamp_ns: int) -> np.ndarray | None:
         self._states = [*self._states, state][-self.task.history:]
         obs = latest_observation(self.task, self._states, self._commands)
@@ -153,7 +157,7 @@ class EpisodeStreams:
     command_places: list[int] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
     reward_places: list[int] = field(default_factory=list)
-    dropped: bool = False                                # a state of the robot's was dropped
+    dropped: bool = False       # a state of the robot's was dropped, or the safe command sent
 
     def transitions(self, end: int, horizon: int, rewarded: bool) -> tuple[EpisodeRecord, int]:
         """The episode's transitions by the pairing rule, up to the episode_end's place `end`,
@@ -232,6 +236,9 @@ class ControlRateController(PolicyController):
             self._episode.command_places.append(self._place())
 
     def _hole(self, state: RobotState) -> None:
+        self._spoil()
+
+    def _spoil(self) -> None:
         if self._episode is not None:
             self._episode.dropped = True
 

@@ -242,7 +242,7 @@ def test_a_non_finite_last_state_still_ends_the_episode(caplog) -> None:
         assert state(c, float('nan')) is None                       # s_H, dropped
     assert all(cmd is not None for cmd in commands)
     assert [cmd is None for cmd in play_episode(c, [0.0, 0.0, 0.0])] == [False] * 3 + [True]
-    assert 'episode 0: a state was dropped: not used as context' in caplog.text
+    assert 'episode 0: a state was dropped or the safe command sent: not used' in caplog.text
     c.close()
 
 
@@ -284,6 +284,37 @@ def test_control_rate_episodes_come_from_events() -> None:
     report, = wait_reports(c, 1)
     assert report.steps == 3 and report.episode_return == -3.0
     np.testing.assert_array_equal(policy.encoded[0][3][:, 0], [1, 2, 3])
+    c.close()
+
+
+def test_an_episode_commanded_under_a_latch_or_a_stale_spell_is_no_context() -> None:
+    """The safe command sent while active, latched or stale, is no policy command: the episode
+    it went out in is not encoded (the next one is), in either mode."""
+    policy = StandIn()
+    c = controller(policy)                                      # lockstep, H = 3
+    c.estop('a test')
+    assert play_episode(c, [-1.0] * 3)[0] is not None          # the safe command, latched
+    c.deactivate()
+    c.activate(0)
+    play_episode(c, [-2.0] * 3)
+    report, = wait_reports(c, 1)
+    assert report.episode == 1 and len(policy.encoded) == 1
+    c.close()
+    policy = StandIn()
+    c = controller(policy, lockstep=False, state_timeout=0.05)
+    for episode, stale in enumerate((True, False)):
+        c.on_event(EpisodeEvent(EPISODE_START, 0, episode))
+        for k in range(3):
+            now = (100 * episode + 10 * k) * MS
+            c.on_state(['x'], [float(k)], [], now)
+            c.tick(now)
+            c.on_reward(-1.0)
+        if stale:
+            assert c.watchdog(now + 60 * MS) is not None        # the safe command, stale
+        c.on_state(['x'], [3.0], [], now + 70 * MS)
+        c.on_event(EpisodeEvent(EPISODE_END, 0, episode, (('steps', 3),)))
+    report, = wait_reports(c, 1)
+    assert report.episode == 1 and len(policy.encoded) == 1
     c.close()
 
 
@@ -562,7 +593,8 @@ def test_a_control_rate_episode_is_encoded_as_the_bag_reader_reads_it(tmp_path, 
     and the bag of the same messages (its commands with their stamps, and the safe command's
     zero stamp) reads into the same transitions, bit for bit: the code computed on the robot
     is the one training computes. Barkour's stacked observation, which the policy acted on,
-    is the one the bag reader gives each transition's state."""
+    is the one the bag reader gives each transition's state. The second episode, whose stale
+    spell brings the safe command (its zero stamp in the bag), is no context."""
     from helpers import (
         command_bytes,
         command_stamp_bytes,
@@ -624,7 +656,7 @@ def test_a_control_rate_episode_is_encoded_as_the_bag_reader_reads_it(tmp_path, 
     assert any(stamp is None for _, stamp in sent)            # the safe command went out
     wait_reports(c, 2)
     c.close()
-    assert len(policy.encoded) == 2
+    assert len(policy.encoded) == 1                           # the stale spell's: no context
     write_realtime_bag(tmp_path / 'a' / 'deployment_00000', task, messages)
     d = read_archive(tmp_path / 'a', cache=False, progress=False).deployments
     safe = np.float32(task.action(np.float32(task.safe_command)))
@@ -640,8 +672,5 @@ def test_a_control_rate_episode_is_encoded_as_the_bag_reader_reads_it(tmp_path, 
         for k, a in enumerate(action):   # the stacked observation the policy acted on for c_k
             acted = [seen for command, seen in sent if seen is not None and
                      np.allclose(task.action(np.float32(command)), a, atol=1e-6)]
-            if not acted:                # the safe command: it acted on no observation
-                np.testing.assert_allclose(a, task.action(task.safe_command), atol=1e-6)
-                continue
             np.testing.assert_allclose(policy.seen[acted[0] - 1], obs[k], rtol=1e-6,
                                        atol=1e-6)
