@@ -81,8 +81,9 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
              publish_at_close: bool = False) -> None:
     """Init rclpy, build and spin a node, and tear it all down however the spin ends.
 
-    Ctrl-C (KeyboardInterrupt) and a shutdown from outside, e.g. SIGTERM
-    (ExternalShutdownException), are a normal stop: the process exits 0 without a traceback.
+    A stop is normal, exit 0 and no traceback: with `publish_at_close`, a SIGINT or SIGTERM
+    (see below); otherwise Ctrl-C (KeyboardInterrupt) or a shutdown from outside, e.g. SIGTERM
+    (ExternalShutdownException).
     `close` runs before the node is destroyed (the logger closes its bag there); a node whose
     construction was interrupted has nothing to close. A non-zero int from `close` is the
     process's exit code (the logger's, when a deployment could not be recorded). ROS

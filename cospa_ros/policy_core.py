@@ -8,7 +8,8 @@ every rule:
   `ControlRateController`);
 * `cospa_ros.policy_controller`: what both modes share (`PolicyController`: the policy's
   input, the one clip of every command, the dropped states, the watchdog, the drift alarm,
-  the status), and the pairing of a floating base's JointState with its Odometry;
+  the status), over the safety rules of `cospa_ros.policy_safety` and the pairing of a
+  floating base's JointState with its Odometry in `cospa_ros.pairing`;
 * `cospa_ros.policy_context`: the context (episodes kept, encoded by a worker thread, the
   reports; `context_codes_from_archive` primes it from an archive).
 
@@ -57,9 +58,9 @@ PARAMETERS: tuple[tuple[str, object, str, tuple[float, float] | None], ...] = (
      'this many control periods (0: none; for a robot that holds the safe command when '
      'activated: from another pose the ramp would first pull it toward the safe one)',
      (0, 100_000)),
-    ('rate_limit', 0.0, 'the most each joint\'s command may change in one control period, as '
-     'a fraction of that joint\'s command range (0: no limit); the command is then clipped '
-     'into the task\'s limits', (0.0, 1.0)),
+    ('rate_limit', 0.0, 'the most each joint\'s command may change from one command to the next '
+     '(a tick at control_rate, a state in lockstep), as a fraction of that joint\'s command '
+     'range (0: no limit); the command is then clipped into the task\'s limits', (0.0, 1.0)),
     ('max_tilt', 0.0, 'floating base: a roll or pitch (rad, from /odom) past it latches the '
      'safe command, with an ERROR on /diagnostics, until deactivate and activate (0: off)',
      (0.0, 3.15)),

@@ -266,7 +266,8 @@ class ControlRateController(PolicyController):
 def make_controller(policy: DeployedPolicy, log: Log, *, lockstep: bool = True,
                     code_wait: float = 0.0, **shared: object) -> PolicyController:
     """The controller of the mode: lockstep (`code_wait` applies), or at a control rate.
-    `shared`: PolicyController's `state_timeout`, `context` and `odom_tolerance`."""
+    `shared`: PolicyController's `state_timeout`, `context`, `odom_tolerance`,
+    `blend_periods`, `rate_limit`, `max_tilt` and `period_tolerance`."""
     if lockstep:
         return LockstepController(policy, log, code_wait=code_wait, **shared)
     return ControlRateController(policy, log, **shared)

@@ -35,11 +35,11 @@ commands from the latest state. The watchdog runs on the steady clock.
 Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_timeout` (0:
 0.5 s in lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
 `blend_periods` (0: no blend-in at activation); `rate_limit` (0: none; a fraction of each
-joint's range per control period, before the one clip); `max_tilt` (0: off; a floating base's
-roll or pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop
-or a std_srvs/Trigger call of the /cospa/estop service, latches it too (both until deactivate,
-then activate); `period_tolerance` (4 ms: a throttled warning when states come at another
-period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..." (ERROR),
+joint's range per command, before the one clip); `max_tilt` (0: off; a floating base's roll or
+pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop or a
+std_srvs/Trigger call of the /cospa/estop service, latches it too (both until deactivate and
+activate, or cleanup and configure); `period_tolerance` (4 ms: a throttled warning when states
+come at another period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..." (ERROR),
 "invalid state: <the latest reason>" (WARN), and the forward pass's p50 and p99.
 
 `backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or

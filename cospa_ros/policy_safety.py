@@ -5,13 +5,15 @@ here so that a plain unit test checks it exactly:
 
 * `CommandShaper`: the blend-in at activation (the k-th policy command of N is k/N of the way
   from the safe command to the policy's) and the per-joint rate limit (a joint's command moves
-  at most `rate_limit` of its range per control period from the last command sent). It works on
+  at most `rate_limit` of its range from the last command sent: per command, so per tick at
+  a control rate and per state in lockstep, one control period each). It works on
   actions, before `Task.command`, so that the one clip into the task's limits still comes last;
   the task maps each joint's action range [-max_action, max_action] affinely onto its command
   range, so a fraction of the one is the same fraction of the other.
 * `SafetyLatch`: the e-stop and the tilt cutoff latch the safe command until the node has been
   deactivated and activated again (an operator's act, as with ros2_control's controllers); a
-  trip while inactive is not cleared by the next activation alone.
+  trip while inactive is not cleared by the next activation alone. A cleanup and configure
+  clears it too: the new controller has a new latch.
 * `tilt_problem`: roll or pitch of a floating base's /odom orientation past a bound.
 * `DropLog`: the warnings of dropped states, throttled per reason (a new reason is logged at
   once), and the latest reason for the diagnostics' "invalid state".

@@ -9,10 +9,10 @@ the checkpoint the node loads and checks anyway, so it cannot be the export of a
 checkpoint or seed, and there is no file to keep beside it.
 
 Two changes to that graph, none to its nodes: its inputs are float64, the node's observations
-(the file takes the float32 that ros2_control feeds; float64 keeps the backends within 1e-12 of
-each other instead of float32 rounding), and the tanh output `unit_action` is an output too,
-to which `act` adds the noise (the file's `command` output has the command map and clip
-applied already).
+(the file takes the float32 that ros2_control feeds; float64 keeps the backends' commands within
+9e-16 of each other, measured, instead of float32 rounding; tests/test_onnx_backend.py asserts
+1e-5), and the tanh output `unit_action` is an output too, to which `act` adds the noise (the
+file's `command` output has the command map and clip applied already).
 
 Without JAX: a state's way to its command (observation, this forward pass, noise, command) is
 NumPy and ONNX Runtime only. The process still loads JAX: `load_policy` reads the checkpoint
