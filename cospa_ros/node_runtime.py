@@ -95,15 +95,15 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
     published there, not even its log to /rosout. With `publish_at_close`, SIGINT and SIGTERM
     instead ask the spin to return (`stop_requested`), the context still up: `close` can
     publish (the policy node's safe command, the logger's last lines). A request never cuts a
-    callback short (a bag write, a command). Then `spin` must return once `stop_requested()`
-    (spin_once with a timeout: `spin_until_stopped`).
+    callback short (a bag write, a command); a second signal does (`request_stop`). Then `spin`
+    must return once `stop_requested()` (spin_once with a timeout: `spin_until_stopped`).
     """
     program = Path(sys.argv[0]).stem or 'cospa_ros'  # policy_node, under ros2 run too
     try:
         if publish_at_close:
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-            signal.signal(signal.SIGINT, lambda *_: _STOP.set())
-            signal.signal(signal.SIGTERM, lambda *_: _STOP.set())
+            signal.signal(signal.SIGINT, request_stop)
+            signal.signal(signal.SIGTERM, request_stop)
         else:
             rclpy.init(args=args)
     except RCLError as error:  # --ros-args rclpy cannot parse: a missing params file, `-p x:=`
@@ -136,6 +136,14 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
 
 _STOP = threading.Event()   # a SIGINT or SIGTERM came, where run_node has publish_at_close
 STOP_POLL_S = 0.1           # the longest a stop request waits for the executor to return
+
+
+def request_stop(signum: int, frame: object = None) -> None:
+    """A SIGINT or SIGTERM asks the spin to stop; the next one of its kind gets the default
+    (KeyboardInterrupt, termination), so that a hung callback or configure can be stopped."""
+    _STOP.set()
+    signal.signal(signum, signal.default_int_handler if signum == signal.SIGINT
+                  else signal.SIG_DFL)
 
 
 def stop_requested() -> bool:

@@ -39,8 +39,8 @@ joint's range per command, before the one clip); `max_tilt` (0: off; a floating 
 pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop or a
 std_srvs/Trigger call of the /cospa/estop service, latches it too (both until deactivate and
 activate, or cleanup and configure); `period_tolerance` (4 ms: a throttled warning when states
-come at another period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..." (ERROR),
-"invalid state: <the latest reason>" (WARN), and the forward pass's p50 and p99.
+come at another period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..."
+(ERROR), "invalid state: <the latest reason>" (WARN), and the forward pass's p50 and p99.
 
 `backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or
 'onnx' (ONNX Runtime on the graph `cospa export` writes, built from the checkpoint at
@@ -375,12 +375,12 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 def spin(node: PolicyNode) -> None:
-    """With autostart, configure (exit 2 if refused) and activate; then spin, returning to
-    Python at least every SIGNAL_POLL_S so that a signal stops it with the context up."""
+    """With autostart, configure (exit 2 if refused) and, unless a stop came meanwhile, activate;
+    then spin, returning to Python every SIGNAL_POLL_S so a signal stops it with the context up."""
     if node.get_parameter('autostart').value:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise SystemExit(2)
-        if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+        if not stop_requested() and node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
             raise SystemExit(2)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # Not rclpy.experimental.EventsExecutor: in the Jazzy 7.1.6 wheel it holds the GIL while

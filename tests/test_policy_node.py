@@ -143,6 +143,45 @@ def test_a_context_archive_of_other_dynamics_is_refused(tmp_path: Path) -> None:
 
 # -- graphs in a network namespace ---------------------------------------------------------------
 
+def test_a_stop_during_autostart_configure_is_no_activation_and_a_second_one_interrupts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A SIGINT while the autostart configure runs: no activate after it, the spin returns; the
+    first signal's handler gives the next one the default (KeyboardInterrupt)."""
+    import signal
+    from types import SimpleNamespace
+
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    from cospa_ros import node_runtime, policy_node
+    calls: list[str] = []
+
+    class Node:
+        def get_parameter(self, name: str) -> SimpleNamespace:
+            return SimpleNamespace(value=True)
+
+        def trigger_configure(self) -> TransitionCallbackReturn:
+            calls.append('configure')
+            node_runtime.request_stop(signal.SIGINT)
+            return TransitionCallbackReturn.SUCCESS
+
+        def trigger_activate(self) -> TransitionCallbackReturn:
+            calls.append('activate')
+            return TransitionCallbackReturn.SUCCESS
+
+    monkeypatch.setattr(policy_node, 'SingleThreadedExecutor', lambda: SimpleNamespace(
+        add_node=lambda node: None, spin_once=lambda timeout_sec: calls.append('spin')))
+    previous, interval = signal.getsignal(signal.SIGINT), sys.getswitchinterval()
+    try:
+        signal.signal(signal.SIGINT, node_runtime.request_stop)
+        policy_node.spin(Node())
+        assert calls == ['configure'] and node_runtime.stop_requested()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        node_runtime._STOP.clear()
+        sys.setswitchinterval(interval)
+
+
 @needs_netns
 def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
         checkpoint: Path, tmp_path: Path) -> None:
