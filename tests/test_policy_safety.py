@@ -153,6 +153,20 @@ def test_a_lockstep_deployment_that_ended_awaits_no_command() -> None:
     c.close()
 
 
+def test_states_after_a_deployment_end_are_guarded_by_the_watchdog_again() -> None:
+    """A robot that runs on after deployment_end, with no deployment_start, is stale once
+    its states stop, as in a deployment."""
+    c = controller(Fixed(), lockstep=True, state_timeout=0.1)
+    c.on_event(EpisodeEvent(DEPLOYMENT_START, 0))
+    c.on_state(['x', 'y'], [0.0, 0.0], [], 0)
+    c.on_event(EpisodeEvent(DEPLOYMENT_END, 0))
+    assert c.watchdog(200 * MS) is None
+    assert c.on_state(['x', 'y'], [0.0, 0.0], [], 300 * MS) is not None
+    np.testing.assert_array_equal(c.watchdog(500 * MS), GOAL2D.safe_command)
+    assert c.stale(500 * MS)
+    c.close()
+
+
 # -- blend-in and rate limit ---------------------------------------------------------------------
 
 def test_the_shaper_blends_in_over_n_periods_then_limits_each_step() -> None:
