@@ -24,14 +24,13 @@ Writes results/policy_invariance.json: {"tasks": {task: {method: {"behaviour", "
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from robustness import check_settings, overridden
+from robustness import check_settings, overridden, record_task
 
 if TYPE_CHECKING:
     import jax
@@ -165,13 +164,10 @@ def main() -> None:
     methods = tuple(args.methods.split(','))
     if set(methods) - {'cospa', 'vrnn'}:
         parser.error(f'--methods takes cospa and vrnn, got {args.methods}')
-    results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for task in args.tasks.split(','):
-        results['tasks'][task] = run_task(task, methods, args.seeds, args.budget, args.seed,
-                                          args.set)
-        results['command'] = ' '.join(['benchmarks/policy_invariance.py', *sys.argv[1:]])
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=1))
+        record_task(args.out, task, run_task(task, methods, args.seeds, args.budget, args.seed,
+                                             args.set),
+                    'benchmarks/policy_invariance.py', sys.argv[1:])
     print(f'wrote {args.out}')
 
 

@@ -88,6 +88,18 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
             'seconds': time.perf_counter() - start}
 
 
+def record_task(out: Path, name: str, result: dict, script: str, argv: list[str]) -> None:
+    """Write `result` as task `name` of the JSON at `out`, keeping the tasks already there
+    (a benchmark resumes task by task), with the command that ran it (less its --out)."""
+    results = json.loads(out.read_text()) if out.exists() else {'tasks': {}}
+    results['tasks'][name] = result
+    kept = [a for i, a in enumerate(argv)
+            if a != '--out' and not a.startswith('--out=') and (i == 0 or argv[i - 1] != '--out')]
+    results['command'] = ' '.join([script, *kept])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))
+
+
 def check_settings(parser: argparse.ArgumentParser, settings: list[str]) -> None:
     """Exit with the parser's one-line usage error where a --set is not a valid setting."""
     from cospa_core.training.configs import default_config

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from robustness import record_task
 
 if TYPE_CHECKING:
     import jax
@@ -126,12 +126,9 @@ def main() -> None:
     if unknown := [t for t in tasks if t not in POINT_MASS_TASKS]:
         parser.error(f'{unknown}: this benchmark measures the point masses '
                      f'({", ".join(POINT_MASS_TASKS)}) so far')
-    results = json.loads(args.out.read_text()) if args.out.exists() else {'tasks': {}}
     for name in tasks:
-        results['tasks'][name] = run_task(name, args.seeds, args.total_env_steps)
-        results['command'] = ' '.join(['benchmarks/value_of_z.py', *sys.argv[1:]])
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=1))
+        record_task(args.out, name, run_task(name, args.seeds, args.total_env_steps),
+                    'benchmarks/value_of_z.py', sys.argv[1:])
     print(f'wrote {args.out}')
 
 
