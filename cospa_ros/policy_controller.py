@@ -1,8 +1,7 @@
 """What the policy node's two modes share, ROS-free: the policy, its input, safety, drift.
 
-`PolicyController` is the base of the two controllers in `cospa_ros.policy_modes` (lockstep
-and control rate), which differ only in when they command and how they count episodes. The
-base holds the rest:
+`PolicyController` is the base of the two controllers in `cospa_ros.policy_modes` (lockstep,
+control rate), which differ in when they command and how they count episodes. Its share:
 
 Input. The command stream never waits for the context worker
 (`cospa_ros.policy_context.ContextWorker`): the previous episode input is used until the new
@@ -12,9 +11,9 @@ window, and with fewer than N_c codes from a window padded with the oldest code
 deployment's first episodes. The status says "no context yet" until the first code. Oracle
 modes take z from each `episode_start` event's `hidden` as it arrives (simulation only).
 
-Stamps. Each command returned comes with the header stamp of the state it was computed from,
-`command_stamp_ns` (0 for the safe command, which answers no state), which the node publishes
-on /cospa/command_stamp right after it: the bag reader pairs the command with that state.
+Stamps. Each command returned comes with the stamp of the state it was computed from,
+`command_stamp_ns` (0 for the safe command), which the node publishes on /cospa/command_stamp
+right after it: the bag reader pairs the command with that state.
 
 Safety (its rules: `cospa_ros.policy_safety`). Every command leaves through one function,
 `_command`: `Task.command` of an action, which clips it into the action bounds - the one clip on
@@ -28,12 +27,11 @@ value is dropped, and so is a floating base's JointState whose /odom never came
 (`DropLog`). The watchdog measures state age in wall time (the caller's steady clock, so a
 stopped /clock cannot hide a dead stream): once the latest state is older than
 `state_timeout`, the safe command is due (each mode says how often it is sent). An episode in
-which the safe command went out while active (latched or stale) is no context.
+which the safe command went out while active (latched, stale, deactivated) is no context.
 
-Drift. Each encoded episode's code is compared with the training codes
-(`DeployedPolicy.drift_distance`); beyond the checkpoint's `drift_threshold` (a margin times
-the 99th percentile of held-out codes' distances, `cospa_core.policy.drift.drift_reference`)
-the drift alarm is raised, and it stays raised until an episode's code is back in range.
+Drift. Each encoded episode's code is compared with the training codes (`drift_distance`);
+beyond the checkpoint's `drift_threshold` (a margin times the 99th percentile of held-out
+codes' distances, `policy.drift.drift_reference`) the alarm is raised until one is in range.
 """
 from __future__ import annotations
 
@@ -238,8 +236,10 @@ class PolicyController:
         return self._on_activate()
 
     def deactivate(self) -> np.ndarray | None:
-        """Stop commanding; the safe command to publish last, so the robot holds still (none
-        where nothing awaits a command: a lockstep deployment that has ended)."""
+        """Stop commanding; the safe command to publish last (none where nothing awaits one:
+        a lockstep deployment that has ended). The episode under way is then no context."""
+        if self.active and not self._idle():
+            self._spoil()
         self.active = False
         self.latch.deactivated()
         return None if self._idle() else self._command(self._safe_action)

@@ -76,11 +76,11 @@ class LockstepController(PolicyController):
         return self._ended
 
     def _begin_state(self) -> None:
-        """At s_0 (the first state, or the one after an s_H), a new episode. A state after
-        a deployment_end is a robot running on without a deployment_start: the watchdog
-        guards it again."""
-        self._ended = False
+        """At s_0 (the first state, or the one after an s_H), a new episode. A new episode
+        after a deployment_end is a robot running on without a deployment_start: the watchdog
+        guards it again (not the s_H that may be taken after its deployment_end came)."""
         if not self._open or len(self._open[-1].obs) >= self.horizon + 1:
+            self._ended = False
             self._states, self._commands = [], []
             self._open.append(EpisodeRecord())
 

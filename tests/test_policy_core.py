@@ -318,6 +318,28 @@ def test_an_episode_commanded_under_a_latch_or_a_stale_spell_is_no_context() -> 
     c.close()
 
 
+def test_an_episode_deactivated_midway_at_a_control_rate_is_no_context() -> None:
+    """The deactivate's safe command is no policy command either: its episode is not encoded
+    (the next one, after the activate, is)."""
+    policy = StandIn()
+    c = controller(policy, lockstep=False, state_timeout=1.0)
+    for episode, deactivate in enumerate((True, False)):
+        c.on_event(EpisodeEvent(EPISODE_START, 0, episode))
+        for k in range(3):
+            now = (100 * episode + 10 * k) * MS
+            c.on_state(['x'], [float(k)], [], now)
+            c.tick(now)
+            c.on_reward(-1.0)
+            if deactivate and k == 1:
+                np.testing.assert_array_equal(c.deactivate(), TASK.safe_command)
+                c.activate(now)
+        c.on_state(['x'], [3.0], [], now + 5 * MS)
+        c.on_event(EpisodeEvent(EPISODE_END, 0, episode, (('steps', 3),)))
+    report, = wait_reports(c, 1)
+    assert report.episode == 1 and len(policy.encoded) == 1
+    c.close()
+
+
 def test_inactive_controller_holds_then_answers_the_waiting_state() -> None:
     c = LockstepController(StandIn(), logging.getLogger('test'))
     assert state(c, 0.0) is None                    # configured, not active

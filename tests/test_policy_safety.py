@@ -154,14 +154,17 @@ def test_a_lockstep_deployment_that_ended_awaits_no_command() -> None:
 
 
 def test_states_after_a_deployment_end_are_guarded_by_the_watchdog_again() -> None:
-    """A robot that runs on after deployment_end, with no deployment_start, is stale once
-    its states stop, as in a deployment."""
+    """A robot that runs on into a new episode after deployment_end, with no
+    deployment_start, is stale once its states stop, as in a deployment; the episode's s_H
+    taken after the deployment_end (the simulator publishes them back to back) is not."""
     c = controller(Fixed(), lockstep=True, state_timeout=0.1)
     c.on_event(EpisodeEvent(DEPLOYMENT_START, 0))
-    c.on_state(['x', 'y'], [0.0, 0.0], [], 0)
+    for k in range(GOAL2D.horizon):
+        c.on_state(['x', 'y'], [0.0, 0.0], [], k * MS)
     c.on_event(EpisodeEvent(DEPLOYMENT_END, 0))
-    assert c.watchdog(200 * MS) is None
-    assert c.on_state(['x', 'y'], [0.0, 0.0], [], 300 * MS) is not None
+    assert c.on_state(['x', 'y'], [0.0, 0.0], [], 60 * MS) is None      # s_H: no command
+    assert c.watchdog(300 * MS) is None and not c.stale(300 * MS)
+    assert c.on_state(['x', 'y'], [0.0, 0.0], [], 300 * MS) is not None  # a new s_0
     np.testing.assert_array_equal(c.watchdog(500 * MS), GOAL2D.safe_command)
     assert c.stale(500 * MS)
     c.close()
