@@ -110,7 +110,8 @@ class Robot:
 
 def measure(robot: Robot, rate: float, seconds: float, trials: int) -> dict:
     period_ms = 1e3 / rate
-    timeout_ms = max(3 * period_ms, 20.0)
+    from cospa_ros.policy_core import PolicySettings
+    timeout_ms = 1e3 * PolicySettings(control_rate=rate).timeout   # the node's default
     robot.play(rate, WARM_S)                        # discovery settled, commanding
     gc.collect()
     gc.freeze()

@@ -7,6 +7,7 @@ paper's; cospa_core.training.configs sets them per task and budget.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from cospa_core.tasks.interface import Task
@@ -245,8 +246,8 @@ class PipelineConfig:
     policy_code: str = 'inferred'
 
     def __post_init__(self) -> None:
-        if any(not level >= 0 for level in self.behaviour_noise_levels):
-            raise ValueError(f'behaviour_noise_levels must be >= 0, got '
+        if any(not 0 <= level < math.inf for level in self.behaviour_noise_levels):
+            raise ValueError(f'behaviour_noise_levels must be finite and >= 0, got '
                              f'{self.behaviour_noise_levels}')
         if self.policy_code not in POLICY_CODES:
             raise ValueError(f'policy_code {self.policy_code!r} is not one of {POLICY_CODES}')

@@ -26,12 +26,13 @@ import onnxruntime
 from onnx import TensorProto, helper
 
 from cospa_core.policy.deployed import DeployedPolicy
-from cospa_core.policy.onnx_export import EPISODE_INPUT, OBSERVATION, UNIT_ACTION, export_policy
+from cospa_core.policy.onnx_export import EPISODE_INPUT, OBSERVATION, TANH_OUTPUT, export_policy
 
 
 class OnnxActor:
     """`DeployedPolicy.actor` in ONNX Runtime, on one CPU thread: (observation, episode input)
-    -> the actor's tanh output, a NaN replaced by 0 (the graph's; `act` then makes it 0)."""
+    -> the actor's tanh output, NaN where the JAX pass gives NaN: read before the graph's own
+    NaN-to-0, so that `act` adds the noise and zeroes a NaN for both backends alike."""
 
     def __init__(self, policy: DeployedPolicy) -> None:
         task = policy.task
@@ -39,7 +40,7 @@ class OnnxActor:
         model = export_policy(policy, float(getattr(task, 'control_dt', 0.0)), batch=1)
         for value in model.graph.input:
             value.type.tensor_type.elem_type = TensorProto.DOUBLE
-        model.graph.output.append(helper.make_tensor_value_info(UNIT_ACTION, TensorProto.DOUBLE,
+        model.graph.output.append(helper.make_tensor_value_info(TANH_OUTPUT, TensorProto.DOUBLE,
                                                                 [1, task.act_dim]))
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = options.inter_op_num_threads = 1
@@ -50,7 +51,7 @@ class OnnxActor:
     def __call__(self, obs: np.ndarray, episode_input: np.ndarray) -> np.ndarray:
         feeds = {OBSERVATION: np.asarray(obs, np.float64).reshape(self._shapes[0]),
                  EPISODE_INPUT: np.asarray(episode_input, np.float64).reshape(self._shapes[1])}
-        return self._session.run([UNIT_ACTION], feeds)[0][0]
+        return self._session.run([TANH_OUTPUT], feeds)[0][0]
 
 
 def use_onnx(policy: DeployedPolicy) -> None:

@@ -47,7 +47,8 @@ FORMAT_VERSION = 1
 OPSET = 17
 IR_VERSION = 8
 OBSERVATION, EPISODE_INPUT, COMMAND = 'observation', 'episode_input', 'command'
-UNIT_ACTION = 'unit_action'   # the tanh output, a NaN replaced by 0 (what onnx_backend reads)
+UNIT_ACTION = 'unit_action'   # the tanh output, a NaN replaced by 0
+TANH_OUTPUT = 'tanh'          # the tanh output as computed (what onnx_backend reads)
 PRECISIONS = ('float64', 'float32')   # what the graph computes in; its inputs, output float32
 META = 'cospa.'   # the prefix of every metadata key, as in the bags' custom metadata
 # Metadata values that are plain text; every other value is JSON (numbers, lists, objects).
@@ -190,8 +191,8 @@ def _graph(policy: DeployedPolicy, cmap: CommandMap, batch: int | None,
         pre = node('Add', [node('MatMul', [x, constant(f'kernel_{i}', kernel)], f'matmul_{i}'),
                            constant(f'bias_{i}', bias)], f'linear_{i}')
         x = node('Relu', [pre], f'hidden_{i}') if i < len(layers) - 1 else pre
-    unit = node('Where', [node('IsNaN', [node('Tanh', [x], 'tanh')], 'is_nan'),
-                          constant('zero', 0.0), 'tanh'], UNIT_ACTION)
+    unit = node('Where', [node('IsNaN', [node('Tanh', [x], TANH_OUTPUT)], 'is_nan'),
+                          constant('zero', 0.0), TANH_OUTPUT], UNIT_ACTION)
     affine = node('Add', [node('Mul', [unit, constant('command_scale', cmap.scale)], 'scaled'),
                           constant('command_offset', cmap.offset)], 'affine')
     low = node('Max', [affine, constant('command_lower', cmap.lower)], 'above_lower')
