@@ -351,8 +351,8 @@ def test_bags_generate_writes_through_the_bags_group(good, tmp_path, monkeypatch
     assert cli.main([*generate, '--force']) == 0
     hidden = read_archive(out, cache=False, progress=False).deployments.hidden
     assert np.array_equal(hidden, good[1].hidden)
-    assert cli.main([*generate, '--force', '--noise-levels', '0.1,0.5,1']) == 0
-    assert [c.behaviour_noise_levels for c in configs] == [(), (), (0.1, 0.5, 1.0)]
+    assert cli.main([*generate, '--force', '--noise-levels', '0.1']) == 0
+    assert [c.behaviour_noise_levels for c in configs] == [(0.1, 0.5, 1.0)] * 2 + [(0.1,)]
     with pytest.raises(SystemExit):
         cli.main([*generate, '--force', '--noise-levels', '0.1,-1'])
     assert 'finite std >= 0' in capsys.readouterr().err

@@ -62,6 +62,12 @@ _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000,
 # it changes the dynamics (wind, a payload, a leg's length, a motor's strength).
 _DECODE = {'goal1d': 'reward', 'goal2d': 'reward', 'wind2d': 'next_obs',
            **dict.fromkeys(_LEGGED, 'next_obs')}
+# The point masses' archives play each episode at one of three exploration noise stds, so that
+# CPC sees more than one way of acting under each z and its code follows the dynamics, not the
+# policy. With one level (0.1) the trained policy's own episodes fooled the code: the first
+# deployment kept 0.30 of COSPA's gain on 2D-Goal, with these 0.88 (docs/results.md). The
+# legged robots' archives record with their behaviour policy's own noise.
+_BEHAVIOUR_NOISE_LEVELS = dict.fromkeys(('goal1d', 'goal2d', 'wind2d'), (0.1, 0.5, 1.0))
 # BOReL--'s inference truncation T (reference notes section 6): 50 steps on Ant-Weight, 10 on the
 # others (Ant-Wear takes Ant-Weight's). ContraBAR-- uses the same T.
 _INFERENCE_STEPS = {'ant_weight': 50, 'ant_wear': 50}
@@ -149,6 +155,7 @@ def default_config(task: Task | str, budget: str = 'fast',
         borel=BORELConfig(**vae, inference_steps=steps),
         contrabar=ContraBARConfig(**baselines, inference_steps=steps),
         n_deployments=n_deployments,
+        behaviour_noise_levels=_BEHAVIOUR_NOISE_LEVELS.get(task.dynamics, ()),
         seeds=2 if budget == 'tiny' else 5,
     )
     return dataclasses.replace(config, **overrides)

@@ -80,8 +80,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                                '(normalised action units) drawn from these, e.g. 0.1,0.5,1.0, '
                                'so that CPC sees more than one way of acting under each z and '
                                "its code follows the drift, not the policy (docs/results.md, "
-                               '"The first deployment"). Default: the behaviour\'s own 0.1 '
-                               'for every episode')
+                               '"The first deployment"). Default: 0.1,0.5,1.0; 0.1 plays '
+                               "every episode at the behaviour's own noise, as archives "
+                               'before this default were recorded')
     generate.add_argument('--seed', type=int, default=0)
     generate.add_argument('--quiet', action='store_true')
     generate.set_defaults(func=run_generate)
@@ -221,9 +222,9 @@ def _generate_point_mass(task, policy, args: argparse.Namespace) -> list[Path]:
     from cospa_core.policy.deployed import save_behaviour_checkpoint
     from cospa_core.training.configs import default_config
     from cospa_core.training.generate import generate_deployments, record_deployments
+    levels = {} if args.noise_levels is None else {'behaviour_noise_levels': args.noise_levels}
     config = default_config(task, n_deployments=args.deployments,
-                            random_phase=args.random_phase,
-                            behaviour_noise_levels=args.noise_levels or ())
+                            random_phase=args.random_phase, **levels)
     key = jax.random.key(args.seed)
     if policy is None:
         deployments, behaviour, _ = generate_deployments(task, config, key,
