@@ -8,8 +8,9 @@ Input. The command stream never waits for the context worker
 code is ready. Before the first code the input is the predictor's forecast from the zero
 window, and with fewer than N_c codes from a window padded with the oldest code
 (`cospa_core.policy.codes.padded_window`): the windows the predictor trained on for a
-deployment's first episodes. The status says "no context yet" until the first code. Oracle
-modes take z from each `episode_start` event's `hidden` as it arrives (simulation only).
+deployment's first episodes. The status says "no context yet" until the first code. At each
+`episode_start` a behaviour policy draws its noise std (`DeployedPolicy.start_episode`) and
+the Oracle modes take z from its `hidden` (simulation only).
 
 Stamps. Each command returned comes with the stamp of the state it was computed from,
 `command_stamp_ns` (0 for the safe command), which the node publishes on /cospa/command_stamp
@@ -129,15 +130,17 @@ class PolicyController:
     # -- inputs ----------------------------------------------------------------------------
 
     def on_event(self, event: EpisodeEvent) -> None:
-        """The horizon, and z for the oracle modes; each mode reads the rest of the events it
-        needs."""
+        """The horizon, a behaviour policy's noise, z for the oracle modes; each mode reads
+        the rest of the events it needs."""
         if event.event == DEPLOYMENT_START:
             horizon = (event.get('task') or {}).get('horizon')
             if isinstance(horizon, int) and horizon > 0:
                 self.horizon = horizon
-        if event.event == EPISODE_START and self.policy.method in NEEDS_Z:
-            z = event.get('hidden')
-            if isinstance(z, (int, float)) and np.isfinite(z):
+        if event.event == EPISODE_START:
+            self.policy.start_episode()
+            if self.policy.method not in NEEDS_Z:
+                return
+            if isinstance(z := event.get('hidden'), (int, float)) and np.isfinite(z):
                 self._input = self.policy.oracle_input(float(z))
             else:
                 self.log.warning(f'episode_start without hidden z: the {self.policy.method} '
@@ -153,15 +156,13 @@ class PolicyController:
         if self._pairing is None:
             return self.on_state(names, position, velocity, now_ns, None, stamp_ns)
         odometry = self._pairing.on_joint_state(stamp_ns, (names, position, velocity, stamp_ns))
-        if odometry is None:
-            return None
-        return self.on_state(names, position, velocity, now_ns, odometry, stamp_ns)
+        return (None if odometry is None else
+                self.on_state(names, position, velocity, now_ns, odometry, stamp_ns))
 
     def on_odometry(self, stamp_ns: int, values: np.ndarray, now_ns: int) -> np.ndarray | None:
         """An Odometry message (a floating base); `on_state` of the JointState it completes."""
         self._now_ns = now_ns
-        paired = self._pairing.on_odometry(stamp_ns, values)
-        if paired is None:
+        if (paired := self._pairing.on_odometry(stamp_ns, values)) is None:
             return None
         (names, position, velocity, state_stamp_ns), odometry = paired
         return self.on_state(names, position, velocity, now_ns, odometry, state_stamp_ns)
@@ -224,7 +225,7 @@ class PolicyController:
         self._stale_sent = True
         return self._command(self._safe_action)
 
-    # -- lifecycle -------------------------------------------------------------------------
+    # -- lifecycle and state ---------------------------------------------------------------
 
     def activate(self, now_ns: int) -> np.ndarray | None:
         """Start commanding, blending in from the safe command (a latch acknowledged by a
@@ -248,8 +249,6 @@ class PolicyController:
         """Stop the context worker (it finishes the episode it is encoding)."""
         if self._worker is not None:
             self._worker.close()
-
-    # -- state -----------------------------------------------------------------------------
 
     def stale(self, now_ns: int) -> bool:
         """Active, and no valid state for `state_timeout` (since activation, if none yet),

@@ -293,6 +293,36 @@ def test_behaviour_noise_has_its_own_seed(tmp_path):
     assert session(noise_seed=1) == session(noise_seed=1)
 
 
+def test_a_behaviour_policy_plays_each_episode_at_one_of_its_archives_noise_levels(tmp_path):
+    """On a robot (the policy node's behaviour mode) a behaviour policy records as `cospa bags
+    generate` does: each episode at a std drawn from the checkpoint's behaviour_noise_levels,
+    constant within the episode. A checkpoint recorded with one level keeps its expl_noise."""
+    from cospa_core.learners import td3
+    from cospa_core.policy.deployed import save_behaviour_checkpoint
+
+    task, config = TASKS['goal1d'], default_config('goal1d', 'tiny')
+    assert config.behaviour_noise_levels == (0.1, 0.5, 1.0)
+    actor = td3.init(task, config.behaviour, jax.random.key(0)).learner.actor
+    levels = load_policy(save_behaviour_checkpoint(tmp_path / 'levels', task, config, actor),
+                         task)
+    obs, nothing = np.zeros(1, np.float32), np.zeros(0, np.float32)
+    stds, spreads = [], {}
+    for _ in range(60):
+        levels.start_episode()
+        stds.append(levels.noise_std)
+        actions = [levels.act(obs, nothing)[0] for _ in range(50)]  # one episode's steps
+        assert levels.noise_std == stds[-1]
+        spreads.setdefault(stds[-1], []).append(np.std(actions) / task.max_action)
+    assert set(stds) == {0.1, 0.5, 1.0}
+    for std, measured in spreads.items():  # the noise the actions carry is the drawn std's
+        assert np.mean(measured) == pytest.approx(std, rel=0.15)
+
+    one = dataclasses.replace(config, behaviour_noise_levels=())
+    single = load_policy(save_behaviour_checkpoint(tmp_path / 'one', task, one, actor), task)
+    single.start_episode()
+    assert single.noise_levels == () and single.noise_std == one.behaviour.expl_noise
+
+
 def test_the_report_opens_in_a_browser_with_every_plot_and_method(tiny_run, tmp_path):
     """`cospa report` of an evaluated run and of one without z: one page with no request, whose
     plots all load in headless Chromium and whose tables name every method that ran."""

@@ -38,6 +38,10 @@ class StandIn:
         self.encoded: list[tuple[np.ndarray, ...]] = []
         self.gate = threading.Event()
         self.gate.set()
+        self.episodes_started = 0
+
+    def start_episode(self) -> None:
+        self.episodes_started += 1
 
     def fallback_input(self) -> np.ndarray:
         return np.zeros(1 if self.method in ('cospa', 'oracle') else 0, np.float32)
@@ -197,6 +201,19 @@ def test_oracle_takes_z_from_episode_start() -> None:
     assert state(c, 0.0)[0] == pytest.approx(0.02)
     assert c.status(0).conditions == []                       # no context needed
     c.close()
+
+
+@pytest.mark.parametrize('lockstep', [True, False])
+def test_each_episode_start_and_nothing_else_starts_the_policys_episode(lockstep) -> None:
+    """A behaviour policy draws its noise std per episode (`DeployedPolicy.start_episode`), at
+    each episode_start, as the archives it was recorded for: not at other events."""
+    policy = StandIn('behaviour')
+    c = controller(policy, lockstep=lockstep)
+    c.on_event(EpisodeEvent(DEPLOYMENT_START, 0, fields=(('task', {'horizon': 3}),)))
+    for episode in range(3):
+        c.on_event(EpisodeEvent(EPISODE_START, 0, episode))
+        c.on_event(EpisodeEvent(EPISODE_END, 0, episode, (('steps', 3),)))
+    assert policy.episodes_started == 3
 
 
 @pytest.mark.parametrize('names, position', [(['x'], [1.0, 2.0]), (['y'], [1.0])])

@@ -156,6 +156,9 @@ class DeployedPolicy:
         self.arrays = jax.tree.map(lambda x: jnp.asarray(x[seed]), arrays)
         self.input_dim: int = meta['input_dim']
         self.noise_std = float(meta.get('expl_noise', 0.0))
+        # A behaviour policy plays each episode at one of these stds, as its archives were
+        # recorded (`training.generate`); none: every episode at `noise_std`.
+        self.noise_levels = self.config.behaviour_noise_levels if self.method == 'behaviour' else ()
         self._rng = np.random.default_rng(seed if noise_seed is None else noise_seed)
         # The per-step forward pass runs in NumPy: for these small MLPs it takes tens of
         # microseconds, where a jitted call's dispatch and return cost half a millisecond.
@@ -196,6 +199,11 @@ class DeployedPolicy:
             h = self.task.horizon
             self.encode(np.zeros((h, self.task.obs_dim)), np.zeros((h, self.task.act_dim)),
                         np.zeros(h), np.zeros((h, self.task.obs_dim)))
+
+    def start_episode(self) -> None:
+        """A new episode: a behaviour policy with noise levels draws its std for it."""
+        if self.noise_levels:
+            self.noise_std = float(self._rng.choice(self.noise_levels))
 
     def fallback_input(self) -> np.ndarray:
         """The episode input of a mode that does not forecast one: before the first z, the

@@ -14,7 +14,7 @@ from cospa_core.deployments import (
     Deployments,
 )
 from cospa_core.learners import td3
-from cospa_core.sim.point_mass import rollout
+from cospa_core.sim.point_mass import ActFn, rollout
 from cospa_core.tasks.interface import Task
 from cospa_core.tasks.legged import MujocoTask
 from cospa_core.tasks.point_mass import PointMassTask
@@ -68,16 +68,20 @@ def generate_deployments(task: PointMassTask, config: PipelineConfig, key: jax.A
 
 def record_deployments(task: PointMassTask, config: PipelineConfig, behaviour: dict,
                        z_key: jax.Array, record_key: jax.Array) -> Deployments:
-    """`config.n_deployments` played by the behaviour policy with its exploration noise: each
-    episode's std drawn from `config.behaviour_noise_levels` where it names any."""
+    """`config.n_deployments` played by the behaviour policy with its exploration noise."""
+    act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action, None)
+    return play_with_noise_levels(task, config, act_fn, z_key, record_key)
+
+
+def play_with_noise_levels(task: PointMassTask, config: PipelineConfig, act_fn: ActFn,
+                           z_key: jax.Array, record_key: jax.Array) -> Deployments:
+    """`config.n_deployments` on the task's schedule played by act_fn, each episode at an
+    exploration noise std (its episode_input[0]) drawn from `config.behaviour_noise_levels`;
+    with none, every episode at `behaviour.expl_noise`."""
     hidden = sample_hidden_parameters(z_key, task.schedule, config.n_deployments,
                                       task.episodes_per_deployment, config.random_phase)
-    if not config.behaviour_noise_levels:
-        act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action,
-                                      config.behaviour.expl_noise)
-        return jax.jit(lambda k, z: rollout(task, act_fn, k, z))(record_key, hidden).to_numpy()
-    levels = jnp.asarray(config.behaviour_noise_levels, jnp.float32)
+    levels = jnp.asarray(config.behaviour_noise_levels or (config.behaviour.expl_noise,),
+                         jnp.float32)
     level = jax.random.randint(jax.random.fold_in(z_key, 1), hidden.shape, 0, len(levels))
-    act_fn = td3.behaviour_act_fn(config.behaviour, behaviour, task.max_action, None)
     return jax.jit(lambda k, z, std: rollout(task, act_fn, k, z, std))(
         record_key, hidden, levels[level][..., None]).to_numpy()
