@@ -11,16 +11,17 @@ from helpers import masked_equal
 from cospa_ros.bag_format import read_archive
 
 ARCHIVE = Path(__file__).resolve().parents[1] / 'bags' / 'goal2d'
-# name: (shape, dtype, sha256 of the C-order bytes), as read_archive read them at 07597da
+# name: (shape, dtype, sha256 of the C-order bytes), as read_archive read them when `make bags`
+# recorded the archive with the default noise levels (0.1, 0.5, 1.0; issue 28)
 PINNED = {
     'obs': ((150, 20, 50, 2), 'float32',
-            '02ba7c80db11aa2557d14bb925e916bce38b985b4f89c2d0001fc04f5a53997e'),
+            '474e5db9c7e82c997b23d444a1de216c07f72f3a542a753d00d18cbb29773192'),
     'action': ((150, 20, 50, 2), 'float32',
-               '537468de464caef951f72c794e96885451569316daa0fac2a5e389f31acc1f95'),
+               '77c93f81ff4164dc00fdbcebdb2490ed5cb0e6e984a58d8af62eae4e78676047'),
     'reward': ((150, 20, 50), 'float32',
-               'd3f423d01b7bc184a40edebf3edfaafeebc8ce5db091ab97f2b2dccb80e1ccaf'),
+               '6581059db354dc0f0151ca98ba68fad590f505df2e00a325f0c6b6e78fa804c3'),
     'next_obs': ((150, 20, 50, 2), 'float32',
-                 '3801bb9e67d657f3724c46e16a0298ea643b82a48af82b8503b34c43c209daa7'),
+                 '3bf91b5192b1191dd7d755e0dd291a5c62732e9ef57e55cee86e290f65f37624'),
     'mask': ((150, 20, 50), 'bool',
              '53399c43cfcbc825e17d227fb9213043bdd0bde2c1923ca81927ad053f39a676'),
     'terminal': ((150, 20, 50), 'bool',
