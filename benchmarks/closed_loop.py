@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import time
 from pathlib import Path
 
@@ -152,10 +153,12 @@ def main() -> None:
                         args.set, args.rounds, args.reencoded)
         task['settings'] = args.set
         results['tasks'][name] = task
-        results['command'] = ('benchmarks/closed_loop.py ' + ' '.join(
-            [f'--{k.replace("_", "-")} {v}' for k, v in vars(args).items()
-             if k not in ('out', 'set', 'reencoded')]
-            + ([] if args.reencoded else ['--no-reencoded']) + [f'--set {s}' for s in args.set]))
+        results['command'] = shlex.join(
+            ['benchmarks/closed_loop.py']
+            + [a for k, v in vars(args).items() if k not in ('out', 'set', 'reencoded')
+               for a in (f'--{k.replace("_", "-")}', str(v))]
+            + ([] if args.reencoded else ['--no-reencoded'])
+            + [a for s in args.set for a in ('--set', s)])
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
         gains = ', '.join(f'{k} ' + ('undefined (COSPA open <= Blind)' if g is None else

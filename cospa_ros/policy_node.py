@@ -36,11 +36,12 @@ Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_ti
 0.5 s in lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
 `blend_periods` (0: no blend-in at activation); `rate_limit` (0: none; a fraction of each
 joint's range per command, before the one clip); `max_tilt` (0: off; a floating base's roll or
-pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop or a
-std_srvs/Trigger call of the /cospa/estop service, latches it too (both until deactivate and
-activate, or cleanup and configure); `period_tolerance` (4 ms: a throttled warning when states
-come at another period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..."
-(ERROR), "invalid state: <the latest reason>" (WARN), and the forward pass's p50 and p99.
+pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop (best
+effort: any publisher matches) or a std_srvs/Trigger call of the /cospa/estop service, latches
+it too (until deactivate and activate, or cleanup and configure); `period_tolerance` (4 ms: a
+throttled warning when states come at another period than the task's). /diagnostics adds
+"e-stop: ..." and "tilt cutoff: ..." (ERROR), "invalid state: <reason>" (WARN), and the forward
+pass's p50 and p99.
 
 `backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or
 'onnx' (ONNX Runtime on the graph `cospa export` writes, built from the checkpoint at
@@ -86,6 +87,7 @@ from cospa_ros.contract import (
 from cospa_ros.node_runtime import (
     ACK_TIMEOUT,
     DATA_QOS,
+    ESTOP_QOS,
     declare_read_only,
     logged_transition,
     run_node,
@@ -179,10 +181,9 @@ class PolicyNode(LifecycleNode):
         settings = PolicySettings.from_values(
             {name: self.get_parameter(name).value for name, *_ in PARAMETERS})
         self.controller = configure_controller(settings, self.get_logger())
-        # Code only: no command topics, and the episode events go through EpisodeCodes.
         self.codes = EpisodeCodes(self.controller) if settings.code_only else None
         self.command_pub = self.stamp_pub = None
-        if self.codes is None:
+        if self.codes is None:  # code only: no command topics; events go through EpisodeCodes
             self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
                                                                DATA_QOS)
             self.stamp_pub = self.create_lifecycle_publisher(Header, COMMAND_STAMP_TOPIC, DATA_QOS)
@@ -201,13 +202,12 @@ class PolicyNode(LifecycleNode):
         self._estop_service = None
         if self.codes is None:  # code only: the external controller is the one to stop
             self._policy_subscriptions.append(self.create_subscription(
-                Bool, ESTOP_TOPIC, self._on_estop, DATA_QOS))
+                Bool, ESTOP_TOPIC, self._on_estop, ESTOP_QOS))
             self._estop_service = self.create_service(Trigger, ESTOP_TOPIC, self._on_estop_call)
         self._deadline = self.create_timer(settings.timeout, self._on_deadline, clock=self._steady,
                                            autostart=False)  # armed by each valid state
-        self._policy_timers = [
-            self._deadline,
-            self.create_timer(settings.watchdog_period, self._on_watchdog, clock=self._steady),
+        self._policy_timers = [self._deadline, self.create_timer(
+            settings.watchdog_period, self._on_watchdog, clock=self._steady),
             self.create_timer(DIAGNOSTICS_PERIOD, self._diagnose, clock=self._steady),
             self.create_timer(FLUSH_PERIOD, self._flush, clock=self._steady)]
         if settings.control_rate:

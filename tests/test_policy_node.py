@@ -496,9 +496,10 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
         tmp_path: Path) -> None:
     """The shipped Ant behaviour policy (its exploration noise moves every command) at 20 Hz,
     driven by a robot-like client whose states come every 20 ms: the blend-in and the rate
-    limit shape the first commands, a tilt and then an e-stop (topic, then service) latch the
-    safe command until deactivate and activate, and /diagnostics names each latch, an invalid
-    state's reason and the forward pass's times; the state period is warned of."""
+    limit shape the first commands, a tilt and then an e-stop (a best-effort topic, then the
+    service) latch the safe command until deactivate and activate, and /diagnostics names each
+    latch, an invalid state's reason and the forward pass's times; the state period is warned
+    of."""
     blend, rate_limit, max_tilt = 40, 0.02, 0.5
     run_graph(f'''
         import math
@@ -506,6 +507,7 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState
         from nav_msgs.msg import Odometry
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Bool, Float64MultiArray
         from std_srvs.srv import Trigger
@@ -529,7 +531,9 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
                  {{kv.key: kv.value for kv in m.status[0].values}}]), 10)
         state_pub = robot.create_publisher(JointState, '/joint_states', DATA_QOS)
         odom_pub = robot.create_publisher(Odometry, '/odom', DATA_QOS)
-        estop_pub = robot.create_publisher(Bool, '/cospa/estop', DATA_QOS)
+        # A teleop's e-stop, published best effort: the node's subscription must match it.
+        estop_pub = robot.create_publisher(Bool, '/cospa/estop', QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
         pose = {{'roll': 0.0, 'names': names}}
 
         def publish_state():
