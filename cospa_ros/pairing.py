@@ -29,6 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# The policy node's default `odom_tolerance`, and the one the bag reader pairs a realtime
+# recording's /odom with: a state estimator that stamps its own clock is a few ms off.
+ODOM_TOLERANCE_S = 0.01
+
 
 @dataclass(frozen=True)
 class EpisodeSteps:
@@ -134,3 +138,25 @@ class OdometryPairing:
             self.replaced(self._waiting[0])
         self._waiting = (stamp_ns, state)
         return None
+
+
+def pair_recorded_odometry(state_times: np.ndarray, state_stamps: np.ndarray,
+                           odometry_times: np.ndarray, odometry_stamps: np.ndarray,
+                           tolerance_ns: int = round(ODOM_TOLERANCE_S * 1e9)
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """The JointStates of a recording that the policy node pairs with an /odom, and the index
+    of each one's /odom: the messages replayed through `OdometryPairing` in the order they
+    were received (an /odom first where both came at once), as the node met them."""
+    pairing = OdometryPairing(tolerance_ns, lambda stamp_ns: None)
+    arrivals = sorted([(int(t), 1, i) for i, t in enumerate(state_times)]
+                      + [(int(t), 0, j) for j, t in enumerate(odometry_times)])
+    paired: dict[int, int] = {}
+    for _, is_state, i in arrivals:
+        if is_state:
+            odometry = pairing.on_joint_state(int(state_stamps[i]), i)
+            if odometry is not None:
+                paired[i] = odometry
+        elif (completed := pairing.on_odometry(int(odometry_stamps[i]), i)) is not None:
+            paired[completed[0]] = completed[1]
+    states = np.array(sorted(paired), np.int64)
+    return states, np.array([paired[i] for i in states], np.int64)

@@ -56,7 +56,7 @@ from cospa_ros.contract import (
 )
 from cospa_ros.core_log import Log
 from cospa_ros.observations import command_from_action, robot_state
-from cospa_ros.pairing import OdometryPairing
+from cospa_ros.pairing import ODOM_TOLERANCE_S, OdometryPairing
 from cospa_ros.policy_context import ContextWorker, EpisodeRecord, EpisodeReport, episode_arrays
 from cospa_ros.policy_safety import (
     E_STOP,
@@ -86,7 +86,7 @@ class PolicyController:
     lockstep: bool  # each command answers one state (the node keeps a backlog in order)
 
     def __init__(self, policy: DeployedPolicy, log: Log, *, state_timeout: float = 0.5,
-                 context: np.ndarray | None = None, odom_tolerance: float = 0.01,
+                 context: np.ndarray | None = None, odom_tolerance: float = ODOM_TOLERANCE_S,
                  blend_periods: int = 0, rate_limit: float = 0.0, max_tilt: float = 0.0,
                  period_tolerance: float = 0.0) -> None:
         self.policy = policy

@@ -27,6 +27,7 @@ from cospa_core.policy.checkpoint import CheckpointError
 from cospa_core.policy.deployed import BACKENDS, MODES, load_policy
 from cospa_core.tasks.registry import get_task
 from cospa_ros.core_log import Log
+from cospa_ros.pairing import ODOM_TOLERANCE_S
 from cospa_ros.policy_context import context_codes_from_archive
 from cospa_ros.policy_controller import PolicyController
 from cospa_ros.policy_modes import make_controller
@@ -48,8 +49,9 @@ PARAMETERS: tuple[tuple[str, object, str, tuple[float, float] | None], ...] = (
      'control rate 3 control periods but at least 0.02', (0.0, 3600.0)),
     ('code_wait', 0.0, 'lockstep: seconds the first state of an episode may wait for the code '
      'of the episode before, as in a reset between episodes (0: never wait)', (0.0, 10.0)),
-    ('odom_tolerance', 0.01, 'floating base: seconds between the stamps of a JointState and of '
-     'the /odom it is paired with', (0.0, 1.0)),
+    ('odom_tolerance', ODOM_TOLERANCE_S, 'floating base: seconds between the stamps of a '
+     'JointState and of the /odom it is paired with (the bag reader pairs a realtime '
+     'recording within the default)', (0.0, 1.0)),
     ('context_bag', '', 'archive whose last episodes prime the context (empty: none)', None),
     ('command_subscribers', 1, 'subscriptions /commands must have matched before the first '
      'command goes out: the robot or simulator, and 2 with a logger, whose bag would miss the '
@@ -96,7 +98,7 @@ class PolicySettings:
     control_rate: float = 0.0
     state_timeout: float = 0.0
     code_wait: float = 0.0
-    odom_tolerance: float = 0.01
+    odom_tolerance: float = ODOM_TOLERANCE_S
     context_bag: str = ''
     command_subscribers: int = 1
     blend_periods: int = 0

@@ -271,23 +271,22 @@ def test_a_realtime_bag_with_a_nan_state_is_refused_as_a_lockstep_one(tmp_path):
     assert problem.topic == JOINT_STATES_TOPIC and 'NaN' in problem.message
 
 
-def test_a_floating_base_state_is_a_joint_state_with_the_odometry_of_its_stamp(tmp_path):
-    """An Ant at 2x: each /odom carries its JointState's stamp, and a JointState whose /odom
-    never came is no state of the streams (the policy node drops it alike)."""
-    task = small_task(get_task('ant_weight'), horizon=4, episodes=1)
+def _floating_base_bag(path, task, odometry_offset: int, no_odometry: int):
+    """An Ant at 2x: JointStates every P / 2 whose header stamps lie 3 P / 2 apart (the
+    estimator's clock), each followed by an /odom stamped `odometry_offset` after it, but for
+    state `no_odometry`; commands every P from the latest state."""
     joints = len(task.joint_names)
     template, layout = odometry_template()
     pose = np.array([0, 0, 0.55, 0, 0, 0, 1.0])              # standing: no fall
     messages = [(EPISODE_TOPIC, 10 * MS, event_bytes(EPISODE_START, 0, 0)),
                 (EPISODE_TOPIC, 10 * MS + 6 * P, event_bytes(EPISODE_END, 0, 0, steps=4)),
                 (EPISODE_TOPIC, 20 * MS + 6 * P, event_bytes(DEPLOYMENT_END, 0, episodes=1))]
-    state_times = list(range(MS, 15 * MS + 6 * P, P // 2))
-    no_odometry = state_times[7]
-    for i, t in enumerate(state_times):
+    for i, t in enumerate(range(MS, 15 * MS + 6 * P, P // 2)):
+        stamp = STAMP_BASE + 3 * t
         messages.append((JOINT_STATES_TOPIC, t, joint_state_bytes(
-            task.joint_names, np.full(joints, 0.01 * i), STAMP_BASE + t, np.zeros(joints))))
-        if t != no_odometry:
-            sec, nanosec = divmod(STAMP_BASE + t, 10**9)
+            task.joint_names, np.full(joints, 0.01 * i), stamp, np.zeros(joints))))
+        if i != no_odometry:
+            sec, nanosec = divmod(stamp + odometry_offset, 10**9)
             odometry, = bulk_encode(template, layout, sec=np.array([sec]),
                                     nanosec=np.array([nanosec]), pose=pose[None],
                                     twist=np.zeros((1, 6)))
@@ -295,7 +294,17 @@ def test_a_floating_base_state_is_a_joint_state_with_the_odometry_of_its_stamp(t
     for k in range(7):
         t = 12 * MS + k * P                                  # after the states at 1 + k P + 10
         messages.append((COMMANDS_TOPIC, t, command_bytes(np.full(joints, 0.1 * k))))
-    write_realtime_bag(tmp_path / 'a' / 'deployment_00000', task, messages)
+    write_realtime_bag(path, task, messages)
+
+
+@pytest.mark.parametrize('offset_ms', [0, 3, -4])
+def test_a_floating_base_state_is_a_joint_state_paired_with_its_odometry(tmp_path, offset_ms):
+    """Each JointState pairs with the /odom stamped nearest it within the policy node's
+    odom_tolerance (10 ms: an estimator stamping its own clock is a few ms off), as the node
+    pairs them; a JointState whose /odom never came is no state of the streams (the node drops
+    it alike)."""
+    task = small_task(get_task('ant_weight'), horizon=4, episodes=1)
+    _floating_base_bag(tmp_path / 'a' / 'deployment_00000', task, offset_ms * MS, 7)
     assert validate_archive(tmp_path / 'a') == []
     d = read_archive(tmp_path / 'a', cache=False, progress=False).deployments
     assert d.mask[0, 0].all()
@@ -304,6 +313,16 @@ def test_a_floating_base_state_is_a_joint_state_with_the_odometry_of_its_stamp(t
     angles = np.asarray(d.obs)[0, 0, :, 5]
     np.testing.assert_allclose(angles, np.float32([0.01, 0.03, 0.05, 0.06]), rtol=1e-6)
     assert np.asarray(d.action)[0, 0, 3, 0] == np.float32(0.3)
+
+
+def test_odometry_stamped_beyond_the_tolerance_is_named_with_how_far_off_it_is(tmp_path):
+    task = small_task(get_task('ant_weight'), horizon=4, episodes=1)
+    _floating_base_bag(tmp_path / 'a' / 'deployment_00000', task, 12 * MS, -1)
+    problems = validate_archive(tmp_path / 'a')
+    odometry = [p for p in problems if p.topic == ODOMETRY_TOPIC]
+    assert len(odometry) == 1 and 'within 10 ms of a JointState' in odometry[0].message
+    assert 'the nearest is 12 ms off' in odometry[0].message
+    assert 'deployment_00000' in str(odometry[0].bag) and odometry[0].time_ns is not None
 
 
 def test_a_realtime_deployment_start_parses_and_a_bad_timing_is_refused():

@@ -268,7 +268,8 @@ def _decode_and_check(problems: Problems, raw: RawBag, events: list, task: Task,
     if realtime:
         episodes, rewards = realtime_episodes(
             problems, windows, times, stamps, command_stamps(problems, raw, bulk), recorded,
-            odometry_stamps, task.horizon)
+            None if odometry_stamps is None else (odometry_stamps, times[ODOMETRY_TOPIC]),
+            task.horizon)
     else:
         episodes = segment_episodes(problems, windows, cut_ns, times)
         long = [e for e in episodes if e.steps > task.horizon]

@@ -26,7 +26,7 @@ from cospa_ros.contract import (
     ODOMETRY_TOPIC,
     REWARD_TOPIC,
 )
-from cospa_ros.pairing import pair_episode
+from cospa_ros.pairing import ODOM_TOLERANCE_S, pair_episode, pair_recorded_odometry
 
 RULE_HINT = ('command the robot from its states between the episode events; see '
              'docs/bag-format.md, "Realtime deployments"')
@@ -61,22 +61,33 @@ def command_stamps(problems: Problems, raw: RawBag, bulk: bool) -> np.ndarray | 
 def realtime_episodes(problems: Problems, windows: Sequence[Window],
                       times: Mapping[str, np.ndarray], state_stamps: np.ndarray,
                       stamps_of_commands: np.ndarray | None, rewards: np.ndarray | None,
-                      odometry_stamps: np.ndarray | None, horizon: int
+                      odometry: tuple[np.ndarray, np.ndarray] | None, horizon: int
                       ) -> tuple[list[Episode], np.ndarray | None]:
     """The episodes of a realtime deployment, and the reward of each of their transitions in
     order (float32; None without /reward), which their REWARD_TOPIC slices index.
 
     `times` are the step topics' receive times, `state_stamps` the JointStates' header stamps,
     `rewards` the recorded float64 values. A floating base's states are the JointStates that
-    have the /odom of their stamp (the policy node drops the others alike).
+    the policy node pairs with an /odom (`odometry`: the /odom header stamps and receive
+    times; `pairing.pair_recorded_odometry`, within its default odom_tolerance), each with
+    that /odom; the node drops the others alike.
     """
     state_times = times[JOINT_STATES_TOPIC]
-    usable = np.arange(len(state_times))
-    odometry = None
-    if odometry_stamps is not None:
-        at = np.minimum(np.searchsorted(odometry_stamps, state_stamps), len(odometry_stamps) - 1)
-        usable = np.flatnonzero(odometry_stamps[at] == state_stamps)
-        odometry = at[usable]
+    usable, paired = np.arange(len(state_times)), None
+    if odometry is not None:
+        odometry_stamps, odometry_times = odometry
+        usable, paired = pair_recorded_odometry(state_times, state_stamps, odometry_times,
+                                                odometry_stamps)
+        if not len(usable) and len(state_times) and len(odometry_stamps):
+            known = np.sort(odometry_stamps)
+            at = np.searchsorted(known, state_stamps)
+            below, above = known[np.maximum(at - 1, 0)], known[np.minimum(at, len(known) - 1)]
+            gap = np.minimum(np.abs(below - state_stamps), np.abs(above - state_stamps)).min()
+            problems.add(ODOMETRY_TOPIC, int(odometry_times[0]), f'no {ODOMETRY_TOPIC} is '
+                         f'stamped within {ODOM_TOLERANCE_S * 1e3:g} ms of a JointState (the '
+                         f'nearest is {gap / 1e6:.3g} ms off), so the deployment has no state',
+                         'stamp each /odom with the time of the measurement its JointState '
+                         'carries, as the policy node pairs them')
     episodes, sums, at_commands = [], [], []
     for window in windows:
         steps = pair_episode(
@@ -91,8 +102,8 @@ def realtime_episodes(problems: Problems, windows: Sequence[Window],
                          'newer state before the next command or the episode_end', RULE_HINT)
             continue
         messages = {JOINT_STATES_TOPIC: usable[steps.states], COMMANDS_TOPIC: steps.commands}
-        if odometry is not None:
-            messages[ODOMETRY_TOPIC] = odometry[steps.states]
+        if paired is not None:
+            messages[ODOMETRY_TOPIC] = paired[steps.states]
         if steps.rewards is not None:
             done = sum(len(x) for x in sums)
             messages[REWARD_TOPIC] = slice(done, done + steps.count)
