@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/policy_invariance.py [--tasks goal1d,goal2d] [--seeds 5]
         [--methods cospa,vrnn] [--budget fast] [--seed 0]
-        [--set behaviour_noise_levels=(0.1,0.5,1.0)]
+        [--set 'behaviour_noise_levels=(0.1,)']  (the default: 0.1, 0.5, 1.0)
 
 Per task, in one run: the behaviour policy records the archive (as `cospa bags generate`),
 and each method trains on it beside the Oracle (`pipeline.fit`). On the held-out deployments,
@@ -157,7 +157,8 @@ def main() -> None:
     parser.add_argument('--budget', default='fast')
     parser.add_argument('--seed', type=int, default=0, help='the archive and training key')
     parser.add_argument('--set', action='append', default=[], metavar='SECTION.FIELD=VALUE',
-                        help='a config override, e.g. behaviour_noise_levels=(0.1,0.5,1.0)')
+                        help="a config override, e.g. 'behaviour_noise_levels=(0.1,)', an "
+                             'archive of one noise level (the default plays three)')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'policy_invariance.json')
     args = parser.parse_args()
     check_settings(parser, args.set)

@@ -41,7 +41,7 @@ def test_a_changed_json_figure_changes_the_document(tmp_path: Path) -> None:
     path.write_text(json.dumps(table))
     # Also a figure quoted in the narrative ({{...}} in docs/results/01-lowdim.md).
     blind = table['tasks']['wind2d']['blind']
-    quoted = f'there Blind ({blind["mean"]:.2f} ± {blind["ci95"]:.2f})'
+    quoted = f'and Blind ({blind["mean"]:.2f} ± {blind["ci95"]:.2f}) end level'
     assert quoted in ' '.join(before.split())
     blind['mean'] = 99.25
     path.write_text(json.dumps(table))
@@ -57,11 +57,12 @@ def test_a_changed_json_figure_changes_the_document(tmp_path: Path) -> None:
     row = f'| 2D-Goal | COSPA | -12.35 ± {cospa["ci95"]:.2f} |'
     assert row in after and row not in before
     assert f'| 2D-Goal | COSPA | {old} |' in before and old not in after
-    assert f'there Blind (99.25 ± {blind["ci95"]:.2f})' in ' '.join(after.split())
+    assert f'and Blind (99.25 ± {blind["ci95"]:.2f}) end level' in ' '.join(after.split())
     # Nothing else moved: the document differs from the original only where those figures are.
-    changed_lines = [a for a, b in zip(before.split('\n'), after.split('\n'), strict=True)
+    changed_lines = [b for a, b in zip(before.split('\n'), after.split('\n'), strict=True)
                      if a != b]
-    assert 1 <= len(changed_lines) <= 3, changed_lines
+    assert changed_lines and all('-12.35' in b or '99.25' in b for b in changed_lines), \
+        changed_lines
     assert results_doc('--results', results, '--out', changed, '--check').returncode == 0
 
 
