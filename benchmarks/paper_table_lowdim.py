@@ -20,6 +20,7 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+from robustness import check_settings, overridden
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_TARGETS = {'goal1d': -20.4, 'goal2d': -39.1, 'wind2d': 21.3}
@@ -43,7 +44,7 @@ def keep_method(run_dir: Path, method: str, result, seconds: float) -> None:
 
 def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
              groups: tuple[tuple[str, ...], ...] = WORKER_GROUPS, budget: str = 'fast',
-             cache: Path | None = None) -> dict:
+             cache: Path | None = None, settings: tuple[str, ...] = ()) -> dict:
     """Every method of `groups` on one task's shared dataset, a worker process per group
     (cospa_core/training/parallel.py, as `cospa train` trains), one method at a time.
 
@@ -60,9 +61,11 @@ def run_task(task_name: str, seeds: int, seed: int, workdir: Path,
     from cospa_core.training.generate import generate_deployments
     from cospa_core.training.parallel import fit_in_processes
     task = get_task(task_name)
-    config = default_config(task, budget, seeds=seeds)
+    config = overridden(default_config(task, budget, seeds=seeds), list(settings))
     start = time.perf_counter()
-    run_dir = workdir / f'{task_name}-{budget}-{seeds}seeds-{seed}'
+    # Settings name a folder of their own: methods trained with others are not reused.
+    tag = '-' + hashlib.sha256('\n'.join(settings).encode()).hexdigest()[:8] if settings else ''
+    run_dir = workdir / f'{task_name}-{budget}-{seeds}seeds-{seed}{tag}'
     run_dir.mkdir(parents=True, exist_ok=True)
     cache = run_dir if cache is None else cache
     cache.mkdir(parents=True, exist_ok=True)
@@ -186,10 +189,16 @@ def main() -> None:
     parser.add_argument('--seeds', type=int, default=5)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_lowdim.json')
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help="override a setting for every method, as in robustness.py (e.g. "
+                             "td3bc.pre_tanh_l2=0.01); the table records them")
     parser.add_argument('--merge', nargs='+', type=Path, metavar='JSON',
                         help='combine the tables of earlier runs (e.g. one task each) into --out')
     args = parser.parse_args()
+    check_settings(parser, args.set)
     table = {'tasks': {}, 'timing': {}, 'budgets': {}}
+    if args.set:
+        table['settings'] = args.set
     if args.merge:
         for path in args.merge:
             part = json.loads(path.read_text())
@@ -200,7 +209,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         for task_name in args.tasks.split(','):
-            run = run_task(task_name, args.seeds, args.seed, Path(tmp))
+            run = run_task(task_name, args.seeds, args.seed, Path(tmp), settings=tuple(args.set))
             table['tasks'][task_name] = task_rows(run)
             table['timing'][task_name] = timing_of(run)
             table['budgets'][task_name] = {**run['budgets'], 'n_deployments': run['n_deployments']}
