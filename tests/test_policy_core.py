@@ -319,20 +319,30 @@ def test_an_episode_commanded_under_a_latch_or_a_stale_spell_is_no_context() -> 
     c.close()
     policy = StandIn()
     c = controller(policy, lockstep=False, state_timeout=0.05)
-    for episode, stale in enumerate((True, False)):
+
+    def stale(k: int, now: int) -> None:
+        if k == 2:
+            assert c.watchdog(now + 60 * MS) is not None        # the safe command, stale
+    _two_control_rate_episodes(c, stale)
+    report, = wait_reports(c, 1)
+    assert report.episode == 1 and len(policy.encoded) == 1
+    c.close()
+
+
+def _two_control_rate_episodes(c: PolicyController, spoil) -> None:
+    """Episodes 0 and 1 of 3 commanded steps at a control rate; `spoil(k, now)` runs after
+    each step of episode 0."""
+    for episode in range(2):
         c.on_event(EpisodeEvent(EPISODE_START, 0, episode))
         for k in range(3):
             now = (100 * episode + 10 * k) * MS
             c.on_state(['x'], [float(k)], [], now)
             c.tick(now)
             c.on_reward(-1.0)
-        if stale:
-            assert c.watchdog(now + 60 * MS) is not None        # the safe command, stale
+            if episode == 0:
+                spoil(k, now)
         c.on_state(['x'], [3.0], [], now + 70 * MS)
         c.on_event(EpisodeEvent(EPISODE_END, 0, episode, (('steps', 3),)))
-    report, = wait_reports(c, 1)
-    assert report.episode == 1 and len(policy.encoded) == 1
-    c.close()
 
 
 def test_an_episode_deactivated_midway_at_a_control_rate_is_no_context() -> None:
@@ -340,18 +350,12 @@ def test_an_episode_deactivated_midway_at_a_control_rate_is_no_context() -> None
     (the next one, after the activate, is)."""
     policy = StandIn()
     c = controller(policy, lockstep=False, state_timeout=1.0)
-    for episode, deactivate in enumerate((True, False)):
-        c.on_event(EpisodeEvent(EPISODE_START, 0, episode))
-        for k in range(3):
-            now = (100 * episode + 10 * k) * MS
-            c.on_state(['x'], [float(k)], [], now)
-            c.tick(now)
-            c.on_reward(-1.0)
-            if deactivate and k == 1:
-                np.testing.assert_array_equal(c.deactivate(), TASK.safe_command)
-                c.activate(now)
-        c.on_state(['x'], [3.0], [], now + 5 * MS)
-        c.on_event(EpisodeEvent(EPISODE_END, 0, episode, (('steps', 3),)))
+
+    def deactivate(k: int, now: int) -> None:
+        if k == 1:
+            np.testing.assert_array_equal(c.deactivate(), TASK.safe_command)
+            c.activate(now)
+    _two_control_rate_episodes(c, deactivate)
     report, = wait_reports(c, 1)
     assert report.episode == 1 and len(policy.encoded) == 1
     c.close()
