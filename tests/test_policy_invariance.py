@@ -36,9 +36,9 @@ def test_a_probe_of_behaviour_codes_reads_z_from_another_policys_episodes():
     On an archive of one noise level (0.1, the default before this test: 5b52e5d) the six
     seeds scored 0.60 on average (0.35 to 0.98), and the test fails: the code keyed on how the
     behaviour policy acts. With the levels they score 0.86 (0.60 to 1.00); on behaviour
-    episodes the probe scores 0.98 or more either way. On the archives of keys 1 to 3 the levels
-    scored 0.87 to 0.97 and one level 0.42 to 0.87: key 0 is an archive on which one level
-    fails."""
+    episodes the probe scores 0.98 or more either way. Key 0 is an archive on which one level
+    fails; on others it may pass (the levels score higher on every one measured: the note on
+    issue 28)."""
     config = default_config(TASK, 'tiny', n_deployments=400, seeds=6)
     assert config.behaviour_noise_levels, 'the default archive plays several noise levels'
     config = dataclasses.replace(config, cpc=dataclasses.replace(config.cpc, train_steps=1000))

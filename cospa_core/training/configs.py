@@ -43,8 +43,8 @@ _TD3BC_PAPER = {
     # mass at a wall, its actor saturated on every state, below the behaviour policy (Blind
     # -99, Oracle -96 against the behaviour's -86, docs/results.md); with it, none did.
     # pre_tanh_l2 as on 1D-Goal: on the archive of three noise levels 1 Oracle seed in 5 ended
-    # at -93.9 (the others near -19) with every actor saturated; with 0.01 all five ended at
-    # -18.94 +- 0.37 and the saturation fell from 0.99 of the states to 0.03 (docs/results.md).
+    # at -93.9 (the others near -19); with 0.01 all five ended at -18.94 +- 0.37
+    # (paper_table_lowdim.py, docs/results.md).
     'goal2d': dict(layer_norm=True, alpha=6.5, actor_lr=1e-3, critic_lr=1e-3, train_steps=10_000,
                    pre_tanh_l2=0.01, **_NO_SMOOTHING),
     'wind2d': dict(layer_norm=True, alpha=6.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=100_000,
