@@ -51,18 +51,17 @@ def score(task, params, seed: int, steps: int = 700) -> float:
 
 def search(task, start, iterations: int, population: int, seed: int):
     """The cross-entropy method over the gait's parameters, from `start`."""
-    from cospa_core.behaviour.gait import GaitParameters
+    from cospa_core.behaviour.gait import GaitParameters, cem_sample, cem_update
     names = [f.name for f in dataclasses.fields(GaitParameters)]
     mean = np.array(dataclasses.astuple(start))
     std = np.abs(mean) * 0.15 + 0.1
     rng = np.random.default_rng(seed)
     best = (-np.inf, start)
     for it in range(iterations):
-        candidates = mean + std * rng.standard_normal((population, len(mean)))
+        candidates = cem_sample(mean, std, population, rng)
         scores = np.array([score(task, GaitParameters(*c), seed * 1000 + it)
                            for c in candidates])
-        elite = candidates[np.argsort(scores)[-max(2, population // 4):]]
-        mean, std = elite.mean(0), elite.std(0) + 0.01
+        mean, std = cem_update(candidates, scores)
         if scores.max() > best[0]:
             best = (float(scores.max()), GaitParameters(*candidates[scores.argmax()]))
         print(f'iteration {it}: best score {scores.max():.2f}, mean '

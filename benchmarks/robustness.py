@@ -89,15 +89,20 @@ def run(task_name: str, random_phase: bool, seeds: int, budget: str, seed: int,
             'seconds': time.perf_counter() - start}
 
 
+def quoted_command(script: str, argv: list[str]) -> str:
+    """`script argv` less its --out, quoted so that it runs as written in a shell."""
+    kept = [a for i, a in enumerate(argv)
+            if a != '--out' and not a.startswith('--out=') and (i == 0 or argv[i - 1] != '--out')]
+    return shlex.join([script, *kept])
+
+
 def record_task(out: Path, name: str, result: dict, script: str, argv: list[str]) -> None:
     """Write `result` as task `name` of the JSON at `out`, keeping the tasks already there
     (a benchmark resumes task by task), with the command that ran it (less its --out), quoted
     so that it runs as written in a shell."""
     results = json.loads(out.read_text()) if out.exists() else {'tasks': {}}
     results['tasks'][name] = result
-    kept = [a for i, a in enumerate(argv)
-            if a != '--out' and not a.startswith('--out=') and (i == 0 or argv[i - 1] != '--out')]
-    results['command'] = shlex.join([script, *kept])
+    results['command'] = quoted_command(script, argv)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))
 

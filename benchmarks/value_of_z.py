@@ -11,9 +11,17 @@ without exploration noise on the same fresh deployments of the schedule: the mea
 return, and per value of z. The gap aware - blind is the most a code of the drift can add to
 a learner of this class; `worth` is it as a fraction of |blind|.
 
+On Barkour (barkour_weight, barkour_wear) the learner is the gait's cross-entropy search
+(cospa_core.behaviour.gait), from the shipped gait, on the task's deterministic return over full
+episodes: `blind` searches one gait for the mean over every z, `aware` one gait per z, each
+candidate played only under its own z. Both play the same number of episodes (--iterations x
+--population x the values of z); Barkour starts every episode at home, so one noiseless
+episode per candidate and z is its exact return.
+
 Writes results/value_of_z.json: {"tasks": {task: {"blind": {"mean", "per_seed", "per_z"},
-"aware": {...}, "worth", "steps", "seeds"}}, "command"}. The legged rows (the Ants' SAC with
-z and without, Barkour's gait searched per payload) are not measured here yet.
+"aware": {...}, "worth", "steps", "seeds", "command"}}, "command"}. "steps" counts the
+environment steps one variant of one seed played. The Ants' rows (SAC with z and without) are
+not measured here yet.
 """
 from __future__ import annotations
 
@@ -25,16 +33,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from robustness import record_task
+from robustness import quoted_command, record_task
 
 if TYPE_CHECKING:
     import jax
 
     from cospa_core.config import TD3Config
+    from cospa_core.tasks.legged import MujocoTask
     from cospa_core.tasks.point_mass import PointMassTask
 
 ROOT = Path(__file__).resolve().parent.parent
 EVAL_DEPLOYMENTS = 200
+GAIT_TASKS = ('barkour_weight', 'barkour_wear')
 
 
 def z_observed(task: PointMassTask) -> PointMassTask:
@@ -112,6 +122,85 @@ def run_task(name: str, seeds: int, total_env_steps: int | None) -> dict:
     return out
 
 
+def gait_returns(task: MujocoTask, candidates: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """The noiseless return of gait `candidates[k]` (GaitParameters as rows) under `hidden[k]`,
+    every pair in one batch of simulations."""
+    from cospa_core.behaviour.gait import GaitParameters, gait_action
+    from cospa_core.deployments import episode_returns
+    from cospa_core.sim.rollout import play_episodes, to_deployments
+    gaits = [GaitParameters(*c) for c in candidates]
+
+    def act(obs: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        action = np.empty((len(obs), task.act_dim))
+        for k in np.unique(inputs[:, 0]).astype(int):
+            rows = inputs[:, 0] == k
+            action[rows] = gait_action(obs[rows], gaits[k], task.control_dt)
+        return action
+    index = np.arange(len(hidden), dtype=np.float32)[:, None]
+    episodes = play_episodes(task, act, hidden, index, n_envs=len(hidden))
+    return np.asarray(episode_returns(to_deployments(episodes, task, 1)))[:, 0]
+
+
+@dataclasses.dataclass
+class GaitSearch:
+    """One cross-entropy search of the gait, for the mean return under `hidden`."""
+
+    hidden: np.ndarray          # the values of z each candidate plays
+    mean: np.ndarray
+    std: np.ndarray
+    best_score: float = -np.inf
+    best: np.ndarray | None = None
+
+
+def run_gait_task(name: str, seeds: int, iterations: int, population: int) -> dict:
+    """Barkour's gait searched blind (one for every z) and aware (one per z), same budget."""
+    from cospa_core.analysis.stats import summarize
+    from cospa_core.behaviour.gait import GaitParameters, cem_sample, cem_update
+    from cospa_core.tasks.registry import get_task
+    task = get_task(name)
+    support = task.schedule.support()
+    shipped = np.array(dataclasses.astuple(GaitParameters()))
+    start, runs = time.perf_counter(), {'blind': [], 'aware': []}
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed)
+        for variant, groups in (('blind', [support]), ('aware', [[z] for z in support])):
+            searches = [GaitSearch(np.asarray(g), shipped, np.abs(shipped) * 0.15 + 0.1, -np.inf,
+                                   shipped) for g in groups]
+            for it in range(iterations):
+                # every search's candidates under its values of z, in one batch
+                candidates = [cem_sample(g.mean, g.std, population, rng) for g in searches]
+                returns = gait_returns(
+                    task, np.concatenate([np.repeat(c, len(g.hidden), 0)
+                                          for c, g in zip(candidates, searches, strict=True)]),
+                    np.concatenate([np.tile(g.hidden, population) for g in searches]))
+                scores = np.split(returns, len(searches))
+                for g, c, r in zip(searches, candidates, scores, strict=True):
+                    mean_return = r.reshape(population, len(g.hidden)).mean(1)
+                    g.mean, g.std = cem_update(c, mean_return)
+                    if mean_return.max() > g.best_score:
+                        g.best_score, g.best = float(mean_return.max()), c[mean_return.argmax()]
+                print(f'{name} {variant} seed {seed} iteration {it}: best '
+                      f'{np.mean([g.best_score for g in searches]):.2f}', flush=True)
+            runs[variant].append({f'{z:g}': g.best_score for g in searches for z in g.hidden}
+                                 if variant == 'aware' else
+                                 dict(zip([f'{z:g}' for z in support], gait_returns(
+                                     task, np.repeat(searches[0].best[None], len(support), 0),
+                                     support).tolist(), strict=True)))
+    out = {}
+    for variant, per_seed in runs.items():
+        means = np.array([np.mean(list(r.values())) for r in per_seed])
+        out[variant] = {**summarize(means), 'per_seed': means.tolist(),
+                        'per_z': {z: float(np.mean([r[z] for r in per_seed]))
+                                  for z in per_seed[0]}}
+        print(f'{name} {variant}: {out[variant]["mean"]:.2f} ± {out[variant]["ci95"]:.2f}',
+              flush=True)
+    out['worth'] = (out['aware']['mean'] - out['blind']['mean']) / abs(out['blind']['mean'])
+    out.update(steps=iterations * population * len(support) * task.horizon, seeds=seeds,
+               learner='gait cross-entropy search (cospa_core.behaviour.gait)',
+               seconds=time.perf_counter() - start)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -119,16 +208,23 @@ def main() -> None:
     parser.add_argument('--seeds', type=int, default=2)
     parser.add_argument('--total-env-steps', type=int, default=None,
                         help="online TD3's budget (default: the behaviour learner's own)")
+    parser.add_argument('--iterations', type=int, default=12,
+                        help="Barkour's gait search: cross-entropy iterations")
+    parser.add_argument('--population', type=int, default=16,
+                        help="Barkour's gait search: candidates per iteration and search")
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'value_of_z.json')
     args = parser.parse_args()
     from cospa_core.tasks.point_mass import POINT_MASS_TASKS
     tasks = args.tasks.split(',')
-    if unknown := [t for t in tasks if t not in POINT_MASS_TASKS]:
+    if unknown := [t for t in tasks if t not in (*POINT_MASS_TASKS, *GAIT_TASKS)]:
         parser.error(f'{unknown}: this benchmark measures the point masses '
-                     f'({", ".join(POINT_MASS_TASKS)}) so far')
+                     f'({", ".join(POINT_MASS_TASKS)}) and Barkour ({", ".join(GAIT_TASKS)}) '
+                     'so far')
     for name in tasks:
-        record_task(args.out, name, run_task(name, args.seeds, args.total_env_steps),
-                    'benchmarks/value_of_z.py', sys.argv[1:])
+        result = (run_gait_task(name, args.seeds, args.iterations, args.population)
+                  if name in GAIT_TASKS else run_task(name, args.seeds, args.total_env_steps))
+        result['command'] = quoted_command('benchmarks/value_of_z.py', sys.argv[1:])
+        record_task(args.out, name, result, 'benchmarks/value_of_z.py', sys.argv[1:])
     print(f'wrote {args.out}')
 
 

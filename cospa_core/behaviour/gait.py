@@ -94,6 +94,19 @@ def gait_action(obs: np.ndarray, params: GaitParameters, control_dt: float) -> n
     return np.clip(action.reshape(*phase.shape, 3 * LEGS), -1.0, 1.0)
 
 
+def cem_sample(mean: np.ndarray, std: np.ndarray, population: int,
+               rng: np.random.Generator) -> np.ndarray:
+    """The cross-entropy method's candidates [population, D] around `mean`."""
+    return mean + std * rng.standard_normal((population, len(mean)))
+
+
+def cem_update(candidates: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The next (mean, std): those of the best quarter (at least two), std floored at 0.01 so
+    that the search never stops moving."""
+    elite = candidates[np.argsort(scores)[-max(2, len(scores) // 4):]]
+    return elite.mean(0), elite.std(0) + 0.01
+
+
 def noisy(policy: Callable[[np.ndarray], np.ndarray], noise: float, seed: int
           ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """A batch policy (sim.rollout.BatchPolicy) of `policy` plus Gaussian noise, clipped."""
