@@ -1,7 +1,7 @@
 """What knowing z is worth, apart from offline RL: one online learner with z and without (issue 27).
 
     .venv/bin/python benchmarks/value_of_z.py [--tasks goal1d,goal2d,wind2d] [--seeds 2]
-        [--total-env-steps N]
+        [--total-env-steps N] [--eval-episodes 4] [--iterations 12] [--population 16]
 
 Per point-mass task and seed, the behaviour learner (online TD3, `cospa_core.learners.td3`)
 trains twice with the same budget and key: `blind`, on the task's own observation (as the
@@ -11,17 +11,21 @@ without exploration noise on the same fresh deployments of the schedule: the mea
 return, and per value of z. The gap aware - blind is the most a code of the drift can add to
 a learner of this class; `worth` is it as a fraction of |blind|.
 
+On the Ants (ant_weight, ant_leg, ant_wear) the learner is the behaviour SAC
+(`cospa_core.behaviour.legged.train_behaviour`, with `observe_z` for aware), scored noiseless
+on --eval-episodes episodes per z. Its training states are saved to --state/TASK/, so a
+rerun resumes, also into a longer run.
+
 On Barkour (barkour_weight, barkour_wear) the learner is the gait's cross-entropy search
-(cospa_core.behaviour.gait), from the shipped gait, on the task's deterministic return over full
-episodes: `blind` searches one gait for the mean over every z, `aware` one gait per z, each
-candidate played only under its own z. Both play the same number of episodes (--iterations x
---population x the values of z); Barkour starts every episode at home, so one noiseless
-episode per candidate and z is its exact return.
+(cospa_core.behaviour.gait), from the shipped gait, on the task's deterministic return over
+full episodes: `blind` searches one gait for the mean over every z, `aware` one gait per z,
+each candidate played only under its own z. Both play the same number of episodes
+(--iterations x --population x the values of z). Barkour starts every episode at home, so one
+noiseless episode per candidate and z is its exact return.
 
 Writes results/value_of_z.json: {"tasks": {task: {"blind": {"mean", "per_seed", "per_z"},
 "aware": {...}, "worth", "steps", "seeds", "command"}}, "command"}. "steps" counts the
-environment steps one variant of one seed played. The Ants' rows (SAC with z and without) are
-not measured here yet.
+environment steps one variant of one seed played.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -45,6 +50,7 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parent.parent
 EVAL_DEPLOYMENTS = 200
 GAIT_TASKS = ('barkour_weight', 'barkour_wear')
+SAC_TASKS = ('ant_weight', 'ant_leg', 'ant_wear')
 
 
 def z_observed(task: PointMassTask) -> PointMassTask:
@@ -141,6 +147,53 @@ def gait_returns(task: MujocoTask, candidates: np.ndarray, hidden: np.ndarray) -
     return np.asarray(episode_returns(to_deployments(episodes, task, 1)))[:, 0]
 
 
+def run_sac_task(name: str, seeds: int, total_env_steps: int | None, episodes: int,
+                 state: Path, save: Callable[[dict], None]) -> dict:
+    """The Ant's behaviour SAC trained blind and with z observed, same budget and seeds; each
+    scored noiseless on `episodes` episodes per z. Seed by seed, both variants, each result
+    so far passed to `save`; the training states go to `state`/TASK/, so a rerun resumes."""
+    from cospa_core.analysis.stats import summarize
+    from cospa_core.behaviour.legged import policy_act_fn, train_behaviour, z_observed
+    from cospa_core.policy.codes import hidden_feature
+    from cospa_core.sim.rollout import per_z_figures, play_episodes
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import mujoco_behaviour_config
+    task = get_task(name)
+    config = mujoco_behaviour_config('fast', 'sac')
+    if total_env_steps is not None:
+        config = dataclasses.replace(config, total_env_steps=total_env_steps)
+    z = np.repeat(task.schedule.support(), episodes)
+    acts = {'blind': policy_act_fn(task, config),
+            'aware': policy_act_fn(z_observed(task), config)}
+    inputs = {'blind': np.zeros((len(z), 0), np.float32), 'aware': hidden_feature(task, z)}
+    start, scores = time.perf_counter(), {'blind': [], 'aware': []}
+    out: dict = {}
+    for seed in range(seeds):
+        for variant, act in acts.items():
+            actor, _ = train_behaviour(task, config, seed, state / name / f'{variant}_{seed}',
+                                       observe_z=variant == 'aware')
+
+            def policy(obs: np.ndarray, episode_inputs: np.ndarray, act=act,
+                       actor=actor) -> np.ndarray:
+                return np.asarray(act(actor, np.concatenate([obs, episode_inputs], 1)))
+            figures = per_z_figures(task, play_episodes(task, policy, z, inputs[variant],
+                                                        n_envs=len(z), seed=30_000 + seed))
+            scores[variant].append(figures)
+            print(f'{name} {variant} seed {seed}: {figures["mean_return"]:.1f}', flush=True)
+        for variant, runs in scores.items():
+            means = np.array([f['mean_return'] for f in runs])
+            out[variant] = {**summarize(means), 'per_seed': means.tolist(),
+                            'per_z': {k: float(np.mean([f['per_z'][k]['return'] for f in runs]))
+                                      for k in runs[0]['per_z']}}
+        out['worth'] = (out['aware']['mean'] - out['blind']['mean']) / abs(out['blind']['mean'])
+        out.update(steps=config.total_env_steps, seeds=seed + 1, learner='SAC (learners/sac.py)',
+                   seconds=time.perf_counter() - start)
+        print(f'{name} after {seed + 1} seeds: blind {out["blind"]["mean"]:.1f}, aware '
+              f'{out["aware"]["mean"]:.1f}, worth {out["worth"]:.1%}', flush=True)
+        save(out)
+    return out
+
+
 @dataclasses.dataclass
 class GaitSearch:
     """One cross-entropy search of the gait, for the mean return under `hidden`."""
@@ -207,24 +260,36 @@ def main() -> None:
     parser.add_argument('--tasks', default='goal1d,goal2d,wind2d')
     parser.add_argument('--seeds', type=int, default=2)
     parser.add_argument('--total-env-steps', type=int, default=None,
-                        help="online TD3's budget (default: the behaviour learner's own)")
+                        help="the online learner's budget (default: the behaviour learner's "
+                             "own: TD3's on the point masses, SAC's on the Ants)")
+    parser.add_argument('--eval-episodes', type=int, default=4,
+                        help="the Ants: noiseless episodes per z that score each policy")
     parser.add_argument('--iterations', type=int, default=12,
                         help="Barkour's gait search: cross-entropy iterations")
     parser.add_argument('--population', type=int, default=16,
                         help="Barkour's gait search: candidates per iteration and search")
+    parser.add_argument('--state', type=Path, default=ROOT / 'runs' / 'value_of_z',
+                        help="the Ants' resumable training states (default: %(default)s)")
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'value_of_z.json')
     args = parser.parse_args()
     from cospa_core.tasks.point_mass import POINT_MASS_TASKS
     tasks = args.tasks.split(',')
-    if unknown := [t for t in tasks if t not in (*POINT_MASS_TASKS, *GAIT_TASKS)]:
-        parser.error(f'{unknown}: this benchmark measures the point masses '
-                     f'({", ".join(POINT_MASS_TASKS)}) and Barkour ({", ".join(GAIT_TASKS)}) '
-                     'so far')
-    for name in tasks:
-        result = (run_gait_task(name, args.seeds, args.iterations, args.population)
-                  if name in GAIT_TASKS else run_task(name, args.seeds, args.total_env_steps))
+    if unknown := [t for t in tasks if t not in (*POINT_MASS_TASKS, *GAIT_TASKS, *SAC_TASKS)]:
+        parser.error(f'{unknown}: this benchmark measures '
+                     f'{", ".join((*POINT_MASS_TASKS, *SAC_TASKS, *GAIT_TASKS))}')
+
+    def record(name: str, result: dict) -> None:
         result['command'] = quoted_command('benchmarks/value_of_z.py', sys.argv[1:])
         record_task(args.out, name, result, 'benchmarks/value_of_z.py', sys.argv[1:])
+    for name in tasks:
+        if name in GAIT_TASKS:
+            result = run_gait_task(name, args.seeds, args.iterations, args.population)
+        elif name in SAC_TASKS:
+            result = run_sac_task(name, args.seeds, args.total_env_steps, args.eval_episodes,
+                                  args.state, lambda partial, name=name: record(name, partial))
+        else:
+            result = run_task(name, args.seeds, args.total_env_steps)
+        record(name, result)
     print(f'wrote {args.out}')
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from types import ModuleType
 from typing import Any, NamedTuple
@@ -33,6 +33,7 @@ from tqdm import tqdm
 from cospa_core.learners import sac, td3_mujoco
 from cospa_core.learners.td3 import Transition
 from cospa_core.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cospa_core.policy.codes import hidden_feature
 from cospa_core.sim.batch import BatchedEnv
 from cospa_core.tasks.legged import MujocoTask
 from cospa_core.tasks.schedules import sample_hidden_parameters
@@ -58,6 +59,20 @@ def algorithm(config: BehaviourConfig) -> ModuleType:
     except KeyError:
         raise TypeError(f'{type(config).__name__} is not a behaviour learner\'s config; '
                         f'use one of {", ".join(c.__name__ for c in LEARNERS)}') from None
+
+
+@dataclass(frozen=True)
+class ZObservedTask(MujocoTask):
+    """The task as a learner given z sees it: each observation ends with z standardised over
+    the schedule's support, the Oracle's input (policy.codes.hidden_feature)."""
+
+    @property
+    def obs_dim(self) -> int:
+        return super().obs_dim + 1
+
+
+def z_observed(task: MujocoTask) -> ZObservedTask:
+    return ZObservedTask(**{f.name: getattr(task, f.name) for f in fields(task)})
 
 
 def learner_metadata(config: BehaviourConfig) -> dict:
@@ -156,7 +171,8 @@ class _Deployments:
 def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
                     state_dir: Path | None = None, save_every: int = 50_000,
                     progress: bool = True, log: Callable[[dict], object] | None = None,
-                    max_wall_s: float | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+                    max_wall_s: float | None = None, observe_z: bool = False
+                    ) -> tuple[dict, dict[str, np.ndarray]]:
     """Train the blind behaviour policy; (actor params, metrics per finished episode).
 
     The actor params are networks.Actor's (SAC's: its mean's), as the policy node's behaviour
@@ -164,17 +180,23 @@ def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
     exploration), its steps and z. With `state_dir`, the run resumes from the state saved
     there (same task and config) and saves to it every `save_every` env steps and at the end.
     `log` receives a summary dict every 10 iterations. With `max_wall_s`, this call stops
-    after that many seconds (saving its state, to resume with another call).
+    after that many seconds (saving its state, to resume with another call). With
+    `observe_z`, the learner is not blind: it sees z_observed(task)'s observations, what
+    knowing z is worth to it (benchmarks/value_of_z.py).
     """
     learner_module = algorithm(config)
-    update = jax.jit(make_update(task, config), static_argnums=2, donate_argnums=0)
-    act = jax.jit(make_explore(task, config), static_argnums=3)
-    state, history, wall_offset = _resume(task, config, seed, state_dir)
+    learner_task = z_observed(task) if observe_z else task
+    update = jax.jit(make_update(learner_task, config), static_argnums=2, donate_argnums=0)
+    act = jax.jit(make_explore(learner_task, config), static_argnums=3)
+    state, history, wall_offset = _resume(learner_task, config, seed, state_dir)
     _, act_root, schedule_root = _streams(seed)
     env = BatchedEnv(task, config.n_envs, seed=seed + int(state.count))
     deployments = _Deployments(task, config.n_envs,
                                jax.random.fold_in(schedule_root, int(state.count)))
-    obs = env.reset(deployments.z())
+
+    def observed(obs: np.ndarray) -> np.ndarray:
+        return np.concatenate([obs, hidden_feature(task, env.z)], 1) if observe_z else obs
+    obs = observed(env.reset(deployments.z()))
     act_key = jax.random.fold_in(act_root, int(state.count))
     steps, returns = np.zeros(config.n_envs, int), np.zeros(config.n_envs)
     count, start = int(state.count), time.perf_counter() - wall_offset
@@ -191,6 +213,7 @@ def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
             act_key, key = jax.random.split(act_key)
             action = np.asarray(act(state.learner.actor, obs, key, random))
             next_obs, reward, fell = env.step(action)
+            next_obs = observed(next_obs)
             steps += 1
             returns += reward
             collected.append(Transition(obs, action, reward, next_obs, fell))
@@ -202,7 +225,7 @@ def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
                                     'return': float(returns[i]), 'steps': int(steps[i]),
                                     'z': float(env.z[i])})
                 deployments.next_episode(ended)
-                obs = env.reset(deployments.z(ended), ended)
+                obs = observed(env.reset(deployments.z(ended), ended))
                 steps[ended], returns[ended] = 0, 0.0
         count += config.transitions_per_iteration
         batch = Transition(*(np.concatenate(x).astype(np.float32 if x[0].dtype != bool
@@ -221,7 +244,8 @@ def train_behaviour(task: MujocoTask, config: BehaviourConfig, seed: int = 0,
         if state_dir is not None and (count >= next_save or count >= config.total_env_steps
                                       or out_of_time):
             next_save += save_every
-            _save(state_dir, task, config, seed, state, history, time.perf_counter() - start)
+            _save(state_dir, learner_task, config, seed, state, history,
+                  time.perf_counter() - start)
         if out_of_time:
             break
     bar.close()
@@ -236,8 +260,9 @@ def _streams(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     return tuple(jax.random.split(jax.random.key(seed), 3))
 
 
-def _kind(config: BehaviourConfig) -> str:
-    return f'cospa-{algorithm(config).NAME.lower()}-mujoco-state'
+def _kind(task: MujocoTask, config: BehaviourConfig) -> str:
+    aware = '-z-observed' if isinstance(task, ZObservedTask) else ''
+    return f'cospa-{algorithm(config).NAME.lower()}-mujoco{aware}-state'
 
 
 def _save(path: Path, task: MujocoTask, config: BehaviourConfig, seed: int, state: TrainState,
@@ -248,7 +273,7 @@ def _save(path: Path, task: MujocoTask, config: BehaviourConfig, seed: int, stat
              'rng': jax.random.key_data(state.rng)}
     tmp = path.with_name(path.name + '.tmp')
     save_checkpoint(tmp, jax.device_get(trees), {
-        'kind': _kind(config), 'task': task.name, 'config': asdict(config), 'seed': seed,
+        'kind': _kind(task, config), 'task': task.name, 'config': asdict(config), 'seed': seed,
         'history': history, 'wall_s': wall_s})
     if path.exists():
         shutil.rmtree(path)
@@ -270,8 +295,9 @@ def _resume(task: MujocoTask, config: BehaviourConfig, seed: int,
     saved = dict(meta.get('config') or {})
     saved_total = saved.pop('total_env_steps', None)
     config_dict.pop('total_env_steps')
-    if (meta.get('kind'), meta.get('task'), saved, meta.get('seed')) != (
-            _kind(config), task.name, config_dict, seed) or saved_total > config.total_env_steps:
+    this_run = (_kind(task, config), task.name, config_dict, seed)
+    if ((meta.get('kind'), meta.get('task'), saved, meta.get('seed')) != this_run
+            or saved_total > config.total_env_steps):
         raise CheckpointError(f'{path}: the saved training state is of another run '
                               f'({meta.get("kind")}, {meta.get("task")}, seed '
                               f'{meta.get("seed")}); remove it or pass another directory')
