@@ -15,6 +15,7 @@ from cospa_core.tasks.interface import Task
 LOSSES = ('infonce', 'sigmoid')        # CPC's: softmax InfoNCE, or the reference code's sigmoid
 DECODES = ('reward', 'next_obs')       # what the baselines' VAEs reconstruct
 POLICY_CODES = ('inferred', 'predicted')
+POLICY_LEARNERS = ('td3bc', 'iql')     # the offline policy learners (learners/td3bc.py, iql.py)
 
 
 def check_decoder(config: BORELConfig | VRNNConfig) -> None:
@@ -130,6 +131,37 @@ class TD3BCConfig:
 
 
 @dataclass(frozen=True)
+class IQLConfig:
+    """Hyperparameters; defaults are the IQL paper's for locomotion (expectile 0.7, beta 3)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    layer_norm: bool = True     # on the critic and the value, as TD3+BC's critic
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    value_lr: float = 3e-4
+    batch_size: int = 512
+    gamma: float = 0.99
+    tau: float = 0.005
+    expectile: float = 0.7      # V(s) is this expectile of Q(s, a) over the data's actions
+    temperature: float = 3.0    # beta: the actor imitates with weight exp(beta advantage)
+    max_weight: float = 100.0   # the weight's cap
+    max_action: float = 1.0     # the task's action bound: the critic's action input
+    critic_action_scale: float | None = None
+    train_steps: int = 100_000  # updates, each of the value, the critic and the actor
+    updates_per_call: int = 500
+
+    def __post_init__(self) -> None:
+        if not 0 < self.expectile < 1:
+            raise ValueError(f'expectile ({self.expectile}) must lie in (0, 1)')
+        if self.temperature < 0 or self.max_weight <= 0:
+            raise ValueError(f'temperature ({self.temperature}) must be >= 0 and max_weight '
+                             f'({self.max_weight}) > 0')
+        if self.train_steps % self.updates_per_call:
+            raise ValueError(f'train_steps ({self.train_steps}) must be a multiple of '
+                             f'updates_per_call ({self.updates_per_call})')
+
+
+@dataclass(frozen=True)
 class TD3Config(OnlineCadence):
     """Hyperparameters; defaults are the reference YAML's point-mass values."""
 
@@ -226,6 +258,10 @@ class PipelineConfig:
     cpc: CPCConfig = field(default_factory=CPCConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
+    iql: IQLConfig = field(default_factory=IQLConfig)
+    # Which of the two trains every method's policy (Blind, the Oracle, COSPA and the
+    # baselines always share one, so that the comparison stays fair).
+    policy_learner: str = 'td3bc'
     behaviour: TD3Config = field(default_factory=TD3Config)
     vrnn: VRNNConfig = field(default_factory=VRNNConfig)
     borel: BORELConfig = field(default_factory=BORELConfig)
@@ -249,8 +285,16 @@ class PipelineConfig:
         if any(not 0 <= level < math.inf for level in self.behaviour_noise_levels):
             raise ValueError(f'behaviour_noise_levels must be finite and >= 0, got '
                              f'{self.behaviour_noise_levels}')
+        if self.policy_learner not in POLICY_LEARNERS:
+            raise ValueError(f'policy_learner {self.policy_learner!r} is not one of '
+                             f'{POLICY_LEARNERS}')
         if self.policy_code not in POLICY_CODES:
             raise ValueError(f'policy_code {self.policy_code!r} is not one of {POLICY_CODES}')
+
+    @property
+    def policy(self) -> TD3BCConfig | IQLConfig:
+        """The settings of the policy learner in use."""
+        return getattr(self, self.policy_learner)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -258,5 +302,6 @@ class PipelineConfig:
 
 def with_task_action_units(task: Task, config: PipelineConfig) -> PipelineConfig:
     """The actor acts in [-1, 1]; its BC penalty and critic input are in the task's units."""
-    return dataclasses.replace(config, td3bc=dataclasses.replace(
-        config.td3bc, max_action=task.max_action))
+    return dataclasses.replace(
+        config, td3bc=dataclasses.replace(config.td3bc, max_action=task.max_action),
+        iql=dataclasses.replace(config.iql, max_action=task.max_action))

@@ -13,6 +13,7 @@ from cospa_core.config import (
     BORELConfig,
     ContraBARConfig,
     CPCConfig,
+    IQLConfig,
     PipelineConfig,
     PredictorConfig,
     TD3BCConfig,
@@ -21,6 +22,8 @@ from cospa_core.config import (
 )
 from cospa_core.tasks.interface import Task
 from cospa_core.tasks.registry import get_task
+
+_IQL_FIELDS = {f.name for f in dataclasses.fields(IQLConfig)}
 
 if TYPE_CHECKING:  # it loads MuJoCo
     from cospa_core.behaviour.legged import BehaviourConfig
@@ -153,6 +156,9 @@ def default_config(task: Task | str, budget: str = 'fast',
         cpc=CPCConfig(train_steps=cpc_steps, **cpc),
         predictor=PredictorConfig(train_steps=predictor_steps),
         td3bc=TD3BCConfig(**td3bc),
+        # IQL, where selected, trains at TD3+BC's budget, widths, batch and learning rates.
+        iql=IQLConfig(**{k: v for k, v in td3bc.items() if k in _IQL_FIELDS},
+                      value_lr=td3bc.get('critic_lr', IQLConfig.value_lr)),
         behaviour=TD3Config(**({'total_env_steps': 20_000} if budget == 'tiny' else {})),
         vrnn=VRNNConfig(**vae),
         borel=BORELConfig(**vae, inference_steps=steps),

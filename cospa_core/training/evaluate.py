@@ -23,7 +23,6 @@ from cospa_core.deployments import (
     Normalizer,
     transition_features,
 )
-from cospa_core.learners import td3bc
 from cospa_core.methods import CLOSED_LOOP, METHODS, WITHIN_EPISODE
 from cospa_core.policy.actor import actor_command, actor_layers
 from cospa_core.policy.codes import (
@@ -79,9 +78,8 @@ def episode_inputs(task: Task, config: PipelineConfig, result: MethodResult,
     return np.zeros((seeds, *hidden.shape, 0), np.float32)
 
 
-def evaluate_open_loop(task: PointMassTask, config: td3bc.TD3BCConfig, actors: dict,
-                       norms: Normalizer, held: Deployments, inputs: np.ndarray, n_context: int,
-                       key: jax.Array) -> jax.Array:
+def evaluate_open_loop(task: PointMassTask, actors: dict, norms: Normalizer, held: Deployments,
+                       inputs: np.ndarray, n_context: int, key: jax.Array) -> jax.Array:
     """Mean return per seed over every held-out episode i >= N_c: [S]."""
     hidden = jnp.asarray(held.hidden[:, n_context:])
 
@@ -121,7 +119,7 @@ def open_loop_scorer(task: PointMassTask, config: PipelineConfig, result: Method
         return jax.jit(lambda actors: belief_open_loop(task, config, result.method, actors,
                                                        norms, result.policy, held, key))
     inputs = episode_inputs(task, config, result, held, input_key)
-    return jax.jit(lambda actors: evaluate_open_loop(task, config.td3bc, actors, norms, held,
+    return jax.jit(lambda actors: evaluate_open_loop(task, actors, norms, held,
                                                      inputs, config.predictor.context, key))
 
 

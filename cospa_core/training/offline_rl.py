@@ -1,4 +1,5 @@
-"""TD3+BC on states augmented with each method's episode input, every seed in one program.
+"""The policy learner (TD3+BC, or IQL where configured) on states augmented with each method's
+episode input, every seed in one program.
 
 A method's input (COSPA's code, the true z, a baseline's belief, or nothing) is tiled over its
 episode's steps; buffers are standardised per seed; all seeds train at once (vmap), and each
@@ -21,7 +22,7 @@ from cospa_core.deployments import (
     Deployments,
     Normalizer,
 )
-from cospa_core.learners import td3bc
+from cospa_core.learners import iql, td3bc
 from cospa_core.learners.seed_training import train_seeds
 from cospa_core.tasks.interface import Task
 
@@ -65,6 +66,11 @@ def _states(obs: np.ndarray, augmentation: np.ndarray) -> np.ndarray:
         augmentation = augmentation[..., None, :]
     tiled = np.broadcast_to(augmentation, (*obs.shape[:-1], augmentation.shape[-1]))
     return np.concatenate([obs, tiled], -1)
+
+
+# The offline policy learners by PipelineConfig.policy_learner: each has init, make_update, act
+# and q_value over the same Buffer.
+POLICY_LEARNERS = {'td3bc': td3bc, 'iql': iql}
 
 
 def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray,
@@ -111,30 +117,31 @@ def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray,
 
 def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
                    evaluate: Callable | None, key: jax.Array, desc: str, progress: bool
-                   ) -> tuple[td3bc.TD3BCState, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """TD3+BC for all seeds at once (vmap); with `evaluate`, a learning curve every
+                   ) -> tuple[Any, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The policy learner for all seeds at once (vmap); with `evaluate`, a learning curve every
     `eval_every` calls. Returns (state, curve steps, curve [evals, S], losses [calls, S])."""
-    cfg = config.td3bc
+    cfg, learner = config.policy, POLICY_LEARNERS[config.policy_learner]
     obs_dim, act_dim = buffer.obs.shape[-1], buffer.action.shape[-1]
-    state = jax.jit(jax.vmap(lambda k: td3bc.init(cfg, k, obs_dim, act_dim)))(
+    state = jax.jit(jax.vmap(lambda k: learner.init(cfg, k, obs_dim, act_dim)))(
         jax.random.split(key, config.seeds))
     n_calls = cfg.train_steps // cfg.updates_per_call
     steps, curve = [], []
 
-    def record_curve(call: int, state: td3bc.TD3BCState) -> None:
+    def record_curve(call: int, state: Any) -> None:
         if evaluate is not None and (call % config.eval_every == 0 or call == n_calls):
             steps.append(call * cfg.updates_per_call)
             curve.append(np.asarray(evaluate(state.actor)))
 
-    state, history = train_seeds(td3bc.make_update(cfg), state, (buffer,),
-                                 (None if shared else 0,), n_calls, f'TD3+BC {desc}', progress,
+    name = {'td3bc': 'TD3+BC', 'iql': 'IQL'}[config.policy_learner]
+    state, history = train_seeds(learner.make_update(cfg), state, (buffer,),
+                                 (None if shared else 0,), n_calls, f'{name} {desc}', progress,
                                  record_curve)
     losses = {name: np.stack([m[name] for m in history]) for name in history[0]}
     curve = np.stack(curve) if curve else np.zeros((0, config.seeds), np.float32)
     return state, np.array(steps, int), curve, losses
 
 
-def policy_health(config: PipelineConfig, state: td3bc.TD3BCState,
+def policy_health(config: PipelineConfig, state: Any,
                    buffer: td3bc.Buffer, shared: bool, max_rows: int = 20_000
                    ) -> list[dict[str, Any]]:
     """diagnostics.seed_health of every seed on (up to max_rows of) its training buffer."""
@@ -142,9 +149,11 @@ def policy_health(config: PipelineConfig, state: td3bc.TD3BCState,
                        dtype=int)
     sample = jax.tree.map(lambda x: x[rows] if shared else x[:, rows], buffer)
 
+    learner = POLICY_LEARNERS[config.policy_learner]
+
     def one(actor: dict, critic: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        pi = td3bc.act(config.td3bc, actor, obs)
-        return pi, td3bc.q_value(config.td3bc, critic, obs, pi)
+        pi = learner.act(config.policy, actor, obs)
+        return pi, learner.q_value(config.policy, critic, obs, pi)
 
     pi, q = jax.jit(jax.vmap(one, in_axes=(0, 0, None if shared else 0)))(
         state.actor, state.critic, sample.obs)
@@ -152,5 +161,5 @@ def policy_health(config: PipelineConfig, state: td3bc.TD3BCState,
     reward = np.asarray(buffer.reward)
     return [diagnostics.seed_health(np.asarray(pi[s]), data_actions[s], np.asarray(q[s]),
                                     (float(reward.min()), float(reward.max())),
-                                    config.td3bc.gamma)
+                                    config.policy.gamma)
             for s in range(config.seeds)]

@@ -43,8 +43,13 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
                         help="training budgets: 'fast' runs in minutes on a CPU, 'paper' uses the "
                              "paper's step counts (hours per seed on a CPU), 'tiny' is a smoke "
                              'test. Default: %(default)s')
-    parser.add_argument('--td3bc-steps', type=positive_int,
-                        help='override the TD3+BC update count (rounded up to whole calls)')
+    parser.add_argument('--policy-learner', choices=('td3bc', 'iql'),
+                        help="the offline policy learner of every method: 'td3bc' (TD3+BC, the "
+                             "paper's) or 'iql' (implicit Q-learning, which never asks its "
+                             'critic about actions outside the data). Default: td3bc')
+    parser.add_argument('--td3bc-steps', '--policy-steps', dest='policy_steps', type=positive_int,
+                        help="override the policy learner's update count (rounded up to whole "
+                             'calls)')
     parser.add_argument('--cpc-steps', type=positive_int,
                         help='override the CPC update count (rounded up to whole calls)')
     parser.add_argument('--noisy-p', type=probability, default=0.84,
@@ -63,10 +68,12 @@ def config_from_args(args: argparse.Namespace, task, **overrides: object):
                             noisy_oracle_p=getattr(args, 'noisy_p', 0.84), **overrides)
     if getattr(args, 'seeds', None) is not None:
         config = dataclasses.replace(config, seeds=args.seeds)
-    if getattr(args, 'td3bc_steps', None) is not None:
-        steps = -(-args.td3bc_steps // config.td3bc.updates_per_call)
-        config = dataclasses.replace(config, td3bc=dataclasses.replace(
-            config.td3bc, train_steps=steps * config.td3bc.updates_per_call))
+    if getattr(args, 'policy_learner', None) is not None:
+        config = dataclasses.replace(config, policy_learner=args.policy_learner)
+    if getattr(args, 'policy_steps', None) is not None:
+        steps = -(-args.policy_steps // config.policy.updates_per_call)
+        config = dataclasses.replace(config, **{config.policy_learner: dataclasses.replace(
+            config.policy, train_steps=steps * config.policy.updates_per_call)})
     if getattr(args, 'cpc_steps', None) is not None:
         steps = -(-args.cpc_steps // config.cpc.updates_per_call)
         config = dataclasses.replace(config, cpc=dataclasses.replace(
@@ -173,7 +180,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise UsageError(f'{args.bags[0]}: the shipped archive is missing; regenerate it with '
                          '`make bags`')
     args.seeds = args.seeds or DEMO_SEEDS
-    args.td3bc_steps = args.td3bc_steps or DEMO_TD3BC_STEPS
+    args.policy_steps = args.policy_steps or DEMO_TD3BC_STEPS
     if args.out is None:  # the demo's own folder: each demo replaces the last one's run
         args.out, args.replace_out = Path('runs') / 'demo', True
     return cmd_train(args)
