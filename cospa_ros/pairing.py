@@ -106,9 +106,13 @@ class OdometryPairing:
     """Pairs each JointState with the Odometry stamped nearest to it, within `tolerance_ns`,
     whichever of the two arrives first: a floating base's state is the pair.
 
-    The last `keep` odometry messages are kept; a JointState whose odometry has not arrived
-    waits for it (the latest such state only: a newer one replaces it, and `replaced` is
-    called with the stamp of the one replaced).
+    A JointState pairs as soon as no /odom still to come can be nearer: at once with an exact
+    stamp, or when an /odom stamped at or after it has arrived, or when the nearest is closer
+    than the next /odom can be (the stream's shortest stamp interval after its latest).
+    Otherwise it waits, and is decided at each /odom's arrival. So a robot that publishes its
+    JointState before its /odom, faster than the tolerance, pairs each with its own. The last
+    `keep` odometry messages are kept; only the latest waiting state waits (a newer one
+    replaces it, and `replaced` is called with the stamp of the one replaced).
     """
 
     def __init__(self, tolerance_ns: int, replaced: Callable[[int], object],
@@ -117,27 +121,43 @@ class OdometryPairing:
         self.replaced = replaced
         self.keep = keep
         self._odometry: dict[int, np.ndarray] = {}
+        self._latest: int | None = None   # the latest /odom stamp
+        self._interval = 0                # the shortest interval between /odom stamps so far
         self._waiting: tuple[int, object] | None = None
 
     def on_odometry(self, stamp_ns: int, values: np.ndarray) -> tuple[object, np.ndarray] | None:
-        """Keep an odometry; (the waiting state, its odometry) when it completes that one."""
+        """Keep an odometry; (the waiting state, its odometry) when that one is now decided."""
+        if self._latest is not None and stamp_ns > self._latest:
+            step = stamp_ns - self._latest
+            self._interval = step if self._interval == 0 else min(self._interval, step)
+        self._latest = stamp_ns if self._latest is None else max(self._latest, stamp_ns)
         self._odometry[stamp_ns] = values
         while len(self._odometry) > self.keep:
             del self._odometry[next(iter(self._odometry))]
-        if self._waiting is not None and abs(self._waiting[0] - stamp_ns) <= self.tolerance_ns:
+        if self._waiting is not None and (odometry := self._decided(self._waiting[0])) is not None:
             state, self._waiting = self._waiting[1], None
-            return state, values
+            return state, odometry
         return None
 
     def on_joint_state(self, stamp_ns: int, state: object) -> np.ndarray | None:
         """The odometry of a JointState, or None: then the state waits for it."""
-        near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
-        if near:
-            return self._odometry[min(near, key=lambda t: abs(t - stamp_ns))]
+        if (odometry := self._decided(stamp_ns)) is not None:
+            return odometry
         if self._waiting is not None:
             self.replaced(self._waiting[0])
         self._waiting = (stamp_ns, state)
         return None
+
+    def _decided(self, stamp_ns: int) -> np.ndarray | None:
+        """The /odom nearest `stamp_ns` within the tolerance once none to come can be nearer."""
+        near = [t for t in self._odometry if abs(t - stamp_ns) <= self.tolerance_ns]
+        if not near:
+            return None
+        nearest = min(near, key=lambda t: abs(t - stamp_ns))
+        next_at_least = self._latest + self._interval
+        if nearest != stamp_ns and abs(nearest - stamp_ns) > next_at_least - stamp_ns:
+            return None
+        return self._odometry[nearest]
 
 
 def pair_recorded_odometry(state_times: np.ndarray, state_stamps: np.ndarray,

@@ -130,3 +130,37 @@ def test_lockstep_streams_pair_by_position():
                        reward_times=np.array(times[1:]),
                        reward_values=np.arange(h, dtype=float))
     assert s == list(range(h + 1)) and c == list(range(h)) and r == list(np.arange(h))
+
+
+MS = 1_000_000
+
+
+def test_a_joint_state_ahead_of_its_own_odometry_waits_for_it_above_100_hz():
+    """At 200 Hz, stamps 5 ms apart within a 10 ms tolerance, a JointState that arrives before
+    its /odom pairs with its own, not the previous one; where the stamps are a steady 2 ms off,
+    each pairs at once with the one before it: no later /odom can be nearer."""
+    from cospa_ros.pairing import OdometryPairing
+    pairing = OdometryPairing(tolerance_ns=10 * MS, replaced=lambda stamp: None)
+    for t in (0, 5, 10):
+        assert pairing.on_odometry(t * MS, np.full(13, float(t))) is None
+    assert pairing.on_joint_state(15 * MS, 'state 15') is None     # /odom 10 is 5 ms off
+    state, odometry = pairing.on_odometry(15 * MS, np.full(13, 15.0))
+    assert state == 'state 15' and odometry[0] == 15
+    # an exact stamp is decided at once, whatever came before
+    pairing.on_odometry(20 * MS, np.full(13, 20.0))
+    assert pairing.on_joint_state(20 * MS, 'state 20')[0] == 20
+    # /odom stamped 2 ms before each JointState, 5 ms apart: the next can be no nearer than 3 ms
+    offset = OdometryPairing(tolerance_ns=10 * MS, replaced=lambda stamp: None)
+    for t in (3, 8, 13):
+        offset.on_odometry(t * MS, np.full(13, float(t)))
+    assert offset.on_joint_state(15 * MS, 'state 15')[0] == 13
+
+
+def test_the_bag_reader_pairs_a_fast_robots_odometry_as_the_node_does():
+    """Recorded at 200 Hz, each JointState received just before its /odom: every state is
+    paired with its own /odom, by the same replay of arrivals the node makes."""
+    from cospa_ros.pairing import pair_recorded_odometry
+    stamps = np.arange(20) * 5 * MS
+    states, odometry = pair_recorded_odometry(stamps + MS // 10, stamps, stamps + MS // 5,
+                                              stamps)
+    assert states.tolist() == list(range(20)) and odometry.tolist() == list(range(20))
