@@ -206,3 +206,25 @@ def test_the_cli_refuses_a_learner_for_a_task_that_trains_its_own(task, tmp_path
     assert result.returncode == 2, result.stderr
     assert "--algorithm chooses an Ant's learner" in result.stderr
     assert 'Traceback' not in result.stderr and not (tmp_path / 'out').exists()
+
+
+def test_a_learner_given_z_sees_each_transitions_own_episodes_z(tmp_path):
+    """value_of_z's aware learner: every observation ends with its episode's z standardised
+    (the Oracle's feature), s and s' of one transition with the same z even where the env
+    reset into the next episode right after it; a blind run's state is not resumed as one."""
+    from cospa_core.policy.checkpoint import load_checkpoint
+    from cospa_core.policy.codes import hidden_feature
+    config = MujocoSACConfig(**CADENCE)
+    actor, metrics = train_behaviour(TASK, config, seed=3, state_dir=tmp_path / 'aware',
+                                     progress=False, observe_z=True)
+    assert actor['params']['Dense_0']['kernel'].shape[0] == TASK.obs_dim + 1
+    trees, _ = load_checkpoint(tmp_path / 'aware')
+    buffer = trees['buffer']
+    features = hidden_feature(TASK, TASK.schedule.support())[:, 0]
+    assert np.isin(buffer['obs'][:, -1], features).all()
+    np.testing.assert_array_equal(buffer['next_obs'][:, -1], buffer['obs'][:, -1])
+    assert len(np.unique(buffer['obs'][:, -1])) > 1 and len(metrics['return']) >= 16
+    train_behaviour(TASK, config, seed=3, state_dir=tmp_path / 'blind', progress=False)
+    with pytest.raises(CheckpointError, match='another run'):
+        train_behaviour(TASK, config, seed=3, state_dir=tmp_path / 'blind', progress=False,
+                        observe_z=True)
