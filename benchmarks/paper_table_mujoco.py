@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/paper_table_mujoco.py [--tasks ant_weight,ant_leg,barkour_weight]
         [--seeds 5,3,3] [--deployments 100] [--work runs/paper_table_mujoco]
-        [--behaviour TASK=DIR]
+        [--behaviour TASK=DIR] [--set policy_learner=iql]
 
 Per task, in stages, each kept in --work so that a rerun resumes where the last one stopped:
 1. the behaviour policy, blind to z: the one shipped for the task (policies/TASK: the Ants'
@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from robustness import check_settings, overridden
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ('cospa', 'blind', 'oracle')
@@ -79,19 +80,23 @@ def deployments(task, checkpoint: Path, n: int, work: Path, progress: bool):
 
 
 def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dict],
-                progress: bool) -> dict:
-    """Stage 3: one seed of one method, trained and scored (kept as JSON in --work; `stored`
-    holds the seeds --out already has from a run at the same scale, e.g. on another machine)."""
+                progress: bool, settings: tuple[str, ...] = ()) -> dict:
+    """Stage 3: one seed of one method, trained and scored (kept as JSON in --work, apart per
+    `settings`; `stored` holds the seeds --out already has from a run at the same scale, e.g.
+    on another machine)."""
+    import hashlib
+
     import jax
 
     from cospa_core.training.configs import default_config
     from cospa_core.training.pipeline import fit_and_evaluate
-    path = work / f'{method}_seed{seed}.json'
+    tag = '-' + hashlib.sha256('\n'.join(settings).encode()).hexdigest()[:8] if settings else ''
+    path = work / f'{method}_seed{seed}{tag}.json'
     if not path.exists() and seed < len(stored):
         path.write_text(json.dumps(stored[seed]))
     if path.exists():
         return json.loads(path.read_text())
-    config = default_config(task, 'fast', seeds=1)
+    config = overridden(default_config(task, 'fast', seeds=1), list(settings))
     start = time.perf_counter()
     results, _ = fit_and_evaluate(task, data, config, (method,), jax.random.key(seed),
                                   progress=progress)
@@ -157,8 +162,12 @@ def main() -> None:
                              'benchmarks/behaviour_mujoco.py\'s runs)')
     parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'paper_table_mujoco.json')
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help='override a setting of every method (a Python literal), e.g. '
+                             "policy_learner=iql; the table's scale records them")
     parser.add_argument('--quiet', action='store_true')
     args = parser.parse_args()
+    check_settings(parser, args.set)
 
     from cospa_core.tasks.registry import get_task
     from cospa_core.training.configs import default_config
@@ -197,7 +206,7 @@ def main() -> None:
         print(f'{task_name}: {data.shape[0]} deployments, behaviour return '
               f'{behaviour_return:.1f} per episode, '
               f'{data.mask.mean():.0%} of steps before a fall', flush=True)
-        config = default_config(task, 'fast')
+        config = overridden(default_config(task, 'fast'), args.set)
         scale = {
             'deployments': int(data.shape[0]), 'episodes': int(data.shape[1]),
             'horizon': int(data.shape[2]), 'seeds': n_seeds,
@@ -205,7 +214,9 @@ def main() -> None:
             'predictor_steps': config.predictor.train_steps,
             'behaviour_return': behaviour_return,
             'behaviour_checkpoint': str(given.get(task_name, 'trained in stage 1')),
-            'paper': PAPER_SCALE}
+            'paper': PAPER_SCALE,
+            **({'settings': args.set, 'policy_learner': config.policy_learner,
+                'policy_steps': config.policy.train_steps} if args.set else {})}
         # The same archive (its behaviour return) and budgets: --out's seeds count as done
         # (--work is per machine).
         same_run = all(table['scale'].get(task_name, {}).get(key) == value
@@ -218,7 +229,8 @@ def main() -> None:
         for seed in range(n_seeds):  # seed by seed: a run stopped early leaves whole seeds
             for method in methods:
                 entries[method].append(method_seed(task, data, method, seed, work,
-                                                   stored[method], not args.quiet))
+                                                   stored[method], not args.quiet,
+                                                   tuple(args.set)))
                 rows[method] = summary(entries[method])
             table['scale'][task_name] = {**scale, 'seeds': seed + 1,
                                          'seconds_this_run': time.perf_counter() - start}
