@@ -233,3 +233,27 @@ def test_counts_probabilities_and_launch_files_are_checked_before_anything_runs(
         assert cli.main(['launch', 'record', '--config', str(tmp_path / config)]) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_bags_generate_records_a_behaviour_checkpoint_at_its_own_noise_as_the_node_does(
+        tmp_path):
+    """With --behaviour and no --noise-levels, an archive is recorded at the noise the policy
+    node plays that checkpoint at: its levels, or its one expl_noise if it was saved before
+    levels existed; without a checkpoint, at the task's default levels."""
+    import jax
+    import jax.numpy as jnp
+
+    from cospa_core.networks import Actor
+    from cospa_core.policy.deployed import load_policy, save_behaviour_checkpoint
+    from cospa_core.tasks.registry import TASKS
+    from cospa_core.training.configs import default_config
+    from cospa_ros.cli.bags import recording_noise_levels
+    task = TASKS['goal1d']
+    actor = Actor((8,), task.act_dim).init(jax.random.key(0), jnp.zeros((1, task.obs_dim)))
+    older = save_behaviour_checkpoint(tmp_path / 'older', task, default_config(
+        task, behaviour_noise_levels=()), actor, expl_noise=0.3)
+    today = save_behaviour_checkpoint(tmp_path / 'today', task, default_config(task), actor)
+    assert recording_noise_levels(task, load_policy(older, task), None) == (0.3,)
+    assert recording_noise_levels(task, load_policy(today, task), None) == (0.1, 0.5, 1.0)
+    assert recording_noise_levels(task, load_policy(older, task), (0.2,)) == (0.2,)
+    assert recording_noise_levels(task, None, None) == (0.1, 0.5, 1.0)

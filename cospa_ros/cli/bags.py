@@ -80,9 +80,10 @@ def register(commands: argparse._SubParsersAction) -> None:
                                '(normalised action units) drawn from these, e.g. 0.1,0.5,1.0, '
                                'so that CPC sees more than one way of acting under each z and '
                                "its code follows the drift, not the policy (docs/results.md, "
-                               '"The first deployment"). Default: 0.1,0.5,1.0; 0.1 plays '
-                               "every episode at the behaviour's own noise, as archives "
-                               'before this default were recorded')
+                               '"The first deployment"). Default: 0.1,0.5,1.0, or with '
+                               "--behaviour the checkpoint's own, as the policy node plays it; "
+                               "0.1 plays every episode at the behaviour's own noise, as "
+                               'archives before this default were recorded')
     generate.add_argument('--seed', type=int, default=0)
     generate.add_argument('--quiet', action='store_true')
     generate.set_defaults(func=run_generate)
@@ -215,6 +216,19 @@ def _behaviour_policy(path: Path, task: Task, seed: int):
     return policy
 
 
+def recording_noise_levels(task: Task, policy, given: tuple[float, ...] | None
+                           ) -> tuple[float, ...]:
+    """The noise stds a point-mass archive is recorded at: --noise-levels where given, else a
+    behaviour checkpoint's own, as the policy node's behaviour mode plays it (its levels, or its
+    one `expl_noise` if it was saved before levels existed), else the task's default."""
+    if given is not None:
+        return given
+    if policy is not None:
+        return tuple(policy.noise_levels) or (policy.noise_std,)
+    from cospa_core.training.configs import default_config
+    return default_config(task).behaviour_noise_levels
+
+
 def _generate_point_mass(task, policy, args: argparse.Namespace) -> list[Path]:
     import jax
     import numpy as np
@@ -222,9 +236,10 @@ def _generate_point_mass(task, policy, args: argparse.Namespace) -> list[Path]:
     from cospa_core.policy.deployed import save_behaviour_checkpoint
     from cospa_core.training.configs import default_config
     from cospa_core.training.generate import generate_deployments, record_deployments
-    levels = {} if args.noise_levels is None else {'behaviour_noise_levels': args.noise_levels}
     config = default_config(task, n_deployments=args.deployments,
-                            random_phase=args.random_phase, **levels)
+                            random_phase=args.random_phase,
+                            behaviour_noise_levels=recording_noise_levels(task, policy,
+                                                                          args.noise_levels))
     key = jax.random.key(args.seed)
     if policy is None:
         deployments, behaviour, _ = generate_deployments(task, config, key,
