@@ -205,12 +205,11 @@ class GaitSearch:
     best: np.ndarray | None = None
 
 
-def run_gait_task(name: str, seeds: int, iterations: int, population: int) -> dict:
+def run_gait_task(task: MujocoTask, seeds: int, iterations: int, population: int) -> dict:
     """Barkour's gait searched blind (one for every z) and aware (one per z), same budget."""
     from cospa_core.analysis.stats import summarize
     from cospa_core.behaviour.gait import GaitParameters, cem_sample, cem_update
-    from cospa_core.tasks.registry import get_task
-    task = get_task(name)
+    name = task.name
     support = task.schedule.support()
     shipped = np.array(dataclasses.astuple(GaitParameters()))
     start, runs = time.perf_counter(), {'blind': [], 'aware': []}
@@ -273,6 +272,7 @@ def main() -> None:
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'value_of_z.json')
     args = parser.parse_args()
     from cospa_core.tasks.point_mass import POINT_MASS_TASKS
+    from cospa_core.tasks.registry import get_task
     tasks = args.tasks.split(',')
     if unknown := [t for t in tasks if t not in (*POINT_MASS_TASKS, *GAIT_TASKS, *SAC_TASKS)]:
         parser.error(f'{unknown}: this benchmark measures '
@@ -283,7 +283,8 @@ def main() -> None:
         record_task(args.out, name, result, 'benchmarks/value_of_z.py', sys.argv[1:])
     for name in tasks:
         if name in GAIT_TASKS:
-            result = run_gait_task(name, args.seeds, args.iterations, args.population)
+            result = run_gait_task(get_task(name), args.seeds, args.iterations,
+                                   args.population)
         elif name in SAC_TASKS:
             result = run_sac_task(name, args.seeds, args.total_env_steps, args.eval_episodes,
                                   args.state, lambda partial, name=name: record(name, partial))
