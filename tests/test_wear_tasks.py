@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 from cospa_core.sim.batch import BatchedEnv
-from cospa_core.tasks.legged import MUJOCO_TASKS, WEAR, MujocoTask
+from cospa_core.tasks.legged import ANT_WEAR, BARKOUR_WEAR, MUJOCO_TASKS, MujocoTask
 from sim_nodes.lockstep import LockstepRun
 
 WEAR_TASKS = [MUJOCO_TASKS['ant_wear'], MUJOCO_TASKS['barkour_wear']]
 SIBLING = {'ant_wear': 'ant_weight', 'barkour_wear': 'barkour_weight'}
+STRENGTHS = {'ant_wear': [1.0, 0.85, 0.7, 0.55, 0.4], 'barkour_wear': [1.0, 0.7, 0.5, 0.4, 0.35]}
 ACTUATOR_FIELDS = ('actuator_gainprm', 'actuator_biasprm', 'actuator_forcerange')
 by_name = pytest.mark.parametrize('task', WEAR_TASKS, ids=lambda t: t.name)
 
@@ -59,8 +60,9 @@ def applied_strength(task: MujocoTask, model: mujoco.MjModel, data: mujoco.MjDat
 def test_wear_sits_beside_the_papers_task_of_its_robot(task):
     sibling = MUJOCO_TASKS[SIBLING[task.name]]
     assert task.hidden == 'actuator_strength' and task.dynamics == task.name
-    assert task.schedule.table().tolist() == pytest.approx([1.0, 0.85, 0.7, 0.55, 0.4])
-    assert WEAR[0] == 1.0 and list(WEAR) == sorted(WEAR, reverse=True)  # worn, then renewed
+    assert task.schedule.table().tolist() == pytest.approx(STRENGTHS[task.name])
+    for wear in (ANT_WEAR, BARKOUR_WEAR):                                # worn, then renewed
+        assert wear[0] == 1.0 and list(wear) == sorted(wear, reverse=True)
     assert (task.robot, task.horizon, task.episodes_per_deployment) == (
         sibling.robot, sibling.horizon, sibling.episodes_per_deployment)
     assert sibling.hidden in ('torso_mass', 'chassis_mass')   # the paper's own, unchanged
@@ -111,7 +113,7 @@ def test_the_sim_nodes_strength_is_the_scheduled_one_and_changes_only_between_ep
         strengths[run.episode].append(applied_strength(task, simulator.model, simulator.data))
         run.command(task.command(rng.uniform(-1, 1, task.act_dim)))
     scheduled = run.hidden[0].tolist()
-    assert scheduled == pytest.approx([1.0, 0.85, 0.7, 0.55, 0.4, 1.0])
+    assert scheduled == pytest.approx([*STRENGTHS[task.name], 1.0])
     for episode, z in zip(strengths, scheduled, strict=True):
         assert episode == pytest.approx([z] * task.horizon, rel=1e-6)
 
@@ -167,12 +169,12 @@ def test_the_shipped_behaviour_policy_is_its_robots_and_walks_slower_on_worn_mot
 
 
 def test_barkour_wear_holds_its_home_pose_until_the_motors_are_at_0_4():
-    """Why the wear stops at 0.4: holding the safe command for 2 s, the robot stands above its
-    fall height down to 0.55 (the knees within their worn limit), and at 0.4 it sinks below:
-    there a policy must stand and walk otherwise than on new motors."""
+    """Holding the safe command for 2 s, the robot stands above its fall height down to 0.55
+    (the knees within their worn limit), and at 0.4 it sinks below: there a policy must stand
+    and walk otherwise than on new motors."""
     task = MUJOCO_TASKS['barkour_wear']
     heights = {}
-    for z in task.schedule.support().tolist():
+    for z in (0.4, 0.55, 0.7, 0.85, 1.0):
         model = task.model(z)
         data = mujoco.MjData(model)
         data.qpos[:], data.qvel[:] = task.initial_state(model, np.random.default_rng(0))
@@ -199,4 +201,4 @@ def test_bags_generate_records_barkour_wear_with_its_shipped_policy(tmp_path):
     assert validate_archive(archive) == []
     data = read_archive(archive, cache=False, progress=False)
     assert data.task == MUJOCO_TASKS['barkour_wear']
-    np.testing.assert_allclose(data.deployments.hidden[0], np.tile(WEAR, 3), rtol=1e-6)
+    np.testing.assert_allclose(data.deployments.hidden[0], np.tile(BARKOUR_WEAR, 3), rtol=1e-6)

@@ -301,7 +301,12 @@ def lowest_foot(model: mujoco.MjModel, qpos: np.ndarray) -> float:
     return float(np.min(data.geom_xpos[feet, 2] - model.geom_size[feet, 0]))
 
 
-WEAR = (1.0, 0.85, 0.7, 0.55, 0.4)  # the wear tasks' motor strength, episode by episode
+# The wear tasks' motor strength, episode by episode: worn, then renewed. Barkour's wears
+# further, where its blind gait no longer walks: over (1.0, 0.85, 0.7, 0.55, 0.4) a gait
+# searched per strength scored 8.8% above one searched for all five, over these 20%
+# (results/value_of_z.json); at 0.3 no gait searched walked.
+ANT_WEAR = (1.0, 0.85, 0.7, 0.55, 0.4)
+BARKOUR_WEAR = (1.0, 0.7, 0.5, 0.4, 0.35)
 
 MUJOCO_TASKS: dict[str, MujocoTask] = {
     # z on the paper's sawtooth of period 5, listed: 0.5, 1.0, ..., 2.5 (torso mass x z).
@@ -319,16 +324,16 @@ MUJOCO_TASKS: dict[str, MujocoTask] = {
         'barkour_weight', 'barkour', 'chassis_mass', horizon=1000, episodes_per_deployment=15,
         schedule=Schedule('cycle', values=(1.0, 1.75, 2.5, 3.25, 4.0))),
     # Not the paper's: every motor's torque x z (robot_models.scale_actuator_strength), worn
-    # over five episodes from 1.0 to 0.4 and then renewed. The shipped behaviour policies, blind
-    # to z, noiseless, 8 episodes per z from 1.0 to 0.4: the Ant's SAC returns 2747, 2512,
-    # 2069, 1810 and 1390 (2.7 to 1.3 m/s); Barkour's gait makes 0.49, 0.70, 0.64, 0.62 and
-    # 0.17 m/s of its 0.5 (returns 20.1 to 27.1, and 18.8 at 0.4), and holding the home
-    # targets at 0.4 sinks it below its 0.18 m fall height (its knees at their 7.2 N m), which
-    # it does not at 0.42 or above.
+    # over five episodes and then renewed. The shipped behaviour policies, blind to z,
+    # noiseless, 8 episodes per z from 1.0 to 0.4: the Ant's SAC returns 2747, 2512, 2069, 1810
+    # and 1390 (2.7 to 1.3 m/s); Barkour's gait makes 0.49, 0.70, 0.64, 0.62 and 0.17 m/s of
+    # its 0.5 at 1.0, 0.85, 0.7, 0.55 and 0.4 (returns 20.1 to 27.1, and 18.8 at 0.4), and
+    # holding the home targets at 0.4 sinks it below its 0.18 m fall height (its knees at
+    # their 7.2 N m), which it does not at 0.42 or above.
     'ant_wear': MujocoTask(
         'ant_wear', 'ant', 'actuator_strength', horizon=1000, episodes_per_deployment=20,
-        schedule=Schedule('cycle', values=WEAR)),
+        schedule=Schedule('cycle', values=ANT_WEAR)),
     'barkour_wear': MujocoTask(
         'barkour_wear', 'barkour', 'actuator_strength', horizon=1000,
-        episodes_per_deployment=15, schedule=Schedule('cycle', values=WEAR)),
+        episodes_per_deployment=15, schedule=Schedule('cycle', values=BARKOUR_WEAR)),
 }
