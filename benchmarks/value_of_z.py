@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/value_of_z.py [--tasks goal1d,goal2d,wind2d] [--seeds 2]
         [--total-env-steps N] [--eval-episodes 4] [--iterations 12] [--population 16]
+        [--schedule Z,Z,...]
 
 Per point-mass task and seed, the behaviour learner (online TD3, `cospa_core.learners.td3`)
 trains twice with the same budget and key: `blind`, on the task's own observation (as the
@@ -267,13 +268,20 @@ def main() -> None:
                         help="Barkour's gait search: cross-entropy iterations")
     parser.add_argument('--population', type=int, default=16,
                         help="Barkour's gait search: candidates per iteration and search")
+    parser.add_argument('--schedule', type=lambda text: tuple(float(v) for v in text.split(',')),
+                        metavar='Z[,Z...]',
+                        help="Barkour: play this cycle of z instead of the task's own, to try a "
+                             'schedule before it becomes the task\'s (its result records it)')
     parser.add_argument('--state', type=Path, default=ROOT / 'runs' / 'value_of_z',
                         help="the Ants' resumable training states (default: %(default)s)")
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'value_of_z.json')
     args = parser.parse_args()
     from cospa_core.tasks.point_mass import POINT_MASS_TASKS
     from cospa_core.tasks.registry import get_task
+    from cospa_core.tasks.schedules import Schedule
     tasks = args.tasks.split(',')
+    if args.schedule and not set(tasks) <= set(GAIT_TASKS):
+        parser.error(f'--schedule tries a schedule on Barkour ({", ".join(GAIT_TASKS)}) only')
     if unknown := [t for t in tasks if t not in (*POINT_MASS_TASKS, *GAIT_TASKS, *SAC_TASKS)]:
         parser.error(f'{unknown}: this benchmark measures '
                      f'{", ".join((*POINT_MASS_TASKS, *SAC_TASKS, *GAIT_TASKS))}')
@@ -283,8 +291,11 @@ def main() -> None:
         record_task(args.out, name, result, 'benchmarks/value_of_z.py', sys.argv[1:])
     for name in tasks:
         if name in GAIT_TASKS:
-            result = run_gait_task(get_task(name), args.seeds, args.iterations,
-                                   args.population)
+            task = get_task(name)
+            if args.schedule:
+                task = dataclasses.replace(task, schedule=Schedule('cycle', values=args.schedule))
+            result = run_gait_task(task, args.seeds, args.iterations, args.population)
+            result['schedule'] = [round(float(z), 6) for z in task.schedule.support()]
         elif name in SAC_TASKS:
             result = run_sac_task(name, args.seeds, args.total_env_steps, args.eval_episodes,
                                   args.state, lambda partial, name=name: record(name, partial))
