@@ -304,7 +304,7 @@ def lowest_foot(model: mujoco.MjModel, qpos: np.ndarray) -> float:
 # The wear tasks' motor strength, episode by episode: worn, then renewed. Barkour's wears
 # further, where its blind gait no longer walks: over (1.0, 0.85, 0.7, 0.55, 0.4) a gait
 # searched per strength scored 8.8% above one searched for all five, over these 16%
-# (results/value_of_z*.json); down to 0.3, where no gait searched walked, 6%.
+# (results/value_of_z*.json).
 ANT_WEAR = (1.0, 0.85, 0.7, 0.55, 0.4)
 BARKOUR_WEAR = (1.0, 0.7, 0.5, 0.4, 0.35)
 
