@@ -17,11 +17,11 @@ CONFIG = IQLConfig(hidden=(32, 32), batch_size=128, actor_lr=1e-3, critic_lr=1e-
 N = 4096
 
 
-def train_one_seed(config: IQLConfig, buffer: td3bc.Buffer, key=jax.random.key(1)):
+def train_one_seed(config: IQLConfig, buffer: td3bc.Buffer):
     """One seed through the loop that trains every method's seeds (offline_rl.train_policies)."""
-    state, _, _, losses = train_policies(PipelineConfig(iql=config, policy_learner='iql',
-                                                        seeds=1), buffer, True, None, key,
-                                         'test', False)
+    config = PipelineConfig(iql=config, policy_learner='iql', seeds=1)
+    state, _, _, losses = train_policies(config, buffer, True, None, jax.random.key(1), 'test',
+                                         False)
     return jax.tree.map(lambda x: x[0], state), losses
 
 
