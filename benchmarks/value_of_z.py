@@ -254,6 +254,15 @@ def run_gait_task(task: MujocoTask, seeds: int, iterations: int, population: int
     return out
 
 
+def strengths(text: str) -> tuple[float, ...]:
+    """--schedule's values, e.g. 1.0,0.7,0.5: an argparse type that names a bad one."""
+    try:
+        return tuple(float(v) for v in text.split(','))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r}: expected numbers separated by commas, '
+                                         'e.g. 1.0,0.7,0.5') from None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -268,7 +277,7 @@ def main() -> None:
                         help="Barkour's gait search: cross-entropy iterations")
     parser.add_argument('--population', type=int, default=16,
                         help="Barkour's gait search: candidates per iteration and search")
-    parser.add_argument('--schedule', type=lambda text: tuple(float(v) for v in text.split(',')),
+    parser.add_argument('--schedule', type=strengths,
                         metavar='Z[,Z...]',
                         help="Barkour: play this cycle of z instead of the task's own, to try a "
                              'schedule before it becomes the task\'s (its result records it)')

@@ -48,13 +48,30 @@ class QNetwork(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs, self.action_scale * action], -1)
-        for width in self.hidden:
-            x = nn.Dense(width, kernel_init=HIDDEN_INIT)(x)
-            if self.layer_norm:
-                x = nn.LayerNorm()(x)
-            x = nn.relu(x)
-        return nn.Dense(1, kernel_init=HEAD_INIT)(x)[..., 0]
+        return scalar_mlp(jnp.concatenate([obs, self.action_scale * action], -1), self.hidden,
+                          self.layer_norm)
+
+
+class StateValue(nn.Module):
+    """V(s), as QNetwork without the action: IQL's value."""
+
+    hidden: tuple[int, ...]
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return scalar_mlp(obs, self.hidden, self.layer_norm)
+
+
+def scalar_mlp(x: jax.Array, hidden: tuple[int, ...], layer_norm: bool) -> jax.Array:
+    """Dense (-> LayerNorm) -> ReLU per hidden width, then one scalar; called inside a compact
+    module, whose layers it creates."""
+    for width in hidden:
+        x = nn.Dense(width, kernel_init=HIDDEN_INIT)(x)
+        if layer_norm:
+            x = nn.LayerNorm()(x)
+        x = nn.relu(x)
+    return nn.Dense(1, kernel_init=HEAD_INIT)(x)[..., 0]
 
 
 class DoubleCritic(nn.Module):

@@ -19,31 +19,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
 
 from cospa_core.config import IQLConfig
 from cospa_core.learners.td3bc import Buffer
-from cospa_core.networks import HEAD_INIT, HIDDEN_INIT, Actor, DoubleCritic, actor_act_dim
-
-
-class StateValue(nn.Module):
-    """V(s) as an MLP; Dense -> LayerNorm -> ReLU when layer_norm, as the critic."""
-
-    hidden: tuple[int, ...]
-    layer_norm: bool = False
-
-    @nn.compact
-    def __call__(self, obs: jax.Array) -> jax.Array:
-        x = obs
-        for width in self.hidden:
-            x = nn.Dense(width, kernel_init=HIDDEN_INIT)(x)
-            if self.layer_norm:
-                x = nn.LayerNorm()(x)
-            x = nn.relu(x)
-        return nn.Dense(1, kernel_init=HEAD_INIT)(x)[..., 0]
+from cospa_core.networks import Actor, DoubleCritic, StateValue, actor_act_dim
 
 
 class IQLState(NamedTuple):
