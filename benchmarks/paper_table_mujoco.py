@@ -133,7 +133,7 @@ def table_lines(table: dict) -> list[str]:
              'paper | paper probe |', '|---|---|---|---|---|---|---|---|---|']
     for task_name, methods in table['tasks'].items():
         for method, row in methods.items():
-            ref = paper['final_reward'][task_name][method]
+            ref = paper['final_reward'].get(task_name, {}).get(method)  # none on a new task
             probe_ref = paper['linear_probe_accuracy'].get(task_name, {}).get(method)
             closed = row.get('closed_loop')
             probe = row.get('probe_accuracy')
@@ -141,7 +141,8 @@ def table_lines(table: dict) -> list[str]:
                 f'| {task_name} | {method} | {row["mean"]:.2f} ± {row["ci95"]:.2f} | '
                 f'{row["iqm"]:.2f} | {row["seeds"]} | '
                 + (f'{closed["mean"]:.2f} ± {closed["ci95"]:.2f}' if closed else '') + ' | '
-                + (f'{probe["mean"]:.3f}' if probe else '') + f' | {ref[0]:g} ± {ref[1]:g} | '
+                + (f'{probe["mean"]:.3f}' if probe else '') + ' | '
+                + (f'{ref[0]:g} ± {ref[1]:g}' if ref else '') + ' | '
                 + (f'{probe_ref[0]:.3f}' if probe_ref else '') + ' |')
     return lines
 
