@@ -79,6 +79,14 @@ def deployments(task, checkpoint: Path, n: int, work: Path, progress: bool):
         return Deployments(*(data[name] for name in Deployments._fields))
 
 
+def shown(checkpoint: Path | None) -> str:
+    """The behaviour checkpoint as the table records it: relative to the repository if in it."""
+    if checkpoint is None:
+        return 'trained in stage 1'
+    checkpoint = checkpoint.resolve()
+    return str(checkpoint.relative_to(ROOT) if checkpoint.is_relative_to(ROOT) else checkpoint)
+
+
 def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dict],
                 progress: bool, settings: tuple[str, ...] = ()) -> dict:
     """Stage 3: one seed of one method, trained and scored (kept as JSON in --work, apart per
@@ -184,7 +192,7 @@ def main() -> None:
     from cospa_ros.shipped import behaviour_policy
     for name in tasks:
         if name not in given and (shipped := behaviour_policy(name)) is not None:
-            given[name] = shipped.relative_to(ROOT) if shipped.is_relative_to(ROOT) else shipped
+            given[name] = shipped
     from cospa_core.policy.checkpoint import CheckpointError
     from cospa_core.policy.deployed import load_policy
     for name, path in given.items():
@@ -214,7 +222,7 @@ def main() -> None:
             'cpc_steps': config.cpc.train_steps, 'td3bc_steps': config.td3bc.train_steps,
             'predictor_steps': config.predictor.train_steps,
             'behaviour_return': behaviour_return,
-            'behaviour_checkpoint': str(given.get(task_name, 'trained in stage 1')),
+            'behaviour_checkpoint': shown(given.get(task_name)),
             'paper': PAPER_SCALE,
             **({'settings': args.set, 'policy_learner': config.policy_learner,
                 'policy_steps': config.policy.train_steps} if args.set else {})}
