@@ -1,27 +1,25 @@
-"""Acceptance 1, end to end over ROS on goal1d: record, train without z, deploy, retrain, deploy.
+"""Acceptance 1, end to end over ROS on goal1d: record, train without z, deploy.
 
 1. `cospa behaviour` trains the behaviour policy;
 2. `cospa launch record`: the simulator (no z in its events), the policy node in behaviour mode
-   and the logger record an archive, as on a robot;
-3. `cospa train --bags` trains COSPA on it (a small budget);
+   (its exploration noise levels) and the logger record an archive, as on a robot;
+3. `cospa train --bags A --bags B` trains COSPA on it, kept as two archives, as two days of
+   field recording are (a small budget);
 4. `cospa launch deploy`: the policy node in cospa mode drives the simulator in closed loop,
-   its context primed from the recorded archive, while the logger records the policy's own
-   deployments (other initial states than the final comparison's);
-5. `cospa train --bags recorded --bags own` retrains on both: the round that keeps COSPA's
-   gain in the closed loop (docs/results.md; a first-round policy's own episodes are off the
-   behaviour data its encoder was trained on, and its return is near the behaviour's);
-6. the retrained policy drives the simulator again; that recording is a valid archive, and
-   its return beats the behaviour policy's on the same schedule (same simulator seed: the same
-   z and initial states, deployment by deployment).
+   its context primed from the recorded archive, while the logger records it;
+5. that recording is a valid archive, and its return beats the behaviour policy's on the same
+   schedule (same simulator seed: the same z and initial states, deployment by deployment).
+   This is the first deployment, with no retraining round: on an archive of several noise
+   levels it keeps COSPA's gain (issue 28; benchmarks/closed_loop.py measures the retraining
+   loop that an archive of one level needs).
 
-It takes about 4 minutes alone on two quiet cores (about a minute per training round), and 3
-to 9 minutes inside `make test`, where it runs first, on one core beside the rest of the suite
-(183 s in a fresh-clone run of the development machine, 427 s and 521 s in the last CI runs;
-the README says the same).
+About 2.5 minutes alone on two quiet cores (about a minute for the training round): in
+`make test` it runs first, on one core beside the rest of the suite.
 """
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -32,10 +30,9 @@ from helpers import REPO, bag_metadata, needs_netns, run_in_netns
 from cospa_ros.bag_format import read_archive
 from cospa_ros.contract import META_HIDDEN_RECORDED
 
-RECORDED, OWN, DEPLOYED = 60, 20, 4    # deployments of 10 x 50 steps
+RECORDED, DEPLOYED = 60, 4    # deployments of 10 x 50 steps
 # The fast budget's predictor (1000 updates; tiny's 200 left its held-out MSE at ~1, i.e. no
-# prediction), with fewer CPC and TD3+BC updates: about a minute per round on 2 quiet cores
-# (the whole test: about 4 minutes).
+# prediction), with fewer CPC and TD3+BC updates: about a minute on 2 quiet cores.
 TRAINING = ['--budget', 'fast', '--methods', 'cospa', '--seeds', '1', '--cpc-steps', '1000',
             '--td3bc-steps', '3000']
 
@@ -50,11 +47,12 @@ def cospa(*args: object, timeout: float = 900) -> str:
 
 
 def launch(bringup: str, checkpoint: Path, out: Path, deployments: int, domain: int,
-           *params: str, seed: int = 0) -> str:
-    """`cospa launch` in its own netns; its output (every node's log), asserting exit 0."""
+           *params: str) -> str:
+    """`cospa launch` in its own netns, the simulator at seed 0 (every run plays the same z and
+    initial states); its output (every node's log), asserting exit 0."""
     argv = [sys.executable, '-m', 'cospa_ros.cli', 'launch', bringup, '--checkpoint',
             str(checkpoint), '--output-dir', str(out), '--deployments', str(deployments),
-            '--param', f'sim_node:seed:={seed}']
+            '--param', 'sim_node:seed:=0']
     for p in params:
         argv += ['--param', p]
     result = run_in_netns(argv, domain, timeout=600, cwd=REPO)
@@ -72,8 +70,8 @@ def mean_return(archive: Path, deployments: int) -> float:
 
 @needs_netns
 def test_record_train_deploy_closed_loop_over_ros(tmp_path: Path, private_cache: None) -> None:
-    behaviour, recorded, run, own, rerun, deployed = (
-        tmp_path / n for n in ('behaviour', 'recorded', 'run', 'own', 'rerun', 'deployed'))
+    behaviour, recorded, run, deployed = (
+        tmp_path / n for n in ('behaviour', 'recorded', 'run', 'deployed'))
     cospa('behaviour', '--task', 'goal1d', '--budget', 'tiny', '--out', behaviour, '--quiet')
 
     launch('record', behaviour, recorded, RECORDED, 51)
@@ -81,19 +79,22 @@ def test_record_train_deploy_closed_loop_over_ros(tmp_path: Path, private_cache:
     assert data.deployment_ids == list(range(RECORDED))
     assert np.isnan(data.deployments.hidden).all()             # z not recorded
     assert all(bag_metadata(b)[META_HIDDEN_RECORDED] == 'false' for b in data.bags)
+    first_day, second_day = tmp_path / 'first_day', tmp_path / 'second_day'
+    for day, bags in ((first_day, data.bags[:RECORDED // 2]),
+                      (second_day, data.bags[RECORDED // 2:])):
+        day.mkdir()
+        for bag in bags:
+            shutil.copytree(bag, day / bag.name)
 
-    cospa('train', '--bags', recorded, *TRAINING, '--out', run, '--quiet')
+    cospa('train', '--bags', first_day, '--bags', second_day, *TRAINING, '--out', run,
+          '--quiet')
     metrics = json.loads((run / 'metrics.json').read_text())
     checkpoint = run / 'checkpoints' / 'cospa'
     assert (checkpoint / 'checkpoint.json').is_file(), metrics
 
-    output = launch('deploy', checkpoint, own, OWN, 52, f'policy_node:context_bag:={recorded}',
-                    f'sim_node:first_deployment:={RECORDED}', seed=1)
+    output = launch('deploy', checkpoint, deployed, DEPLOYED, 52,
+                    f'policy_node:context_bag:={second_day}')
     assert 'context primed with 5 episode(s)' in output
-
-    cospa('train', '--bags', recorded, '--bags', own, *TRAINING, '--out', rerun, '--quiet')
-    launch('deploy', rerun / 'checkpoints' / 'cospa', deployed, DEPLOYED, 53,
-           f'policy_node:context_bag:={own}')
     assert 'OK' in cospa('bags', 'validate', deployed)
 
     closed, behaviour_return = mean_return(deployed, DEPLOYED), mean_return(recorded, DEPLOYED)
