@@ -52,9 +52,7 @@ import functools
 import time
 from collections.abc import Callable
 
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
@@ -85,11 +83,10 @@ from cospa_ros.node_runtime import (
     ParameterError,
     declare_read_only,
     run_node,
-    stop_requested,
+    spin_until_stopped,
     wait_for_acks,
 )
 
-SIGNAL_POLL_S = 0.1   # the spin returns to Python this often, for SIGINT / SIGTERM
 LINGER_S = 0.5        # spun after the deployment's end, so a service's answer goes out
 IDLE_WARNING_S = 10.0  # count mode: an open episode without commands this long is warned of
 RESET_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -265,15 +262,11 @@ class EpisodeNode(Node):
 
 
 def spin_until_done(node: EpisodeNode) -> None:
-    """Spin until the deployment has ended, returning to Python every SIGNAL_POLL_S so that a
-    signal stops it with the context up (close then publishes the end)."""
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    while rclpy.ok() and not node.run.done and not stop_requested():
-        executor.spin_once(timeout_sec=SIGNAL_POLL_S)
+    """Spin until the deployment has ended and LINGER_S after, so that the last messages go
+    out; a signal stops it with the context up (close then publishes the end)."""
+    spin_until_stopped(node, done=lambda: node.run.done)
     deadline = time.monotonic() + LINGER_S
-    while rclpy.ok() and time.monotonic() < deadline and not stop_requested():
-        executor.spin_once(timeout_sec=0.05)
+    spin_until_stopped(node, done=lambda: time.monotonic() >= deadline, poll_s=0.05)
 
 
 def main(args: list[str] | None = None) -> None:

@@ -155,12 +155,14 @@ def stop_requested() -> bool:
     return _STOP.is_set()
 
 
-def spin_until_stopped(node: Node) -> None:
-    """Spin on the single-threaded executor until rclpy shuts down or a stop is requested."""
+def spin_until_stopped(node: Node, done: Callable[[], bool] = lambda: False,
+                       poll_s: float = STOP_POLL_S) -> None:
+    """Spin on the single-threaded executor until `done()`, rclpy shuts down or a stop is
+    requested, returning to Python every `poll_s` so that a signal stops it with the context up."""
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    while rclpy.ok() and not stop_requested():
-        executor.spin_once(timeout_sec=STOP_POLL_S)
+    while rclpy.ok() and not done() and not stop_requested():
+        executor.spin_once(timeout_sec=poll_s)
 
 
 def logged_transition(callback: Callable[..., TransitionCallbackReturn]

@@ -61,11 +61,9 @@ import sys
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header
@@ -91,6 +89,7 @@ from cospa_ros.node_runtime import (
     declare_read_only,
     logged_transition,
     run_node,
+    spin_until_stopped,
     stop_requested,
     subscribe_episode_events,
 )
@@ -101,7 +100,6 @@ from cospa_ros.user_cache import use_compilation_cache
 
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
-SIGNAL_POLL_S = 0.1        # the longest a signal waits for the executor to return to Python
 LEVELS = {'e-stop': DiagnosticStatus.ERROR, 'tilt cutoff': DiagnosticStatus.ERROR,
           'invalid state': DiagnosticStatus.WARN, 'stale state': DiagnosticStatus.ERROR,
           'drift alarm': DiagnosticStatus.WARN, 'no context yet': DiagnosticStatus.WARN}
@@ -376,7 +374,7 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 
 def spin(node: PolicyNode) -> None:
     """With autostart, configure (exit 2 if refused) and, unless a stop came meanwhile, activate;
-    then spin, returning to Python every SIGNAL_POLL_S so a signal stops it with the context up."""
+    then spin until a signal stops it, the context still up."""
     if node.get_parameter('autostart').value:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise SystemExit(2)
@@ -385,10 +383,7 @@ def spin(node: PolicyNode) -> None:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # Not rclpy.experimental.EventsExecutor: in the Jazzy 7.1.6 wheel it holds the GIL while
     # it waits, so the context worker never runs and SIGTERM goes unhandled.
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    while rclpy.ok() and not stop_requested():
-        executor.spin_once(timeout_sec=SIGNAL_POLL_S)
+    spin_until_stopped(node)
 
 
 def main(args: list[str] | None = None) -> None:

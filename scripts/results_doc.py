@@ -594,7 +594,7 @@ def table_barkour_behaviour(data: dict) -> list[str]:
 def table_legged(data: dict, task: str) -> list[str]:
     """One task of paper_table_mujoco.json, per seed, beside the paper."""
     methods = data['paper_table_mujoco']['tasks'][task]
-    paper = data['paper']['final_reward'][task]
+    paper = data['paper']['final_reward'].get(task, {})   # none for the wear tasks
     spec, seed_spec = RETURN_FORMAT[task]
     paper_spec = PAPER_FORMAT.get(task, '.2f')
     rows, means = [], []
@@ -610,10 +610,10 @@ def table_legged(data: dict, task: str) -> list[str]:
         if probe is not None:
             probe_text = (f'{fmt(probe["mean"], PROBE)} '
                           f'({fmt([r["probe_accuracy"] for r in runs], PROBE)})')
-        ref = paper[method]
+        ref = paper.get(method)
         rows.append([METHODS[method], pm(row, spec), fmt(row['per_seed'], seed_spec),
                      closed_text, probe_text,
-                     f'{ref[0]:{paper_spec}} ± {ref[1]:{paper_spec}}'])
+                     f'{ref[0]:{paper_spec}} ± {ref[1]:{paper_spec}}' if ref else 'not in it'])
         means.append(row['mean'])
     bold_best(rows, 1, means)
     seeds = next(iter(methods.values()))['seeds']

@@ -44,11 +44,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -77,6 +75,7 @@ from cospa_ros.node_runtime import (
     ParameterError,
     declare_read_only,
     run_node,
+    spin_until_stopped,
     wait_for_acks,
 )
 from cospa_ros.observations import fill_odometry
@@ -354,10 +353,7 @@ class SimNode(Node):
 
 def spin_until_done(node: SimNode) -> None:
     """Spin until the last deployment has ended and every subscriber has all of it."""
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    while rclpy.ok() and not node.finished():
-        executor.spin_once(timeout_sec=0.1)
+    spin_until_stopped(node, done=node.finished)
     node.wait_for_delivery()
 
 

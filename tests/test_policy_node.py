@@ -168,7 +168,7 @@ def test_a_stop_during_autostart_configure_is_no_activation_and_a_second_one_int
             calls.append('activate')
             return TransitionCallbackReturn.SUCCESS
 
-    monkeypatch.setattr(policy_node, 'SingleThreadedExecutor', lambda: SimpleNamespace(
+    monkeypatch.setattr(node_runtime, 'SingleThreadedExecutor', lambda: SimpleNamespace(
         add_node=lambda node: None, spin_once=lambda timeout_sec: calls.append('spin')))
     previous, interval = signal.getsignal(signal.SIGINT), sys.getswitchinterval()
     try:
