@@ -591,9 +591,10 @@ def table_barkour_behaviour(data: dict) -> list[str]:
                           rows)
 
 
-def table_legged(data: dict, task: str) -> list[str]:
-    """One task of paper_table_mujoco.json, per seed, beside the paper."""
-    methods = data['paper_table_mujoco']['tasks'][task]
+def table_legged(data: dict, task: str, source: str = 'paper_table_mujoco') -> list[str]:
+    """One task of paper_table_mujoco.json (or of `source`, a run of it with other settings),
+    per seed, beside the paper."""
+    methods = data[source]['tasks'][task]
     paper = data['paper']['final_reward'].get(task, {})   # none for the wear tasks
     spec, seed_spec = RETURN_FORMAT[task]
     paper_spec = PAPER_FORMAT.get(task, '.2f')
@@ -629,13 +630,18 @@ def table_legged_targets(data: dict) -> list[str]:
         cospa, blind, oracle = methods['cospa'], methods['blind'], methods['oracle']
         spec = RETURN_FORMAT[task][0]
         beyond = (cospa['mean'] - cospa['ci95'] > blind['mean'] + blind['ci95'])
+        oracle_gain = oracle['mean'] - blind['mean']
+        share = ((cospa['mean'] - blind['mean']) / oracle_gain if oracle_gain > 0 else None)
         rows.append([TASKS[task], str(cospa['seeds']), fmt(cospa['mean'], spec),
                      fmt(blind['mean'], spec), fmt(oracle['mean'], spec),
                      fmt(cospa['mean'] - blind['mean'], spec),
                      'yes' if cospa['mean'] >= blind['mean'] else 'no',
-                     'yes' if beyond else 'no', fmt(cospa['probe_accuracy']['mean'], PROBE)])
+                     'yes' if beyond else 'no',
+                     fmt(share, '.0%') if share is not None else 'no gain',
+                     fmt(cospa['probe_accuracy']['mean'], PROBE)])
     return markdown_table(['task', 'seeds', 'COSPA', 'Blind', 'Oracle', 'COSPA - Blind',
-                           'COSPA >= Blind', 'beyond both CIs', 'probe'], rows)
+                           'COSPA >= Blind', 'beyond both CIs',
+                           "COSPA's share of the Oracle's gain", 'probe'], rows)
 
 
 TABLES: dict[str, Callable[..., list[str]]] = {
