@@ -28,12 +28,18 @@ from cospa_ros.bag_format import read_archive, validate_archive
 HORIZON, EPISODES, DEPLOYMENTS = 8, 4, 3
 
 # How the two scripts below spin until SIGINT.
-SPIN = '''executor = SingleThreadedExecutor()
+# SIGINT shuts rclpy's context down, also while the executor builds its wait set: that
+# RCLError is the signal's, as in node_runtime.run_node, unless the context is still up.
+SPIN = '''from rclpy._rclpy_pybind11 import RCLError
+executor = SingleThreadedExecutor()
 executor.add_node(node)
 try:
     executor.spin()
 except (KeyboardInterrupt, ExternalShutdownException):
     pass
+except RCLError:
+    if rclpy.ok():
+        raise
 '''
 
 # The stand-in robot: states at 100 Hz (the control period is 0.02 s), each joint moving a fifth
