@@ -90,21 +90,22 @@ def shown(checkpoint: Path | None) -> str:
 def method_seed(task, data, method: str, seed: int, work: Path, stored: list[dict],
                 progress: bool, settings: tuple[str, ...] = ()) -> dict:
     """Stage 3: one seed of one method, trained and scored (kept as JSON in --work, apart per
-    `settings`; `stored` holds the seeds --out already has from a run at the same scale, e.g.
-    on another machine)."""
+    configuration, so that neither `settings` nor a changed default reuses another's seeds;
+    `stored` holds the seeds --out already has from a run at the same scale, e.g. on another
+    machine)."""
     import hashlib
 
     import jax
 
     from cospa_core.training.configs import default_config
     from cospa_core.training.pipeline import fit_and_evaluate
-    tag = '-' + hashlib.sha256('\n'.join(settings).encode()).hexdigest()[:8] if settings else ''
-    path = work / f'{method}_seed{seed}{tag}.json'
+    config = overridden(default_config(task, 'fast', seeds=1), list(settings))
+    tag = hashlib.sha256(repr(config).encode()).hexdigest()[:8]
+    path = work / f'{method}_seed{seed}-{tag}.json'
     if not path.exists() and seed < len(stored):
         path.write_text(json.dumps(stored[seed]))
     if path.exists():
         return json.loads(path.read_text())
-    config = overridden(default_config(task, 'fast', seeds=1), list(settings))
     start = time.perf_counter()
     results, _ = fit_and_evaluate(task, data, config, (method,), jax.random.key(seed),
                                   progress=progress)
@@ -220,6 +221,7 @@ def main() -> None:
             'deployments': int(data.shape[0]), 'episodes': int(data.shape[1]),
             'horizon': int(data.shape[2]), 'seeds': n_seeds,
             'cpc_steps': config.cpc.train_steps, 'td3bc_steps': config.td3bc.train_steps,
+            'td3bc_alpha': config.td3bc.alpha,
             'predictor_steps': config.predictor.train_steps,
             'behaviour_return': behaviour_return,
             'behaviour_checkpoint': shown(given.get(task_name)),

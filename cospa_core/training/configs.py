@@ -60,6 +60,10 @@ _LEGGED = ('ant_weight', 'ant_leg', 'ant_wear', 'barkour_weight', 'barkour_wear'
 _TD3BC_PAPER.update(dict.fromkeys(_LEGGED, dict(
     layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=2_000_000,
     hidden=(128, 128), **_NO_SMOOTHING)))
+# Barkour-Wear: at 2.5 Blind and the Oracle ended below the gait that recorded the data (17.8
+# and 18.5 against 20.7); at 1.0, nearer the data, the Oracle led Blind beyond both CIs (22.35
+# against 19.65) and COSPA did too (21.13), 3 seeds each (docs/results.md).
+_TD3BC_PAPER['barkour_wear'] = dict(_TD3BC_PAPER['barkour_wear'], alpha=1.0)
 # The reference code's CPC step counts (its YAML's vae.train_steps).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000,
                     **dict.fromkeys(_LEGGED, 300_000)}
