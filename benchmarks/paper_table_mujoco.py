@@ -1,4 +1,5 @@
-"""The paper's legged table: COSPA, Blind and Oracle on Ant-Weight, Ant-Leg and Barkour-Weight.
+"""The paper's legged table: COSPA, Blind and Oracle on Ant-Weight, Ant-Leg and Barkour-Weight,
+and on our wear tasks, ant_wear and barkour_wear (`--tasks barkour_wear --seeds 3`).
 
     .venv/bin/python benchmarks/paper_table_mujoco.py [--tasks ant_weight,ant_leg,barkour_weight]
         [--seeds 5,3,3] [--deployments 100] [--work runs/paper_table_mujoco]
