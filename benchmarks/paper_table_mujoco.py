@@ -34,6 +34,7 @@ from robustness import check_settings, overridden
 
 ROOT = Path(__file__).resolve().parent.parent
 METHODS = ('cospa', 'blind', 'oracle')
+DEFAULT_SEEDS = {'ant_weight': 5, 'ant_wear': 5}   # 3 on every other task
 PAPER_SCALE = ('the paper: behaviour policies trained to convergence, 100 deployments of 20 x '
                '1000 steps (Ant) per archive, CPC 300k and TD3+BC 2M updates, 5 seeds')
 
@@ -161,8 +162,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--tasks', default='ant_weight,ant_leg,barkour_weight')
-    parser.add_argument('--seeds', default='5,3,3',
-                        help='seeds per task, in --tasks order, or one count for every task')
+    parser.add_argument('--seeds',
+                        help='seeds per task, in --tasks order, or one count for every task '
+                             '(default: the issue\'s, 5 on the Ants\' payload and wear tasks, '
+                             '3 on the others)')
     parser.add_argument('--deployments', type=int, default=100)
     parser.add_argument('--methods', default=','.join(METHODS),
                         help='also vrnn, borel, contrabar: the baselines (added to a task\'s row '
@@ -183,7 +186,8 @@ def main() -> None:
     from cospa_core.tasks.registry import get_task
     from cospa_core.training.configs import default_config
     tasks = args.tasks.split(',')
-    seeds = [int(s) for s in args.seeds.split(',')]
+    seeds = ([DEFAULT_SEEDS.get(name, 3) for name in tasks] if args.seeds is None
+             else [int(s) for s in args.seeds.split(',')])
     if len(seeds) == 1:
         seeds *= len(tasks)
     if len(seeds) != len(tasks):

@@ -27,6 +27,18 @@ ROOT = Path(__file__).resolve().parent.parent
 MARGIN = 0.10  # a seed may end at most this fraction of |behaviour return| below it
 
 
+def of_kind(current: object, value: object) -> bool:
+    """Whether `value` can replace a setting now at `current`: a flag by a flag, a count by an
+    int, a float by a number; other settings (strings, tuples, None) are left to the config."""
+    if isinstance(current, bool):
+        return isinstance(value, bool)
+    if isinstance(current, int):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(current, float):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return True
+
+
 def overridden(config, settings: list[str]):
     """`config` with `section.field=value` or `field=value` settings applied (values as Python
     literals, or else strings). A setting that names no field, or a value the configuration
@@ -46,6 +58,10 @@ def overridden(config, settings: list[str]):
         if not dataclasses.is_dataclass(target) or name not in {
                 f.name for f in dataclasses.fields(target)}:
             raise ValueError(f'--set {setting!r}: {path!r} is not a setting of PipelineConfig')
+        current = getattr(target, name)
+        if not of_kind(current, value):
+            kind = {bool: 'True or False', int: 'a whole number'}.get(type(current), 'a number')
+            raise ValueError(f'--set {setting!r}: {path} takes {kind}, not {value!r}')
         try:
             part = dataclasses.replace(target, **{name: value})
         except (TypeError, ValueError) as error:
