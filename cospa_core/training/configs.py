@@ -54,16 +54,15 @@ _TD3BC_PAPER = {
                    policy_freq=1, **_NO_SMOOTHING),  # the reference YAML's policy_freq
 }
 # The legged robots: the reference's Ant settings (2 x 128 units, layer norm, 2M updates), which
-# the paper also used for Barkour; TD3+BC's original alpha and learning rate. The wear tasks,
-# which are not the paper's, take their robot's settings.
+# the paper also used for Barkour, and TD3+BC's original learning rate. The BC weight is 1.0, not
+# TD3+BC's 2.5: at 2.5 the Oracle ended below the data's own return on Barkour-Weight (17.3
+# against 23.6) and Barkour-Wear (18.5 against 20.7), and at 1.0 every method rose on Ant-Weight
+# and Barkour-Wear, 3 seeds each (docs/results.md). The wear tasks, not the paper's, take their
+# robot's settings.
 _LEGGED = ('ant_weight', 'ant_leg', 'ant_wear', 'barkour_weight', 'barkour_wear')
 _TD3BC_PAPER.update(dict.fromkeys(_LEGGED, dict(
-    layer_norm=True, alpha=2.5, actor_lr=3e-4, critic_lr=3e-4, train_steps=2_000_000,
+    layer_norm=True, alpha=1.0, actor_lr=3e-4, critic_lr=3e-4, train_steps=2_000_000,
     hidden=(128, 128), **_NO_SMOOTHING)))
-# Barkour-Wear: at 2.5 Blind and the Oracle ended below the gait that recorded the data (17.8
-# and 18.5 against 20.7); at 1.0, nearer the data, the Oracle led Blind beyond both CIs (22.35
-# against 19.65) and COSPA did too (21.13), 3 seeds each (docs/results.md).
-_TD3BC_PAPER['barkour_wear'] = dict(_TD3BC_PAPER['barkour_wear'], alpha=1.0)
 # The reference code's CPC step counts (its YAML's vae.train_steps).
 _CPC_PAPER_STEPS = {'goal1d': 10_000, 'goal2d': 100_000, 'wind2d': 30_000,
                     **dict.fromkeys(_LEGGED, 300_000)}
