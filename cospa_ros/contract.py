@@ -18,9 +18,11 @@ from dataclasses import dataclass
 
 # 2 added /odom (nav_msgs/Odometry, for a floating base), JointState velocities for the legged
 # robots, and bags without /reward where the task computes its reward from the states. 3 added
-# realtime deployments (`timing`) and the command stamps. Older bags read unchanged.
-FORMAT_VERSION = '3'
-READABLE_FORMAT_VERSIONS = ('1', '2', '3')
+# realtime deployments (`timing`) and the command stamps. 4 made each MCAP message's publish time
+# its DDS source timestamp, as rosbag2 writes it, by which a command and its stamp pair. Older bags
+# read unchanged.
+FORMAT_VERSION = '4'
+READABLE_FORMAT_VERSIONS = ('1', '2', '3', '4')
 
 JOINT_STATES_TOPIC = '/joint_states'
 COMMANDS_TOPIC = '/commands'

@@ -29,9 +29,13 @@ Bag time. Each message is written at the time it is given (the node gives its re
 raised where needed to 1 ns after the previous message, so that bag time follows publication
 order: the episode windows [episode_start, episode_end] of the bag reader hold exactly their
 states, commands and rewards, and a realtime deployment's pairing rule (cospa_ros.pairing)
-finds the latest state before each command as the policy saw it. The policy node's command
-stamps (/cospa/command_stamp) are recorded beside the commands. Header stamps stay in the
-messages.
+finds the latest state before each command as the policy saw it. Each message's DDS source
+timestamp is its MCAP publish time (format 4), by which the reader pairs each command with its
+stamp (/cospa/command_stamp, which the policy node publishes right after the command): a
+delivery that reorders the two across the window does not mispair them. A deployment_end that
+comes between a command and its stamp leaves the bag open for that stamp, for up to a window
+after its release, so that every command of a bag has its stamp in it. Header stamps stay in
+the messages.
 """
 from __future__ import annotations
 
@@ -45,6 +49,8 @@ from cospa_core.tasks.registry import task_from_dict
 from cospa_ros.bag_format.cdr import event_from_cdr
 from cospa_ros.bag_format.writer import DeploymentBagWriter
 from cospa_ros.contract import (
+    COMMAND_STAMP_TOPIC,
+    COMMANDS_TOPIC,
     DEPLOYMENT_END,
     DEPLOYMENT_START,
     EPISODE_END,
@@ -91,7 +97,8 @@ class _Deployment:
     """The deployment being recorded; its bag opens with the first data message."""
 
     start: EpisodeEvent
-    pending: list[tuple[int, bytes]] = field(default_factory=list)  # events before the bag
+    pending: list[tuple[int, int | None, bytes]] = field(default_factory=list)  # events before
+    # the bag: bag time, source time, bytes
     bag: DeploymentBagWriter | None = None
     refused: bool = False
     hidden_recorded: bool = False
@@ -101,6 +108,8 @@ class _Deployment:
     episode_states: dict[str, int] = field(default_factory=dict)  # per state topic, this episode
     held_since_ns: int | None = None  # a state past s_H waits for the episode's end from then
     held_out: bool = False          # ... and waited gap_timeout_ns in vain
+    stamps: bool = False            # the commander stamps its commands (one stamp written)
+    stamp_owed: bool = False        # ... and the last command written awaits its stamp
 
 
 class _SequenceGaps:
@@ -170,6 +179,8 @@ class DeploymentRecorder:
         self.refused: list[int] = []  # deployments whose bag could not be opened
         self._log = log
         self._current: _Deployment | None = None
+        self._owed: _Deployment | None = None  # ended, its bag open for its last command's stamp
+        self._owed_since_ns: int | None = None
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
         self._gaps = {topic: _SequenceGaps() for topic in TOPIC_TYPES}
         self._seq = 0
@@ -200,8 +211,12 @@ class DeploymentRecorder:
                     or self._past_horizon(topic, time_ns, now_ns)):
                 break
             heapq.heappop(self._queue)
-            self._process(topic, time_ns, data)
+            self._process(topic, time_ns, data, source_ns)
             n += 1
+        if self._owed is not None:  # its stamp had a window from then to be released
+            self._owed_since_ns = self._owed_since_ns or now_ns
+            if now_ns - self._owed_since_ns > self.window_ns:
+                self._finish_owed('no stamp came for its last command')
         if self._current is not None and self._current.bag is not None:
             self._current.bag.tick()  # a chunk open for CHUNK_SECONDS goes to the disk
         return n
@@ -252,8 +267,9 @@ class DeploymentRecorder:
         """Process everything queued, close the open bag and log the per-topic counts (and,
         as an error, the deployments whose bag was refused)."""
         while self._queue:
-            _, _, _, topic, time_ns, data = heapq.heappop(self._queue)
-            self._process(topic, time_ns, data)
+            source_ns, _, _, topic, time_ns, data = heapq.heappop(self._queue)
+            self._process(topic, time_ns, data, source_ns)
+        self._finish_owed('shutdown')
         self._finish('shutdown')
         self._log.info(f'logger closed: {len(self.bags)} bag(s) in {self.output_dir}; '
                        f'received {self.received}, written {self.written}, '
@@ -265,11 +281,19 @@ class DeploymentRecorder:
 
     # -- processing in publication order ---------------------------------------------------
 
-    def _process(self, topic: str, time_ns: int, data: bytes) -> None:
+    def _process(self, topic: str, time_ns: int, data: bytes, source_ns: int | None = None
+                 ) -> None:
         time_ns = max(time_ns, self._last_time_ns + 1)
         self._last_time_ns = time_ns
+        if self._owed is not None and topic in (COMMAND_STAMP_TOPIC, COMMANDS_TOPIC,
+                                                EPISODE_TOPIC):
+            if topic == COMMAND_STAMP_TOPIC:  # the stamp of the ended deployment's last command
+                self._write(self._owed, topic, time_ns, data, source_ns)
+                self._finish_owed('deployment_end')
+                return
+            self._finish_owed('no stamp came for its last command')
         if topic != EPISODE_TOPIC:
-            self._data(topic, time_ns, data)
+            self._data(topic, time_ns, data, source_ns)
             return
         try:
             event = event_from_cdr(data)
@@ -296,16 +320,19 @@ class DeploymentRecorder:
         if event is not None and event.event == EPISODE_START and event.get('hidden') is not None:
             current.hidden_recorded = True
         if current.bag is not None:
-            self._write(topic, time_ns, data)
+            self._write(current, topic, time_ns, data, source_ns)
         elif not current.refused:
-            current.pending.append((time_ns, data))
+            current.pending.append((time_ns, source_ns, data))
         else:
             self._outside(topic)
         if event is not None and event.event == DEPLOYMENT_END and (
                 event.deployment == current.start.deployment):
-            self._finish('deployment_end')
+            if current.stamp_owed:
+                self._owed, self._owed_since_ns, self._current = current, None, None
+            else:
+                self._finish('deployment_end')
 
-    def _data(self, topic: str, time_ns: int, data: bytes) -> None:
+    def _data(self, topic: str, time_ns: int, data: bytes, source_ns: int | None) -> None:
         current = self._current
         if current is not None and current.bag is None and not current.refused:
             self._open(current)
@@ -314,14 +341,19 @@ class DeploymentRecorder:
             return
         if current.episode_open and topic in STATE_TOPICS:
             current.episode_states[topic] = current.episode_states.get(topic, 0) + 1
-        self._write(topic, time_ns, data)
+        self._write(current, topic, time_ns, data, source_ns)
 
-    def _write(self, topic: str, time_ns: int, data: bytes) -> None:
-        if topic not in self._current.bag.topics:
+    def _write(self, deployment: _Deployment, topic: str, time_ns: int, data: bytes,
+               source_ns: int | None) -> None:
+        if topic not in deployment.bag.topics:
             self.unrecorded[topic] += 1  # /odom beside a fixed-base task: not part of its bags
             return
-        self._current.bag.write(topic, time_ns, data)
+        deployment.bag.write(topic, time_ns, data, source_ns)
         self.written[topic] += 1
+        if topic == COMMAND_STAMP_TOPIC:
+            deployment.stamps, deployment.stamp_owed = True, False
+        elif topic == COMMANDS_TOPIC:
+            deployment.stamp_owed = deployment.stamps
 
     def _outside(self, topic: str) -> None:
         self.unrecorded[topic] += 1
@@ -350,10 +382,15 @@ class DeploymentRecorder:
         current.bag.set_metadata(META_JOINT_NAMES, json.dumps(start.get('joint_names')))
         current.bag.set_metadata(META_DEPLOYMENT_ID, str(start.deployment))
         current.hidden_recorded |= bool(start.get('hidden_recorded', False))
-        for time_ns, data in current.pending:
-            self._write(EPISODE_TOPIC, time_ns, data)
+        for time_ns, source_ns, data in current.pending:
+            self._write(current, EPISODE_TOPIC, time_ns, data, source_ns)
         current.pending.clear()
         self._log.info(f'recording deployment {start.deployment} to {path}')
+
+    def _finish_owed(self, reason: str) -> None:
+        owed, self._owed = self._owed, None
+        if owed is not None:
+            self._close(owed, reason)
 
     def _finish(self, reason: str) -> None:
         current, self._current = self._current, None
@@ -366,9 +403,12 @@ class DeploymentRecorder:
                 for _ in current.pending:
                     self._outside(EPISODE_TOPIC)
             return
-        current.bag.set_metadata(META_HIDDEN_RECORDED,
-                                 'true' if current.hidden_recorded else 'false')
-        current.bag.close()
-        self.bags.append(current.bag.path)
-        counts = ', '.join(f'{t}: {n}' for t, n in current.bag.counts.items())
-        self._log.info(f'closed {current.bag.path} ({reason}): {counts}')
+        self._close(current, reason)
+
+    def _close(self, deployment: _Deployment, reason: str) -> None:
+        deployment.bag.set_metadata(META_HIDDEN_RECORDED,
+                                    'true' if deployment.hidden_recorded else 'false')
+        deployment.bag.close()
+        self.bags.append(deployment.bag.path)
+        counts = ', '.join(f'{t}: {n}' for t, n in deployment.bag.counts.items())
+        self._log.info(f'closed {deployment.bag.path} ({reason}): {counts}')

@@ -235,14 +235,10 @@ def test_recorder_holds_states_past_the_horizon_until_the_episode_ends(
     assert sum(topic == JOINT_STATES_TOPIC for topic, _, _ in _read(bag_path(tmp_path, 1))) == 5
 
 
-def test_recorder_holds_no_state_of_a_realtime_deployment_and_records_its_command_stamps(
-        tmp_path: Path) -> None:
-    """A robot keeps its own time: a realtime deployment's episode holds as many states as the
-    robot published (here 3 per command, 7 past s_H of H = 2), none waits for the episode's
-    end, the command stamps are recorded beside the commands, and the bag reads by the
-    pairing rule into the transitions of the states the stamps name."""
-    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
-                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+def _lagging_realtime_deployment() -> list[tuple[str, bytes]]:
+    """A realtime deployment of one goal1d episode (H = 2), in publication order: 3 states and
+    rewards per command, each command computed from the middle state of its 3 (the policy lags
+    behind) and followed by its stamp, then 1 state, episode_end and deployment_end."""
     task = dataclasses.replace(get_task('goal1d'), horizon=2, episodes_per_deployment=1)
     published = [(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 0, task=task_to_dict(task),
                                              joint_names=['x'], timing=TIMING_REALTIME)),
@@ -251,12 +247,30 @@ def test_recorder_holds_no_state_of_a_realtime_deployment_and_records_its_comman
         for i in range(3 * k, 3 * k + 3):
             published += [(REWARD_TOPIC, _reward(1.0)),
                           (JOINT_STATES_TOPIC, joint_state_bytes(['x'], [0.1 * i], i * MS))]
-        computed_from = 3 * k + 1             # not the latest state: the policy lags behind
         published += [(COMMANDS_TOPIC, command_bytes([0.01 * k])),
-                      (COMMAND_STAMP_TOPIC, command_stamp_bytes(computed_from * MS))]
-    published += [(JOINT_STATES_TOPIC, joint_state_bytes(['x'], [0.9], 9 * MS)),
-                  (EPISODE_TOPIC, event_bytes(EPISODE_END, 0, 0, steps=2)),
-                  (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 0, episodes=1))]
+                      (COMMAND_STAMP_TOPIC, command_stamp_bytes((3 * k + 1) * MS))]
+    return published + [(JOINT_STATES_TOPIC, joint_state_bytes(['x'], [0.9], 9 * MS)),
+                        (EPISODE_TOPIC, event_bytes(EPISODE_END, 0, 0, steps=2)),
+                        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 0, episodes=1))]
+
+
+def _assert_reads_the_stamped_states(bag: Path) -> None:
+    """The lagging deployment's transitions are those of the states its stamps name."""
+    d = read_archive(bag, cache=False, progress=False).deployments
+    np.testing.assert_allclose(np.asarray(d.obs)[0, 0, :, 0], [0.1, 0.4], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(d.next_obs)[0, 0, :, 0], [0.4, 0.7], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(d.reward)[0, 0], [3.0, 3.0])
+
+
+def test_recorder_holds_no_state_of_a_realtime_deployment_and_records_its_command_stamps(
+        tmp_path: Path) -> None:
+    """A robot keeps its own time: a realtime deployment's episode holds as many states as the
+    robot published (here 3 per command, 7 past s_H of H = 2), none waits for the episode's
+    end, the command stamps are recorded beside the commands, and the bag reads by the
+    pairing rule into the transitions of the states the stamps name."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    published = _lagging_realtime_deployment()
     numbers: dict[str, int] = {}
     for source, (topic, data) in enumerate(published, start=10):
         numbers[topic] = numbers.get(topic, 0) + 1
@@ -264,11 +278,74 @@ def test_recorder_holds_no_state_of_a_realtime_deployment_and_records_its_comman
     assert rec.release(now_ns=200 * MS) == len(published) and not rec.active
     bag = bag_path(tmp_path, 0)
     assert [topic for topic, _, _ in _read(bag)] == [topic for topic, _ in published]
-    d = read_archive(bag, cache=False, progress=False).deployments
-    np.testing.assert_allclose(np.asarray(d.obs)[0, 0, :, 0], [0.1, 0.4], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(d.next_obs)[0, 0, :, 0], [0.4, 0.7], rtol=1e-6)
-    np.testing.assert_array_equal(np.asarray(d.reward)[0, 0], [3.0, 3.0])
+    _assert_reads_the_stamped_states(bag)
     rec.close()
+
+
+def test_a_command_delivered_after_its_stamp_keeps_it(tmp_path: Path) -> None:
+    """Under load the second command arrives 300 ms late, after its stamp was released: it
+    lands after the stamp in bag time, and the reader still pairs them by publish time (the
+    DDS source timestamps, which the recorder writes as the MCAP publish times). By bag order
+    it would pair that command with the latest state before it, not the one it came from."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    published = _lagging_realtime_deployment()
+    late = [i for i, (topic, _) in enumerate(published) if topic == COMMANDS_TOPIC][1]
+    numbers: dict[str, int] = {}
+    for source, (topic, data) in enumerate(published, start=10):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        if source == late + 10:
+            held = (topic, data, source, numbers[topic])
+            continue
+        if source == late + 11:  # the stamp, on time: released before the command comes
+            rec.push(topic, data, source * MS, source * MS, source * MS, numbers[topic])
+            rec.release(now_ns=(source + 100) * MS)
+            topic, data, published_at, number = held
+            rec.push(topic, data, (source + 300) * MS, published_at * MS, (source + 300) * MS,
+                     number)
+            continue
+        rec.push(topic, data, (source + 300 * (source > late + 10)) * MS, source * MS,
+                 (source + 300 * (source > late + 10)) * MS, numbers[topic])
+    rec.close()
+    bag = bag_path(tmp_path, 0)
+    order = [topic for topic, _, _ in _read(bag) if topic in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
+    assert order == [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC, COMMAND_STAMP_TOPIC, COMMANDS_TOPIC,
+                     COMMANDS_TOPIC, COMMAND_STAMP_TOPIC]
+    _assert_reads_the_stamped_states(bag)
+
+
+def test_a_deployment_end_between_a_command_and_its_stamp_keeps_the_stamp(
+        tmp_path: Path) -> None:
+    """The commander was preempted between its last command and that command's stamp, and the
+    episode's end and the deployment's came between them: the bag stays open for the stamp,
+    which it then holds. Where no stamp comes, the bag closes a window after its release."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    published = _lagging_realtime_deployment()
+    published += [published.pop(published.index(next(
+        m for m in reversed(published) if m[0] == COMMAND_STAMP_TOPIC))),
+        (JOINT_STATES_TOPIC, joint_state_bytes(['x'], [1.0], 10 * MS))]
+    numbers: dict[str, int] = {}
+    for source, (topic, data) in enumerate(published, start=10):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        rec.push(topic, data, source * MS, source * MS, source * MS, numbers[topic])
+    rec.release(now_ns=(10 + len(published) + 100) * MS)
+    assert rec.bags == [bag_path(tmp_path, 0)]
+    topics = [topic for topic, _, _ in _read(rec.bags[0])]
+    assert topics[-3:] == [EPISODE_TOPIC, EPISODE_TOPIC, COMMAND_STAMP_TOPIC]
+    assert topics.count(JOINT_STATES_TOPIC) == 10 and rec.unrecorded[JOINT_STATES_TOPIC] == 1
+    _assert_reads_the_stamped_states(rec.bags[0])
+
+    unstamped = DeploymentRecorder(tmp_path / 'unstamped', logging.getLogger('test'),
+                                   compress=False, window_ns=100 * MS)
+    for source, (topic, data) in enumerate(published[:-2], start=10):
+        unstamped.push(topic, data, source * MS, source * MS, source * MS)
+    unstamped.release(now_ns=200 * MS)
+    assert unstamped.bags == [] and not (bag_path(tmp_path / 'unstamped', 0)
+                                         / 'metadata.yaml').exists()
+    unstamped.release(now_ns=301 * MS)
+    assert unstamped.bags == [bag_path(tmp_path / 'unstamped', 0)]
+    assert (unstamped.bags[0] / 'metadata.yaml').exists()
 
 
 def test_recorder_keeps_a_corrupt_episode_event_and_goes_on(

@@ -254,6 +254,7 @@ def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
 
     from cospa_ros.bag_format import read_archive, validate_archive
     from cospa_ros.bag_format.cdr import TYPESTORE
+    from cospa_ros.bag_format.storage import read_storage
     from cospa_ros.contract import COMMAND_STAMP_TOPIC, COMMANDS_TOPIC, JOINT_STATES_TOPIC
 
     run_graph('''
@@ -282,7 +283,15 @@ def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
     decoded = {topic: [TYPESTORE.deserialize_cdr(raw, types[topic])
                        for x, _, raw in messages if x == topic]
                for topic in (COMMAND_STAMP_TOPIC, JOINT_STATES_TOPIC)}
-    order = [x for x, _, _ in messages if x in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
+    # By publication (the DDS source timestamps, which the bag keeps as the MCAP publish
+    # times, each before its reception), each command is followed by its stamp; by bag time a
+    # loaded machine may swap the two, and the reader pairs them by publish time.
+    raw = read_storage(archive / 'deployment_00000', salvage=False)
+    assert all((raw.published[t] < raw.times[t]).all() for t in (COMMANDS_TOPIC,
+                                                                  COMMAND_STAMP_TOPIC))
+    order = [topic for _, topic in sorted(
+        [(t, COMMANDS_TOPIC) for t in raw.published[COMMANDS_TOPIC]]
+        + [(t, COMMAND_STAMP_TOPIC) for t in raw.published[COMMAND_STAMP_TOPIC]])]
     assert order == [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC] * (len(order) // 2)
     recorded = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                 for m in decoded[JOINT_STATES_TOPIC]}

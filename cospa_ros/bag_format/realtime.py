@@ -34,27 +34,31 @@ RULE_HINT = ('command the robot from its states between the episode events; see 
 
 def command_stamps(problems: Problems, raw: RawBag, bulk: bool) -> np.ndarray | None:
     """The stamp of each command's state (0: none recorded for it), or None for a bag without
-    command stamps. A command's stamp is the first one recorded after it and before the next
-    command; the nonzero stamps must not go back."""
+    command stamps. A command's stamp is the first one published after it and before the next
+    command, by the messages' publish times (format 4: their DDS source timestamps, so that a
+    delivery that swapped a command and its stamp pairs them all the same; before it, their
+    bag times); the nonzero stamps must not go back."""
     times = raw.times.get(COMMAND_STAMP_TOPIC)
     if times is None or not len(times):
         return None
-    stamps = decode_header_stamps(raw.raws[COMMAND_STAMP_TOPIC], bulk)
-    named = stamps != 0
+    order = np.argsort(raw.published[COMMAND_STAMP_TOPIC], kind='stable')
+    stamps = decode_header_stamps(raw.raws[COMMAND_STAMP_TOPIC], bulk)[order]
+    named = np.flatnonzero(stamps != 0)
     back = np.flatnonzero(np.diff(stamps[named]) < 0)
     if len(back):
-        i = int(np.flatnonzero(named)[back[0] + 1])
-        problems.add(COMMAND_STAMP_TOPIC, int(times[i]),
+        i, before = named[back[0] + 1], named[back[0]]
+        problems.add(COMMAND_STAMP_TOPIC, int(times[order[i]]),
                      f'the command stamps go back: {format_time(int(stamps[i]))} after '
-                     f'{format_time(int(stamps[np.flatnonzero(named)[back[0]]]))} '
-                     f'({len(back)} time(s))', 'publish one commander per deployment, and '
-                     'stamp each command with the header.stamp of the JointState it was '
-                     'computed from')
-    command_times = raw.times[COMMANDS_TOPIC]
-    owner = np.searchsorted(command_times, times, 'right') - 1  # the command each follows
+                     f'{format_time(int(stamps[before]))} ({len(back)} time(s))',
+                     'publish one commander per deployment, and stamp each command with the '
+                     'header.stamp of the JointState it was computed from')
+    command_order = np.argsort(raw.published[COMMANDS_TOPIC], kind='stable')
+    command_published = raw.published[COMMANDS_TOPIC][command_order]
+    owner = np.searchsorted(command_published, raw.published[COMMAND_STAMP_TOPIC][order],
+                            'right') - 1  # the command each follows, in publish order
     first = (owner >= 0) & np.append(True, owner[1:] != owner[:-1])
-    out = np.zeros(len(command_times), np.int64)
-    out[owner[first]] = stamps[first]
+    out = np.zeros(len(command_published), np.int64)
+    out[command_order[owner[first]]] = stamps[first]
     return out
 
 

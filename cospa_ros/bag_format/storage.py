@@ -30,7 +30,7 @@ ROSBAG2_VERSIONS = range(1, 10)          # the metadata versions rosbag2 (and ro
 MAX_CHUNK_BYTES = 256 * 2**20            # a larger uncompressed size is damage, not data
 
 _U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
-_MESSAGE = struct.Struct('<HIQ')         # channel, sequence, log time
+_MESSAGE = struct.Struct('<HIQQ')        # channel, sequence, log time, publish time
 _CHUNK = struct.Struct('<QQQI')          # start, end, uncompressed size, uncompressed CRC
 _YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 _ZSTD = zstandard.ZstdDecompressor()
@@ -46,6 +46,9 @@ class RawBag:
 
     types: dict[str, str]
     times: dict[str, np.ndarray]
+    # Per topic, each message's MCAP publish time: its DDS source timestamp from format 4 (as
+    # `ros2 bag record` writes it), else its log time.
+    published: dict[str, np.ndarray]
     raws: dict[str, list[bytes]]
     metadata: dict[str, str] | None  # custom_data; None when metadata.yaml is missing
     files: list[str]                 # the .mcap files read, in order
@@ -63,7 +66,8 @@ class _Mcap:
 
     channels: dict[int, tuple[str, int]] = field(default_factory=dict)  # id -> topic, schema
     schemas: dict[int, str] = field(default_factory=dict)               # id -> type name
-    messages: dict[int, tuple[list[int], list[bytes]]] = field(default_factory=dict)
+    # id -> the log times, publish times and bytes of its messages
+    messages: dict[int, tuple[list[int], list[int], list[bytes]]] = field(default_factory=dict)
     cut: str | None = None        # why it stopped early; None when read to its footer
     cut_ns: int | None = None     # the first time of the chunk where it stopped, when known
 
@@ -85,12 +89,13 @@ def _walk(buf: bytes, pos: int, end: int, mcap: _Mcap) -> None:
         if pos > end:
             raise _DamageError(f'a record of {length} bytes overruns its chunk by {pos - end}')
         if op == 0x05:
-            channel, _, t = _MESSAGE.unpack_from(buf, body)
+            channel, _, t, published_ns = _MESSAGE.unpack_from(buf, body)
             if channel not in mcap.channels:
                 raise _DamageError(f'a message on channel {channel}, which no channel '
                                    'record defines')
-            times, raws = mcap.messages[channel]
+            times, published, raws = mcap.messages[channel]
             times.append(t)
+            published.append(published_ns or t)  # 0: the writer left it out
             raws.append(buf[body + 22:pos])
         elif op == 0x03:
             (schema,) = _U16.unpack_from(buf, body)
@@ -107,7 +112,7 @@ def _walk(buf: bytes, pos: int, end: int, mcap: _Mcap) -> None:
             if mcap.channels.setdefault(channel, (topic, schema)) != (topic, schema):
                 raise _DamageError(f'channel {channel} is defined twice, as '
                               f'{mcap.channels[channel][0]} and {topic}')
-            mcap.messages.setdefault(channel, ([], []))
+            mcap.messages.setdefault(channel, ([], [], []))
         else:
             raise _DamageError(f'record opcode {op:#x} where a chunk holds only schemas, channels '
                           'and messages')
@@ -257,7 +262,7 @@ def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> 
         meta, custom = None, None
         files = [p.name for p in sorted(bag.glob('*.mcap'), key=_natural)]
     types: dict[str, str] = {}
-    per_topic: dict[str, list[tuple[list[int], list[bytes], int]]] = {}
+    per_topic: dict[str, list[tuple[list[int], list[int], list[bytes], int]]] = {}
     cut = None
     for i, name in enumerate(files):
         try:
@@ -271,38 +276,40 @@ def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> 
                 return problems.add(topic, None, f'{name}: topic {topic} is recorded as both '
                                     f'{types[topic]} and {msgtype}', 'record one type per '
                                     f'topic; {RECORD_HINT}')
-            times, raws = mcap.messages[channel]
-            per_topic.setdefault(topic, []).append((times, raws, i))
+            per_topic.setdefault(topic, []).append((*mcap.messages[channel], i))
         if mcap.cut is not None:
             if not salvage:
                 return problems.add(None, mcap.cut_ns, f'cut off mid-write or corrupt: '
                                     f'{mcap.cut}', SALVAGE_HINT)
             cut, files = mcap.cut, files[:i + 1]
             break  # salvage keeps what precedes the first damage, never data past a hole
-    times, raws, origin = _group(per_topic)
+    times, published, raws, origin = _group(per_topic)
     if cut is not None and not any(len(t) for t in times.values()):
         return problems.add(None, None, f'no complete messages to salvage: {cut}',
                             'the file holds no complete chunk; re-record')
     if meta is not None and cut is None and not _agrees_with_metadata(problems, meta, types,
                                                                       times):
         return None
-    return RawBag(types, times, raws, custom, files, origin,
+    return RawBag(types, times, published, raws, custom, files, origin,
                   salvaged=meta is None or cut is not None)
 
 
-def _group(per_topic: dict[str, list[tuple[list[int], list[bytes], int]]]
-           ) -> tuple[dict[str, np.ndarray], dict[str, list[bytes]], dict[str, np.ndarray]]:
-    """Merge the messages of each topic across channels and files, sorted by receive time."""
-    times, raws, origin = {}, {}, {}
+def _group(per_topic: dict[str, list[tuple[list[int], list[int], list[bytes], int]]]
+           ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, list[bytes]],
+                      dict[str, np.ndarray]]:
+    """Merge the messages of each topic across channels and files, sorted by receive time:
+    their log times, publish times, bytes and file indices."""
+    times, published, raws, origin = {}, {}, {}, {}
     for topic, parts in per_topic.items():
-        t = np.concatenate([np.asarray(ts, np.int64) for ts, _, _ in parts])
-        r = [raw for _, rs, _ in parts for raw in rs]
-        o = np.concatenate([np.full(len(ts), i, np.int16) for ts, _, i in parts])
+        t = np.concatenate([np.asarray(ts, np.int64) for ts, _, _, _ in parts])
+        p = np.concatenate([np.asarray(ps, np.int64) for _, ps, _, _ in parts])
+        r = [raw for _, _, rs, _ in parts for raw in rs]
+        o = np.concatenate([np.full(len(ts), i, np.int16) for ts, _, _, i in parts])
         if (np.diff(t) < 0).any():
             order = np.argsort(t, kind='stable')
-            t, o, r = t[order], o[order], [r[i] for i in order]
-        times[topic], raws[topic], origin[topic] = t, r, o
-    return times, raws, origin
+            t, p, o, r = t[order], p[order], o[order], [r[i] for i in order]
+        times[topic], published[topic], raws[topic], origin[topic] = t, p, r, o
+    return times, published, raws, origin
 
 
 def _agrees_with_metadata(problems: Problems, meta: _Metadata, types: dict[str, str],

@@ -137,14 +137,18 @@ class DeploymentBagWriter:
         self._chunk_first_ns, self._chunk_last_ns = 2**63 - 1, 0
         self._chunk_opened = 0  # monotonic time of the chunk's first message
 
-    def write(self, topic: str, time_ns: int, data: bytes) -> None:
-        """Write one CDR-serialized message received (or stamped) at `time_ns`."""
+    def write(self, topic: str, time_ns: int, data: bytes, published_ns: int | None = None
+              ) -> None:
+        """Write one CDR-serialized message received (or stamped) at `time_ns` and published
+        at `published_ns` (its DDS source timestamp; default `time_ns`), as rosbag2 writes
+        a message's receive and send times."""
         channel = self._channels[topic]
         chunk = self._chunk
         if not self._index:
             self._chunk_opened = time.monotonic_ns()
         self._index.setdefault(channel, []).extend((time_ns, len(chunk)))
-        chunk += _MESSAGE.pack(0x05, 22 + len(data), channel, 0, time_ns, time_ns)
+        chunk += _MESSAGE.pack(0x05, 22 + len(data), channel, 0, time_ns,
+                               time_ns if published_ns is None else published_ns)
         chunk += data
         self._chunk_first_ns = min(self._chunk_first_ns, time_ns)
         self._chunk_last_ns = max(self._chunk_last_ns, time_ns)
