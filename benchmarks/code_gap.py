@@ -1,0 +1,110 @@
+"""Where COSPA's share of the Oracle's gain is lost: in the forecast, or between code and policy.
+
+    .venv/bin/python benchmarks/code_gap.py [--task barkour_wear] [--seeds 3]
+        [--work runs/paper_table_mujoco] [--set td3bc.alpha=1.0]
+
+On the legged table's archive (`paper_table_mujoco.py`'s --work, recorded there if missing),
+each seed fits COSPA exactly as that table does (the same key, so the same policy), then scores
+its policy open loop on the held-out deployments twice, on the same episodes and noise:
+- `predicted`: the code forecast from the episodes before each one, the table's COSPA;
+- `hindsight`: the code inferred from the episode itself (the behaviour's recording of it), the
+  code the policy was trained on, as a forecast without error would give.
+The gap predicted - hindsight is what the forecast costs; the gap from hindsight to the Oracle
+(in the table) is what is lost between a perfect code and the policy. Also per seed: the
+forecast's mean squared error on the held-out codes and its R^2 (the codes are standardised),
+and the linear probe.
+
+Writes results/code_gap.json: {"tasks": {task: {"predicted", "hindsight": {"mean", "ci95",
+...}, "forecast_r2", "forecast_mse", "probe", "per_seed", "scale"}}, "command"}.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from paper_table_mujoco import behaviour, deployments
+from robustness import check_settings, overridden, record_task
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def seed_gap(task, data, config, seed: int, progress: bool) -> dict:
+    """One seed: COSPA fitted as the table fits it, scored with both codes."""
+    import jax
+
+    from cospa_core.policy.codes import episode_codes
+    from cospa_core.training.evaluate import episode_inputs, evaluation_key
+    from cospa_core.training.evaluate_legged import open_loop_returns
+    from cospa_core.training.pipeline import fit
+    key = jax.random.key(seed)
+    results, held = fit(task, data, config, ('cospa',), key, progress)
+    result = results['cospa']
+    input_key, eval_key, _ = jax.random.split(evaluation_key(key, 'cospa'), 3)
+    play_seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
+    n_context = config.predictor.context
+    predicted = episode_inputs(task, config, result, held, input_key)
+    arrays = {k: result.policy[k] for k in ('cpc', 'feature_norm', 'latent_norm')}
+    hindsight = np.asarray(jax.vmap(lambda a: episode_codes(config, a, held))(arrays)
+                           )[:, :, n_context:]
+    mse = float(((predicted - hindsight) ** 2).mean())
+    variance = float(hindsight.reshape(-1, hindsight.shape[-1]).var(0).mean())
+    returns = {name: float(open_loop_returns(task, config, result.policy, held, inputs,
+                                             play_seed)[0])
+               for name, inputs in (('predicted', predicted), ('hindsight', hindsight))}
+    probe = result.diagnostics.get('probe_accuracy')
+    return {**returns, 'forecast_mse': mse, 'forecast_r2': 1 - mse / variance,
+            'probe': None if probe is None else probe['mean']}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--task', default='barkour_wear')
+    parser.add_argument('--seeds', type=int, default=3)
+    parser.add_argument('--deployments', type=int, default=100)
+    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco',
+                        help="the legged table's --work: its archive is reused")
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'code_gap.json')
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help='override a setting (a Python literal), e.g. td3bc.alpha=2.5')
+    parser.add_argument('--quiet', action='store_true')
+    args = parser.parse_args()
+    check_settings(parser, args.set)
+
+    from cospa_core.analysis.stats import summarize
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_ros.shipped import behaviour_policy
+    task = get_task(args.task)
+    work = args.work / args.task
+    work.mkdir(parents=True, exist_ok=True)
+    checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
+    data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
+    config = overridden(default_config(task, 'fast', seeds=1), args.set)
+    start = time.perf_counter()
+    per_seed = []
+    for seed in range(args.seeds):
+        per_seed.append(seed_gap(task, data, config, seed, not args.quiet))
+        print(f'{args.task} seed {seed}: ' + ', '.join(
+            f'{k} {v:.3f}' for k, v in per_seed[-1].items() if v is not None), flush=True)
+    row = {name: summarize(np.array([s[name] for s in per_seed]))
+           for name in ('predicted', 'hindsight', 'forecast_r2', 'forecast_mse')}
+    row.update(probe=per_seed[0]['probe'] and float(np.mean([s['probe'] for s in per_seed])),
+               per_seed=per_seed, seconds=time.perf_counter() - start,
+               scale={'deployments': int(data.shape[0]), 'seeds': args.seeds,
+                      'cpc_steps': config.cpc.train_steps,
+                      'td3bc_steps': config.td3bc.train_steps,
+                      'td3bc_alpha': config.td3bc.alpha, 'settings': args.set})
+    record_task(args.out, args.task, row, 'benchmarks/code_gap.py', sys.argv[1:])
+    print(f"{args.task}: COSPA open loop with the forecast code {row['predicted']['mean']:.2f} "
+          f"± {row['predicted']['ci95']:.2f}, with the episode's own code "
+          f"{row['hindsight']['mean']:.2f} ± {row['hindsight']['ci95']:.2f}; forecast R^2 "
+          f"{row['forecast_r2']['mean']:.3f}")
+    print(f'wrote {args.out}')
+
+
+if __name__ == '__main__':
+    main()
