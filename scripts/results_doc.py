@@ -624,10 +624,13 @@ def table_legged(data: dict, task: str, source: str = 'paper_table_mujoco') -> l
 
 
 def table_legged_targets(data: dict) -> list[str]:
-    """paper_table_mujoco.json against the legged table's targets: COSPA against Blind."""
+    """paper_table_mujoco.json against the legged table's targets: COSPA against Blind, and the
+    Oracle and COSPA against the behaviour policy that recorded the archive."""
     rows = []
     for task, methods in data['paper_table_mujoco']['tasks'].items():
         cospa, blind, oracle = methods['cospa'], methods['blind'], methods['oracle']
+        scale = data['paper_table_mujoco']['scale'][task]
+        behaviour = scale['behaviour_return']
         spec = RETURN_FORMAT[task][0]
         beyond = (cospa['mean'] - cospa['ci95'] > blind['mean'] + blind['ci95'])
         oracle_gain = oracle['mean'] - blind['mean']
@@ -638,10 +641,13 @@ def table_legged_targets(data: dict) -> list[str]:
                      'yes' if cospa['mean'] >= blind['mean'] else 'no',
                      'yes' if beyond else 'no',
                      fmt(share, '.0%') if share is not None else 'no gain',
-                     fmt(cospa['probe_accuracy']['mean'], PROBE)])
+                     fmt(behaviour, spec),
+                     'yes' if min(cospa['mean'], oracle['mean']) >= behaviour else 'no',
+                     fmt(cospa['probe_accuracy']['mean'], PROBE), f"{scale['td3bc_alpha']:g}"])
     return markdown_table(['task', 'seeds', 'COSPA', 'Blind', 'Oracle', 'COSPA - Blind',
                            'COSPA >= Blind', 'beyond both CIs',
-                           "COSPA's share of the Oracle's gain", 'probe'], rows)
+                           "COSPA's share of the Oracle's gain", 'behaviour',
+                           'Oracle and COSPA >= behaviour', 'probe', 'TD3+BC alpha'], rows)
 
 
 TABLES: dict[str, Callable[..., list[str]]] = {
