@@ -97,8 +97,8 @@ class _Deployment:
     """The deployment being recorded; its bag opens with the first data message."""
 
     start: EpisodeEvent
-    pending: list[tuple[int, int | None, bytes]] = field(default_factory=list)  # events before
-    # the bag: bag time, source time, bytes
+    # the events before the bag opens: (bag time, source time, bytes)
+    pending: list[tuple[int, int | None, bytes]] = field(default_factory=list)
     bag: DeploymentBagWriter | None = None
     refused: bool = False
     hidden_recorded: bool = False
