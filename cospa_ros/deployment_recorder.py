@@ -69,6 +69,7 @@ from cospa_ros.contract import (
 )
 from cospa_ros.core_log import Log
 from cospa_ros.paths import make_folder
+from cospa_ros.sequence_gaps import SequenceGaps
 
 
 def _task(start: EpisodeEvent) -> Task | None:
@@ -112,46 +113,6 @@ class _Deployment:
     stamp_owed: bool = False        # ... and the last command written awaits its stamp
 
 
-class _SequenceGaps:
-    """One topic's publication sequence numbers: where the stream has a hole, and since when."""
-
-    def __init__(self) -> None:
-        self.next: int | None = None    # the next number in order
-        self.last_source_ns = 0         # source time of number next - 1
-        self.ahead: list[tuple[int, int]] = []  # (number, source time) received past a hole
-        self.since_ns = 0               # arrival of the first message past the current hole
-
-    def add(self, sequence: int, source_ns: int, arrival_ns: int) -> None:
-        if self.next is None or sequence < self.next:  # first message, or a new publisher
-            self.next, self.last_source_ns, self.ahead = sequence + 1, source_ns, []
-        elif sequence == self.next:
-            self.next, self.last_source_ns = sequence + 1, source_ns
-            self._advance()
-        else:
-            if not self.ahead:
-                self.since_ns = arrival_ns
-            heapq.heappush(self.ahead, (sequence, source_ns))
-
-    @property
-    def bound_ns(self) -> int | None:
-        """Messages published after this may be overtaken by the missing one; None: no hole."""
-        return self.last_source_ns if self.ahead else None
-
-    def give_up(self, now_ns: int) -> int:
-        """Skip the current hole; returns how many numbers were in it."""
-        lost = self.ahead[0][0] - self.next
-        self.next = self.ahead[0][0]
-        self._advance()
-        self.since_ns = now_ns
-        return lost
-
-    def _advance(self) -> None:
-        while self.ahead and self.ahead[0][0] <= self.next:
-            sequence, source_ns = heapq.heappop(self.ahead)
-            if sequence == self.next:
-                self.next, self.last_source_ns = sequence + 1, source_ns
-
-
 class DeploymentRecorder:
     """Routes received messages to the bag of the current deployment; ROS-free.
 
@@ -182,7 +143,7 @@ class DeploymentRecorder:
         self._owed: _Deployment | None = None  # ended, its bag open for its last command's stamp
         self._owed_since_ns: int | None = None
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
-        self._gaps = {topic: _SequenceGaps() for topic in TOPIC_TYPES}
+        self._gaps = {topic: SequenceGaps() for topic in TOPIC_TYPES}
         self._seq = 0
         self._last_time_ns = -1
         self._warned_outside = False
