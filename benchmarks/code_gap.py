@@ -77,8 +77,15 @@ def main() -> None:
     from cospa_core.analysis.stats import summarize
     from cospa_core.tasks.registry import get_task
     from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import has_jax_dynamics
     from cospa_ros.shipped import behaviour_policy
-    task = get_task(args.task)
+    try:
+        task = get_task(args.task)
+    except ValueError as error:
+        parser.error(f'--task {args.task}: {error}')
+    if has_jax_dynamics(task):
+        parser.error(f'--task {args.task}: not a legged task; this benchmark plays the policy in '
+                     'MuJoCo (ant_weight, ant_leg, ant_wear, barkour_weight, barkour_wear)')
     work = args.work / args.task
     work.mkdir(parents=True, exist_ok=True)
     checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
@@ -92,7 +99,8 @@ def main() -> None:
             f'{k} {v:.3f}' for k, v in per_seed[-1].items() if v is not None), flush=True)
     row = {name: summarize(np.array([s[name] for s in per_seed]))
            for name in ('predicted', 'hindsight', 'forecast_r2', 'forecast_mse')}
-    row.update(probe=per_seed[0]['probe'] and float(np.mean([s['probe'] for s in per_seed])),
+    probes = [s['probe'] for s in per_seed if s['probe'] is not None]
+    row.update(probe=float(np.mean(probes)) if probes else None,
                per_seed=per_seed, seconds=time.perf_counter() - start,
                scale={'deployments': int(data.shape[0]), 'seeds': args.seeds,
                       'cpc_steps': config.cpc.train_steps,

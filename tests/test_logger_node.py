@@ -292,20 +292,15 @@ def test_a_command_delivered_after_its_stamp_keeps_it(tmp_path: Path) -> None:
     published = _lagging_realtime_deployment()
     late = [i for i, (topic, _) in enumerate(published) if topic == COMMANDS_TOPIC][1]
     numbers: dict[str, int] = {}
-    for source, (topic, data) in enumerate(published, start=10):
+    messages = []  # (arrival, source, topic, data, sequence number); all but the stamp after
+    for i, (topic, data) in enumerate(published):  # the late command come 300 ms late
         numbers[topic] = numbers.get(topic, 0) + 1
-        if source == late + 10:
-            held = (topic, data, source, numbers[topic])
-            continue
-        if source == late + 11:  # the stamp, on time: released before the command comes
-            rec.push(topic, data, source * MS, source * MS, source * MS, numbers[topic])
-            rec.release(now_ns=(source + 100) * MS)
-            topic, data, published_at, number = held
-            rec.push(topic, data, (source + 300) * MS, published_at * MS, (source + 300) * MS,
-                     number)
-            continue
-        rec.push(topic, data, (source + 300 * (source > late + 10)) * MS, source * MS,
-                 (source + 300 * (source > late + 10)) * MS, numbers[topic])
+        source = (10 + i) * MS
+        messages.append((source + 300 * MS * (i == late or i > late + 1), source, topic, data,
+                         numbers[topic]))
+    for arrival, source, topic, data, number in sorted(messages):
+        rec.release(now_ns=arrival)  # as the logger's timer does between receptions
+        rec.push(topic, data, arrival, source, arrival, number)
     rec.close()
     bag = bag_path(tmp_path, 0)
     order = [topic for topic, _, _ in _read(bag) if topic in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
