@@ -14,7 +14,7 @@ from cospa_core.tasks.interface import Task
 
 LOSSES = ('infonce', 'sigmoid')        # CPC's: softmax InfoNCE, or the reference code's sigmoid
 DECODES = ('reward', 'next_obs')       # what the baselines' VAEs reconstruct
-POLICY_CODES = ('inferred', 'predicted')
+POLICY_CODES = ('inferred', 'predicted', 'z_mean')
 POLICY_LEARNERS = ('td3bc', 'iql')     # the offline policy learners (learners/td3bc.py, iql.py)
 
 
@@ -278,7 +278,9 @@ class PipelineConfig:
     random_phase: bool = False      # paper: every deployment starts at phase 0
     # The code TD3+BC's training states carry: 'inferred', episode i's own code (the paper's),
     # or 'predicted', the predictor's forecast from the episodes before i, which is what the
-    # policy is given when it is deployed.
+    # policy is given when it is deployed; or 'z_mean', the mean code of the training episodes
+    # that share i's recorded z, an ablation that reads z to measure what the code's spread
+    # within one z costs the policy.
     policy_code: str = 'inferred'
 
     def __post_init__(self) -> None:

@@ -16,6 +16,7 @@ from cospa_core.policy.codes import (
     episode_codes,
     padded_window,
     predict,
+    z_mean_codes,
 )
 from cospa_core.policy.deployed import load_policy
 from cospa_core.policy.drift import drift_reference
@@ -162,6 +163,26 @@ def test_predicted_policy_code_trains_td3bc_on_the_predictors_forecast(tiny_run)
     np.testing.assert_allclose(code_mean, forecast.mean((0, 1)), atol=1e-4)
     assert not np.allclose(code_mean, np.asarray(inferred['state_norm']['mean'])[0, -d:],
                            atol=1e-3)
+
+
+def test_z_mean_policy_code_trains_td3bc_on_one_code_per_z(tiny_run):
+    """With policy_code='z_mean' each training state carries the mean code of the episodes
+    with its z: the code part of TD3+BC's states has the spread of those means alone."""
+    task, config, deployments, results, _ = tiny_run
+    z_mean = fit(task, deployments, dataclasses.replace(config, policy_code='z_mean'),
+                 ('cospa',), TINY_RUN_KEY, progress=False, curves=False)[0]['cospa'].policy
+    arrays = jax.tree.map(lambda x: np.asarray(x)[0], z_mean)
+    train, _ = split(deployments, config.train_fraction)
+    codes = np.asarray(episode_codes(config, arrays, train))
+    means = z_mean_codes(codes, train.hidden)
+    assert len(np.unique(means.reshape(-1, means.shape[-1]), axis=0)) == len(
+        np.unique(train.hidden))
+    steps = np.repeat(means[:, :, None], train.mask.shape[-1], 2)[np.asarray(train.mask)]
+    d = config.cpc.latent_dim
+    np.testing.assert_allclose(np.asarray(z_mean['state_norm']['std'])[0, -d:],
+                               steps.std(0) + 1e-6, rtol=1e-3)
+    inferred_std = np.asarray(results['cospa'].policy['state_norm']['std'])[0, -d:]
+    assert (np.asarray(z_mean['state_norm']['std'])[0, -d:] < inferred_std).all()
 
 
 def test_several_archives_are_held_out_alike(tiny_data):

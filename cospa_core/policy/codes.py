@@ -90,3 +90,18 @@ def hidden_feature(task: Task, hidden: np.ndarray) -> np.ndarray:
     support = task.schedule.support()
     return ((np.asarray(hidden)[..., None] - support.mean()) / (support.std() + 1e-6)
             ).astype(np.float32)
+
+
+def z_mean_codes(codes: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """codes [..., N, M, d] with each episode's code replaced by the mean code of the episodes
+    that share its recorded z (hidden [N, M]): the code without its spread within one z, an
+    ablation that reads z."""
+    hidden = np.asarray(hidden)
+    if not np.isfinite(hidden).all():
+        raise ValueError('the z-mean code needs every episode\'s recorded z; this archive has '
+                         'episodes without one (NaN)')
+    out = np.empty_like(codes)
+    for value in np.unique(hidden):
+        at = hidden == value
+        out[..., at, :] = codes[..., at, :].mean(-2, keepdims=True)
+    return out

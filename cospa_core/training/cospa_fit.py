@@ -29,6 +29,7 @@ from cospa_core.policy.codes import (
     deployment_windows,
     encode_episodes,
     predict,
+    z_mean_codes,
 )
 from cospa_core.policy.drift import drift_reference
 from cospa_core.tasks.interface import Task
@@ -115,6 +116,8 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     if config.policy_code == 'predicted':
         policy_codes = jax.vmap(lambda p, c: predict(
             config.predictor, p, deployment_windows(c, n_context)))(pred_state.params, codes_train)
+    elif config.policy_code == 'z_mean':
+        policy_codes = z_mean_codes(np.asarray(codes_train), train.hidden)
     report = {
         'cpc_accuracy_train': summarize(np.asarray(cpc_history[-1]['accuracy']).mean(-1)),
         'cpc_accuracy_held_out': summarize(np.asarray(held_accuracy)),
