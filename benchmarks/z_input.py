@@ -1,0 +1,137 @@
+"""How z enters the policy: the Oracle's TD3+BC trained on the same z in other forms.
+
+    .venv/bin/python benchmarks/z_input.py [--task barkour_wear] [--seeds 3]
+        [--inputs scalar,repeated,one_hot] [--work runs/paper_table_mujoco]
+
+COSPA's code is a function of z on Barkour-Wear (code_gap.py: the means per z explain 99.7% of
+its variance), yet its policy ends below the Oracle's, and so does a policy trained on the mean
+code of each z (`policy_code: z_mean`). So the form in which the same information enters the
+networks matters. On the legged table's archive (`paper_table_mujoco.py`'s --work), each seed
+trains the Oracle as the table does (the same keys: its `scalar` returns equal the table's
+Oracle seeds) with z given as:
+- `scalar`: z standardised over the schedule's support, the Oracle's input (one number);
+- `repeated`: that number in four inputs, two of them negated, as many as COSPA's code, with
+  no more information than one;
+- `one_hot`: which of the schedule's values z is, without its order or spacing.
+Each is scored open loop on the held-out deployments with the same episodes and noise.
+
+Writes results/z_input.json: {"tasks": {task: {input: {"mean", "ci95", ...}, "per_seed",
+"scale"}}, "command"}.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from paper_table_mujoco import behaviour, deployments
+from robustness import check_settings, overridden, record_task
+
+ROOT = Path(__file__).resolve().parent.parent
+INPUTS = ('scalar', 'repeated', 'one_hot')
+
+
+def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
+    """z [...] in `form`, [..., k]."""
+    from cospa_core.policy.codes import hidden_feature
+    scalar = hidden_feature(task, hidden)
+    if form == 'scalar':
+        return scalar
+    if form == 'repeated':
+        return scalar * np.array([1, -1, 1, -1], np.float32)
+    support = np.asarray(task.schedule.support())
+    one_hot = np.abs(np.asarray(hidden)[..., None] - support) < 1e-6
+    if (one_hot.sum(-1) != 1).any():
+        raise ValueError(f'{task.name}: a recorded z is not one of the schedule\'s values '
+                         f'{support.tolist()}; one_hot needs each to be one')
+    return one_hot.astype(np.float32)
+
+
+def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool) -> dict:
+    """One seed: the Oracle's TD3+BC on each form of z, scored open loop."""
+    import jax
+
+    from cospa_core.config import with_task_action_units
+    from cospa_core.deployments import split
+    from cospa_core.methods import METHODS
+    from cospa_core.training.evaluate import evaluation_key
+    from cospa_core.training.evaluate_legged import open_loop_returns
+    from cospa_core.training.offline_rl import build_buffers, train_policies
+    key = jax.random.key(seed)
+    config = with_task_action_units(task, config)
+    train, held = split(data, config.train_fraction)
+    _, rl_key, _, _ = jax.random.split(jax.random.fold_in(key, METHODS.index('oracle')), 4)
+    _, eval_key, _ = jax.random.split(evaluation_key(key, 'oracle'), 3)
+    play_seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
+    held_hidden = np.asarray(held.hidden)[:, config.predictor.context:]
+    returns = {}
+    for form in forms:
+        augmentation = z_input(task, np.asarray(train.hidden), form)[None]
+        buffer, norms, shared = build_buffers(task, train, augmentation)
+        state, *_ = train_policies(config, buffer, shared, None, rl_key, f'oracle {form}',
+                                   progress)
+        policy = jax.tree.map(np.asarray, {'actor': state.actor, 'state_norm': norms._asdict()})
+        inputs = z_input(task, held_hidden, form)[None]
+        returns[form] = float(open_loop_returns(task, config, policy, held, inputs,
+                                                play_seed)[0])
+    return returns
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--task', default='barkour_wear')
+    parser.add_argument('--seeds', type=int, default=3)
+    parser.add_argument('--inputs', default=','.join(INPUTS),
+                        help=f'forms of z to train on, comma-separated, of {",".join(INPUTS)}')
+    parser.add_argument('--deployments', type=int, default=100)
+    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco',
+                        help="the legged table's --work: its archive is reused")
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'z_input.json')
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help='override a setting (a Python literal), e.g. td3bc.alpha=2.5')
+    parser.add_argument('--quiet', action='store_true')
+    args = parser.parse_args()
+    check_settings(parser, args.set)
+    forms = args.inputs.split(',')
+    if unknown := [f for f in forms if f not in INPUTS]:
+        parser.error(f'--inputs: unknown {",".join(unknown)}; choose from {",".join(INPUTS)}')
+
+    from cospa_core.analysis.stats import summarize
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import has_jax_dynamics
+    from cospa_ros.shipped import behaviour_policy
+    try:
+        task = get_task(args.task)
+    except ValueError as error:
+        parser.error(f'--task {args.task}: {error}')
+    if has_jax_dynamics(task):
+        parser.error(f'--task {args.task}: not a legged task; this benchmark plays the policy in '
+                     'MuJoCo (ant_weight, ant_leg, ant_wear, barkour_weight, barkour_wear)')
+    work = args.work / args.task
+    work.mkdir(parents=True, exist_ok=True)
+    checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
+    data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
+    config = overridden(default_config(task, 'fast', seeds=1), args.set)
+    start = time.perf_counter()
+    per_seed = []
+    for seed in range(args.seeds):
+        per_seed.append(seed_returns(task, data, config, seed, forms, not args.quiet))
+        print(f'{args.task} seed {seed}: ' + ', '.join(
+            f'{k} {v:.3f}' for k, v in per_seed[-1].items()), flush=True)
+    row = {form: summarize(np.array([s[form] for s in per_seed])) for form in forms}
+    row.update(per_seed=per_seed, seconds=time.perf_counter() - start,
+               scale={'deployments': int(data.shape[0]), 'seeds': args.seeds,
+                      'td3bc_steps': config.td3bc.train_steps,
+                      'td3bc_alpha': config.td3bc.alpha, 'settings': args.set})
+    record_task(args.out, args.task, row, 'benchmarks/z_input.py', sys.argv[1:])
+    print(f'{args.task}: the Oracle with z as ' + ', '.join(
+        f"{form} {row[form]['mean']:.2f} ± {row[form]['ci95']:.2f}" for form in forms))
+    print(f'wrote {args.out}')
+
+
+if __name__ == '__main__':
+    main()
