@@ -122,12 +122,13 @@ def main() -> None:
         per_seed.append(seed_returns(task, data, config, seed, forms, not args.quiet))
         print(f'{args.task} seed {seed}: ' + ', '.join(
             f'{k} {v:.3f}' for k, v in per_seed[-1].items()), flush=True)
-    row = {form: summarize(np.array([s[form] for s in per_seed])) for form in forms}
-    row.update(per_seed=per_seed, seconds=time.perf_counter() - start,
-               scale={'deployments': int(data.shape[0]), 'seeds': args.seeds,
-                      'td3bc_steps': config.td3bc.train_steps,
-                      'td3bc_alpha': config.td3bc.alpha, 'settings': args.set})
-    record_task(args.out, args.task, row, 'benchmarks/z_input.py', sys.argv[1:])
+        # written after every seed, so that a stopped run keeps the seeds it finished
+        row = {form: summarize(np.array([s[form] for s in per_seed])) for form in forms}
+        row.update(per_seed=per_seed, seconds=time.perf_counter() - start,
+                   scale={'deployments': int(data.shape[0]), 'seeds': len(per_seed),
+                          'td3bc_steps': config.td3bc.train_steps,
+                          'td3bc_alpha': config.td3bc.alpha, 'settings': args.set})
+        record_task(args.out, args.task, row, 'benchmarks/z_input.py', sys.argv[1:])
     print(f'{args.task}: the Oracle with z as ' + ', '.join(
         f"{form} {row[form]['mean']:.2f} ± {row[form]['ci95']:.2f}" for form in forms))
     print(f'wrote {args.out}')
