@@ -185,6 +185,17 @@ def test_z_mean_policy_code_trains_td3bc_on_one_code_per_z(tiny_run):
     assert (np.asarray(z_mean['state_norm']['std'])[0, -d:] < inferred_std).all()
 
 
+def test_z_mean_policy_code_refuses_data_without_z_before_training(tiny_data):
+    task, config, deployments = tiny_data
+    hidden = np.array(deployments.hidden)
+    hidden[3, 2] = np.nan
+    with pytest.raises(ValueError, match="policy_code 'z_mean' groups the episodes by their "
+                                         'true z, which this data does not record'):
+        fit(task, deployments._replace(hidden=hidden),
+            dataclasses.replace(config, policy_code='z_mean'), ('cospa',), TINY_RUN_KEY,
+            progress=False)
+
+
 def test_several_archives_are_held_out_alike(tiny_data):
     _, _, deployments = tiny_data
     first, second = deployments.select(slice(0, 20)), deployments.select(slice(20, 60))

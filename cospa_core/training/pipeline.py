@@ -85,6 +85,9 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     curves; it never changes what is trained.
     """
     check_methods(methods, deployments)
+    if config.policy_code == 'z_mean' and 'cospa' in methods and not records_z(deployments):
+        raise ValueError("policy_code 'z_mean' groups the episodes by their true z, which this "
+                         "data does not record; use 'inferred' or 'predicted'")
     if records_z(deployments):
         # Recorded z is read against the schedule's values (the Oracle's input, the probes):
         # a robot task that declares none says so here, not after training.
