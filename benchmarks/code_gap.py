@@ -26,13 +26,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-from paper_table_mujoco import behaviour, deployments
-from robustness import check_settings, overridden, record_task
-
-ROOT = Path(__file__).resolve().parent.parent
+from paper_table_mujoco import diagnostic_arguments, table_archive
+from robustness import record_task
 
 
 def code_structure(codes: np.ndarray, hidden: np.ndarray) -> dict:
@@ -82,35 +79,11 @@ def seed_gap(task, data, config, seed: int, progress: bool) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--task', default='barkour_wear')
-    parser.add_argument('--seeds', type=int, default=3)
-    parser.add_argument('--deployments', type=int, default=100)
-    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco',
-                        help="the legged table's --work: its archive is reused")
-    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'code_gap.json')
-    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
-                        help='override a setting (a Python literal), e.g. td3bc.alpha=2.5')
-    parser.add_argument('--quiet', action='store_true')
+    diagnostic_arguments(parser, 'code_gap.json')
     args = parser.parse_args()
-    check_settings(parser, args.set)
 
     from cospa_core.analysis.stats import summarize
-    from cospa_core.tasks.registry import get_task
-    from cospa_core.training.configs import default_config
-    from cospa_core.training.generate import has_jax_dynamics
-    from cospa_ros.shipped import behaviour_policy
-    try:
-        task = get_task(args.task)
-    except ValueError as error:
-        parser.error(f'--task {args.task}: {error}')
-    if has_jax_dynamics(task):
-        parser.error(f'--task {args.task}: not a legged task; this benchmark plays the policy in '
-                     'MuJoCo (ant_weight, ant_leg, ant_wear, barkour_weight, barkour_wear)')
-    work = args.work / args.task
-    work.mkdir(parents=True, exist_ok=True)
-    checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
-    data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
-    config = overridden(default_config(task, 'fast', seeds=1), args.set)
+    task, data, config = table_archive(parser, args)
     start = time.perf_counter()
     per_seed = []
     for seed in range(args.seeds):

@@ -22,13 +22,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
-from paper_table_mujoco import behaviour, deployments
-from robustness import check_settings, overridden, record_task
-
-ROOT = Path(__file__).resolve().parent.parent
+from paper_table_mujoco import diagnostic_arguments, table_archive
+from robustness import record_task
 
 
 def geometry(codes: np.ndarray, hidden: np.ndarray) -> dict:
@@ -49,49 +46,23 @@ def geometry(codes: np.ndarray, hidden: np.ndarray) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--task', default='barkour_wear')
-    parser.add_argument('--seeds', type=int, default=3)
-    parser.add_argument('--deployments', type=int, default=100)
-    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco',
-                        help="the legged table's --work: its archive is reused")
-    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'code_geometry.json')
-    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
-                        help='override a setting (a Python literal), e.g. cpc.latent_dim=2')
-    parser.add_argument('--quiet', action='store_true')
+    diagnostic_arguments(parser, 'code_geometry.json')
     args = parser.parse_args()
-    check_settings(parser, args.set)
 
     import jax
 
     from cospa_core.analysis.stats import summarize
     from cospa_core.config import with_task_action_units
     from cospa_core.deployments import split
-    from cospa_core.methods import METHODS
-    from cospa_core.tasks.registry import get_task
-    from cospa_core.training.configs import default_config
     from cospa_core.training.cospa_fit import fit_cospa
-    from cospa_core.training.generate import has_jax_dynamics
-    from cospa_ros.shipped import behaviour_policy
-    try:
-        task = get_task(args.task)
-    except ValueError as error:
-        parser.error(f'--task {args.task}: {error}')
-    if has_jax_dynamics(task):
-        parser.error(f'--task {args.task}: not a legged task; the legged table has no archive of '
-                     'it (ant_weight, ant_leg, ant_wear, barkour_weight, barkour_wear)')
-    work = args.work / args.task
-    work.mkdir(parents=True, exist_ok=True)
-    checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
-    data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
-    config = with_task_action_units(task, overridden(default_config(task, 'fast', seeds=1),
-                                                     args.set))
+    from cospa_core.training.pipeline import method_keys
+    task, data, config = table_archive(parser, args)
+    config = with_task_action_units(task, config)
     train, held = split(data, config.train_fraction)
     hidden = np.asarray(train.hidden)
     per_seed = []
     for seed in range(args.seeds):
-        # pipeline.fit's key for COSPA's representation, so the table's codes
-        method_key = jax.random.split(jax.random.fold_in(jax.random.key(seed),
-                                                         METHODS.index('cospa')), 4)[0]
+        method_key, _, _ = method_keys(jax.random.key(seed), 'cospa')  # the table's codes
         codes, *_ = fit_cospa(task, train, held, config, method_key, not args.quiet)
         per_seed.append(geometry(np.asarray(codes[0]), hidden))
         print(f"{args.task} seed {seed}: distance correlation "

@@ -158,6 +158,41 @@ def table_lines(table: dict) -> list[str]:
     return lines
 
 
+def diagnostic_arguments(parser: argparse.ArgumentParser, out: str) -> None:
+    """The arguments of a diagnostic that trains on one task of this table's archive."""
+    parser.add_argument('--task', default='barkour_wear')
+    parser.add_argument('--seeds', type=int, default=3)
+    parser.add_argument('--deployments', type=int, default=100)
+    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco',
+                        help="the legged table's --work: its archive is reused")
+    parser.add_argument('--out', type=Path, default=ROOT / 'results' / out)
+    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
+                        help='override a setting (a Python literal), e.g. td3bc.alpha=2.5')
+    parser.add_argument('--quiet', action='store_true')
+
+
+def table_archive(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """(task, its archive, its one-seed config) for a diagnostic's --task on this table's --work
+    (recorded there if missing); a usage error for a task that is not legged."""
+    from cospa_core.tasks.registry import get_task
+    from cospa_core.training.configs import default_config
+    from cospa_core.training.generate import has_jax_dynamics
+    from cospa_ros.shipped import behaviour_policy
+    check_settings(parser, args.set)
+    try:
+        task = get_task(args.task)
+    except ValueError as error:
+        parser.error(f'--task {args.task}: {error}')
+    if has_jax_dynamics(task):
+        parser.error(f'--task {args.task}: not a legged task; this table has archives of '
+                     'ant_weight, ant_leg, ant_wear, barkour_weight and barkour_wear')
+    work = args.work / args.task
+    work.mkdir(parents=True, exist_ok=True)
+    checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
+    data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
+    return task, data, overridden(default_config(task, 'fast', seeds=1), args.set)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

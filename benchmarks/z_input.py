@@ -23,13 +23,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-from paper_table_mujoco import behaviour, deployments
-from robustness import check_settings, overridden, record_task
+from paper_table_mujoco import diagnostic_arguments, table_archive
+from robustness import record_task
 
-ROOT = Path(__file__).resolve().parent.parent
 INPUTS = ('scalar', 'repeated', 'one_hot')
 
 
@@ -55,14 +53,14 @@ def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool
 
     from cospa_core.config import with_task_action_units
     from cospa_core.deployments import split
-    from cospa_core.methods import METHODS
     from cospa_core.training.evaluate import evaluation_key
     from cospa_core.training.evaluate_legged import open_loop_returns
     from cospa_core.training.offline_rl import build_buffers, train_policies
+    from cospa_core.training.pipeline import method_keys
     key = jax.random.key(seed)
     config = with_task_action_units(task, config)
     train, held = split(data, config.train_fraction)
-    _, rl_key, _, _ = jax.random.split(jax.random.fold_in(key, METHODS.index('oracle')), 4)
+    _, rl_key, _ = method_keys(key, 'oracle')
     _, eval_key, _ = jax.random.split(evaluation_key(key, 'oracle'), 3)
     play_seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
     held_hidden = np.asarray(held.hidden)[:, config.predictor.context:]
@@ -82,40 +80,16 @@ def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--task', default='barkour_wear')
-    parser.add_argument('--seeds', type=int, default=3)
+    diagnostic_arguments(parser, 'z_input.json')
     parser.add_argument('--inputs', default=','.join(INPUTS),
                         help=f'forms of z to train on, comma-separated, of {",".join(INPUTS)}')
-    parser.add_argument('--deployments', type=int, default=100)
-    parser.add_argument('--work', type=Path, default=ROOT / 'runs' / 'paper_table_mujoco',
-                        help="the legged table's --work: its archive is reused")
-    parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'z_input.json')
-    parser.add_argument('--set', action='append', default=[], metavar='[SECTION.]FIELD=VALUE',
-                        help='override a setting (a Python literal), e.g. td3bc.alpha=2.5')
-    parser.add_argument('--quiet', action='store_true')
     args = parser.parse_args()
-    check_settings(parser, args.set)
     forms = args.inputs.split(',')
     if unknown := [f for f in forms if f not in INPUTS]:
         parser.error(f'--inputs: unknown {",".join(unknown)}; choose from {",".join(INPUTS)}')
 
     from cospa_core.analysis.stats import summarize
-    from cospa_core.tasks.registry import get_task
-    from cospa_core.training.configs import default_config
-    from cospa_core.training.generate import has_jax_dynamics
-    from cospa_ros.shipped import behaviour_policy
-    try:
-        task = get_task(args.task)
-    except ValueError as error:
-        parser.error(f'--task {args.task}: {error}')
-    if has_jax_dynamics(task):
-        parser.error(f'--task {args.task}: not a legged task; this benchmark plays the policy in '
-                     'MuJoCo (ant_weight, ant_leg, ant_wear, barkour_weight, barkour_wear)')
-    work = args.work / args.task
-    work.mkdir(parents=True, exist_ok=True)
-    checkpoint = behaviour(task, work, behaviour_policy(args.task), not args.quiet)
-    data = deployments(task, checkpoint, args.deployments, work, not args.quiet)
-    config = overridden(default_config(task, 'fast', seeds=1), args.set)
+    task, data, config = table_archive(parser, args)
     start = time.perf_counter()
     per_seed = []
     for seed in range(args.seeds):

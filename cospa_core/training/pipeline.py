@@ -68,6 +68,14 @@ def check_methods(methods: tuple[str, ...],
                          'it); train cospa,blind')
 
 
+def method_keys(key: jax.Array, method: str) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The keys `fit` trains `method` with: (its representation, its policy learner, its
+    learning curves). A diagnostic that retrains one part as the table did starts here."""
+    method_key, rl_key, eval_key, _ = jax.random.split(jax.random.fold_in(
+        key, METHODS.index(method)), 4)
+    return method_key, rl_key, eval_key
+
+
 def fit(task: Task, deployments: Deployments | Sequence[Deployments],
         config: PipelineConfig,
         methods: tuple[str, ...] = ('cospa', 'blind', 'oracle'), key: jax.Array | None = None,
@@ -102,8 +110,7 @@ def fit(task: Task, deployments: Deployments | Sequence[Deployments],
     results = {}
     for method in methods:
         start = time.perf_counter()
-        method_key, rl_key, eval_key, _ = jax.random.split(jax.random.fold_in(
-            key, METHODS.index(method)), 4)
+        method_key, rl_key, eval_key = method_keys(key, method)
         report, extras, arrays, next_augmentation = {}, {}, {}, None
         if method == 'cospa':
             augmentation, arrays, report, extras = fit_cospa(task, train, held, config,
