@@ -68,6 +68,9 @@ class CPCConfig:
     updates_per_call: int = 100
     loss: str = 'infonce'           # 'sigmoid': the reference code's binary cross-entropy
     n_negatives: int | None = None  # None: all batch - 1 other rows
+    # > 0: beside InfoNCE, a forward model must predict each episode's (r, s' - s) from (s, a)
+    # and its code, weighted so; nearby dynamics then get nearby codes (docs/results.md)
+    dynamics_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
@@ -76,6 +79,8 @@ class CPCConfig:
             raise ValueError(f'n_negatives must lie in [1, batch - 1], got {self.n_negatives}')
         if self.train_steps % self.updates_per_call:
             raise ValueError('train_steps must be a multiple of updates_per_call')
+        if not self.dynamics_weight >= 0:
+            raise ValueError(f'dynamics_weight must be >= 0, got {self.dynamics_weight}')
 
 
 @dataclass(frozen=True)

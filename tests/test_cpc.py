@@ -161,3 +161,64 @@ def test_linear_probe_reads_the_toy_code_from_episode_codes(trained_toy):
     accuracy = linear_probe_accuracy(codes[:192].reshape(-1, d), labels[:192].ravel(),
                                      codes[192:].reshape(-1, d), labels[192:].ravel())
     assert accuracy > 0.95
+
+
+def linear_dynamics(key, n=64, m=6, h=16):
+    """s' = s + z a with z of each episode one of five strengths, r = 0: standardised
+    concat(s, a, r, s') [n, m, h, 4], all steps valid, and z [n, m]."""
+    k_z, k_s, k_a = jax.random.split(key, 3)
+    z = jnp.array([0.2, 0.4, 0.6, 0.8, 1.0])[jax.random.randint(k_z, (n, m), 0, 5)]
+    s, a = jax.random.normal(k_s, (n, m, h)), jax.random.normal(k_a, (n, m, h))
+    raw = jnp.stack([s, a, jnp.zeros_like(s), s + z[..., None] * a], -1)
+    features = (raw - raw.mean((0, 1, 2))) / (raw.std((0, 1, 2)) + 1e-6)
+    return features, jnp.ones((n, m, h), bool), z
+
+
+def test_dynamics_loss_predicts_the_unseen_half_from_the_seen_half():
+    """The forward model's error by hand: each valid episode's code from its first half of
+    steps, (r, s' - s) of its second half predicted; invalid episodes do not count."""
+    config = cpc.CPCConfig(hidden=16, gru_size=4, batch=6, steps_per_episode=4,
+                           dynamics_weight=2.0, train_steps=10, updates_per_call=10)
+    features, _, _ = linear_dynamics(jax.random.key(0), n=6, m=4, h=4)
+    batch = cpc.Batch(features, jnp.ones((6, 4), bool).at[0, 1].set(False), jnp.arange(6),
+                      jnp.zeros(6, int), jnp.broadcast_to(jnp.arange(6), (6, 6)), jnp.arange(6))
+    params = cpc.init(config, jax.random.key(1), 4, obs_dim=1).params
+    encoder, forward = cpc.MLP(16, config.latent_dim), cpc.MLP(16, 2)
+    errors = []
+    for b, e in zip(*np.nonzero(np.asarray(batch.valid)), strict=True):
+        x = np.asarray(features[b, e])
+        code = encoder.apply({'params': params['encoder']}, x[:2]).mean(0)
+        inputs = np.concatenate([x[2:, :2], np.tile(code, (2, 1))], 1)
+        target = np.stack([x[2:, 2], x[2:, 3] - x[2:, 0]], 1)
+        forecast = forward.apply({'params': params['dynamics']}, inputs)
+        errors.append(((forecast - target) ** 2).mean())
+    expected = np.mean(errors)
+    assert float(cpc.dynamics_loss(params, config, batch)) == pytest.approx(expected, rel=1e-5)
+    total, metrics = cpc.loss_fn(params, config, batch)
+    assert float(total) == pytest.approx(float(metrics['loss'] + 2.0 * metrics['dynamics']),
+                                         rel=1e-5)
+
+
+def test_dynamics_term_makes_the_code_carry_what_the_forward_model_needs():
+    """On s' = s + z a the forward model beats the best code-free predictor, a least-squares
+    fit of s' - s on (1, s, a), only through the code; trained with InfoNCE beside it."""
+    features, mask, z = linear_dynamics(jax.random.key(0))
+    config = cpc.CPCConfig(hidden=64, batch=32, steps_per_episode=8, lr=3e-3, train_steps=600,
+                           updates_per_call=100, dynamics_weight=1.0)
+    state = jax.vmap(lambda k: cpc.init(config, k, 4, obs_dim=1))(jax.random.split(
+        jax.random.key(1), 1))
+    _, history = train_seeds(cpc.make_update(config), state, (features, mask), (None, None),
+                             config.train_steps // config.updates_per_call, 'cpc', False)
+    x = np.asarray(features).reshape(-1, 4)
+    design = np.stack([np.ones(len(x)), x[:, 0], x[:, 1]], 1)
+    target = x[:, 3] - x[:, 0]
+    residual = target - design @ np.linalg.lstsq(design, target, rcond=None)[0]
+    code_free = (residual ** 2).mean() / 2  # the reward's error is 0 for both
+    assert np.asarray(history[-1]['dynamics']).mean() < 0.5 * code_free  # 0.18 x measured
+
+
+def test_dynamics_weight_needs_the_observation_size_and_is_not_negative():
+    with pytest.raises(ValueError, match='obs_dim'):
+        cpc.init(cpc.CPCConfig(dynamics_weight=1.0), jax.random.key(0), 7)
+    with pytest.raises(ValueError, match='dynamics_weight'):
+        cpc.CPCConfig(dynamics_weight=-1.0)

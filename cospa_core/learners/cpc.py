@@ -11,6 +11,12 @@ The episode codes, not c_i, are the inferred hidden parameter. Unlike the refere
 g_ar really has gru_size units (not d) and the loss is softmax InfoNCE over all in-batch
 negatives (its sigmoid loss and 10 shared negatives remain options).
 
+With `dynamics_weight` > 0 (not the paper's) a forward model also reads the code: from half of
+each episode's sampled steps it must predict the other half's (r, s' - s) given (s, a). InfoNCE
+alone only asks that episodes of different drift be told apart, so it may space the drift's
+values about alike, as one-hot does; the forward model, a smooth function of the code, pulls
+the codes of similar dynamics together, which a policy learner can interpolate between.
+
 Inputs are standardised transition features [N, M, H, F] and a step mask [N, M, H]
 (deployments.transition_features + Normalizer). Steps outside the mask never enter the
 computation, so padding may hold anything, NaN included.
@@ -68,17 +74,26 @@ def _networks(config: CPCConfig) -> tuple[MLP, Context, MLP]:
     return MLP(config.hidden, config.latent_dim), Context(config.gru_size), MLP(config.hidden, 1)
 
 
-@functools.partial(jax.jit, static_argnames=('config', 'feature_dim'))
-def init(config: CPCConfig, key: jax.Array, feature_dim: int) -> CPCState:
-    """Fresh parameters and optimiser state; vmap over keys for several seeds."""
+@functools.partial(jax.jit, static_argnames=('config', 'feature_dim', 'obs_dim'))
+def init(config: CPCConfig, key: jax.Array, feature_dim: int,
+         obs_dim: int | None = None) -> CPCState:
+    """Fresh parameters and optimiser state; vmap over keys for several seeds. `obs_dim`
+    splits concat(s, a, r, s') for the forward model, which only dynamics_weight > 0 has."""
     encoder, context, classifier = _networks(config)
-    key, k_enc, k_ctx, k_cls = jax.random.split(key, 4)
     d = config.latent_dim
-    params = {
+    params = {}
+    if config.dynamics_weight > 0:
+        if obs_dim is None:
+            raise ValueError('dynamics_weight > 0: init needs obs_dim, to split the features')
+        # Its output size, r and s' - s, tells dynamics_loss where s' starts.
+        params['dynamics'] = MLP(config.hidden, obs_dim + 1).init(
+            jax.random.fold_in(key, 1), jnp.zeros((1, feature_dim - obs_dim - 1 + d)))['params']
+    key, k_enc, k_ctx, k_cls = jax.random.split(key, 4)
+    params.update({
         'encoder': encoder.init(k_enc, jnp.zeros((1, feature_dim)))['params'],
         'context': context.init(k_ctx, jnp.zeros((1, config.context, d)))['params'],
         'classifier': classifier.init(k_cls, jnp.zeros((1, config.gru_size + d)))['params'],
-    }
+    })
     return CPCState(params, optax.adam(config.lr).init(params), key)
 
 
@@ -165,9 +180,27 @@ def contrastive_loss(logits: jax.Array, valid: jax.Array, labels: jax.Array,
     return loss, {'loss': loss, 'accuracy': (correct * weight).sum()}
 
 
+def dynamics_loss(params: dict, config: CPCConfig, batch: Batch) -> jax.Array:
+    """The forward model's mean squared error on (r, s' - s) of each valid episode's second
+    half of steps, given (s, a) and the code of its first half, which never sees them."""
+    encoder = MLP(config.hidden, config.latent_dim)
+    obs_dim = params['dynamics']['Dense_2']['bias'].shape[0] - 1
+    half = config.steps_per_episode // 2
+    code = encoder.apply({'params': params['encoder']}, batch.features[..., :half, :]).mean(-2)
+    seen = batch.features[..., half:, :]
+    state_action, reward = seen[..., :-obs_dim - 1], seen[..., -obs_dim - 1:-obs_dim]
+    target = jnp.concatenate([reward, seen[..., -obs_dim:] - seen[..., :obs_dim]], -1)
+    code = jnp.broadcast_to(code[..., None, :], seen.shape[:-1] + code.shape[-1:])
+    forecast = MLP(config.hidden, obs_dim + 1).apply(
+        {'params': params['dynamics']}, jnp.concatenate([state_action, code], -1))
+    weight = batch.valid[..., None].astype(seen.dtype)
+    error = ((forecast - target) ** 2).mean(-1).mean(-1)
+    return (error * weight[..., 0]).sum() / jnp.maximum(weight.sum(), 1.0)
+
+
 def loss_fn(params: dict, config: CPCConfig, batch: Batch) -> tuple[jax.Array, dict]:
     """The CPC loss of one batch; negatives from the row's own deployment, or from another
-    archive than the row's, are dropped."""
+    archive than the row's, are dropped. With dynamics_weight > 0, plus the forward model's."""
     encoder, context, _ = _networks(config)
     codes = encoder.apply({'params': params['encoder']}, batch.features).mean(-2)  # [B, E, d]
     c = context.apply({'params': params['context']}, codes[:, :-1])
@@ -177,8 +210,12 @@ def loss_fn(params: dict, config: CPCConfig, batch: Batch) -> tuple[jax.Array, d
     own = jnp.arange(batch.candidates.shape[1]) == batch.labels[:, None]
     same_archive = batch.archive[batch.candidates] == batch.archive[:, None]
     candidate_valid = batch.valid[batch.candidates, -1] & (own | (~same_deployment & same_archive))
-    return contrastive_loss(logits, candidate_valid, batch.labels, batch.valid.all(-1),
-                            config.loss)
+    loss, metrics = contrastive_loss(logits, candidate_valid, batch.labels,
+                                     batch.valid.all(-1), config.loss)
+    if config.dynamics_weight > 0:
+        dynamics = dynamics_loss(params, config, batch)
+        loss, metrics = loss + config.dynamics_weight * dynamics, {**metrics, 'dynamics': dynamics}
+    return loss, metrics
 
 
 def make_update(config: CPCConfig) -> Callable[..., tuple[CPCState, dict]]:

@@ -73,7 +73,8 @@ def fit_cospa(task: Task, train: Deployments, held: Deployments,
     held_out_keys = jax.random.split(jax.random.fold_in(key, 1), seeds)  # not CPC's own draws
     mask_train = jnp.asarray(train.mask)
 
-    cpc_state = jax.vmap(lambda k: cpc.init(config.cpc, k, features_train.shape[-1]))(cpc_keys)
+    cpc_state = jax.vmap(lambda k: cpc.init(config.cpc, k, features_train.shape[-1],
+                                            train.obs.shape[-1]))(cpc_keys)
     cpc_state, cpc_history = train_seeds(
         cpc.make_update(config.cpc), cpc_state, (features_train, mask_train, archive_train),
         (None, None, None),
