@@ -12,7 +12,8 @@ Oracle seeds) with z given as:
 - `scalar`: z standardised over the schedule's support, the Oracle's input (one number);
 - `repeated`: that number in four inputs, two of them negated, as many as COSPA's code, with
   no more information than one;
-- `one_hot`: which of the schedule's values z is, without its order or spacing.
+- `one_hot`: which of the schedule's values z is, without its order or spacing;
+- `rank`: z's rank among the schedule's values, standardised: its order without its spacing.
 Each is scored open loop on the held-out deployments with the same episodes and noise.
 
 Writes results/z_input.json: {"tasks": {task: {input: {"mean", "ci95", ...}, "per_seed",
@@ -28,7 +29,7 @@ import numpy as np
 from paper_table_mujoco import diagnostic_arguments, table_archive
 from robustness import record_task
 
-INPUTS = ('scalar', 'repeated', 'one_hot')
+INPUTS = ('scalar', 'repeated', 'one_hot', 'rank')
 
 
 def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
@@ -44,7 +45,10 @@ def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
     if (one_hot.sum(-1) != 1).any():
         raise ValueError(f'{task.name}: a recorded z is not one of the schedule\'s values '
                          f'{support.tolist()}; one_hot needs each to be one')
-    return one_hot.astype(np.float32)
+    if form == 'one_hot':
+        return one_hot.astype(np.float32)
+    rank = one_hot.argmax(-1)[..., None].astype(np.float32)
+    return (rank - (len(support) - 1) / 2) / np.arange(len(support)).std()
 
 
 def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool) -> dict:

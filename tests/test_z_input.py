@@ -1,0 +1,37 @@
+"""benchmarks/z_input.py's forms of z: the same information, with or without order and spacing."""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+from helpers import REPO
+
+sys.path.insert(0, str(REPO / 'benchmarks'))
+from z_input import z_input  # noqa: E402
+
+from cospa_core.tasks.registry import get_task  # noqa: E402
+
+
+def test_each_form_carries_z_with_or_without_its_order_and_spacing() -> None:
+    task = get_task('barkour_wear')
+    support = np.sort(task.schedule.support())  # 0.35, 0.4, 0.5, 0.7, 1.0: unevenly spaced
+    hidden = np.array([[support[4], support[0]], [support[1], support[4]]])
+    scalar = z_input(task, hidden, 'scalar')[..., 0]
+    np.testing.assert_allclose(np.diff(z_input(task, support, 'scalar')[:, 0]) / np.diff(support),
+                               1 / support.std(), rtol=1e-3)  # spaced as z is
+    np.testing.assert_allclose(z_input(task, hidden, 'repeated'),
+                               scalar[..., None] * np.array([1, -1, 1, -1]))
+    one_hot = z_input(task, hidden, 'one_hot')
+    assert one_hot.shape == (2, 2, 5) and (one_hot.sum(-1) == 1).all()
+    assert one_hot[0, 1].argmax() == 0 and one_hot[0, 0].argmax() == 4
+    rank = z_input(task, support, 'rank')[:, 0]
+    np.testing.assert_allclose(np.diff(rank), np.diff(rank)[0])  # ordered, evenly spaced
+    assert np.diff(rank)[0] > 0 and rank.mean() == pytest.approx(0, abs=1e-6)
+    assert rank.std() == pytest.approx(1, rel=1e-5)
+
+
+def test_a_z_off_the_schedule_is_refused_where_a_form_needs_its_level() -> None:
+    task = get_task('barkour_wear')
+    with pytest.raises(ValueError, match="not one of the schedule's values"):
+        z_input(task, np.array([0.6]), 'rank')
