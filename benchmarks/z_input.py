@@ -13,7 +13,8 @@ Oracle seeds) with z given as:
 - `repeated`: that number in four inputs, two of them negated, as many as COSPA's code, with
   no more information than one;
 - `one_hot`: which of the schedule's values z is, without its order or spacing;
-- `rank`: z's rank among the schedule's values, standardised: its order without its spacing.
+- `rank`: z's rank among the schedule's values, standardised: its order without its spacing;
+- `log`: log z, standardised over the schedule's support: its order, spaced by ratios.
 Each is scored open loop on the held-out deployments with the same episodes and noise.
 
 Writes results/z_input.json: {"tasks": {task: {input: {"mean", "ci95", ...}, "per_seed",
@@ -29,7 +30,7 @@ import numpy as np
 from paper_table_mujoco import diagnostic_arguments, table_archive
 from robustness import record_task
 
-INPUTS = ('scalar', 'repeated', 'one_hot', 'rank')
+INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log')
 
 
 def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
@@ -41,6 +42,13 @@ def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
     if form == 'repeated':
         return scalar * np.array([1, -1, 1, -1], np.float32)
     support = np.asarray(task.schedule.support())
+    if form == 'log':
+        if (support <= 0).any():
+            raise ValueError(f'{task.name}: log needs a positive z; the schedule has '
+                             f'{support.tolist()}')
+        logs = np.log(support)
+        return ((np.log(np.asarray(hidden)) - logs.mean()) / logs.std())[..., None].astype(
+            np.float32)
     one_hot = np.abs(np.asarray(hidden)[..., None] - support) < 1e-6
     if (one_hot.sum(-1) != 1).any():
         raise ValueError(f'{task.name}: a recorded z is not one of the schedule\'s values '

@@ -29,6 +29,9 @@ def test_each_form_carries_z_with_or_without_its_order_and_spacing() -> None:
     np.testing.assert_allclose(np.diff(rank), np.diff(rank)[0])  # ordered, evenly spaced
     assert np.diff(rank)[0] > 0 and rank.mean() == pytest.approx(0, abs=1e-6)
     assert rank.std() == pytest.approx(1, rel=1e-5)
+    log = z_input(task, support, 'log')[:, 0]
+    np.testing.assert_allclose(np.diff(log) / np.diff(np.log(support)), 1 / np.log(support).std(),
+                               rtol=1e-4)  # spaced as z's ratios are
 
 
 def test_a_z_off_the_schedule_is_refused_where_a_form_needs_its_level() -> None:
