@@ -81,6 +81,9 @@ class CPCConfig:
             raise ValueError('train_steps must be a multiple of updates_per_call')
         if not self.dynamics_weight >= 0:
             raise ValueError(f'dynamics_weight must be >= 0, got {self.dynamics_weight}')
+        if self.dynamics_weight > 0 and self.steps_per_episode < 2:
+            raise ValueError('dynamics_weight > 0 encodes half of steps_per_episode and predicts '
+                             f'the other half: it needs at least 2, got {self.steps_per_episode}')
 
 
 @dataclass(frozen=True)

@@ -222,3 +222,5 @@ def test_dynamics_weight_needs_the_observation_size_and_is_not_negative():
         cpc.init(cpc.CPCConfig(dynamics_weight=1.0), jax.random.key(0), 7)
     with pytest.raises(ValueError, match='dynamics_weight'):
         cpc.CPCConfig(dynamics_weight=-1.0)
+    with pytest.raises(ValueError, match='at least 2'):
+        cpc.CPCConfig(dynamics_weight=1.0, steps_per_episode=1)

@@ -15,7 +15,8 @@ With `dynamics_weight` > 0 (not the paper's) a forward model also reads the code
 each episode's sampled steps it must predict the other half's (r, s' - s) given (s, a). InfoNCE
 alone only asks that episodes of different drift be told apart, so it may space the drift's
 values about alike, as one-hot does; the forward model, a smooth function of the code, pulls
-the codes of similar dynamics together, which a policy learner can interpolate between.
+the codes of similar dynamics together. On Barkour-Wear it lays the wear levels out in z's order,
+and yet COSPA's return does not rise (docs/results.md, "How z enters the policy").
 
 Inputs are standardised transition features [N, M, H, F] and a step mask [N, M, H]
 (deployments.transition_features + Normalizer). Steps outside the mask never enter the
@@ -193,9 +194,9 @@ def dynamics_loss(params: dict, config: CPCConfig, batch: Batch) -> jax.Array:
     code = jnp.broadcast_to(code[..., None, :], seen.shape[:-1] + code.shape[-1:])
     forecast = MLP(config.hidden, obs_dim + 1).apply(
         {'params': params['dynamics']}, jnp.concatenate([state_action, code], -1))
-    weight = batch.valid[..., None].astype(seen.dtype)
-    error = ((forecast - target) ** 2).mean(-1).mean(-1)
-    return (error * weight[..., 0]).sum() / jnp.maximum(weight.sum(), 1.0)
+    weight = batch.valid.astype(seen.dtype)
+    error = ((forecast - target) ** 2).mean((-2, -1))  # [B, E]
+    return (error * weight).sum() / jnp.maximum(weight.sum(), 1.0)
 
 
 def loss_fn(params: dict, config: CPCConfig, batch: Batch) -> tuple[jax.Array, dict]:
