@@ -52,7 +52,7 @@ def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
     one_hot = np.abs(np.asarray(hidden)[..., None] - support) < 1e-6
     if (one_hot.sum(-1) != 1).any():
         raise ValueError(f'{task.name}: a recorded z is not one of the schedule\'s values '
-                         f'{support.tolist()}; one_hot needs each to be one')
+                         f'{support.tolist()}; {form} needs each to be one')
     if form == 'one_hot':
         return one_hot.astype(np.float32)
     rank = one_hot.argmax(-1)[..., None].astype(np.float32)

@@ -36,5 +36,5 @@ def test_each_form_carries_z_with_or_without_its_order_and_spacing() -> None:
 
 def test_a_z_off_the_schedule_is_refused_where_a_form_needs_its_level() -> None:
     task = get_task('barkour_wear')
-    with pytest.raises(ValueError, match="not one of the schedule's values"):
+    with pytest.raises(ValueError, match="not one of the schedule.s values.*rank needs"):
         z_input(task, np.array([0.6]), 'rank')
