@@ -36,11 +36,19 @@ delivery that reorders the two across the window does not mispair them. A deploy
 comes between a command and its stamp leaves the bag open for that stamp, for up to a window
 after its release, so that every command of a bag has its stamp in it. Header stamps stay in
 the messages.
+
+Late discovery. DDS discovery is not symmetric: the logger may match the robot's episode
+writer after its data writers, and the commander's writers (already matched) then deliver
+commands before the deployment_start they answer has arrived. So the data released outside
+any deployment stays at hand for `gap_timeout_ns` of publication time: a deployment_start
+that comes later takes back what was published after it, and those messages go through in
+publication order.
 """
 from __future__ import annotations
 
 import heapq
 import json
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,7 +150,10 @@ class DeploymentRecorder:
         self._current: _Deployment | None = None
         self._owed: _Deployment | None = None  # ended, its bag open for its last command's stamp
         self._owed_since_ns: int | None = None
+        # received: (source time, arrival order, arrival time, topic, bag time, bytes)
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
+        # data released outside a deployment lately: (source time, topic, bag time, bytes)
+        self._unclaimed: deque[tuple[int, str, int, bytes]] = deque()
         self._gaps = {topic: SequenceGaps() for topic in TOPIC_TYPES}
         self._seq = 0
         self._last_time_ns = -1
@@ -242,6 +253,18 @@ class DeploymentRecorder:
 
     # -- processing in publication order ---------------------------------------------------
 
+    def _reclaim(self, start_ns: int) -> None:
+        """Queue again the data released outside a deployment but published after `start_ns`,
+        the source time of a deployment_start that came late; each has had its window."""
+        unclaimed, self._unclaimed = self._unclaimed, deque()
+        for source_ns, topic, time_ns, data in unclaimed:
+            if source_ns > start_ns:
+                self.unrecorded[topic] -= 1
+                self._seq += 1
+                heapq.heappush(self._queue, (source_ns, self._seq, 0, topic, time_ns, data))
+            else:
+                self._unclaimed.append((source_ns, topic, time_ns, data))
+
     def _process(self, topic: str, time_ns: int, data: bytes, source_ns: int | None = None
                  ) -> None:
         time_ns = max(time_ns, self._last_time_ns + 1)
@@ -267,6 +290,8 @@ class DeploymentRecorder:
             self._current = _Deployment(event, task=_task(event),
                                         realtime=event.get('timing') == TIMING_REALTIME)
             self._warned_outside = False
+            if source_ns is not None:
+                self._reclaim(source_ns)
         current = self._current
         if current is None:
             self._outside(topic)
@@ -299,6 +324,10 @@ class DeploymentRecorder:
             self._open(current)
         if current is None or current.bag is None:
             self._outside(topic)
+            if current is None and source_ns is not None:
+                self._unclaimed.append((source_ns, topic, time_ns, data))
+                while source_ns - self._unclaimed[0][0] > self.gap_timeout_ns:
+                    self._unclaimed.popleft()
             return
         if current.episode_open and topic in STATE_TOPICS:
             current.episode_states[topic] = current.episode_states.get(topic, 0) + 1

@@ -235,14 +235,15 @@ def test_recorder_holds_states_past_the_horizon_until_the_episode_ends(
     assert sum(topic == JOINT_STATES_TOPIC for topic, _, _ in _read(bag_path(tmp_path, 1))) == 5
 
 
-def _lagging_realtime_deployment() -> list[tuple[str, bytes]]:
+def _lagging_realtime_deployment(deployment: int = 0) -> list[tuple[str, bytes]]:
     """A realtime deployment of one goal1d episode (H = 2), in publication order: 3 states and
     rewards per command, each command computed from the middle state of its 3 (the policy lags
     behind) and followed by its stamp, then 1 state, episode_end and deployment_end."""
     task = dataclasses.replace(get_task('goal1d'), horizon=2, episodes_per_deployment=1)
-    published = [(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 0, task=task_to_dict(task),
-                                             joint_names=['x'], timing=TIMING_REALTIME)),
-                 (EPISODE_TOPIC, event_bytes(EPISODE_START, 0, 0))]
+    published = [(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, deployment,
+                                             task=task_to_dict(task), joint_names=['x'],
+                                             timing=TIMING_REALTIME)),
+                 (EPISODE_TOPIC, event_bytes(EPISODE_START, deployment, 0))]
     for k in range(3):
         for i in range(3 * k, 3 * k + 3):
             published += [(REWARD_TOPIC, _reward(1.0)),
@@ -250,8 +251,8 @@ def _lagging_realtime_deployment() -> list[tuple[str, bytes]]:
         published += [(COMMANDS_TOPIC, command_bytes([0.01 * k])),
                       (COMMAND_STAMP_TOPIC, command_stamp_bytes((3 * k + 1) * MS))]
     return published + [(JOINT_STATES_TOPIC, joint_state_bytes(['x'], [0.9], 9 * MS)),
-                        (EPISODE_TOPIC, event_bytes(EPISODE_END, 0, 0, steps=2)),
-                        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 0, episodes=1))]
+                        (EPISODE_TOPIC, event_bytes(EPISODE_END, deployment, 0, steps=2)),
+                        (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, deployment, episodes=1))]
 
 
 def _assert_reads_the_stamped_states(bag: Path) -> None:
@@ -307,6 +308,43 @@ def test_a_command_delivered_after_its_stamp_keeps_it(tmp_path: Path) -> None:
     assert order == [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC, COMMAND_STAMP_TOPIC, COMMANDS_TOPIC,
                      COMMANDS_TOPIC, COMMAND_STAMP_TOPIC]
     _assert_reads_the_stamped_states(bag)
+
+
+def test_a_deployment_start_discovered_late_keeps_what_was_published_after_it(
+        tmp_path: Path) -> None:
+    """The logger matched the robot's episode writer 400 ms after its data writers (DDS
+    discovery is not symmetric): the writer's events, after the latched history of a finished
+    deployment, arrive when the deployment's states, commands and stamps have been released as
+    outside any deployment. They are recorded in its bag all the same, in publication order;
+    the states published before its start stay outside, and the finished deployment gets no
+    bag."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    start = {'task': {'name': 'goal1d'}, 'joint_names': ['x']}
+    finished = [(EPISODE_TOPIC, event_bytes(DEPLOYMENT_START, 0, **start)),
+                (EPISODE_TOPIC, event_bytes(DEPLOYMENT_END, 0, episodes=0))]
+    early = [(JOINT_STATES_TOPIC, joint_state_bytes(['x'], [-1.0], 0)),
+             (JOINT_STATES_TOPIC, joint_state_bytes(['x'], [-0.5], MS))]
+    published = finished + early + _lagging_realtime_deployment(deployment=1)
+    first_start = len(finished + early)
+    messages = []  # (arrival, source, topic, data, sequence number)
+    numbers: dict[str, int] = {}
+    for i, (topic, data) in enumerate(published):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        source = (10 + i) * MS - 3000 * MS * (i < len(finished))  # the history: seconds old
+        arrival = ((10 + first_start + 400) * MS + i * 10_000 if topic == EPISODE_TOPIC
+                   else source + 5 * MS)
+        messages.append((arrival, source, topic, data, numbers[topic]))
+    for arrival, source, topic, data, number in sorted(messages):
+        rec.release(now_ns=arrival)
+        rec.push(topic, data, arrival, source, arrival, number)
+    rec.close()
+    assert rec.bags == [bag_path(tmp_path, 1)]
+    topics = [topic for topic, _, _ in _read(rec.bags[0])]
+    assert topics == [topic for topic, _ in published[first_start:]]
+    assert rec.unrecorded[JOINT_STATES_TOPIC] == len(early)
+    assert sum(rec.unrecorded.values()) == len(early) + len(finished)
+    _assert_reads_the_stamped_states(rec.bags[0])
 
 
 def test_a_deployment_end_between_a_command_and_its_stamp_keeps_the_stamp(

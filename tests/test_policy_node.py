@@ -262,8 +262,8 @@ def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
                        'control_rate:=100.0', 'state_timeout:=1.0', 'command_subscribers:=2')
         # The policy holds its commands until /commands has the logger's subscription as the
-        # policy sees it; the logger's readers must have matched too, or a first command may be
-        # lost where its stamp is kept. No command flows before the simulator's states.
+        # policy sees it; both sides have matched once the logger says so. No command flows
+        # before the simulator's states (whose events may still reach the logger late).
         wait_for(lambda: all(log_has('logger', f'{topic}: 1 publisher(s) matched')
                              for topic in ('/commands', '/cospa/command_stamp')), 30,
                  "the logger's readers of the policy's topics to match")
