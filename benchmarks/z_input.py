@@ -14,7 +14,10 @@ Oracle seeds) with z given as:
   no more information than one;
 - `one_hot`: which of the schedule's values z is, without its order or spacing;
 - `rank`: z's rank among the schedule's values, standardised: its order without its spacing;
-- `log`: log z, standardised over the schedule's support: its order, spaced by ratios.
+- `log`: log z, standardised over the schedule's support: its order, spaced by ratios;
+- `pooled`: z with the schedule's two nearest values merged at their mean, standardised: z's
+  spacing, where the Oracle cannot tell those two levels apart;
+- `pooled_rank`: the rank among those merged levels, standardised: their order, evenly spaced.
 Each is scored open loop on the held-out deployments with the same episodes and noise.
 
 Writes results/z_input.json: {"tasks": {task: {input: {"mean", "ci95", ...}, "per_seed",
@@ -30,7 +33,23 @@ import numpy as np
 from paper_table_mujoco import diagnostic_arguments, table_archive
 from robustness import record_task
 
-INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log')
+INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log', 'pooled', 'pooled_rank')
+
+
+def pooled_levels(support: np.ndarray) -> np.ndarray:
+    """The schedule's values, with its two nearest given their mean."""
+    order = np.argsort(support)
+    nearest = order[np.diff(support[order]).argmin():][:2]
+    levels = np.asarray(support, np.float64).copy()
+    levels[nearest] = levels[nearest].mean()
+    return levels
+
+
+def standardised_rank(levels: np.ndarray) -> np.ndarray:
+    """Each level's rank among the distinct levels, standardised."""
+    distinct = np.unique(levels)
+    return (np.searchsorted(distinct, levels) - (len(distinct) - 1) / 2) / np.arange(
+        len(distinct)).std()
 
 
 def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
@@ -55,8 +74,13 @@ def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
                          f'{support.tolist()}; {form} needs each to be one')
     if form == 'one_hot':
         return one_hot.astype(np.float32)
-    rank = one_hot.argmax(-1)[..., None].astype(np.float32)
-    return (rank - (len(support) - 1) / 2) / np.arange(len(support)).std()
+    level = one_hot.argmax(-1)
+    if form == 'rank':
+        return standardised_rank(support)[level][..., None].astype(np.float32)
+    pooled = pooled_levels(support)
+    if form == 'pooled':
+        return ((pooled[level] - pooled.mean()) / pooled.std())[..., None].astype(np.float32)
+    return standardised_rank(pooled)[level][..., None].astype(np.float32)
 
 
 def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool) -> dict:

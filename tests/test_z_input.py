@@ -32,6 +32,15 @@ def test_each_form_carries_z_with_or_without_its_order_and_spacing() -> None:
     log = z_input(task, support, 'log')[:, 0]
     np.testing.assert_allclose(np.diff(log) / np.diff(np.log(support)), 1 / np.log(support).std(),
                                rtol=1e-4)  # spaced as z's ratios are
+    pooled = z_input(task, support, 'pooled')[:, 0]  # 0.35 and 0.4 merged, the rest as z
+    assert pooled[0] == pooled[1] and pooled.mean() == pytest.approx(0, abs=1e-6)
+    scale = np.diff(pooled)[2:] / np.diff(support)[2:]
+    np.testing.assert_allclose(scale, scale[0], rtol=1e-5)
+    np.testing.assert_allclose(pooled[2] - pooled[1], (0.5 - 0.375) * scale[0], rtol=1e-5)
+    pooled_rank = z_input(task, support, 'pooled_rank')[:, 0]
+    assert pooled_rank[0] == pooled_rank[1]
+    np.testing.assert_allclose(np.diff(pooled_rank)[1:], np.diff(pooled_rank)[1])
+    assert pooled_rank.max() == -pooled_rank.min() and len(np.unique(pooled_rank)) == 4
 
 
 def test_a_z_off_the_schedule_is_refused_where_a_form_needs_its_level() -> None:
