@@ -37,10 +37,16 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64, Float64MultiArray, String
+    from std_msgs.msg import Float64, Float64MultiArray, Header, String
 
     from cospa_core.tasks.registry import get_task, task_to_dict
-    from cospa_ros.contract import DEPLOYMENT_START, EPISODE_END, EPISODE_START, EpisodeEvent
+    from cospa_ros.contract import (
+        COMMAND_STAMP_TOPIC,
+        DEPLOYMENT_START,
+        EPISODE_END,
+        EPISODE_START,
+        EpisodeEvent,
+    )
     from cospa_ros.node_runtime import DATA_QOS, EPISODE_QOS
     from cospa_ros.observations import fill_odometry
 
@@ -53,18 +59,28 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
     odom_pub = node.create_publisher(Odometry, '/odom', DATA_QOS)
     reward_pub = node.create_publisher(Float64, '/reward', DATA_QOS)
     event_pub = node.create_publisher(String, '/cospa/episode', EPISODE_QOS)
-    # Per command: the callback's monotonic time, and rmw's source (the node's publish) and
-    # reception (the client's DDS reader) timestamps, on the system clock.
-    received: list[tuple[int, int, int]] = []
+    # Per command: the callback's monotonic time, rmw's source (the node's publish) and
+    # reception (the client's DDS reader) timestamps on the system clock, and its publication
+    # sequence number. The command stamp the responder publishes after each command (with the
+    # next number on its own writer) names the state it answers, so that a lost or extra
+    # command cannot shift the pairing of the ones after it.
+    received: list[tuple[int, int, int, int]] = []
+    named: dict[int, int] = {}  # a command's publication sequence number -> its state's stamp
     node.create_subscription(
         Float64MultiArray, '/commands',
         lambda _, info: received.append((time.monotonic_ns(), info['source_timestamp'],
-                                         info['received_timestamp'])), DATA_QOS)
+                                         info['received_timestamp'],
+                                         info['publication_sequence_number'])), DATA_QOS)
+    node.create_subscription(
+        Header, COMMAND_STAMP_TOPIC,
+        lambda m, info: named.__setitem__(info['publication_sequence_number'],
+                                          m.stamp.sec * 10**9 + m.stamp.nanosec), DATA_QOS)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     deadline = time.monotonic() + MATCH_TIMEOUT_S
     while (state_pub.get_subscription_count() < 1 or event_pub.get_subscription_count() < 1
            or node.count_publishers('/commands') < 1
+           or node.count_publishers(COMMAND_STAMP_TOPIC) < 1
            or (task.needs_odometry and odom_pub.get_subscription_count() < 1)):
         if time.monotonic() > deadline:
             raise SystemExit('client: the policy node never matched')
@@ -78,9 +94,9 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
     walk = states(task, rng)
     episode = 0
 
-    def play(rate: float, episodes: int) -> list[tuple[int, int]]:
-        """Publish whole episodes at `rate`; (publication time, state slot) of each commanded
-        state."""
+    def play(rate: float, episodes: int) -> list[tuple[int, int, int]]:
+        """Publish whole episodes at `rate`; (publication time, state slot, header stamp) of
+        each commanded state."""
         nonlocal episode
         period_ns = round(1e9 / rate)
         commanded, slot, t_next = [], 0, time.monotonic_ns()
@@ -112,15 +128,15 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
             episode += 1
         return commanded
 
-    def settle(expected: int) -> list[tuple[int, int, int]]:
-        """The command stamps of a phase, once `expected` arrived or 2 s passed."""
+    def settle(expected: int) -> list[tuple[int, int, int, int]]:
+        """The commands' receptions of a phase, once `expected` arrived or 2 s passed."""
         deadline = time.monotonic() + 2.0
         while len(received) < expected and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.2)  # a late command still lands in its own phase
-        stamps = list(received)
+        commands = list(received)
         received.clear()
-        return stamps
+        return commands
 
     settle(len(play(50.0, WARM_UP_EPISODES)))  # discovery, the first encodings, predictions
     # The instrument must not stall what it measures: a full collection over this process's
@@ -133,19 +149,24 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
         episodes = max(1, round(seconds * rate / (h + 1)))
         gc.disable()
         commanded = play(rate, episodes)
-        stamps = settle(len(commanded))
+        commands = settle(len(commanded))
         gc.enable()
-        n = min(len(stamps), len(commanded))
-        latency = np.array([stamps[i][0] - commanded[i][0] for i in range(n)]) / 1e6
+        by_stamp = {stamp: (t, slot) for t, slot, stamp in commanded}
+        # (state publication, its slot, its stamp, command receipt, source, reception)
+        pairs = np.array([(*by_stamp[named[seq]], named[seq], t, source, reception)
+                          for t, source, reception, seq in commands
+                          if named.get(seq) in by_stamp], np.int64).reshape(-1, 6)
+        latency = (pairs[:, 3] - pairs[:, 0]) / 1e6
         # The same latency in three hops: state -> the node's command publication, the
         # command's DDS delivery, the client's executor handing it to the callback.
         results[f'hz{rate:g}'] = {
             'latency_ms': latency.tolist(),
-            'node_ms': [(stamps[i][1] - commanded[i][2]) / 1e6 for i in range(n)],
-            'delivery_ms': [(stamps[i][2] - stamps[i][1]) / 1e6 for i in range(n)],
-            'slots': [commanded[i][1] % (h + 1) for i in range(n)],   # state 0 .. H-1
-            'dropped': len(commanded) - len(stamps)}
-        print(f'hz{rate:g}: {len(stamps)} of {len(commanded)} commands, p99 '
+            'node_ms': ((pairs[:, 4] - pairs[:, 2]) / 1e6).tolist(),
+            'delivery_ms': ((pairs[:, 5] - pairs[:, 4]) / 1e6).tolist(),
+            'slots': (pairs[:, 1] % (h + 1)).tolist(),   # state 0 .. H-1
+            'dropped': len(commanded) - len(set(pairs[:, 2].tolist())),
+            'unpaired': len(commands) - len(pairs)}
+        print(f'hz{rate:g}: {len(pairs)} of {len(commanded)} commanded states answered, p99 '
               f'{np.percentile(latency, 99):.2f} ms', file=sys.stderr, flush=True)
     print(json.dumps(results), flush=True)
     executor.shutdown(timeout_sec=1.0)
@@ -156,16 +177,17 @@ def client(task_name: str, rates: list[float], seconds: float) -> None:
 
 def echo(task_name: str) -> None:
     """The floor: a bare rclpy node on the policy node's topics and QoS that answers each
-    commanded state with its positions, so that what rclpy and DDS cost on this machine is
-    measured beside what the policy node costs."""
+    commanded state with its positions and its stamp, so that what rclpy and DDS cost on this
+    machine is measured beside what the policy node costs."""
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
+    from std_msgs.msg import Float64MultiArray, Header
 
     from cospa_core.tasks.registry import get_task
     from cospa_ros.contract import (
+        COMMAND_STAMP_TOPIC,
         COMMANDS_TOPIC,
         EPISODE_START,
         JOINT_STATES_TOPIC,
@@ -178,6 +200,7 @@ def echo(task_name: str) -> None:
     def make_node() -> rclpy.node.Node:
         node = rclpy.create_node('latency_echo')
         commands = node.create_publisher(Float64MultiArray, COMMANDS_TOPIC, DATA_QOS)
+        stamps = node.create_publisher(Header, COMMAND_STAMP_TOPIC, DATA_QOS)
         step = [h]  # states since the episode started: s_H gets no command, as in lockstep
 
         def on_event(event) -> None:
@@ -187,6 +210,7 @@ def echo(task_name: str) -> None:
         def on_state(msg: JointState) -> None:
             if step[0] < h:
                 commands.publish(Float64MultiArray(data=list(msg.position)))
+                stamps.publish(msg.header)
             step[0] += 1
         subscribe_episode_events(node, on_event)
         node.create_subscription(JointState, JOINT_STATES_TOPIC, on_state, DATA_QOS)

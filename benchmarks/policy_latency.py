@@ -17,15 +17,17 @@ tiny COSPA checkpoint, trained first (latency does not depend on how good the po
 that every episode boundary makes the node encode the episode and predict the next code on its
 worker thread while it keeps commanding; ant_weight the shipped behaviour policy
 (policies/ant_weight: 26 observations, 8 joints, a floating base, no encoder). The client's
-executor thread stamps each command as it arrives; the k-th command answers the k-th commanded
-state (the contract topics are reliable and ordered). The client freezes its heap and turns its
-garbage collector off while a rate plays, so that its own collections (20-50 ms over JAX's
-modules) do not count as the node's latency.
+executor thread stamps each command as it arrives, and pairs it with the state that the
+/cospa/command_stamp published after it names (the two share their DDS publication sequence
+number), so that a lost or an extra command shifts no other pairing. The client freezes its
+heap and turns its garbage collector off while a rate plays, so that its own collections
+(20-50 ms over JAX's modules) do not count as the node's latency.
 
 Per rate, over `--seconds` of whole episodes (all rounds):
 * latency: command receipt - state publication (the client's monotonic clock): p50, p99, max,
   and each round's p99 (p99_ms_rounds: one round's stall stands out);
 * dropped: commanded states (H per episode) that got no command by 2 s after the last state;
+  unpaired: commands that name no state of the phase (or whose stamp never came);
 * longest_gap_periods (500 Hz): the longest gap in the node's command stream as it published
   it (rmw's source timestamps), in control periods, with the state stream's own spacing taken
   out: 1 + max over consecutive commands of the growth of the state -> publication latency,
@@ -170,6 +172,7 @@ def summarise(rounds: list[dict], rate: float) -> dict:
                'p99_ms': float(np.percentile(latency, 99)), 'max_ms': float(latency.max()),
                'p99_ms_rounds': [float(np.percentile(r['latency_ms'], 99)) for r in rounds],
                'dropped': sum(r['dropped'] for r in rounds),
+               'unpaired': sum(r['unpaired'] for r in rounds),
                'hops_ms': {name: {'p50': float(np.percentile(v, 50)),
                                   'p99': float(np.percentile(v, 99))}
                            for name, v in hops.items()},
