@@ -19,6 +19,7 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -63,6 +64,14 @@ def declare_read_only(node: Node, name: str, default: V, description: str,
             from_value=float(value_range[0]), to_value=float(value_range[1]))]
     return node.declare_parameter(name, default, ParameterDescriptor(
         description=description, read_only=True, **ranges)).value
+
+
+def logged_matches(node: Node, topic: str) -> PublisherEventCallbacks:
+    """A publisher's events that log each change of its matched subscriptions, as its own side
+    of DDS sees them: in rqt_console an operator sees a consumer come and go, and a test knows
+    that a message will reach the subscription it waits for."""
+    return PublisherEventCallbacks(matched=lambda info: node.get_logger().info(
+        f'{topic}: {info.current_count} subscription(s) matched'))
 
 
 def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], object]

@@ -87,6 +87,7 @@ from cospa_ros.node_runtime import (
     DATA_QOS,
     ESTOP_QOS,
     declare_read_only,
+    logged_matches,
     logged_transition,
     run_node,
     spin_until_stopped,
@@ -182,11 +183,14 @@ class PolicyNode(LifecycleNode):
         self.codes = EpisodeCodes(self.controller) if settings.code_only else None
         self.command_pub = self.stamp_pub = None
         if self.codes is None:  # code only: no command topics; events go through EpisodeCodes
-            self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, COMMANDS_TOPIC,
-                                                               DATA_QOS)
+            self.command_pub = self.create_lifecycle_publisher(
+                Float64MultiArray, COMMANDS_TOPIC, DATA_QOS,
+                event_callbacks=logged_matches(self, COMMANDS_TOPIC))
             self.stamp_pub = self.create_lifecycle_publisher(Header, COMMAND_STAMP_TOPIC, DATA_QOS)
         self._awaited_subscribers = settings.command_subscribers  # until the first command
-        self.code_pub = self.create_publisher(Float64MultiArray, PREDICTED_CODE_TOPIC, 10)
+        self.code_pub = self.create_publisher(
+            Float64MultiArray, PREDICTED_CODE_TOPIC, 10,
+            event_callbacks=logged_matches(self, PREDICTED_CODE_TOPIC))
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self._policy_subscriptions = [

@@ -104,7 +104,11 @@ def test_over_ros_one_code_per_episode_at_its_start_and_no_commands(
         mon.create_subscription(Float64MultiArray, '/commands', on_command, DATA_QOS)
         ex = SingleThreadedExecutor()
         ex.add_node(mon)
-        spin_until(ex, lambda: codes.get_publisher_count() >= 1, 60, "the policy's code topic")
+        # Both sides: the monitor's subscription has the policy's publisher, and the policy's
+        # publisher has the monitor's subscription (its log says so), or a first code is lost.
+        spin_until(ex, lambda: codes.get_publisher_count() >= 1
+                   and log_has('policy', '/cospa/predicted_code: 1 subscription(s) matched'),
+                   60, "the policy's code topic")
         # At half real time: 25 steps a second, the node's control rate, 0.8 s an episode.
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'mode:=realtime',
                     'real_time_factor:=0.5', 'episodes:=3', 'horizon:=20', 'start_delay:=2.0')
