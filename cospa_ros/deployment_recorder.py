@@ -37,12 +37,9 @@ comes between a command and its stamp leaves the bag open for that stamp, for up
 after its release, so that every command of a bag has its stamp in it. Header stamps stay in
 the messages.
 
-Late discovery. DDS discovery is not symmetric: the logger may match the robot's episode
-writer after its data writers, and the commander's writers (already matched) then deliver
-commands before the deployment_start they answer has arrived. So the data released outside
-any deployment stays at hand for `gap_timeout_ns` of publication time: a deployment_start
-that comes later takes back what was published after it, and those messages go through in
-publication order.
+Late discovery. The logger may match the robot's episode writer after the data writers, so
+data can be released outside any deployment before the deployment_start it follows arrives.
+Such data stays at hand for `gap_timeout_ns`, and a late deployment_start takes it back.
 """
 from __future__ import annotations
 
@@ -150,10 +147,9 @@ class DeploymentRecorder:
         self._current: _Deployment | None = None
         self._owed: _Deployment | None = None  # ended, its bag open for its last command's stamp
         self._owed_since_ns: int | None = None
-        # received: (source time, arrival order, arrival time, topic, bag time, bytes)
+        # (source time, arrival order, arrival time, topic, bag time, bytes)
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
-        # data released outside a deployment lately: (source time, topic, bag time, bytes)
-        self._unclaimed: deque[tuple[int, str, int, bytes]] = deque()
+        self._unclaimed: deque[tuple[int, str, int, bytes]] = deque()  # released outside lately
         self._gaps = {topic: SequenceGaps() for topic in TOPIC_TYPES}
         self._seq = 0
         self._last_time_ns = -1
