@@ -17,7 +17,9 @@ Oracle seeds) with z given as:
 - `log`: log z, standardised over the schedule's support: its order, spaced by ratios;
 - `pooled`: z with the schedule's two nearest values merged at their mean, standardised: z's
   spacing, where the Oracle cannot tell those two levels apart;
-- `pooled_rank`: the rank among those merged levels, standardised: their order, evenly spaced.
+- `pooled_rank`: the rank among those merged levels, standardised: their order, evenly spaced;
+- `levels`: z mapped to the values of --levels (one per schedule value, in z's order),
+  standardised: for instance the mean codes of a code of one number, with the Oracle's keys.
 Each is scored open loop on the held-out deployments with the same episodes and noise.
 
 Writes results/z_input.json: {"tasks": {task: {input: {"mean", "ci95", ...}, "per_seed",
@@ -33,7 +35,7 @@ import numpy as np
 from paper_table_mujoco import diagnostic_arguments, table_archive
 from robustness import record_task
 
-INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log', 'pooled', 'pooled_rank')
+INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log', 'pooled', 'pooled_rank', 'levels')
 
 
 def pooled_levels(support: np.ndarray) -> np.ndarray:
@@ -52,8 +54,9 @@ def standardised_rank(levels: np.ndarray) -> np.ndarray:
         len(distinct)).std()
 
 
-def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
-    """z [...] in `form`, [..., k]."""
+def z_input(task, hidden: np.ndarray, form: str, levels: np.ndarray | None = None
+            ) -> np.ndarray:
+    """z [...] in `form`, [..., k]; `levels`: the values of form `levels`, in z's order."""
     from cospa_core.policy.codes import hidden_feature
     scalar = hidden_feature(task, hidden)
     if form == 'scalar':
@@ -77,13 +80,21 @@ def z_input(task, hidden: np.ndarray, form: str) -> np.ndarray:
     level = one_hot.argmax(-1)
     if form == 'rank':
         return standardised_rank(support)[level][..., None].astype(np.float32)
+    if form == 'levels':
+        if levels is None or len(levels) != len(support):
+            raise ValueError(f'levels needs --levels: {len(support)} values, one for each of '
+                             f'{sorted(support.tolist())}')
+        mapped = np.empty(len(support))
+        mapped[np.argsort(support)] = levels
+        return ((mapped[level] - mapped.mean()) / mapped.std())[..., None].astype(np.float32)
     pooled = pooled_levels(support)
     if form == 'pooled':
         return ((pooled[level] - pooled.mean()) / pooled.std())[..., None].astype(np.float32)
     return standardised_rank(pooled)[level][..., None].astype(np.float32)
 
 
-def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool) -> dict:
+def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool,
+                 levels: np.ndarray | None = None) -> dict:
     """One seed: the Oracle's TD3+BC on each form of z, scored open loop."""
     import jax
 
@@ -102,12 +113,12 @@ def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool
     held_hidden = np.asarray(held.hidden)[:, config.predictor.context:]
     returns = {}
     for form in forms:
-        augmentation = z_input(task, np.asarray(train.hidden), form)[None]
+        augmentation = z_input(task, np.asarray(train.hidden), form, levels)[None]
         buffer, norms, shared = build_buffers(task, train, augmentation)
         state, *_ = train_policies(config, buffer, shared, None, rl_key, f'oracle {form}',
                                    progress)
         policy = jax.tree.map(np.asarray, {'actor': state.actor, 'state_norm': norms._asdict()})
-        inputs = z_input(task, held_hidden, form)[None]
+        inputs = z_input(task, held_hidden, form, levels)[None]
         returns[form] = float(open_loop_returns(task, config, policy, held, inputs,
                                                 play_seed)[0])
     return returns
@@ -119,6 +130,10 @@ def main() -> None:
     diagnostic_arguments(parser, 'z_input.json')
     parser.add_argument('--inputs', default=','.join(INPUTS),
                         help=f'forms of z to train on, comma-separated, of {",".join(INPUTS)}')
+    parser.add_argument('--levels', type=lambda text: np.array([float(v) for v in
+                                                               text.split(',')]),
+                        metavar='V,V,...', help='form levels: the input for each schedule '
+                        "value, in z's order (say, a code's mean at each z)")
     args = parser.parse_args()
     forms = args.inputs.split(',')
     if unknown := [f for f in forms if f not in INPUTS]:
@@ -129,7 +144,8 @@ def main() -> None:
     start = time.perf_counter()
     per_seed = []
     for seed in range(args.seeds):
-        per_seed.append(seed_returns(task, data, config, seed, forms, not args.quiet))
+        per_seed.append(seed_returns(task, data, config, seed, forms, not args.quiet,
+                                     args.levels))
         print(f'{args.task} seed {seed}: ' + ', '.join(
             f'{k} {v:.3f}' for k, v in per_seed[-1].items()), flush=True)
         # written after every seed, so that a stopped run keeps the seeds it finished
@@ -137,7 +153,8 @@ def main() -> None:
         row.update(per_seed=per_seed, seconds=time.perf_counter() - start,
                    scale={'deployments': int(data.shape[0]), 'seeds': len(per_seed),
                           'td3bc_steps': config.td3bc.train_steps,
-                          'td3bc_alpha': config.td3bc.alpha, 'settings': args.set})
+                          'td3bc_alpha': config.td3bc.alpha, 'settings': args.set,
+                          'levels': None if args.levels is None else args.levels.tolist()})
         record_task(args.out, args.task, row, 'benchmarks/z_input.py', sys.argv[1:])
     print(f'{args.task}: the Oracle with z as ' + ', '.join(
         f"{form} {row[form]['mean']:.2f} ± {row[form]['ci95']:.2f}" for form in forms))

@@ -43,6 +43,17 @@ def test_each_form_carries_z_with_or_without_its_order_and_spacing() -> None:
     assert pooled_rank.max() == -pooled_rank.min() and len(np.unique(pooled_rank)) == 4
 
 
+def test_levels_map_each_z_to_its_given_value_in_zs_order() -> None:
+    task = get_task('barkour_wear')
+    support = task.schedule.support()  # the schedule's order: 1.0 first
+    given = np.array([0.0, 0.4, 1.0, 1.8, 2.8])  # for 0.35, 0.4, 0.5, 0.7, 1.0
+    levels = z_input(task, support, 'levels', given)[:, 0]
+    expected = (given - given.mean()) / given.std()
+    np.testing.assert_allclose(levels, expected[np.argsort(np.argsort(support))], rtol=1e-5)
+    with pytest.raises(ValueError, match='levels needs --levels: 5 values'):
+        z_input(task, support, 'levels', given[:4])
+
+
 def test_a_z_off_the_schedule_is_refused_where_a_form_needs_its_level() -> None:
     task = get_task('barkour_wear')
     with pytest.raises(ValueError, match="not one of the schedule.s values.*rank needs"):
