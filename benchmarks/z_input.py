@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/z_input.py [--task barkour_wear] [--seeds 3]
         [--inputs scalar,repeated,one_hot] [--work runs/paper_table_mujoco]
+        [--levels V,V,...] [--keys oracle]
 
 COSPA's code is a function of z on Barkour-Wear (code_gap.py: the means per z explain 99.7% of
 its variance), yet its policy ends below the Oracle's, and so does a policy trained on the mean
@@ -94,8 +95,9 @@ def z_input(task, hidden: np.ndarray, form: str, levels: np.ndarray | None = Non
 
 
 def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool,
-                 levels: np.ndarray | None = None) -> dict:
-    """One seed: the Oracle's TD3+BC on each form of z, scored open loop."""
+                 levels: np.ndarray | None = None, keys: str = 'oracle') -> dict:
+    """One seed: the Oracle's TD3+BC on each form of z, scored open loop, with the table's
+    keys of method `keys` for its policy learner and its play."""
     import jax
 
     from cospa_core.config import with_task_action_units
@@ -107,8 +109,8 @@ def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool
     key = jax.random.key(seed)
     config = with_task_action_units(task, config)
     train, held = split(data, config.train_fraction)
-    _, rl_key, _ = method_keys(key, 'oracle')
-    _, eval_key, _ = jax.random.split(evaluation_key(key, 'oracle'), 3)
+    _, rl_key, _ = method_keys(key, keys)
+    _, eval_key, _ = jax.random.split(evaluation_key(key, keys), 3)
     play_seed = int(jax.random.randint(eval_key, (), 0, 2**31 - 1))
     held_hidden = np.asarray(held.hidden)[:, config.predictor.context:]
     returns = {}
@@ -134,6 +136,9 @@ def main() -> None:
                                                                text.split(',')]),
                         metavar='V,V,...', help='form levels: the input for each schedule '
                         "value, in z's order (say, a code's mean at each z)")
+    parser.add_argument('--keys', choices=('oracle', 'cospa', 'blind'), default='oracle',
+                        help="whose keys of the table train and play the policy (default: the "
+                        "Oracle's, so that form scalar is the table's Oracle)")
     args = parser.parse_args()
     forms = args.inputs.split(',')
     if unknown := [f for f in forms if f not in INPUTS]:
@@ -145,7 +150,7 @@ def main() -> None:
     per_seed = []
     for seed in range(args.seeds):
         per_seed.append(seed_returns(task, data, config, seed, forms, not args.quiet,
-                                     args.levels))
+                                     args.levels, args.keys))
         print(f'{args.task} seed {seed}: ' + ', '.join(
             f'{k} {v:.3f}' for k, v in per_seed[-1].items()), flush=True)
         # written after every seed, so that a stopped run keeps the seeds it finished
@@ -154,7 +159,8 @@ def main() -> None:
                    scale={'deployments': int(data.shape[0]), 'seeds': len(per_seed),
                           'td3bc_steps': config.td3bc.train_steps,
                           'td3bc_alpha': config.td3bc.alpha, 'settings': args.set,
-                          'levels': None if args.levels is None else args.levels.tolist()})
+                          'levels': None if args.levels is None else args.levels.tolist(),
+                          'keys': args.keys})
         record_task(args.out, args.task, row, 'benchmarks/z_input.py', sys.argv[1:])
     print(f'{args.task}: the Oracle with z as ' + ', '.join(
         f"{form} {row[form]['mean']:.2f} ± {row[form]['ci95']:.2f}" for form in forms))
