@@ -55,6 +55,11 @@ def standardised_rank(levels: np.ndarray) -> np.ndarray:
         len(distinct)).std()
 
 
+def standardised(values: np.ndarray) -> np.ndarray:
+    """`values` with mean 0 and standard deviation 1."""
+    return (values - values.mean()) / values.std()
+
+
 def z_input(task, hidden: np.ndarray, form: str, levels: np.ndarray | None = None
             ) -> np.ndarray:
     """z [...] in `form`, [..., k]; `levels`: the values of form `levels`, in z's order."""
@@ -87,10 +92,10 @@ def z_input(task, hidden: np.ndarray, form: str, levels: np.ndarray | None = Non
                              f'{sorted(support.tolist())}')
         mapped = np.empty(len(support))
         mapped[np.argsort(support)] = levels
-        return ((mapped[level] - mapped.mean()) / mapped.std())[..., None].astype(np.float32)
+        return standardised(mapped)[level][..., None].astype(np.float32)
     pooled = pooled_levels(support)
     if form == 'pooled':
-        return ((pooled[level] - pooled.mean()) / pooled.std())[..., None].astype(np.float32)
+        return standardised(pooled)[level][..., None].astype(np.float32)
     return standardised_rank(pooled)[level][..., None].astype(np.float32)
 
 
@@ -126,16 +131,25 @@ def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool
     return returns
 
 
+def level_values(text: str) -> np.ndarray:
+    """--levels: comma-separated numbers."""
+    try:
+        return np.array([float(v) for v in text.split(',')])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r}: give numbers separated by commas, one '
+                                         "for each schedule value in z's order") from None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     diagnostic_arguments(parser, 'z_input.json')
-    parser.add_argument('--inputs', default=','.join(INPUTS),
-                        help=f'forms of z to train on, comma-separated, of {",".join(INPUTS)}')
-    parser.add_argument('--levels', type=lambda text: np.array([float(v) for v in
-                                                               text.split(',')]),
-                        metavar='V,V,...', help='form levels: the input for each schedule '
-                        "value, in z's order (say, a code's mean at each z)")
+    parser.add_argument('--inputs', default=','.join(f for f in INPUTS if f != 'levels'),
+                        help=f'forms of z to train on, comma-separated, of {",".join(INPUTS)} '
+                        '(default: all but levels, which needs --levels)')
+    parser.add_argument('--levels', type=level_values, metavar='V,V,...',
+                        help="form levels: the input for each schedule value, in z's order "
+                        "(say, a code's mean at each z)")
     parser.add_argument('--keys', choices=('oracle', 'cospa', 'blind'), default='oracle',
                         help="whose keys of the table train and play the policy (default: the "
                         "Oracle's, so that form scalar is the table's Oracle)")
@@ -143,6 +157,14 @@ def main() -> None:
     forms = args.inputs.split(',')
     if unknown := [f for f in forms if f not in INPUTS]:
         parser.error(f'--inputs: unknown {",".join(unknown)}; choose from {",".join(INPUTS)}')
+    if ('levels' in forms) != (args.levels is not None):
+        parser.error('--levels gives the values of form levels: name both, or neither')
+    if args.levels is not None:
+        from cospa_core.tasks.registry import get_task
+        support = sorted(round(float(z), 6) for z in get_task(args.task).schedule.support())
+        if len(args.levels) != len(support):
+            parser.error(f'--levels: {len(args.levels)} values, where {args.task} has '
+                         f'{len(support)}, one for each of {support}')
 
     from cospa_core.analysis.stats import summarize
     task, data, config = table_archive(parser, args)
