@@ -148,11 +148,12 @@ def gait_returns(task: MujocoTask, candidates: np.ndarray, hidden: np.ndarray) -
     return np.asarray(episode_returns(to_deployments(episodes, task, 1)))[:, 0]
 
 
-def run_sac_task(name: str, seeds: int, total_env_steps: int | None, episodes: int,
-                 state: Path, save: Callable[[dict], None]) -> dict:
+def run_sac_task(name: str, seeds: range, variants: tuple[str, ...], total_env_steps: int | None,
+                 episodes: int, state: Path, save: Callable[[dict], None]) -> dict:
     """The Ant's behaviour SAC trained blind and with z observed, same budget and seeds; each
-    scored noiseless on `episodes` episodes per z. Seed by seed, both variants, each result
-    so far passed to `save`; the training states go to `state`/TASK/, so a rerun resumes."""
+    scored noiseless on `episodes` episodes per z. Seed by seed, each of `variants`, each
+    result so far passed to `save`; the training states go to `state`/TASK/, so a rerun
+    resumes, and processes that split the seeds or variants share them."""
     from cospa_core.analysis.stats import summarize
     from cospa_core.behaviour.legged import policy_act_fn, train_behaviour, z_observed
     from cospa_core.policy.codes import hidden_feature
@@ -167,10 +168,11 @@ def run_sac_task(name: str, seeds: int, total_env_steps: int | None, episodes: i
     acts = {'blind': policy_act_fn(task, config),
             'aware': policy_act_fn(z_observed(task), config)}
     inputs = {'blind': np.zeros((len(z), 0), np.float32), 'aware': hidden_feature(task, z)}
-    start, scores = time.perf_counter(), {'blind': [], 'aware': []}
+    start, scores = time.perf_counter(), {variant: [] for variant in variants}
     out: dict = {}
-    for seed in range(seeds):
-        for variant, act in acts.items():
+    for done, seed in enumerate(seeds, 1):
+        for variant in variants:
+            act = acts[variant]
             actor, _ = train_behaviour(task, config, seed, state / name / f'{variant}_{seed}',
                                        observe_z=variant == 'aware')
 
@@ -186,11 +188,14 @@ def run_sac_task(name: str, seeds: int, total_env_steps: int | None, episodes: i
             out[variant] = {**summarize(means), 'per_seed': means.tolist(),
                             'per_z': {k: float(np.mean([f['per_z'][k]['return'] for f in runs]))
                                       for k in runs[0]['per_z']}}
-        out['worth'] = (out['aware']['mean'] - out['blind']['mean']) / abs(out['blind']['mean'])
-        out.update(steps=config.total_env_steps, seeds=seed + 1, learner='SAC (learners/sac.py)',
-                   seconds=time.perf_counter() - start)
-        print(f'{name} after {seed + 1} seeds: blind {out["blind"]["mean"]:.1f}, aware '
-              f'{out["aware"]["mean"]:.1f}, worth {out["worth"]:.1%}', flush=True)
+        if len(variants) == 2:
+            out['worth'] = ((out['aware']['mean'] - out['blind']['mean'])
+                            / abs(out['blind']['mean']))
+        out.update(steps=config.total_env_steps, seeds=done, first_seed=seeds.start,
+                   learner='SAC (learners/sac.py)', seconds=time.perf_counter() - start)
+        print(f'{name} after {done} seeds: ' + ', '.join(
+            f'{v} {out[v]["mean"]:.1f}' for v in variants)
+            + (f', worth {out["worth"]:.1%}' if 'worth' in out else ''), flush=True)
         save(out)
     return out
 
@@ -268,6 +273,12 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--tasks', default='goal1d,goal2d,wind2d')
     parser.add_argument('--seeds', type=int, default=2)
+    parser.add_argument('--first-seed', type=int, default=0,
+                        help='the Ants: run seeds FIRST..FIRST+SEEDS-1, e.g. one more seed '
+                             'beside a finished run (merge the two results by their per_seed)')
+    parser.add_argument('--variants', default='blind,aware',
+                        help='the Ants: blind, aware or both; two processes, one per variant, '
+                             'use both cores and share --state')
     parser.add_argument('--total-env-steps', type=int, default=None,
                         help="the online learner's budget (default: the behaviour learner's "
                              "own: TD3's on the point masses, SAC's on the Ants)")
@@ -291,6 +302,12 @@ def main() -> None:
     tasks = args.tasks.split(',')
     if args.schedule and not set(tasks) <= set(GAIT_TASKS):
         parser.error(f'--schedule tries a schedule on Barkour ({", ".join(GAIT_TASKS)}) only')
+    variants = tuple(args.variants.split(','))
+    if not variants or not set(variants) <= {'blind', 'aware'}:
+        parser.error(f'--variants {args.variants!r}: blind, aware or blind,aware')
+    if (args.first_seed or len(variants) < 2) and not set(tasks) <= set(SAC_TASKS):
+        parser.error(f'--first-seed and --variants split the Ants\' runs '
+                     f'({", ".join(SAC_TASKS)}) only')
     if unknown := [t for t in tasks if t not in (*POINT_MASS_TASKS, *GAIT_TASKS, *SAC_TASKS)]:
         parser.error(f'{unknown}: this benchmark measures '
                      f'{", ".join((*POINT_MASS_TASKS, *SAC_TASKS, *GAIT_TASKS))}')
@@ -306,7 +323,8 @@ def main() -> None:
             result = run_gait_task(task, args.seeds, args.iterations, args.population)
             result['schedule'] = [round(float(z), 6) for z in task.schedule.support()]
         elif name in SAC_TASKS:
-            result = run_sac_task(name, args.seeds, args.total_env_steps, args.eval_episodes,
+            result = run_sac_task(name, range(args.first_seed, args.first_seed + args.seeds),
+                                  variants, args.total_env_steps, args.eval_episodes,
                                   args.state, lambda partial, name=name: record(name, partial))
         else:
             result = run_task(name, args.seeds, args.total_env_steps)
