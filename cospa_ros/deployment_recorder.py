@@ -37,15 +37,13 @@ comes between a command and its stamp leaves the bag open for that stamp, for up
 after its release, so that every command of a bag has its stamp in it. Header stamps stay in
 the messages.
 
-Late discovery. The logger may match the robot's episode writer after the data writers, so
-data can be released outside any deployment before the deployment_start it follows arrives.
-Such data stays at hand for `gap_timeout_ns`, and a late deployment_start takes it back.
+Late discovery: data released before the deployment_start it follows stays at hand for
+`gap_timeout_ns` for a late start to take back (cospa_ros.unclaimed_data).
 """
 from __future__ import annotations
 
 import heapq
 import json
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,12 +73,12 @@ from cospa_ros.contract import (
 from cospa_ros.core_log import Log
 from cospa_ros.paths import make_folder
 from cospa_ros.sequence_gaps import SequenceGaps
+from cospa_ros.unclaimed_data import UnclaimedData
 
 
 def _task(start: EpisodeEvent) -> Task | None:
-    """The deployment's task, read once from its start event; None when it cannot be read (its
-    bags then record /odom too, so that nothing the robot sends is left out, and no state is
-    held back at the horizon)."""
+    """The deployment's task, from its start event; None where unreadable (its bags then record
+    /odom too, so that nothing is left out, and no state is held back at the horizon)."""
     try:
         return task_from_dict(start.get('task'))
     except (ValueError, TypeError):
@@ -149,7 +147,7 @@ class DeploymentRecorder:
         self._owed_since_ns: int | None = None
         # (source time, arrival order, arrival time, topic, bag time, bytes)
         self._queue: list[tuple[int, int, int, str, int, bytes]] = []
-        self._unclaimed: deque[tuple[int, str, int, bytes]] = deque()  # released outside lately
+        self._unclaimed = UnclaimedData(keep_ns=gap_timeout_ns)  # released outside lately
         self._gaps = {topic: SequenceGaps() for topic in TOPIC_TYPES}
         self._seq = 0
         self._last_time_ns = -1
@@ -249,17 +247,21 @@ class DeploymentRecorder:
 
     # -- processing in publication order ---------------------------------------------------
 
-    def _reclaim(self, start_ns: int) -> None:
-        """Queue again the data released outside a deployment but published after `start_ns`,
-        the source time of a deployment_start that came late; each has had its window."""
-        unclaimed, self._unclaimed = self._unclaimed, deque()
-        for source_ns, topic, time_ns, data in unclaimed:
-            if source_ns > start_ns:
-                self.unrecorded[topic] -= 1
-                self._seq += 1
-                heapq.heappush(self._queue, (source_ns, self._seq, 0, topic, time_ns, data))
-            else:
-                self._unclaimed.append((source_ns, topic, time_ns, data))
+    def _reclaim(self, start: EpisodeEvent, start_ns: int, time_ns: int) -> None:
+        """Queue again what was released outside a deployment but published after `start_ns`,
+        the source time of a late deployment_start; say what came too long before it."""
+        reclaimed = self._unclaimed.reclaim(start_ns)
+        for source_ns, topic, message_time_ns, data in reclaimed.messages:
+            self.unrecorded[topic] -= 1
+            self._seq += 1
+            heapq.heappush(self._queue, (source_ns, self._seq, 0, topic, message_time_ns, data))
+        if reclaimed.lost:
+            self._log.warning(
+                f'{bag_path(self.output_dir, start.deployment)}: the {EPISODE_TOPIC} '
+                f'deployment_start at bag time {time_ns * 1e-9:.3f} s came over '
+                f'{self.gap_timeout_ns / 1e9:g} s after data published after it; its bag lacks '
+                f'the first {reclaimed.describe_lost(start_ns)}, counted as not recorded. '
+                'Start the logger before the robot, or raise its gap_timeout')
 
     def _process(self, topic: str, time_ns: int, data: bytes, source_ns: int | None = None
                  ) -> None:
@@ -287,7 +289,7 @@ class DeploymentRecorder:
                                         realtime=event.get('timing') == TIMING_REALTIME)
             self._warned_outside = False
             if source_ns is not None:
-                self._reclaim(source_ns)
+                self._reclaim(event, source_ns, time_ns)
         current = self._current
         if current is None:
             self._outside(topic)
@@ -321,9 +323,7 @@ class DeploymentRecorder:
         if current is None or current.bag is None:
             self._outside(topic)
             if current is None and source_ns is not None:
-                self._unclaimed.append((source_ns, topic, time_ns, data))
-                while source_ns - self._unclaimed[0][0] > self.gap_timeout_ns:
-                    self._unclaimed.popleft()
+                self._unclaimed.keep(source_ns, topic, time_ns, data)
             return
         if current.episode_open and topic in STATE_TOPICS:
             current.episode_states[topic] = current.episode_states.get(topic, 0) + 1

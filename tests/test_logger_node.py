@@ -50,6 +50,7 @@ from cospa_ros.contract import (
     EpisodeEvent,
 )
 from cospa_ros.deployment_recorder import DeploymentRecorder, bag_path, prepare_output_dir
+from cospa_ros.unclaimed_data import UnclaimedData
 
 MS = 1_000_000
 
@@ -345,6 +346,58 @@ def test_a_deployment_start_discovered_late_keeps_what_was_published_after_it(
     assert rec.unrecorded[JOINT_STATES_TOPIC] == len(early)
     assert sum(rec.unrecorded.values()) == len(early) + len(finished)
     _assert_reads_the_stamped_states(rec.bags[0])
+
+
+def test_a_deployment_start_later_than_gap_timeout_says_what_its_bag_lacks(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The episode writer was matched 200 ms into a deployment whose messages come every 5 ms,
+    and gap_timeout is 60 ms: the bag keeps the data of the last 60 ms before the start
+    arrived, and a warning names the bag, the topic, the bag time and what its bag lacks, topic
+    by topic, counted as not recorded."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=10 * MS, gap_timeout_ns=60 * MS)
+    published = [(topic, data, 5 * MS * i)  # (topic, bytes, source time)
+                 for i, (topic, data) in enumerate(_lagging_realtime_deployment())]
+    last_data = max(s for topic, _, s in published if topic != EPISODE_TOPIC)
+    lost = [topic for topic, _, s in published
+            if topic != EPISODE_TOPIC and s < last_data - 60 * MS]
+    numbers: dict[str, int] = {}
+    messages = []
+    for i, (topic, data, source) in enumerate(published):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        arrival = 200 * MS + i * 10_000 if topic == EPISODE_TOPIC else source + MS
+        messages.append((arrival, source, topic, data, numbers[topic]))
+    with caplog.at_level(logging.WARNING):
+        for arrival, source, topic, data, number in sorted(messages):
+            rec.release(now_ns=arrival)
+            rec.push(topic, data, arrival, source, arrival, number)
+        rec.close()
+    assert rec.bags == [bag_path(tmp_path, 0)] and len(lost) > 5
+    kept = [topic for topic, _, s in published
+            if topic == EPISODE_TOPIC or s >= last_data - 60 * MS]
+    assert [topic for topic, _, _ in _read(rec.bags[0])] == kept
+    assert sum(rec.unrecorded.values()) == len(lost)
+    counts = ', '.join(f'{t}: {lost.count(t)}' for t in sorted(set(lost)))
+    assert (f'{bag_path(tmp_path, 0)}: the {EPISODE_TOPIC} deployment_start at bag time 0.200 s '
+            f'came over 0.06 s after data published after it; its bag lacks the first '
+            f'{(last_data - 60 * MS - 5 * MS) * 1e-9:.3f} s of data ({counts})') in caplog.text
+
+
+def test_unclaimed_data_counts_what_a_start_lost_exactly_up_to_twice_gap_timeout_late() -> None:
+    """Data 1..50 ms released outside a deployment, kept 10 ms: a start published at 0 takes
+    back 40..50 ms, and counts 30..39 ms as lost; 1..29 ms were let go so long ago that only
+    their span is known, so the count is a lower bound. A second start is told nothing again."""
+    unclaimed = UnclaimedData(keep_ns=10 * MS)
+    for t in range(1, 51):
+        unclaimed.keep(t * MS, JOINT_STATES_TOPIC if t % 2 else REWARD_TOPIC, t * MS, b'')
+    reclaimed = unclaimed.reclaim(0)
+    assert [m[0] for m in reclaimed.messages] == [t * MS for t in range(40, 51)]
+    assert reclaimed.lost == {JOINT_STATES_TOPIC: 5, REWARD_TOPIC: 5}
+    assert not reclaimed.lost_exact and reclaimed.lost_until_ns == 39 * MS
+    assert reclaimed.describe_lost(0) == (f'0.039 s of data (at least {JOINT_STATES_TOPIC}: 5, '
+                                          f'{REWARD_TOPIC}: 5)')
+    again = unclaimed.reclaim(0)
+    assert not again.messages and not again.lost and again.lost_exact
 
 
 def test_a_deployment_end_between_a_command_and_its_stamp_keeps_the_stamp(
