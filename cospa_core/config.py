@@ -15,7 +15,7 @@ from cospa_core.tasks.interface import Task
 LOSSES = ('infonce', 'sigmoid')        # CPC's: softmax InfoNCE, or the reference code's sigmoid
 DECODES = ('reward', 'next_obs')       # what the baselines' VAEs reconstruct
 POLICY_CODES = ('inferred', 'predicted', 'z_mean')
-POLICY_LEARNERS = ('td3bc', 'iql')     # the offline policy learners (learners/td3bc.py, iql.py)
+POLICY_LEARNERS = ('td3bc', 'iql', 'rebrac')  # the offline policy learners (learners/<name>.py)
 
 
 def check_decoder(config: BORELConfig | VRNNConfig) -> None:
@@ -136,6 +136,21 @@ class TD3BCConfig:
         if self.train_steps % self.updates_per_call:
             raise ValueError(f'train_steps ({self.train_steps}) must be a multiple of '
                              f'updates_per_call ({self.updates_per_call})')
+
+
+@dataclass(frozen=True)
+class ReBRACConfig(TD3BCConfig):
+    """TD3+BC's settings and ReBRAC's critic penalty (Tarasov et al. 2023): the critic's
+    target pays critic_beta * |a' - a'_data|^2 (task units) for the target actor's action at s'
+    where the data's next action is known. ReBRAC's other parts (larger batches, deeper
+    LayerNorm critics) are TD3+BC's batch_size and hidden."""
+
+    critic_beta: float = 0.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0 <= self.critic_beta < math.inf:
+            raise ValueError(f'critic_beta ({self.critic_beta}) must be finite and >= 0')
 
 
 @dataclass(frozen=True)
@@ -267,7 +282,8 @@ class PipelineConfig:
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     td3bc: TD3BCConfig = field(default_factory=TD3BCConfig)
     iql: IQLConfig = field(default_factory=IQLConfig)
-    # Which of the two trains every method's policy (Blind, the Oracle, COSPA and the
+    rebrac: ReBRACConfig = field(default_factory=ReBRACConfig)
+    # Which of them trains every method's policy (Blind, the Oracle, COSPA and the
     # baselines always share one, so that the comparison stays fair).
     policy_learner: str = 'td3bc'
     behaviour: TD3Config = field(default_factory=TD3Config)
@@ -302,7 +318,7 @@ class PipelineConfig:
             raise ValueError(f'policy_code {self.policy_code!r} is not one of {POLICY_CODES}')
 
     @property
-    def policy(self) -> TD3BCConfig | IQLConfig:
+    def policy(self) -> TD3BCConfig | IQLConfig | ReBRACConfig:
         """The settings of the policy learner in use."""
         return getattr(self, self.policy_learner)
 
@@ -314,4 +330,5 @@ def with_task_action_units(task: Task, config: PipelineConfig) -> PipelineConfig
     """The actor acts in [-1, 1]; its BC penalty and critic input are in the task's units."""
     return dataclasses.replace(
         config, td3bc=dataclasses.replace(config.td3bc, max_action=task.max_action),
-        iql=dataclasses.replace(config.iql, max_action=task.max_action))
+        iql=dataclasses.replace(config.iql, max_action=task.max_action),
+        rebrac=dataclasses.replace(config.rebrac, max_action=task.max_action))

@@ -5,7 +5,8 @@ smoothing, then one actor step and one Polyak update of both targets. The loops 
 steps are unrolled statically: under jax.vmap a lax.cond would become a select and run both
 branches. What differs between the two learners is passed in: the actor's loss (TD3: -Q;
 TD3+BC: -lambda Q + BC), how a batch is sampled (a growing replay buffer or a fixed offline
-one) and where the keys come from, so each keeps its own state and scan around `iteration`.
+one) and where the keys come from, so each keeps its own state and scan around `iteration`;
+ReBRAC also passes a penalty on the critic's target.
 """
 from __future__ import annotations
 
@@ -57,6 +58,8 @@ class Learner(NamedTuple):
 
 # actor_loss(actor params, critic params, batch) -> the scalar the actor step minimises
 ActorLoss = Callable[[dict, dict, Transitions], jax.Array]
+# target_penalty(target actor's next action, batch) -> [B], taken off min Q'(s', a') (ReBRAC)
+TargetPenalty = Callable[[jax.Array, Transitions], jax.Array]
 # iteration(learner, sample, keys [2 policy_freq + 1]) -> (learner, (critic loss, actor loss, q))
 Iteration = Callable[[Learner, Callable[[jax.Array], Transitions], Sequence[jax.Array]],
                      tuple[Learner, tuple[jax.Array, jax.Array, jax.Array]]]
@@ -82,7 +85,8 @@ def init_learner(actor: Actor, critic: DoubleCritic, actor_tx: optax.GradientTra
 
 def make_iteration(config: Hyperparameters, actor: Actor, critic: DoubleCritic,
                    actor_tx: optax.GradientTransformation,
-                   critic_tx: optax.GradientTransformation, actor_loss: ActorLoss) -> Iteration:
+                   critic_tx: optax.GradientTransformation, actor_loss: ActorLoss,
+                   target_penalty: TargetPenalty | None = None) -> Iteration:
     """iteration(learner, sample, keys): keys[2i] samples critic step i's batch and keys[2i+1]
     its smoothing noise; keys[-1] samples the actor's batch. Metrics: the mean critic loss and
     mean Q1 over the critic steps, and the actor loss."""
@@ -92,6 +96,8 @@ def make_iteration(config: Hyperparameters, actor: Actor, critic: DoubleCritic,
         next_action = perturb(key, actor.apply(learner.actor_target, batch.next_obs),
                               config.policy_noise, config.noise_clip)
         next_q = jnp.minimum(*critic.apply(learner.critic_target, batch.next_obs, next_action))
+        if target_penalty is not None:
+            next_q = next_q - target_penalty(next_action, batch)
         target = batch.reward + config.gamma * jnp.where(batch.terminal, 0.0, next_q)
 
         def loss_fn(params: dict) -> tuple[jax.Array, jax.Array]:

@@ -34,13 +34,16 @@ from cospa_core.networks import Actor, DoubleCritic, actor_act_dim
 
 
 class Buffer(NamedTuple):
-    """Flat offline transitions; states already standardised, actions in [-1, 1]."""
+    """Flat offline transitions; states already standardised, actions in [-1, 1]. The data's
+    action at s' is what ReBRAC's critic penalty reads; None where no learner needs it."""
 
     obs: jax.Array       # float32 [T, obs_dim]
     action: jax.Array    # float32 [T, act_dim]
     reward: jax.Array    # float32 [T]
     next_obs: jax.Array  # float32 [T, obs_dim]
     terminal: jax.Array  # bool [T]: no bootstrap from next_obs
+    next_action: jax.Array | None = None        # float32 [T, act_dim]: the data's a' at s'
+    next_action_known: jax.Array | None = None  # bool [T]: False at an episode's last step
 
 
 # td3_core.Learner's fields (networks, targets, Adam states), then the key: flat, so that
@@ -66,8 +69,10 @@ def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3
     return TD3BCState(*learner, rng)
 
 
-def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3BCState, dict]]:
-    """update(state, buffer) -> (state, metrics): config.updates_per_call critic updates."""
+def make_update(config: TD3BCConfig, target_penalty: td3_core.TargetPenalty | None = None
+                ) -> Callable[[TD3BCState, Buffer], tuple[TD3BCState, dict]]:
+    """update(state, buffer) -> (state, metrics): config.updates_per_call critic updates;
+    `target_penalty` is taken off the critic's target (learners/rebrac.py)."""
 
     def body(state: TD3BCState, buffer: Buffer):
         actor, critic = _networks(config, buffer.action.shape[-1])
@@ -85,7 +90,7 @@ def make_update(config: TD3BCConfig) -> Callable[[TD3BCState, Buffer], tuple[TD3
             return jax.tree.map(lambda x: x[index], buffer)
 
         iteration = td3_core.make_iteration(config, actor, critic, *_optimizers(config),
-                                            policy_loss)
+                                            policy_loss, target_penalty)
         rng, *keys = jax.random.split(state.rng, 2 * config.policy_freq + 2)
         learner, metrics = iteration(td3_core.Learner(*state[:-1]), sample, keys)
         return TD3BCState(*learner, rng), metrics

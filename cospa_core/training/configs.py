@@ -16,6 +16,7 @@ from cospa_core.config import (
     IQLConfig,
     PipelineConfig,
     PredictorConfig,
+    ReBRACConfig,
     TD3BCConfig,
     TD3Config,
     VRNNConfig,
@@ -162,6 +163,7 @@ def default_config(task: Task | str, budget: str = 'fast',
         # IQL, where selected, trains at TD3+BC's budget, widths, batch and learning rates.
         iql=IQLConfig(**{k: v for k, v in td3bc.items() if k in _IQL_FIELDS},
                       value_lr=td3bc.get('critic_lr', IQLConfig.value_lr)),
+        rebrac=ReBRACConfig(**td3bc),  # ReBRAC, where selected: TD3+BC's and a critic penalty
         behaviour=TD3Config(**({'total_env_steps': 20_000} if budget == 'tiny' else {})),
         vrnn=VRNNConfig(**vae),
         borel=BORELConfig(**vae, inference_steps=steps),

@@ -1,5 +1,5 @@
-"""The policy learner (TD3+BC, or IQL where configured) on states augmented with each method's
-episode input, every seed in one program.
+"""The policy learner (TD3+BC, or IQL or ReBRAC where configured) on states augmented with
+each method's episode input, every seed in one program.
 
 A method's input (COSPA's code, the true z, a baseline's belief, or nothing) is tiled over its
 episode's steps; buffers are standardised per seed; all seeds train at once (vmap), and each
@@ -22,7 +22,7 @@ from cospa_core.deployments import (
     Deployments,
     Normalizer,
 )
-from cospa_core.learners import iql, td3bc
+from cospa_core.learners import iql, rebrac, td3bc
 from cospa_core.learners.seed_training import train_seeds
 from cospa_core.tasks.interface import Task
 
@@ -70,7 +70,8 @@ def _states(obs: np.ndarray, augmentation: np.ndarray) -> np.ndarray:
 
 # The offline policy learners by PipelineConfig.policy_learner: each has init, make_update, act
 # and q_value over the same Buffer.
-POLICY_LEARNERS = {'td3bc': td3bc, 'iql': iql}
+POLICY_LEARNERS = {'td3bc': td3bc, 'iql': iql, 'rebrac': rebrac}
+LEARNER_NAMES = {'td3bc': 'TD3+BC', 'iql': 'IQL', 'rebrac': 'ReBRAC'}
 
 
 def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray,
@@ -100,14 +101,20 @@ def build_buffers(task: Task, train: Deployments, augmentation: np.ndarray,
     def flat(x: np.ndarray) -> np.ndarray:
         return np.asarray(x).reshape(-1, *x.shape[3:])[valid]
 
+    # The data's action at s': the next step's, where that step is in the data.
+    action, mask = np.asarray(train.action), np.asarray(train.mask, bool)
+    next_action = np.concatenate([action[:, :, 1:], np.zeros_like(action[:, :, :1])], 2)
+    next_known = np.concatenate([mask[:, :, 1:], np.zeros_like(mask[:, :, :1])], 2)
+    n = (len(per_buffer), valid.sum())
     buffer = td3bc.Buffer(
         obs=jnp.asarray((obs - mean[:, None]) / std[:, None], jnp.float32),
-        action=jnp.asarray(np.broadcast_to(flat(train.action) / task.max_action,
-                                           (len(per_buffer), valid.sum(), task.act_dim))),
-        reward=jnp.asarray(np.broadcast_to(flat(train.reward), (len(per_buffer), valid.sum()))),
+        action=jnp.asarray(np.broadcast_to(flat(action) / task.max_action, (*n, task.act_dim))),
+        reward=jnp.asarray(np.broadcast_to(flat(train.reward), n)),
         next_obs=jnp.asarray((next_obs - mean[:, None]) / std[:, None], jnp.float32),
-        terminal=jnp.asarray(np.broadcast_to(flat(train.terminal),
-                                             (len(per_buffer), valid.sum()))))
+        terminal=jnp.asarray(np.broadcast_to(flat(train.terminal), n)),
+        next_action=jnp.asarray(np.broadcast_to(flat(next_action) / task.max_action,
+                                                (*n, task.act_dim))),
+        next_action_known=jnp.asarray(np.broadcast_to(flat(next_known), n)))
     if shared:
         buffer = jax.tree.map(lambda x: x[0], buffer)
     norm = Normalizer(jnp.asarray(np.broadcast_to(mean, (seeds, mean.shape[-1]))),
@@ -132,7 +139,7 @@ def train_policies(config: PipelineConfig, buffer: td3bc.Buffer, shared: bool,
             steps.append(call * cfg.updates_per_call)
             curve.append(np.asarray(evaluate(state.actor)))
 
-    name = {'td3bc': 'TD3+BC', 'iql': 'IQL'}[config.policy_learner]
+    name = LEARNER_NAMES[config.policy_learner]
     state, history = train_seeds(learner.make_update(cfg), state, (buffer,),
                                  (None if shared else 0,), n_calls, f'{name} {desc}', progress,
                                  record_curve)

@@ -43,10 +43,11 @@ def _add_training_options(parser: argparse.ArgumentParser) -> None:
                         help="training budgets: 'fast' runs in minutes on a CPU, 'paper' uses the "
                              "paper's step counts (hours per seed on a CPU), 'tiny' is a smoke "
                              'test. Default: %(default)s')
-    parser.add_argument('--policy-learner', choices=('td3bc', 'iql'),
+    parser.add_argument('--policy-learner', choices=('td3bc', 'iql', 'rebrac'),  # config's
                         help="the offline policy learner of every method: 'td3bc' (TD3+BC, the "
-                             "paper's) or 'iql' (implicit Q-learning, which never asks its "
-                             'critic about actions outside the data). Default: td3bc')
+                             "paper's), 'iql' (implicit Q-learning, which never asks its "
+                             "critic about actions outside the data) or 'rebrac' (TD3+BC with "
+                             "the BC penalty on the critic's target too). Default: td3bc")
     parser.add_argument('--td3bc-steps', '--policy-steps', dest='policy_steps', type=positive_int,
                         help="override the policy learner's update count (rounded up to whole "
                              'calls)')
