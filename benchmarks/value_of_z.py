@@ -15,7 +15,9 @@ a learner of this class; `worth` is it as a fraction of |blind|.
 On the Ants (ant_weight, ant_leg, ant_wear) the learner is the behaviour SAC
 (`cospa_core.behaviour.legged.train_behaviour`, with `observe_z` for aware), scored noiseless
 on --eval-episodes episodes per z. Its training states are saved to --state/TASK/, so a
-rerun resumes, also into a longer run.
+rerun resumes, also into a longer run. Two processes use both cores, one per variant
+(--variants blind, --variants aware, the same --state, each its own --out), and --first-seed
+adds seeds beside a finished run; --merge FILE... then writes them as one result per task.
 
 On Barkour (barkour_weight, barkour_wear) the learner is the gait's cross-entropy search
 (cospa_core.behaviour.gait), from the shipped gait, on the task's deterministic return over
@@ -259,6 +261,40 @@ def run_gait_task(task: MujocoTask, seeds: int, iterations: int, population: int
     return out
 
 
+def merge_sac_results(parts: list[dict]) -> dict:
+    """One Ant task's result from runs that split its seeds or variants (--first-seed,
+    --variants): per variant, the seeds of every part (each seed once), the mean, CI and
+    per-z means over all of them; `worth` where both variants are there. ValueError where the
+    parts trained at different budgets or share a seed of one variant."""
+    from cospa_core.analysis.stats import summarize
+    if len({part['steps'] for part in parts}) > 1:
+        raise ValueError(f'the parts trained for different budgets: '
+                         f'{sorted({part["steps"] for part in parts})} steps')
+    out: dict = {}
+    for variant in ('blind', 'aware'):
+        runs = [(part.get('first_seed', 0), part[variant]) for part in parts if variant in part]
+        if not runs:
+            continue
+        seed_ids = [seed for first, run in runs
+                    for seed in run.get('seed_ids', range(first, first + len(run['per_seed'])))]
+        if len(set(seed_ids)) < len(seed_ids):
+            raise ValueError(f'{variant}: seeds {sorted(seed_ids)} hold one seed twice; merge '
+                             'each seed once')
+        per_seed = [score for _, run in runs for score in run['per_seed']]
+        weights = [len(run['per_seed']) for _, run in runs]
+        out[variant] = {**summarize(np.array(per_seed)), 'per_seed': per_seed,
+                        'seed_ids': seed_ids,
+                        'per_z': {k: float(np.average([run['per_z'][k] for _, run in runs],
+                                                      weights=weights))
+                                  for k in runs[0][1]['per_z']}}
+    if {'blind', 'aware'} <= set(out):
+        out['worth'] = (out['aware']['mean'] - out['blind']['mean']) / abs(out['blind']['mean'])
+    out.update(steps=parts[0]['steps'], seeds=min(v['seeds'] for k, v in out.items()
+                                                  if k in ('blind', 'aware')),
+               learner=parts[0]['learner'], parts=[part.get('command') for part in parts])
+    return out
+
+
 def strengths(text: str) -> tuple[float, ...]:
     """--schedule's values, e.g. 1.0,0.7,0.5: an argparse type that names a bad one."""
     try:
@@ -266,6 +302,34 @@ def strengths(text: str) -> tuple[float, ...]:
     except ValueError:
         raise argparse.ArgumentTypeError(f'{text!r}: expected numbers separated by commas, '
                                          'e.g. 1.0,0.7,0.5') from None
+
+
+def merge_files(parser: argparse.ArgumentParser, paths: list[Path], out: Path) -> None:
+    """--merge: each Ant task found in `paths`, merged (merge_sac_results) into `out`."""
+    import json
+    parts: dict[str, list[dict]] = {}
+    for path in paths:
+        try:
+            tasks = json.loads(path.read_text())['tasks']
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            parser.error(f'--merge {path}: not a value_of_z results file ({error})')
+        for name in SAC_TASKS:
+            if name in tasks:
+                parts.setdefault(name, []).append(tasks[name])
+    if not parts:
+        parser.error(f'--merge: no Ant task ({", ".join(SAC_TASKS)}) in {[str(p) for p in paths]}')
+    for name, task_parts in parts.items():
+        try:
+            result = merge_sac_results(task_parts)
+        except (ValueError, KeyError) as error:
+            parser.error(f'--merge {name}: {error}')
+        result['command'] = quoted_command('benchmarks/value_of_z.py', sys.argv[1:])
+        record_task(out, name, result, 'benchmarks/value_of_z.py', sys.argv[1:])
+        print(f'{name}: ' + ', '.join(f'{v} {result[v]["mean"]:.1f} over seeds '
+                                      f'{result[v]["seed_ids"]}' for v in ('blind', 'aware')
+                                      if v in result)
+              + (f', worth {result["worth"]:.1%}' if 'worth' in result else ''))
+    print(f'wrote {out}')
 
 
 def main() -> None:
@@ -294,8 +358,14 @@ def main() -> None:
                              'schedule before it becomes the task\'s (its result records it)')
     parser.add_argument('--state', type=Path, default=ROOT / 'runs' / 'value_of_z',
                         help="the Ants' resumable training states (default: %(default)s)")
+    parser.add_argument('--merge', type=Path, nargs='+', metavar='RESULTS',
+                        help="merge the Ants' results of these files (runs split by "
+                             '--first-seed or --variants) into --out; trains nothing')
     parser.add_argument('--out', type=Path, default=ROOT / 'results' / 'value_of_z.json')
     args = parser.parse_args()
+    if args.merge:
+        merge_files(parser, args.merge, args.out)
+        return
     from cospa_core.tasks.point_mass import POINT_MASS_TASKS
     from cospa_core.tasks.registry import get_task
     from cospa_core.tasks.schedules import Schedule
