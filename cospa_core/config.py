@@ -141,9 +141,9 @@ class TD3BCConfig:
 @dataclass(frozen=True)
 class ReBRACConfig(TD3BCConfig):
     """TD3+BC's settings and ReBRAC's critic penalty (Tarasov et al. 2023): the critic's
-    target pays critic_beta * |a' - a'_data|^2 (task units) for the target actor's action at s'
-    where the data's next action is known. ReBRAC's other parts (larger batches, deeper
-    LayerNorm critics) are TD3+BC's batch_size and hidden."""
+    target pays critic_beta * |a' - a'_data|^2 (normalised units, as CORL's) for the target
+    actor's action at s' where the data's next action is known. ReBRAC's other parts
+    (larger batches, deeper LayerNorm critics) are TD3+BC's batch_size and hidden."""
 
     critic_beta: float = 0.5
 

@@ -55,16 +55,16 @@ def test_the_critics_target_pays_the_bc_penalty_where_the_next_action_is_known()
     assert next_action > 0.0
 
 
-def test_the_penalty_is_in_task_units_summed_over_the_action_and_zero_where_a_is_unknown():
-    """beta max_action^2 |a' - a'_data|^2 (actions normalised to [-1, 1]); 0 where the data has
-    no a', whatever the distance; and at beta = 0, TD3+BC's target."""
+def test_the_penalty_is_in_normalised_units_summed_over_the_action_and_zero_where_a_is_unknown():
+    """beta |a' - a'_data|^2 in [-1, 1] units, whatever the task's bound (CORL's betas carry
+    over); 0 where the data has no a', whatever the distance; at beta = 0, TD3+BC's target."""
     config = dataclasses.replace(CONFIG, max_action=0.1, critic_beta=2.0)
     batch = chain(jax.random.key(0))._replace(
         next_action=jnp.array([[0.5, -0.5], [0.5, -0.5], [1.0, 1.0]]),
         next_action_known=jnp.array([True, False, True]))
     ours = jnp.array([[1.0, 0.5], [1.0, 0.5], [1.0, 1.0]])
     np.testing.assert_allclose(rebrac.critic_penalty(config)(ours, batch),
-                               [2.0 * 0.01 * (0.25 + 1.0), 0.0, 0.0], rtol=1e-6)
+                               [2.0 * (0.25 + 1.0), 0.0, 0.0], rtol=1e-6)
     off = dataclasses.replace(config, critic_beta=0.0)
     np.testing.assert_array_equal(rebrac.critic_penalty(off)(ours, batch), [0.0, 0.0, 0.0])
 

@@ -3,13 +3,14 @@
 TD3+BC penalises the actor for leaving the data's actions, yet its critic still bootstraps
 from the target actor's action at s', wherever that lies: given a code of the drift, the
 critic can extrapolate there, and the actor climbs the extrapolation (issue 27). ReBRAC
-takes the same penalty off the critic's target as well,
+takes a BC penalty off the critic's target as well,
 
     y = r + gamma (min Q'(s', a') - critic_beta |a' - a'_data|^2),
 
-a' the target actor's smoothed action and a'_data the data's own action at s' (task units,
-summed over the action's dimensions, as CORL's implementation does). Where the data has no
-action at s' (an episode's last step) the target is TD3+BC's. The rest is TD3+BC's
+a' the target actor's smoothed action and a'_data the data's own action at s', both in the
+normalised units [-1, 1] and summed over the action's dimensions, as in CORL's implementation,
+whose actions are normalised: its per-dataset critic_beta (0.001 to 0.5) carry over. Where
+the data has no action at s' (an episode's last step) the target is TD3+BC's. The rest is TD3+BC's
 (learners/td3bc.py: its actor loss, LayerNorm critic, state and Buffer); ReBRAC's larger
 batches and deeper networks are settings, ReBRACConfig.batch_size and hidden.
 """
@@ -34,7 +35,7 @@ def critic_penalty(config: ReBRACConfig) -> Callable[[jax.Array, Buffer], jax.Ar
         if batch.next_action is None or batch.next_action_known is None:
             raise ValueError('ReBRAC needs the data\'s next actions: build the buffer with '
                              'cospa_core.training.offline_rl.build_buffers')
-        distance = config.max_action ** 2 * ((next_action - batch.next_action) ** 2).sum(-1)
+        distance = ((next_action - batch.next_action) ** 2).sum(-1)
         return jnp.where(batch.next_action_known, config.critic_beta * distance, 0.0)
 
     return penalty
