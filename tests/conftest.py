@@ -16,6 +16,13 @@ if 'COSPA_TEST_XLA_CACHE' not in os.environ:
     atexit.register(shutil.rmtree, os.environ['COSPA_TEST_XLA_CACHE'], ignore_errors=True)
 os.environ['JAX_COMPILATION_CACHE_DIR'] = os.environ['COSPA_TEST_XLA_CACHE']
 os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0.2'
+# XLA's CPU backend at its lowest optimisation level, here only: the suite compiles hundreds of
+# small programs and runs each briefly, so compiling is most of its time (tests/test_td3bc.py
+# and test_cpc.py took 167 s against 238 s, side by side on the same machine). The product
+# keeps XLA's default, which runs long training faster.
+if '--xla_backend_optimization_level' not in os.environ.get('XLA_FLAGS', ''):
+    os.environ['XLA_FLAGS'] = ' '.join(filter(None, (os.environ.get('XLA_FLAGS'),
+                                                     '--xla_backend_optimization_level=0')))
 
 import pytest  # noqa: E402
 from helpers import make_archive, small_task  # noqa: E402
