@@ -19,9 +19,11 @@ os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0.2'
 # XLA's CPU backend at its lowest optimisation level, here only: the suite compiles hundreds of
 # small programs and runs each briefly, so compiling is most of its time (tests/test_td3bc.py
 # and test_cpc.py took 167 s against 238 s, side by side on the same machine). The product
-# keeps XLA's default, which runs long training faster.
-if '--xla_backend_optimization_level' not in os.environ.get('XLA_FLAGS', ''):
-    os.environ['XLA_FLAGS'] = ' '.join(filter(None, (os.environ.get('XLA_FLAGS'),
+# keeps XLA's default, and the end-to-end test runs it so (helpers.product_env): its first
+# deployment's return fell below the behaviour's at the lowest level.
+if 'COSPA_PRODUCT_XLA_FLAGS' not in os.environ:  # the first pytest process; workers inherit
+    os.environ['COSPA_PRODUCT_XLA_FLAGS'] = os.environ.get('XLA_FLAGS', '')
+    os.environ['XLA_FLAGS'] = ' '.join(filter(None, (os.environ['COSPA_PRODUCT_XLA_FLAGS'],
                                                      '--xla_backend_optimization_level=0')))
 
 import pytest  # noqa: E402

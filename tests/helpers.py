@@ -63,6 +63,13 @@ needs_netns = pytest.mark.skipif(not _can_unshare(), reason='needs `unshare -n` 
                                  '(Debian: apt-get install util-linux iproute2)')
 
 
+def product_env() -> dict[str, str]:
+    """The environment with the user's own XLA flags, not the suite's (tests/conftest.py): for
+    a process that must train as the product trains."""
+    return {**os.environ, 'XLA_FLAGS': os.environ.get('COSPA_PRODUCT_XLA_FLAGS',
+                                                      os.environ.get('XLA_FLAGS', ''))}
+
+
 def run_in_netns(argv: Sequence[str], domain: int, timeout: float,
                  env: dict[str, str] | None = None,
                  cwd: Path | None = None) -> subprocess.CompletedProcess:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import REPO, bag_metadata, needs_netns, run_in_netns
+from helpers import REPO, bag_metadata, needs_netns, product_env, run_in_netns
 
 from cospa_ros.bag_format import read_archive
 from cospa_ros.contract import META_HIDDEN_RECORDED
@@ -41,7 +41,7 @@ def cospa(*args: object, timeout: float = 900) -> str:
     """Run the `cospa` CLI; its output, after asserting exit status 0."""
     import subprocess
     result = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', *map(str, args)], cwd=REPO,
-                            capture_output=True, text=True, timeout=timeout)
+                            capture_output=True, text=True, timeout=timeout, env=product_env())
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return result.stdout
 
@@ -55,7 +55,7 @@ def launch(bringup: str, checkpoint: Path, out: Path, deployments: int, domain: 
             '--param', 'sim_node:seed:=0']
     for p in params:
         argv += ['--param', p]
-    result = run_in_netns(argv, domain, timeout=600, cwd=REPO)
+    result = run_in_netns(argv, domain, timeout=600, env=product_env(), cwd=REPO)
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-6000:]
     assert 'Traceback' not in output, output[-6000:]
