@@ -9,7 +9,7 @@ takes a BC penalty off the critic's target as well,
 
 a' the target actor's smoothed action and a'_data the data's own action at s', both in the
 normalised units [-1, 1] and summed over the action's dimensions, as in CORL's implementation,
-whose actions are normalised: its per-dataset critic_beta (0.001 to 0.5) carry over. Where
+whose actions are normalised: the ReBRAC paper's grid (0 to 0.5) carries over. Where
 the data has no action at s' (an episode's last step) the target is TD3+BC's. The rest is TD3+BC's
 (learners/td3bc.py: its actor loss, LayerNorm critic, state and Buffer); ReBRAC's larger
 batches and deeper networks are settings, ReBRACConfig.batch_size and hidden.
