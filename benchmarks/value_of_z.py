@@ -311,6 +311,8 @@ def merge_files(parser: argparse.ArgumentParser, paths: list[Path], out: Path) -
     for path in paths:
         try:
             tasks = json.loads(path.read_text())['tasks']
+            if not isinstance(tasks, dict):
+                raise TypeError(f'its "tasks" is {tasks!r}, not a mapping')
         except (OSError, ValueError, KeyError, TypeError) as error:
             parser.error(f'--merge {path}: not a value_of_z results file ({error})')
         for name in SAC_TASKS:
@@ -321,7 +323,10 @@ def merge_files(parser: argparse.ArgumentParser, paths: list[Path], out: Path) -
     for name, task_parts in parts.items():
         try:
             result = merge_sac_results(task_parts)
-        except (ValueError, KeyError) as error:
+        except KeyError as error:
+            parser.error(f'--merge {name}: a part lacks the field {error}; pass the files '
+                         'value_of_z.py wrote')
+        except (ValueError, TypeError) as error:
             parser.error(f'--merge {name}: {error}')
         result['command'] = quoted_command('benchmarks/value_of_z.py', sys.argv[1:])
         record_task(out, name, result, 'benchmarks/value_of_z.py', sys.argv[1:])
