@@ -582,8 +582,14 @@ def test_signal_mid_deployment_leaves_a_valid_bag(tmp_path: Path, sig: str) -> N
         commander = start('commander', 'sim_nodes.random_commander', 'command_subscribers:=2')
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=100000',
                     'wait_for_subscribers:=3')
-        wait_for(lambda: log_has('logger', 'recording deployment 0'), 60, 'the recording')
-        spin_until(ex, lambda: len(states) > 100, 60, 'the states the logger records too')
+        # The logger's reader matches the simulator in its own time, and only states published
+        # after that are owed to its bag: count the watcher's from the logger's own match.
+        spin_until(ex, lambda: log_has('logger', 'recording deployment 0')
+                   and log_has('logger', '/joint_states: 1 publisher(s) matched'), 60,
+                   "the logger's recording")
+        matched_at = len(states)
+        spin_until(ex, lambda: len(states) > matched_at + 100, 60,
+                   'the states the logger records too')
         logger.send_signal(signal.{sig})
         assert logger.wait(timeout=20) == 0, 'logger rc'
         for p in (sim, commander):
