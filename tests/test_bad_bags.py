@@ -19,6 +19,7 @@ from cospa_core.tasks.registry import TASKS
 from cospa_ros import cli
 from cospa_ros.bag_format import BagError, read_archive, validate_archive, write_deployments
 from cospa_ros.bag_format.cdr import TYPESTORE
+from cospa_ros.bag_format.checks import format_time
 from cospa_ros.cli import bags as bags_cli
 from cospa_ros.contract import (
     COMMANDS_TOPIC,
@@ -181,7 +182,11 @@ FILE_DAMAGE = {
                               'metadata.yaml is missing', '--salvage'),
     'garbage bytes': (_garbage, 'corrupt', ''),
     'garbage metadata.yaml': (lambda bag: (bag / 'metadata.yaml').write_text(': : [\n'),
-                              'metadata.yaml is unreadable', ''),
+                              'metadata.yaml is not YAML', '--salvage'),
+    'empty metadata.yaml': (lambda bag: (bag / 'metadata.yaml').write_text(''),
+                            'metadata.yaml is empty', '--salvage'),
+    'metadata.yaml of something else': (lambda bag: (bag / 'metadata.yaml').write_text(
+        'name: notes\n'), 'no rosbag2_bagfile_information', '--salvage'),
     'not a bag': (lambda bag: (shutil.rmtree(bag), bag.mkdir(), (bag / 'notes.txt')
                                .write_text('hi')), 'not a bag directory', ''),
 }
@@ -269,7 +274,9 @@ def _long_archive(path):
     return task, make_archive(path, task, n=1)
 
 
-def test_salvage_truncated_bag_keeps_complete_episodes(tmp_path):
+def test_salvage_truncated_bag_keeps_complete_episodes(tmp_path, capsys):
+    """Salvage keeps the complete episodes before the cut, and says what it left out: where
+    the read stops, the open episode it drops and that episode's messages."""
     task, d = _long_archive(tmp_path / 'a')
     bag = tmp_path / 'a' / 'deployment_00000'
     mcap = next(bag.glob('*.mcap'))
@@ -282,10 +289,23 @@ def test_salvage_truncated_bag_keeps_complete_episodes(tmp_path):
     assert refused.value.problems[0].time_ns > max(int(max(t)) for t in kept_times if len(t))
     data = read_archive(tmp_path / 'a', salvage=True, cache=False, progress=False)
     kept = int(data.deployments.mask.any(-1).sum())
-    assert 0 < kept < 200 and data.salvaged == [bag]
+    assert 0 < kept < 200 and list(data.salvaged) == [bag]
     assert masked_equal(type(d)(*(x[:, :kept] for x in data.deployments)),
                         type(d)(*(x[:, :kept] for x in d)))
     assert np.isnan(data.deployments.hidden[0, kept:]).all()
+    raw = read_storage(bag, salvage=True)
+    states = raw.times[JOINT_STATES_TOPIC]
+    in_kept = int(data.deployments.mask[0].sum() + kept)  # an episode of k steps has k+1 states
+    note = data.salvaged[bag]
+    last = max(int(max(t)) for t in kept_times if len(t))
+    assert f'read up to bag time {format_time(last)}' in note
+    assert (f'kept episodes 0-{kept - 1}; dropped episode {kept}, open from bag time '
+            f'{format_time(int(states[in_kept]))}, with its messages') in note
+    assert f"'{JOINT_STATES_TOPIC}': {len(states) - in_kept}" in note
+    capsys.readouterr()
+    assert bags_cli.main(['validate', '--salvage', str(tmp_path / 'a')]) == 0
+    out = capsys.readouterr()
+    assert f'salvaged: {bag}: {note}' in out.err and '1 bag(s) salvaged' in out.out
 
 
 def test_salvage_bag_without_metadata_after_kill(tmp_path):

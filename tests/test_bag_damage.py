@@ -218,7 +218,7 @@ def _split_without_metadata(good, tmp_path, files: int):
 def test_salvage_reads_every_file_of_a_split_bag(good, tmp_path):
     archive, bag = _split_without_metadata(good, tmp_path, files=11)  # _10 sorts after _9
     data = read_archive(archive, salvage=True, cache=False, progress=False)
-    assert data.salvaged == [bag]
+    assert list(data.salvaged) == [bag]
     assert masked_equal(data.deployments, good[1])
 
 

@@ -157,7 +157,7 @@ def test_own_mcap_walker_matches_rosbags_reader(tmp_path):
     bag = tmp_path / 'a' / 'deployment_00000'
     raw = read_storage(bag, salvage=False)
     messages, rosbags_types, _ = read_bag(bag)
-    assert not raw.salvaged and raw.types == rosbags_types
+    assert raw.salvage_note is None and raw.types == rosbags_types
     for topic in raw.types:
         assert raw.times[topic].tolist() == [t for x, t, _ in messages if x == topic]
         assert [bytes(r) for r in raw.raws[topic]] == [r for x, _, r in messages if x == topic]

@@ -39,7 +39,7 @@ def test_the_shipped_archive_reads_as_pinned():
     data = read_archive(ARCHIVE, cache=False, progress=False)   # the whole archive: < 1 s
     assert data.task.name == 'goal2d' and data.deployment_ids == list(range(150))
     assert data.bags == [ARCHIVE / f'deployment_{i:05d}' for i in range(150)]
-    assert data.skipped == [] and data.salvaged == []
+    assert data.skipped == [] and data.salvaged == {}
     got = {name: _fingerprint(a) for name, a in data.deployments._asdict().items()}
     assert got == PINNED
     # The reference path (message by message) reads a shipped bag as the bulk path does.

@@ -1,4 +1,5 @@
 """Tasks and schedules against the paper's appendix; statistics; checkpoints; imports."""
+import hashlib
 import json
 import math
 import pkgutil
@@ -129,6 +130,15 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match='not a cospa checkpoint'):
         load_checkpoint(tmp_path)
+    # A cut-off arrays file whose checksum was rewritten to match is refused as unreadable.
+    save_checkpoint(path, trees, {'task': 'goal2d'})
+    cut = (path / 'arrays.npz').read_bytes()[:100]
+    (path / 'arrays.npz').write_bytes(cut)
+    meta = json.loads((path / 'checkpoint.json').read_text())
+    meta['arrays_sha256'] = hashlib.sha256(cut).hexdigest()
+    (path / 'checkpoint.json').write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=r'arrays.npz: unreadable arrays \(BadZipFile'):
+        load_checkpoint(path)
 
 
 # The modules that load MuJoCo when imported: the robots' models, MuJoCo's simulation, the legged

@@ -814,7 +814,7 @@ def test_kill_9_mid_deployment_leaves_a_salvageable_bag(tmp_path: Path) -> None:
     assert validate_archive(archive, salvage=True) == []
 
     data = read_archive(archive, salvage=True, cache=False, progress=False)
-    assert data.salvaged == [bag] and data.deployment_ids == [0]
+    assert list(data.salvaged) == [bag] and data.deployment_ids == [0]
     assert data.task.horizon == KILL_HORIZON and data.task.episodes_per_deployment \
         == KILL_EPISODES
     d = data.deployments

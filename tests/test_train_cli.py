@@ -72,6 +72,21 @@ def test_the_checkpoint_evaluates_with_the_schedules_z(robot_run, tmp_path):
     assert refused.returncode == 2 and 'does not record z' in refused.stderr
 
 
+def test_a_checkpoint_evaluated_on_another_tasks_archive_is_one_error_naming_both(robot_run):
+    """A goal1d (short) checkpoint on the shipped goal2d archive: one error that names the
+    checkpoint, the archive and both tasks, not one per bag that names neither."""
+    _, out = robot_run
+    checkpoint = out / 'checkpoints' / 'blind'
+    if not checkpoint.is_dir():
+        pytest.skip('the tiny budget left no healthy Blind seed')
+    shipped = REPO / 'bags' / 'goal2d'
+    refused = cospa('evaluate', checkpoint, '--bags', shipped)
+    assert refused.returncode == 2, refused.stderr
+    assert f"{checkpoint} was trained for task 'goal1d'" in refused.stderr
+    assert f"{shipped} holds deployments of task 'goal2d'" in refused.stderr
+    assert 'deployment_0000' not in refused.stderr and 'Traceback' not in refused.stderr
+
+
 def test_a_checkpoint_or_run_another_version_wrote_is_refused_or_left_out(robot_run,
                                                                            tmp_path):
     """checkpoint.json without a field this cospa reads: one error line naming it, exit 2.

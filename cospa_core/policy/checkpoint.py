@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -98,8 +99,10 @@ def load_checkpoint(path: Path | str, expect: Mapping[str, Any] | None = None
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             flat = {name: npz[name] for name in npz.files}
-    except ValueError as error:
-        raise CheckpointError(f'{arrays_path}: unreadable arrays ({error})') from None
+    except (ValueError, EOFError, OSError, zipfile.BadZipFile) as error:
+        raise CheckpointError(f'{arrays_path}: unreadable arrays ({type(error).__name__}: '
+                              f'{error}); restore the checkpoint from a copy, or retrain'
+                              ) from None
     manifest = meta.get('arrays', {})
     if not isinstance(manifest, dict) or set(manifest) != set(flat):
         raise CheckpointError(f'{path}: arrays {sorted(set(flat) ^ set(manifest))} do not '

@@ -24,7 +24,7 @@ from cospa_ros.bag_format.bag import LoadedBag, load_bag, task_difference
 from cospa_ros.bag_format.checks import BagProblem, Problems, strict
 from cospa_ros.contract import FORMAT_VERSION
 
-CACHE_VERSION = '4'  # bump when a change of the reader changes what it accepts
+CACHE_VERSION = '5'  # bump when a change of the reader changes what it accepts
 
 
 @dataclass
@@ -36,7 +36,7 @@ class ArchiveData:
     bags: list[Path]               # the bag of each deployment, in order
     skipped: list[BagProblem]      # problems of the bags left out (skip_bad)
     deployment_ids: list[int]
-    salvaged: list[Path]           # bags read up to their cut (salvage)
+    salvaged: dict[Path, str]      # bags read up to their cut (salvage): what each lost
 
 
 def find_bags(path: Path, problems: Problems | None = None) -> list[Path]:
@@ -193,7 +193,8 @@ def _assemble(loaded: list[LoadedBag], task: Task | None) -> ArchiveData | None:
                               arrays['next_obs'], arrays['mask'], arrays['terminal'],
                               arrays['hidden'])
     return ArchiveData(deployments, task, [x.path for x in good], skipped,
-                       [x.deployment_id for x in good], [x.path for x in good if x.salvaged])
+                       [x.deployment_id for x in good],
+                       {x.path: x.salvage_note for x in good if x.salvage_note})
 
 
 def _from_cache(key: str, bags: list[Path]) -> ArchiveData | None:
@@ -210,7 +211,8 @@ def _from_cache(key: str, bags: list[Path]) -> ArchiveData | None:
         return ArchiveData(deployments, task_from_dict(info['task']),
                            [Path(b) for b in info['good']],
                            [BagProblem.from_dict(p) for p in info['skipped']],
-                           info['deployment_ids'], [Path(b) for b in info['salvaged']])
+                           info['deployment_ids'],
+                           {Path(b): note for b, note in info['salvaged'].items()})
     except (KeyError, TypeError, ValueError):
         return None
 
@@ -219,4 +221,5 @@ def _to_cache(key: str, bags: list[Path], data: ArchiveData) -> None:
     bag_cache.save(key, data.deployments._asdict(), {
         'bags': [str(b) for b in bags], 'good': [str(b) for b in data.bags],
         'task': task_to_dict(data.task), 'skipped': [p.to_dict() for p in data.skipped],
-        'deployment_ids': data.deployment_ids, 'salvaged': [str(b) for b in data.salvaged]})
+        'deployment_ids': data.deployment_ids,
+        'salvaged': {str(b): note for b, note in data.salvaged.items()}})

@@ -73,7 +73,7 @@ class LoadedBag:
     counts: dict[str, int] = field(default_factory=dict)
     types: dict[str, str] = field(default_factory=dict)
     span_ns: tuple[int, int] | None = None
-    salvaged: bool = False
+    salvage_note: str | None = None  # what salvage kept and lost, None for a whole bag
     digest: bytes = b''  # sha256 of the step topics' messages: one recording, one digest
 
     def __post_init__(self) -> None:
@@ -173,7 +173,7 @@ def load_bag(bag: Path, task: Task | None, salvage: bool, bulk: bool) -> LoadedB
     raw = read_storage(bag, salvage, problems)
     if raw is None:
         return out
-    out.salvaged, out.types = raw.salvaged, raw.types
+    out.salvage_note, out.types = raw.salvage_note, raw.types
     out.counts = {topic: len(t) for topic, t in raw.times.items()}
     if spans := [(int(t[0]), int(t[-1])) for t in raw.times.values() if len(t)]:
         out.span_ns = min(a for a, _ in spans), max(b for _, b in spans)
@@ -196,14 +196,26 @@ def load_bag(bag: Path, task: Task | None, salvage: bool, bulk: bool) -> LoadedB
     out.digest = hashlib.sha256(b''.join(r for topic in _step_topics(out.task, out.counts)
                                          for r in raw.raws[topic])).digest()
     try:
-        arrays = _decode_and_check(problems, raw, events, out.task, salvage, bulk)
+        decoded = _decode_and_check(problems, raw, events, out.task, salvage, bulk)
     except Exception:
         if not found_undecodable(problems, raw):
             raise  # every message decodes: this is a bug of the reader, not of the bag
         return out
     if not problems:
-        out.arrays = arrays
+        out.arrays, cut_ns = decoded
+        if cut_ns is not None:
+            out.salvage_note = '; '.join(filter(None, (out.salvage_note, _dropped_episode(
+                raw, len(out.arrays['hidden']), cut_ns))))
     return out
+
+
+def _dropped_episode(raw: RawBag, kept: int, cut_ns: int) -> str:
+    """The open episode that salvage leaves out, and the messages that go with it."""
+    dropped = {topic: int((t >= cut_ns).sum()) for topic, t in raw.times.items()
+               if topic != EPISODE_TOPIC and (t >= cut_ns).any()}
+    kept_text = f'kept episodes 0-{kept - 1}; ' if kept else ''
+    return (f'{kept_text}dropped episode {kept}, open from bag time {format_time(cut_ns)}, '
+            f'with its messages {dropped}')
 
 
 def _float32_values(problems: Problems, topic: str, times: np.ndarray, values: np.ndarray,
@@ -216,8 +228,9 @@ def _float32_values(problems: Problems, topic: str, times: np.ndarray, values: n
 
 
 def _decode_and_check(problems: Problems, raw: RawBag, events: list, task: Task,
-                      salvage: bool, bulk: bool) -> dict | None:
-    """The deployment's [M, H, ...] arrays; None when the bag has problems."""
+                      salvage: bool, bulk: bool) -> tuple[dict, int | None] | None:
+    """The deployment's [M, H, ...] arrays and the time of the cut that salvage dropped an open
+    episode at (or None); None when the bag has problems."""
     times = {topic: raw.times[topic] for topic in _step_topics(task, {
         t: len(x) for t, x in raw.times.items()})}
     state_times = times[JOINT_STATES_TOPIC]
@@ -286,7 +299,7 @@ def _decode_and_check(problems: Problems, raw: RawBag, events: list, task: Task,
                      'episodes_per_deployment')
     if problems:
         return None
-    return _episode_arrays(episodes, states, commands, rewards, task)
+    return _episode_arrays(episodes, states, commands, rewards, task), cut_ns
 
 
 def _episode_arrays(episodes: list[Episode], states: RobotState, commands: np.ndarray,

@@ -32,7 +32,7 @@ def inspect_archive(path: Path, salvage: bool = False) -> dict:
         'duration_s': duration, 'deployment_duration_s': duration / len(loaded) if loaded else 0,
         'topics': dict(sorted(topics.items())),
         'hidden': hidden if any(z is not None for zs in hidden for z in zs) else None,
-        'salvaged': [str(x.path) for x in loaded if x.salvaged],
+        'salvaged': {str(x.path): x.salvage_note for x in loaded if x.salvage_note},
         'problems': [str(p) for x in loaded for p in x.problems],
     }
 
@@ -66,7 +66,8 @@ def format_inspection(info: dict) -> str:
         if len(info['hidden']) > 10:
             lines.append(f'  ... {len(info["hidden"]) - 10} more deployments')
     if info['salvaged']:
-        lines += ['', 'salvaged (read up to the cut):', *(f'  {b}' for b in info['salvaged'])]
+        lines += ['', 'salvaged (read up to the cut):',
+                  *(f'  {b}: {note}' for b, note in info['salvaged'].items())]
     if info['problems']:
         lines += ['', f'{len(info["problems"])} problem(s):',
                   *(f'  {p}' for p in info['problems'])]

@@ -22,10 +22,12 @@ import numpy as np
 import yaml
 import zstandard
 
-from cospa_ros.bag_format.checks import SALVAGE_HINT, Problems, strict
+from cospa_ros.bag_format.checks import SALVAGE_HINT, Problems, format_time, strict
 from cospa_ros.bag_format.writer import MCAP_MAGIC
 
 RECORD_HINT = 'record with the cospa logger or write_deployments (see docs/bag-format.md)'
+METADATA_HINT = ('restore metadata.yaml from a copy, or move it out of the bag and read the bag '
+                 'with --salvage (its episode events carry what salvage needs)')
 ROSBAG2_VERSIONS = range(1, 10)          # the metadata versions rosbag2 (and rosbags) know
 MAX_CHUNK_BYTES = 256 * 2**20            # a larger uncompressed size is damage, not data
 
@@ -53,7 +55,7 @@ class RawBag:
     metadata: dict[str, str] | None  # custom_data; None when metadata.yaml is missing
     files: list[str]                 # the .mcap files read, in order
     origin: dict[str, np.ndarray]    # per topic, the index in `files` of each message
-    salvaged: bool = False
+    salvage_note: str | None = None  # what a salvaged read holds instead of the whole bag
 
     def file_of(self, topic: str, index: int) -> str:
         """The file that holds message `index` of `topic`."""
@@ -190,8 +192,15 @@ class _Metadata:
 def _read_metadata(bag: Path, problems: Problems) -> _Metadata | None:
     """metadata.yaml, checked for what this reader relies on; None when it cannot be relied on."""
     try:
-        info = yaml.load((bag / 'metadata.yaml').read_text(),
-                         _YAML_LOADER)['rosbag2_bagfile_information']
+        document = yaml.load((bag / 'metadata.yaml').read_text(), _YAML_LOADER)
+    except Exception as error:  # noqa: BLE001 - bytes of any kind: a broken file, not a bug
+        return problems.add(None, None, f'metadata.yaml is not YAML: {type(error).__name__}: '
+                            f'{error}', METADATA_HINT)
+    if not isinstance(document, dict) or 'rosbag2_bagfile_information' not in document:
+        return problems.add(None, None, 'metadata.yaml is empty' if document is None else
+                            'metadata.yaml has no rosbag2_bagfile_information', METADATA_HINT)
+    try:
+        info = document['rosbag2_bagfile_information']
         version, storage = info['version'], info['storage_identifier']
         mode = info.get('compression_mode') or 'none'
         custom = {str(k): str(v) for k, v in (info.get('custom_data') or {}).items()}
@@ -263,7 +272,7 @@ def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> 
         files = [p.name for p in sorted(bag.glob('*.mcap'), key=_natural)]
     types: dict[str, str] = {}
     per_topic: dict[str, list[tuple[list[int], list[int], list[bytes], int]]] = {}
-    cut = None
+    cut, unread = None, []
     for i, name in enumerate(files):
         try:
             mcap = _read_mcap(bag / name)
@@ -281,7 +290,7 @@ def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> 
             if not salvage:
                 return problems.add(None, mcap.cut_ns, f'cut off mid-write or corrupt: '
                                     f'{mcap.cut}', SALVAGE_HINT)
-            cut, files = mcap.cut, files[:i + 1]
+            cut, unread, files = mcap.cut, files[i + 1:], files[:i + 1]
             break  # salvage keeps what precedes the first damage, never data past a hole
     times, published, raws, origin = _group(per_topic)
     if cut is not None and not any(len(t) for t in times.values()):
@@ -291,7 +300,20 @@ def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> 
                                                                       times):
         return None
     return RawBag(types, times, published, raws, custom, files, origin,
-                  salvaged=meta is None or cut is not None)
+                  _salvage_note(meta is None, cut, unread, times))
+
+
+def _salvage_note(no_metadata: bool, cut: str | None, unread: list[str],
+                  times: dict[str, np.ndarray]) -> str | None:
+    """What a salvaged read holds instead of the whole bag, for the user to weigh; None for a
+    whole bag."""
+    notes = ['no metadata.yaml: the identity is read from the episode events'] if no_metadata \
+        else []
+    if cut is not None:
+        last = max(int(t[-1]) for t in times.values() if len(t))
+        notes.append(f'{cut}: read up to bag time {format_time(last)}'
+                     + (f', {", ".join(unread)} not read' if unread else ''))
+    return '; '.join(notes) or None
 
 
 def _group(per_topic: dict[str, list[tuple[list[int], list[int], list[bytes], int]]]
@@ -322,12 +344,13 @@ def _agrees_with_metadata(problems: Problems, meta: _Metadata, types: dict[str, 
         if listed is None or stored is None:
             where = 'metadata.yaml' if listed is None else 'the storage'
             problems.add(topic, None, f'topic {topic} is missing from {where}', 'metadata.yaml '
-                         'and the .mcap files disagree; restore the bag from a copy, or delete '
-                         'metadata.yaml and read it with --salvage')
+                         'and the .mcap files disagree; restore the bag from a copy, or move '
+                         'metadata.yaml out of the bag and read it with --salvage')
         elif listed != (stored, count):
             problems.add(topic, None, f'metadata.yaml says {listed[1]} messages of {listed[0]}; '
                          f'the storage holds {count} of {stored}', 'restore the bag from a '
-                         'copy, or delete metadata.yaml and read it with --salvage')
+                         'copy, or move metadata.yaml out of the bag and read it with '
+                         '--salvage')
     stored_total = sum(len(t) for t in times.values())
     if len(problems) == found and meta.total != stored_total:
         problems.add(None, None, f'metadata.yaml says {meta.total} messages; the storage holds '

@@ -103,7 +103,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                           'default: the task recorded in the bags')
     validate.add_argument('--salvage', action='store_true',
                           help='read cut-off bags (no metadata.yaml, or an mcap cut mid-write) '
-                          'up to their last complete chunk, keeping complete episodes')
+                          'up to their last complete chunk, keeping complete episodes; each '
+                          'salvaged bag is listed with the time it is read to and the episode '
+                          'and messages it loses')
     validate.set_defaults(func=run_validate)
 
     inspect = actions.add_parser(
@@ -283,7 +285,11 @@ def run_validate(args: argparse.Namespace) -> int:
                                 salvage=args.salvage)
     if problems:
         raise BagError(problems)
-    print(f'{args.dir}: OK')
+    salvaged = inspect_archive(args.dir, salvage=True)['salvaged'] if args.salvage else {}
+    for bag, note in salvaged.items():
+        print(f'salvaged: {bag}: {note}', file=sys.stderr)
+    print(f'{args.dir}: OK' + (f' ({len(salvaged)} bag(s) salvaged: only what they kept is '
+                              'read)' if salvaged else ''))
     return 0
 
 

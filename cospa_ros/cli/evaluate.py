@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cospa_core.tasks.interface import Task
 from cospa_ros.cli.train import read_archives
 from cospa_ros.cli.usage import UsageError, check_writable, task_named
 
@@ -47,15 +48,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         require_evaluator(task, '`cospa evaluate`')
     except ValueError as error:
         raise UsageError(f'{args.checkpoint}: {error}') from None
-    args.task = task  # every archive read below must hold the checkpoint's task
     if args.bags:  # another archive: all of it provides contexts
-        _, parts = read_archives(args.bags, args)
+        parts = _archives_of_task(args.bags, args, task)
         held = join(parts)
     else:  # the training archives' held-out deployments, as in training
         archives = meta.get('archives') or []
         if not archives:
             raise UsageError(f'{args.checkpoint} records no training archive; pass --bags')
-        _, parts = read_archives([Path(a) for a in archives], args)
+        parts = _archives_of_task([Path(a) for a in archives], args, task)
         try:
             held = split(parts, config.train_fraction)[1]
         except ValueError as error:
@@ -94,6 +94,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         args.out.write_text(json.dumps(report, indent=1))
         print(f'wrote {args.out}')
     return 0
+
+
+def _archives_of_task(paths: list[Path], args: argparse.Namespace, task: Task) -> list:
+    """The archives' deployments, read as recorded and then held to the checkpoint's task, so
+    that a mismatch is one error naming both rather than one per bag."""
+    from cospa_ros.bag_format.bag import task_difference
+    args.task = None
+    recorded, parts = read_archives(paths, args)
+    if recorded != task:  # the same name can be another horizon or schedule: say which
+        detail = f' ({task_difference(task, recorded)})' if recorded.name == task.name else ''
+        raise UsageError(
+            f'{args.checkpoint} was trained for task {task.name!r}, and '
+            f'{", ".join(map(str, paths))} holds deployments of task {recorded.name!r}{detail}: '
+            f'evaluate it on an archive recorded for that task, or evaluate a checkpoint '
+            'trained on this archive')
+    return parts
 
 
 def register(commands: argparse._SubParsersAction) -> None:

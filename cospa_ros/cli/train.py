@@ -140,6 +140,8 @@ def read_archives(paths: list[Path], args: argparse.Namespace,
                                train_fraction=train_fraction)
         for problem in archive.skipped:
             print(f'skipped: {problem}', file=sys.stderr)
+        for bag, note in archive.salvaged.items():
+            print(f'salvaged: {bag}: {note}', file=sys.stderr)
         if task is not None and archive.task != task:
             raise UsageError(f'{path}: its task {archive.task.name!r} differs from that of '
                              f'{paths[0]} ({task.name!r}); train archives of one task together')
