@@ -187,7 +187,12 @@ def configure_controller(settings: PolicySettings, log: Log) -> PolicyController
     if settings.context_bag and policy.uses_context:
         try:
             context = context_codes_from_archive(policy, settings.context_bag)
-        except (BagError, ValueError) as error:
+        except BagError as error:  # its hints are the CLI's: say what the node can take
+            raise ConfigureError(f'context_bag refused: {error}\nthe node reads whole bags '
+                                 'only, without salvage: give context_bag an archive that '
+                                 '`cospa bags validate` accepts, restoring the bag named above '
+                                 'or moving it out') from None
+        except ValueError as error:
             raise ConfigureError(f'context_bag refused: {error}') from None
     policy.warm_up()
     controller = make_controller(policy, log, lockstep=settings.lockstep,

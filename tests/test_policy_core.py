@@ -717,3 +717,23 @@ def test_a_control_rate_episode_is_encoded_as_the_bag_reader_reads_it(tmp_path, 
                      np.allclose(task.action(np.float32(command)), a, atol=1e-6)]
             np.testing.assert_allclose(policy.seen[acted[0] - 1], obs[k], rtol=1e-6,
                                        atol=1e-6)
+
+
+def test_a_damaged_context_bag_is_refused_with_what_the_node_can_take(
+        tiny_goal1d_cospa, short_goal1d, tmp_path) -> None:
+    """The bag reader's hint is the CLI's (--salvage); the node, which has no salvage, says
+    what it can take instead, beside the bag and the damage."""
+    from cospa_ros.bag_format import write_deployments
+    from cospa_ros.policy_core import ConfigureError, PolicySettings, configure_controller
+    task, _, deployments = short_goal1d
+    archive = tmp_path / 'context'
+    write_deployments(deployments.select(np.arange(2)), task, archive, progress=False)
+    bag = archive / 'deployment_00001'
+    mcap = next(bag.glob('*.mcap'))
+    mcap.write_bytes(mcap.read_bytes()[:mcap.stat().st_size // 2])
+    with pytest.raises(ConfigureError) as refused:
+        configure_controller(PolicySettings(checkpoint=str(tiny_goal1d_cospa),
+                                            context_bag=str(archive)), logging.getLogger('t'))
+    message = str(refused.value)
+    assert str(bag) in message and 'cut off mid-write or corrupt' in message
+    assert 'the node reads whole bags only, without salvage' in message
