@@ -322,6 +322,22 @@ def test_salvage_bag_without_metadata_after_kill(tmp_path):
                         type(d)(*(x[:, :kept] for x in d)))
 
 
+@pytest.mark.parametrize('cut', [10, 100])
+def test_a_cut_after_the_last_chunk_is_timed_at_the_end_of_its_data(good, tmp_path, cut):
+    """A bag whose footer or index is cut holds every message: the error's time is its last
+    one, not the start of the chunk before the damage."""
+    from cospa_ros.bag_format.storage import read_storage
+    archive = shutil.copytree(good[0], tmp_path / 'a')
+    mcap = next((archive / BAG).glob('*.mcap'))
+    mcap.write_bytes(mcap.read_bytes()[:-cut])
+    with pytest.raises(BagError, match='cut off|without its footer') as refused:
+        read_archive(archive, cache=False, progress=False)
+    kept = read_storage(archive / BAG, salvage=True).times.values()
+    whole = read_storage(good[0] / BAG, salvage=False).times.values()
+    assert sum(map(len, kept)) == sum(map(len, whole))
+    assert refused.value.problems[0].time_ns == max(int(max(t)) for t in whole if len(t))
+
+
 def test_cli_reports_without_traceback(good, tmp_path, capsys):
     """A few runs in a real process (each imports jax: about 2 s), the rest in this one."""
     assert run_bags_cli('validate', good[0]).returncode == 0

@@ -71,7 +71,9 @@ class _Mcap:
     # id -> the log times, publish times and bytes of its messages
     messages: dict[int, tuple[list[int], list[int], list[bytes]]] = field(default_factory=dict)
     cut: str | None = None        # why it stopped early; None when read to its footer
-    cut_ns: int | None = None     # the first time of the chunk where it stopped, when known
+    # Where it stopped: the first time of the chunk it stopped in, or the last time of the
+    # complete chunk before the record it stopped at; None when no chunk header was read.
+    cut_ns: int | None = None
 
 
 def _string(buf: bytes, pos: int, end: int) -> tuple[str, int]:
@@ -168,6 +170,7 @@ def _read_mcap(path: Path) -> _Mcap:
             if op == 0x06:
                 records = _chunk_records(data, body, end)
                 _walk(records, 0, len(records), mcap)
+                mcap.cut_ns = _CHUNK.unpack_from(data, body)[1]  # what follows is after it
             elif op in (0x03, 0x04, 0x05):
                 _walk(data, pos, end, mcap)
             elif op == 0x02:
