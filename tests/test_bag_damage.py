@@ -115,6 +115,9 @@ def test_damaged_storage_is_a_problem_of_its_bag(good, tmp_path, name, capsys):
         read_archive(archive, cache=False, progress=False)
     assert [p.bag for p in info.value.problems] == [bag]
     assert f'{BAG}.mcap' in str(info.value)
+    # The hint offers salvage only where it would keep something.
+    assert ('--salvage' if salvaged == 'whole' else 'salvage would keep nothing') in \
+        info.value.problems[0].hint
     data = read_archive(archive, skip_bad=True, cache=False, progress=False)
     assert data.deployment_ids == [0, 2]
     assert validate_archive(archive) == info.value.problems

@@ -26,6 +26,8 @@ from cospa_ros.bag_format.checks import SALVAGE_HINT, Problems, format_time, str
 from cospa_ros.bag_format.writer import MCAP_MAGIC
 
 RECORD_HINT = 'record with the cospa logger or write_deployments (see docs/bag-format.md)'
+NOTHING_TO_SALVAGE = ('no complete chunk comes before the damage, so salvage would keep '
+                      'nothing: restore the bag from a copy, or leave it out (--skip-bad)')
 METADATA_HINT = ('restore metadata.yaml from a copy, or move it out of the bag and read the bag '
                  'with --salvage (its episode events carry what salvage needs)')
 ROSBAG2_VERSIONS = range(1, 10)          # the metadata versions rosbag2 (and rosbags) know
@@ -291,14 +293,15 @@ def read_storage(bag: Path, salvage: bool, problems: Problems | None = None) -> 
             per_topic.setdefault(topic, []).append((*mcap.messages[channel], i))
         if mcap.cut is not None:
             if not salvage:
+                kept = any(len(ts) for parts in per_topic.values() for ts, *_ in parts)
                 return problems.add(None, mcap.cut_ns, f'cut off mid-write or corrupt: '
-                                    f'{mcap.cut}', SALVAGE_HINT)
+                                    f'{mcap.cut}', SALVAGE_HINT if kept else NOTHING_TO_SALVAGE)
             cut, unread, files = mcap.cut, files[i + 1:], files[:i + 1]
             break  # salvage keeps what precedes the first damage, never data past a hole
     times, published, raws, origin = _group(per_topic)
     if cut is not None and not any(len(t) for t in times.values()):
         return problems.add(None, None, f'no complete messages to salvage: {cut}',
-                            'the file holds no complete chunk; re-record')
+                            NOTHING_TO_SALVAGE)
     if meta is not None and cut is None and not _agrees_with_metadata(problems, meta, types,
                                                                       times):
         return None
