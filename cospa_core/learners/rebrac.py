@@ -7,12 +7,15 @@ takes a BC penalty off the critic's target as well,
 
     y = r + gamma (min Q'(s', a') - critic_beta |a' - a'_data|^2),
 
-a' the target actor's smoothed action and a'_data the data's own action at s', both in the
-normalised units [-1, 1] and summed over the action's dimensions, as in CORL's implementation,
-whose actions are normalised: the ReBRAC paper's grid (0 to 0.5) carries over. Where
-the data has no action at s' (an episode's last step) the target is TD3+BC's. The rest is TD3+BC's
-(learners/td3bc.py: its actor loss, LayerNorm critic, state and Buffer); ReBRAC's larger
-batches and deeper networks are settings, ReBRACConfig.batch_size and hidden.
+a' the target actor's action (smoothed where policy_noise > 0) and a'_data the data's own
+action at s', both in the normalised units [-1, 1] and summed over the action's dimensions, as
+in CORL's implementation, whose actions are normalised: the ReBRAC paper's grid (0 to 0.5)
+carries over. Where the data has no action at s' (an episode's last step) the target is
+TD3+BC's. The rest is TD3+BC's (learners/td3bc.py: its actor loss, LayerNorm critic, state
+and Buffer), so this is TD3+BC with ReBRAC's critic penalty: CORL's ReBRAC also has an actor
+BC term of its own beta against min(Q1, Q2), target smoothing, 3 layers, batches of 1024 and
+a learning rate of 1e-3, of which the last four are settings here (policy_noise, hidden,
+batch_size, the learning rates).
 """
 from __future__ import annotations
 
