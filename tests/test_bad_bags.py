@@ -338,6 +338,25 @@ def test_a_cut_after_the_last_chunk_is_timed_at_the_end_of_its_data(good, tmp_pa
     assert refused.value.problems[0].time_ns == max(int(max(t)) for t in whole if len(t))
 
 
+def test_the_trainer_records_the_bags_it_skipped_and_salvaged(good, tmp_path, capsys):
+    """`cospa train --skip-bad --salvage` prints each bag it left out or salvaged, and hands
+    the same lines to the run's metrics.json."""
+    import argparse
+
+    from cospa_ros.cli.train import read_archives
+    archive = _broken_archive(good, tmp_path / 'a', 'deleted metadata.yaml')
+    broken = _broken_archive(good, tmp_path / 'b', 'NaN reward')
+    args = argparse.Namespace(task=None, skip_bad=True, salvage=True, quiet=True)
+    _, parts, left_out = read_archives([archive, broken], args)
+    assert [p.shape[0] for p in parts] == [3, 2]
+    assert left_out['bags_salvaged'] == {
+        str(archive / BAG): 'no metadata.yaml: the identity is read from the episode events'}
+    assert len(left_out['bags_skipped']) == 1 and str(broken / BAG) in left_out['bags_skipped'][0]
+    err = capsys.readouterr().err
+    assert f'salvaged: {archive / BAG}: no metadata.yaml' in err
+    assert f'skipped: {left_out["bags_skipped"][0]}' in err
+
+
 def test_cli_reports_without_traceback(good, tmp_path, capsys):
     """A few runs in a real process (each imports jax: about 2 s), the rest in this one."""
     assert run_bags_cli('validate', good[0]).returncode == 0

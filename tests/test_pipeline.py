@@ -370,7 +370,9 @@ def test_the_report_opens_in_a_browser_with_every_plot_and_method(tiny_run, tmp_
     write_run(tmp_path / 'runs' / 'simulated', task, results, config)
     field = {name: dataclasses.replace(r, open_loop=None, closed_loop=None)
              for name, r in results.items() if name != 'oracle'}
-    write_run(tmp_path / 'runs' / 'field', task, field, config)
+    salvaged = {'archive/deployment_00003': 'kept episodes 0-4; dropped episode 5, open from '
+                'bag time 9.200000 s, with its messages {...}'}
+    write_run(tmp_path / 'runs' / 'field', task, field, config, {'bags_salvaged': salvaged})
     page = tmp_path / 'report.html'
     made = subprocess.run([sys.executable, '-m', 'cospa_ros.cli', 'report', str(tmp_path / 'runs'),
                            '-o', str(page)], capture_output=True, text=True, timeout=120)
@@ -401,3 +403,6 @@ def test_the_report_opens_in_a_browser_with_every_plot_and_method(tiny_run, tmp_
     assert 'return (mean ± 95% CI)' in sections['simulated']
     assert 'return (mean ± 95% CI)' not in sections['field']       # no z: the diagnostics
     assert '<td>COSPA</td>' in sections['field'] and '<td>Blind</td>' in sections['field']
+    # What the trainer left out of a run's archives is on its section, and only there.
+    assert ('<li>salvaged: archive/deployment_00003: kept episodes 0-4; dropped episode 5'
+            in sections['field']) and 'skipped or salvaged' not in sections['simulated']

@@ -111,8 +111,13 @@ def _run_section(run: Path, metrics: dict, base: Path) -> str:
     size = (f'{shape[0]} deployments of {shape[1]} episodes of {shape[2]} steps; '
             if shape else '')
     plots = ''.join(_figure(png) for png in sorted(run.glob('*.png')))
+    left_out = [f'skipped: {problem}' for problem in metrics.get('bags_skipped') or []] + [
+        f'salvaged: {bag}: {note}' for bag, note in (metrics.get('bags_salvaged') or {}).items()]
+    left_out_text = ('<p class="note">Bags skipped or salvaged:</p><ul class="note">'
+                     + ''.join(f'<li>{html.escape(line)}</li>' for line in left_out) + '</ul>'
+                     if left_out else '')
     return (f'<section><h2>{html.escape(task)}: {name}</h2><p class="note">{size}{source}</p>'
-            f'{_results_table(metrics)}{plots}</section>')
+            f'{left_out_text}{_results_table(metrics)}{plots}</section>')
 
 
 def _aggregate_section(runs: dict[str, dict[str, Any]]) -> str:

@@ -101,7 +101,7 @@ def _archives_of_task(paths: list[Path], args: argparse.Namespace, task: Task) -
     that a mismatch is one error naming both rather than one per bag."""
     from cospa_ros.bag_format.bag import task_difference
     args.task = None
-    recorded, parts = read_archives(paths, args)
+    recorded, parts, _ = read_archives(paths, args)  # what it left out, it printed
     if recorded != task:  # the same name can be another horizon or schedule: say which
         detail = f' ({task_difference(task, recorded)})' if recorded.name == task.name else ''
         raise UsageError(

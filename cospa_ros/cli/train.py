@@ -97,9 +97,11 @@ def _methods(text: str | None, deployments) -> tuple[str, ...]:
 
 
 def _fit_and_report(task, deployments, config, methods, args, out: Path,
-                    archives: list[str], replace: bool = False) -> dict:
+                    archives: list[str], left_out: dict | None = None,
+                    replace: bool = False) -> dict:
     """Train, then write the run to `out` (with `replace`, the run there is deleted first,
-    once training has succeeded: an interrupted demo keeps the last one)."""
+    once training has succeeded: an interrupted demo keeps the last one). `left_out`: what
+    read_archives left out of the archives, which the run records."""
     from cospa_core.analysis.html_report import write_report
     from cospa_core.analysis.report import format_table, write_run
     from cospa_core.training.parallel import fit_in_parallel
@@ -113,7 +115,7 @@ def _fit_and_report(task, deployments, config, methods, args, out: Path,
     shape = [sum(p.shape[0] for p in parts), *parts[0].shape[1:]]  # no copy of the data
     metrics = write_run(out, task, results, config, {
         'archives': archives, 'train_seconds': time.perf_counter() - start,
-        'deployments': list(shape)})
+        'deployments': list(shape), **(left_out or {})})
     write_report(out, out / 'report.html')
     print()
     print(format_table(metrics))
@@ -123,8 +125,10 @@ def _fit_and_report(task, deployments, config, methods, args, out: Path,
 
 def read_archives(paths: list[Path], args: argparse.Namespace,
                    train_fraction: float | None = None):
-    """(task, [Deployments] one per archive) of archives that must hold the same task; with
-    `train_fraction`, each must have enough deployments to split (a BagError naming it)."""
+    """(task, [Deployments] one per archive, what was left out) of archives that must hold the
+    same task; with `train_fraction`, each must have enough deployments to split (a BagError
+    naming it). What was left out: the bags skipped (--skip-bad) and salvaged (--salvage),
+    each with why, for the run to record."""
     from cospa_ros.bag_format import read_archive
     resolved = [p.resolve() for p in paths]
     for i, a in enumerate(resolved):
@@ -133,21 +137,23 @@ def read_archives(paths: list[Path], args: argparse.Namespace,
                 raise UsageError(f'--bags {paths[i]} overlaps --bags {paths[resolved.index(b)]}: '
                                  'each bag must be in one archive, or its deployments would '
                                  'train in one and be held out in the other')
-    task, parts = None, []
+    task, parts, left_out = None, [], {'bags_skipped': [], 'bags_salvaged': {}}
     for path in paths:
         archive = read_archive(path, task=args.task, skip_bad=args.skip_bad,
                                salvage=args.salvage, progress=not args.quiet,
                                train_fraction=train_fraction)
         for problem in archive.skipped:
             print(f'skipped: {problem}', file=sys.stderr)
+            left_out['bags_skipped'].append(str(problem))
         for bag, note in archive.salvaged.items():
             print(f'salvaged: {bag}: {note}', file=sys.stderr)
+            left_out['bags_salvaged'][str(bag)] = note
         if task is not None and archive.task != task:
             raise UsageError(f'{path}: its task {archive.task.name!r} differs from that of '
                              f'{paths[0]} ({task.name!r}); train archives of one task together')
         task = archive.task
         parts.append(archive.deployments)
-    return task, parts
+    return task, parts, left_out
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -159,14 +165,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         new_run_dir(args.out)
     if isinstance(args.task, str):
         args.task = task_named(args.task)
-    task, parts = read_archives(args.bags, args, PipelineConfig.train_fraction)
+    task, parts, left_out = read_archives(args.bags, args, PipelineConfig.train_fraction)
     config = config_from_args(args, task)
     methods = _methods(args.methods, parts)
     out = args.out or new_run_dir(
         Path('runs') / f'{task.name}-{time.strftime("%Y%m%d-%H%M%S")}')
     try:
         _fit_and_report(task, parts if len(parts) > 1 else parts[0], config, methods, args, out,
-                        [str(p.resolve()) for p in args.bags], replace=replace)
+                        [str(p.resolve()) for p in args.bags], left_out, replace=replace)
     except ValueError as error:  # data that cannot be trained as asked (episodes too short
         # for a baseline's inference window, too few to evaluate after N_c), or a bug: the
         # traceback goes to a file, as for an internal error
