@@ -1,7 +1,7 @@
 """Messages <-> observation and action vectors: the one conversion for bags and live nodes.
 
 The bag reader and the policy node both call these functions, so training and deployment can
-never disagree on what a state is. A state is the task's JointState arrays, in
+never disagree on what a state is. A state is the task's JointState arrays, picked by name in
 `task.joint_names` order, plus Odometry for a floating base (`robot_state`); the task's own
 `observation` turns states into the policy's input (the point masses: the position alone).
 """
@@ -27,28 +27,43 @@ def check_joint_names(names: Sequence[str], task: Task) -> None:
                      f'expected {expected}, in this order')
 
 
+def task_joint_indices(names: Sequence[str], task: Task) -> np.ndarray:
+    """Where each of the task's joints is in a JointState's `names`: a robot's driver (as
+    ros2_control's joint_state_broadcaster) publishes all its joints, in an order of its own.
+    Raises ValueError when a task joint is missing or a name repeats."""
+    got = list(names)
+    repeated = sorted({n for n in got if got.count(n) > 1})
+    missing = [n for n in task.joint_names if n not in got]
+    if repeated or missing:
+        what = f'repeat {repeated}' if repeated else f'lack the task\'s joints {missing}'
+        raise ValueError(f'joint names {got} {what}: task {task.name!r} needs each of '
+                         f'{list(task.joint_names)} once')
+    return np.array([got.index(n) for n in task.joint_names], int)
+
+
 def robot_state(names: Sequence[str], position: np.ndarray, velocity: np.ndarray | None,
                 odometry: np.ndarray | None, task: Task) -> RobotState:
-    """The checked float64 arrays [..., n] of JointState (and Odometry) messages.
+    """The checked float64 arrays [..., n] of JointState (and Odometry) messages, the task's
+    joints picked by name, in the task's order (other joints are left out).
 
     `velocity` may be None or empty unless the task uses it; `odometry` [..., 13] (pose, then
     twist, as cospa_core.tasks.legged.odometry_of lays it out) is required for a floating base
     and ignored otherwise. Raises ValueError naming what is wrong.
     """
-    check_joint_names(names, task)
+    index = task_joint_indices(names, task)
     position = np.asarray(position, np.float64)
-    joints, batch = len(task.joint_names), position.shape[:-1]
-    if position.shape[-1] != joints:
-        raise ValueError(f'JointState has {position.shape[-1]} positions for {joints} names; '
+    named, batch = len(names), position.shape[:-1]
+    if position.shape[-1] != named:
+        raise ValueError(f'JointState has {position.shape[-1]} positions for {named} names; '
                          'the arrays must have equal length')
     velocity = (np.zeros((*batch, 0)) if velocity is None else np.asarray(velocity, np.float64))
-    allowed = (joints,) if task.needs_velocity else (0, joints)
+    allowed = (named,) if task.needs_velocity else (0, named)
     if velocity.shape[-1] not in allowed:
         need = 'needs one per joint' if task.needs_velocity else 'takes none or one per joint'
-        raise ValueError(f'JointState has {velocity.shape[-1]} velocities for {joints} names; '
+        raise ValueError(f'JointState has {velocity.shape[-1]} velocities for {named} names; '
                          f'task {task.name!r} {need}')
-    if not task.needs_velocity:
-        velocity = np.zeros((*batch, 0))
+    position = position[..., index]
+    velocity = velocity[..., index] if task.needs_velocity else np.zeros((*batch, 0))
     if not task.needs_odometry:
         return RobotState(position, velocity, np.zeros((*batch, 0)))
     if odometry is None or np.shape(odometry)[-1] != ODOMETRY_DIM:

@@ -93,6 +93,14 @@ def _names(names):
     return change
 
 
+def _as_a_driver_publishes(msg, index):
+    """The robot's joints in an order of its driver's, beside one the task leaves out (NaN)."""
+    msg.name = ['gripper', *msg.name[::-1]]
+    msg.position = np.concatenate([[np.nan], msg.position[::-1]])
+    if len(msg.velocity):
+        msg.velocity = np.concatenate([[np.nan], msg.velocity[::-1]])
+
+
 def _stamps_back(msg, index):
     if index == 3:
         msg.header.stamp.sec, msg.header.stamp.nanosec = 0, 1
@@ -151,9 +159,9 @@ REWRITES = {  # name: (edit, text the error must hold, topic it must name or Non
     'inf state': (_edit_messages(JOINT_STATES_TOPIC, _set('position', np.inf)),
                   'NaN, infinite or beyond-float32', JOINT_STATES_TOPIC),
     'wrong joint names': (_edit_messages(JOINT_STATES_TOPIC, _names(['a', 'b'])),
-                          'different joints', JOINT_STATES_TOPIC),
-    'swapped joint order': (_edit_messages(JOINT_STATES_TOPIC, _names(['y', 'x'])),
-                            'wrong order', JOINT_STATES_TOPIC),
+                          "lack the task's joints", JOINT_STATES_TOPIC),
+    'a joint repeated': (_edit_messages(JOINT_STATES_TOPIC, _names(['x', 'x'])),
+                         "repeat ['x']", JOINT_STATES_TOPIC),
     'joint names change': (_edit_messages(JOINT_STATES_TOPIC,
                                           lambda msg, i: i == 7 and _names(['y', 'x'])(msg, i)),
                            'joint names change', JOINT_STATES_TOPIC),
@@ -221,6 +229,20 @@ def test_bad_messages_and_metadata(good, tmp_path, name):
         assert any(p.time_ns is not None for p in problems) or name in (
             'missing topic', 'wrong type', 'topic without messages')
     assert validate_archive(archive) == info.value.problems      # the same checks
+
+
+@pytest.mark.parametrize('bulk', [True, False])
+def test_a_drivers_joint_order_and_extra_joints_read_as_the_tasks(good, tmp_path, bulk):
+    """JointStates as ros2_control's joint_state_broadcaster publishes them, every joint of
+    the robot in its own order: the task's joints are picked by name, and the deployment reads
+    exactly as the bag in the task's order."""
+    archive = tmp_path / 'a'
+    shutil.copytree(good[0], archive)
+    shutil.rmtree(archive / BAG)
+    rewrite_bag(good[0] / BAG, archive / BAG,
+                _edit_messages(JOINT_STATES_TOPIC, _as_a_driver_publishes))
+    data = read_archive(archive, cache=False, progress=False, bulk=bulk)
+    assert masked_equal(data.deployments, good[1])
 
 
 @pytest.mark.parametrize('name', sorted(FILE_DAMAGE))
@@ -369,7 +391,7 @@ def test_cli_reports_without_traceback(good, tmp_path, capsys):
     assert 'Traceback' not in result.stderr + result.stdout
 
     assert bags_cli.main(['inspect', str(good[0])]) == 0
-    for i, name in enumerate(['swapped joint order', 'NaN reward', 'deleted metadata.yaml']):
+    for i, name in enumerate(['wrong joint names', 'NaN reward', 'deleted metadata.yaml']):
         archive = _broken_archive(good, tmp_path / str(i), name)
         capsys.readouterr()
         assert bags_cli.main(['validate', str(archive)]) == 2

@@ -44,6 +44,7 @@ from cospa_ros.contract import (
 )
 from cospa_ros.observations import (
     action_from_command,
+    check_joint_names,
     command_from_action,
     joint_state_arrays,
     robot_state,
@@ -224,10 +225,18 @@ def test_observation_conversion_checks_names():
     states = robot_state(names, position, velocity, None, task)
     obs = task.observation(states, np.zeros((2, 2)))
     assert obs.dtype == np.float32 and obs.shape == (3, 2)
-    with pytest.raises(ValueError, match=r"wrong order.*expected \['x', 'y'\]"):
-        robot_state(['y', 'x'], position, None, None, task)
+    # A driver's own order, and joints the task leaves out: the task's are picked by name.
+    driver = np.concatenate([position[:, ::-1] * [1, 2], np.full((3, 1), np.nan)], 1)
+    picked = robot_state(['y', 'x', 'gripper'], driver, None, None, task)
+    np.testing.assert_array_equal(picked.position, position * [2, 1])
+    with pytest.raises(ValueError, match=r"lack the task's joints \['x'\].*each of \['x', 'y'\]"):
+        robot_state(['y', 'a'], position, None, None, task)
+    with pytest.raises(ValueError, match=r"repeat \['x'\]"):
+        robot_state(['x', 'x', 'y'], driver, None, None, task)
+    with pytest.raises(ValueError, match='wrong order'):       # the metadata's list is exact
+        check_joint_names(['y', 'x'], task)
     with pytest.raises(ValueError, match='different joints'):
-        robot_state(['a', 'b'], position, None, None, task)
+        check_joint_names(['a', 'b'], task)
     with pytest.raises(ValueError, match='expects 2'):
         action_from_command([0.1], task)
     assert command_from_action(np.zeros(2, np.float32), task).dtype == np.float64

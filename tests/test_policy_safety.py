@@ -68,7 +68,7 @@ def warnings(caplog: pytest.LogCaptureFixture) -> list[str]:
 
 
 def test_each_new_drop_reason_is_logged_at_once_then_throttled_per_reason(caplog) -> None:
-    """130 NaN states, then 100 of joints ['a', 'b'] and 20 of ['y', 'x'] within a second:
+    """130 NaN states, then 100 of joints ['a', 'b'] and 20 of ['x', 'x'] within a second:
     each reason is warned of once (a count of all drops logged at the 1st, 2nd, 4th ... drop
     left the two wrong namings unsaid); 5 s on, a reason is logged again with its count."""
     c = controller(Fixed(), lockstep=False, state_timeout=10.0)
@@ -78,15 +78,15 @@ def test_each_new_drop_reason_is_logged_at_once_then_throttled_per_reason(caplog
         for k in range(100):
             c.on_state(['a', 'b'], [0.0, 0.0], [], MS + k * 1000)
         for k in range(20):
-            c.on_state(['y', 'x'], [0.0, 0.0], [], 2 * MS + k * 1000)
+            c.on_state(['x', 'x'], [0.0, 0.0], [], 2 * MS + k * 1000)
     said = warnings(caplog)
     assert len(said) == 3 and c.dropped_states == 250, said
     assert 'NaN' in said[0] and '(1 so far)' in said[0]
-    assert "['a', 'b'] are different joints" in said[1] and '(131 so far)' in said[1]
-    assert "['y', 'x'] are the right joints in the wrong order" in said[2]
+    assert "['a', 'b'] lack the task's joints ['x', 'y']" in said[1] and '(131 so far)' in said[1]
+    assert "['x', 'x'] repeat ['x']" in said[2]
     status = c.status(2 * MS)
-    assert status.invalid_state.startswith("joint names ['y', 'x']")
-    assert "invalid state: joint names ['y', 'x']" in status.conditions[0]
+    assert status.invalid_state.startswith("joint names ['x', 'x']")
+    assert "invalid state: joint names ['x', 'x']" in status.conditions[0]
     caplog.clear()
     with caplog.at_level(logging.WARNING):
         c.on_state(['x', 'y'], [np.nan, 0.0], [], 5100 * MS)

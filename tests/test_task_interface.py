@@ -106,8 +106,13 @@ def test_robot_state_checks_what_each_task_needs():
         robot_state(names, np.zeros((4, j)), np.zeros((4, j)), None, ant)
     with pytest.raises(ValueError, match='0 velocities.*needs one per joint'):
         robot_state(names, np.zeros((4, j)), np.zeros((4, 0)), odom, ant)
-    with pytest.raises(ValueError, match='wrong order'):
-        robot_state(names[::-1], np.zeros((4, j)), np.zeros((4, j)), odom, ant)
+    reversed_state = robot_state(names[::-1], np.arange(4 * j).reshape(4, j) * 1.0,
+                                 -np.arange(4 * j).reshape(4, j) * 1.0, odom, ant)
+    np.testing.assert_array_equal(reversed_state.position[:, ::-1],
+                                  np.arange(4 * j).reshape(4, j))   # picked by name
+    np.testing.assert_array_equal(reversed_state.velocity, -reversed_state.position)
+    with pytest.raises(ValueError, match="lack the task's joints"):
+        robot_state(names[1:], np.zeros((4, j - 1)), np.zeros((4, j - 1)), odom, ant)
     goal = TASKS['goal2d']
     point = robot_state(('x', 'y'), np.ones((3, 2)), np.ones((3, 2)), odom[:3], goal)
     assert point.velocity.shape == point.odometry.shape == (3, 0)  # not part of its state

@@ -253,14 +253,16 @@ def _decode_and_check(problems: Problems, raw: RawBag, events: list, task: Task,
                          f'JointState of {format_time(int(stamps[k]))}',
                          'stamp each /odom with the time of its JointState')
     try:
-        states = robot_state(names, _float32_values(problems, JOINT_STATES_TOPIC, state_times,
-                                                    position, 'positions'),
-                             _float32_values(problems, JOINT_STATES_TOPIC, state_times, velocity,
-                                             'velocities'), odometry, task)
+        picked = robot_state(names, position, velocity, odometry, task)
     except ValueError as error:
         return problems.add(JOINT_STATES_TOPIC, int(state_times[0]), str(error),
-                            'publish the task joints in the task order, with what the task '
-                            'observes (docs/bag-format.md)')
+                            'publish every task joint, with what the task observes '
+                            '(docs/bag-format.md)')
+    # Only the task's joints are checked: a joint it leaves out may hold anything.
+    states = RobotState(*(_float32_values(problems, JOINT_STATES_TOPIC, state_times, x, what)
+                          .astype(np.float64) for x, what in
+                          ((picked.position, 'positions'), (picked.velocity, 'velocities'))),
+                        picked.odometry)
     commands = decode_commands(raw.raws[COMMANDS_TOPIC], bulk)
     bad = [i for i, c in enumerate(commands) if len(c) != task.act_dim]
     if bad:
