@@ -129,6 +129,8 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
         except (ParameterException, ParameterError) as error:
             rclpy.logging.get_logger(program).error(f'refused parameters: {error}')
             raise SystemExit(2) from None
+        if isinstance(node, LifecycleNode):
+            refuse_unavailable_transitions(node)
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -186,6 +188,28 @@ def logged_transition(callback: Callable[..., TransitionCallbackReturn]
             node.get_logger().error(f'{callback.__name__} failed:\n{traceback.format_exc()}')
             return TransitionCallbackReturn.ERROR
     return logged
+
+
+def refuse_unavailable_transitions(node: LifecycleNode) -> None:
+    """rclpy 7.1's change_state service raises for a transition the current state does not
+    offer (ros2/rclpy#1209: activate before configure, or a lifecycle manager's configure of an
+    autostarted node), and the exception ends the spin and the process. Answer success=False
+    instead, as rclcpp does, with a warning."""
+    service = node._service_change_state  # the one hook rclpy 7.1 leaves
+    answer = service.callback
+
+    def refusing(request, response):
+        try:
+            return answer(request, response)
+        except RCLError:
+            transition = request.transition
+            node.get_logger().warning(
+                f'transition {transition.label or transition.id!r} refused: the node\'s '
+                'current state does not offer it (get_available_transitions lists those that '
+                'do)')
+            response.success = False
+            return response
+    service.callback = refusing
 
 
 ACK_TIMEOUT = Duration(seconds=10)  # for a node's last messages to be acknowledged at exit

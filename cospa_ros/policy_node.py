@@ -17,7 +17,8 @@ returns the controller of the mode (`cospa_ros.policy_modes`), which holds every
 * SIGINT or SIGTERM while commanding: the safe command once, as a deactivate, then exit 0.
 
 With `autostart` (default true) the node configures and activates itself, so a plain
-`ros2 run` drives at once; otherwise drive it through its `change_state` service.
+`ros2 run` drives at once; otherwise (under a lifecycle manager) drive it through its
+`change_state` service, which refuses a transition its state does not offer (success false).
 
 Topics: subscribes to the contract's /joint_states, /reward and /cospa/episode (and, for a
 floating base, /odom: each JointState is paired with the Odometry stamped nearest to it, within
@@ -226,9 +227,8 @@ class PolicyNode(LifecycleNode):
             self.destroy_subscription(subscription)
         if self._estop_service is not None:
             self.destroy_service(self._estop_service)
-        for publisher in (self.command_pub, self.stamp_pub):
-            if publisher is not None:  # none in code-only mode
-                self.destroy_lifecycle_publisher(publisher)
+        for publisher in filter(None, (self.command_pub, self.stamp_pub)):  # none: code only
+            self.destroy_lifecycle_publisher(publisher)
         for publisher in (self.code_pub, self.return_pub, self.diagnostics_pub):
             self.destroy_publisher(publisher)
         self.controller.close()

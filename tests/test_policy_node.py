@@ -359,6 +359,9 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         spin_until(ex, lambda: change.service_is_ready() and get_state.service_is_ready(), 60,
                    'the lifecycle services')
         result['initial'] = state_label()
+        # An outside manager's transition that the state does not offer: refused, not fatal.
+        result['activate_first'] = transition(Transition.TRANSITION_ACTIVATE, 'early activate')
+        result['after_early_activate'] = state_label()
         result['configure'] = transition(Transition.TRANSITION_CONFIGURE, 'configure')
         result['after_configure'] = state_label()
         spin_until(ex, lambda: state_pub.get_subscription_count() > 0 and
@@ -409,6 +412,8 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     log = (tmp_path / 'policy.log').read_text()
     assert r['initial'] == 'unconfigured' and r['configure'] and r['after_configure'] == \
         'inactive'
+    assert not r['activate_first'] and r['after_early_activate'] == 'unconfigured'
+    assert "transition 3 refused: the node's current state does not offer it" in log
     assert r['inactive_commands'] == 0                   # configured: no commands yet
     assert r['activate'] and len(r['active_commands']) >= 2.0 * rate
     assert all(c != [0.0] and abs(c[0]) <= 0.1 for c in r['active_commands'])
