@@ -4,7 +4,8 @@
 #   cospa bags task config/quadruped.yaml          # the JSON a bag names the task by
 #   cospa bags validate my_archive/ --task config/quadruped.yaml
 #   cospa train --bags my_archive/ --out runs/mine # an archive recorded on the robot
-#   ros2 run cospa_ros policy_node --ros-args -p checkpoint:=runs/mine/checkpoints/cospa
+#   ros2 run cospa_ros policy_node --ros-args -p checkpoint:=runs/mine/checkpoints/cospa \
+#       -p control_rate:=50.0     # 1 / control_dt: a robot is commanded at its trained rate
 #
 # Every field is checked when the file is read; a wrong one is named in the error.
 # The robot publishes sensor_msgs/JointState on /joint_states (the joints below, in this order,

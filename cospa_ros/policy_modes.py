@@ -38,7 +38,9 @@ from cospa_ros.contract import (
     DEPLOYMENT_START,
     EPISODE_END,
     EPISODE_START,
+    TIMING_REALTIME,
     EpisodeEvent,
+    control_period,
 )
 from cospa_ros.core_log import Log
 from cospa_ros.observations import latest_observation
@@ -65,10 +67,17 @@ class LockstepController(PolicyController):
         self._ended = False   # a deployment_end came after the latest deployment_start
 
     def on_event(self, event: EpisodeEvent) -> None:
-        """After a deployment_end no state awaits a command until the next deployment."""
+        """After a deployment_end no state awaits a command until the next deployment. A
+        deployment that keeps its own time (a robot's) is warned of: lockstep answers every
+        state, at whatever rate the robot publishes them, not at the task's control period."""
         super().on_event(event)
         if event.event in (DEPLOYMENT_START, DEPLOYMENT_END):
             self._ended = event.event == DEPLOYMENT_END
+        if event.event == DEPLOYMENT_START and event.get('timing') == TIMING_REALTIME:
+            self.log.warning(
+                f'deployment {event.deployment} keeps its own time (timing realtime), and this '
+                'node answers every state (lockstep, control_rate 0): set -p control_rate:='
+                f'{1.0 / control_period(self.task):g}, the rate the task was trained at')
 
     def _idle(self) -> bool:
         """The deployment has ended (the simulator has stopped, or is between deployments):

@@ -100,6 +100,23 @@ def test_lockstep_answers_every_state_but_the_last_of_each_episode() -> None:
     c.close()
 
 
+@pytest.mark.parametrize('lockstep', [True, False])
+def test_a_robots_own_timing_under_lockstep_is_warned_of_with_the_rate_to_set(lockstep,
+                                                                           caplog) -> None:
+    """A robot's deployment (timing realtime) met by a lockstep node, which would answer
+    every state at the robot's rate: one warning that names the task's rate."""
+    c = controller(lockstep=lockstep)
+    with caplog.at_level(logging.WARNING):
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 4, -1, (('timing', 'realtime'),)))
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 5, -1, (('timing', 'lockstep'),)))
+    said = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert said == ([
+        'deployment 4 keeps its own time (timing realtime), and this node answers every '
+        'state (lockstep, control_rate 0): set -p control_rate:=50, the rate the task was '
+        'trained at'] if lockstep else [])
+    c.close()
+
+
 def test_horizon_follows_deployment_start() -> None:
     c = controller()
     task = {**dataclasses.asdict(TASK), 'horizon': 1}
