@@ -42,6 +42,7 @@ from cospa_ros.node_runtime import (
     declare_read_only,
     run_node,
     spin_until_stopped,
+    unmatchable_publishers,
 )
 
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
@@ -103,6 +104,7 @@ class LoggerNode(Node):
                              cli_args=['--ros-args', '-r', f'__node:={readers}'])
         self._recorded_subscriptions: list[tuple[str, Subscription]] = []
         self._matched: dict[str, int] = {}
+        self._unmatchable: dict[str, set[str]] = {}   # publishers warned of, per topic
         for topic, name in self.topics.items():
             self._recorded_subscriptions.append((topic, self._readers.create_subscription(
                 message_class(TOPIC_TYPES[topic]), name, lambda *_: None,
@@ -142,6 +144,15 @@ class LoggerNode(Node):
         if self._matched.get(sub.topic_name) != count:
             self._matched[sub.topic_name] = count
             self.get_logger().info(f'{sub.topic_name}: {count} publisher(s) matched')
+        if self.count_publishers(sub.topic_name) > count:  # one on the graph that never matches
+            for publisher in unmatchable_publishers(self, sub):
+                if publisher not in self._unmatchable.setdefault(sub.topic_name, set()):
+                    self._unmatchable[sub.topic_name].add(publisher)
+                    self.get_logger().warning(
+                        f'{sub.topic_name}: publisher {publisher} cannot reach the logger, and '
+                        'nothing it publishes is recorded: publish reliable (and the episode '
+                        'events transient local, as cospa_ros.node_runtime.EPISODE_QOS), since '
+                        'a bag needs every message')
 
     def destroy_node(self) -> None:
         self._readers.destroy_node()

@@ -74,6 +74,26 @@ def logged_matches(node: Node, topic: str) -> PublisherEventCallbacks:
         f'{topic}: {info.current_count} subscription(s) matched'))
 
 
+def unmatchable_publishers(node: Node, subscription: Subscription) -> list[str]:
+    """The publishers of the subscription's topic whose QoS it cannot match, each as 'node
+    (why)': a best-effort driver (sensor data QoS) never reaches a reliable subscription, nor
+    a volatile publisher a transient-local one, and DDS says nothing to a node it does not
+    spin."""
+    wanted = subscription.qos_profile
+    found = []
+    for info in node.get_publishers_info_by_topic(subscription.topic_name):
+        offered = info.qos_profile
+        if (wanted.reliability == ReliabilityPolicy.RELIABLE
+                and offered.reliability == ReliabilityPolicy.BEST_EFFORT):
+            found.append(f'{info.node_namespace.rstrip("/")}/{info.node_name} (best effort, '
+                         'where the subscription is reliable)')
+        elif (wanted.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                and offered.durability == DurabilityPolicy.VOLATILE):
+            found.append(f'{info.node_namespace.rstrip("/")}/{info.node_name} (volatile, where '
+                         'the subscription is transient local)')
+    return found
+
+
 def subscribe_episode_events(node: Node, on_event: Callable[[EpisodeEvent], object]
                              ) -> Subscription:
     """Subscribe `on_event` to the episode topic; a message that is not an episode event is

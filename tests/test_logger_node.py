@@ -905,3 +905,35 @@ def test_kill_9_at_any_moment_loses_at_most_one_second(tmp_path: Path) -> None:
         raw = read_storage(bag_path(out, 0), salvage=True)
         losses.append((kill_ns - max(int(t[-1]) for t in raw.times.values() if len(t))) / 1e9)
     assert max(losses) <= 1.0, losses
+
+
+@needs_netns
+def test_a_publisher_the_logger_cannot_match_is_named_with_the_fix(tmp_path: Path) -> None:
+    """A driver with sensor-data QoS (best effort) and an event publisher left volatile never
+    reach the logger's subscriptions, and DDS tells a node it does not spin nothing: the
+    logger names each publisher, why, and what to publish instead, once."""
+    run_graph(f'''
+        from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy,
+                               qos_profile_sensor_data)
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+        logger = start('logger', 'cospa_ros.logger_node', f'output_dir:={{OUT}}/bags')
+        rclpy.init()
+        driver = rclpy.create_node('driver')
+        states = driver.create_publisher(JointState, '{JOINT_STATES_TOPIC}',
+                                         qos_profile_sensor_data)
+        events = driver.create_publisher(String, '{EPISODE_TOPIC}', QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE))
+        wait_for(lambda: log_has('logger', 'publisher /driver (best effort')
+                 and log_has('logger', 'publisher /driver (volatile'), 30, 'the warnings')
+        time.sleep(1.0)  # ten more rounds of the logger's check: no repeat
+        logger.send_signal(signal.SIGINT)
+        assert logger.wait(timeout=20) == 0, 'logger rc'
+    ''', tmp_path, domain=91, timeout=120)
+    log = (tmp_path / 'logger.log').read_text()
+    assert log.count(f'{JOINT_STATES_TOPIC}: publisher /driver (best effort, where the '
+                     'subscription is reliable) cannot reach the logger') == 1, log[-3000:]
+    assert log.count(f'{EPISODE_TOPIC}: publisher /driver (volatile, where the subscription '
+                     'is transient local) cannot reach the logger') == 1
+    assert 'publish reliable' in log
