@@ -6,6 +6,7 @@ sides built from the same profile cannot end up incompatible.
 """
 from __future__ import annotations
 
+import difflib
 import functools
 import signal
 import sys
@@ -151,6 +152,7 @@ def run_node(make_node: Callable[[], N], args: list[str] | None = None, *,
             raise SystemExit(2) from None
         if isinstance(node, LifecycleNode):
             refuse_unavailable_transitions(node)
+        warn_unknown_parameters(node)
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -208,6 +210,16 @@ def logged_transition(callback: Callable[..., TransitionCallbackReturn]
             node.get_logger().error(f'{callback.__name__} failed:\n{traceback.format_exc()}')
             return TransitionCallbackReturn.ERROR
     return logged
+
+
+def warn_unknown_parameters(node: Node) -> None:
+    """rclpy ignores a `-p` the node never declares: a typo (`control_rte:=50.0`) would leave
+    the default in force without a word. Name each, with the declared name it is nearest."""
+    declared = set(node._parameters)  # the one record rclpy keeps of them
+    for name in sorted(set(node._parameter_overrides) - declared):
+        near = difflib.get_close_matches(name, declared, n=1)
+        node.get_logger().warning(f'unknown parameter {name!r}, ignored'
+                                  + (f': did you mean {near[0]!r}?' if near else ''))
 
 
 def refuse_unavailable_transitions(node: LifecycleNode) -> None:

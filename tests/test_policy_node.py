@@ -319,7 +319,8 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         from std_msgs.msg import Float64MultiArray
         from cospa_ros.node_runtime import DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
-                       'control_rate:={rate}', 'state_timeout:={timeout}', 'autostart:=false')
+                       'control_rate:={rate}', 'state_timeout:={timeout}', 'autostart:=false',
+                       'max_tilts:=0.5')  # a typo: warned of, with the name it is nearest
         rclpy.init()
         mon = rclpy.create_node('robot')
         commands, sent = [], {{'last': None}}
@@ -413,6 +414,7 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     assert r['initial'] == 'unconfigured' and r['configure'] and r['after_configure'] == \
         'inactive'
     assert not r['activate_first'] and r['after_early_activate'] == 'unconfigured'
+    assert "unknown parameter 'max_tilts', ignored: did you mean 'max_tilt'?" in log
     assert "transition 3 refused: the node's current state does not offer it" in log
     assert r['inactive_commands'] == 0                   # configured: no commands yet
     assert r['activate'] and len(r['active_commands']) >= 2.0 * rate
