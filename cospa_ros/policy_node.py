@@ -28,8 +28,8 @@ ros2_control command topic with `-r /commands:=/forward_position_controller/comm
 after each command /cospa/command_stamp (std_msgs/Header: the header.stamp of the JointState it
 was computed from, zero for the safe command), so that a bag pairs each command with its state,
 /cospa/predicted_code and /cospa/episode_return for monitoring, and /diagnostics: one
-DiagnosticStatus whose message is "ok", or the conditions that hold ("stale state", "drift
-alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep, the
+DiagnosticStatus whose message is "ok", or the conditions that hold ("inactive", "stale
+state", "drift alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep, the
 simulator's mode); otherwise a timer on the node clock (sim time under `use_sim_time`)
 commands from the latest state. The watchdog runs on the steady clock.
 
@@ -104,7 +104,8 @@ DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a chang
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
 LEVELS = {'e-stop': DiagnosticStatus.ERROR, 'tilt cutoff': DiagnosticStatus.ERROR,
           'invalid state': DiagnosticStatus.WARN, 'stale state': DiagnosticStatus.ERROR,
-          'drift alarm': DiagnosticStatus.WARN, 'no context yet': DiagnosticStatus.WARN}
+          'drift alarm': DiagnosticStatus.WARN, 'no context yet': DiagnosticStatus.WARN,
+          'inactive': DiagnosticStatus.OK}
 
 
 def _stamp_ns(msg: JointState | Odometry) -> int:

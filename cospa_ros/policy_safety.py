@@ -74,6 +74,8 @@ class Status:
     def conditions(self) -> list[str]:
         """Each one 'name' or 'name: detail'; the node's levels go by the name."""
         found = [self.latched] if self.latched else []
+        if not self.active:   # configured, not commanding: not "ok" to an operator's monitor
+            found.append('inactive')
         if self.stale:
             found.append('stale state')
         if self.invalid_state:

@@ -316,3 +316,15 @@ def test_the_forward_pass_times_are_over_the_latest_window() -> None:
     assert set(c.status(0).values('blind', False, 1.0)) >= {'inference_p50_ms',
                                                              'inference_p99_ms'}
     c.close()
+
+
+def test_diagnostics_say_inactive_while_the_node_does_not_command() -> None:
+    """A configured, inactive node is not "ok" to an operator's monitor: its first condition
+    says so, and it goes once the node commands."""
+    c = controller(Fixed(), lockstep=False, state_timeout=10.0)
+    assert 'inactive' not in c.status(0).conditions
+    c.deactivate()
+    assert c.status(0).conditions == ['inactive']
+    c.activate(0)
+    assert 'inactive' not in c.status(0).conditions
+    c.close()
