@@ -187,8 +187,9 @@ class PolicyController:
             self._hole(state)
             return None
         self._adopt_results()
-        if self._stale_sent:
+        if self._stale_sent:  # the robot was sent the safe command: blend in from it again
             self.log.info('state stream is back')
+            self._shaper.activate()
         self._last_state_ns, self._stale_sent = now_ns, False
         self.valid_states += 1
         if not self.lockstep:

@@ -56,9 +56,10 @@ PARAMETERS: tuple[tuple[str, object, str, tuple[float, float] | None], ...] = (
     ('command_subscribers', 1, 'subscriptions /commands must have matched before the first '
      'command goes out: the robot or simulator, and 2 with a logger, whose bag would miss the '
      'commands sent before it matched', (1, 1000)),
-    ('blend_periods', 0, 'at each activation, ramp from the safe command to the policy\'s over '
-     'this many control periods (0: none; for a robot that holds the safe command when '
-     'activated: from another pose the ramp would first pull it toward the safe one)',
+    ('blend_periods', 0, 'at each activation, and when states come back after a stale spell, '
+     'ramp from the safe command to the policy\'s over this many control periods (0: none; '
+     'for a robot that holds the safe command when activated: from another pose the ramp '
+     'would first pull it toward the safe one)',
      (0, 100_000)),
     ('rate_limit', 0.0, 'the most each joint\'s command may change from one command to the next '
      '(a tick at control_rate, a state in lockstep), as a fraction of that joint\'s command '

@@ -33,16 +33,16 @@ state", "drift alarm", "no context yet"). With `control_rate` 0 it answers each 
 simulator's mode); otherwise a timer on the node clock (sim time under `use_sim_time`)
 commands from the latest state. The watchdog runs on the steady clock.
 
-Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_timeout` (0:
-0.5 s in lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
-`blend_periods` (0: no blend-in at activation); `rate_limit` (0: none; a fraction of each
-joint's range per command, before the one clip); `max_tilt` (0: off; a floating base's roll or
-pitch past it latches the safe command); an e-stop, std_msgs/Bool True on /cospa/estop (best
-effort: any publisher matches) or a std_srvs/Trigger call of the /cospa/estop service, latches
-it too (until deactivate and activate, or cleanup and configure); `period_tolerance` (4 ms: a
-throttled warning when states come at another period than the task's). /diagnostics adds
-"e-stop: ..." and "tilt cutoff: ..." (ERROR), "invalid state: <reason>" (WARN), and the forward
-pass's p50 and p99.
+Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_timeout` (0: 0.5 s in
+lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
+`blend_periods` (0: no blend-in at activation, nor after a stale spell); `rate_limit` (0: none; a
+fraction of each joint's range per command, before the one clip); `max_tilt` (0: off; a floating
+base's roll or pitch past it latches the safe command); an e-stop, std_msgs/Bool True on
+/cospa/estop (best effort: any publisher matches) or a std_srvs/Trigger call of the /cospa/estop
+service, latches it too (until deactivate and activate, or cleanup and configure);
+`period_tolerance` (4 ms: a throttled warning when states come at another period than the task's).
+/diagnostics adds "e-stop: ..." and "tilt cutoff: ..." (ERROR), "invalid state: <reason>" (WARN),
+and the forward pass's p50 and p99.
 
 `backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or
 'onnx' (ONNX Runtime on the graph `cospa export` writes, built from the checkpoint at

@@ -3,8 +3,9 @@
 `PolicyController` (cospa_ros.policy_controller) holds one of each and asks them; each rule is
 here so that a plain unit test checks it exactly:
 
-* `CommandShaper`: the blend-in at activation (the k-th policy command of N is k/N of the way
-  from the safe command to the policy's) and the per-joint rate limit (a joint's command moves
+* `CommandShaper`: the blend-in at activation, and again when states come back after the
+  watchdog sent the safe command (the k-th policy command of N is k/N of the way from the safe
+  command to the policy's), and the per-joint rate limit (a joint's command moves
   at most `rate_limit` of its range from the last command sent: per command, so per tick at
   a control rate and per state in lockstep, one control period each). It works on
   actions, before `Task.command`, so that the one clip into the task's limits still comes last;

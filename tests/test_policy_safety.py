@@ -210,6 +210,22 @@ def test_blend_and_rate_limit_come_before_the_one_clip(lockstep) -> None:
     c.close()
 
 
+def test_after_a_stale_spell_the_policy_blends_in_again_from_the_safe_command() -> None:
+    """At a control rate the watchdog repeats the safe command while no state comes; when
+    states come back, the policy's commands ramp in again as at activation, not at once."""
+    c = controller(Fixed(action=0.08), lockstep=False, state_timeout=0.05, blend_periods=4)
+    sent = []
+    for k in range(4):
+        c.on_state(['x', 'y'], [0.0, 0.0], [], k * 10 * MS)
+        sent.append(c.tick(k * 10 * MS)[0])
+    np.testing.assert_array_equal(c.watchdog(200 * MS), GOAL2D.safe_command)  # stale
+    for k in range(4):
+        c.on_state(['x', 'y'], [0.0, 0.0], [], (210 + 10 * k) * MS)
+        sent.append(c.tick((210 + 10 * k) * MS)[0])
+    np.testing.assert_allclose(sent, [0.02, 0.04, 0.06, 0.08] * 2)
+    c.close()
+
+
 # -- the latch: tilt and e-stop ------------------------------------------------------------------
 
 def test_roll_and_pitch_of_a_quaternion() -> None:
