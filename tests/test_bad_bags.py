@@ -101,6 +101,11 @@ def _as_a_driver_publishes(msg, index):
         msg.velocity = np.concatenate([[np.nan], msg.velocity[::-1]])
 
 
+def _unstamped(msg, index):
+    """A driver that leaves header.stamp at zero."""
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 0, 0
+
+
 def _stamps_back(msg, index):
     if index == 3:
         msg.header.stamp.sec, msg.header.stamp.nanosec = 0, 1
@@ -168,7 +173,9 @@ REWRITES = {  # name: (edit, text the error must hold, topic it must name or Non
     'missing episode_end': (_drop_nth(_events('episode_end'), 1), 'no episode_end', EPISODE_TOPIC),
     'missing episode_start': (_drop(_events('episode_start')), 'without its episode_start',
                               EPISODE_TOPIC),
-    'stamps backwards': (_edit_messages(JOINT_STATES_TOPIC, _stamps_back), 'goes backwards',
+    'unstamped states': (_edit_messages(JOINT_STATES_TOPIC, _unstamped),
+                         'header.stamp is zero in', JOINT_STATES_TOPIC),
+    'stamps backwards': (_edit_messages(JOINT_STATES_TOPIC, _stamps_back), 'does not increase',
                          JOINT_STATES_TOPIC),
     'short command': (_edit_messages(COMMANDS_TOPIC, _short_command), 'wrong length',
                       COMMANDS_TOPIC),

@@ -156,11 +156,15 @@ def check_increasing(problems: Problems, topic: str, times: np.ndarray,
     if not len(back):
         return
     i = int(back[0]) + 1
-    problems.add(topic, int(times[i]),
-                 f'header.stamp goes backwards: {format_time(int(stamps[i]))} after '
-                 f'{format_time(int(stamps[i - 1]))} ({len(back)} time(s))',
-                 'stamp each JointState with the time its states were sampled '
-                 '(sim time in simulation) and keep one clock per deployment')
+    unstamped = np.flatnonzero(stamps == 0)
+    what = (f'header.stamp is zero in {len(unstamped)} of {len(stamps)} messages (unstamped), '
+            f'the first at message {int(unstamped[0])}' if len(unstamped) else
+            f'header.stamp does not increase: {format_time(int(stamps[i]))} after '
+            f'{format_time(int(stamps[i - 1]))} ({len(back)} time(s))')
+    problems.add(topic, int(times[int(unstamped[0]) if len(unstamped) else i]), what,
+                 'stamp each message with the time its state was sampled (the driver\'s '
+                 'clock, sim time in simulation; a stamp pairs commands and odometry with '
+                 'their state) and keep one clock per deployment')
 
 
 def episode_windows(problems: Problems, events: Sequence[tuple[int, EpisodeEvent]],
