@@ -122,7 +122,7 @@ def test_context_primed_from_an_archive(checkpoint: Path, tmp_path: Path,
     last = policy.encode(d.obs[0, -1], d.action[0, -1], d.reward[0, -1], d.next_obs[0, -1])
     np.testing.assert_allclose(codes[-1], last, rtol=1e-5, atol=1e-5)
     c = LockstepController(policy, logging.getLogger('test'), context=codes)
-    assert c.status(0).conditions == []
+    assert c.status(0).conditions == ['inactive']   # primed: no "no context yet"
     np.testing.assert_allclose(c.episode_input(), policy.predict(codes), rtol=1e-5, atol=1e-6)
     c.close()
 
