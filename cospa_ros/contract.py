@@ -14,6 +14,7 @@ the stamp of the state it acted on (COMMAND_STAMP_TOPIC), which makes the pairin
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 # 2 added /odom (nav_msgs/Odometry, for a floating base), JointState velocities for the legged
@@ -33,6 +34,11 @@ ODOMETRY_TOPIC = '/odom'   # a floating base's pose and twist, beside each Joint
 # std_msgs/Header published with each command: its stamp is the header.stamp of the JointState
 # the command was computed from (zero for a command that answered no state: the safe command).
 COMMAND_STAMP_TOPIC = '/cospa/command_stamp'
+# What a header.stamp must be: the bag reader refuses stamps that are zero or do not increase
+# (bag_format.checks), and the policy node warns of them as they come.
+STAMP_RULE = ('stamp each message with the time its state was sampled (the driver\'s clock, sim '
+              'time in simulation; a stamp pairs commands and odometry with their state) and '
+              'keep one clock per deployment')
 
 # The policy node's monitoring topics (not recorded in bags).
 PREDICTED_CODE_TOPIC = '/cospa/predicted_code'   # std_msgs/Float64MultiArray, once per episode
@@ -155,3 +161,30 @@ class EpisodeEvent:
     def get(self, name: str, default: object = None) -> object:
         """A field beyond deployment and episode (task, hidden, steps, ...), or `default`."""
         return dict(self.fields).get(name, default)
+
+
+# What a deployment shares with the policy that drives it: the robot, its kind of drift and the
+# command scale. Its name, horizon, episodes and schedule are the deployment's own.
+SHARED_TASK_FIELDS = ('dynamics', 'robot', 'hidden', 'max_action', 'needs_odometry')
+
+
+def deployment_mismatch(start: EpisodeEvent, task: dict, joint_names: Sequence[str]
+                        ) -> str | None:
+    """What a deployment_start says that a policy of `task` (its dict, `task_to_dict`) cannot
+    drive as trained: another robot or drift, or joint names without some of `joint_names`
+    (each state is then dropped). The fields a deployment leaves out are not compared."""
+    problems = []
+    theirs = start.get('task')
+    if isinstance(theirs, dict) and (differ := [
+            f'{k} {theirs[k]!r} vs {task.get(k)!r}' for k in SHARED_TASK_FIELDS
+            if k in theirs and theirs[k] != task.get(k)]):
+        problems.append(f'runs task {theirs.get("name")!r}, unlike the policy\'s '
+                        f'{task.get("name")!r} in {", ".join(differ)}')
+    names = start.get('joint_names')
+    if isinstance(names, list) and (missing := [n for n in joint_names if n not in names]):
+        problems.append(f'names joints {names}, without the task\'s {missing}: every state will '
+                        'be dropped (remap the driver\'s names, or use a checkpoint of this '
+                        'robot)')
+    if not problems:
+        return None
+    return f'deployment {start.deployment} ' + '; it '.join(problems)

@@ -36,10 +36,10 @@ from cospa_ros.contract import DATA_DEPTH, EPISODE_DEPTH, EPISODE_TOPIC, Episode
 DATA_QOS = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 EPISODE_QOS = QoSProfile(depth=EPISODE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# Best effort matches every publisher, reliable or not: a teleop, a joystick or a safety bridge
-# publishing best effort is heard (a reliable subscription would never match it). The
-# std_srvs/Trigger service beside it is the acknowledged way.
-ESTOP_QOS = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT)
+# Best effort matches every publisher, reliable or not (a reliable subscription never matches a
+# best-effort one): a driver publishing sensor-data QoS, or a teleop, a joystick or a safety
+# bridge on the e-stop (whose std_srvs/Trigger service is the acknowledged way).
+BEST_EFFORT_QOS = QoSProfile(depth=DATA_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 N = TypeVar('N', bound=Node)
 V = TypeVar('V', bool, int, float, str)

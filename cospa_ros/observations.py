@@ -7,6 +7,7 @@ never disagree on what a state is. A state is the task's JointState arrays, pick
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -31,14 +32,21 @@ def task_joint_indices(names: Sequence[str], task: Task) -> np.ndarray:
     """Where each of the task's joints is in a JointState's `names`: a robot's driver (as
     ros2_control's joint_state_broadcaster) publishes all its joints, in an order of its own.
     Raises ValueError when a task joint is missing or a name repeats."""
-    got = list(names)
+    return _joint_indices(tuple(names), tuple(task.joint_names), task.name)
+
+
+@functools.lru_cache(maxsize=64)
+def _joint_indices(got: tuple[str, ...], needed: tuple[str, ...], task: str) -> np.ndarray:
+    """Cached: a driver sends the same names with every state, at up to kilohertz rates."""
     repeated = sorted({n for n in got if got.count(n) > 1})
-    missing = [n for n in task.joint_names if n not in got]
+    missing = [n for n in needed if n not in got]
     if repeated or missing:
         what = f'repeat {repeated}' if repeated else f'lack the task\'s joints {missing}'
-        raise ValueError(f'joint names {got} {what}: task {task.name!r} needs each of '
-                         f'{list(task.joint_names)} once')
-    return np.array([got.index(n) for n in task.joint_names], int)
+        raise ValueError(f'joint names {list(got)} {what}: task {task!r} needs each of '
+                         f'{list(needed)} once')
+    index = np.array([got.index(n) for n in needed], int)
+    index.flags.writeable = False   # shared by every caller of the cache
+    return index
 
 
 def robot_state(names: Sequence[str], position: np.ndarray, velocity: np.ndarray | None,

@@ -3,32 +3,25 @@
 `PolicyController` is the base of the two controllers in `cospa_ros.policy_modes` (lockstep,
 control rate), which differ in when they command and how they count episodes. Its share:
 
-Input. The command stream never waits for the context worker
-(`cospa_ros.policy_context.ContextWorker`): the previous episode input is used until the new
-code is ready. Before the first code the input is the predictor's forecast from the zero
-window, and with fewer than N_c codes from a window padded with the oldest code
-(`cospa_core.policy.codes.padded_window`): the windows the predictor trained on for a
-deployment's first episodes. The status says "no context yet" until the first code. At each
-`episode_start` a behaviour policy draws its noise std (`DeployedPolicy.start_episode`) and
-the Oracle modes take z from its `hidden` (simulation only).
+Input. The command stream never waits for the context worker (`policy_context.ContextWorker`):
+the previous episode's input holds until the new code is ready. Before the first code it is the
+forecast from the zero window, and with fewer than N_c codes from a window padded with the
+oldest (`cospa_core.policy.codes.padded_window`), as the predictor trained ("no context yet"
+until the first code). At each `episode_start` a behaviour policy draws its noise std and the
+Oracle modes take z from its `hidden` (simulation only).
 
-Stamps. Each command returned comes with the stamp of the state it was computed from,
-`command_stamp_ns` (0 for the safe command), which the node publishes on /cospa/command_stamp
-right after it: the bag reader pairs the command with that state.
-
-Safety (its rules: `cospa_ros.policy_safety`). Every command leaves through one function,
-`_command`: `Task.command` of an action, which clips it into the action bounds - the one clip on
-the way out, after the blend-in and the rate limit (`CommandShaper`), so that the policy's
-actions (a behaviour policy's noise included: `DeployedPolicy.act` does not clip) and the safe
-command (`Task.safe_command`, as the action it carries out) alike are inside the bounds. An
-e-stop (`estop`) or a tilt past `max_tilt` latches the safe command until deactivate and
-activate (`SafetyLatch`). A state with other joint names, another length, or a NaN or infinite
-value is dropped, and so is a floating base's JointState whose /odom never came
-(`OdometryPairing`); every drop is counted in one place, `_drop`, and warned of per reason
-(`DropLog`). The watchdog measures state age in wall time (the caller's steady clock, so a
-stopped /clock cannot hide a dead stream): once the latest state is older than
-`state_timeout`, the safe command is due (each mode says how often it is sent). An episode in
-which the safe command went out while active (latched, stale, deactivated) is no context.
+Safety (its rules: `cospa_ros.policy_safety`). Every command leaves through `_command`, which
+clips it into the action bounds (`Task.command`): the one clip, after the blend-in and the rate
+limit (`CommandShaper`), so that the policy's actions (a behaviour's unclipped noise included)
+and the safe command alike are inside the bounds. An e-stop or a tilt past `max_tilt` latches
+the safe command until deactivate and activate (`SafetyLatch`). A state without the task's
+joints, or with a NaN or infinite value, is dropped, and so is a floating base's JointState
+whose /odom never came (`OdometryPairing`); each drop is counted in `_drop` and warned of per
+reason (`DropLog`). The watchdog measures state age on the caller's steady clock (a stopped
+/clock cannot hide a dead stream): past `state_timeout` the safe command is due (each mode says
+how often). An episode in which the safe command went out while active is no context. Stamps
+that are zero or go backwards, states slower than the timeout (`StreamLog`), and a
+deployment_start of another robot or joints (`deployment_mismatch`) are warned of.
 
 Drift. Each encoded episode's code is compared with the training codes (`drift_distance`);
 beyond the checkpoint's `drift_threshold` (a margin times the 99th percentile of held-out
@@ -46,6 +39,7 @@ import numpy as np
 from cospa_core.methods import NEEDS_Z
 from cospa_core.policy.deployed import DeployedPolicy
 from cospa_core.tasks.interface import RobotState
+from cospa_core.tasks.registry import task_to_dict
 from cospa_ros.contract import (
     DEPLOYMENT_START,
     EPISODE_START,
@@ -53,6 +47,7 @@ from cospa_ros.contract import (
     ODOMETRY_TOPIC,
     EpisodeEvent,
     control_period,
+    deployment_mismatch,
 )
 from cospa_ros.core_log import Log
 from cospa_ros.observations import command_from_action, robot_state
@@ -67,6 +62,7 @@ from cospa_ros.policy_safety import (
     PeriodMonitor,
     SafetyLatch,
     Status,
+    StreamLog,
     tilt_problem,
 )
 
@@ -104,7 +100,7 @@ class PolicyController:
         self._safe_action = np.asarray(self.task.action(self.task.safe_command))
         self._pairing = (OdometryPairing(round(odom_tolerance * 1e9), self._unpaired)
                          if self.task.needs_odometry else None)
-        self.command_stamp_ns = 0               # the stamp of the latest command's state
+        self.command_stamp_ns = 0               # the stamp of the latest command's state (0: safe)
         self._last_state_ns: int | None = None
         self.valid_states = 0                   # valid states taken: did a message bring one
         self._active_since_ns: int | None = None
@@ -121,6 +117,8 @@ class PolicyController:
         self._shaper = CommandShaper(self._safe_action, self.task.max_action, blend_periods,
                                      rate_limit)
         self._period = PeriodMonitor(log, control_period(self.task), period_tolerance)
+        self._stream = StreamLog(log, JOINT_STATES_TOPIC, self.timeout_ns,
+                                 control_period(self.task))
         self._inference = InferenceTimes()
 
     @property
@@ -136,6 +134,10 @@ class PolicyController:
             horizon = (event.get('task') or {}).get('horizon')
             if isinstance(horizon, int) and horizon > 0:
                 self.horizon = horizon
+            if problem := deployment_mismatch(event, task_to_dict(self.task),
+                                              self.task.joint_names):
+                self.log.warning(problem)
+            self._stream.deployment_start()
         if event.event == EPISODE_START:
             self.policy.start_episode()
             if self.policy.method not in NEEDS_Z:
@@ -188,8 +190,10 @@ class PolicyController:
             return None
         self._adopt_results()
         if self._stale_sent:  # the robot was sent the safe command: blend in from it again
-            self.log.info('state stream is back')
+            if self._stream.spell_logged:
+                self.log.info('state stream is back')
             self._shaper.activate()
+        self._stream.state(now_ns, self._last_state_ns if self.active else None, stamp_ns)
         self._last_state_ns, self._stale_sent = now_ns, False
         self.valid_states += 1
         if not self.lockstep:
@@ -219,10 +223,7 @@ class PolicyController:
         if not self.stale(now_ns) or not self._safe_due():
             return None
         if not self._stale_sent:
-            age = ('no state yet' if self._last_state_ns is None else
-                   f'latest state {(now_ns - self._last_state_ns) / 1e9:.3f} s old')
-            self.log.warning(f'stale state ({age}, timeout {self.timeout_ns / 1e9:g} s): '
-                             'publishing the safe command')
+            self._stream.stale(now_ns, self._last_state_ns)
         self._stale_sent = True
         return self._command(self._safe_action)
 
@@ -274,13 +275,12 @@ class PolicyController:
         percentiles (a sort of the window), for a caller that only compares the conditions."""
         self._adopt_results()
         age = None if self._last_state_ns is None else (now_ns - self._last_state_ns) / 1e9
-        return Status(self.active, age, self.stale(now_ns),
-                      self._context_episodes, self.needs_context, self._drift_alarm,
-                      self._drift_distance, self._finished, self.dropped_states,
-                      self.drops[NO_ODOMETRY], self.latch.reason,
-                      self._drop_log.invalid(now_ns),
+        return Status(self.active, age, self.stale(now_ns), self._context_episodes,
+                      self.needs_context, self._drift_alarm, self._drift_distance,
+                      self._finished, self.dropped_states, self.drops[NO_ODOMETRY],
+                      self.latch.reason, self._drop_log.invalid(now_ns),
                       self._inference.percentiles_ms() if timing else None,
-                      self._period.period)
+                      self._period.period, self._stream.bad_stamps(now_ns))
 
     # -- the modes' hooks ------------------------------------------------------------------
 

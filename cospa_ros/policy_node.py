@@ -22,38 +22,37 @@ With `autostart` (default true) the node configures and activates itself, so a p
 
 Topics: subscribes to the contract's /joint_states, /reward and /cospa/episode (and, for a
 floating base, /odom: each JointState is paired with the Odometry stamped nearest to it, within
-`odom_tolerance`, and waits for it if it comes later), publishes
+`odom_tolerance`, and waits for it if it comes later): reliable in lockstep (a lost state would
+stall the simulator), at a control rate best effort, which matches any driver. It publishes
 /commands (std_msgs/Float64MultiArray in the checkpoint's joint order; remap it onto a
-ros2_control command topic with `-r /commands:=/forward_position_controller/commands`), right
-after each command /cospa/command_stamp (std_msgs/Header: the header.stamp of the JointState it
-was computed from, zero for the safe command), so that a bag pairs each command with its state,
+ros2_control command topic: `-r /commands:=/forward_position_controller/commands`), right after
+each command /cospa/command_stamp (std_msgs/Header: the header.stamp of the JointState it was
+computed from, zero for the safe command), so that a bag pairs each command with its state,
 /cospa/predicted_code and /cospa/episode_return for monitoring, and /diagnostics: one
 DiagnosticStatus whose message is "ok", or the conditions that hold ("inactive", "stale
-state", "drift alarm", "no context yet"). With `control_rate` 0 it answers each state (lockstep, the
-simulator's mode); otherwise a timer on the node clock (sim time under `use_sim_time`)
-commands from the latest state. The watchdog runs on the steady clock.
+state", "drift alarm", "no context yet"). With `control_rate` 0 it answers each state
+(lockstep); otherwise a timer on the node clock (sim time under `use_sim_time`) commands from
+the latest state, and the watchdog runs on the steady clock.
 
-Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_timeout` (0: 0.5 s in
-lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
-`blend_periods` (0: no blend-in at activation, nor after a stale spell); `rate_limit` (0: none; a
-fraction of each joint's range per command, before the one clip); `max_tilt` (0: off; a floating
-base's roll or pitch past it latches the safe command); an e-stop, std_msgs/Bool True on
-/cospa/estop (best effort: any publisher matches) or a std_srvs/Trigger call of the /cospa/estop
-service, latches it too (until deactivate and activate, or cleanup and configure);
-`period_tolerance` (4 ms: a throttled warning when states come at another period than the task's).
-/diagnostics adds "e-stop: ..." and "tilt cutoff: ..." (ERROR), "invalid state: <reason>" (WARN),
-and the forward pass's p50 and p99.
+Safety (rules and the why of each default: `cospa_ros.policy_safety`): `state_timeout` (0: 0.5 s
+in lockstep, at a control rate 3 periods but at least 20 ms; a dropped state is no state);
+`blend_periods` (0: no blend-in at activation, nor after a stale spell); `rate_limit` (0: none);
+`max_tilt` (0: off; a floating base's roll or pitch past it latches the safe command); an
+e-stop, std_msgs/Bool True on /cospa/estop (best effort: any publisher matches) or a
+std_srvs/Trigger call of the /cospa/estop service, latches it too (until deactivate and
+activate, or cleanup and configure); `period_tolerance` (4 ms: a warning when states come at
+another period than the task's). /diagnostics adds "e-stop: ..." and "tilt cutoff: ..."
+(ERROR), "invalid state: <reason>" and "bad stamps: <unstamped | not increasing>" (WARN), and
+the forward pass's p50 and p99.
 
 `backend` picks the per-step forward pass: 'jax' (default; the checkpoint's arrays in NumPy) or
-'onnx' (ONNX Runtime on the graph `cospa export` writes, built from the checkpoint at
-configure: cospa_core.policy.onnx_backend). With 'onnx' a state's way to its command runs no
-JAX, but the process still loads it: the checkpoint loads into JAX arrays, and COSPA's episode
-encoder and predictor are JAX, on the context worker. With `code_only` (and a `control_rate`)
-the node commands nothing and has no /commands or /cospa/command_stamp: it publishes each
-episode's code on /cospa/predicted_code at the episode's start (`cospa_ros.code_only`), for an
-external controller that runs the exported graph (docs/ros2_control.md). Nor has it /cospa/estop
-(its latch would stop nothing: stop the external controller) or `blend_periods`, `rate_limit`
-and `max_tilt` (refused: they shape commands it does not send).
+'onnx' (ONNX Runtime on the graph `cospa export` writes, built at configure:
+cospa_core.policy.onnx_backend; the checkpoint, and COSPA's encoder and predictor on the context
+worker, still load JAX). With `code_only` (and a `control_rate`) the node commands nothing: it
+has no /commands, /cospa/command_stamp or /cospa/estop (its latch would stop nothing), refuses
+`blend_periods`, `rate_limit` and `max_tilt`, and publishes each episode's code on
+/cospa/predicted_code at the episode's start (`cospa_ros.code_only`), for an external controller
+that runs the exported graph (docs/ros2_control.md).
 """
 from __future__ import annotations
 
@@ -85,8 +84,8 @@ from cospa_ros.contract import (
 )
 from cospa_ros.node_runtime import (
     ACK_TIMEOUT,
+    BEST_EFFORT_QOS,
     DATA_QOS,
-    ESTOP_QOS,
     declare_read_only,
     logged_matches,
     logged_transition,
@@ -103,7 +102,8 @@ from cospa_ros.user_cache import use_compilation_cache
 DIAGNOSTICS_PERIOD = 1.0   # seconds between diagnostics (and at once on a change)
 FLUSH_PERIOD = 0.05        # commands held until /commands has a subscriber are retried
 LEVELS = {'e-stop': DiagnosticStatus.ERROR, 'tilt cutoff': DiagnosticStatus.ERROR,
-          'invalid state': DiagnosticStatus.WARN, 'stale state': DiagnosticStatus.ERROR,
+          'invalid state': DiagnosticStatus.WARN, 'bad stamps': DiagnosticStatus.WARN,
+          'stale state': DiagnosticStatus.ERROR,
           'drift alarm': DiagnosticStatus.WARN, 'no context yet': DiagnosticStatus.WARN,
           'inactive': DiagnosticStatus.OK}
 
@@ -195,18 +195,19 @@ class PolicyNode(LifecycleNode):
             event_callbacks=logged_matches(self, PREDICTED_CODE_TOPIC))
         self.return_pub = self.create_publisher(Float64, EPISODE_RETURN_TOPIC, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        state_qos = DATA_QOS if self.controller.lockstep else BEST_EFFORT_QOS
         self._policy_subscriptions = [
             subscribe_episode_events(self, self.controller.on_event if self.codes is None
                                      else self._on_code_event),
             self.create_subscription(Float64, REWARD_TOPIC, self._on_reward, DATA_QOS),
-            self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, DATA_QOS)]
+            self.create_subscription(JointState, JOINT_STATES_TOPIC, self._on_state, state_qos)]
         if self.controller.task.needs_odometry:
             self._policy_subscriptions.append(self.create_subscription(
-                Odometry, ODOMETRY_TOPIC, self._on_odometry, DATA_QOS))
+                Odometry, ODOMETRY_TOPIC, self._on_odometry, state_qos))
         self._estop_service = None
         if self.codes is None:  # code only: the external controller is the one to stop
             self._policy_subscriptions.append(self.create_subscription(
-                Bool, ESTOP_TOPIC, self._on_estop, ESTOP_QOS))
+                Bool, ESTOP_TOPIC, self._on_estop, BEST_EFFORT_QOS))
             self._estop_service = self.create_service(Trigger, ESTOP_TOPIC, self._on_estop_call)
         self._deadline = self.create_timer(settings.timeout, self._on_deadline, clock=self._steady,
                                            autostart=False)  # armed by each valid state
@@ -273,8 +274,7 @@ class PolicyNode(LifecycleNode):
         self._rearm(taken)
 
     def _rearm(self, taken: int) -> None:
-        """A valid state taken (the count was `taken` before the message) re-arms the one-shot
-        deadline: the safe command comes state_timeout after it, whatever the watchdog's phase."""
+        """A valid state taken (`taken` counted them before) re-arms the one-shot deadline."""
         if self.controller.valid_states != taken:
             self._deadline.reset()
         self._report()

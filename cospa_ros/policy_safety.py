@@ -21,6 +21,11 @@ here so that a plain unit test checks it exactly:
 * `PeriodMonitor`: warns, throttled, when the states come at another period than the task's
   control period (ros2_control's ONNX controller warns beyond 4 ms); a broadcaster k times as
   fast as the control rate is not warned of.
+* `StreamLog`: the warnings of the state stream's timing and stamps, throttled. A stale spell
+  is warned of at most every STALE_LOG_PERIOD_S; states that keep coming further apart than
+  `state_timeout` are named as a slow stream (the safe command goes out in each gap: the robot
+  stutters), with the fix; a header.stamp that is zero or not after the previous one is warned
+  of as it comes, since the bag reader refuses a recording of it (`STAMP_RULE`).
 * `InferenceTimes`: the policy's forward pass times over the latest window, for the
   diagnostics' p50 and p99; recording one is an append, nothing is logged per command.
 * `Status`: what the diagnostics report.
@@ -41,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cospa_ros.contract import STAMP_RULE
 from cospa_ros.core_log import Log
 
 E_STOP, TILT_CUTOFF = 'e-stop', 'tilt cutoff'   # the latch's causes, as the status names them
@@ -49,6 +55,9 @@ MAX_DROP_REASONS = 64          # reasons told apart; beyond, new ones share one 
 INVALID_STATE_HOLD_S = 1.0     # "invalid state" holds this long after the latest drop
 PERIOD_WINDOW = 50             # state intervals whose median is the measured state period
 PERIOD_LOG_PERIOD_S = 10.0     # the period warning at most this often
+STALE_LOG_PERIOD_S = 5.0       # a stale spell warned of at most this often
+SLOW_STATES = 3                # states in a row further apart than state_timeout: a slow stream
+STAMP_LOG_PERIOD_S = 5.0       # a bad stamp warned of at most this often
 INFERENCE_WINDOW = 1000        # forward passes the diagnostics' percentiles are over
 
 
@@ -70,6 +79,7 @@ class Status:
     invalid_state: str | None = None   # why the latest state was dropped, while recent
     inference_ms: tuple[float, float] | None = None  # forward pass p50, p99 (latest window)
     state_period: float | None = None  # the measured state period, seconds (control rate)
+    bad_stamps: str | None = None      # the latest stamp problem, while recent
 
     @property
     def conditions(self) -> list[str]:
@@ -81,6 +91,8 @@ class Status:
             found.append('stale state')
         if self.invalid_state:
             found.append(f'invalid state: {self.invalid_state}')
+        if self.bad_stamps:
+            found.append(f'bad stamps: {self.bad_stamps}')
         if self.drift_alarm:
             found.append('drift alarm')
         if self.needs_context and self.context_episodes == 0:
@@ -256,6 +268,80 @@ class PeriodMonitor:
                          f'{self.control_period * 1e3:.1f} ms, beyond period_tolerance '
                          f'{self.tolerance * 1e3:g} ms: the policy was trained on states a '
                          'control period apart')
+
+
+class StreamLog:
+    """The state stream's timing and stamp warnings (see the module docstring)."""
+
+    def __init__(self, log: Log, topic: str, timeout_ns: int, control_period_s: float) -> None:
+        self.log = log
+        self.topic = topic
+        self.timeout_ns = timeout_ns
+        self.control_period = control_period_s
+        self.spell_logged = False           # the current stale spell was warned of
+        self._spells_since = 0              # stale spells not warned of since the last warning
+        self._stale_logged_ns: int | None = None
+        self._late = 0                      # states in a row further apart than the timeout
+        self._slow_logged_ns: int | None = None
+        self._last_stamp_ns: int | None = None
+        self._stamp_logged_ns: int | None = None
+        self._bad_stamp: tuple[int, str] | None = None   # (time, kind) of the latest
+
+    def stale(self, now_ns: int, last_state_ns: int | None) -> None:
+        """A stale spell begins: the safe command goes out."""
+        if _recent(self._stale_logged_ns, now_ns, STALE_LOG_PERIOD_S):
+            self._spells_since += 1
+            self.spell_logged = False
+            return
+        age = ('no state yet' if last_state_ns is None else
+               f'latest state {(now_ns - last_state_ns) / 1e9:.3f} s old')
+        since = (f'; {self._spells_since} more stale spell(s) since the last warning'
+                 if self._spells_since else '')
+        self.log.warning(f'stale state ({age}, timeout {self.timeout_ns / 1e9:g} s): '
+                         f'publishing the safe command{since}')
+        self._stale_logged_ns, self._spells_since, self.spell_logged = now_ns, 0, True
+
+    def state(self, now_ns: int, previous_ns: int | None, stamp_ns: int) -> None:
+        """A valid state taken at `now_ns`, stamped `stamp_ns`; `previous_ns`: when the one
+        before it was taken, while commanding (None: not commanding, or none before)."""
+        gap_ns = None if previous_ns is None else now_ns - previous_ns
+        self._late = self._late + 1 if gap_ns is not None and gap_ns > self.timeout_ns else 0
+        if self._late >= SLOW_STATES and not _recent(self._slow_logged_ns, now_ns,
+                                                     PERIOD_LOG_PERIOD_S):
+            self._slow_logged_ns = now_ns
+            self.log.warning(
+                f'states on {self.topic} come {gap_ns / 1e6:.0f} ms apart, longer than '
+                f'state_timeout ({self.timeout_ns / 1e6:g} ms): the safe command goes out '
+                'between them, and the robot stutters. Publish them at the task\'s rate '
+                f'({1 / self.control_period:g} Hz), or set -p state_timeout:= above the gap')
+        previous, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
+        if stamp_ns == 0:
+            kind, detail = 'unstamped', 'header.stamp is zero'
+        elif previous is not None and stamp_ns <= previous:
+            kind, detail = 'not increasing', (f'header.stamp {stamp_ns * 1e-9:.6f} s is not '
+                                              f'after the previous {previous * 1e-9:.6f} s')
+        else:
+            return
+        self._bad_stamp = (now_ns, kind)
+        if not _recent(self._stamp_logged_ns, now_ns, STAMP_LOG_PERIOD_S):
+            self._stamp_logged_ns = now_ns
+            self.log.warning(f'{self.topic}: {detail}; the bag reader refuses a recording of '
+                             f'these states: {STAMP_RULE}')
+
+    def deployment_start(self) -> None:
+        """A new deployment may start a new clock."""
+        self._last_stamp_ns = None
+
+    def bad_stamps(self, now_ns: int) -> str | None:
+        """The latest stamp problem, while recent (INVALID_STATE_HOLD_S)."""
+        if self._bad_stamp is None or not _recent(self._bad_stamp[0], now_ns,
+                                                  INVALID_STATE_HOLD_S):
+            return None
+        return self._bad_stamp[1]
+
+
+def _recent(then_ns: int | None, now_ns: int, period_s: float) -> bool:
+    return then_ns is not None and now_ns - then_ns < period_s * 1e9
 
 
 class InferenceTimes:

@@ -48,6 +48,7 @@ from cospa_ros.observations import (
     command_from_action,
     joint_state_arrays,
     robot_state,
+    task_joint_indices,
 )
 from cospa_ros.user_cache import cache_dir
 
@@ -229,6 +230,11 @@ def test_observation_conversion_checks_names():
     driver = np.concatenate([position[:, ::-1] * [1, 2], np.full((3, 1), np.nan)], 1)
     picked = robot_state(['y', 'x', 'gripper'], driver, None, None, task)
     np.testing.assert_array_equal(picked.position, position * [2, 1])
+    # Found once per list of names (a driver sends the same with every state), and read-only:
+    # no caller can change what the next one gets.
+    index = task_joint_indices(['y', 'x', 'gripper'], task)
+    assert index is task_joint_indices(('y', 'x', 'gripper'), task)
+    assert index.tolist() == [1, 0] and not index.flags.writeable
     with pytest.raises(ValueError, match=r"lack the task's joints \['x'\].*each of \['x', 'y'\]"):
         robot_state(['y', 'a'], position, None, None, task)
     with pytest.raises(ValueError, match=r"repeat \['x'\]"):

@@ -8,6 +8,7 @@ an archive) and in ROS graphs.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import re
 import threading
@@ -70,8 +71,11 @@ def controller(policy: StandIn | None = None, **kwargs: object) -> PolicyControl
     return c
 
 
+STAMPS = itertools.count(1)   # every state stamped after the one before, as a driver's
+
+
 def state(c: PolicyController, x: float, now: int = 0) -> np.ndarray | None:
-    return c.on_state(['x'], [x], [], now)
+    return c.on_state(['x'], [x], [], now, stamp_ns=next(STAMPS))
 
 
 def wait_reports(c: PolicyController, n: int) -> list:

@@ -192,7 +192,7 @@ def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
     run_graph('''
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64, Float64MultiArray
-        from cospa_ros.node_runtime import DATA_QOS
+        from cospa_ros.node_runtime import BEST_EFFORT_QOS, DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
                        'state_timeout:=1.0', 'command_subscribers:=2')  # the sim and this
         rclpy.init()
@@ -310,14 +310,16 @@ def test_control_rate_commands_carry_their_states_stamps_into_a_realtime_bag(
 @needs_netns
 def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path,
                                                                  tmp_path: Path) -> None:
-    """A robot-like client at 50 Hz drives the node's lifecycle through its services."""
+    """A robot-like client at 50 Hz drives the node's lifecycle through its services. Its
+    driver publishes best effort (sensor-data QoS), which a reliable subscription never
+    matches, and stamps its states but one."""
     rate, timeout = 20.0, 0.1
     run_graph(f'''
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState, GetState
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
-        from cospa_ros.node_runtime import DATA_QOS
+        from cospa_ros.node_runtime import BEST_EFFORT_QOS, DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
                        'control_rate:={rate}', 'state_timeout:={timeout}', 'autostart:=false',
                        'max_tilts:=0.5')  # a typo: warned of, with the name it is nearest
@@ -330,14 +332,18 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
                 Float64MultiArray, '/commands',
                 lambda m: into.append((time.monotonic(), list(m.data))), DATA_QOS)
         driver = subscribe_commands(commands)
-        state_pub = mon.create_publisher(JointState, '/joint_states', DATA_QOS)
+        state_pub = mon.create_publisher(JointState, '/joint_states', BEST_EFFORT_QOS)
         mode = {{'publish': True, 'bad': []}}
 
         def publish_state():
             if not mode['publish']:
                 return
-            names, position = mode['bad'].pop(0) if mode['bad'] else (['x'], [0.5])
-            state_pub.publish(JointState(name=names, position=position))
+            names, position, stamped = (mode['bad'].pop(0) if mode['bad'] else
+                                        (['x'], [0.5], True))
+            msg = JointState(name=names, position=position)
+            if stamped:
+                msg.header.stamp = mon.get_clock().now().to_msg()
+            state_pub.publish(msg)
             sent['last'] = time.monotonic()
         mon.create_timer(1 / 50, publish_state)
         change = mon.create_client(ChangeState, '/policy_node/change_state')
@@ -371,7 +377,8 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
         result['inactive_commands'] = len(commands)
         result['activate'] = transition(Transition.TRANSITION_ACTIVATE, 'activate')
         spin_for(ex, 2.0)
-        mode['bad'] = [(['x'], [float('nan')]), (['x'], [0.5, 0.5]), (['y'], [0.5])]
+        mode['bad'] = [(['x'], [float('nan')], True), (['x'], [0.5, 0.5], True),
+                       (['y'], [0.5], True), (['x'], [0.5], False)]
         spin_for(ex, 1.0)
         result['active_commands'] = [c for _, c in commands]
         mode['publish'] = False
@@ -422,6 +429,8 @@ def test_control_rate_lifecycle_bad_states_watchdog_and_sigterm(checkpoint: Path
     # each bad state has a reason of its own, and each new reason is logged at once
     assert log.count('dropped a state') == 3 and 'NaN' in log
     assert 'JointState has 2 positions for 1 names' in log and "joint names ['y']" in log
+    # an unstamped state is taken, and warned of: its recording would be refused
+    assert log.count('header.stamp is zero; the bag reader refuses') == 1
     # Watchdog: the first safe command within 2 control periods of the state turning stale,
     # then one every period; no policy command from a stale state.
     after_stop = r['stale_commands']
@@ -534,7 +543,7 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
         from std_msgs.msg import Bool, Float64MultiArray
         from std_srvs.srv import Trigger
         from cospa_core.tasks.registry import get_task
-        from cospa_ros.node_runtime import DATA_QOS
+        from cospa_ros.node_runtime import BEST_EFFORT_QOS, DATA_QOS
         from cospa_ros.observations import fill_odometry
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
                        'control_rate:=20.0', 'autostart:=false', 'blend_periods:={blend}',

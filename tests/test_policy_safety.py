@@ -11,7 +11,7 @@ import logging
 import numpy as np
 import pytest
 
-from cospa_core.tasks.registry import get_task
+from cospa_core.tasks.registry import get_task, task_to_dict
 from cospa_ros.contract import DEPLOYMENT_END, DEPLOYMENT_START, EpisodeEvent
 from cospa_ros.policy_core import PolicySettings
 from cospa_ros.policy_modes import make_controller
@@ -23,6 +23,8 @@ from cospa_ros.policy_safety import (
     roll_pitch,
     tilt_problem,
 )
+
+XY = ['x', 'y']
 
 MS = 1_000_000
 GOAL2D = get_task('goal2d')
@@ -142,7 +144,7 @@ def test_a_lockstep_deployment_that_ended_awaits_no_command() -> None:
     both still send the safe command."""
     c = controller(Fixed(), lockstep=True, state_timeout=0.1)
     c.on_event(EpisodeEvent(DEPLOYMENT_START, 0))
-    assert c.on_state(['x', 'y'], [0.0, 0.0], [], 0) is not None
+    assert c.on_state(['x', 'y'], [0.0, 0.0], [], 0, stamp_ns=MS) is not None
     assert c.watchdog(200 * MS) is not None and c.stale(200 * MS)  # mid-deployment: stale
     c.on_event(EpisodeEvent(DEPLOYMENT_END, 0))
     assert c.watchdog(400 * MS) is None and not c.stale(400 * MS)
@@ -167,6 +169,100 @@ def test_states_after_a_deployment_end_are_guarded_by_the_watchdog_again() -> No
     assert c.on_state(['x', 'y'], [0.0, 0.0], [], 300 * MS) is not None  # a new s_0
     np.testing.assert_array_equal(c.watchdog(500 * MS), GOAL2D.safe_command)
     assert c.stale(500 * MS)
+    c.close()
+
+
+# -- the state stream: its timing, stamps and deployment ----------------------------------------
+
+def infos(caplog: pytest.LogCaptureFixture) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.levelno == logging.INFO]
+
+
+def test_states_slower_than_the_timeout_are_named_a_slow_stream_with_the_fix(caplog) -> None:
+    """50 Hz, the derived 60 ms timeout, and a driver at 10 Hz for 2 s: the watchdog sends
+    the safe command in each gap (the rule holds), and the log says why, once, with the fix,
+    where it said "stale state" and "state stream is back" for every state."""
+    c = controller(Fixed(action=0.5), lockstep=False,
+                   state_timeout=PolicySettings(control_rate=50.0).timeout)
+    safe = []
+    with caplog.at_level(logging.INFO):
+        for k in range(20):
+            c.on_state(XY, [0.0, 0.0], [], k * 100 * MS, stamp_ns=(k + 1) * 100 * MS)
+            safe += [c.watchdog(k * 100 * MS + t * 20 * MS) is not None for t in (1, 2, 3, 4)]
+    assert safe == [False, False, False, True] * 20           # 80 ms old: past 60 ms
+    said = warnings(caplog)
+    assert len(said) == 2, said
+    assert said[0].startswith('stale state (latest state 0.080 s old, timeout 0.06 s)')
+    assert ('states on /joint_states come 100 ms apart, longer than state_timeout (60 ms)'
+            in said[1] and '(50 Hz), or set -p state_timeout:= above the gap' in said[1])
+    assert infos(caplog).count('state stream is back') == 1
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):                    # 5 s on: the spells are counted
+        c.on_state(XY, [0.0, 0.0], [], 9000 * MS, stamp_ns=9100 * MS)
+        c.watchdog(9100 * MS)
+    assert warnings(caplog) == ['stale state (latest state 0.100 s old, timeout 0.06 s): '
+                                'publishing the safe command; 19 more stale spell(s) since '
+                                'the last warning']
+    c.close()
+
+
+def test_a_state_stream_at_the_control_rate_is_no_slow_stream(caplog) -> None:
+    """The same node with states at 50 Hz, and one late state: no warning at all."""
+    c = controller(Fixed(action=0.5), lockstep=False,
+                   state_timeout=PolicySettings(control_rate=50.0).timeout)
+    with caplog.at_level(logging.WARNING):
+        for k in range(100):
+            now = k * 20 * MS + (50 * MS if k >= 50 else 0)   # one state 70 ms late
+            c.on_state(XY, [0.0, 0.0], [], now, stamp_ns=now + MS)
+            c.watchdog(now + 10 * MS)
+    assert warnings(caplog) == []
+    c.close()
+
+
+def test_stamps_that_are_zero_or_do_not_increase_are_warned_of_as_they_come(caplog) -> None:
+    """The bag reader refuses such a recording (check_increasing), so the node says so live,
+    throttled, and its diagnostics name the problem while it is recent; a new deployment may
+    start a new clock."""
+    c = controller(Fixed(), lockstep=False, state_timeout=10.0)
+    with caplog.at_level(logging.WARNING):
+        for k, stamp_ms in enumerate([100, 200, 200, 150, 300]):
+            c.on_state(XY, [0.0, 0.0], [], k * MS, stamp_ns=stamp_ms * MS)
+    said = warnings(caplog)
+    assert len(said) == 1, said                               # 150 after 200: throttled
+    assert said[0].startswith('/joint_states: header.stamp 0.200000 s is not after the '
+                              'previous 0.200000 s; the bag reader refuses a recording')
+    assert 'bad stamps: not increasing' in c.status(4 * MS).conditions
+    assert c.valid_states == 5                                # warned of, not dropped
+    assert c.status(1500 * MS).conditions == []               # no longer recent
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        c.on_state(XY, [0.0, 0.0], [], 6000 * MS, stamp_ns=0)
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 1))
+        c.on_state(XY, [0.0, 0.0], [], 8000 * MS, stamp_ns=5 * MS)  # a new clock: not "back"
+    said = warnings(caplog)
+    assert len(said) == 1 and 'header.stamp is zero' in said[0], said
+    assert c.status(6500 * MS).bad_stamps == 'unstamped'
+    c.close()
+
+
+def test_a_deployment_of_another_robot_or_without_the_tasks_joints_is_warned_of(caplog) -> None:
+    """A variant of the task (its own name, horizon, episodes, schedule) and a driver's own
+    joint order are fine; another drift, or joints without the task's, are named."""
+    c = controller(Fixed(), lockstep=True)
+    variant = {**task_to_dict(GOAL2D), 'name': 'goal2d_h10', 'horizon': 10,
+               'episodes_per_deployment': 3, 'schedule': {'shape': 'constant', 'value': 0.5}}
+    with caplog.at_level(logging.WARNING):
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 3, fields=(
+            ('joint_names', ['y', 'x', 'extra']), ('task', variant))))
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 4, fields=(('task', {'horizon': 7}),)))
+        assert warnings(caplog) == []
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 5, fields=(
+            ('joint_names', ['x', 'z']), ('task', {'name': 'wind2d', 'dynamics': 'wind2d'}))))
+    assert warnings(caplog) == [
+        "deployment 5 runs task 'wind2d', unlike the policy's 'goal2d' in dynamics 'wind2d' vs "
+        "'goal2d'; it names joints ['x', 'z'], without the task's ['y']: every state will be "
+        "dropped (remap the driver's names, or use a checkpoint of this robot)"]
+    assert c.horizon == 7
     c.close()
 
 
@@ -260,7 +356,7 @@ def test_a_tilt_latches_the_safe_command_until_deactivate_and_activate(caplog) -
 def test_an_estop_latches_at_once_even_while_inactive() -> None:
     policy = Fixed(action=0.05)
     c = controller(policy, lockstep=False, state_timeout=10.0)
-    c.on_state(['x', 'y'], [0.0, 0.0], [], 0)
+    c.on_state(['x', 'y'], [0.0, 0.0], [], 0, stamp_ns=MS)
     assert np.all(c.tick(0) == 0.05)
     np.testing.assert_array_equal(c.estop('/cospa/estop'), GOAL2D.safe_command)  # now
     np.testing.assert_array_equal(c.tick(MS), GOAL2D.safe_command)

@@ -25,6 +25,7 @@ from cospa_ros.contract import (
     EPISODE_END,
     EPISODE_START,
     EPISODE_TOPIC,
+    STAMP_RULE,
     STATE_TOPICS,
     STEP_TOPICS,
     EpisodeEvent,
@@ -162,9 +163,7 @@ def check_increasing(problems: Problems, topic: str, times: np.ndarray,
             f'header.stamp does not increase: {format_time(int(stamps[i]))} after '
             f'{format_time(int(stamps[i - 1]))} ({len(back)} time(s))')
     problems.add(topic, int(times[int(unstamped[0]) if len(unstamped) else i]), what,
-                 'stamp each message with the time its state was sampled (the driver\'s '
-                 'clock, sim time in simulation; a stamp pairs commands and odometry with '
-                 'their state) and keep one clock per deployment')
+                 STAMP_RULE)
 
 
 def episode_windows(problems: Problems, events: Sequence[tuple[int, EpisodeEvent]],
