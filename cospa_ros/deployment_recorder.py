@@ -11,31 +11,30 @@ reorder window.
 Ordering. Messages of different topics reach the node in no guaranteed order (the sim
 publishes the last state of a deployment, its `deployment_end` and the next `deployment_start`
 within microseconds), so the recorder holds every message for `window_ns` after its arrival
-and processes them in the order of their DDS source timestamps. A message is then in a
-deployment exactly when it was published between the deployment's start and end events. A
-window cannot cover a lost UDP datagram, though: the reliable writer resends it after its next
-heartbeat, seconds later. So the recorder also follows each topic's DDS publication sequence
-numbers: while a number is missing, no message published after its predecessor is released,
-until it arrives or `gap_timeout_ns` passes (then it is counted as lost and logged). A topic
-with two publishers at once defeats the numbering (each restarts); the recorder then treats
-every restart as a new stream and relies on the window. Nor do the numbers show a hole that
-nothing has followed yet: a lost `episode_end` (with the `episode_start` sent beside it) shows
-only at the writer's next heartbeat, while the states go on. So, since a lockstep episode holds
-exactly H+1 states, a state past s_H of the open episode waits for the episode's next event, up
-to `gap_timeout_ns`. A realtime deployment (`timing: realtime` in its deployment_start: a robot
-that keeps its own time) has no such count, and its states never wait.
+and processes them in the order of their DDS source timestamps: a message is in a deployment
+exactly when it was published between its start and end events. A lost UDP datagram, which the
+reliable writer resends after its next heartbeat (seconds), is not covered by the window, so
+the recorder also follows each topic's DDS sequence numbers: while one is missing, nothing
+published after its predecessor is released, until it arrives or `gap_timeout_ns` passes (then
+it is counted as lost and logged). Two publishers of one topic at once defeat the numbering
+(each restarts): each restart is then a new stream, and the window is all. Nor do the numbers
+show a hole that nothing has followed yet: a lost `episode_end` (with the `episode_start` sent
+beside it) shows only at the writer's next heartbeat, while the states go on. So, since a
+lockstep episode holds exactly H+1 states, a state past s_H of the open episode waits for the
+episode's next event, up to `gap_timeout_ns`. A realtime deployment (`timing: realtime`: a
+robot that keeps its own time) has no such count, and its states never wait.
 
 Bag time. Each message is written at the time it is given (the node gives its receive time),
-raised where needed to 1 ns after the previous message, so that bag time follows publication
-order: the episode windows [episode_start, episode_end] of the bag reader hold exactly their
-states, commands and rewards, and a realtime deployment's pairing rule (cospa_ros.pairing)
-finds the latest state before each command as the policy saw it. Each message's DDS source
-timestamp is its MCAP publish time (format 4), by which the reader pairs each command with its
-stamp (/cospa/command_stamp, which the policy node publishes right after the command): a
-delivery that reorders the two across the window does not mispair them. A deployment_end that
-comes between a command and its stamp leaves the bag open for that stamp, for up to a window
-after its release, so that every command of a bag has its stamp in it. Header stamps stay in
-the messages.
+raised where needed to 1 ns after the previous message: bag time follows publication order, so
+the reader's episode windows [episode_start, episode_end] hold exactly their states, commands
+and rewards, and a realtime deployment's pairing rule (cospa_ros.pairing) finds the latest
+state before each command as the policy saw it. Each message's DDS source timestamp is its MCAP
+publish time (format 4), by which the reader pairs each command with its stamp
+(/cospa/command_stamp, published right after the command), however delivery reordered them. A
+deployment_end between a command and its stamp leaves the bag open for that stamp, for up to a
+window after its release; a deployment_start between them (a policy commanding while no
+deployment runs) leaves the stamp out: each command of a bag has its stamp, and each stamp its
+command. Header stamps stay in the messages.
 
 Late discovery: data released before the deployment_start it follows stays at hand for
 `gap_timeout_ns` for a late start to take back (cospa_ros.unclaimed_data).
@@ -114,6 +113,7 @@ class _Deployment:
     held_out: bool = False          # ... and waited gap_timeout_ns in vain
     stamps: bool = False            # the commander stamps its commands (one stamp written)
     stamp_owed: bool = False        # ... and the last command written awaits its stamp
+    commanded: bool = False         # a command is written (a stamp before one is outside)
 
 
 class DeploymentRecorder:
@@ -123,8 +123,6 @@ class DeploymentRecorder:
     in source-timestamp order, those that arrived at least `window_ns` before `now_ns` and that
     no missing sequence number can precede; `close` processes the rest and closes the bag.
     `record` processes one message at once (already in order).
-    A bag is opened at the first data message after `deployment_start`, so the latched
-    history a late-joining logger receives (finished deployments: events only) makes no bags.
     """
 
     def __init__(self, output_dir: Path | str, log: Log, compress: bool = True,
@@ -205,8 +203,7 @@ class DeploymentRecorder:
 
     def _past_horizon(self, topic: str, time_ns: int, now_ns: int) -> bool:
         """Whether a state must wait: the open (lockstep) episode has its H+1 states already.
-        It waits for the episode's next event up to `gap_timeout_ns`, then goes through with a
-        warning."""
+        It waits for the episode's next event up to `gap_timeout_ns`, then goes with a warning."""
         current = self._current
         if (current is None or current.task is None or current.realtime
                 or not current.episode_open or current.held_out or topic not in STATE_TOPICS
@@ -318,6 +315,9 @@ class DeploymentRecorder:
 
     def _data(self, topic: str, time_ns: int, data: bytes, source_ns: int | None) -> None:
         current = self._current
+        if topic == COMMAND_STAMP_TOPIC and current is not None and not current.commanded:
+            self.unrecorded[topic] += 1   # its command was published before the deployment
+            return
         if current is not None and current.bag is None and not current.refused:
             self._open(current)
         if current is None or current.bag is None:
@@ -339,7 +339,7 @@ class DeploymentRecorder:
         if topic == COMMAND_STAMP_TOPIC:
             deployment.stamps, deployment.stamp_owed = True, False
         elif topic == COMMANDS_TOPIC:
-            deployment.stamp_owed = deployment.stamps
+            deployment.stamp_owed, deployment.commanded = deployment.stamps, True
 
     def _outside(self, topic: str) -> None:
         self.unrecorded[topic] += 1

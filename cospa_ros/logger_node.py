@@ -45,6 +45,11 @@ from cospa_ros.node_runtime import (
     unmatchable_publishers,
 )
 
+RELEASE_PERIOD_S = 0.05   # how often the reader queues are taken and the recorder releases
+# How often the matched publishers, and those that cannot match, are checked: a graph query
+# costs far more than a take.
+MATCH_CHECK_PERIOD_S = 1.0
+
 # Parameter name -> contract topic. The bag keeps the contract names whatever was subscribed.
 # An optional topic's parameter may be empty: the bags then have no channel of it (a robot
 # that measures no reward, whose task computes it from the states).
@@ -109,17 +114,16 @@ class LoggerNode(Node):
             self._recorded_subscriptions.append((topic, self._readers.create_subscription(
                 message_class(TOPIC_TYPES[topic]), name, lambda *_: None,
                 EPISODE_QOS if topic == EPISODE_TOPIC else DATA_QOS, raw=True)))
-        self.create_timer(0.05, self._release, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(RELEASE_PERIOD_S, self._release, clock=steady)
+        self.create_timer(MATCH_CHECK_PERIOD_S, self._log_matches, clock=steady)
         self.get_logger().info(f'recording {self.topics} to {output_dir}')
 
     def _release(self) -> None:
         # Take everything waiting in the reader queues: then every message that arrived before
         # `now` is queued, and one released at arrival + window can only be overtaken by one
         # delayed longer than the window.
-        now = self.take_queued()
-        for _, sub in self._recorded_subscriptions:
-            self._log_matches(sub)
-        self.recorder.release(now)
+        self.recorder.release(self.take_queued())
 
     def take_queued(self) -> int:
         """Hand everything in the reader queues to the recorder; the time it was done (ns).
@@ -139,7 +143,11 @@ class LoggerNode(Node):
                 continue
         return now
 
-    def _log_matches(self, sub: Subscription) -> None:
+    def _log_matches(self) -> None:
+        for _, sub in self._recorded_subscriptions:
+            self._log_subscription_matches(sub)
+
+    def _log_subscription_matches(self, sub: Subscription) -> None:
         count = sub.get_publisher_count()
         if self._matched.get(sub.topic_name) != count:
             self._matched[sub.topic_name] = count

@@ -434,6 +434,28 @@ def test_a_deployment_end_between_a_command_and_its_stamp_keeps_the_stamp(
     assert (unstamped.bags[0] / 'metadata.yaml').exists()
 
 
+def test_a_deployment_start_between_a_command_and_its_stamp_leaves_the_stamp_out(
+        tmp_path: Path) -> None:
+    """A policy at a control rate commands while no deployment runs (the safe command, before
+    the robot's first state), and the deployment_start was published between its command and
+    that command's stamp: the stamp stays out of the bag with its command, so that each stamp
+    of the bag has its command (a load-dependent failure of the policy node's realtime test)."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    published = [(COMMANDS_TOPIC, command_bytes([0.0])), *_lagging_realtime_deployment()]
+    published.insert(2, (COMMAND_STAMP_TOPIC, command_stamp_bytes(0)))  # after the start
+    numbers: dict[str, int] = {}
+    for source, (topic, data) in enumerate(published, start=10):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        rec.push(topic, data, source * MS, source * MS, source * MS, numbers[topic])
+    rec.close()
+    order = [topic for topic, _, _ in _read(bag_path(tmp_path, 0))
+             if topic in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
+    assert order == [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC] * 3
+    assert rec.unrecorded[COMMANDS_TOPIC] == rec.unrecorded[COMMAND_STAMP_TOPIC] == 1
+    _assert_reads_the_stamped_states(bag_path(tmp_path, 0))
+
+
 def test_recorder_keeps_a_corrupt_episode_event_and_goes_on(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """A String whose CDR length field is garbage (a flipped bit on the wire) is not an event:

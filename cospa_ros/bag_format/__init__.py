@@ -11,13 +11,15 @@ The format is documented in docs/bag-format.md. One module per concept, as rosba
 - `decode`: a bag's topics decoded into arrays, in bulk or message by message;
 - `realtime`: a realtime deployment's episodes, by the pairing rule of cospa_ros.pairing;
 - `bag`: one bag decoded and checked, through the task's own functions of the messages;
-- `archive`: an archive read and checked as a whole (`read_archive`, `validate_archive`);
+- `archive`: an archive read and checked as a whole (`read_archive`, `validate_archive`,
+  and `check_archive`, which also returns the salvage notes);
 - `cache`: decoded archives, kept between runs (compiled programs are kept by
   cospa_ros.user_cache; `cache.clear` empties both);
 - `inspection`: what an archive holds (`cospa bags inspect`).
 """
 from cospa_ros.bag_format.archive import (
     ArchiveData,
+    check_archive,
     find_bags,
     read_archive,
     task_difference,
@@ -31,6 +33,7 @@ from cospa_ros.bag_format.writer import (
     write_robot_deployments,
 )
 
-__all__ = ['ArchiveData', 'BagError', 'BagProblem', 'DeploymentBagWriter', 'find_bags',
+__all__ = ['ArchiveData', 'BagError', 'BagProblem', 'DeploymentBagWriter', 'check_archive',
+           'find_bags',
            'format_inspection', 'inspect_archive', 'read_archive', 'task_difference',
            'validate_archive', 'write_deployments', 'write_robot_deployments']

@@ -112,13 +112,21 @@ def scan(bags: list[Path], task: Task | None, salvage: bool, bulk: bool,
     return loaded
 
 
+def check_archive(path: Path, task: Task | str | None = None, salvage: bool = False
+                  ) -> tuple[list[BagProblem], dict[str, str]]:
+    """Every problem that `read_archive` would raise or skip, and with `salvage` the note of
+    each bag it keeps part of (bag -> what it lost), from one scan of the bags."""
+    task = get_task(task) if isinstance(task, str) else task
+    problems = Problems(Path(path))
+    loaded = scan(find_bags(path, problems), task, salvage, True, False)
+    return ([*problems, *(p for x in loaded for p in x.problems)],
+            {str(x.path): x.salvage_note for x in loaded if x.salvage_note})
+
+
 def validate_archive(path: Path, task: Task | str | None = None,
                      salvage: bool = False) -> list[BagProblem]:
     """Every problem that `read_archive` would raise or skip; [] for a clean archive."""
-    task = get_task(task) if isinstance(task, str) else task
-    problems = Problems(Path(path))
-    bags = find_bags(path, problems)
-    return [*problems, *(p for x in scan(bags, task, salvage, True, False) for p in x.problems)]
+    return check_archive(path, task, salvage)[0]
 
 
 def read_archive(path: Path, task: Task | str | None = None, skip_bad: bool = False,

@@ -19,9 +19,9 @@ from cospa_core.tasks.registry import task_to_dict
 from cospa_ros import user_cache
 from cospa_ros.bag_format import (
     BagError,
+    check_archive,
     format_inspection,
     inspect_archive,
-    validate_archive,
     write_deployments,
     write_robot_deployments,
 )
@@ -281,11 +281,10 @@ def _generate_legged(task, policy, args: argparse.Namespace) -> list[Path]:
 
 
 def run_validate(args: argparse.Namespace) -> int:
-    problems = validate_archive(args.dir, task_named(args.task) if args.task else None,
-                                salvage=args.salvage)
+    problems, salvaged = check_archive(args.dir, task_named(args.task) if args.task else None,
+                                       salvage=args.salvage)
     if problems:
         raise BagError(problems)
-    salvaged = inspect_archive(args.dir, salvage=True)['salvaged'] if args.salvage else {}
     for bag, note in salvaged.items():
         print(f'salvaged: {bag}: {note}', file=sys.stderr)
     print(f'{args.dir}: OK' + (f' ({len(salvaged)} bag(s) salvaged: only what they kept is '
