@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/z_input.py [--task barkour_wear] [--seeds 3]
         [--inputs scalar,repeated,one_hot] [--work runs/paper_table_mujoco]
-        [--levels V,V,...] [--keys oracle]
+        [--levels V,V,...] [--keys oracle] [--jitter 0.12]
 
 COSPA's code is a function of z on Barkour-Wear (code_gap.py: the means per z explain 99.7% of
 its variance), yet its policy ends below the Oracle's, and so does a policy trained on the mean
@@ -20,7 +20,11 @@ Oracle seeds) with z given as:
   spacing, where the Oracle cannot tell those two levels apart;
 - `pooled_rank`: the rank among those merged levels, standardised: their order, evenly spaced;
 - `levels`: z mapped to the values of --levels (one per schedule value, in z's order),
-  standardised: for instance the mean codes of a code of one number, with the Oracle's keys.
+  standardised: for instance the mean codes of a code of one number, with the Oracle's keys;
+- `jittered`: `scalar` plus, in training only, a number drawn once per episode from
+  N(0, --jitter^2), as COSPA's code of an episode lies off its z's mean (on Ant-Wear z explains
+  98.5% of the code's variance, code_gap.py: a spread of about 0.12 of the input's); played
+  with z exact, as COSPA's forecast is near its z's mean.
 Each is scored open loop on the held-out deployments with the same episodes and noise.
 
 Writes results/z_input.json: {"tasks": {task: {input: {"mean", "ci95", ...}, "per_seed",
@@ -36,7 +40,9 @@ import numpy as np
 from paper_table_mujoco import diagnostic_arguments, table_archive
 from robustness import record_task
 
-INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log', 'pooled', 'pooled_rank', 'levels')
+INPUTS = ('scalar', 'repeated', 'one_hot', 'rank', 'log', 'pooled', 'pooled_rank', 'levels',
+          'jittered')
+JITTER_SEED = 1   # the jitter's draws, apart from the seed's training keys
 
 
 def pooled_levels(support: np.ndarray) -> np.ndarray:
@@ -65,7 +71,7 @@ def z_input(task, hidden: np.ndarray, form: str, levels: np.ndarray | None = Non
     """z [...] in `form`, [..., k]; `levels`: the values of form `levels`, in z's order."""
     from cospa_core.policy.codes import hidden_feature
     scalar = hidden_feature(task, hidden)
-    if form == 'scalar':
+    if form in ('scalar', 'jittered'):   # jittered: the jitter is added in training only
         return scalar
     if form == 'repeated':
         return scalar * np.array([1, -1, 1, -1], np.float32)
@@ -99,8 +105,15 @@ def z_input(task, hidden: np.ndarray, form: str, levels: np.ndarray | None = Non
     return standardised_rank(pooled)[level][..., None].astype(np.float32)
 
 
+def jittered(inputs: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """`inputs` [..., k] of each episode, each shifted by one draw of N(0, sigma^2)."""
+    rng = np.random.default_rng([JITTER_SEED, seed])
+    return (inputs + sigma * rng.standard_normal(inputs.shape)).astype(np.float32)
+
+
 def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool,
-                 levels: np.ndarray | None = None, keys: str = 'oracle') -> dict:
+                 levels: np.ndarray | None = None, keys: str = 'oracle',
+                 jitter: float = 0.0) -> dict:
     """One seed: the Oracle's TD3+BC on each form of z, scored open loop, with the table's
     keys of method `keys` for its policy learner and its play."""
     import jax
@@ -120,7 +133,10 @@ def seed_returns(task, data, config, seed: int, forms: list[str], progress: bool
     held_hidden = np.asarray(held.hidden)[:, config.predictor.context:]
     returns = {}
     for form in forms:
-        augmentation = z_input(task, np.asarray(train.hidden), form, levels)[None]
+        augmentation = z_input(task, np.asarray(train.hidden), form, levels)
+        if form == 'jittered':
+            augmentation = jittered(augmentation, jitter, seed)
+        augmentation = augmentation[None]
         buffer, norms, shared = build_buffers(task, train, augmentation)
         state, *_ = train_policies(config, buffer, shared, None, rl_key, f'oracle {form}',
                                    progress)
@@ -150,6 +166,10 @@ def main() -> None:
     parser.add_argument('--levels', type=level_values, metavar='V,V,...',
                         help="form levels: the input for each schedule value, in z's order "
                         "(say, a code's mean at each z)")
+    parser.add_argument('--jitter', type=float, default=0.12, metavar='SIGMA',
+                        help='form jittered: the std of the per-episode shift of the '
+                        'standardised z in training (default 0.12, the spread of COSPA\'s '
+                        'code about its z\'s mean on Ant-Wear)')
     parser.add_argument('--keys', choices=('oracle', 'cospa', 'blind'), default='oracle',
                         help="whose keys of the table train and play the policy (default: the "
                         "Oracle's, so that form scalar is the table's Oracle)")
@@ -172,7 +192,7 @@ def main() -> None:
     per_seed = []
     for seed in range(args.seeds):
         per_seed.append(seed_returns(task, data, config, seed, forms, not args.quiet,
-                                     args.levels, args.keys))
+                                     args.levels, args.keys, args.jitter))
         print(f'{args.task} seed {seed}: ' + ', '.join(
             f'{k} {v:.3f}' for k, v in per_seed[-1].items()), flush=True)
         # written after every seed, so that a stopped run keeps the seeds it finished
@@ -182,7 +202,8 @@ def main() -> None:
                           'td3bc_steps': config.td3bc.train_steps,
                           'td3bc_alpha': config.td3bc.alpha, 'settings': args.set,
                           'levels': None if args.levels is None else args.levels.tolist(),
-                          'keys': args.keys})
+                          'keys': args.keys,
+                          'jitter': args.jitter if 'jittered' in forms else None})
         record_task(args.out, args.task, row, 'benchmarks/z_input.py', sys.argv[1:])
     print(f'{args.task}: the Oracle with z as ' + ', '.join(
         f"{form} {row[form]['mean']:.2f} ± {row[form]['ci95']:.2f}" for form in forms))

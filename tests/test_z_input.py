@@ -8,7 +8,7 @@ import pytest
 from helpers import REPO
 
 sys.path.insert(0, str(REPO / 'benchmarks'))
-from z_input import z_input  # noqa: E402
+from z_input import jittered, z_input  # noqa: E402
 
 from cospa_core.tasks.registry import get_task  # noqa: E402
 
@@ -58,3 +58,18 @@ def test_a_z_off_the_schedule_is_refused_where_a_form_needs_its_level() -> None:
     task = get_task('barkour_wear')
     with pytest.raises(ValueError, match="not one of the schedule.s values.*rank needs"):
         z_input(task, np.array([0.6]), 'rank')
+
+
+def test_jittered_shifts_each_training_episode_by_one_seeded_draw() -> None:
+    """Form jittered is z as one number, each episode's shifted by one N(0, sigma^2) draw in
+    training (as COSPA's code of an episode lies off its z's mean), the same for a seed."""
+    task = get_task('ant_wear')
+    hidden = np.tile(np.sort(task.schedule.support()), (400, 1))          # [N, M]
+    exact = z_input(task, hidden, 'jittered')
+    np.testing.assert_array_equal(exact, z_input(task, hidden, 'scalar'))  # played exact
+    shifted = jittered(exact, 0.12, seed=0)
+    assert shifted.shape == exact.shape == (400, 5, 1)
+    assert np.std(shifted - exact) == pytest.approx(0.12, rel=0.05)
+    assert abs(np.mean(shifted - exact)) < 0.01
+    np.testing.assert_array_equal(shifted, jittered(exact, 0.12, seed=0))
+    assert not np.array_equal(shifted, jittered(exact, 0.12, seed=1))
