@@ -163,21 +163,24 @@ class EpisodeEvent:
         return dict(self.fields).get(name, default)
 
 
-# What a deployment shares with the policy that drives it: the robot, its kind of drift and the
-# command scale. Its name, horizon, episodes and schedule are the deployment's own.
-SHARED_TASK_FIELDS = ('dynamics', 'robot', 'hidden', 'max_action', 'needs_odometry')
+# A deployment's own task fields, which a variant of the policy's task may change; every other
+# field (the robot or dynamics, its drift, joints, control step, command scale) it shares with
+# the policy that drives it.
+DEPLOYMENT_TASK_FIELDS = ('name', 'horizon', 'episodes_per_deployment', 'schedule', 'defaults',
+                          'reward', 'termination')
 
 
 def deployment_mismatch(start: EpisodeEvent, task: dict, joint_names: Sequence[str]
                         ) -> str | None:
     """What a deployment_start says that a policy of `task` (its dict, `task_to_dict`) cannot
-    drive as trained: another robot or drift, or joint names without some of `joint_names`
-    (each state is then dropped). The fields a deployment leaves out are not compared."""
+    drive as trained: another robot or drift (a field beyond DEPLOYMENT_TASK_FIELDS that
+    differs), or joint names without some of `joint_names` (each state is then dropped). The
+    fields a deployment leaves out are not compared."""
     problems = []
     theirs = start.get('task')
     if isinstance(theirs, dict) and (differ := [
-            f'{k} {theirs[k]!r} vs {task.get(k)!r}' for k in SHARED_TASK_FIELDS
-            if k in theirs and theirs[k] != task.get(k)]):
+            f'{k} {theirs[k]!r:.60} vs {task.get(k)!r:.60}' for k in sorted(theirs)
+            if k not in DEPLOYMENT_TASK_FIELDS and theirs[k] != task.get(k)]):
         problems.append(f'runs task {theirs.get("name")!r}, unlike the policy\'s '
                         f'{task.get("name")!r} in {", ".join(differ)}')
     names = start.get('joint_names')

@@ -24,20 +24,16 @@ lockstep episode holds exactly H+1 states, a state past s_H of the open episode 
 episode's next event, up to `gap_timeout_ns`. A realtime deployment (`timing: realtime`: a
 robot that keeps its own time) has no such count, and its states never wait.
 
-Bag time. Each message is written at the time it is given (the node gives its receive time),
-raised where needed to 1 ns after the previous message: bag time follows publication order, so
-the reader's episode windows [episode_start, episode_end] hold exactly their states, commands
-and rewards, and a realtime deployment's pairing rule (cospa_ros.pairing) finds the latest
-state before each command as the policy saw it. Each message's DDS source timestamp is its MCAP
-publish time (format 4), by which the reader pairs each command with its stamp
-(/cospa/command_stamp, published right after the command), however delivery reordered them. A
-deployment_end between a command and its stamp leaves the bag open for that stamp, for up to a
-window after its release; a deployment_start between them (a policy commanding while no
-deployment runs) leaves the stamp out: each command of a bag has its stamp, and each stamp its
-command. Header stamps stay in the messages.
-
-Late discovery: data released before the deployment_start it follows stays at hand for
-`gap_timeout_ns` for a late start to take back (cospa_ros.unclaimed_data).
+Bag time. Each message is written at the time it is given (its receive time), raised where
+needed to 1 ns after the previous one: bag time follows publication order, so the reader's
+episode windows hold exactly their states, commands and rewards, and the pairing rule
+(cospa_ros.pairing) finds the state before each command as the policy saw it. Each message's
+DDS source timestamp is its MCAP publish time (format 4), by which the reader pairs a command
+with its stamp however delivery reordered them, and the recorder keeps each pair in one bag: a
+deployment_end between the two holds the bag open for the stamp (a window after its release),
+and the stamp of a command outside any bag (published before the deployment_start) stays
+outside with it. Late discovery: data released before the deployment_start it follows stays at
+hand for `gap_timeout_ns` for a late start to take back (cospa_ros.unclaimed_data).
 """
 from __future__ import annotations
 
@@ -76,8 +72,7 @@ from cospa_ros.unclaimed_data import UnclaimedData
 
 
 def _task(start: EpisodeEvent) -> Task | None:
-    """The deployment's task, from its start event; None where unreadable (its bags then record
-    /odom too, so that nothing is left out, and no state is held back at the horizon)."""
+    """Its task; None where unreadable (its bags keep /odom, no state waits at the horizon)."""
     try:
         return task_from_dict(start.get('task'))
     except (ValueError, TypeError):
@@ -90,8 +85,7 @@ def bag_path(output_dir: Path | str, deployment: int) -> Path:
 
 
 def prepare_output_dir(output_dir: Path | str) -> Path:
-    """Create the folder bags go to, before any deployment; ValueError, saying what is wrong,
-    where it is a file or cannot be written, so that a logger refuses at start, not later."""
+    """Create the bags' folder at start: a ValueError (a file, not writable) refuses there."""
     return make_folder(Path(output_dir), 'output_dir')
 
 
@@ -100,8 +94,7 @@ class _Deployment:
     """The deployment being recorded; its bag opens with the first data message."""
 
     start: EpisodeEvent
-    # the events before the bag opens: (bag time, source time, bytes)
-    pending: list[tuple[int, int | None, bytes]] = field(default_factory=list)
+    pending: list[tuple[int, int | None, bytes]] = field(default_factory=list)  # early events
     bag: DeploymentBagWriter | None = None
     refused: bool = False
     hidden_recorded: bool = False
@@ -113,7 +106,6 @@ class _Deployment:
     held_out: bool = False          # ... and waited gap_timeout_ns in vain
     stamps: bool = False            # the commander stamps its commands (one stamp written)
     stamp_owed: bool = False        # ... and the last command written awaits its stamp
-    commanded: bool = False         # a command is written (a stamp before one is outside)
 
 
 class DeploymentRecorder:
@@ -150,6 +142,7 @@ class DeploymentRecorder:
         self._seq = 0
         self._last_time_ns = -1
         self._warned_outside = False
+        self._outside_command_unstamped = False  # the latest command came outside a bag
 
     @property
     def active(self) -> bool:
@@ -202,8 +195,8 @@ class DeploymentRecorder:
         return min(bounds, default=None)
 
     def _past_horizon(self, topic: str, time_ns: int, now_ns: int) -> bool:
-        """Whether a state must wait: the open (lockstep) episode has its H+1 states already.
-        It waits for the episode's next event up to `gap_timeout_ns`, then goes with a warning."""
+        """Whether a state must wait (up to `gap_timeout_ns`): the open lockstep episode has
+        its H+1 states already."""
         current = self._current
         if (current is None or current.task is None or current.realtime
                 or not current.episode_open or current.held_out or topic not in STATE_TOPICS
@@ -245,8 +238,7 @@ class DeploymentRecorder:
     # -- processing in publication order ---------------------------------------------------
 
     def _reclaim(self, start: EpisodeEvent, start_ns: int, time_ns: int) -> None:
-        """Queue again what was released outside a deployment but published after `start_ns`,
-        the source time of a late deployment_start; say what came too long before it."""
+        """Queue again what came outside a deployment but after its late start (`start_ns`)."""
         reclaimed = self._unclaimed.reclaim(start_ns)
         for source_ns, topic, message_time_ns, data in reclaimed.messages:
             self.unrecorded[topic] -= 1
@@ -264,8 +256,7 @@ class DeploymentRecorder:
                  ) -> None:
         time_ns = max(time_ns, self._last_time_ns + 1)
         self._last_time_ns = time_ns
-        if self._owed is not None and topic in (COMMAND_STAMP_TOPIC, COMMANDS_TOPIC,
-                                                EPISODE_TOPIC):
+        if self._owed is not None and topic in (COMMAND_STAMP_TOPIC, COMMANDS_TOPIC):
             if topic == COMMAND_STAMP_TOPIC:  # the stamp of the ended deployment's last command
                 self._write(self._owed, topic, time_ns, data, source_ns)
                 self._finish_owed('deployment_end')
@@ -315,12 +306,17 @@ class DeploymentRecorder:
 
     def _data(self, topic: str, time_ns: int, data: bytes, source_ns: int | None) -> None:
         current = self._current
-        if topic == COMMAND_STAMP_TOPIC and current is not None and not current.commanded:
-            self.unrecorded[topic] += 1   # its command was published before the deployment
-            return
         if current is not None and current.bag is None and not current.refused:
             self._open(current)
-        if current is None or current.bag is None:
+        outside = current is None or current.bag is None
+        if topic in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC):
+            # the stamp of a command outside any bag (before a deployment_start) is outside too
+            stamp_of_outside = topic == COMMAND_STAMP_TOPIC and self._outside_command_unstamped
+            self._outside_command_unstamped = topic == COMMANDS_TOPIC and outside
+            if stamp_of_outside and not outside:
+                self.unrecorded[topic] += 1
+                return
+        if outside:
             self._outside(topic)
             if current is None and source_ns is not None:
                 self._unclaimed.keep(source_ns, topic, time_ns, data)
@@ -339,7 +335,7 @@ class DeploymentRecorder:
         if topic == COMMAND_STAMP_TOPIC:
             deployment.stamps, deployment.stamp_owed = True, False
         elif topic == COMMANDS_TOPIC:
-            deployment.stamp_owed, deployment.commanded = deployment.stamps, True
+            deployment.stamp_owed = deployment.stamps
 
     def _outside(self, topic: str) -> None:
         self.unrecorded[topic] += 1

@@ -118,7 +118,7 @@ class PolicyController:
                                      rate_limit)
         self._period = PeriodMonitor(log, control_period(self.task), period_tolerance)
         self._stream = StreamLog(log, JOINT_STATES_TOPIC, self.timeout_ns,
-                                 control_period(self.task))
+                                 control_period(self.task), self.lockstep)
         self._inference = InferenceTimes()
 
     @property

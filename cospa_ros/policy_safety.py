@@ -23,9 +23,10 @@ here so that a plain unit test checks it exactly:
   fast as the control rate is not warned of.
 * `StreamLog`: the warnings of the state stream's timing and stamps, throttled. A stale spell
   is warned of at most every STALE_LOG_PERIOD_S; states that keep coming further apart than
-  `state_timeout` are named as a slow stream (the safe command goes out in each gap: the robot
-  stutters), with the fix; a header.stamp that is zero or not after the previous one is warned
-  of as it comes, since the bag reader refuses a recording of it (`STAMP_RULE`).
+  `state_timeout` are named as a slow stream (the safe command is due in each gap), with the fix
+  for the mode, at most every PERIOD_LOG_PERIOD_S; a header.stamp that is zero or not after the
+  previous one is warned of as it comes, since the bag reader refuses a recording of it
+  (`STAMP_RULE`).
 * `InferenceTimes`: the policy's forward pass times over the latest window, for the
   diagnostics' p50 and p99; recording one is an append, nothing is logged per command.
 * `Status`: what the diagnostics report.
@@ -273,9 +274,11 @@ class PeriodMonitor:
 class StreamLog:
     """The state stream's timing and stamp warnings (see the module docstring)."""
 
-    def __init__(self, log: Log, topic: str, timeout_ns: int, control_period_s: float) -> None:
+    def __init__(self, log: Log, topic: str, timeout_ns: int, control_period_s: float,
+                 lockstep: bool) -> None:
         self.log = log
         self.topic = topic
+        self.lockstep = lockstep
         self.timeout_ns = timeout_ns
         self.control_period = control_period_s
         self.spell_logged = False           # the current stale spell was warned of
@@ -309,12 +312,15 @@ class StreamLog:
         if self._late >= SLOW_STATES and not _recent(self._slow_logged_ns, now_ns,
                                                      PERIOD_LOG_PERIOD_S):
             self._slow_logged_ns = now_ns
-            self.log.warning(
-                f'states on {self.topic} come {gap_ns / 1e6:.0f} ms apart, longer than '
-                f'state_timeout ({self.timeout_ns / 1e6:g} ms): the safe command goes out '
-                'between them, and the robot stutters. Publish them at the task\'s rate '
-                f'({1 / self.control_period:g} Hz), or set -p state_timeout:= above the gap')
-        previous, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
+            fix = ('the watchdog sends the safe command in each gap, which a lockstep simulator '
+                   'takes for the answer to its next state: set -p state_timeout:= above its '
+                   'longest step' if self.lockstep else 'the safe command is due in each gap. '
+                   f'Publish them at the task\'s rate ({1 / self.control_period:g} Hz), or set '
+                   '-p state_timeout:= above the gap')
+            self.log.warning(f'states on {self.topic} come {gap_ns / 1e6:.0f} ms apart, longer '
+                             f'than state_timeout ({self.timeout_ns / 1e6:g} ms): {fix}')
+        previous = self._last_stamp_ns
+        self._last_stamp_ns = stamp_ns or previous   # a zero stamp hides no later regression
         if stamp_ns == 0:
             kind, detail = 'unstamped', 'header.stamp is zero'
         elif previous is not None and stamp_ns <= previous:

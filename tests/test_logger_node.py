@@ -456,6 +456,56 @@ def test_a_deployment_start_between_a_command_and_its_stamp_leaves_the_stamp_out
     _assert_reads_the_stamped_states(bag_path(tmp_path, 0))
 
 
+def test_a_first_command_delivered_after_its_stamp_keeps_both(tmp_path: Path) -> None:
+    """The deployment's first command is resent (a lost datagram) and arrives 700 ms late, its
+    stamp long released, and nothing shows the gap meanwhile: a simulator waits for that command
+    (a lockstep one publishes nothing until it comes). The stamp is recorded, not taken for the
+    stamp of the command before the deployment, whose own stamp came before the start."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    published = [(COMMANDS_TOPIC, command_bytes([0.0])),             # the safe command and
+                 (COMMAND_STAMP_TOPIC, command_stamp_bytes(0)),      # its stamp, before it
+                 *_lagging_realtime_deployment()]
+    first = [i for i, (topic, _) in enumerate(published) if topic == COMMANDS_TOPIC][1]
+    messages, numbers = [], {}  # (arrival, source, topic, data, number)
+    for i, (topic, data) in enumerate(published):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        source = (10 + i + 700 * (i > first + 1)) * MS   # published once the command came
+        messages.append((source + 700 * MS * (i == first), source, topic, data, numbers[topic]))
+    for arrival, source, topic, data, number in sorted(messages):
+        rec.release(now_ns=arrival)
+        rec.push(topic, data, arrival, source, arrival, number)
+    rec.close()
+    order = [topic for topic, _, _ in _read(bag_path(tmp_path, 0))
+             if topic in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
+    # by bag time the late command follows its stamp; the reader pairs them by publication
+    pair = [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC]
+    assert order == pair[::-1] + pair * 2
+    assert rec.unrecorded[COMMANDS_TOPIC] == rec.unrecorded[COMMAND_STAMP_TOPIC] == 1
+    _assert_reads_the_stamped_states(bag_path(tmp_path, 0))
+
+
+def test_a_deployment_end_and_start_between_a_command_and_its_stamp_keep_the_pair(
+        tmp_path: Path) -> None:
+    """The sim ends one deployment and starts the next within microseconds, between the policy's
+    last command and its stamp: the stamp still goes to the ended deployment's bag."""
+    rec = DeploymentRecorder(tmp_path, logging.getLogger('test'), compress=False,
+                             window_ns=100 * MS, gap_timeout_ns=2000 * MS)
+    first, second = _lagging_realtime_deployment(0), _lagging_realtime_deployment(1)
+    last_stamp = first.pop(max(i for i, (t, _) in enumerate(first) if t == COMMAND_STAMP_TOPIC))
+    published = [*first, second[0], last_stamp, *second[1:]]
+    numbers: dict[str, int] = {}
+    for source, (topic, data) in enumerate(published, start=10):
+        numbers[topic] = numbers.get(topic, 0) + 1
+        rec.push(topic, data, source * MS, source * MS, source * MS, numbers[topic])
+    rec.close()
+    for deployment in (0, 1):
+        order = [topic for topic, _, _ in _read(bag_path(tmp_path, deployment))
+                 if topic in (COMMANDS_TOPIC, COMMAND_STAMP_TOPIC)]
+        assert order == [COMMANDS_TOPIC, COMMAND_STAMP_TOPIC] * 3, deployment
+        _assert_reads_the_stamped_states(bag_path(tmp_path, deployment))
+
+
 def test_recorder_keeps_a_corrupt_episode_event_and_goes_on(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """A String whose CDR length field is garbage (a flipped bit on the wire) is not an event:

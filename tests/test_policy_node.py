@@ -192,7 +192,7 @@ def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
     run_graph('''
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64, Float64MultiArray
-        from cospa_ros.node_runtime import BEST_EFFORT_QOS, DATA_QOS
+        from cospa_ros.node_runtime import DATA_QOS
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={CHECKPOINT}',
                        'state_timeout:=1.0', 'command_subscribers:=2')  # the sim and this
         rclpy.init()
@@ -212,6 +212,12 @@ def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
         # Every count below is exact: the monitor hears the policy node before the sim starts.
         spin_until(ex, lambda: all(s.get_publisher_count() >= 1 for s in subscriptions), 60,
                    "the policy node's topics")
+        def state_reliability():  # lockstep: reliable, since a lost state stalls the sim
+            return [info.qos_profile.reliability.name for info in
+                    mon.get_subscriptions_info_by_topic('/joint_states')
+                    if info.node_name == 'policy_node']
+        spin_until(ex, state_reliability, 30, "the policy node's state subscription")
+        got['state_reliability'] = state_reliability()
         sim = start('sim', 'sim_nodes.sim_node', 'task:=goal1d', 'episodes:=3',
                     'horizon:=10', 'start_delay:=3.0')
         spin_until(ex, lambda: sim.poll() is not None, 120, 'the simulator to finish')
@@ -225,6 +231,7 @@ def test_lockstep_with_the_simulator_context_monitoring_and_a_quiet_end(
     got = json.loads((tmp_path / 'got.json').read_text())
     policy_log, sim_log = (tmp_path / 'policy.log').read_text(), (tmp_path / 'sim.log').read_text()
     assert got['policy_rc'] == 0 and 'Traceback' not in policy_log
+    assert got['state_reliability'] == ['RELIABLE']
     assert 'ignored' not in sim_log          # no command without a state awaiting one
     # 10 commands per episode (none for s_H), and after the deployment's end none: no stale
     # state's safe command (2.5 s > state_timeout), none at SIGINT.
@@ -543,7 +550,7 @@ def test_safety_over_ros_blend_rate_limit_tilt_estop_period_and_diagnostics(
         from std_msgs.msg import Bool, Float64MultiArray
         from std_srvs.srv import Trigger
         from cospa_core.tasks.registry import get_task
-        from cospa_ros.node_runtime import BEST_EFFORT_QOS, DATA_QOS
+        from cospa_ros.node_runtime import DATA_QOS
         from cospa_ros.observations import fill_odometry
         policy = start('policy', 'cospa_ros.policy_node', f'checkpoint:={{CHECKPOINT}}',
                        'control_rate:=20.0', 'autostart:=false', 'blend_periods:={blend}',

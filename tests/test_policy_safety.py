@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -193,8 +194,9 @@ def test_states_slower_than_the_timeout_are_named_a_slow_stream_with_the_fix(cap
     said = warnings(caplog)
     assert len(said) == 2, said
     assert said[0].startswith('stale state (latest state 0.080 s old, timeout 0.06 s)')
-    assert ('states on /joint_states come 100 ms apart, longer than state_timeout (60 ms)'
-            in said[1] and '(50 Hz), or set -p state_timeout:= above the gap' in said[1])
+    assert said[1] == ('states on /joint_states come 100 ms apart, longer than state_timeout '
+                       "(60 ms): the safe command is due in each gap. Publish them at the task's "
+                       'rate (50 Hz), or set -p state_timeout:= above the gap')
     assert infos(caplog).count('state stream is back') == 1
     caplog.clear()
     with caplog.at_level(logging.WARNING):                    # 5 s on: the spells are counted
@@ -237,11 +239,14 @@ def test_stamps_that_are_zero_or_do_not_increase_are_warned_of_as_they_come(capl
     caplog.clear()
     with caplog.at_level(logging.WARNING):
         c.on_state(XY, [0.0, 0.0], [], 6000 * MS, stamp_ns=0)
-        c.on_event(EpisodeEvent(DEPLOYMENT_START, 1))
-        c.on_state(XY, [0.0, 0.0], [], 8000 * MS, stamp_ns=5 * MS)  # a new clock: not "back"
     said = warnings(caplog)
     assert len(said) == 1 and 'header.stamp is zero' in said[0], said
     assert c.status(6500 * MS).bad_stamps == 'unstamped'
+    c.on_state(XY, [0.0, 0.0], [], 6600 * MS, stamp_ns=250 * MS)  # before 300 ms, zero between
+    assert c.status(6600 * MS).bad_stamps == 'not increasing'
+    c.on_event(EpisodeEvent(DEPLOYMENT_START, 1))
+    c.on_state(XY, [0.0, 0.0], [], 8000 * MS, stamp_ns=5 * MS)  # a new clock: not "back"
+    assert c.status(8000 * MS).bad_stamps is None
     c.close()
 
 
@@ -263,6 +268,27 @@ def test_a_deployment_of_another_robot_or_without_the_tasks_joints_is_warned_of(
         "'goal2d'; it names joints ['x', 'z'], without the task's ['y']: every state will be "
         "dropped (remap the driver's names, or use a checkpoint of this robot)"]
     assert c.horizon == 7
+    c.close()
+
+
+def test_a_robot_of_its_own_with_another_control_step_is_warned_of(caplog) -> None:
+    """A robot defined in YAML: its deployment's own name and horizon are fine, another control
+    step (or joints, command mode, base) is named."""
+    robot = get_task(str(Path(__file__).parents[1] / 'config' / 'quadruped.yaml'))
+    c = controller(Fixed(robot), lockstep=False, state_timeout=10.0)
+    spec = task_to_dict(robot)
+    with caplog.at_level(logging.WARNING):
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 0, fields=(
+            ('joint_names', list(robot.joint_names)),
+            ('task', {**spec, 'name': 'field_day_2', 'horizon': 9}))))
+        assert warnings(caplog) == []
+        c.on_event(EpisodeEvent(DEPLOYMENT_START, 1, fields=(
+            ('joint_names', list(robot.joint_names)),
+            ('task', {**spec, 'control_dt': 2 * spec['control_dt']}))))
+    said = warnings(caplog)
+    assert len(said) == 1 and said[0].startswith(
+        f"deployment 1 runs task {spec['name']!r}, unlike the policy's {spec['name']!r} in "
+        f"control_dt {2 * spec['control_dt']!r} vs {spec['control_dt']!r}"), said
     c.close()
 
 
